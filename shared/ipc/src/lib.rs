@@ -1,0 +1,619 @@
+//! The only crate of osl-rt that calls iceoryx2.
+//!
+//! * A [`Bus`] is one process's node on one *stack*: a stack is identified by a prefix, which
+//!   becomes the iceoryx2 file prefix and selects a private root directory, so two stacks (or two
+//!   tests) on one machine never see each other's services.
+//! * Every data topic is a publish-subscribe service paired with an event service of the same
+//!   name: [`Publisher::send`] publishes and notifies, [`Subscriber::wait_until`] blocks on the
+//!   event with an absolute deadline instead of polling.
+//! * Topic QoS is defined once here ([`topic`]), so both sides of a topic always open it with
+//!   compatible settings.
+//! * On start, nodes left behind by crashed processes of the same stack are cleaned up, and port
+//!   creation retries after a cleanup when a dead predecessor still holds the slot.
+
+use std::fmt::Debug;
+use std::time::Duration;
+
+use iceoryx2::node::NodeView;
+use iceoryx2::port::listener::Listener;
+use iceoryx2::port::notifier::Notifier;
+use iceoryx2::port::publisher::Publisher as IoxPublisher;
+use iceoryx2::port::subscriber::Subscriber as IoxSubscriber;
+use iceoryx2::port::update_connections::UpdateConnections;
+use iceoryx2::prelude::*;
+use iceoryx2::service::port_factory::publish_subscribe::PortFactory as PubSubFactory;
+
+pub use iceoryx2::prelude::ZeroCopySend;
+
+/// Longest prefix accepted: iceoryx2 puts it in front of every shared-memory file name.
+pub const MAX_PREFIX_LEN: usize = 24;
+
+/// Errors of the bus. Each names what it was doing and on which topic.
+#[derive(Debug, thiserror::Error)]
+pub enum IpcError {
+    /// The prefix is empty, too long or has characters a file name cannot have.
+    #[error("invalid stack prefix {prefix:?}: {why}")]
+    BadPrefix {
+        /// The offending prefix.
+        prefix: String,
+        /// Why it is refused.
+        why: &'static str,
+    },
+    /// Creating the node failed.
+    #[error("cannot create iceoryx2 node {node:?}: {detail}")]
+    Node {
+        /// Node name.
+        node: String,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Opening or creating a service failed.
+    #[error("cannot open topic {topic:?}: {detail}")]
+    Service {
+        /// Topic name.
+        topic: &'static str,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Creating a port failed.
+    #[error("cannot create {what} on topic {topic:?}: {detail}")]
+    Port {
+        /// Port role.
+        what: &'static str,
+        /// Topic name.
+        topic: &'static str,
+        /// iceoryx2's error.
+        detail: String,
+    },
+    /// Sending, receiving or waiting failed at run time.
+    #[error("{what} failed on topic {topic:?}: {detail}")]
+    Io {
+        /// Operation.
+        what: &'static str,
+        /// Topic name.
+        topic: &'static str,
+        /// iceoryx2's error (static text: the 10 ms path must not format).
+        detail: &'static str,
+    },
+}
+
+/// Quality of service of one topic, fixed when the service is created.
+#[derive(Debug, Clone, Copy)]
+pub struct Topic {
+    /// Service name (see `osl_msgs::topics`).
+    pub name: &'static str,
+    /// Most publishers allowed (1 on control topics: nobody else can command the leg).
+    pub max_publishers: usize,
+    /// Most subscribers allowed (room for the logger and monitors).
+    pub max_subscribers: usize,
+    /// Samples kept per subscriber; the oldest is overwritten when full (latest wins).
+    pub buffer: usize,
+    /// Samples a late-joining subscriber gets on connection.
+    pub history: usize,
+}
+
+/// QoS of every osl-rt topic.
+pub mod topic {
+    use super::Topic;
+    use osl_msgs::topics;
+
+    /// Sensor frames: one writer (hwio); a small buffer since only the newest frame matters to
+    /// control, the logger keeps up at 100 Hz.
+    pub const SENSOR_FRAME: Topic = Topic {
+        name: topics::SENSOR_FRAME,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 8,
+        history: 0,
+    };
+    /// Actuator commands: one writer (infer).
+    pub const COMMAND: Topic = Topic {
+        name: topics::COMMAND,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 4,
+        history: 0,
+    };
+    /// Estimates: one writer (infer).
+    pub const ESTIMATE: Topic = Topic {
+        name: topics::ESTIMATE,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 8,
+        history: 0,
+    };
+    /// Service status: every service writes.
+    pub const STATUS: Topic = Topic {
+        name: topics::STATUS,
+        max_publishers: 8,
+        max_subscribers: 8,
+        buffer: 32,
+        history: 0,
+    };
+    /// Supervisor state: one writer; history 1 so a (re)starting hwio learns the state at once.
+    pub const SUPERVISOR_STATE: Topic = Topic {
+        name: topics::SUPERVISOR_STATE,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 2,
+        history: 1,
+    };
+}
+
+/// A node of this process on one stack.
+pub struct Bus {
+    node: Node<ipc::Service>,
+    config: Config,
+    prefix: String,
+}
+
+/// A node seen on the stack.
+#[derive(Debug, Clone, PartialEq, Eq)]
+pub struct NodeInfo {
+    /// Node name (our processes use their binary name).
+    pub name: String,
+    /// Owning process.
+    pub pid: i32,
+}
+
+fn check_prefix(prefix: &str) -> Result<(), IpcError> {
+    let bad = |why| {
+        Err(IpcError::BadPrefix {
+            prefix: prefix.to_string(),
+            why,
+        })
+    };
+    if prefix.is_empty() {
+        return bad("it is empty");
+    }
+    if prefix.len() > MAX_PREFIX_LEN {
+        return bad("it is longer than 24 characters");
+    }
+    if !prefix
+        .bytes()
+        .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+    {
+        return bad("only ASCII letters, digits, '_' and '-' are allowed");
+    }
+    Ok(())
+}
+
+/// iceoryx2 configuration of the stack `prefix`: its own file prefix and its own root directory
+/// under the system temporary directory.
+pub fn stack_config(prefix: &str) -> Result<Config, IpcError> {
+    check_prefix(prefix)?;
+    let mut cfg = Config::default();
+    let root = std::env::temp_dir().join("osl-rt").join(prefix);
+    let root_s = format!("{}/", root.display());
+    let path = Path::new(root_s.as_bytes()).map_err(|_| IpcError::BadPrefix {
+        prefix: prefix.to_string(),
+        why: "the root directory path is not valid for iceoryx2",
+    })?;
+    cfg.global.set_root_path(&path);
+    let file_prefix = format!("{prefix}_");
+    cfg.global.prefix = FileName::new(file_prefix.as_bytes()).map_err(|_| IpcError::BadPrefix {
+        prefix: prefix.to_string(),
+        why: "not a valid file name prefix",
+    })?;
+    Ok(cfg)
+}
+
+fn iox_err(e: impl Debug) -> String {
+    format!("{e:?}")
+}
+
+impl Bus {
+    /// Creates this process's node `node_name` on the stack `prefix`, after removing whatever
+    /// crashed processes of the same stack left behind.
+    pub fn open(prefix: &str, node_name: &str) -> Result<Bus, IpcError> {
+        // iceoryx2 logs through its own logger; warnings only, so normal runs stay quiet.
+        set_log_level_from_env_or(LogLevel::Error);
+        let config = stack_config(prefix)?;
+        cleanup_dead_nodes(&config);
+        let name = NodeName::new(node_name).map_err(|e| IpcError::Node {
+            node: node_name.to_string(),
+            detail: iox_err(e),
+        })?;
+        let node = NodeBuilder::new()
+            .name(&name)
+            .config(&config)
+            // Our processes handle SIGTERM/SIGINT themselves (osl_rt::signals) so shutdown is
+            // one code path; iceoryx2's handler would only matter for Node::wait, which we never use.
+            .signal_handling_mode(SignalHandlingMode::Disabled)
+            .create::<ipc::Service>()
+            .map_err(|e| IpcError::Node {
+                node: node_name.to_string(),
+                detail: iox_err(e),
+            })?;
+        Ok(Bus {
+            node,
+            config,
+            prefix: prefix.to_string(),
+        })
+    }
+
+    /// The stack prefix.
+    pub fn prefix(&self) -> &str {
+        &self.prefix
+    }
+
+    /// Every live node of the stack other than this one.
+    pub fn other_alive_nodes(&self) -> Vec<NodeInfo> {
+        let own = *self.node.id();
+        alive_nodes(&self.config)
+            .into_iter()
+            .filter(|(id, _)| *id != own)
+            .map(|(_, n)| n)
+            .collect()
+    }
+
+    fn pubsub<T: Debug + ZeroCopySend>(
+        &self,
+        t: &Topic,
+    ) -> Result<PubSubFactory<ipc::Service, T, ()>, IpcError> {
+        let name = ServiceName::new(t.name).map_err(|e| IpcError::Service {
+            topic: t.name,
+            detail: iox_err(e),
+        })?;
+        self.node
+            .service_builder(&name)
+            .publish_subscribe::<T>()
+            .max_publishers(t.max_publishers)
+            .max_subscribers(t.max_subscribers)
+            .subscriber_max_buffer_size(t.buffer)
+            .history_size(t.history)
+            .enable_safe_overflow(true)
+            .open_or_create()
+            .map_err(|e| IpcError::Service {
+                topic: t.name,
+                detail: iox_err(e),
+            })
+    }
+
+    fn event(
+        &self,
+        t: &Topic,
+    ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
+        let name = ServiceName::new(t.name).map_err(|e| IpcError::Service {
+            topic: t.name,
+            detail: iox_err(e),
+        })?;
+        self.node
+            .service_builder(&name)
+            .event()
+            .max_notifiers(t.max_publishers.max(1) + 2)
+            .max_listeners(t.max_subscribers + 2)
+            .open_or_create()
+            .map_err(|e| IpcError::Service {
+                topic: t.name,
+                detail: iox_err(e),
+            })
+    }
+
+    /// A publisher on `t`, with its notifier.
+    pub fn publisher<T: Debug + ZeroCopySend + Copy>(
+        &self,
+        t: &Topic,
+    ) -> Result<Publisher<T>, IpcError> {
+        let factory = self.pubsub::<T>(t)?;
+        let publisher = retry_after_cleanup(&factory, || factory.publisher_builder().create())
+            .map_err(|e| IpcError::Port {
+                what: "publisher",
+                topic: t.name,
+                detail: iox_err(e),
+            })?;
+        let event = self.event(t)?;
+        let notifier = event
+            .notifier_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                what: "notifier",
+                topic: t.name,
+                detail: iox_err(e),
+            })?;
+        Ok(Publisher {
+            topic: t.name,
+            factory,
+            publisher,
+            notifier,
+        })
+    }
+
+    /// A subscriber on `t`, with its listener.
+    pub fn subscriber<T: Debug + ZeroCopySend + Copy>(
+        &self,
+        t: &Topic,
+    ) -> Result<Subscriber<T>, IpcError> {
+        let factory = self.pubsub::<T>(t)?;
+        let subscriber = retry_after_cleanup(&factory, || {
+            factory.subscriber_builder().buffer_size(t.buffer).create()
+        })
+        .map_err(|e| IpcError::Port {
+            what: "subscriber",
+            topic: t.name,
+            detail: iox_err(e),
+        })?;
+        let event = self.event(t)?;
+        let listener = event
+            .listener_builder()
+            .create()
+            .map_err(|e| IpcError::Port {
+                what: "listener",
+                topic: t.name,
+                detail: iox_err(e),
+            })?;
+        Ok(Subscriber {
+            topic: t.name,
+            factory,
+            subscriber,
+            listener,
+        })
+    }
+}
+
+/// Port creation can fail right after a crash because the dead process still holds the slot;
+/// cleaning the dead nodes of that service frees it.
+fn retry_after_cleanup<P, E: Debug, T: Debug + ZeroCopySend>(
+    factory: &PubSubFactory<ipc::Service, T, ()>,
+    mut create: impl FnMut() -> Result<P, E>,
+) -> Result<P, E> {
+    let mut last = None;
+    for _ in 0..5 {
+        match create() {
+            Ok(p) => return Ok(p),
+            Err(e) => {
+                last = Some(e);
+                factory.blocking_cleanup_dead_nodes(Duration::from_millis(20));
+            }
+        }
+    }
+    match last {
+        Some(e) => Err(e),
+        None => create(),
+    }
+}
+
+fn alive_nodes(config: &Config) -> Vec<(iceoryx2::identifiers::UniqueNodeId, NodeInfo)> {
+    let mut out = Vec::new();
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Alive(view) = &state
+            && let Some(d) = view.details()
+        {
+            out.push((
+                *view.id(),
+                NodeInfo {
+                    name: d.name().as_str().to_string(),
+                    pid: d.process_id().value(),
+                },
+            ));
+        }
+        CallbackProgression::Continue
+    });
+    out
+}
+
+/// Removes the resources of every dead node of the stack; returns how many were removed.
+fn cleanup_dead_nodes(config: &Config) -> usize {
+    let mut dead = Vec::new();
+    let _ = Node::<ipc::Service>::list(config, |state| {
+        if let NodeState::Dead(view) = state {
+            dead.push(view);
+        }
+        CallbackProgression::Continue
+    });
+    dead.into_iter()
+        .filter(|_| true)
+        .map(|v| v.try_remove_stale_resources().is_ok() as usize)
+        .sum()
+}
+
+/// Every live node of the stack `prefix` (for "is another stack running here?" checks and monitors).
+pub fn list_alive(prefix: &str) -> Result<Vec<NodeInfo>, IpcError> {
+    let cfg = stack_config(prefix)?;
+    Ok(alive_nodes(&cfg).into_iter().map(|(_, n)| n).collect())
+}
+
+/// Removes what dead processes of stack `prefix` left behind; returns the number of nodes removed.
+pub fn cleanup_stack(prefix: &str) -> Result<usize, IpcError> {
+    let cfg = stack_config(prefix)?;
+    Ok(cleanup_dead_nodes(&cfg))
+}
+
+/// Publishing side of a topic.
+pub struct Publisher<T: Debug + ZeroCopySend + 'static> {
+    topic: &'static str,
+    factory: PubSubFactory<ipc::Service, T, ()>,
+    publisher: IoxPublisher<ipc::Service, T, ()>,
+    notifier: Notifier<ipc::Service>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Publisher<T> {
+    /// Publishes a copy of `value` and wakes the topic's listeners; returns the number of
+    /// subscribers reached.
+    pub fn send(&self, value: &T) -> Result<usize, IpcError> {
+        let n = self.publisher.send_copy(*value).map_err(|_| IpcError::Io {
+            what: "send",
+            topic: self.topic,
+            detail: "publisher could not deliver the sample",
+        })?;
+        self.notifier.notify().map_err(|_| IpcError::Io {
+            what: "notify",
+            topic: self.topic,
+            detail: "event notification failed",
+        })?;
+        Ok(n)
+    }
+
+    /// Number of subscribers currently connected to the topic.
+    pub fn subscribers(&self) -> usize {
+        self.factory.dynamic_config().number_of_subscribers()
+    }
+
+    /// Connects to subscribers that appeared since the last send.
+    pub fn update_connections(&self) {
+        let _ = self.publisher.update_connections();
+    }
+}
+
+/// Outcome of [`Subscriber::wait_until`].
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Wake {
+    /// At least one notification arrived (samples may be waiting).
+    Notified,
+    /// The deadline passed without a notification.
+    Deadline,
+}
+
+/// Receiving side of a topic.
+pub struct Subscriber<T: Debug + ZeroCopySend + 'static> {
+    topic: &'static str,
+    factory: PubSubFactory<ipc::Service, T, ()>,
+    subscriber: IoxSubscriber<ipc::Service, T, ()>,
+    listener: Listener<ipc::Service>,
+}
+
+impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
+    /// The oldest unread sample, if any.
+    pub fn try_recv(&self) -> Result<Option<T>, IpcError> {
+        match self.subscriber.receive() {
+            Ok(Some(s)) => Ok(Some(*s)),
+            Ok(None) => Ok(None),
+            Err(_) => Err(IpcError::Io {
+                what: "receive",
+                topic: self.topic,
+                detail: "subscriber could not receive",
+            }),
+        }
+    }
+
+    /// Drains the buffer and returns the newest sample with the number of samples drained
+    /// (older ones are overwritten by design on control topics).
+    pub fn latest(&self) -> Result<(Option<T>, usize), IpcError> {
+        let mut last = None;
+        let mut n = 0;
+        while let Some(v) = self.try_recv()? {
+            last = Some(v);
+            n += 1;
+        }
+        Ok((last, n))
+    }
+
+    /// Blocks until a notification arrives or CLOCK_MONOTONIC reaches `deadline_ns`.
+    /// Never blocks past the deadline; returns at once when it has passed.
+    pub fn wait_until(&self, deadline_ns: u64) -> Result<Wake, IpcError> {
+        let now = osl_rt::now_ns();
+        let err = |_| IpcError::Io {
+            what: "wait",
+            topic: self.topic,
+            detail: "listener wait failed",
+        };
+        let n = if now >= deadline_ns {
+            self.listener.try_wait(|_| {}).map_err(err)?
+        } else {
+            self.listener
+                .timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now))
+                .map_err(err)?
+        };
+        Ok(if n > 0 {
+            Wake::Notified
+        } else {
+            Wake::Deadline
+        })
+    }
+
+    /// Consumes pending notifications without blocking.
+    pub fn clear_notifications(&self) {
+        let _ = self.listener.try_wait(|_| {});
+    }
+
+    /// Number of publishers currently connected to the topic.
+    pub fn publishers(&self) -> usize {
+        self.factory.dynamic_config().number_of_publishers()
+    }
+
+    /// Connects to publishers that appeared since the last receive.
+    pub fn update_connections(&self) {
+        let _ = self.subscriber.update_connections();
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use osl_msgs::SensorFrame;
+
+    fn unique_prefix(tag: &str) -> String {
+        format!("t{}{}", tag, std::process::id())
+    }
+
+    #[test]
+    fn prefixes_are_checked() {
+        assert!(matches!(stack_config(""), Err(IpcError::BadPrefix { .. })));
+        assert!(matches!(
+            stack_config("a/b"),
+            Err(IpcError::BadPrefix { .. })
+        ));
+        assert!(matches!(
+            stack_config(&"x".repeat(MAX_PREFIX_LEN + 1)),
+            Err(IpcError::BadPrefix { .. })
+        ));
+        assert!(stack_config("osl_test-1").is_ok());
+    }
+
+    #[test]
+    fn frames_flow_and_waits_respect_the_deadline() {
+        let prefix = unique_prefix("flow");
+        let a = Bus::open(&prefix, "pub").expect("bus a");
+        let b = Bus::open(&prefix, "sub").expect("bus b");
+        let p = a
+            .publisher::<SensorFrame>(&topic::SENSOR_FRAME)
+            .expect("publisher");
+        let s = b
+            .subscriber::<SensorFrame>(&topic::SENSOR_FRAME)
+            .expect("subscriber");
+        // Nothing sent: the wait ends at the deadline, not before.
+        let start = osl_rt::now_ns();
+        assert_eq!(
+            s.wait_until(start + 5_000_000).expect("wait"),
+            Wake::Deadline
+        );
+        assert!(osl_rt::now_ns() >= start + 5_000_000);
+        p.update_connections();
+        for seq in 0..3 {
+            let f = SensorFrame {
+                seq,
+                ..Default::default()
+            };
+            assert_eq!(p.send(&f).expect("send"), 1);
+        }
+        assert_eq!(
+            s.wait_until(osl_rt::now_ns() + 1_000_000_000)
+                .expect("wait"),
+            Wake::Notified
+        );
+        assert_eq!(s.try_recv().expect("recv").map(|f| f.seq), Some(0));
+        let (last, n) = s.latest().expect("latest");
+        assert_eq!((last.map(|f| f.seq), n), (Some(2), 2));
+        assert_eq!(p.subscribers(), 1);
+        assert_eq!(s.publishers(), 1);
+        let others = a.other_alive_nodes();
+        assert_eq!(others.len(), 1);
+        assert_eq!(others[0].name, "sub");
+    }
+
+    #[test]
+    fn stacks_with_different_prefixes_are_isolated() {
+        let a = Bus::open(&unique_prefix("isoa"), "pub").expect("bus a");
+        let b = Bus::open(&unique_prefix("isob"), "sub").expect("bus b");
+        let p = a
+            .publisher::<SensorFrame>(&topic::SENSOR_FRAME)
+            .expect("publisher");
+        let s = b
+            .subscriber::<SensorFrame>(&topic::SENSOR_FRAME)
+            .expect("subscriber");
+        p.update_connections();
+        assert_eq!(p.send(&SensorFrame::default()).expect("send"), 0);
+        assert_eq!(s.try_recv().expect("recv"), None);
+        assert!(a.other_alive_nodes().is_empty());
+    }
+}

@@ -1,0 +1,649 @@
+//! The message contract of osl-rt: every fixed-size frame that crosses a process boundary.
+//!
+//! # Units and sign conventions (the only place they are defined)
+//!
+//! All values are SI: rad, rad/s, m/s², N, Nm. Torque *labels* of the models are Nm per kg of body
+//! mass; everything on the bus is plain Nm.
+//!
+//! * **Knee angle** `θ_k`: 0 at full extension, **positive in flexion**. Knee velocity is positive
+//!   while flexing. A **positive knee torque flexes** the knee; an extension torque is negative.
+//!   (The paper writes its damping term with the opposite sign; see `osl-control`.)
+//! * **Ankle angle** `θ_a`: 0 with the foot perpendicular to the shank, **positive in dorsiflexion**.
+//!   A positive ankle torque dorsiflexes; push-off (plantarflexion) torque is negative.
+//! * **Segment frames** (IMUs, load cell): sagittal-plane right-handed frame fixed to the segment,
+//!   `x` anterior, `y` to the user's left, `z` along the segment toward proximal (up when standing).
+//!   A positive rotation about `y` turns `z` toward `x`, i.e. tips the segment's proximal end
+//!   forward. Accelerometers report specific force (so a segment at rest reads `+9.81` on `z`).
+//! * **Load cell** (between knee and ankle, shank frame): the force and moment that the distal side
+//!   (ankle, foot, ground) exerts on the proximal side. `Fz > 0` is **axial compression** (standing
+//!   loads it with body weight). `My` is the sagittal moment about `y`; loading the forefoot (ground
+//!   reaction anterior to the shank) gives `My < 0`.
+//! * **Thigh tilt**: sagittal angle of the thigh from vertical, positive when the knee is anterior
+//!   to the hip (hip flexion).
+//! * Time stamps are `CLOCK_MONOTONIC` nanoseconds.
+//!
+//! Every payload is `#[repr(C)]`, has no padding holes the compiler could fill differently, and
+//! carries a versioned `type_name`: a process built against an older layout fails to connect
+//! instead of misreading bytes. Bump the `.vN` suffix on any layout change.
+
+use iceoryx2::prelude::ZeroCopySend;
+
+/// Control period of the whole stack in the default configuration (100 Hz).
+pub const NOMINAL_PERIOD_NS: u64 = 10_000_000;
+
+/// Number of channels the TCNs consume.
+pub const N_CHANNELS: usize = 28;
+
+/// Length of the swing model's prediction horizon in samples (10 ms .. 300 ms).
+pub const SWING_HORIZON: usize = 30;
+
+/// Index of each of the 28 model channels in [`SensorFrame::channels`].
+pub mod ch {
+    /// Knee angle, rad (flexion +).
+    pub const KNEE_POS: usize = 0;
+    /// Knee angular velocity, rad/s.
+    pub const KNEE_VEL: usize = 1;
+    /// Ankle angle, rad (dorsiflexion +).
+    pub const ANKLE_POS: usize = 2;
+    /// Ankle angular velocity, rad/s.
+    pub const ANKLE_VEL: usize = 3;
+    /// First channel of the ankle-module (shank) IMU: acc x,y,z (m/s²) then gyro x,y,z (rad/s).
+    pub const IMU_SHANK: usize = 4;
+    /// First channel of the thigh-socket IMU, same layout.
+    pub const IMU_THIGH: usize = 10;
+    /// First channel of the foot-plate IMU, same layout.
+    pub const IMU_FOOT: usize = 16;
+    /// First channel of the load cell: Fx, Fy, Fz (N) then Mx, My, Mz (Nm).
+    pub const LOADCELL: usize = 22;
+    /// Offsets inside one IMU block.
+    pub const ACC_X: usize = 0;
+    /// Offset of acc y inside an IMU block.
+    pub const ACC_Y: usize = 1;
+    /// Offset of acc z inside an IMU block.
+    pub const ACC_Z: usize = 2;
+    /// Offset of gyro x inside an IMU block.
+    pub const GYRO_X: usize = 3;
+    /// Offset of gyro y (sagittal) inside an IMU block.
+    pub const GYRO_Y: usize = 4;
+    /// Offset of gyro z inside an IMU block.
+    pub const GYRO_Z: usize = 5;
+    /// Load cell axial force Fz (N, compression +).
+    pub const LC_FZ: usize = LOADCELL + 2;
+    /// Load cell sagittal moment My (Nm).
+    pub const LC_MY: usize = LOADCELL + 4;
+}
+
+/// Names of the 28 channels, in order; model cards list exactly these.
+pub const CHANNEL_NAMES: [&str; N_CHANNELS] = [
+    "knee_pos",
+    "knee_vel",
+    "ankle_pos",
+    "ankle_vel",
+    "shank_acc_x",
+    "shank_acc_y",
+    "shank_acc_z",
+    "shank_gyro_x",
+    "shank_gyro_y",
+    "shank_gyro_z",
+    "thigh_acc_x",
+    "thigh_acc_y",
+    "thigh_acc_z",
+    "thigh_gyro_x",
+    "thigh_gyro_y",
+    "thigh_gyro_z",
+    "foot_acc_x",
+    "foot_acc_y",
+    "foot_acc_z",
+    "foot_gyro_x",
+    "foot_gyro_y",
+    "foot_gyro_z",
+    "lc_fx",
+    "lc_fy",
+    "lc_fz",
+    "lc_mx",
+    "lc_my",
+    "lc_mz",
+];
+
+/// Name of the swing model's 29th channel.
+pub const THIGH_TILT_NAME: &str = "thigh_tilt";
+
+/// Bits of [`SensorFrame::valid`]: one per device, set when that device delivered a fresh,
+/// plausible reading this cycle.
+pub mod valid {
+    /// Knee encoder.
+    pub const KNEE_ENCODER: u32 = 1 << 0;
+    /// Ankle encoder.
+    pub const ANKLE_ENCODER: u32 = 1 << 1;
+    /// Shank (ankle-module) IMU.
+    pub const IMU_SHANK: u32 = 1 << 2;
+    /// Thigh IMU (also the source of the thigh tilt).
+    pub const IMU_THIGH: u32 = 1 << 3;
+    /// Foot IMU.
+    pub const IMU_FOOT: u32 = 1 << 4;
+    /// Load cell.
+    pub const LOADCELL: u32 = 1 << 5;
+    /// `SensorFrame::truth` is filled (simulator or replay of a simulated run).
+    pub const SIM_TRUTH: u32 = 1 << 6;
+    /// Every device bit.
+    pub const ALL_DEVICES: u32 = 0x3f;
+}
+
+/// Locomotion mode. On hardware nothing knows it; the simulator and the evaluation do.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Hash, PartialOrd, Ord)]
+pub enum Mode {
+    /// Not known (hardware).
+    Unknown = 0,
+    /// Quiet standing.
+    Standing = 1,
+    /// Level walking.
+    LevelWalk = 2,
+    /// Ramp ascent.
+    RampAscent = 3,
+    /// Ramp descent.
+    RampDescent = 4,
+    /// Stair ascent.
+    StairAscent = 5,
+    /// Stair descent.
+    StairDescent = 6,
+}
+
+impl Mode {
+    /// The five walking modes of the paper, in its order.
+    pub const WALKING: [Mode; 5] = [
+        Mode::LevelWalk,
+        Mode::RampAscent,
+        Mode::RampDescent,
+        Mode::StairAscent,
+        Mode::StairDescent,
+    ];
+
+    /// Decodes the wire value; unknown values map to [`Mode::Unknown`].
+    pub fn from_u8(v: u8) -> Mode {
+        match v {
+            1 => Mode::Standing,
+            2 => Mode::LevelWalk,
+            3 => Mode::RampAscent,
+            4 => Mode::RampDescent,
+            5 => Mode::StairAscent,
+            6 => Mode::StairDescent,
+            _ => Mode::Unknown,
+        }
+    }
+
+    /// The paper's abbreviation (LW, RA, RD, SA, SD), "ST" for standing, "??" for unknown.
+    pub fn abbrev(self) -> &'static str {
+        match self {
+            Mode::Unknown => "??",
+            Mode::Standing => "ST",
+            Mode::LevelWalk => "LW",
+            Mode::RampAscent => "RA",
+            Mode::RampDescent => "RD",
+            Mode::StairAscent => "SA",
+            Mode::StairDescent => "SD",
+        }
+    }
+}
+
+/// Ground truth that only a simulator knows, carried in the frame so that logs of simulated runs
+/// are self-describing. All zero (and `valid::SIM_TRUTH` clear) on hardware.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::SimTruth.v1")]
+pub struct SimTruth {
+    /// [`Mode`] of the prosthetic leg's current stride.
+    pub mode: u8,
+    /// 1 while the prosthetic foot is on the ground.
+    pub stance: u8,
+    /// Index of the simulated subject.
+    pub subject: u8,
+    /// Reserved, zero.
+    pub _reserved: u8,
+    /// Gait phase of the prosthetic side in [0, 1), 0 at heel strike.
+    pub gait_phase: f32,
+    /// Walking speed of the current stride, m/s.
+    pub speed_mps: f32,
+    /// Terrain parameter: ramp grade in degrees (RA/RD) or stair height in m (SA/SD), else 0.
+    pub terrain: f32,
+    /// Falls (knee buckling under load) counted since the simulation started.
+    pub falls: u32,
+    /// Completed prosthetic-side strides since the simulation started.
+    pub strides: u32,
+}
+
+/// One sample of every sensor, published by hwio once per period.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("osl::SensorFrame.v1")]
+pub struct SensorFrame {
+    /// Cycle number, consecutive from 0 for one hwio run.
+    pub seq: u64,
+    /// When the frame was published (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// The 28 model channels in the order of [`ch`] / [`CHANNEL_NAMES`], SI units.
+    pub channels: [f32; N_CHANNELS],
+    /// Sagittal thigh tilt from the thigh IMU, rad (the swing model's 29th channel).
+    pub thigh_tilt_rad: f32,
+    /// Raw (unfiltered) axial load, N, compression positive: what the phase machine reads.
+    pub axial_load_n: f32,
+    /// Device validity bits, see [`valid`].
+    pub valid: u32,
+    /// Reserved, zero (keeps the layout free of compiler padding).
+    pub _reserved: u32,
+    /// Simulator ground truth, see [`SimTruth`].
+    pub truth: SimTruth,
+}
+
+impl Default for SensorFrame {
+    fn default() -> Self {
+        SensorFrame {
+            seq: 0,
+            t_mono_ns: 0,
+            channels: [0.0; N_CHANNELS],
+            thigh_tilt_rad: 0.0,
+            axial_load_n: 0.0,
+            valid: 0,
+            _reserved: 0,
+            truth: SimTruth::default(),
+        }
+    }
+}
+
+impl SensorFrame {
+    /// Knee angle, rad.
+    pub fn knee_pos(&self) -> f32 {
+        self.channels[ch::KNEE_POS]
+    }
+    /// Knee velocity, rad/s.
+    pub fn knee_vel(&self) -> f32 {
+        self.channels[ch::KNEE_VEL]
+    }
+    /// Ankle angle, rad.
+    pub fn ankle_pos(&self) -> f32 {
+        self.channels[ch::ANKLE_POS]
+    }
+    /// Ankle velocity, rad/s.
+    pub fn ankle_vel(&self) -> f32 {
+        self.channels[ch::ANKLE_VEL]
+    }
+    /// Simulator's mode, [`Mode::Unknown`] when the frame carries no truth.
+    pub fn true_mode(&self) -> Mode {
+        if self.valid & valid::SIM_TRUTH != 0 {
+            Mode::from_u8(self.truth.mode)
+        } else {
+            Mode::Unknown
+        }
+    }
+}
+
+/// How one joint's command is to be executed.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum JointMode {
+    /// Pure torque: only `tau_ff_nm` is applied.
+    Torque = 0,
+    /// Impedance / position with velocity feed-forward:
+    /// `tau = tau_ff + kp (pos - θ) + kd (vel - θ̇)`, evaluated by the actuator at its own rate.
+    Impedance = 1,
+}
+
+/// Command for one joint. Units as in the module docs; gains are Nm/rad and Nm·s/rad.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::JointCommand.v1")]
+pub struct JointCommand {
+    /// [`JointMode`] as u8.
+    pub mode: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 3],
+    /// Feed-forward torque, Nm.
+    pub tau_ff_nm: f32,
+    /// Position set-point, rad (impedance mode).
+    pub pos_rad: f32,
+    /// Velocity set-point / feed-forward, rad/s (impedance mode).
+    pub vel_rad_s: f32,
+    /// Stiffness, Nm/rad (impedance mode).
+    pub kp: f32,
+    /// Damping, Nm·s/rad (impedance mode).
+    pub kd: f32,
+}
+
+impl JointCommand {
+    /// A pure torque command.
+    pub fn torque(tau_nm: f32) -> Self {
+        JointCommand {
+            mode: JointMode::Torque as u8,
+            tau_ff_nm: tau_nm,
+            ..Default::default()
+        }
+    }
+
+    /// An impedance command `tau = tau_ff + kp (pos - θ) + kd (vel - θ̇)`.
+    pub fn impedance(pos_rad: f32, vel_rad_s: f32, kp: f32, kd: f32, tau_ff_nm: f32) -> Self {
+        JointCommand {
+            mode: JointMode::Impedance as u8,
+            _reserved: [0; 3],
+            tau_ff_nm,
+            pos_rad,
+            vel_rad_s,
+            kp,
+            kd,
+        }
+    }
+
+    /// Decoded mode, `None` for a value no executor knows.
+    pub fn joint_mode(&self) -> Option<JointMode> {
+        match self.mode {
+            0 => Some(JointMode::Torque),
+            1 => Some(JointMode::Impedance),
+            _ => None,
+        }
+    }
+
+    /// Torque this command asks for at joint state (`theta`, `theta_dot`).
+    /// `None` for an unknown mode.
+    pub fn torque_at(&self, theta: f32, theta_dot: f32) -> Option<f32> {
+        match self.joint_mode()? {
+            JointMode::Torque => Some(self.tau_ff_nm),
+            JointMode::Impedance => Some(
+                self.tau_ff_nm
+                    + self.kp * (self.pos_rad - theta)
+                    + self.kd * (self.vel_rad_s - theta_dot),
+            ),
+        }
+    }
+
+    /// True when every float is finite.
+    pub fn is_finite(&self) -> bool {
+        [
+            self.tau_ff_nm,
+            self.pos_rad,
+            self.vel_rad_s,
+            self.kp,
+            self.kd,
+        ]
+        .iter()
+        .all(|v| v.is_finite())
+    }
+}
+
+/// Who produced a command.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum CommandSource {
+    /// Nothing yet.
+    None = 0,
+    /// The finite-state impedance controller.
+    Impedance = 1,
+    /// The TCN controller.
+    Tcn = 2,
+    /// hwio's local safe law.
+    SafeLaw = 3,
+}
+
+impl CommandSource {
+    /// Decodes the wire value.
+    pub fn from_u8(v: u8) -> CommandSource {
+        match v {
+            1 => CommandSource::Impedance,
+            2 => CommandSource::Tcn,
+            3 => CommandSource::SafeLaw,
+            _ => CommandSource::None,
+        }
+    }
+}
+
+/// Gait phase as a policy sees it.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Phase {
+    /// Foot loaded.
+    Stance = 0,
+    /// Foot unloaded.
+    Swing = 1,
+}
+
+/// The command inference publishes in answer to one [`SensorFrame`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::ActuatorCommand.v1")]
+pub struct ActuatorCommand {
+    /// `seq` of the frame this command answers; hwio applies it only to that cycle.
+    pub seq: u64,
+    /// When the command was published (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// Knee command.
+    pub knee: JointCommand,
+    /// Ankle command.
+    pub ankle: JointCommand,
+    /// [`CommandSource`] as u8.
+    pub source: u8,
+    /// [`Phase`] as u8.
+    pub phase: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 2],
+    /// Policy compute time for this command, ns (saturating).
+    pub compute_ns: u32,
+}
+
+/// What the policy computed besides the command, for logging and monitoring.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, PartialEq, ZeroCopySend)]
+#[type_name("osl::Estimate.v1")]
+pub struct Estimate {
+    /// `seq` of the frame it was computed from.
+    pub seq: u64,
+    /// [`CommandSource`] of the policy.
+    pub source: u8,
+    /// [`Phase`] the policy believes in.
+    pub phase: u8,
+    /// [`Mode`] the policy used (impedance: the simulator's truth; TCN: unknown).
+    pub mode: u8,
+    /// Policy-specific sub-state (impedance FSM state index).
+    pub substate: u8,
+    /// Stance model output: knee and ankle torque, Nm/kg, 40 ms ahead (0 when not computed).
+    pub stance_tau_nm_per_kg: [f32; 2],
+    /// Swing model output: knee and ankle position at 10..300 ms ahead, rad.
+    pub swing_horizon_rad: [[f32; 2]; SWING_HORIZON],
+    /// Commanded joint torques at the frame's joint state, Nm (knee, ankle).
+    pub tau_cmd_nm: [f32; 2],
+}
+
+impl Default for Estimate {
+    fn default() -> Self {
+        Estimate {
+            seq: 0,
+            source: 0,
+            phase: 0,
+            mode: 0,
+            substate: 0,
+            stance_tau_nm_per_kg: [0.0; 2],
+            swing_horizon_rad: [[0.0; 2]; SWING_HORIZON],
+            tau_cmd_nm: [0.0; 2],
+        }
+    }
+}
+
+/// Identity of a service on the status topic.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ServiceKind {
+    /// Unknown.
+    Unknown = 0,
+    /// osl-hwio.
+    Hwio = 1,
+    /// osl-infer.
+    Infer = 2,
+    /// osl-supervisor.
+    Supervisor = 3,
+    /// osl-logger.
+    Logger = 4,
+}
+
+impl ServiceKind {
+    /// Decodes the wire value.
+    pub fn from_u8(v: u8) -> ServiceKind {
+        match v {
+            1 => ServiceKind::Hwio,
+            2 => ServiceKind::Infer,
+            3 => ServiceKind::Supervisor,
+            4 => ServiceKind::Logger,
+            _ => ServiceKind::Unknown,
+        }
+    }
+}
+
+/// Life-cycle state a service reports about itself.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum RunState {
+    /// Creating ports.
+    Starting = 0,
+    /// Ports created and peers connected; waiting for or doing work.
+    Ready = 1,
+    /// Shutting down.
+    Stopping = 2,
+}
+
+/// Heartbeat and cycle statistics every service publishes (hwio and infer every 10 cycles).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::ServiceStatus.v1")]
+pub struct ServiceStatus {
+    /// When this status was published (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// Progress counter: advances only when the service's loop made progress (not mere liveness).
+    pub heartbeat: u64,
+    /// Cycles (hwio: clock ticks; infer: frames answered) since start.
+    pub cycles: u64,
+    /// Deadline misses since start (hwio: no valid command in time; infer: answered too late).
+    pub deadline_misses: u64,
+    /// Last frame seq handled.
+    pub last_seq: u64,
+    /// Process id.
+    pub pid: u32,
+    /// Median cycle compute time over the last window, µs.
+    pub cycle_p50_us: f32,
+    /// 99th percentile of the cycle compute time over the last window, µs.
+    pub cycle_p99_us: f32,
+    /// Maximum cycle compute time over the last window, µs.
+    pub cycle_max_us: f32,
+    /// [`ServiceKind`] as u8.
+    pub kind: u8,
+    /// [`RunState`] as u8.
+    pub state: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 6],
+}
+
+/// System state decided by the supervisor.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SystemState {
+    /// Processes starting; hwio applies the safe law.
+    Standby = 0,
+    /// Policy commands are applied (through hwio's gate).
+    Active = 1,
+    /// Safe law latched.
+    Safe = 2,
+    /// Unrecoverable; safe law, operator action needed.
+    Fault = 3,
+}
+
+impl SystemState {
+    /// Decodes the wire value; unknown values decode as [`SystemState::Fault`] (fail safe).
+    pub fn from_u8(v: u8) -> SystemState {
+        match v {
+            0 => SystemState::Standby,
+            1 => SystemState::Active,
+            2 => SystemState::Safe,
+            _ => SystemState::Fault,
+        }
+    }
+}
+
+/// The supervisor's decision, published periodically; hwio obeys the latest fresh one.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::SupervisorState.v1")]
+pub struct SupervisorState {
+    /// Consecutive publication number.
+    pub seq: u64,
+    /// When it was published (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// Restarts performed so far.
+    pub restarts: u32,
+    /// SAFE entries so far.
+    pub safe_entries: u32,
+    /// [`SystemState`] as u8.
+    pub state: u8,
+    /// [`CommandSource`] of the configured policy.
+    pub policy: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 6],
+}
+
+/// Names of the iceoryx2 services. Each data service has an event service of the same name.
+pub mod topics {
+    /// hwio → all: [`super::SensorFrame`].
+    pub const SENSOR_FRAME: &str = "osl/sensor/frame";
+    /// infer → hwio: [`super::ActuatorCommand`].
+    pub const COMMAND: &str = "osl/ctrl/command";
+    /// infer → logger/monitor: [`super::Estimate`].
+    pub const ESTIMATE: &str = "osl/ctrl/estimate";
+    /// every service → supervisor/monitor: [`super::ServiceStatus`].
+    pub const STATUS: &str = "osl/service/status";
+    /// supervisor → hwio/all: [`super::SupervisorState`].
+    pub const SUPERVISOR_STATE: &str = "osl/supervisor/state";
+}
+
+// Layout is part of the contract: a change here must bump the type_name versions above.
+const _: () = assert!(core::mem::size_of::<SimTruth>() == 24);
+const _: () = assert!(core::mem::size_of::<SensorFrame>() == 168);
+const _: () = assert!(core::mem::align_of::<SensorFrame>() == 8);
+const _: () = assert!(core::mem::size_of::<JointCommand>() == 24);
+const _: () = assert!(core::mem::size_of::<ActuatorCommand>() == 72);
+const _: () = assert!(core::mem::size_of::<Estimate>() == 268 + 4);
+const _: () = assert!(core::mem::size_of::<ServiceStatus>() == 64);
+const _: () = assert!(core::mem::size_of::<SupervisorState>() == 32);
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channel_map_is_consistent() {
+        assert_eq!(CHANNEL_NAMES[ch::KNEE_POS], "knee_pos");
+        assert_eq!(CHANNEL_NAMES[ch::IMU_THIGH + ch::GYRO_Y], "thigh_gyro_y");
+        assert_eq!(CHANNEL_NAMES[ch::LC_FZ], "lc_fz");
+        assert_eq!(CHANNEL_NAMES[ch::LC_MY], "lc_my");
+        let mut names = CHANNEL_NAMES.to_vec();
+        names.sort();
+        names.dedup();
+        assert_eq!(names.len(), N_CHANNELS, "channel names are unique");
+    }
+
+    #[test]
+    fn impedance_command_torque() {
+        let c = JointCommand::impedance(0.5, 0.0, 100.0, 2.0, 1.0);
+        // 1 + 100 * (0.5 - 0.3) + 2 * (0 - 1) = 19
+        let t = c.torque_at(0.3, 1.0).expect("known mode");
+        assert!((t - 19.0).abs() < 1e-4);
+        assert_eq!(JointCommand::torque(-3.0).torque_at(1.0, 5.0), Some(-3.0));
+        let bad = JointCommand {
+            mode: 9,
+            ..Default::default()
+        };
+        assert_eq!(bad.torque_at(0.0, 0.0), None);
+    }
+
+    #[test]
+    fn wire_enums_roundtrip() {
+        for m in Mode::WALKING {
+            assert_eq!(Mode::from_u8(m as u8), m);
+        }
+        assert_eq!(SystemState::from_u8(200), SystemState::Fault);
+        assert_eq!(CommandSource::from_u8(2), CommandSource::Tcn);
+    }
+}

@@ -1,0 +1,161 @@
+//! Real-time scheduling setup: SCHED_FIFO, `mlockall`, CPU pinning, timer slack.
+//!
+//! Every step degrades gracefully: when the process lacks the privilege (no `CAP_SYS_NICE`,
+//! no `CAP_IPC_LOCK`, a CPU outside the allowed set) the step is skipped and reported, so the
+//! caller logs one clear warning and the loop still runs with normal scheduling.
+
+/// What to ask the kernel for.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtRequest {
+    /// SCHED_FIFO priority 1..=98, or `None` for normal scheduling.
+    pub fifo_priority: Option<u8>,
+    /// Lock current and future pages in RAM (no page faults on the 10 ms path).
+    pub lock_memory: bool,
+    /// CPUs to pin the calling thread to; empty means no pinning.
+    pub cpus: Vec<usize>,
+}
+
+/// What the kernel granted.
+#[derive(Debug, Clone, Default, PartialEq, Eq)]
+pub struct RtOutcome {
+    /// SCHED_FIFO is in effect with this priority.
+    pub fifo_priority: Option<u8>,
+    /// `mlockall` succeeded.
+    pub memory_locked: bool,
+    /// The thread is pinned to the requested CPUs.
+    pub pinned: bool,
+    /// One line per step that was requested but not granted.
+    pub refused: Vec<String>,
+}
+
+impl RtOutcome {
+    /// One warning sentence covering every refused step, or `None` when all was granted.
+    pub fn warning(&self) -> Option<String> {
+        if self.refused.is_empty() {
+            None
+        } else {
+            Some(format!(
+                "real-time setup incomplete, running with reduced timing guarantees: {}",
+                self.refused.join("; ")
+            ))
+        }
+    }
+}
+
+fn errno_text() -> String {
+    std::io::Error::last_os_error().to_string()
+}
+
+/// Applies `req` to the calling thread (priority, pinning) and process (memory lock).
+///
+/// Also sets the timer slack to 1 ns: under SCHED_OTHER the default 50 µs slack would otherwise
+/// be added to every wake-up.
+pub fn apply(req: &RtRequest) -> RtOutcome {
+    let mut out = RtOutcome::default();
+    // SAFETY: prctl with PR_SET_TIMERSLACK takes a plain integer argument.
+    unsafe { libc::prctl(libc::PR_SET_TIMERSLACK, 1 as libc::c_ulong, 0, 0, 0) };
+
+    if req.lock_memory {
+        // SAFETY: mlockall takes flags only.
+        let rc = unsafe { libc::mlockall(libc::MCL_CURRENT | libc::MCL_FUTURE) };
+        if rc == 0 {
+            out.memory_locked = true;
+        } else {
+            out.refused
+                .push(format!("mlockall refused ({})", errno_text()));
+        }
+    }
+
+    if !req.cpus.is_empty() {
+        // SAFETY: cpu_set_t is plain data; CPU_SET indexes within its fixed size (checked below).
+        let mut set: libc::cpu_set_t = unsafe { std::mem::zeroed() };
+        let mut ok = true;
+        for &c in &req.cpus {
+            if c >= libc::CPU_SETSIZE as usize {
+                ok = false;
+                out.refused.push(format!("cpu {c} out of range"));
+                break;
+            }
+            // SAFETY: c < CPU_SETSIZE.
+            unsafe { libc::CPU_SET(c, &mut set) };
+        }
+        if ok {
+            // SAFETY: pid 0 = calling thread, set is a valid cpu_set_t.
+            let rc =
+                unsafe { libc::sched_setaffinity(0, std::mem::size_of::<libc::cpu_set_t>(), &set) };
+            if rc == 0 {
+                out.pinned = true;
+            } else {
+                out.refused.push(format!(
+                    "pinning to cpus {:?} refused ({})",
+                    req.cpus,
+                    errno_text()
+                ));
+            }
+        }
+    }
+
+    if let Some(p) = req.fifo_priority {
+        let param = libc::sched_param {
+            sched_priority: i32::from(p),
+        };
+        // SAFETY: pid 0 = calling thread, valid sched_param.
+        let rc = unsafe { libc::sched_setscheduler(0, libc::SCHED_FIFO, &param) };
+        if rc == 0 {
+            out.fifo_priority = Some(p);
+        } else {
+            out.refused.push(format!(
+                "SCHED_FIFO priority {p} refused ({})",
+                errno_text()
+            ));
+        }
+    }
+    out
+}
+
+/// The scheduling policy of the calling thread (`libc::SCHED_*`).
+pub fn current_policy() -> i32 {
+    // SAFETY: pid 0 = calling thread.
+    unsafe { libc::sched_getscheduler(0) }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn empty_request_grants_nothing_and_warns_about_nothing() {
+        let out = apply(&RtRequest::default());
+        assert_eq!(out.warning(), None);
+        assert!(!out.memory_locked && !out.pinned && out.fifo_priority.is_none());
+    }
+
+    #[test]
+    fn impossible_cpu_is_refused_with_a_reason() {
+        let out = apply(&RtRequest {
+            cpus: vec![100_000],
+            ..Default::default()
+        });
+        assert!(!out.pinned);
+        let w = out.warning().expect("a warning");
+        assert!(w.contains("cpu 100000"), "{w}");
+    }
+
+    #[test]
+    fn fifo_in_a_thread_is_granted_or_explained() {
+        // Run in a throw-away thread so the test harness thread keeps normal scheduling.
+        let out = std::thread::spawn(|| {
+            let out = apply(&RtRequest {
+                fifo_priority: Some(10),
+                ..Default::default()
+            });
+            (out.clone(), current_policy())
+        })
+        .join()
+        .expect("thread");
+        match out.0.fifo_priority {
+            Some(10) => assert_eq!(out.1, libc::SCHED_FIFO),
+            _ => assert!(out.0.warning().expect("warning").contains("SCHED_FIFO")),
+        }
+    }
+}
