@@ -1,1 +1,189 @@
-fn main() {}
+//! Benchmark: one `SensorFrame` hop between two processes over iceoryx2 (publish + event wake-up,
+//! exactly as the stack uses it) versus the same 168-byte frame over a Unix domain socket, measured
+//! in the same run, reported as a ratio.
+//!
+//! Method: ping-pong between this process and a child (this binary re-executed), 3000 round trips
+//! after 300 warm-up, both sides blocking (no busy polling); one hop = round trip / 2.
+//! A third line shows iceoryx2 with busy-polling receivers: the cost of the shared-memory
+//! transport itself, without the sleeping process's wake-up (which the blocking lines include and
+//! which dominates on this kind of VM).
+//! Run: `cargo bench -p osl-ipc --bench hop`.
+
+use std::io::{Read, Write};
+use std::os::unix::net::UnixStream;
+use std::process::{Command, Stdio};
+
+use osl_ipc::{Bus, Topic};
+use osl_msgs::SensorFrame;
+use osl_rt::{Histogram, now_ns};
+
+const WARMUP: usize = 300;
+const ROUNDS: usize = 3000;
+
+const PING: Topic = Topic {
+    name: "bench/ping",
+    max_publishers: 1,
+    max_subscribers: 2,
+    buffer: 4,
+    history: 0,
+};
+const PONG: Topic = Topic {
+    name: "bench/pong",
+    ..PING
+};
+
+fn frame_bytes(f: &SensorFrame) -> &[u8] {
+    // SAFETY: SensorFrame is repr(C), Copy, without padding holes (size asserts in osl-msgs).
+    unsafe {
+        std::slice::from_raw_parts(
+            (f as *const SensorFrame).cast::<u8>(),
+            size_of::<SensorFrame>(),
+        )
+    }
+}
+
+fn frame_from(buf: &[u8]) -> SensorFrame {
+    let mut f = SensorFrame::default();
+    // SAFETY: buf holds exactly size_of::<SensorFrame>() bytes written from a SensorFrame.
+    unsafe {
+        std::ptr::copy_nonoverlapping(
+            buf.as_ptr(),
+            (&mut f as *mut SensorFrame).cast::<u8>(),
+            size_of::<SensorFrame>(),
+        )
+    };
+    f
+}
+
+fn iox_echo(prefix: &str, busy: bool) {
+    let bus = Bus::open(prefix, "bench-echo").expect("bus");
+    let sub = bus.subscriber::<SensorFrame>(&PING).expect("ping sub");
+    let publ = bus.publisher::<SensorFrame>(&PONG).expect("pong pub");
+    for _ in 0..WARMUP + ROUNDS {
+        loop {
+            if let Some(f) = sub.try_recv().expect("recv") {
+                publ.send(&f).expect("send");
+                break;
+            }
+            if !busy {
+                sub.wait_until(now_ns() + 1_000_000_000).expect("wait");
+            }
+        }
+    }
+}
+
+fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
+    let bus = Bus::open(prefix, "bench-main").expect("bus");
+    let publ = bus.publisher::<SensorFrame>(&PING).expect("ping pub");
+    let sub = bus.subscriber::<SensorFrame>(&PONG).expect("pong sub");
+    let mut child = Command::new(exe)
+        .env("OSL_BENCH_ROLE", if busy { "iox-busy" } else { "iox" })
+        .env("OSL_BENCH_PREFIX", prefix)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("child");
+    while publ.subscribers() == 0 || sub.publishers() == 0 {
+        std::thread::sleep(std::time::Duration::from_millis(1));
+    }
+    publ.update_connections();
+    sub.update_connections();
+    let mut h = Histogram::new();
+    let mut f = SensorFrame::default();
+    for i in 0..WARMUP + ROUNDS {
+        f.seq = i as u64;
+        let t0 = now_ns();
+        publ.send(&f).expect("send");
+        loop {
+            if let Some(r) = sub.try_recv().expect("recv") {
+                assert_eq!(r.seq, f.seq);
+                break;
+            }
+            if !busy {
+                sub.wait_until(now_ns() + 1_000_000_000).expect("wait");
+            }
+        }
+        if i >= WARMUP {
+            h.record((now_ns() - t0) / 2);
+        }
+    }
+    child.wait().expect("child exit");
+    h
+}
+
+fn uds_echo(path: &str) {
+    let mut s = UnixStream::connect(path).expect("connect");
+    let mut buf = [0u8; size_of::<SensorFrame>()];
+    for _ in 0..WARMUP + ROUNDS {
+        s.read_exact(&mut buf).expect("read");
+        s.write_all(&buf).expect("write");
+    }
+}
+
+fn uds_measure(exe: &str) -> Histogram {
+    let dir = std::env::temp_dir().join(format!("osl-bench-{}", std::process::id()));
+    std::fs::create_dir_all(&dir).expect("dir");
+    let path = dir.join("hop.sock");
+    let listener = std::os::unix::net::UnixListener::bind(&path).expect("bind");
+    let mut child = Command::new(exe)
+        .env("OSL_BENCH_ROLE", "uds")
+        .env("OSL_BENCH_SOCK", &path)
+        .stdout(Stdio::null())
+        .spawn()
+        .expect("child");
+    let (mut s, _) = listener.accept().expect("accept");
+    let mut h = Histogram::new();
+    let mut f = SensorFrame::default();
+    let mut buf = [0u8; size_of::<SensorFrame>()];
+    for i in 0..WARMUP + ROUNDS {
+        f.seq = i as u64;
+        let t0 = now_ns();
+        s.write_all(frame_bytes(&f)).expect("write");
+        s.read_exact(&mut buf).expect("read");
+        assert_eq!(frame_from(&buf).seq, f.seq);
+        if i >= WARMUP {
+            h.record((now_ns() - t0) / 2);
+        }
+    }
+    child.wait().expect("child exit");
+    let _ = std::fs::remove_dir_all(&dir);
+    h
+}
+
+fn line(name: &str, h: &Histogram) {
+    println!(
+        "{name:<28} p50 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs  (n={})",
+        h.quantile(0.5) as f64 / 1e3,
+        h.quantile(0.99) as f64 / 1e3,
+        h.max() as f64 / 1e3,
+        h.count()
+    );
+}
+
+fn main() {
+    match std::env::var("OSL_BENCH_ROLE").as_deref() {
+        Ok("iox") => return iox_echo(&std::env::var("OSL_BENCH_PREFIX").expect("prefix"), false),
+        Ok("iox-busy") => {
+            return iox_echo(&std::env::var("OSL_BENCH_PREFIX").expect("prefix"), true);
+        }
+        Ok("uds") => return uds_echo(&std::env::var("OSL_BENCH_SOCK").expect("sock")),
+        _ => {}
+    }
+    let exe = std::env::current_exe().expect("exe");
+    let exe = exe.to_str().expect("utf-8 path");
+    let prefix = format!("bench{}", std::process::id());
+    println!(
+        "one SensorFrame hop ({} bytes) between two processes, blocking wake-ups, {ROUNDS} round trips:",
+        size_of::<SensorFrame>()
+    );
+    let iox = iox_measure(&prefix, exe, false);
+    let uds = uds_measure(exe);
+    let busy = iox_measure(&format!("{prefix}b"), exe, true);
+    line("iceoryx2 (publish + event)", &iox);
+    line("unix domain socket", &uds);
+    line("iceoryx2 busy-poll (no wake)", &busy);
+    println!(
+        "ratio iceoryx2 / uds: p50 {:.2}, p99 {:.2}",
+        iox.quantile(0.5) as f64 / uds.quantile(0.5).max(1) as f64,
+        iox.quantile(0.99) as f64 / uds.quantile(0.99).max(1) as f64
+    );
+}

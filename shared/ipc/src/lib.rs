@@ -29,7 +29,7 @@ pub use iceoryx2::prelude::ZeroCopySend;
 pub const MAX_PREFIX_LEN: usize = 24;
 
 /// Errors of the bus. Each names what it was doing and on which topic.
-#[derive(Debug, thiserror::Error)]
+#[derive(Debug, Clone, thiserror::Error)]
 pub enum IpcError {
     /// The prefix is empty, too long or has characters a file name cannot have.
     #[error("invalid stack prefix {prefix:?}: {why}")]
@@ -419,6 +419,19 @@ pub fn cleanup_stack(prefix: &str) -> Result<usize, IpcError> {
     Ok(cleanup_dead_nodes(&cfg))
 }
 
+thread_local! {
+    static SAMPLES_SENT: std::cell::Cell<u64> = const { std::cell::Cell::new(0) };
+}
+
+/// Samples this thread has published so far, on every topic.
+///
+/// iceoryx2 0.10 allocates one small reference-counted block (48 bytes, freed again by the send)
+/// per loaned sample; allocation tests use this count to check that those loans are the only
+/// allocations of a cycle.
+pub fn samples_sent_by_this_thread() -> u64 {
+    SAMPLES_SENT.with(|n| n.get())
+}
+
 /// Publishing side of a topic.
 pub struct Publisher<T: Debug + ZeroCopySend + 'static> {
     topic: &'static str,
@@ -431,6 +444,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Publisher<T> {
     /// Publishes a copy of `value` and wakes the topic's listeners; returns the number of
     /// subscribers reached.
     pub fn send(&self, value: &T) -> Result<usize, IpcError> {
+        SAMPLES_SENT.with(|n| n.set(n.get() + 1));
         let n = self.publisher.send_copy(*value).map_err(|_| IpcError::Io {
             what: "send",
             topic: self.topic,
@@ -500,25 +514,44 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
 
     /// Blocks until a notification arrives or CLOCK_MONOTONIC reaches `deadline_ns`.
     /// Never blocks past the deadline; returns at once when it has passed.
+    ///
+    /// Waits with `ppoll` on the listener's socket rather than iceoryx2's `timed_wait`: the latter
+    /// sets `SO_RCVTIMEO`, which the kernel rounds up to a whole scheduler tick (4 ms at HZ=250)
+    /// and which means "wait forever" for a remainder below 1 µs — neither is acceptable on the
+    /// 10 ms path.
     pub fn wait_until(&self, deadline_ns: u64) -> Result<Wake, IpcError> {
-        let now = osl_rt::now_ns();
-        let err = |_| IpcError::Io {
+        let err = IpcError::Io {
             what: "wait",
             topic: self.topic,
             detail: "listener wait failed",
         };
-        let n = if now >= deadline_ns {
-            self.listener.try_wait(|_| {}).map_err(err)?
-        } else {
-            self.listener
-                .timed_wait(|_| {}, Duration::from_nanos(deadline_ns - now))
-                .map_err(err)?
-        };
-        Ok(if n > 0 {
-            Wake::Notified
-        } else {
-            Wake::Deadline
-        })
+        // SAFETY: the descriptor belongs to our listener and stays open while we borrow it.
+        let fd = unsafe { self.listener.file_descriptor().native_handle() };
+        loop {
+            if self.listener.try_wait(|_| {}).map_err(|_| err.clone())? > 0 {
+                return Ok(Wake::Notified);
+            }
+            let now = osl_rt::now_ns();
+            if now >= deadline_ns {
+                return Ok(Wake::Deadline);
+            }
+            let rem = deadline_ns - now;
+            let ts = libc::timespec {
+                tv_sec: (rem / 1_000_000_000) as libc::time_t,
+                tv_nsec: (rem % 1_000_000_000) as libc::c_long,
+            };
+            let mut pfd = libc::pollfd {
+                fd,
+                events: libc::POLLIN,
+                revents: 0,
+            };
+            // SAFETY: one valid pollfd, a valid timespec, no signal mask change.
+            let rc = unsafe { libc::ppoll(&mut pfd, 1, &ts, std::ptr::null()) };
+            if rc < 0 && std::io::Error::last_os_error().raw_os_error() != Some(libc::EINTR) {
+                return Err(err);
+            }
+            // Readable, timed out or interrupted: the loop head consumes or checks the deadline.
+        }
     }
 
     /// Consumes pending notifications without blocking.

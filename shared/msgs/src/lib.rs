@@ -192,7 +192,9 @@ impl Mode {
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
 #[type_name("osl::SimTruth.v1")]
 pub struct SimTruth {
-    /// [`Mode`] of the prosthetic leg's current stride.
+    /// [`Mode`] of the prosthetic leg: in stance the mode of the current stride, in swing the
+    /// mode of the stride the swing leads into (what an ideal intent classifier deciding at toe-off
+    /// reports, and what a mode-classified controller needs to land on a stair or ramp).
     pub mode: u8,
     /// 1 while the prosthetic foot is on the ground.
     pub stance: u8,

@@ -1,0 +1,313 @@
+//! The hwio cycle: the trusted core between the sensors/actuators and everything else.
+
+use std::path::Path;
+
+use anyhow::Context;
+use osl_config::RtConfig;
+use osl_control::gate::{Gate, JointLimits, SafeLaw, Verdict};
+use osl_ipc::{Bus, Publisher, Subscriber, Wake, topic};
+use osl_msgs::{
+    ActuatorCommand, JointCommand, RunState, SensorFrame, ServiceKind, ServiceStatus,
+    SupervisorState, SystemState,
+};
+use osl_rt::{Histogram, PeriodicClock, now_ns};
+use osl_svc::{CommonArgs, Percentiles, StatusReporter};
+use serde::Serialize;
+
+pub mod sim_backend;
+
+/// Which sensors and actuators hwio talks to.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum BackendKind {
+    /// The in-process simulator (default).
+    Sim,
+}
+
+/// The sensor/actuator side of hwio. Implementations must not allocate in `sense` or `actuate`.
+pub trait Backend {
+    /// Fills every field of `frame` except `seq` and `t_mono_ns` with the current readings.
+    fn sense(&mut self, frame: &mut SensorFrame);
+    /// Applies the commands for the next `dt_s` seconds.
+    fn actuate(&mut self, knee: &JointCommand, ankle: &JointCommand, dt_s: f32);
+    /// Backend-specific part of the exit report.
+    fn report(&self) -> serde_json::Value;
+}
+
+/// Counters of one hwio run (reported on exit).
+#[derive(Debug, Default, Clone, Serialize)]
+pub struct HwioCounters {
+    /// Cycles executed since start.
+    pub cycles_total: u64,
+    /// Cycles executed while the supervisor allowed policy commands.
+    pub cycles_active: u64,
+    /// Active cycles without a fresh command by the deadline (missing or for another frame).
+    pub deadline_misses: u64,
+    /// Active cycles whose command was refused for its content (not finite, unknown mode).
+    pub invalid_commands: u64,
+    /// Switches from a policy command to the safe law while active.
+    pub safe_entries: u64,
+    /// Clock deadlines skipped because a cycle overran.
+    pub overruns: u64,
+}
+
+/// Exit report of osl-hwio.
+#[derive(Debug, Serialize)]
+pub struct HwioReport {
+    /// Report schema.
+    pub schema: &'static str,
+    /// Process id.
+    pub pid: u32,
+    /// Counters.
+    pub counters: HwioCounters,
+    /// Frame published → command accepted, µs (active cycles with an applied command).
+    pub latency_us: Percentiles,
+    /// Wake-up lateness against the absolute schedule, µs.
+    pub tick_lateness_us: Percentiles,
+    /// Whether the requested number of active cycles was completed.
+    pub completed: bool,
+    /// Backend report (simulator statistics).
+    pub backend: serde_json::Value,
+}
+
+/// hwio's ports, gate, clock and statistics.
+pub struct Hwio<B: Backend> {
+    _bus: Bus,
+    frames: Publisher<SensorFrame>,
+    commands: Subscriber<ActuatorCommand>,
+    supervisor: Subscriber<SupervisorState>,
+    status: StatusReporter,
+    backend: B,
+    gate: Gate,
+    clock: PeriodicClock,
+    period_s: f32,
+    deadline_ns: u64,
+    sup_timeout_ns: u64,
+    status_every: u64,
+    frame: SensorFrame,
+    sup_state: SystemState,
+    sup_seen_ns: u64,
+    /// Counters so far.
+    pub counters: HwioCounters,
+    latency: Histogram,
+    lateness: Histogram,
+}
+
+/// What one cycle did (for tests and the main loop).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleOutcome {
+    /// Seq of the frame published.
+    pub seq: u64,
+    /// Gate verdict.
+    pub verdict: Verdict,
+    /// The supervisor allowed policy commands.
+    pub armed: bool,
+}
+
+fn limits(l: &osl_config::JointLimitsCfg) -> JointLimits {
+    JointLimits {
+        torque_nm: l.torque_nm as f32,
+        velocity_rad_s: l.velocity_rad_s as f32,
+        angle_min_rad: l.angle_min_rad as f32,
+        angle_max_rad: l.angle_max_rad as f32,
+        kp_max: l.kp_max as f32,
+        kd_max: l.kd_max as f32,
+    }
+}
+
+/// The gate configured from `cfg`.
+pub fn gate_from_config(cfg: &RtConfig) -> Gate {
+    let m = cfg.user.body_mass_kg as f32;
+    let s = &cfg.safe_law;
+    let safe = SafeLaw {
+        knee_flexion_damping: s.knee_flexion_damping_per_kg as f32 * m,
+        knee_extension_damping: s.knee_extension_damping_per_kg as f32 * m,
+        ankle_stiffness: s.ankle_stiffness_per_kg as f32 * m,
+        ankle_damping: s.ankle_damping_per_kg as f32 * m,
+    };
+    Gate::new(
+        limits(&cfg.limits.knee),
+        limits(&cfg.limits.ankle),
+        safe,
+        s.ramp_cycles,
+    )
+}
+
+impl<B: Backend> Hwio<B> {
+    /// Creates the ports on stack `prefix` and reports Starting.
+    pub fn new(cfg: &RtConfig, prefix: &str, backend: B) -> anyhow::Result<Self> {
+        let bus = Bus::open(prefix, "osl-hwio")?;
+        let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
+        let commands = bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?;
+        let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
+        let status = StatusReporter::new(
+            bus.publisher::<ServiceStatus>(&topic::STATUS)?,
+            ServiceKind::Hwio,
+        );
+        Ok(Hwio {
+            _bus: bus,
+            frames,
+            commands,
+            supervisor,
+            status,
+            backend,
+            gate: gate_from_config(cfg),
+            clock: PeriodicClock::new(cfg.period_ns()),
+            period_s: cfg.period_ns() as f32 * 1e-9,
+            deadline_ns: cfg.command_deadline_ns(),
+            sup_timeout_ns: (cfg.system.supervisor_state_timeout_ms * 1e6) as u64,
+            status_every: u64::from(cfg.system.status_every_cycles),
+            frame: SensorFrame::default(),
+            sup_state: SystemState::Standby,
+            sup_seen_ns: 0,
+            counters: HwioCounters::default(),
+            latency: Histogram::new(),
+            lateness: Histogram::new(),
+        })
+    }
+
+    /// Publishes a Ready status (ports exist; hwio needs no peer to run: without commands it
+    /// applies the safe law).
+    pub fn announce_ready(&mut self) {
+        self.status.publish(RunState::Ready);
+    }
+
+    /// True when the latest supervisor state is ACTIVE and fresh.
+    fn armed(&mut self, now: u64) -> bool {
+        if let Ok((Some(s), _)) = self.supervisor.latest() {
+            self.sup_state = SystemState::from_u8(s.state);
+            self.sup_seen_ns = now;
+        }
+        self.sup_state == SystemState::Active
+            && now.saturating_sub(self.sup_seen_ns) < self.sup_timeout_ns
+    }
+
+    /// Waits for the command answering `seq` until `deadline`; returns the newest such command.
+    fn await_command(&mut self, seq: u64, deadline: u64) -> Option<ActuatorCommand> {
+        let mut newest: Option<ActuatorCommand> = None;
+        loop {
+            // Drain: only a command for this frame counts; older ones are late answers.
+            while let Ok(Some(c)) = self.commands.try_recv() {
+                newest = Some(c);
+                if c.seq == seq {
+                    return Some(c);
+                }
+            }
+            if now_ns() >= deadline {
+                return newest;
+            }
+            match self.commands.wait_until(deadline) {
+                Ok(Wake::Notified) => continue,
+                Ok(Wake::Deadline) => {
+                    // A sample may have raced in after the drain; look once more.
+                    while let Ok(Some(c)) = self.commands.try_recv() {
+                        newest = Some(c);
+                        if c.seq == seq {
+                            return Some(c);
+                        }
+                    }
+                    return newest;
+                }
+                Err(_) => return newest,
+            }
+        }
+    }
+
+    /// One full control cycle. Allocation-free after the first cycles.
+    pub fn cycle(&mut self) -> CycleOutcome {
+        let tick = self.clock.wait();
+        self.lateness.record(tick.lateness_ns());
+        self.counters.overruns = self.clock.overruns();
+        let t0 = now_ns();
+        let seq = self.counters.cycles_total;
+        self.backend.sense(&mut self.frame);
+        self.frame.seq = seq;
+        self.frame.t_mono_ns = now_ns();
+        // A failed send only means nobody listens; the gate below still keeps the leg safe.
+        let _ = self.frames.send(&self.frame);
+        let cmd = self.await_command(seq, self.frame.t_mono_ns + self.deadline_ns);
+        let accepted_ns = now_ns();
+        let armed = self.armed(accepted_ns);
+        let out = self.gate.decide(&self.frame, cmd.as_ref(), armed);
+        if armed {
+            self.counters.cycles_active += 1;
+            match out.verdict {
+                Verdict::Applied => self.latency.record(accepted_ns - self.frame.t_mono_ns),
+                Verdict::Missing | Verdict::WrongSeq => self.counters.deadline_misses += 1,
+                Verdict::NotFinite | Verdict::UnknownMode => self.counters.invalid_commands += 1,
+                Verdict::NotArmed => {}
+            }
+            if out.entered_safe {
+                self.counters.safe_entries += 1;
+            }
+        }
+        self.backend.actuate(&out.knee, &out.ankle, self.period_s);
+        self.counters.cycles_total += 1;
+        self.status.record_cycle_ns(now_ns() - t0);
+        if self.counters.cycles_total.is_multiple_of(self.status_every) {
+            self.status.set_counters(
+                self.counters.cycles_total,
+                self.counters.cycles_total,
+                self.counters.deadline_misses,
+                seq,
+            );
+            self.status.publish(RunState::Ready);
+        }
+        CycleOutcome {
+            seq,
+            verdict: out.verdict,
+            armed,
+        }
+    }
+
+    /// The exit report.
+    pub fn report(&self, completed: bool) -> HwioReport {
+        HwioReport {
+            schema: "osl-hwio-report/1",
+            pid: std::process::id(),
+            counters: self.counters.clone(),
+            latency_us: Percentiles::of_ns(&self.latency),
+            tick_lateness_us: Percentiles::of_ns(&self.lateness),
+            completed,
+            backend: self.backend.report(),
+        }
+    }
+
+    /// Reports Stopping on the bus.
+    pub fn announce_stopping(&mut self) {
+        self.status.publish(RunState::Stopping);
+    }
+}
+
+/// The whole process: set up, run until `cycles` active cycles or SIGTERM, write the report.
+pub fn run(args: &CommonArgs, backend: BackendKind, cycles: Option<u64>) -> anyhow::Result<()> {
+    osl_rt::signals::install_stop_handlers();
+    let (cfg, prefix) = osl_svc::load(args)?;
+    let backend = match backend {
+        BackendKind::Sim => sim_backend::SimBackend::from_config(&cfg),
+    };
+    let mut hwio = Hwio::new(&cfg, &prefix, backend).context("setting up the bus")?;
+    osl_svc::apply_rt(&cfg, args.name.as_deref().unwrap_or("osl-hwio"));
+    hwio.announce_ready();
+    tracing::info!(prefix, period_ms = cfg.system.period_ms, "osl-hwio running");
+    let mut completed = false;
+    while !osl_rt::signals::stop_requested() {
+        hwio.cycle();
+        if let Some(n) = cycles
+            && hwio.counters.cycles_active >= n
+        {
+            completed = true;
+            break;
+        }
+    }
+    hwio.announce_stopping();
+    let report = hwio.report(completed);
+    tracing::info!(
+        cycles = report.counters.cycles_active,
+        misses = report.counters.deadline_misses,
+        "osl-hwio stopping"
+    );
+    if let Some(p) = &args.report {
+        osl_svc::write_report(Path::new(p), &report)?;
+    }
+    Ok(())
+}

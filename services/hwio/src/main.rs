@@ -1,0 +1,37 @@
+//! `osl-hwio`: the process that owns the clock and the actuators.
+//!
+//! Every period: wake on the absolute schedule → read the sensors → publish the frame → wait (at
+//! most until the command deadline) for the command answering it → gate it (or apply the safe law)
+//! → actuate. See the `osl_hwio` library for the cycle itself.
+
+use clap::Parser;
+
+/// Command line of osl-hwio.
+#[derive(Debug, Parser)]
+#[command(
+    name = "osl-hwio",
+    about = "Sensor/actuator I/O with the command gate and safe law"
+)]
+struct Cli {
+    #[command(flatten)]
+    common: osl_svc::CommonArgs,
+    /// Sensor/actuator backend.
+    #[arg(long, value_enum, default_value = "sim")]
+    backend: osl_hwio::BackendKind,
+    /// Stop after this many cycles of the ACTIVE state (a timed run); runs until SIGTERM without.
+    #[arg(long)]
+    cycles: Option<u64>,
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    osl_svc::init_logging(cli.common.log_json);
+    match osl_hwio::run(&cli.common, cli.backend, cli.cycles) {
+        Ok(()) => std::process::ExitCode::SUCCESS,
+        Err(e) => {
+            tracing::error!("{e:#}");
+            eprintln!("osl-hwio: error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}

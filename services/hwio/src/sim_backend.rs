@@ -1,0 +1,56 @@
+//! `--backend sim`: the simulated user and leg, stepped in real time by hwio's clock.
+
+use osl_config::RtConfig;
+use osl_msgs::{JointCommand, Mode, SensorFrame};
+use osl_sim::{SimConfig, Simulator};
+
+use crate::Backend;
+
+/// The simulator as an hwio backend.
+pub struct SimBackend {
+    sim: Simulator,
+}
+
+impl SimBackend {
+    /// The demo circuit with the configured seed, user and actuator torque limits.
+    pub fn from_config(cfg: &RtConfig) -> Self {
+        let mut sc = SimConfig::demo(cfg.sim.seed);
+        sc.subject.mass_kg = cfg.user.body_mass_kg as f32;
+        sc.subject.height_m = cfg.user.height_m as f32;
+        sc.noise = cfg.sim.noise;
+        sc.torque_limit_nm = [
+            cfg.limits.knee.torque_nm as f32,
+            cfg.limits.ankle.torque_nm as f32,
+        ];
+        SimBackend {
+            sim: Simulator::new(sc),
+        }
+    }
+}
+
+impl Backend for SimBackend {
+    fn sense(&mut self, frame: &mut SensorFrame) {
+        self.sim.sense(frame);
+    }
+
+    fn actuate(&mut self, knee: &JointCommand, ankle: &JointCommand, dt_s: f32) {
+        self.sim.step(knee, ankle, dt_s);
+    }
+
+    fn report(&self) -> serde_json::Value {
+        let s = self.sim.stats();
+        let mut strides = serde_json::Map::new();
+        for m in Mode::WALKING {
+            strides.insert(
+                m.abbrev().to_string(),
+                serde_json::json!(s.strides[m as usize]),
+            );
+        }
+        serde_json::json!({
+            "kind": "sim",
+            "sim_time_s": self.sim.time_s(),
+            "falls": s.falls,
+            "strides": strides,
+        })
+    }
+}

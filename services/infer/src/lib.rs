@@ -1,0 +1,277 @@
+//! The inference service: frame in, command and estimate out.
+
+use std::path::Path;
+
+use anyhow::{Context, bail};
+use osl_config::{Policy, RtConfig};
+use osl_control::impedance::ImpedanceController;
+use osl_ipc::{Bus, Publisher, Subscriber, topic};
+use osl_msgs::{
+    ActuatorCommand, CommandSource, Estimate, Phase, RunState, SensorFrame, ServiceKind,
+    ServiceStatus,
+};
+use osl_rt::{Histogram, now_ns};
+use osl_svc::{CommonArgs, Percentiles, StatusReporter};
+use serde::Serialize;
+
+/// `--policy` values.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+pub enum PolicyArg {
+    /// Finite-state impedance controller.
+    Impedance,
+    /// TCN controller.
+    Tcn,
+}
+
+/// A control policy: one frame in, one command (and estimate) out. Must not allocate.
+pub trait ControlPolicy {
+    /// Computes the command answering `frame` into `cmd` (everything but seq/timestamps) and
+    /// fills `est`.
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate);
+}
+
+/// The impedance baseline as a [`ControlPolicy`].
+pub struct ImpedancePolicy(pub ImpedanceController);
+
+impl ControlPolicy for ImpedancePolicy {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) {
+        let out = self.0.step(frame);
+        cmd.knee = out.knee;
+        cmd.ankle = out.ankle;
+        cmd.source = CommandSource::Impedance as u8;
+        cmd.phase = out.phase as u8;
+        est.source = CommandSource::Impedance as u8;
+        est.phase = out.phase as u8;
+        est.mode = out.mode as u8;
+        est.substate = out.state;
+        est.tau_cmd_nm = [
+            out.knee
+                .torque_at(frame.knee_pos(), frame.knee_vel())
+                .unwrap_or(0.0),
+            out.ankle
+                .torque_at(frame.ankle_pos(), frame.ankle_vel())
+                .unwrap_or(0.0),
+        ];
+    }
+}
+
+/// Builds the configured policy, or explains why it cannot run.
+pub fn make_policy(cfg: &RtConfig, policy: Policy) -> anyhow::Result<Box<dyn ControlPolicy>> {
+    match policy {
+        Policy::Impedance => Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
+            cfg.impedance.clone(),
+            cfg.user.body_mass_kg as f32,
+        )))),
+        Policy::Tcn => bail!(
+            "policy `tcn` is not available in this build: the TCN models and their streaming runtime \
+             are not part of it yet; use --policy impedance"
+        ),
+    }
+}
+
+/// Exit report of osl-infer.
+#[derive(Debug, Default, Serialize)]
+pub struct InferReport {
+    /// Report schema.
+    pub schema: &'static str,
+    /// Process id.
+    pub pid: u32,
+    /// Policy name.
+    pub policy: &'static str,
+    /// Frames answered.
+    pub cycles: u64,
+    /// Answers published after the command deadline of their frame.
+    pub late_answers: u64,
+    /// Frames that were overwritten before infer could read them.
+    pub frames_skipped: u64,
+    /// Policy compute time per frame, µs.
+    pub infer_tick_us: Percentiles,
+    /// Frames answered in each phase.
+    pub phases: PhaseCounts,
+}
+
+/// Ticks per phase.
+#[derive(Debug, Default, Clone, Copy, Serialize)]
+pub struct PhaseCounts {
+    /// Stance ticks.
+    pub stance: u64,
+    /// Swing ticks.
+    pub swing: u64,
+}
+
+/// infer's ports, policy and statistics.
+pub struct Infer {
+    _bus: Bus,
+    frames: Subscriber<SensorFrame>,
+    commands: Publisher<ActuatorCommand>,
+    estimates: Publisher<Estimate>,
+    status: StatusReporter,
+    policy: Box<dyn ControlPolicy>,
+    policy_name: &'static str,
+    deadline_ns: u64,
+    wait_ns: u64,
+    status_every: u64,
+    last_seq: Option<u64>,
+    cmd: ActuatorCommand,
+    est: Estimate,
+    compute: Histogram,
+    /// Frames answered.
+    pub cycles: u64,
+    late: u64,
+    skipped: u64,
+    phases: PhaseCounts,
+    ready: bool,
+    last_status_ns: u64,
+}
+
+impl Infer {
+    /// Creates the ports on stack `prefix`.
+    pub fn new(cfg: &RtConfig, prefix: &str, policy: Policy) -> anyhow::Result<Self> {
+        let pol = make_policy(cfg, policy)?;
+        let bus = Bus::open(prefix, "osl-infer")?;
+        let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
+        let commands = bus.publisher::<ActuatorCommand>(&topic::COMMAND)?;
+        let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
+        let status = StatusReporter::new(
+            bus.publisher::<ServiceStatus>(&topic::STATUS)?,
+            ServiceKind::Infer,
+        );
+        Ok(Infer {
+            _bus: bus,
+            frames,
+            commands,
+            estimates,
+            status,
+            policy: pol,
+            policy_name: policy.as_str(),
+            deadline_ns: cfg.command_deadline_ns(),
+            wait_ns: 2 * cfg.period_ns(),
+            status_every: u64::from(cfg.system.status_every_cycles),
+            last_seq: None,
+            cmd: ActuatorCommand::default(),
+            est: Estimate::default(),
+            compute: Histogram::new(),
+            cycles: 0,
+            late: 0,
+            skipped: 0,
+            phases: PhaseCounts::default(),
+            ready: false,
+            last_status_ns: 0,
+        })
+    }
+
+    /// Waits (bounded) for the next frame and answers it. Returns the seq answered, if any.
+    /// Allocation-free after the first cycles.
+    pub fn cycle(&mut self) -> Option<u64> {
+        let _ = self.frames.wait_until(now_ns() + self.wait_ns);
+        let answered = match self.frames.latest() {
+            Ok((Some(frame), n)) if self.last_seq.is_none_or(|s| frame.seq != s) => {
+                self.skipped += n.saturating_sub(1) as u64;
+                self.answer(&frame);
+                Some(frame.seq)
+            }
+            _ => None,
+        };
+        self.housekeeping(answered.is_some());
+        answered
+    }
+
+    fn answer(&mut self, frame: &SensorFrame) {
+        let t0 = now_ns();
+        self.policy.step(frame, &mut self.cmd, &mut self.est);
+        let t1 = now_ns();
+        self.cmd.seq = frame.seq;
+        self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
+        self.cmd.t_mono_ns = now_ns();
+        self.est.seq = frame.seq;
+        let _ = self.commands.send(&self.cmd);
+        let _ = self.estimates.send(&self.est);
+        if self.cmd.t_mono_ns > frame.t_mono_ns + self.deadline_ns {
+            self.late += 1;
+        }
+        self.compute.record(t1 - t0);
+        self.status.record_cycle_ns(t1 - t0);
+        if self.cmd.phase == Phase::Stance as u8 {
+            self.phases.stance += 1;
+        } else {
+            self.phases.swing += 1;
+        }
+        self.cycles += 1;
+        self.last_seq = Some(frame.seq);
+    }
+
+    fn housekeeping(&mut self, answered: bool) {
+        let now = now_ns();
+        if !self.ready {
+            self.frames.update_connections();
+            self.commands.update_connections();
+            self.ready = self.frames.publishers() > 0 && self.commands.subscribers() > 0;
+        }
+        let due = if answered {
+            self.cycles.is_multiple_of(self.status_every)
+        } else {
+            now.saturating_sub(self.last_status_ns) > 100_000_000
+        };
+        if due || (self.ready && self.last_status_ns == 0) {
+            self.status.set_counters(
+                self.cycles,
+                self.cycles,
+                self.late,
+                self.last_seq.unwrap_or(0),
+            );
+            self.status.publish(if self.ready {
+                RunState::Ready
+            } else {
+                RunState::Starting
+            });
+            self.last_status_ns = now;
+        }
+    }
+
+    /// The exit report.
+    pub fn report(&self) -> InferReport {
+        InferReport {
+            schema: "osl-infer-report/1",
+            pid: std::process::id(),
+            policy: self.policy_name,
+            cycles: self.cycles,
+            late_answers: self.late,
+            frames_skipped: self.skipped,
+            infer_tick_us: Percentiles::of_ns(&self.compute),
+            phases: self.phases,
+        }
+    }
+
+    /// Reports Stopping on the bus.
+    pub fn announce_stopping(&mut self) {
+        self.status.publish(RunState::Stopping);
+    }
+}
+
+/// The whole process: set up, answer frames until SIGTERM, write the report.
+pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
+    osl_rt::signals::install_stop_handlers();
+    let (cfg, prefix) = osl_svc::load(args)?;
+    let policy = match policy {
+        Some(PolicyArg::Impedance) => Policy::Impedance,
+        Some(PolicyArg::Tcn) => Policy::Tcn,
+        None => cfg.system.policy,
+    };
+    let mut infer = Infer::new(&cfg, &prefix, policy).context("setting up osl-infer")?;
+    osl_svc::apply_rt(&cfg, args.name.as_deref().unwrap_or("osl-infer"));
+    tracing::info!(prefix, policy = policy.as_str(), "osl-infer running");
+    while !osl_rt::signals::stop_requested() {
+        infer.cycle();
+    }
+    infer.announce_stopping();
+    let report = infer.report();
+    tracing::info!(
+        cycles = report.cycles,
+        late = report.late_answers,
+        "osl-infer stopping"
+    );
+    if let Some(p) = &args.report {
+        osl_svc::write_report(Path::new(p), &report)?;
+    }
+    Ok(())
+}

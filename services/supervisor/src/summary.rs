@@ -1,0 +1,147 @@
+//! The run summary (`osl-run-summary/1`), merged from the exit reports of the processes.
+
+use osl_config::{ProcessRole, RtConfig};
+use serde_json::{Value, json};
+
+/// One supervised process at the end of the run.
+#[derive(Debug, Clone)]
+pub struct ProcessSummary {
+    /// Name from the process table.
+    pub name: String,
+    /// Role from the process table.
+    pub role: ProcessRole,
+    /// Process id.
+    pub pid: u32,
+    /// Restarts performed.
+    pub restarts: u32,
+    /// How it ended.
+    pub exit: Option<String>,
+    /// Its exit report, if it wrote one (a crashed process does not).
+    pub report: Option<Value>,
+}
+
+/// The whole run.
+#[derive(Debug, Clone)]
+pub struct RunSummary {
+    /// Policy run by osl-infer.
+    pub policy: String,
+    /// Active cycles × period, s.
+    pub duration_s: f64,
+    /// Wall time spent ACTIVE, s.
+    pub wall_active_s: f64,
+    /// The processes.
+    pub processes: Vec<ProcessSummary>,
+    /// Why the run failed, if it did.
+    pub failure: Option<String>,
+    period_s: f64,
+}
+
+fn of_role(procs: &[ProcessSummary], role: ProcessRole) -> Option<&Value> {
+    procs
+        .iter()
+        .find(|p| p.role == role)
+        .and_then(|p| p.report.as_ref())
+}
+
+fn num(v: Option<&Value>, path: &[&str]) -> Value {
+    let mut cur = v;
+    for k in path {
+        cur = cur.and_then(|c| c.get(*k));
+    }
+    cur.cloned().unwrap_or(Value::Null)
+}
+
+impl RunSummary {
+    /// Builds the summary from the process reports.
+    pub fn collect(
+        cfg: &RtConfig,
+        policy: &str,
+        processes: &[ProcessSummary],
+        failure: Option<String>,
+        wall_active_s: f64,
+    ) -> RunSummary {
+        let period_s = cfg.period_ns() as f64 * 1e-9;
+        let cycles = num(
+            of_role(processes, ProcessRole::Hwio),
+            &["counters", "cycles_active"],
+        )
+        .as_f64()
+        .unwrap_or(0.0);
+        RunSummary {
+            policy: policy.to_string(),
+            duration_s: (cycles * period_s * 1000.0).round() / 1000.0,
+            wall_active_s,
+            processes: processes.to_vec(),
+            failure,
+            period_s,
+        }
+    }
+
+    /// The `osl-run-summary/1` JSON document.
+    pub fn json(&self) -> Value {
+        let hw = of_role(&self.processes, ProcessRole::Hwio);
+        let inf = of_role(&self.processes, ProcessRole::Infer);
+        json!({
+            "schema": "osl-run-summary/1",
+            "policy": self.policy,
+            "duration_s": self.duration_s,
+            "period_s": self.period_s,
+            "cycles": num(hw, &["counters", "cycles_active"]),
+            "deadline_misses": num(hw, &["counters", "deadline_misses"]),
+            "invalid_commands": num(hw, &["counters", "invalid_commands"]),
+            "safe_entries": num(hw, &["counters", "safe_entries"]),
+            "clock_overruns": num(hw, &["counters", "overruns"]),
+            "falls": num(hw, &["backend", "falls"]),
+            "latency_us": num(hw, &["latency_us"]),
+            "tick_lateness_us": num(hw, &["tick_lateness_us"]),
+            "infer_tick_us": num(inf, &["infer_tick_us"]),
+            "infer_late_answers": num(inf, &["late_answers"]),
+            "strides": num(hw, &["backend", "strides"]),
+            "phases": num(inf, &["phases"]),
+            "ok": self.failure.is_none(),
+            "failure": self.failure,
+            "processes": self.processes.iter().map(|p| json!({
+                "name": p.name, "pid": p.pid, "restarts": p.restarts, "exit": p.exit,
+            })).collect::<Vec<_>>(),
+        })
+    }
+
+    /// A few lines for a person.
+    pub fn human(&self) -> String {
+        let j = self.json();
+        let p = |k: &str| {
+            let v = &j[k];
+            format!(
+                "p50 {} µs, p99 {} µs, max {} µs",
+                v["p50"], v["p99"], v["max"]
+            )
+        };
+        let mut s = String::new();
+        s += &format!(
+            "osl-rt run summary: policy {}, {:.1} s simulated at real time, {} cycles\n",
+            self.policy, self.duration_s, j["cycles"]
+        );
+        s += &format!(
+            "  deadline misses {}, invalid commands {}, safe entries {}, falls {}\n",
+            j["deadline_misses"], j["invalid_commands"], j["safe_entries"], j["falls"]
+        );
+        s += &format!("  frame -> command accepted: {}\n", p("latency_us"));
+        s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
+        s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
+        s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
+        for pr in &self.processes {
+            s += &format!(
+                "  {:<16} pid {:<8} restarts {}  {}\n",
+                pr.name,
+                pr.pid,
+                pr.restarts,
+                pr.exit.as_deref().unwrap_or("running")
+            );
+        }
+        match &self.failure {
+            None => s += "  result: OK",
+            Some(f) => s += &format!("  result: FAILED: {f}"),
+        }
+        s
+    }
+}

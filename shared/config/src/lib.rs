@@ -1,0 +1,556 @@
+//! The rt-config schema.
+//!
+//! One TOML file per deployment (`rt-config/sim.toml`, …) holds every tunable: timing, the user's
+//! body mass, phase thresholds, limits, the safe law, the impedance controller's gains, the
+//! simulator, and the process table with priorities. Loading refuses unknown keys and out-of-range
+//! values; every error names the file, the key and what is allowed, so a typo cannot silently
+//! fall back to a default on a leg someone is wearing.
+
+use std::path::{Path, PathBuf};
+
+use serde::{Deserialize, Serialize};
+
+pub use osl_control::impedance::ImpedanceParams;
+
+/// Why a configuration was refused.
+#[derive(Debug, thiserror::Error)]
+pub enum ConfigError {
+    /// The file could not be read.
+    #[error("{file}: cannot read: {source}")]
+    Read {
+        /// The file.
+        file: PathBuf,
+        /// The OS error.
+        source: std::io::Error,
+    },
+    /// TOML syntax error, unknown key, wrong type or missing key.
+    #[error("{file}: key `{key}`: {msg}")]
+    Parse {
+        /// The file.
+        file: PathBuf,
+        /// Dotted path of the offending key (`.` for the top level).
+        key: String,
+        /// What is wrong.
+        msg: String,
+    },
+    /// A value outside its allowed range.
+    #[error("{file}: key `{key}` = {value} is out of range (allowed: {allowed})")]
+    Range {
+        /// The file.
+        file: PathBuf,
+        /// Dotted path of the key.
+        key: String,
+        /// The value found.
+        value: String,
+        /// The allowed range or set.
+        allowed: String,
+    },
+}
+
+/// Which policy `osl-infer` runs.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum Policy {
+    /// The finite-state impedance controller (baseline, demonstrator).
+    Impedance,
+    /// The paper's TCN controller.
+    Tcn,
+}
+
+impl Policy {
+    /// The name used in configs, CLIs and the run summary.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            Policy::Impedance => "impedance",
+            Policy::Tcn => "tcn",
+        }
+    }
+}
+
+/// `[system]`: timing and identity of the stack.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SystemCfg {
+    /// Control period, ms (1..=100; the models are trained at 10).
+    pub period_ms: f64,
+    /// How long after publishing a frame hwio waits for the matching command, ms.
+    pub command_deadline_ms: f64,
+    /// iceoryx2 stack prefix (overridable with `--prefix`).
+    pub prefix: String,
+    /// Policy run by osl-infer (overridable with `--policy`).
+    pub policy: Policy,
+    /// hwio treats the supervisor's state as lost (safe law) when older than this, ms.
+    pub supervisor_state_timeout_ms: f64,
+    /// How long the supervisor waits for each process to report ready, ms.
+    pub ready_timeout_ms: f64,
+    /// How often services publish their status, in cycles.
+    pub status_every_cycles: u32,
+}
+
+/// `[user]`: the person wearing the leg.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct UserCfg {
+    /// Body mass, kg (scales torques; the models' labels are Nm/kg).
+    pub body_mass_kg: f64,
+    /// Height, m.
+    pub height_m: f64,
+}
+
+/// `[phase]`: the load-cell phase machine of the TCN controller.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct PhaseCfg {
+    /// Stance is entered when the axial load rises above this fraction of body weight.
+    pub stance_entry_frac_bw: f64,
+    /// Swing is entered when the axial load falls below this fraction of body weight.
+    pub swing_entry_frac_bw: f64,
+    /// Minimum time in a phase before the next transition, ms.
+    pub min_dwell_ms: f64,
+}
+
+/// Limits of one joint, enforced by hwio's gate whatever the command's source.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointLimitsCfg {
+    /// Largest torque magnitude, Nm.
+    pub torque_nm: f64,
+    /// Largest velocity set-point magnitude; beyond it torque that accelerates further is cut, rad/s.
+    pub velocity_rad_s: f64,
+    /// Smallest angle (position set-points are clamped into the range), rad.
+    pub angle_min_rad: f64,
+    /// Largest angle, rad.
+    pub angle_max_rad: f64,
+    /// Largest stiffness gain, Nm/rad.
+    pub kp_max: f64,
+    /// Largest damping gain, Nm·s/rad.
+    pub kd_max: f64,
+}
+
+/// `[limits]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LimitsCfg {
+    /// Knee.
+    pub knee: JointLimitsCfg,
+    /// Ankle.
+    pub ankle: JointLimitsCfg,
+}
+
+/// `[safe_law]`: what hwio applies when no valid command arrives (DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SafeLawCfg {
+    /// Knee flexion damping per kg of body mass, Nm·s/rad/kg (resists flexion; supports the user).
+    pub knee_flexion_damping_per_kg: f64,
+    /// Knee extension damping per kg, Nm·s/rad/kg (small: do not fight the user straightening up).
+    pub knee_extension_damping_per_kg: f64,
+    /// Ankle stiffness toward neutral per kg, Nm/rad/kg.
+    pub ankle_stiffness_per_kg: f64,
+    /// Ankle damping per kg, Nm·s/rad/kg.
+    pub ankle_damping_per_kg: f64,
+    /// Cycles over which the torque moves from the last applied command to the safe law.
+    pub ramp_cycles: u32,
+}
+
+/// `[sim]`: the simulator behind `osl-hwio --backend sim`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SimCfg {
+    /// Seed of everything random (subject's gait, circuit parameters, sensor noise).
+    pub seed: u64,
+    /// Sensor noise on or off.
+    pub noise: bool,
+}
+
+/// Real-time settings of one process.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessRtCfg {
+    /// SCHED_FIFO priority 1..=98; absent for normal scheduling.
+    pub fifo_priority: Option<u8>,
+    /// CPUs to pin the process's control thread to; empty for no pinning.
+    #[serde(default)]
+    pub cpus: Vec<usize>,
+    /// `mlockall` the process.
+    #[serde(default)]
+    pub lock_memory: bool,
+}
+
+/// When the supervisor considers a started process ready.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ReadyCondition {
+    /// It published a `ServiceStatus` in state Ready (its ports exist and its peers are connected).
+    Status,
+}
+
+/// What the supervisor does when the process exits unexpectedly.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum RestartPolicy {
+    /// Stop the whole stack and report the failure.
+    Never,
+}
+
+/// What a process is to the supervisor (which extra arguments it gets).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ProcessRole {
+    /// Owns the clock and the actuators (osl-hwio); a timed run passes it `--cycles`.
+    Hwio,
+    /// Runs the policy (osl-infer); `--policy` is passed to it.
+    Infer,
+    /// Anything else.
+    Other,
+}
+
+/// One `[[process]]` entry: a service the supervisor starts.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ProcessCfg {
+    /// Name (also its iceoryx2 node name), e.g. `osl-hwio`.
+    pub name: String,
+    /// Executable; a bare name is looked up beside the supervisor's own executable.
+    pub command: String,
+    /// Extra arguments.
+    #[serde(default)]
+    pub args: Vec<String>,
+    /// Role.
+    pub role: ProcessRole,
+    /// Start order, ascending; stopped in reverse.
+    pub start_order: u32,
+    /// Readiness condition.
+    pub ready: ReadyCondition,
+    /// Restart policy.
+    pub restart: RestartPolicy,
+    /// Real-time settings.
+    #[serde(default)]
+    pub rt: ProcessRtCfg,
+}
+
+/// A whole deployment configuration.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct RtConfig {
+    /// `[system]`.
+    pub system: SystemCfg,
+    /// `[user]`.
+    pub user: UserCfg,
+    /// `[phase]`.
+    pub phase: PhaseCfg,
+    /// `[limits]`.
+    pub limits: LimitsCfg,
+    /// `[safe_law]`.
+    pub safe_law: SafeLawCfg,
+    /// `[sim]`.
+    pub sim: SimCfg,
+    /// `[impedance]`: the impedance controller's parameters.
+    pub impedance: ImpedanceParams,
+    /// `[[process]]`: the process table.
+    #[serde(rename = "process")]
+    pub processes: Vec<ProcessCfg>,
+}
+
+struct Checker<'a> {
+    file: &'a Path,
+}
+
+impl Checker<'_> {
+    fn range(&self, key: &str, v: f64, lo: f64, hi: f64) -> Result<(), ConfigError> {
+        if v.is_finite() && v >= lo && v <= hi {
+            Ok(())
+        } else {
+            Err(ConfigError::Range {
+                file: self.file.to_path_buf(),
+                key: key.to_string(),
+                value: v.to_string(),
+                allowed: format!("{lo} ..= {hi}"),
+            })
+        }
+    }
+
+    fn fail(&self, key: &str, value: impl ToString, allowed: impl ToString) -> ConfigError {
+        ConfigError::Range {
+            file: self.file.to_path_buf(),
+            key: key.to_string(),
+            value: value.to_string(),
+            allowed: allowed.to_string(),
+        }
+    }
+}
+
+impl RtConfig {
+    /// Reads and validates `path`.
+    pub fn load(path: &Path) -> Result<RtConfig, ConfigError> {
+        let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
+            file: path.to_path_buf(),
+            source,
+        })?;
+        Self::parse(&text, path)
+    }
+
+    /// Parses and validates `text`; `file` is only used in error messages.
+    pub fn parse(text: &str, file: &Path) -> Result<RtConfig, ConfigError> {
+        let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse {
+            file: file.to_path_buf(),
+            key: ".".into(),
+            msg: e.to_string().trim().replace('\n', " "),
+        })?;
+        let cfg: RtConfig = serde_path_to_error::deserialize(de).map_err(|e| {
+            let key = e.path().to_string();
+            ConfigError::Parse {
+                file: file.to_path_buf(),
+                key,
+                msg: e.into_inner().message().trim().to_string(),
+            }
+        })?;
+        cfg.validate(file)?;
+        Ok(cfg)
+    }
+
+    /// Checks every range and cross-field rule.
+    pub fn validate(&self, file: &Path) -> Result<(), ConfigError> {
+        let c = Checker { file };
+        let s = &self.system;
+        c.range("system.period_ms", s.period_ms, 1.0, 100.0)?;
+        c.range(
+            "system.command_deadline_ms",
+            s.command_deadline_ms,
+            0.1,
+            s.period_ms * 0.9,
+        )
+        .map_err(|_| {
+            c.fail(
+                "system.command_deadline_ms",
+                s.command_deadline_ms,
+                format!("0.1 ..= {} (90 % of system.period_ms)", s.period_ms * 0.9),
+            )
+        })?;
+        if s.prefix.is_empty()
+            || s.prefix.len() > 24
+            || !s
+                .prefix
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b == b'_' || b == b'-')
+        {
+            return Err(c.fail(
+                "system.prefix",
+                format!("{:?}", s.prefix),
+                "1 to 24 of [A-Za-z0-9_-]",
+            ));
+        }
+        c.range(
+            "system.supervisor_state_timeout_ms",
+            s.supervisor_state_timeout_ms,
+            10.0,
+            10_000.0,
+        )?;
+        c.range(
+            "system.ready_timeout_ms",
+            s.ready_timeout_ms,
+            100.0,
+            120_000.0,
+        )?;
+        c.range(
+            "system.status_every_cycles",
+            f64::from(s.status_every_cycles),
+            1.0,
+            1000.0,
+        )?;
+        c.range("user.body_mass_kg", self.user.body_mass_kg, 30.0, 200.0)?;
+        c.range("user.height_m", self.user.height_m, 1.0, 2.3)?;
+        let p = &self.phase;
+        c.range(
+            "phase.stance_entry_frac_bw",
+            p.stance_entry_frac_bw,
+            0.02,
+            1.0,
+        )?;
+        c.range(
+            "phase.swing_entry_frac_bw",
+            p.swing_entry_frac_bw,
+            0.02,
+            1.0,
+        )?;
+        c.range("phase.min_dwell_ms", p.min_dwell_ms, 0.0, 500.0)?;
+        for (name, l) in [("knee", &self.limits.knee), ("ankle", &self.limits.ankle)] {
+            let k = |f: &str| format!("limits.{name}.{f}");
+            c.range(&k("torque_nm"), l.torque_nm, 1.0, 300.0)?;
+            c.range(&k("velocity_rad_s"), l.velocity_rad_s, 0.5, 40.0)?;
+            c.range(&k("angle_min_rad"), l.angle_min_rad, -1.6, 0.5)?;
+            c.range(
+                &k("angle_max_rad"),
+                l.angle_max_rad,
+                l.angle_min_rad + 0.1,
+                2.6,
+            )?;
+            c.range(&k("kp_max"), l.kp_max, 0.0, 5000.0)?;
+            c.range(&k("kd_max"), l.kd_max, 0.0, 200.0)?;
+        }
+        let sl = &self.safe_law;
+        c.range(
+            "safe_law.knee_flexion_damping_per_kg",
+            sl.knee_flexion_damping_per_kg,
+            0.01,
+            2.0,
+        )?;
+        c.range(
+            "safe_law.knee_extension_damping_per_kg",
+            sl.knee_extension_damping_per_kg,
+            0.0,
+            2.0,
+        )?;
+        c.range(
+            "safe_law.ankle_stiffness_per_kg",
+            sl.ankle_stiffness_per_kg,
+            0.0,
+            20.0,
+        )?;
+        c.range(
+            "safe_law.ankle_damping_per_kg",
+            sl.ankle_damping_per_kg,
+            0.0,
+            2.0,
+        )?;
+        c.range(
+            "safe_law.ramp_cycles",
+            f64::from(sl.ramp_cycles),
+            1.0,
+            100.0,
+        )?;
+        self.impedance.validate().map_err(|e| ConfigError::Range {
+            file: file.to_path_buf(),
+            key: e.key.clone(),
+            value: e.value.to_string(),
+            allowed: e.allowed.clone(),
+        })?;
+        if self.processes.is_empty() {
+            return Err(c.fail("process", "an empty table", "at least one [[process]]"));
+        }
+        let hwio = self
+            .processes
+            .iter()
+            .filter(|p| p.role == ProcessRole::Hwio)
+            .count();
+        if hwio != 1 {
+            return Err(c.fail(
+                "process[].role",
+                format!("{hwio} processes with role \"hwio\""),
+                "exactly one",
+            ));
+        }
+        for (i, pr) in self.processes.iter().enumerate() {
+            let k = |f: &str| format!("process[{i}].{f}");
+            if pr.name.is_empty() || pr.name.len() > 64 {
+                return Err(c.fail(&k("name"), format!("{:?}", pr.name), "1 to 64 characters"));
+            }
+            if self.processes[..i].iter().any(|o| o.name == pr.name) {
+                return Err(c.fail(
+                    &k("name"),
+                    format!("{:?}", pr.name),
+                    "a name not used by another [[process]]",
+                ));
+            }
+            if pr.command.is_empty() {
+                return Err(c.fail(&k("command"), "\"\"", "a program name or path"));
+            }
+            if let Some(prio) = pr.rt.fifo_priority {
+                c.range(&k("rt.fifo_priority"), f64::from(prio), 1.0, 98.0)?;
+            }
+        }
+        Ok(())
+    }
+
+    /// The control period in ns.
+    pub fn period_ns(&self) -> u64 {
+        (self.system.period_ms * 1e6).round() as u64
+    }
+
+    /// The command deadline (after frame publication) in ns.
+    pub fn command_deadline_ns(&self) -> u64 {
+        (self.system.command_deadline_ms * 1e6).round() as u64
+    }
+
+    /// The `[[process]]` entry called `name`.
+    pub fn process(&self, name: &str) -> Option<&ProcessCfg> {
+        self.processes.iter().find(|p| p.name == name)
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn sim_toml() -> String {
+        let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml");
+        std::fs::read_to_string(p).expect("rt-config/sim.toml exists")
+    }
+
+    #[test]
+    fn shipped_sim_config_is_valid() {
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        assert_eq!(cfg.period_ns(), 10_000_000);
+        assert!(cfg.process("osl-hwio").is_some());
+        assert!(cfg.process("osl-infer").is_some());
+    }
+
+    #[test]
+    fn unknown_key_names_file_and_key() {
+        let text = sim_toml().replace("[system]\n", "[system]\nperiod_msec = 10\n");
+        let e = RtConfig::parse(&text, Path::new("x/sim.toml")).expect_err("refused");
+        let msg = e.to_string();
+        assert!(
+            msg.contains("x/sim.toml") && msg.contains("period_msec"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn out_of_range_names_key_and_range() {
+        let text = sim_toml().replace("body_mass_kg = 82.0", "body_mass_kg = 500.0");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("user.body_mass_kg") && msg.contains("500") && msg.contains("30 ..= 200"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn deadline_must_fit_in_the_period() {
+        let text = sim_toml().replace("command_deadline_ms = 6.0", "command_deadline_ms = 12.0");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("system.command_deadline_ms") && msg.contains("90 %"),
+            "{msg}"
+        );
+    }
+
+    #[test]
+    fn wrong_type_and_syntax_are_refused() {
+        let text = sim_toml().replace("seed = ", "seed = \"x\" #");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("sim.seed"), "{msg}");
+        let msg = RtConfig::parse("[system\n", Path::new("bad.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("bad.toml"), "{msg}");
+    }
+
+    #[test]
+    fn missing_file_is_named() {
+        let msg = RtConfig::load(Path::new("no/such/file.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("no/such/file.toml") && msg.contains("cannot read"),
+            "{msg}"
+        );
+    }
+}

@@ -1,0 +1,580 @@
+//! The conventional controller the paper replaces: a finite-state impedance controller
+//! (Simon et al. 2014; the Open-Source Leg reference walking controller).
+//!
+//! Four states per stride, each with a spring-damper per joint, `τ = K (θ_eq - θ) - B θ̇`:
+//!
+//! | index | state | entered when |
+//! |---|---|---|
+//! | 0 | early stance | axial load rises above `stance_on_bw` (from either swing state) |
+//! | 1 | late stance | ankle dorsiflexes beyond the mode's `late_stance_ankle_deg`, or early stance lasted `early_stance_max_s` |
+//! | 2 | swing flexion | axial load falls below `swing_on_bw` (from either stance state) |
+//! | 3 | swing extension | knee starts extending (velocity below `swing_extension_knee_vel`) or swing flexion lasted `swing_flexion_max_s` |
+//!
+//! Every transition also needs `min_state_s` in the current state, which stops chatter at the
+//! thresholds. Phase detection uses only the load cell and the encoders, never the simulator's
+//! truth.
+//!
+//! **The mode, however, comes from the simulator** ([`SensorFrame::true_mode`]): this stands in
+//! for the intent classifier and per-mode clinician tuning that a conventional powered prosthesis
+//! needs, which is exactly what the end-to-end controller removes. Standing has its own parameter
+//! set; an unknown mode (hardware, no truth) falls back to level walking.
+//!
+//! Gains are stored per kg of body mass (Nm/rad/kg, Nm·s/rad/kg) and equilibria in degrees so
+//! that a tuning file reads like a clinician's table; the controller scales them at construction.
+//! The command is `JointCommand::impedance(θ_eq, 0, K·m, B·m, 0)`, executed by the actuator at its
+//! own rate.
+
+use osl_msgs::{JointCommand, Mode, NOMINAL_PERIOD_NS, Phase, SensorFrame};
+use serde::{Deserialize, Serialize};
+
+/// Spring-damper of one joint in one state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointImpedance {
+    /// Stiffness, Nm/rad per kg of body mass.
+    pub k: f32,
+    /// Damping, Nm·s/rad per kg of body mass.
+    pub b: f32,
+    /// Equilibrium angle, degrees (knee flexion +, ankle dorsiflexion +).
+    pub theta_eq_deg: f32,
+}
+
+/// Knee and ankle impedance of one state.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct StateParams {
+    /// Knee.
+    pub knee: JointImpedance,
+    /// Ankle.
+    pub ankle: JointImpedance,
+}
+
+/// The four states of one locomotion mode, plus that mode's early-to-late stance trigger.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModeParams {
+    /// State 0.
+    pub early_stance: StateParams,
+    /// State 1.
+    pub late_stance: StateParams,
+    /// State 2.
+    pub swing_flexion: StateParams,
+    /// State 3.
+    pub swing_extension: StateParams,
+    /// Early → late stance when the ankle dorsiflexes beyond this, degrees.
+    pub late_stance_ankle_deg: f32,
+}
+
+/// Phase thresholds shared by all modes.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Thresholds {
+    /// Swing → early stance when the axial load rises above this fraction of body weight.
+    pub stance_on_bw: f32,
+    /// Stance → swing flexion when the axial load falls below this fraction of body weight.
+    pub swing_on_bw: f32,
+    /// Swing flexion → extension when the knee velocity falls below this, rad/s.
+    pub swing_extension_knee_vel: f32,
+    /// Minimum time in any state before it may be left, s.
+    pub min_state_s: f32,
+    /// Early stance → late stance after this long at the latest, s.
+    pub early_stance_max_s: f32,
+    /// Swing flexion → swing extension after this long at the latest, s.
+    pub swing_flexion_max_s: f32,
+}
+
+/// Every parameter of the impedance controller (`[impedance]` in rt-config).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImpedanceParams {
+    /// Phase thresholds.
+    pub thresholds: Thresholds,
+    /// Quiet standing.
+    pub standing: ModeParams,
+    /// Level walking (also used for an unknown mode).
+    pub level_walk: ModeParams,
+    /// Ramp ascent.
+    pub ramp_ascent: ModeParams,
+    /// Ramp descent.
+    pub ramp_descent: ModeParams,
+    /// Stair ascent.
+    pub stair_ascent: ModeParams,
+    /// Stair descent.
+    pub stair_descent: ModeParams,
+}
+
+const fn j(k: f32, b: f32, theta_eq_deg: f32) -> JointImpedance {
+    JointImpedance { k, b, theta_eq_deg }
+}
+
+const fn s(knee: JointImpedance, ankle: JointImpedance) -> StateParams {
+    StateParams { knee, ankle }
+}
+
+impl Default for ImpedanceParams {
+    /// Values tuned on the osl-sim demo circuit (see this crate's closed-loop test).
+    fn default() -> Self {
+        let level_walk = ModeParams {
+            early_stance: s(j(4.0, 0.08, 5.0), j(4.0, 0.03, 0.0)),
+            late_stance: s(j(4.0, 0.08, 5.0), j(5.0, 0.03, -2.0)),
+            swing_flexion: s(j(0.7, 0.05, 50.0), j(0.6, 0.01, -5.0)),
+            swing_extension: s(j(0.35, 0.05, 3.0), j(0.6, 0.01, 0.0)),
+            late_stance_ankle_deg: 4.0,
+        };
+        ImpedanceParams {
+            thresholds: Thresholds {
+                stance_on_bw: 0.15,
+                swing_on_bw: 0.25,
+                swing_extension_knee_vel: 0.0,
+                min_state_s: 0.06,
+                early_stance_max_s: 0.4,
+                swing_flexion_max_s: 0.35,
+            },
+            standing: ModeParams {
+                early_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
+                late_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
+                ..level_walk
+            },
+            level_walk,
+            ramp_ascent: ModeParams {
+                early_stance: s(j(4.0, 0.08, 20.0), j(4.0, 0.03, 5.0)),
+                late_stance: s(j(4.0, 0.08, 5.0), j(5.0, 0.03, 0.0)),
+                swing_flexion: s(j(0.7, 0.05, 52.0), j(0.6, 0.01, 0.0)),
+                swing_extension: s(j(0.5, 0.05, 40.0), j(0.6, 0.01, 8.0)),
+                late_stance_ankle_deg: 12.0,
+            },
+            ramp_descent: ModeParams {
+                early_stance: s(j(4.0, 0.15, 20.0), j(4.0, 0.03, -3.0)),
+                late_stance: s(j(4.0, 0.15, 35.0), j(5.0, 0.03, -3.0)),
+                swing_flexion: s(j(0.7, 0.05, 55.0), j(0.6, 0.01, -5.0)),
+                swing_extension: s(j(0.35, 0.05, 5.0), j(0.6, 0.01, -2.0)),
+                late_stance_ankle_deg: 2.0,
+            },
+            stair_ascent: ModeParams {
+                early_stance: s(j(1.8, 0.1, 28.0), j(4.0, 0.03, 8.0)),
+                late_stance: s(j(3.0, 0.1, 8.0), j(5.0, 0.03, 0.0)),
+                swing_flexion: s(j(0.9, 0.05, 75.0), j(0.6, 0.01, 5.0)),
+                swing_extension: s(j(0.6, 0.05, 65.0), j(0.6, 0.01, 8.0)),
+                late_stance_ankle_deg: 12.0,
+            },
+            stair_descent: ModeParams {
+                early_stance: s(j(4.0, 0.3, 12.0), j(5.0, 0.05, -10.0)),
+                late_stance: s(j(4.0, 0.3, 22.0), j(5.0, 0.05, 0.0)),
+                swing_flexion: s(j(0.9, 0.05, 75.0), j(0.6, 0.01, -10.0)),
+                swing_extension: s(j(0.5, 0.05, 15.0), j(0.6, 0.01, -15.0)),
+                late_stance_ankle_deg: 6.0,
+            },
+        }
+    }
+}
+
+/// A parameter outside its allowed range.
+#[derive(Debug, Clone, PartialEq)]
+pub struct ParamError {
+    /// Full key path, e.g. `impedance.level_walk.early_stance.knee.k`.
+    pub key: String,
+    /// The offending value.
+    pub value: f64,
+    /// The allowed range, human readable.
+    pub allowed: String,
+}
+
+impl std::fmt::Display for ParamError {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        write!(
+            f,
+            "{} = {} is outside the allowed range {}",
+            self.key, self.value, self.allowed
+        )
+    }
+}
+
+impl std::error::Error for ParamError {}
+
+fn check(key: &dyn Fn() -> String, value: f32, lo: f32, hi: f32) -> Result<(), ParamError> {
+    if value.is_finite() && (lo..=hi).contains(&value) {
+        Ok(())
+    } else {
+        Err(ParamError {
+            key: key(),
+            value: f64::from(value),
+            allowed: format!("{lo}..={hi}"),
+        })
+    }
+}
+
+impl ImpedanceParams {
+    /// Mode names as they appear in key paths, with their parameters.
+    fn modes(&self) -> [(&'static str, &ModeParams); 6] {
+        [
+            ("standing", &self.standing),
+            ("level_walk", &self.level_walk),
+            ("ramp_ascent", &self.ramp_ascent),
+            ("ramp_descent", &self.ramp_descent),
+            ("stair_ascent", &self.stair_ascent),
+            ("stair_descent", &self.stair_descent),
+        ]
+    }
+
+    /// Checks every value against its physically sensible range; the error names the full key path.
+    pub fn validate(&self) -> Result<(), ParamError> {
+        let t = &self.thresholds;
+        let tk = |f: &'static str| move || format!("impedance.thresholds.{f}");
+        check(&tk("stance_on_bw"), t.stance_on_bw, 0.02, 0.8)?;
+        check(&tk("swing_on_bw"), t.swing_on_bw, 0.02, 0.8)?;
+        check(
+            &tk("swing_extension_knee_vel"),
+            t.swing_extension_knee_vel,
+            -5.0,
+            5.0,
+        )?;
+        check(&tk("min_state_s"), t.min_state_s, 0.0, 0.5)?;
+        check(&tk("early_stance_max_s"), t.early_stance_max_s, 0.05, 3.0)?;
+        check(&tk("swing_flexion_max_s"), t.swing_flexion_max_s, 0.05, 3.0)?;
+        for (mode, mp) in self.modes() {
+            check(
+                &|| format!("impedance.{mode}.late_stance_ankle_deg"),
+                mp.late_stance_ankle_deg,
+                -30.0,
+                25.0,
+            )?;
+            let states = [
+                ("early_stance", &mp.early_stance),
+                ("late_stance", &mp.late_stance),
+                ("swing_flexion", &mp.swing_flexion),
+                ("swing_extension", &mp.swing_extension),
+            ];
+            for (state, sp) in states {
+                for (joint, ji, lo, hi) in [
+                    ("knee", &sp.knee, -5.0, 110.0),
+                    ("ankle", &sp.ankle, -30.0, 25.0),
+                ] {
+                    let key =
+                        |f: &'static str| move || format!("impedance.{mode}.{state}.{joint}.{f}");
+                    check(&key("k"), ji.k, 0.0, 15.0)?;
+                    check(&key("b"), ji.b, 0.0, 1.5)?;
+                    check(&key("theta_eq_deg"), ji.theta_eq_deg, lo, hi)?;
+                }
+            }
+        }
+        Ok(())
+    }
+
+    /// Parameters of `mode` (unknown → level walking).
+    pub fn for_mode(&self, mode: Mode) -> &ModeParams {
+        match mode {
+            Mode::Standing => &self.standing,
+            Mode::Unknown | Mode::LevelWalk => &self.level_walk,
+            Mode::RampAscent => &self.ramp_ascent,
+            Mode::RampDescent => &self.ramp_descent,
+            Mode::StairAscent => &self.stair_ascent,
+            Mode::StairDescent => &self.stair_descent,
+        }
+    }
+}
+
+/// FSM state.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+#[repr(u8)]
+pub enum State {
+    /// Loading response to mid stance.
+    EarlyStance = 0,
+    /// Terminal stance and push-off.
+    LateStance = 1,
+    /// Early swing, knee flexing.
+    SwingFlexion = 2,
+    /// Late swing, knee extending toward heel strike.
+    SwingExtension = 3,
+}
+
+impl State {
+    /// Stance or swing.
+    pub fn phase(self) -> Phase {
+        match self {
+            State::EarlyStance | State::LateStance => Phase::Stance,
+            State::SwingFlexion | State::SwingExtension => Phase::Swing,
+        }
+    }
+}
+
+/// What the controller decided for one frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct ImpedanceOutput {
+    /// Knee command.
+    pub knee: JointCommand,
+    /// Ankle command.
+    pub ankle: JointCommand,
+    /// Phase of the FSM state.
+    pub phase: Phase,
+    /// FSM state index (see [`State`]).
+    pub state: u8,
+    /// Mode whose parameters were used (unknown is reported as level walking).
+    pub mode: Mode,
+}
+
+/// The finite-state impedance controller.
+#[derive(Debug, Clone)]
+pub struct ImpedanceController {
+    params: ImpedanceParams,
+    mass: f32,
+    weight_n: f32,
+    state: Option<State>,
+    in_state_s: f32,
+    last_t_ns: Option<u64>,
+}
+
+impl ImpedanceController {
+    /// A controller for a user of `body_mass_kg`. `params` should have passed
+    /// [`ImpedanceParams::validate`].
+    pub fn new(params: ImpedanceParams, body_mass_kg: f32) -> Self {
+        ImpedanceController {
+            params,
+            mass: body_mass_kg,
+            weight_n: body_mass_kg * 9.81,
+            state: None,
+            in_state_s: 0.0,
+            last_t_ns: None,
+        }
+    }
+
+    /// Current FSM state (`None` before the first frame).
+    pub fn state(&self) -> Option<State> {
+        self.state
+    }
+
+    /// Advances the FSM with `frame` and returns the commands. Allocation-free.
+    pub fn step(&mut self, frame: &SensorFrame) -> ImpedanceOutput {
+        let dt = match self.last_t_ns {
+            Some(t0) if frame.t_mono_ns > t0 => ((frame.t_mono_ns - t0) as f32 * 1e-9).min(0.1),
+            _ => NOMINAL_PERIOD_NS as f32 * 1e-9,
+        };
+        self.last_t_ns = Some(frame.t_mono_ns);
+        let mode = match frame.true_mode() {
+            Mode::Unknown => Mode::LevelWalk,
+            m => m,
+        };
+        let th = self.params.thresholds;
+        let mp = *self.params.for_mode(mode);
+        let load = frame.axial_load_n / self.weight_n;
+        let state = match self.state {
+            None => {
+                if load > th.stance_on_bw {
+                    State::EarlyStance
+                } else {
+                    State::SwingExtension
+                }
+            }
+            Some(cur) => {
+                self.in_state_s += dt;
+                let dwell = self.in_state_s >= th.min_state_s;
+                let next = match cur {
+                    _ if !dwell => cur,
+                    State::EarlyStance | State::LateStance if load < th.swing_on_bw => {
+                        State::SwingFlexion
+                    }
+                    State::EarlyStance
+                        if frame.ankle_pos() > mp.late_stance_ankle_deg.to_radians()
+                            || self.in_state_s >= th.early_stance_max_s =>
+                    {
+                        State::LateStance
+                    }
+                    State::SwingFlexion | State::SwingExtension if load > th.stance_on_bw => {
+                        State::EarlyStance
+                    }
+                    State::SwingFlexion
+                        if frame.knee_vel() < th.swing_extension_knee_vel
+                            || self.in_state_s >= th.swing_flexion_max_s =>
+                    {
+                        State::SwingExtension
+                    }
+                    other => other,
+                };
+                if next != cur {
+                    self.in_state_s = 0.0;
+                }
+                next
+            }
+        };
+        self.state = Some(state);
+        let sp = match state {
+            State::EarlyStance => mp.early_stance,
+            State::LateStance => mp.late_stance,
+            State::SwingFlexion => mp.swing_flexion,
+            State::SwingExtension => mp.swing_extension,
+        };
+        let cmd = |ji: &JointImpedance| {
+            JointCommand::impedance(
+                ji.theta_eq_deg.to_radians(),
+                0.0,
+                ji.k * self.mass,
+                ji.b * self.mass,
+                0.0,
+            )
+        };
+        ImpedanceOutput {
+            knee: cmd(&sp.knee),
+            ankle: cmd(&sp.ankle),
+            phase: state.phase(),
+            state: state as u8,
+            mode,
+        }
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use osl_msgs::{ch, valid};
+
+    const MASS: f32 = 80.0;
+
+    fn frame(
+        t_ms: u64,
+        load_bw: f32,
+        knee_deg: f32,
+        knee_vel: f32,
+        ankle_deg: f32,
+        mode: Mode,
+    ) -> SensorFrame {
+        let mut f = SensorFrame {
+            t_mono_ns: t_ms * 1_000_000,
+            axial_load_n: load_bw * MASS * 9.81,
+            valid: valid::ALL_DEVICES | valid::SIM_TRUTH,
+            ..Default::default()
+        };
+        f.channels[ch::KNEE_POS] = knee_deg.to_radians();
+        f.channels[ch::KNEE_VEL] = knee_vel;
+        f.channels[ch::ANKLE_POS] = ankle_deg.to_radians();
+        f.truth.mode = mode as u8;
+        f
+    }
+
+    #[test]
+    fn defaults_validate() {
+        assert_eq!(ImpedanceParams::default().validate(), Ok(()));
+    }
+
+    #[test]
+    fn validate_names_the_key_path() {
+        let mut p = ImpedanceParams::default();
+        p.level_walk.early_stance.knee.k = 40.0;
+        let e = p.validate().expect_err("k = 40 Nm/rad/kg is out of range");
+        assert_eq!(e.key, "impedance.level_walk.early_stance.knee.k");
+        assert_eq!(e.value, 40.0);
+        let msg = e.to_string();
+        assert!(
+            msg.contains("impedance.level_walk.early_stance.knee.k") && msg.contains("40"),
+            "{msg}"
+        );
+        let mut p = ImpedanceParams::default();
+        p.stair_descent.swing_extension.ankle.theta_eq_deg = f32::NAN;
+        let e = p.validate().expect_err("NaN is refused");
+        assert_eq!(
+            e.key,
+            "impedance.stair_descent.swing_extension.ankle.theta_eq_deg"
+        );
+        let mut p = ImpedanceParams::default();
+        p.thresholds.swing_on_bw = 0.0;
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.thresholds.swing_on_bw".to_string())
+        );
+    }
+
+    #[test]
+    fn serde_rejects_unknown_keys_and_roundtrips() {
+        let p = ImpedanceParams::default();
+        let text = serde_json::to_string(&p).expect("serialises");
+        let back: ImpedanceParams = serde_json::from_str(&text).expect("parses");
+        assert_eq!(back, p);
+        let bad = text.replacen("\"k\":", "\"kk\":", 1);
+        assert!(serde_json::from_str::<ImpedanceParams>(&bad).is_err());
+    }
+
+    #[test]
+    fn walks_through_the_four_states() {
+        let mut c = ImpedanceController::new(ImpedanceParams::default(), MASS);
+        let lw = Mode::LevelWalk;
+        let mut t = 0;
+        let mut step = |c: &mut ImpedanceController, load, knee, vel, ankle| {
+            t += 10;
+            c.step(&frame(t, load, knee, vel, ankle, lw))
+        };
+        // Loaded at start: early stance, stance phase.
+        let o = step(&mut c, 0.8, 5.0, 0.0, 0.0);
+        assert_eq!(
+            (o.state, o.phase),
+            (State::EarlyStance as u8, Phase::Stance)
+        );
+        // Dorsiflexion beyond the level-walking trigger after the dwell: late stance.
+        for _ in 0..10 {
+            step(&mut c, 1.0, 5.0, 0.0, 2.0);
+        }
+        assert_eq!(
+            c.state(),
+            Some(State::EarlyStance),
+            "ankle below trigger stays early"
+        );
+        let o = step(&mut c, 1.0, 5.0, 0.0, 6.0);
+        assert_eq!(o.state, State::LateStance as u8);
+        // Unloading below 25 % BW: swing flexion (after dwell).
+        for _ in 0..6 {
+            step(&mut c, 0.9, 8.0, 0.0, 8.0);
+        }
+        let o = step(&mut c, 0.2, 20.0, 3.0, -5.0);
+        assert_eq!(
+            (o.state, o.phase),
+            (State::SwingFlexion as u8, Phase::Swing)
+        );
+        // A load blip right after toe-off does not bounce back (dwell).
+        let o = step(&mut c, 0.3, 30.0, 3.0, -5.0);
+        assert_eq!(o.state, State::SwingFlexion as u8);
+        // Knee still flexing: stays; knee starts extending: swing extension.
+        for _ in 0..6 {
+            step(&mut c, 0.0, 50.0, 2.0, -5.0);
+        }
+        assert_eq!(c.state(), Some(State::SwingFlexion));
+        let o = step(&mut c, 0.0, 60.0, -0.5, -5.0);
+        assert_eq!(o.state, State::SwingExtension as u8);
+        // Heel strike: early stance again.
+        for _ in 0..6 {
+            step(&mut c, 0.0, 10.0, -2.0, 0.0);
+        }
+        let o = step(&mut c, 0.2, 5.0, 0.0, 0.0);
+        assert_eq!(o.state, State::EarlyStance as u8);
+    }
+
+    #[test]
+    fn commands_follow_state_and_mode() {
+        let p = ImpedanceParams::default();
+        let mut c = ImpedanceController::new(p.clone(), MASS);
+        let o = c.step(&frame(10, 0.9, 5.0, 0.0, 0.0, Mode::StairDescent));
+        assert_eq!(o.mode, Mode::StairDescent);
+        let want = &p.stair_descent.early_stance.knee;
+        assert!((o.knee.kp - want.k * MASS).abs() < 1e-3);
+        assert!((o.knee.kd - want.b * MASS).abs() < 1e-3);
+        assert!((o.knee.pos_rad - want.theta_eq_deg.to_radians()).abs() < 1e-6);
+        // Without truth (hardware) the level-walking set is used.
+        let mut f = frame(20, 0.9, 5.0, 0.0, 0.0, Mode::StairDescent);
+        f.valid = osl_msgs::valid::ALL_DEVICES;
+        let o = c.step(&f);
+        assert_eq!(o.mode, Mode::LevelWalk);
+        assert!((o.knee.kp - p.level_walk.early_stance.knee.k * MASS).abs() < 1e-3);
+        // Standing uses its own set.
+        let o = c.step(&frame(30, 0.5, 3.0, 0.0, 0.0, Mode::Standing));
+        assert!((o.ankle.kp - p.standing.early_stance.ankle.k * MASS).abs() < 1e-3);
+    }
+
+    #[test]
+    fn early_stance_times_out_into_late_stance() {
+        let p = ImpedanceParams::default();
+        let max = p.thresholds.early_stance_max_s;
+        let mut c = ImpedanceController::new(p, MASS);
+        let mut t = 0;
+        while (t as f32) * 1e-3 < max + 0.05 {
+            t += 10;
+            c.step(&frame(t, 1.0, 5.0, 0.0, -5.0, Mode::RampAscent));
+        }
+        assert_eq!(c.state(), Some(State::LateStance));
+    }
+}

@@ -1,0 +1,173 @@
+//! What every osl-rt service process shares: the common command line, logging, real-time setup
+//! from its `[[process]]` entry, status publishing, and the JSON report it writes on exit (the
+//! supervisor merges those reports into the run summary).
+
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use osl_config::RtConfig;
+use osl_ipc::Publisher;
+use osl_msgs::{RunState, ServiceKind, ServiceStatus};
+use osl_rt::Histogram;
+use serde::Serialize;
+
+/// Arguments every service takes (the supervisor passes them).
+#[derive(Debug, Clone, clap::Args)]
+pub struct CommonArgs {
+    /// rt-config file.
+    #[arg(long, default_value = "rt-config/sim.toml")]
+    pub config: PathBuf,
+    /// iceoryx2 stack prefix; overrides `system.prefix`.
+    #[arg(long)]
+    pub prefix: Option<String>,
+    /// Write a JSON report of this run here on exit.
+    #[arg(long)]
+    pub report: Option<PathBuf>,
+    /// Name of this process's `[[process]]` entry (real-time settings).
+    #[arg(long)]
+    pub name: Option<String>,
+    /// Log as JSON lines instead of human text.
+    #[arg(long)]
+    pub log_json: bool,
+}
+
+/// Sets up tracing on stderr (human text, or JSON lines).
+pub fn init_logging(json: bool) {
+    let filter = tracing_subscriber::EnvFilter::try_from_default_env()
+        .unwrap_or_else(|_| tracing_subscriber::EnvFilter::new("info"));
+    use std::io::IsTerminal;
+    let b = tracing_subscriber::fmt()
+        .with_env_filter(filter)
+        .with_writer(std::io::stderr)
+        .with_ansi(std::io::stderr().is_terminal());
+    if json {
+        b.json().init();
+    } else {
+        b.with_target(false).init();
+    }
+}
+
+/// Loads the config and resolves the stack prefix.
+pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
+    let cfg = RtConfig::load(&args.config)?;
+    let prefix = args
+        .prefix
+        .clone()
+        .unwrap_or_else(|| cfg.system.prefix.clone());
+    Ok((cfg, prefix))
+}
+
+/// Applies the real-time settings of the `[[process]]` entry `name` to the calling thread,
+/// logging one warning if something was refused.
+pub fn apply_rt(cfg: &RtConfig, name: &str) {
+    let Some(p) = cfg.process(name) else {
+        tracing::info!(process = name, "no [[process]] entry: normal scheduling");
+        return;
+    };
+    let req = osl_rt::sched::RtRequest {
+        fifo_priority: p.rt.fifo_priority,
+        lock_memory: p.rt.lock_memory,
+        cpus: p.rt.cpus.clone(),
+    };
+    let out = osl_rt::sched::apply(&req);
+    if let Some(w) = out.warning() {
+        tracing::warn!("{w}");
+    } else {
+        tracing::info!(
+            fifo = ?out.fifo_priority,
+            mlock = out.memory_locked,
+            pinned = out.pinned,
+            "real-time settings applied"
+        );
+    }
+}
+
+/// p50/p99/max of a histogram of nanoseconds, in µs.
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq)]
+pub struct Percentiles {
+    /// Median, µs.
+    pub p50: f64,
+    /// 99th percentile, µs.
+    pub p99: f64,
+    /// Maximum, µs.
+    pub max: f64,
+}
+
+impl Percentiles {
+    /// From a histogram of ns samples.
+    pub fn of_ns(h: &Histogram) -> Self {
+        let us = |v: u64| (v as f64 / 100.0).round() / 10.0;
+        Percentiles {
+            p50: us(h.quantile(0.5)),
+            p99: us(h.quantile(0.99)),
+            max: us(h.max()),
+        }
+    }
+}
+
+/// Writes `report` as pretty JSON to `path` atomically (temp file + rename), so a reader never
+/// sees half a report.
+pub fn write_report<T: Serialize>(path: &Path, report: &T) -> anyhow::Result<()> {
+    let tmp = path.with_extension("json.tmp");
+    let text = serde_json::to_string_pretty(report)?;
+    std::fs::write(&tmp, text).with_context(|| format!("writing {}", tmp.display()))?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+/// Publishes a service's heartbeat and cycle statistics; keeps a windowed compute-time histogram.
+pub struct StatusReporter {
+    publisher: Publisher<ServiceStatus>,
+    status: ServiceStatus,
+    window: Histogram,
+}
+
+impl StatusReporter {
+    /// A reporter for `kind` publishing on `publisher`.
+    pub fn new(publisher: Publisher<ServiceStatus>, kind: ServiceKind) -> Self {
+        StatusReporter {
+            publisher,
+            status: ServiceStatus {
+                pid: std::process::id(),
+                kind: kind as u8,
+                state: RunState::Starting as u8,
+                ..Default::default()
+            },
+            window: Histogram::new(),
+        }
+    }
+
+    /// Records one cycle's compute time.
+    pub fn record_cycle_ns(&mut self, ns: u64) {
+        self.window.record(ns);
+    }
+
+    /// Updates the counters that go out with the next status.
+    pub fn set_counters(
+        &mut self,
+        heartbeat: u64,
+        cycles: u64,
+        deadline_misses: u64,
+        last_seq: u64,
+    ) {
+        self.status.heartbeat = heartbeat;
+        self.status.cycles = cycles;
+        self.status.deadline_misses = deadline_misses;
+        self.status.last_seq = last_seq;
+    }
+
+    /// Publishes the status in `state` and starts a new statistics window. Errors are counted by
+    /// the caller's absence on the bus, not propagated: status is telemetry, never a reason to stop
+    /// the control loop.
+    pub fn publish(&mut self, state: RunState) {
+        let us = |v: u64| v as f32 / 1000.0;
+        self.status.state = state as u8;
+        self.status.t_mono_ns = osl_rt::now_ns();
+        self.status.cycle_p50_us = us(self.window.quantile(0.5));
+        self.status.cycle_p99_us = us(self.window.quantile(0.99));
+        self.status.cycle_max_us = us(self.window.max());
+        self.window.reset();
+        self.publisher.update_connections();
+        let _ = self.publisher.send(&self.status);
+    }
+}

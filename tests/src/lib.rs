@@ -1,0 +1,158 @@
+//! Helpers for the system tests: locating the built binaries, private stack prefixes, configs
+//! derived from `rt-config/sim.toml`, and child processes that never outlive a test.
+
+use std::path::{Path, PathBuf};
+use std::process::{Child, Command, Output, Stdio};
+use std::time::{Duration, Instant};
+
+/// The directory holding the workspace's binaries of the profile the tests were built with.
+pub fn bin_dir() -> PathBuf {
+    // Test executables live in target/<profile>/deps/; the binaries one level up.
+    let exe = std::env::current_exe().expect("test executable path");
+    exe.parent()
+        .and_then(Path::parent)
+        .expect("target/<profile> directory")
+        .to_path_buf()
+}
+
+/// Path of the workspace binary `name`; panics with instructions when it was not built.
+pub fn bin(name: &str) -> PathBuf {
+    let p = bin_dir().join(name);
+    assert!(
+        p.is_file(),
+        "{} not found: the system tests run the real binaries; build them first with the same profile \
+         (e.g. `cargo build --release --workspace --bins`)",
+        p.display()
+    );
+    p
+}
+
+/// The repository root.
+pub fn repo_root() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("..")
+}
+
+/// A stack prefix no other test (or test run) uses.
+pub fn unique_prefix(tag: &str) -> String {
+    use std::sync::atomic::{AtomicU32, Ordering};
+    static N: AtomicU32 = AtomicU32::new(0);
+    let n = N.fetch_add(1, Ordering::Relaxed);
+    let mut p = format!("t{}{}{}", tag, std::process::id(), n);
+    p.truncate(osl_ipc::MAX_PREFIX_LEN);
+    p
+}
+
+/// `rt-config/sim.toml` with textual replacements applied, written into `dir`.
+pub fn config_with(dir: &Path, replacements: &[(&str, &str)]) -> PathBuf {
+    let mut text = std::fs::read_to_string(repo_root().join("rt-config/sim.toml"))
+        .expect("rt-config/sim.toml");
+    for (from, to) in replacements {
+        assert!(text.contains(from), "sim.toml has no {from:?} to replace");
+        text = text.replace(from, to);
+    }
+    let p = dir.join("test.toml");
+    std::fs::write(&p, text).expect("write config");
+    p
+}
+
+/// A child process killed (SIGKILL) and reaped when dropped, so a failing test leaves nothing behind.
+pub struct Proc {
+    child: Option<Child>,
+    pid: u32,
+}
+
+impl Proc {
+    /// Starts `bin` with `args`, output captured.
+    pub fn start(bin: &Path, args: &[&str]) -> Proc {
+        let child = Command::new(bin)
+            .args(args)
+            .stdin(Stdio::null())
+            .stdout(Stdio::piped())
+            .stderr(Stdio::piped())
+            .spawn()
+            .expect("spawn");
+        let pid = child.id();
+        Proc {
+            child: Some(child),
+            pid,
+        }
+    }
+
+    /// Process id.
+    pub fn pid(&self) -> u32 {
+        self.pid
+    }
+
+    /// Sends `sig`.
+    pub fn signal(&self, sig: libc::c_int) {
+        // SAFETY: kill on our own child; it is not reaped before `self` is consumed or dropped.
+        unsafe { libc::kill(self.pid as libc::pid_t, sig) };
+    }
+
+    /// True while the child has not exited.
+    pub fn running(&mut self) -> bool {
+        self.child
+            .as_mut()
+            .is_some_and(|c| c.try_wait().ok().flatten().is_none())
+    }
+
+    /// Waits up to `timeout` for the exit and returns status and output; None on timeout.
+    pub fn wait_timeout(mut self, timeout: Duration) -> Option<Output> {
+        let t0 = Instant::now();
+        let child = self.child.as_mut()?;
+        loop {
+            match child.try_wait().expect("try_wait") {
+                Some(_) => break,
+                None if t0.elapsed() > timeout => return None,
+                None => std::thread::sleep(Duration::from_millis(10)),
+            }
+        }
+        self.child
+            .take()
+            .map(|c| c.wait_with_output().expect("output"))
+    }
+}
+
+impl Drop for Proc {
+    fn drop(&mut self) {
+        if let Some(c) = self.child.as_mut() {
+            let _ = c.kill();
+            let _ = c.wait();
+        }
+    }
+}
+
+/// True while a process with `pid` exists (and is not a zombie we could still reap).
+pub fn pid_alive(pid: u32) -> bool {
+    let stat = std::fs::read_to_string(format!("/proc/{pid}/stat"));
+    match stat {
+        Ok(s) => s.split_whitespace().nth(2).is_none_or(|st| st != "Z"),
+        Err(_) => false,
+    }
+}
+
+/// Polls `f` every 10 ms until it returns Some or `timeout` passes.
+pub fn wait_for<T>(timeout: Duration, mut f: impl FnMut() -> Option<T>) -> Option<T> {
+    let t0 = Instant::now();
+    while t0.elapsed() < timeout {
+        if let Some(v) = f() {
+            return Some(v);
+        }
+        std::thread::sleep(Duration::from_millis(10));
+    }
+    None
+}
+
+/// Every pid of a live node on stack `prefix`.
+pub fn stack_pids(prefix: &str) -> Vec<i32> {
+    osl_ipc::list_alive(prefix)
+        .expect("list nodes")
+        .into_iter()
+        .map(|n| n.pid)
+        .collect()
+}
+
+/// A fresh temporary directory.
+pub fn tempdir() -> tempfile::TempDir {
+    tempfile::tempdir().expect("tempdir")
+}

@@ -1,0 +1,165 @@
+//! Bad input: one clear error, a non-zero exit, and no process left running.
+
+use std::time::Duration;
+
+use osl_system_tests::{
+    Proc, bin, config_with, repo_root, stack_pids, tempdir, unique_prefix, wait_for,
+};
+
+/// Runs the supervisor, expects failure, returns stderr+stdout.
+fn refused(args: &[&str], prefix: &str) -> String {
+    let mut all = args.to_vec();
+    all.extend_from_slice(&["--prefix", prefix, "--duration", "2s"]);
+    let out = Proc::start(&bin("osl-supervisor"), &all)
+        .wait_timeout(Duration::from_secs(30))
+        .expect("supervisor exits");
+    let text = format!(
+        "{}{}",
+        String::from_utf8_lossy(&out.stderr),
+        String::from_utf8_lossy(&out.stdout)
+    );
+    assert!(
+        !out.status.success(),
+        "expected failure, got success:\n{text}"
+    );
+    assert!(
+        stack_pids(prefix).is_empty(),
+        "nothing may stay alive on {prefix}"
+    );
+    text
+}
+
+#[test]
+fn missing_config_file_is_named() {
+    let t = refused(
+        &["--config", "no/such/dir/sim.toml"],
+        &unique_prefix("miss"),
+    );
+    assert!(
+        t.contains("no/such/dir/sim.toml") && t.contains("cannot read"),
+        "{t}"
+    );
+}
+
+#[test]
+fn malformed_toml_is_refused() {
+    let dir = tempdir();
+    let p = dir.path().join("broken.toml");
+    std::fs::write(&p, "[system\nperiod_ms = 10\n").expect("write");
+    let t = refused(
+        &["--config", p.to_str().expect("utf-8")],
+        &unique_prefix("synt"),
+    );
+    assert!(t.contains("broken.toml"), "{t}");
+}
+
+#[test]
+fn unknown_key_is_refused_with_its_path() {
+    let dir = tempdir();
+    let p = config_with(dir.path(), &[("[user]\n", "[user]\nbody_weight_kg = 80\n")]);
+    let t = refused(
+        &["--config", p.to_str().expect("utf-8")],
+        &unique_prefix("unk"),
+    );
+    assert!(
+        t.contains("test.toml") && t.contains("body_weight_kg"),
+        "{t}"
+    );
+}
+
+#[test]
+fn out_of_range_value_names_key_and_range() {
+    let dir = tempdir();
+    let p = config_with(dir.path(), &[("period_ms = 10.0", "period_ms = 0.0")]);
+    let t = refused(
+        &["--config", p.to_str().expect("utf-8")],
+        &unique_prefix("rng"),
+    );
+    assert!(
+        t.contains("system.period_ms") && t.contains("1 ..= 100"),
+        "{t}"
+    );
+}
+
+#[test]
+fn missing_executable_is_refused_before_anything_starts() {
+    let dir = tempdir();
+    let p = config_with(
+        dir.path(),
+        &[("command = \"osl-infer\"", "command = \"osl-infer-missing\"")],
+    );
+    let t = refused(
+        &["--config", p.to_str().expect("utf-8")],
+        &unique_prefix("exe"),
+    );
+    assert!(
+        t.contains("osl-infer-missing") && t.contains("does not exist"),
+        "{t}"
+    );
+}
+
+#[test]
+fn unavailable_policy_fails_the_start_cleanly() {
+    let cfg = repo_root().join("rt-config/sim.toml");
+    let prefix = unique_prefix("pol");
+    let t = refused(
+        &["--config", cfg.to_str().expect("utf-8"), "--policy", "tcn"],
+        &prefix,
+    );
+    assert!(
+        t.contains("tcn") && t.contains("osl-infer exited during start-up"),
+        "{t}"
+    );
+}
+
+#[test]
+fn second_stack_on_the_same_prefix_is_refused() {
+    let dir = tempdir();
+    let cfg = config_with(
+        dir.path(),
+        &[
+            ("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}"),
+            ("rt = { fifo_priority = 70, lock_memory = true }", "rt = {}"),
+        ],
+    );
+    let cfg = cfg.to_str().expect("utf-8");
+    let prefix = unique_prefix("dup");
+    let first = Proc::start(
+        &bin("osl-supervisor"),
+        &["--config", cfg, "--prefix", &prefix],
+    );
+    let up = wait_for(Duration::from_secs(20), || {
+        (stack_pids(&prefix).len() >= 3).then_some(())
+    });
+    assert!(up.is_some(), "first stack did not come up");
+    let before = stack_pids(&prefix);
+    let out = Proc::start(
+        &bin("osl-supervisor"),
+        &["--config", cfg, "--prefix", &prefix, "--duration", "2s"],
+    )
+    .wait_timeout(Duration::from_secs(30))
+    .expect("second supervisor exits");
+    let text = String::from_utf8_lossy(&out.stderr);
+    assert!(!out.status.success());
+    assert!(
+        text.contains("another osl-rt stack is running") && text.contains(&prefix),
+        "{text}"
+    );
+    let mut after = stack_pids(&prefix);
+    let mut b = before.clone();
+    after.sort();
+    b.sort();
+    assert_eq!(
+        after, b,
+        "the second supervisor started nothing and disturbed nothing"
+    );
+    first.signal(libc::SIGTERM);
+    let out = first
+        .wait_timeout(Duration::from_secs(20))
+        .expect("first stack stops");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+}

@@ -1,0 +1,114 @@
+//! The 10 ms paths of hwio and infer do not allocate after warm-up, except for the one block
+//! iceoryx2 0.10 allocates inside every sample loan (pinned by `shared/ipc/tests/no_alloc.rs`):
+//! the count of allocations must equal the count of published samples, exactly.
+//!
+//! Both services run their real cycles over real iceoryx2 on a private stack, each in its own
+//! thread (iceoryx2 ports are per thread, as they would be per process), while this thread plays
+//! the supervisor and arms the stack. The counting allocator counts per thread, so each service's
+//! count covers exactly its own cycles.
+
+use std::sync::Arc;
+use std::sync::atomic::{AtomicBool, Ordering};
+
+use osl_config::{Policy, RtConfig};
+use osl_ipc::{Bus, topic};
+use osl_msgs::{SupervisorState, SystemState};
+use osl_rt::alloc_count::{CountingAllocator, count_allocations};
+use osl_system_tests::{repo_root, unique_prefix};
+
+#[global_allocator]
+static A: CountingAllocator = CountingAllocator;
+
+const WARMUP: usize = 100;
+const COUNTED: usize = 300;
+
+#[test]
+fn hwio_and_infer_cycles_do_not_allocate() {
+    let cfg = RtConfig::load(&repo_root().join("rt-config/sim.toml")).expect("config");
+    let prefix = unique_prefix("alloc");
+    let bus = Bus::open(&prefix, "test-supervisor").expect("bus");
+    let state = bus
+        .publisher::<SupervisorState>(&topic::SUPERVISOR_STATE)
+        .expect("state");
+    let stop = Arc::new(AtomicBool::new(false));
+
+    let (c1, p1, s1) = (cfg.clone(), prefix.clone(), stop.clone());
+    let infer = std::thread::spawn(move || {
+        let mut inf = osl_infer::Infer::new(&c1, &p1, Policy::Impedance).expect("infer");
+        let mut answered = 0usize;
+        while answered < WARMUP && !s1.load(Ordering::Relaxed) {
+            answered += usize::from(inf.cycle().is_some());
+        }
+        let sent0 = osl_ipc::samples_sent_by_this_thread();
+        let (n, allocs) = count_allocations(|| {
+            // Keep answering until hwio is done, so every counted hwio cycle has a partner.
+            let mut n = 0usize;
+            while !s1.load(Ordering::Relaxed) {
+                n += usize::from(inf.cycle().is_some());
+            }
+            n
+        });
+        (n, allocs, osl_ipc::samples_sent_by_this_thread() - sent0)
+    });
+    let (c2, p2) = (cfg.clone(), prefix.clone());
+    let hwio = std::thread::spawn(move || {
+        let backend = osl_hwio::sim_backend::SimBackend::from_config(&c2);
+        let mut hw = osl_hwio::Hwio::new(&c2, &p2, backend).expect("hwio");
+        hw.announce_ready();
+        let mut applied_warm = 0;
+        for _ in 0..WARMUP + 50 {
+            let o = hw.cycle();
+            applied_warm += usize::from(o.verdict == osl_control::gate::Verdict::Applied);
+        }
+        let sent0 = osl_ipc::samples_sent_by_this_thread();
+        let (applied, allocs) = count_allocations(|| {
+            let mut applied = 0usize;
+            for _ in 0..COUNTED {
+                let o = hw.cycle();
+                applied += usize::from(o.verdict == osl_control::gate::Verdict::Applied);
+            }
+            applied
+        });
+        (
+            applied_warm,
+            applied,
+            allocs,
+            osl_ipc::samples_sent_by_this_thread() - sent0,
+        )
+    });
+
+    // Arm the stack, as the supervisor would, until hwio is done.
+    let mut s = SupervisorState {
+        state: SystemState::Active as u8,
+        ..Default::default()
+    };
+    while !hwio.is_finished() {
+        s.seq += 1;
+        s.t_mono_ns = osl_rt::now_ns();
+        state.update_connections();
+        let _ = state.send(&s);
+        std::thread::sleep(std::time::Duration::from_millis(20));
+    }
+    let (_, applied, hw_allocs, hw_sent) = hwio.join().expect("hwio thread");
+    stop.store(true, Ordering::Relaxed);
+    let (answered, inf_allocs, inf_sent) = infer.join().expect("infer thread");
+
+    assert!(
+        applied > COUNTED * 9 / 10,
+        "the counted hwio cycles applied policy commands ({applied}/{COUNTED})"
+    );
+    assert!(
+        answered >= COUNTED,
+        "infer answered frames while counted ({answered})"
+    );
+    // One frame per cycle plus a status every 10 cycles; each answer is a command and an estimate.
+    assert!(hw_sent >= COUNTED as u64 && inf_sent >= 2 * answered as u64);
+    assert_eq!(
+        hw_allocs, hw_sent,
+        "hwio: allocations besides the iceoryx2 loans in {COUNTED} cycles"
+    );
+    assert_eq!(
+        inf_allocs, inf_sent,
+        "infer: allocations besides the iceoryx2 loans in {answered} cycles"
+    );
+}

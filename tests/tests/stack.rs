@@ -1,0 +1,273 @@
+//! The real processes on a private stack: frames and commands flow with consecutive seq numbers,
+//! a timed run produces the summary, and a stack killed in any process restarts cleanly.
+
+use std::time::Duration;
+
+use osl_ipc::{Bus, topic};
+use osl_msgs::{ActuatorCommand, SensorFrame, SupervisorState, SystemState};
+use osl_system_tests::{
+    Proc, bin, config_with, pid_alive, stack_pids, tempdir, unique_prefix, wait_for,
+};
+
+fn supervisor(config: &std::path::Path, prefix: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--prefix",
+        prefix,
+    ];
+    args.extend_from_slice(extra);
+    Proc::start(&bin("osl-supervisor"), &args)
+}
+
+fn default_config(dir: &std::path::Path) -> std::path::PathBuf {
+    // RT priorities are not needed to check behaviour; leaving them on would make parallel tests
+    // compete at FIFO priority.
+    config_with(
+        dir,
+        &[
+            ("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}"),
+            ("rt = { fifo_priority = 70, lock_memory = true }", "rt = {}"),
+        ],
+    )
+}
+
+#[test]
+fn frames_and_commands_flow_with_consecutive_seq() {
+    let dir = tempdir();
+    let cfg = default_config(dir.path());
+    let prefix = unique_prefix("flow");
+    let sup = supervisor(&cfg, &prefix, &[]);
+
+    // Observe the bus from the test process like a monitor would.
+    let bus = Bus::open(&prefix, "test-observer").expect("bus");
+    let frames = bus
+        .subscriber::<SensorFrame>(&topic::SENSOR_FRAME)
+        .expect("frames");
+    let commands = bus
+        .subscriber::<ActuatorCommand>(&topic::COMMAND)
+        .expect("commands");
+    let states = bus
+        .subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)
+        .expect("states");
+    let active = wait_for(Duration::from_secs(20), || {
+        frames.update_connections();
+        commands.update_connections();
+        states.update_connections();
+        match states.latest() {
+            Ok((Some(s), _)) if s.state == SystemState::Active as u8 => Some(()),
+            _ => None,
+        }
+    });
+    assert!(active.is_some(), "stack never became ACTIVE");
+    let _ = frames.latest();
+    let _ = commands.latest();
+
+    let mut fseq = Vec::new();
+    let mut cseq = Vec::new();
+    let deadline = osl_rt::now_ns() + 10_000_000_000;
+    while fseq.len() < 200 && osl_rt::now_ns() < deadline {
+        let _ = frames.wait_until(osl_rt::now_ns() + 50_000_000);
+        while let Ok(Some(f)) = frames.try_recv() {
+            fseq.push(f.seq);
+        }
+        while let Ok(Some(c)) = commands.try_recv() {
+            cseq.push(c.seq);
+        }
+    }
+    std::thread::sleep(Duration::from_millis(30));
+    while let Ok(Some(c)) = commands.try_recv() {
+        cseq.push(c.seq);
+    }
+    sup.signal(libc::SIGTERM);
+    let out = sup
+        .wait_timeout(Duration::from_secs(20))
+        .expect("supervisor exits after SIGTERM");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "supervisor failed: {stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    assert!(fseq.len() >= 200, "got only {} frames", fseq.len());
+    for w in fseq.windows(2) {
+        assert_eq!(
+            w[1],
+            w[0] + 1,
+            "frame seq gap in {:?}",
+            &fseq[..20.min(fseq.len())]
+        );
+    }
+    // Every frame we saw was answered by a command with the same seq, in order.
+    let first = fseq[0];
+    let answered: Vec<u64> = cseq
+        .iter()
+        .copied()
+        .filter(|s| *s >= first && *s <= fseq[fseq.len() - 1])
+        .collect();
+    assert_eq!(answered, fseq, "commands answer every frame, in order");
+    let me = std::process::id() as i32;
+    let left: Vec<i32> = stack_pids(&prefix)
+        .into_iter()
+        .filter(|p| *p != me)
+        .collect();
+    assert!(
+        left.is_empty(),
+        "no process of the stack left alive: {left:?}"
+    );
+}
+
+#[test]
+fn timed_run_writes_the_summary() {
+    let dir = tempdir();
+    let cfg = default_config(dir.path());
+    let prefix = unique_prefix("timed");
+    let summary = dir.path().join("run.json");
+    let sup = supervisor(
+        &cfg,
+        &prefix,
+        &[
+            "--duration",
+            "3s",
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    );
+    let out = sup
+        .wait_timeout(Duration::from_secs(60))
+        .expect("timed run ends by itself");
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary written"))
+            .expect("json");
+    assert_eq!(j["schema"], "osl-run-summary/1");
+    assert_eq!(j["policy"], "impedance");
+    assert_eq!(j["cycles"], 300);
+    assert_eq!(j["duration_s"], 3.0);
+    assert_eq!(j["falls"], 0);
+    for k in ["latency_us", "tick_lateness_us", "infer_tick_us"] {
+        for q in ["p50", "p99", "max"] {
+            assert!(
+                j[k][q].as_f64().is_some_and(|v| v > 0.0),
+                "{k}.{q} = {}",
+                j[k][q]
+            );
+        }
+    }
+    let stance = j["phases"]["stance"].as_u64().expect("stance ticks");
+    let swing = j["phases"]["swing"].as_u64().expect("swing ticks");
+    assert!(
+        stance + swing >= 300,
+        "every active tick has a phase: {stance} + {swing}"
+    );
+    let pids: std::collections::BTreeSet<u64> = j["processes"]
+        .as_array()
+        .expect("processes")
+        .iter()
+        .map(|p| p["pid"].as_u64().expect("pid"))
+        .collect();
+    assert_eq!(pids.len(), 2, "hwio and infer are separate processes");
+    assert!(!pids.contains(&u64::from(std::process::id())));
+    let human = String::from_utf8_lossy(&out.stdout);
+    assert!(human.contains("result: OK"), "{human}");
+}
+
+/// SIGKILL one process of a running stack, then check that the stack went down completely and
+/// that a fresh start on the same prefix runs normally.
+fn kill_then_restart(victim: &str) {
+    let dir = tempdir();
+    let cfg = default_config(dir.path());
+    let prefix = unique_prefix(&victim[4..8]);
+    let sup = supervisor(&cfg, &prefix, &[]);
+    let bus = Bus::open(&prefix, "test-observer").expect("bus");
+    let states = bus
+        .subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)
+        .expect("states");
+    let active = wait_for(Duration::from_secs(20), || {
+        states.update_connections();
+        match states.latest() {
+            Ok((Some(s), _)) if s.state == SystemState::Active as u8 => Some(()),
+            _ => None,
+        }
+    });
+    assert!(active.is_some(), "stack never became ACTIVE");
+    let nodes = osl_ipc::list_alive(&prefix).expect("nodes");
+    let pid = if victim == "osl-supervisor" {
+        sup.pid() as i32
+    } else {
+        nodes
+            .iter()
+            .find(|n| n.name == victim)
+            .expect("victim node")
+            .pid
+    };
+    let all: Vec<i32> = nodes
+        .iter()
+        .map(|n| n.pid)
+        .filter(|p| *p != std::process::id() as i32)
+        .collect();
+    drop(states);
+    drop(bus);
+    // SAFETY: a pid of our stack, alive a moment ago.
+    unsafe { libc::kill(pid, libc::SIGKILL) };
+    let out = sup
+        .wait_timeout(Duration::from_secs(20))
+        .expect("supervisor ends");
+    if victim != "osl-supervisor" {
+        assert!(!out.status.success(), "a crashed process fails the run");
+        let text = String::from_utf8_lossy(&out.stdout);
+        assert!(text.contains(victim) && text.contains("signal 9"), "{text}");
+    }
+    let gone = wait_for(Duration::from_secs(10), || {
+        all.iter().all(|p| !pid_alive(*p as u32)).then_some(())
+    });
+    assert!(
+        gone.is_some(),
+        "every process of the stack has exited after {victim} was killed"
+    );
+
+    let summary = dir.path().join("run.json");
+    let again = supervisor(
+        &cfg,
+        &prefix,
+        &[
+            "--duration",
+            "1s",
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    );
+    let out = again
+        .wait_timeout(Duration::from_secs(60))
+        .expect("restart ends");
+    assert!(
+        out.status.success(),
+        "fresh start after killing {victim} failed:\n{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    assert_eq!(j["cycles"], 100);
+}
+
+#[test]
+fn restart_after_sigkill_of_hwio() {
+    kill_then_restart("osl-hwio");
+}
+
+#[test]
+fn restart_after_sigkill_of_infer() {
+    kill_then_restart("osl-infer");
+}
+
+#[test]
+fn restart_after_sigkill_of_supervisor() {
+    kill_then_restart("osl-supervisor");
+}
