@@ -40,7 +40,7 @@ pub struct HwioCounters {
     pub cycles_total: u64,
     /// Cycles executed while the supervisor allowed policy commands.
     pub cycles_active: u64,
-    /// Active cycles without a fresh command by the deadline (missing or for another frame).
+    /// Active cycles without a fresh command by the deadline (missing, for another frame, or late).
     pub deadline_misses: u64,
     /// Active cycles whose command was refused for its content (not finite, unknown mode).
     pub invalid_commands: u64,
@@ -224,15 +224,21 @@ impl<B: Backend> Hwio<B> {
         self.frame.t_mono_ns = now_ns();
         // A failed send only means nobody listens; the gate below still keeps the leg safe.
         let _ = self.frames.send(&self.frame);
-        let cmd = self.await_command(seq, self.frame.t_mono_ns + self.deadline_ns);
+        let deadline = self.frame.t_mono_ns + self.deadline_ns;
+        let cmd = self.await_command(seq, deadline);
         let accepted_ns = now_ns();
+        // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
+        // a command seen late (even because hwio itself was preempted) acts on a stale frame.
+        let on_time = accepted_ns <= deadline;
         let armed = self.armed(accepted_ns);
-        let out = self.gate.decide(&self.frame, cmd.as_ref(), armed);
+        let out = self.gate.decide(&self.frame, cmd.as_ref(), on_time, armed);
         if armed {
             self.counters.cycles_active += 1;
             match out.verdict {
                 Verdict::Applied => self.latency.record(accepted_ns - self.frame.t_mono_ns),
-                Verdict::Missing | Verdict::WrongSeq => self.counters.deadline_misses += 1,
+                Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
+                    self.counters.deadline_misses += 1
+                }
                 Verdict::NotFinite | Verdict::UnknownMode => self.counters.invalid_commands += 1,
                 Verdict::NotArmed => {}
             }

@@ -496,6 +496,14 @@ mod tests {
     }
 
     #[test]
+    fn shipped_sim_config_carries_the_tuned_impedance_gains() {
+        // The simulator-tuned defaults live in osl-control; the shipped file must not drift from
+        // them (regenerate with `cargo run -p osl-config --example dump_impedance`).
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        assert_eq!(cfg.impedance, ImpedanceParams::default());
+    }
+
+    #[test]
     fn unknown_key_names_file_and_key() {
         let text = sim_toml().replace("[system]\n", "[system]\nperiod_msec = 10\n");
         let e = RtConfig::parse(&text, Path::new("x/sim.toml")).expect_err("refused");

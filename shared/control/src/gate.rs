@@ -89,6 +89,8 @@ pub enum Verdict {
     Missing,
     /// A command arrived but answers another frame.
     WrongSeq,
+    /// The command for this frame was only seen after the deadline.
+    Late,
     /// A value is NaN or infinite.
     NotFinite,
     /// A joint mode no actuator knows.
@@ -125,12 +127,14 @@ pub struct Gate {
     last_tau: [f32; 2],
 }
 
-fn check(cmd: Option<&ActuatorCommand>, seq: u64, armed: bool) -> Verdict {
+fn check(cmd: Option<&ActuatorCommand>, seq: u64, on_time: bool, armed: bool) -> Verdict {
     let Some(c) = cmd else {
         return Verdict::Missing;
     };
     if c.seq != seq {
         Verdict::WrongSeq
+    } else if !on_time {
+        Verdict::Late
     } else if !(c.knee.is_finite() && c.ankle.is_finite()) {
         Verdict::NotFinite
     } else if c.knee.joint_mode().is_none() || c.ankle.joint_mode().is_none() {
@@ -164,15 +168,17 @@ impl Gate {
 
     /// Decides this cycle's actuator commands.
     ///
-    /// `cmd` is the newest command received for this cycle (None if nothing arrived by the
-    /// deadline), `armed` whether a fresh supervisor state allows policy commands.
+    /// `cmd` is the newest command received for this cycle (None if nothing arrived),
+    /// `on_time` whether it was seen before the deadline, `armed` whether a fresh supervisor state
+    /// allows policy commands.
     pub fn decide(
         &mut self,
         frame: &SensorFrame,
         cmd: Option<&ActuatorCommand>,
+        on_time: bool,
         armed: bool,
     ) -> GateOutput {
-        let verdict = check(cmd, frame.seq, armed);
+        let verdict = check(cmd, frame.seq, on_time, armed);
         let (th, thd) = (
             [frame.knee_pos(), frame.ankle_pos()],
             [frame.knee_vel(), frame.ankle_vel()],
@@ -275,7 +281,7 @@ mod tests {
     #[test]
     fn applies_a_fresh_valid_armed_command() {
         let mut g = gate();
-        let o = g.decide(&frame(5, 0.0), Some(&torque_cmd(5, -30.0)), true);
+        let o = g.decide(&frame(5, 0.0), Some(&torque_cmd(5, -30.0)), true, true);
         assert_eq!(
             (o.verdict, o.source),
             (Verdict::Applied, CommandSource::Impedance)
@@ -303,9 +309,15 @@ mod tests {
             ),
             (Some(torque_cmd(5, 1.0)), false, Verdict::NotArmed),
         ];
+        let mut g = gate();
+        let late = g.decide(&frame(5, 0.5), Some(&torque_cmd(5, 1.0)), false, true);
+        assert_eq!(
+            (late.verdict, late.source),
+            (Verdict::Late, CommandSource::SafeLaw)
+        );
         for (cmd, armed, want) in cases {
             let mut g = gate();
-            let o = g.decide(&frame(5, 0.5), cmd.as_ref(), armed);
+            let o = g.decide(&frame(5, 0.5), cmd.as_ref(), true, armed);
             assert_eq!(o.verdict, want);
             assert_eq!(o.source, CommandSource::SafeLaw);
             // Flexing knee under the safe law: extension (negative) torque, never zero.
@@ -318,11 +330,11 @@ mod tests {
     fn falling_back_ramps_without_a_torque_step() {
         let mut g = gate();
         let f = frame(1, 0.0);
-        g.decide(&f, Some(&torque_cmd(1, -60.0)), true);
+        g.decide(&f, Some(&torque_cmd(1, -60.0)), true, true);
         let mut prev = -60.0f32;
         let mut taus = Vec::new();
         for seq in 2..10 {
-            let o = g.decide(&frame(seq, 0.0), None, true);
+            let o = g.decide(&frame(seq, 0.0), None, true, true);
             assert_eq!(o.entered_safe, seq == 2);
             let tau = o.knee.torque_at(0.3, 0.0).expect("mode");
             assert!(
@@ -345,7 +357,7 @@ mod tests {
             ankle: JointCommand::torque(-1000.0),
             ..Default::default()
         };
-        let o = g.decide(&frame(3, 0.0), Some(&cmd), true);
+        let o = g.decide(&frame(3, 0.0), Some(&cmd), true, true);
         assert_eq!(o.knee.pos_rad, 2.0);
         assert_eq!(o.knee.vel_rad_s, 10.0);
         assert_eq!(o.knee.kp, 1000.0);
