@@ -117,10 +117,7 @@ fn second_stack_on_the_same_prefix_is_refused() {
     let dir = tempdir();
     let cfg = config_with(
         dir.path(),
-        &[
-            ("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}"),
-            ("rt = { fifo_priority = 70, lock_memory = true }", "rt = {}"),
-        ],
+        &[("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}")],
     );
     let cfg = cfg.to_str().expect("utf-8");
     let prefix = unique_prefix("dup");

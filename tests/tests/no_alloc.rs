@@ -1,6 +1,10 @@
-//! The 10 ms paths of hwio and infer do not allocate after warm-up, except for the one block
-//! iceoryx2 0.10 allocates inside every sample loan (pinned by `shared/ipc/tests/no_alloc.rs`):
-//! the count of allocations must equal the count of published samples, exactly.
+//! The 10 ms paths of hwio and infer make no system allocation after warm-up.
+//!
+//! The only allocation on the path is the block iceoryx2 0.10 allocates inside every sample loan
+//! (pinned by `shared/ipc/tests/no_alloc.rs`); with the services' allocator
+//! (`osl_rt::rt_alloc::RtAllocator`, installed here as in the binaries) it is served from the
+//! thread's pre-reserved pool. So: zero system allocations, and pool allocations exactly equal to
+//! the samples published.
 //!
 //! Both services run their real cycles over real iceoryx2 on a private stack, each in its own
 //! thread (iceoryx2 ports are per thread, as they would be per process), while this thread plays
@@ -13,13 +17,22 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use osl_config::{Policy, RtConfig};
 use osl_ipc::{Bus, topic};
 use osl_msgs::{SupervisorState, SystemState};
-use osl_rt::alloc_count::{CountingAllocator, count_allocations};
+use osl_rt::rt_alloc::{RtAllocator, reserve_pool_for_this_thread, thread_counts};
 use osl_system_tests::{repo_root, unique_prefix};
 
 #[global_allocator]
-static A: CountingAllocator = CountingAllocator;
+static A: RtAllocator = RtAllocator;
+
+/// Runs `f`; returns its result with the system and pool allocations of this thread meanwhile.
+fn count<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
+    let (s0, p0) = thread_counts();
+    let r = f();
+    let (s1, p1) = thread_counts();
+    (r, s1 - s0, p1 - p0)
+}
 
 const WARMUP: usize = 100;
+
 const COUNTED: usize = 300;
 
 #[test]
@@ -35,12 +48,13 @@ fn hwio_and_infer_cycles_do_not_allocate() {
     let (c1, p1, s1) = (cfg.clone(), prefix.clone(), stop.clone());
     let infer = std::thread::spawn(move || {
         let mut inf = osl_infer::Infer::new(&c1, &p1, Policy::Impedance).expect("infer");
+        reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         let mut answered = 0usize;
         while answered < WARMUP && !s1.load(Ordering::Relaxed) {
             answered += usize::from(inf.cycle().is_some());
         }
         let sent0 = osl_ipc::samples_sent_by_this_thread();
-        let (n, allocs) = count_allocations(|| {
+        let (n, allocs, pooled) = count(|| {
             // Keep answering until hwio is done, so every counted hwio cycle has a partner.
             let mut n = 0usize;
             while !s1.load(Ordering::Relaxed) {
@@ -48,12 +62,18 @@ fn hwio_and_infer_cycles_do_not_allocate() {
             }
             n
         });
-        (n, allocs, osl_ipc::samples_sent_by_this_thread() - sent0)
+        (
+            n,
+            allocs,
+            pooled,
+            osl_ipc::samples_sent_by_this_thread() - sent0,
+        )
     });
     let (c2, p2) = (cfg.clone(), prefix.clone());
     let hwio = std::thread::spawn(move || {
         let backend = osl_hwio::sim_backend::SimBackend::from_config(&c2);
         let mut hw = osl_hwio::Hwio::new(&c2, &p2, backend).expect("hwio");
+        reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         hw.announce_ready();
         let mut applied_warm = 0;
         for _ in 0..WARMUP + 50 {
@@ -61,7 +81,7 @@ fn hwio_and_infer_cycles_do_not_allocate() {
             applied_warm += usize::from(o.verdict == osl_control::gate::Verdict::Applied);
         }
         let sent0 = osl_ipc::samples_sent_by_this_thread();
-        let (applied, allocs) = count_allocations(|| {
+        let (applied, allocs, pooled) = count(|| {
             let mut applied = 0usize;
             for _ in 0..COUNTED {
                 let o = hw.cycle();
@@ -73,6 +93,7 @@ fn hwio_and_infer_cycles_do_not_allocate() {
             applied_warm,
             applied,
             allocs,
+            pooled,
             osl_ipc::samples_sent_by_this_thread() - sent0,
         )
     });
@@ -89,9 +110,9 @@ fn hwio_and_infer_cycles_do_not_allocate() {
         let _ = state.send(&s);
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    let (_, applied, hw_allocs, hw_sent) = hwio.join().expect("hwio thread");
+    let (_, applied, hw_allocs, hw_pooled, hw_sent) = hwio.join().expect("hwio thread");
     stop.store(true, Ordering::Relaxed);
-    let (answered, inf_allocs, inf_sent) = infer.join().expect("infer thread");
+    let (answered, inf_allocs, inf_pooled, inf_sent) = infer.join().expect("infer thread");
 
     assert!(
         applied > COUNTED * 9 / 10,
@@ -103,12 +124,17 @@ fn hwio_and_infer_cycles_do_not_allocate() {
     );
     // One frame per cycle plus a status every 10 cycles; each answer is a command and an estimate.
     assert!(hw_sent >= COUNTED as u64 && inf_sent >= 2 * answered as u64);
+    assert_eq!(hw_allocs, 0, "hwio: system allocations in {COUNTED} cycles");
     assert_eq!(
-        hw_allocs, hw_sent,
-        "hwio: allocations besides the iceoryx2 loans in {COUNTED} cycles"
+        inf_allocs, 0,
+        "infer: system allocations in {answered} cycles"
     );
     assert_eq!(
-        inf_allocs, inf_sent,
-        "infer: allocations besides the iceoryx2 loans in {answered} cycles"
+        hw_pooled, hw_sent,
+        "hwio: pool allocations other than the iceoryx2 loans"
+    );
+    assert_eq!(
+        inf_pooled, inf_sent,
+        "infer: pool allocations other than the iceoryx2 loans"
     );
 }

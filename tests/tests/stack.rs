@@ -25,11 +25,52 @@ fn default_config(dir: &std::path::Path) -> std::path::PathBuf {
     // compete at FIFO priority.
     config_with(
         dir,
-        &[
-            ("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}"),
-            ("rt = { fifo_priority = 70, lock_memory = true }", "rt = {}"),
-        ],
+        &[("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}")],
     )
+}
+
+/// Runs a timed stack to its end; returns the supervisor's stdout and the parsed summary.
+fn timed_run(
+    cfg: &std::path::Path,
+    prefix: &str,
+    duration: &str,
+    dir: &std::path::Path,
+) -> (String, serde_json::Value) {
+    let summary = dir.join("run.json");
+    let sup = supervisor(
+        cfg,
+        prefix,
+        &[
+            "--duration",
+            duration,
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    );
+    let out = sup
+        .wait_timeout(Duration::from_secs(60))
+        .expect("timed run ends by itself");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j = serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary written"))
+        .expect("json");
+    (stdout, j)
+}
+
+/// Waits until the supervisor of `prefix` publishes ACTIVE.
+fn wait_active(states: &osl_ipc::Subscriber<SupervisorState>) -> bool {
+    wait_for(Duration::from_secs(20), || {
+        states.update_connections();
+        match states.latest() {
+            Ok((Some(s), _)) if s.state == SystemState::Active as u8 => Some(()),
+            _ => None,
+        }
+    })
+    .is_some()
 }
 
 #[test]
@@ -50,16 +91,9 @@ fn frames_and_commands_flow_with_consecutive_seq() {
     let states = bus
         .subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)
         .expect("states");
-    let active = wait_for(Duration::from_secs(20), || {
-        frames.update_connections();
-        commands.update_connections();
-        states.update_connections();
-        match states.latest() {
-            Ok((Some(s), _)) if s.state == SystemState::Active as u8 => Some(()),
-            _ => None,
-        }
-    });
-    assert!(active.is_some(), "stack never became ACTIVE");
+    assert!(wait_active(&states), "stack never became ACTIVE");
+    frames.update_connections();
+    commands.update_connections();
     let _ = frames.latest();
     let _ = commands.latest();
 
@@ -123,29 +157,7 @@ fn timed_run_writes_the_summary() {
     let dir = tempdir();
     let cfg = default_config(dir.path());
     let prefix = unique_prefix("timed");
-    let summary = dir.path().join("run.json");
-    let sup = supervisor(
-        &cfg,
-        &prefix,
-        &[
-            "--duration",
-            "3s",
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    );
-    let out = sup
-        .wait_timeout(Duration::from_secs(60))
-        .expect("timed run ends by itself");
-    assert!(
-        out.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary written"))
-            .expect("json");
+    let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path());
     assert_eq!(j["schema"], "osl-run-summary/1");
     assert_eq!(j["policy"], "impedance");
     assert_eq!(j["cycles"], 300);
@@ -174,7 +186,6 @@ fn timed_run_writes_the_summary() {
         .collect();
     assert_eq!(pids.len(), 2, "hwio and infer are separate processes");
     assert!(!pids.contains(&u64::from(std::process::id())));
-    let human = String::from_utf8_lossy(&out.stdout);
     assert!(human.contains("result: OK"), "{human}");
 }
 
@@ -189,14 +200,7 @@ fn kill_then_restart(victim: &str) {
     let states = bus
         .subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)
         .expect("states");
-    let active = wait_for(Duration::from_secs(20), || {
-        states.update_connections();
-        match states.latest() {
-            Ok((Some(s), _)) if s.state == SystemState::Active as u8 => Some(()),
-            _ => None,
-        }
-    });
-    assert!(active.is_some(), "stack never became ACTIVE");
+    assert!(wait_active(&states), "stack never became ACTIVE");
     let nodes = osl_ipc::list_alive(&prefix).expect("nodes");
     let pid = if victim == "osl-supervisor" {
         sup.pid() as i32
@@ -232,28 +236,8 @@ fn kill_then_restart(victim: &str) {
         "every process of the stack has exited after {victim} was killed"
     );
 
-    let summary = dir.path().join("run.json");
-    let again = supervisor(
-        &cfg,
-        &prefix,
-        &[
-            "--duration",
-            "1s",
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    );
-    let out = again
-        .wait_timeout(Duration::from_secs(60))
-        .expect("restart ends");
-    assert!(
-        out.status.success(),
-        "fresh start after killing {victim} failed:\n{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    // A fresh start on the same prefix must run normally.
+    let (_, j) = timed_run(&cfg, &prefix, "1s", dir.path());
     assert_eq!(j["cycles"], 100);
 }
 

@@ -48,6 +48,35 @@ pub struct HwioCounters {
     pub safe_entries: u64,
     /// Clock deadlines skipped because a cycle overran.
     pub overruns: u64,
+    /// Active-cycle index of the first deadline misses (up to 16), to tell start-up from steady state.
+    pub first_misses: MissLog,
+}
+
+/// The first few active-cycle indices at which a deadline was missed (fixed size: no allocation).
+#[derive(Debug, Default, Clone, Copy)]
+pub struct MissLog {
+    at: [u64; 16],
+    n: usize,
+}
+
+impl MissLog {
+    fn push(&mut self, cycle: u64) {
+        if self.n < self.at.len() {
+            self.at[self.n] = cycle;
+            self.n += 1;
+        }
+    }
+
+    /// The recorded indices.
+    pub fn as_slice(&self) -> &[u64] {
+        &self.at[..self.n]
+    }
+}
+
+impl Serialize for MissLog {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        self.as_slice().serialize(s)
+    }
 }
 
 /// Exit report of osl-hwio.
@@ -237,7 +266,8 @@ impl<B: Backend> Hwio<B> {
             match out.verdict {
                 Verdict::Applied => self.latency.record(accepted_ns - self.frame.t_mono_ns),
                 Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
-                    self.counters.deadline_misses += 1
+                    self.counters.deadline_misses += 1;
+                    self.counters.first_misses.push(self.counters.cycles_active);
                 }
                 Verdict::NotFinite | Verdict::UnknownMode => self.counters.invalid_commands += 1,
                 Verdict::NotArmed => {}

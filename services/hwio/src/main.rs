@@ -6,6 +6,11 @@
 
 use clap::Parser;
 
+// Small blocks allocated on the 10 ms path (iceoryx2 allocates one per published sample) come from
+// a per-thread pool reserved at start-up instead of the system allocator.
+#[global_allocator]
+static ALLOC: osl_rt::rt_alloc::RtAllocator = osl_rt::rt_alloc::RtAllocator;
+
 /// Command line of osl-hwio.
 #[derive(Debug, Parser)]
 #[command(

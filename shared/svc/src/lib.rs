@@ -57,9 +57,17 @@ pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
     Ok((cfg, prefix))
 }
 
-/// Applies the real-time settings of the `[[process]]` entry `name` to the calling thread,
+/// Blocks in the per-thread pool of the 10 ms thread: a cycle holds at most a few loaned samples
+/// at once, so this is far more than needed; exhaustion would fall back to the system allocator.
+pub const RT_POOL_BLOCKS: usize = 256;
+
+/// Prepares the calling thread to run the 10 ms loop: reserves its small-block pool (see
+/// `osl_rt::rt_alloc`) and applies the real-time settings of the `[[process]]` entry `name`,
 /// logging one warning if something was refused.
 pub fn apply_rt(cfg: &RtConfig, name: &str) {
+    if let Err(e) = osl_rt::rt_alloc::reserve_pool_for_this_thread(RT_POOL_BLOCKS) {
+        tracing::warn!("no real-time allocation pool for the control thread: {e}");
+    }
     let Some(p) = cfg.process(name) else {
         tracing::info!(process = name, "no [[process]] entry: normal scheduling");
         return;
