@@ -114,11 +114,7 @@ fn unavailable_policy_fails_the_start_cleanly() {
 
 #[test]
 fn second_stack_on_the_same_prefix_is_refused() {
-    let dir = tempdir();
-    let cfg = config_with(
-        dir.path(),
-        &[("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}")],
-    );
+    let cfg = repo_root().join("rt-config/sim.toml");
     let cfg = cfg.to_str().expect("utf-8");
     let prefix = unique_prefix("dup");
     let first = Proc::start(

@@ -5,9 +5,7 @@ use std::time::Duration;
 
 use osl_ipc::{Bus, topic};
 use osl_msgs::{ActuatorCommand, SensorFrame, SupervisorState, SystemState};
-use osl_system_tests::{
-    Proc, bin, config_with, pid_alive, stack_pids, tempdir, unique_prefix, wait_for,
-};
+use osl_system_tests::{Proc, bin, pid_alive, stack_pids, tempdir, unique_prefix, wait_for};
 
 fn supervisor(config: &std::path::Path, prefix: &str, extra: &[&str]) -> Proc {
     let mut args = vec![
@@ -20,13 +18,9 @@ fn supervisor(config: &std::path::Path, prefix: &str, extra: &[&str]) -> Proc {
     Proc::start(&bin("osl-supervisor"), &args)
 }
 
-fn default_config(dir: &std::path::Path) -> std::path::PathBuf {
-    // RT priorities are not needed to check behaviour; leaving them on would make parallel tests
-    // compete at FIFO priority.
-    config_with(
-        dir,
-        &[("rt = { fifo_priority = 80, lock_memory = true }", "rt = {}")],
-    )
+/// The shipped simulation config.
+fn sim_config() -> std::path::PathBuf {
+    osl_system_tests::repo_root().join("rt-config/sim.toml")
 }
 
 /// Runs a timed stack to its end; returns the supervisor's stdout and the parsed summary.
@@ -75,8 +69,7 @@ fn wait_active(states: &osl_ipc::Subscriber<SupervisorState>) -> bool {
 
 #[test]
 fn frames_and_commands_flow_with_consecutive_seq() {
-    let dir = tempdir();
-    let cfg = default_config(dir.path());
+    let cfg = sim_config();
     let prefix = unique_prefix("flow");
     let sup = supervisor(&cfg, &prefix, &[]);
 
@@ -155,7 +148,7 @@ fn frames_and_commands_flow_with_consecutive_seq() {
 #[test]
 fn timed_run_writes_the_summary() {
     let dir = tempdir();
-    let cfg = default_config(dir.path());
+    let cfg = sim_config();
     let prefix = unique_prefix("timed");
     let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path());
     assert_eq!(j["schema"], "osl-run-summary/1");
@@ -193,7 +186,7 @@ fn timed_run_writes_the_summary() {
 /// that a fresh start on the same prefix runs normally.
 fn kill_then_restart(victim: &str) {
     let dir = tempdir();
-    let cfg = default_config(dir.path());
+    let cfg = sim_config();
     let prefix = unique_prefix(&victim[4..8]);
     let sup = supervisor(&cfg, &prefix, &[]);
     let bus = Bus::open(&prefix, "test-observer").expect("bus");
