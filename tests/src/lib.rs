@@ -64,8 +64,24 @@ pub struct Proc {
 impl Proc {
     /// Starts `bin` with `args`, output captured.
     pub fn start(bin: &Path, args: &[&str]) -> Proc {
-        let child = Command::new(bin)
-            .args(args)
+        Self::spawn(Command::new(bin).args(args))
+    }
+
+    /// Starts `bin` as the leader of a new process group, as a shell starts a foreground job, so
+    /// [`Proc::ctrl_c`] can deliver what a terminal's Ctrl-C delivers.
+    pub fn start_as_job(bin: &Path, args: &[&str]) -> Proc {
+        use std::os::unix::process::CommandExt;
+        Self::spawn(Command::new(bin).args(args).process_group(0))
+    }
+
+    /// SIGINT to the whole process group led by this child (what Ctrl-C in a terminal does).
+    pub fn ctrl_c(&self) {
+        // SAFETY: kill on the process group our own child leads.
+        unsafe { libc::kill(-(self.pid as libc::pid_t), libc::SIGINT) };
+    }
+
+    fn spawn(cmd: &mut Command) -> Proc {
+        let child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::piped())
             .stderr(Stdio::piped())

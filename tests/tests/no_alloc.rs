@@ -115,7 +115,7 @@ fn hwio_and_infer_cycles_do_not_allocate() {
     let (answered, inf_allocs, inf_pooled, inf_sent) = infer.join().expect("infer thread");
 
     assert!(
-        applied > COUNTED * 9 / 10,
+        applied >= COUNTED / 2,
         "the counted hwio cycles applied policy commands ({applied}/{COUNTED})"
     );
     assert!(

@@ -248,3 +248,49 @@ fn restart_after_sigkill_of_infer() {
 fn restart_after_sigkill_of_supervisor() {
     kill_then_restart("osl-supervisor");
 }
+
+#[test]
+fn ctrl_c_stops_the_stack_cleanly() {
+    let prefix = unique_prefix("ctrlc");
+    let cfg = sim_config();
+    let sup = Proc::start_as_job(
+        &bin("osl-supervisor"),
+        &[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "--prefix",
+            &prefix,
+        ],
+    );
+    let bus = Bus::open(&prefix, "test-observer").expect("bus");
+    let states = bus
+        .subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)
+        .expect("states");
+    assert!(wait_active(&states), "stack never became ACTIVE");
+    let me = std::process::id() as i32;
+    let pids: Vec<i32> = stack_pids(&prefix)
+        .into_iter()
+        .filter(|p| *p != me)
+        .collect();
+    assert_eq!(pids.len(), 3, "supervisor, hwio and infer are up: {pids:?}");
+    std::thread::sleep(Duration::from_millis(300));
+    sup.ctrl_c();
+    let out = sup
+        .wait_timeout(Duration::from_secs(20))
+        .expect("stops on Ctrl-C");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{text}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(text.contains("result: OK"), "{text}");
+    assert!(
+        text.contains("osl-hwio") && text.contains("exit code 0"),
+        "{text}"
+    );
+    let gone = wait_for(Duration::from_secs(10), || {
+        pids.iter().all(|p| !pid_alive(*p as u32)).then_some(())
+    });
+    assert!(gone.is_some(), "every process exited");
+}

@@ -154,10 +154,13 @@ fn spawn(
         }
         ProcessRole::Other => {}
     }
-    // SAFETY: prctl is async-signal-safe; it asks the kernel to SIGTERM the child when we die so
-    // nothing of the stack outlives a crashed supervisor.
+    // SAFETY: setpgid and prctl are async-signal-safe. Own process group: a Ctrl-C in the
+    // terminal reaches only the supervisor, which then stops the stack in order (hwio last, so the
+    // final cycles run the safe law). PDEATHSIG: the kernel sends SIGTERM to the child when the
+    // supervisor dies, so nothing of the stack outlives a crashed supervisor.
     unsafe {
         cmd.pre_exec(|| {
+            libc::setpgid(0, 0);
             libc::prctl(
                 libc::PR_SET_PDEATHSIG,
                 libc::SIGTERM as libc::c_ulong,
