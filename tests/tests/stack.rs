@@ -177,8 +177,19 @@ fn timed_run_writes_the_summary() {
         .iter()
         .map(|p| p["pid"].as_u64().expect("pid"))
         .collect();
-    assert_eq!(pids.len(), 2, "hwio and infer are separate processes");
+    assert_eq!(
+        pids.len(),
+        3,
+        "supervisor, hwio and infer are separate processes"
+    );
     assert!(!pids.contains(&u64::from(std::process::id())));
+    let names: Vec<&str> = j["processes"]
+        .as_array()
+        .expect("processes")
+        .iter()
+        .map(|p| p["name"].as_str().expect("name"))
+        .collect();
+    assert_eq!(names, ["osl-supervisor", "osl-hwio", "osl-infer"]);
     assert!(human.contains("result: OK"), "{human}");
 }
 

@@ -101,9 +101,13 @@ impl RunSummary {
             "phases": num(inf, &["phases"]),
             "ok": self.failure.is_none(),
             "failure": self.failure,
-            "processes": self.processes.iter().map(|p| json!({
+        "processes": std::iter::once(json!({
+                "name": "osl-supervisor", "pid": std::process::id(), "restarts": 0, "exit": null,
+            }))
+            .chain(self.processes.iter().map(|p| json!({
                 "name": p.name, "pid": p.pid, "restarts": p.restarts, "exit": p.exit,
-            })).collect::<Vec<_>>(),
+            })))
+            .collect::<Vec<_>>(),
         })
     }
 
@@ -130,6 +134,11 @@ impl RunSummary {
         s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
         s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
+        s += &format!(
+            "  {:<16} pid {:<8} (this process)\n",
+            "osl-supervisor",
+            std::process::id()
+        );
         for pr in &self.processes {
             s += &format!(
                 "  {:<16} pid {:<8} restarts {}  {}\n",
