@@ -39,25 +39,33 @@ pub struct Options {
     pub prefix: Option<String>,
 }
 
-/// Parses `60s`, `2m`, `500ms`, `1.5s` or a bare number of seconds.
+/// Parses a run length such as `60s`, `2m`, `1m 30s` or `500ms` (humantime syntax); it must be
+/// positive.
 pub fn parse_duration(s: &str) -> Result<Duration, String> {
-    let s = s.trim();
-    let (num, mult) = if let Some(v) = s.strip_suffix("ms") {
-        (v, 1e-3)
-    } else if let Some(v) = s.strip_suffix('s') {
-        (v, 1.0)
-    } else if let Some(v) = s.strip_suffix('m') {
-        (v, 60.0)
-    } else if let Some(v) = s.strip_suffix('h') {
-        (v, 3600.0)
-    } else {
-        (s, 1.0)
-    };
-    match num.trim().parse::<f64>() {
-        Ok(v) if v.is_finite() && v > 0.0 => Ok(Duration::from_secs_f64(v * mult)),
-        _ => Err(format!(
-            "{s:?} is not a positive duration like 60s, 2m or 500ms"
+    match humantime::parse_duration(s.trim()) {
+        Ok(d) if !d.is_zero() => Ok(d),
+        Ok(_) => Err(format!("{s:?}: the duration must be positive")),
+        Err(e) => Err(format!(
+            "{s:?} is not a duration like 60s, 2m or 500ms ({e})"
         )),
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations() {
+        assert_eq!(parse_duration("60s"), Ok(Duration::from_secs(60)));
+        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
+        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
+        assert!(parse_duration("0s").is_err());
+        assert!(
+            parse_duration("sixty")
+                .expect_err("refused")
+                .contains("sixty")
+        );
     }
 }
 

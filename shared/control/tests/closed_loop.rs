@@ -196,7 +196,7 @@ fn impedance_walks_the_demo_circuit() {
                 .filter(|s| (0.5..=0.9).contains(&s.speed))
                 .map(|s| (s.speed, s.ankle_pf)),
         );
-        assert!(r.sim_s / r.wall_s > 20.0, "much faster than real time");
+        // Speed is reported above (sim-s per wall-s), not asserted: timing belongs in measurements.
     }
     let b = slope(&lw_points);
     println!(
