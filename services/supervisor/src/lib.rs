@@ -51,24 +51,6 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     }
 }
 
-#[cfg(test)]
-mod tests {
-    use super::*;
-
-    #[test]
-    fn durations() {
-        assert_eq!(parse_duration("60s"), Ok(Duration::from_secs(60)));
-        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
-        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
-        assert!(parse_duration("0s").is_err());
-        assert!(
-            parse_duration("sixty")
-                .expect_err("refused")
-                .contains("sixty")
-        );
-    }
-}
-
 struct Running {
     cfg: ProcessCfg,
     child: Child,
@@ -420,4 +402,22 @@ fn procs_summaries(procs: &[Running]) -> Vec<ProcessSummary> {
                 .and_then(|t| serde_json::from_str(&t).ok()),
         })
         .collect()
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn durations() {
+        assert_eq!(parse_duration("60s"), Ok(Duration::from_secs(60)));
+        assert_eq!(parse_duration("2m"), Ok(Duration::from_secs(120)));
+        assert_eq!(parse_duration("500ms"), Ok(Duration::from_millis(500)));
+        assert!(parse_duration("0s").is_err());
+        assert!(
+            parse_duration("sixty")
+                .expect_err("refused")
+                .contains("sixty")
+        );
+    }
 }
