@@ -48,27 +48,42 @@ pub struct HwioCounters {
     pub safe_entries: u64,
     /// Clock deadlines skipped because a cycle overran.
     pub overruns: u64,
-    /// Active-cycle index of the first deadline misses (up to 16), to tell start-up from steady state.
+    /// The first deadline misses (up to 16), to tell start-up from steady state and a late
+    /// policy from a preempted hwio.
     pub first_misses: MissLog,
 }
 
-/// The first few active-cycle indices at which a deadline was missed (fixed size: no allocation).
+/// The first few deadline misses (fixed size: no allocation): when they happened and what the
+/// command's own time stamp says, to tell a late policy from a preempted hwio.
 #[derive(Debug, Default, Clone, Copy)]
 pub struct MissLog {
-    at: [u64; 16],
+    at: [MissRecord; 16],
     n: usize,
 }
 
+/// One deadline miss.
+#[derive(Debug, Default, Clone, Copy, Serialize)]
+pub struct MissRecord {
+    /// Active-cycle index.
+    pub cycle: u64,
+    /// "missing", "wrong_seq" or "late".
+    pub kind: &'static str,
+    /// Frame published → the newest command's publication (sender's time stamp), µs; -1 if none.
+    pub sent_after_us: f64,
+    /// Frame published → hwio saw that command (or gave up), µs.
+    pub seen_after_us: f64,
+}
+
 impl MissLog {
-    fn push(&mut self, cycle: u64) {
+    fn push(&mut self, r: MissRecord) {
         if self.n < self.at.len() {
-            self.at[self.n] = cycle;
+            self.at[self.n] = r;
             self.n += 1;
         }
     }
 
-    /// The recorded indices.
-    pub fn as_slice(&self) -> &[u64] {
+    /// The recorded misses.
+    pub fn as_slice(&self) -> &[MissRecord] {
         &self.at[..self.n]
     }
 }
@@ -267,7 +282,17 @@ impl<B: Backend> Hwio<B> {
                 Verdict::Applied => self.latency.record(accepted_ns - self.frame.t_mono_ns),
                 Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
                     self.counters.deadline_misses += 1;
-                    self.counters.first_misses.push(self.counters.cycles_active);
+                    let us = |t: u64| t.saturating_sub(self.frame.t_mono_ns) as f64 / 1e3;
+                    self.counters.first_misses.push(MissRecord {
+                        cycle: self.counters.cycles_active,
+                        kind: match out.verdict {
+                            Verdict::Missing => "missing",
+                            Verdict::WrongSeq => "wrong_seq",
+                            _ => "late",
+                        },
+                        sent_after_us: cmd.map_or(-1.0, |c| us(c.t_mono_ns)),
+                        seen_after_us: us(accepted_ns),
+                    });
                 }
                 Verdict::NotFinite | Verdict::UnknownMode => self.counters.invalid_commands += 1,
                 Verdict::NotArmed => {}

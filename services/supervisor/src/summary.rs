@@ -88,7 +88,7 @@ impl RunSummary {
             "period_s": self.period_s,
             "cycles": num(hw, &["counters", "cycles_active"]),
             "deadline_misses": num(hw, &["counters", "deadline_misses"]),
-            "first_miss_cycles": num(hw, &["counters", "first_misses"]),
+            "first_misses": num(hw, &["counters", "first_misses"]),
             "invalid_commands": num(hw, &["counters", "invalid_commands"]),
             "safe_entries": num(hw, &["counters", "safe_entries"]),
             "clock_overruns": num(hw, &["counters", "overruns"]),
