@@ -11,6 +11,8 @@ use std::path::{Path, PathBuf};
 use serde::{Deserialize, Serialize};
 
 pub use osl_control::impedance::ImpedanceParams;
+pub use osl_control::tcn_law::TcnLawParams;
+use osl_control::tcn_law::phase::PhaseThresholds;
 
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
@@ -107,6 +109,18 @@ pub struct PhaseCfg {
     pub swing_entry_frac_bw: f64,
     /// Minimum time in a phase before the next transition, ms.
     pub min_dwell_ms: f64,
+}
+
+impl PhaseCfg {
+    /// The thresholds as the TCN law's phase machine takes them (see
+    /// `osl_control::tcn_law::phase` for how the overlapping pair is interpreted).
+    pub fn thresholds(&self) -> PhaseThresholds {
+        PhaseThresholds {
+            stance_entry_frac_bw: self.stance_entry_frac_bw as f32,
+            swing_entry_frac_bw: self.swing_entry_frac_bw as f32,
+            min_dwell_s: (self.min_dwell_ms * 1e-3) as f32,
+        }
+    }
 }
 
 /// Limits of one joint, enforced by hwio's gate whatever the command's source.
@@ -247,6 +261,8 @@ pub struct RtConfig {
     pub sim: SimCfg,
     /// `[impedance]`: the impedance controller's parameters.
     pub impedance: ImpedanceParams,
+    /// `[tcn_law]`: the TCN controller's stance damping and swing gains.
+    pub tcn_law: TcnLawParams,
     /// `[[process]]`: the process table.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessCfg>,
@@ -374,6 +390,14 @@ impl RtConfig {
             1.0,
         )?;
         c.range("phase.min_dwell_ms", p.min_dwell_ms, 0.0, 500.0)?;
+        // The cross-field rule of the phase machine (the ranges above are the same as its own).
+        let to_range = |e: osl_control::impedance::ParamError| ConfigError::Range {
+            file: file.to_path_buf(),
+            key: e.key,
+            value: e.value.to_string(),
+            allowed: e.allowed,
+        };
+        p.thresholds().validate().map_err(to_range)?;
         for (name, l) in [("knee", &self.limits.knee), ("ankle", &self.limits.ankle)] {
             let k = |f: &str| format!("limits.{name}.{f}");
             c.range(&k("torque_nm"), l.torque_nm, 1.0, 300.0)?;
@@ -425,6 +449,7 @@ impl RtConfig {
             value: e.value.to_string(),
             allowed: e.allowed.clone(),
         })?;
+        self.tcn_law.validate().map_err(to_range)?;
         if self.processes.is_empty() {
             return Err(c.fail("process", "an empty table", "at least one [[process]]"));
         }
@@ -501,6 +526,40 @@ mod tests {
         // them (regenerate with `cargo run -p osl-config --example dump_impedance`).
         let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
         assert_eq!(cfg.impedance, ImpedanceParams::default());
+    }
+
+    #[test]
+    fn shipped_sim_config_carries_the_tcn_law_defaults() {
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        assert_eq!(cfg.tcn_law, TcnLawParams::default());
+        assert_eq!(cfg.phase.thresholds(), PhaseThresholds::default());
+    }
+
+    #[test]
+    fn tcn_law_and_phase_errors_name_the_key() {
+        let text = sim_toml().replace("b_d = 5.0", "b_d = -5.0");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("tcn_law.stance.b_d") && msg.contains("-5"),
+            "{msg}"
+        );
+        let text = sim_toml().replace(
+            "[tcn_law.swing]",
+            "[tcn_law.swing]
+kp = 1.0",
+        );
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("tcn_law.swing") && msg.contains("kp"), "{msg}");
+        // 0.35 > 2 x 0.15: an aborted loading could never leave stance.
+        let text = sim_toml().replace("swing_entry_frac_bw = 0.25", "swing_entry_frac_bw = 0.35");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("phase.swing_entry_frac_bw"), "{msg}");
     }
 
     #[test]

@@ -4,6 +4,9 @@
 //! * [`impedance`]: the finite-state impedance controller (the conventional, mode-classified
 //!   baseline the paper replaces, and the demonstrator that generates training data in the
 //!   simulator).
+//! * [`tcn_law`]: the paper's control law around the TCNs: load-cell phase machine, stance torque
+//!   with the anti-buckling and wall damping terms, and the C1-anchored swing cubic.
 
 pub mod gate;
 pub mod impedance;
+pub mod tcn_law;
