@@ -191,6 +191,10 @@ fn timed_run_writes_the_summary() {
         .collect();
     assert_eq!(names, ["osl-supervisor", "osl-hwio", "osl-infer"]);
     assert!(human.contains("result: OK"), "{human}");
+
+    // After a normal stop, the next run on the same prefix starts cleanly.
+    let (_, again) = timed_run(&cfg, &prefix, "1s", dir.path());
+    assert_eq!(again["cycles"], 100);
 }
 
 /// SIGKILL one process of a running stack, then check that the stack went down completely and
