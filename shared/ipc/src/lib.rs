@@ -357,20 +357,15 @@ fn retry_after_cleanup<P, E: Debug, T: Debug + ZeroCopySend>(
     factory: &PubSubFactory<ipc::Service, T, ()>,
     mut create: impl FnMut() -> Result<P, E>,
 ) -> Result<P, E> {
-    let mut last = None;
-    for _ in 0..5 {
+    for _ in 0..4 {
         match create() {
             Ok(p) => return Ok(p),
-            Err(e) => {
-                last = Some(e);
+            Err(_) => {
                 factory.blocking_cleanup_dead_nodes(Duration::from_millis(20));
             }
         }
     }
-    match last {
-        Some(e) => Err(e),
-        None => create(),
-    }
+    create()
 }
 
 fn alive_nodes(config: &Config) -> Vec<(iceoryx2::identifiers::UniqueNodeId, NodeInfo)> {
@@ -402,7 +397,6 @@ fn cleanup_dead_nodes(config: &Config) -> usize {
         CallbackProgression::Continue
     });
     dead.into_iter()
-        .filter(|_| true)
         .map(|v| v.try_remove_stale_resources().is_ok() as usize)
         .sum()
 }
