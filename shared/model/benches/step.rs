@@ -1,0 +1,90 @@
+//! Per-tick cost of the stance model: streaming (pulse 1) versus rerunning the full
+//! 187-sample window, measured in the same process on the same inputs.
+//!
+//! `cargo bench -p osl-model --bench step` (release profile). Prints p50/p99/max in µs.
+
+use std::time::Instant;
+
+use osl_model::{
+    ExecMode, Model, ModelCard, PAPER_FILTERS, PAPER_KERNEL, PAPER_LEVELS, Prediction, Provenance,
+    Requirements, Role, TcnWeights, tcn_onnx_bytes,
+};
+
+const WARMUP: usize = 200;
+const TICKS: usize = 3000;
+
+fn percentile(sorted: &[f64], p: f64) -> f64 {
+    sorted[((sorted.len() - 1) as f64 * p).round() as usize]
+}
+
+fn measure(model: &mut Model, inputs: &[Vec<f32>]) -> Vec<f64> {
+    let mut times = Vec::with_capacity(inputs.len());
+    for (t, x) in inputs.iter().enumerate() {
+        let start = Instant::now();
+        let y = model.step(x).expect("step runs");
+        std::hint::black_box(y);
+        if t >= WARMUP {
+            times.push(start.elapsed().as_secs_f64() * 1e6);
+        }
+    }
+    times.sort_by(f64::total_cmp);
+    times
+}
+
+fn main() {
+    let role = Role::Stance;
+    let w = TcnWeights::random(
+        0,
+        role.channels().len(),
+        role.output_count(),
+        PAPER_FILTERS,
+        PAPER_KERNEL,
+        PAPER_LEVELS,
+    );
+    let onnx = tcn_onnx_bytes(&w).expect("valid weights");
+    let c = w.in_ch();
+    let card = ModelCard::for_role(
+        role,
+        &onnx,
+        w.receptive_field(),
+        vec![0.0; c],
+        vec![1.0; c],
+        Prediction::Lead { lead_s: 0.04 },
+        Provenance {
+            description: "benchmark, random weights".into(),
+            metrics: vec![],
+        },
+    );
+    let req = Requirements::paper(role);
+    // A deterministic, non-constant input so no op sees a degenerate case.
+    let inputs: Vec<Vec<f32>> = (0..WARMUP + TICKS)
+        .map(|t| {
+            (0..c)
+                .map(|i| ((t * 7 + i * 13) as f32 * 0.01).sin())
+                .collect()
+        })
+        .collect();
+
+    let mut stream =
+        Model::from_bytes(&onnx, card.clone(), &req, ExecMode::Streaming).expect("stream loads");
+    let mut window =
+        Model::from_bytes(&onnx, card, &req, ExecMode::FullWindow).expect("window loads");
+    let s = measure(&mut stream, &inputs);
+    let f = measure(&mut window, &inputs);
+    println!(
+        "stance TCN 28->2, k=4, 5 levels, 64 filters, {TICKS} ticks after {WARMUP} warm-up, one thread"
+    );
+    for (name, t) in [("streaming (pulse 1)", &s), ("full window (187)", &f)] {
+        println!(
+            "{name:>20}: p50 {:8.1} µs  p99 {:8.1} µs  max {:8.1} µs",
+            percentile(t, 0.5),
+            percentile(t, 0.99),
+            percentile(t, 1.0)
+        );
+    }
+    println!(
+        "full window / streaming: p50 {:.1}x  p99 {:.1}x",
+        percentile(&f, 0.5) / percentile(&s, 0.5),
+        percentile(&f, 0.99) / percentile(&s, 0.99)
+    );
+}

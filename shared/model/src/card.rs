@@ -1,0 +1,266 @@
+//! The model card: a TOML file beside the `.onnx` that states everything the runtime must agree
+//! on with the graph (DESIGN.md §3).
+//!
+//! ```toml
+//! role = "stance"
+//! onnx_sha256 = "3f5a…"          # lowercase hex of the .onnx file's SHA-256
+//! sample_period_s = 0.01
+//! receptive_field = 187
+//!
+//! [input]
+//! channels = ["knee_pos", …]     # in graph channel order
+//! mean = [ … ]                   # z-score: x_model = (x - mean) / std
+//! std = [ … ]
+//!
+//! [[outputs]]                    # in graph channel order
+//! name = "knee_torque"
+//! unit = "N*m/kg"
+//!
+//! [prediction]
+//! kind = "lead"                  # stance: output is the value lead_s ahead
+//! lead_s = 0.04                  # swing: kind = "horizon", steps = 30
+//!
+//! [provenance]
+//! description = "who trained it on what, code revision"
+//! [[provenance.metrics]]
+//! name = "rmse_knee_torque"
+//! value = 0.12
+//! unit = "N*m/kg"
+//! split = "held-out subjects"
+//! ```
+
+use std::path::Path;
+
+use serde::{Deserialize, Serialize};
+use sha2::{Digest, Sha256};
+
+use osl_msgs::{CHANNEL_NAMES, SWING_HORIZON, THIGH_TILT_NAME};
+
+/// Which controller a model serves; fixes its input channels and output count.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum Role {
+    /// Stance: the 28 [`CHANNEL_NAMES`] in, knee and ankle torque (Nm/kg) out.
+    Stance,
+    /// Swing: the 28 channels plus [`THIGH_TILT_NAME`] in, knee and ankle position for
+    /// [`SWING_HORIZON`] future samples out, ordered `[step][joint]` (index `2·step + joint`,
+    /// joint 0 = knee), the layout of `Estimate::swing_horizon_rad`.
+    Swing,
+}
+
+impl Role {
+    /// Input channel names the role requires, in order.
+    pub fn channels(self) -> Vec<&'static str> {
+        let mut names = CHANNEL_NAMES.to_vec();
+        if self == Role::Swing {
+            names.push(THIGH_TILT_NAME);
+        }
+        names
+    }
+
+    /// Number of model outputs the role requires.
+    pub fn output_count(self) -> usize {
+        match self {
+            Role::Stance => 2,
+            Role::Swing => 2 * SWING_HORIZON,
+        }
+    }
+
+    /// The conventional output names and units for the role, in graph order.
+    pub fn standard_outputs(self) -> Vec<OutputSpec> {
+        let spec = |name: String, unit: &str| OutputSpec {
+            name,
+            unit: unit.into(),
+        };
+        match self {
+            Role::Stance => vec![
+                spec("knee_torque".into(), "N*m/kg"),
+                spec("ankle_torque".into(), "N*m/kg"),
+            ],
+            Role::Swing => (1..=SWING_HORIZON)
+                .flat_map(|step| {
+                    ["knee_pos", "ankle_pos"]
+                        .map(|joint| spec(format!("{joint}_plus_{step}"), "rad"))
+                })
+                .collect(),
+        }
+    }
+}
+
+impl std::fmt::Display for Role {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.write_str(match self {
+            Role::Stance => "stance",
+            Role::Swing => "swing",
+        })
+    }
+}
+
+/// Input channels and their z-score statistics.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct InputSpec {
+    /// Channel names in graph order.
+    pub channels: Vec<String>,
+    /// Per-channel mean, in the channel's SI unit.
+    pub mean: Vec<f32>,
+    /// Per-channel standard deviation, in the channel's SI unit; finite and > 0.
+    pub std: Vec<f32>,
+}
+
+/// One model output.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct OutputSpec {
+    /// Output name.
+    pub name: String,
+    /// Unit, e.g. `N*m/kg` or `rad`.
+    pub unit: String,
+}
+
+/// How far ahead the outputs are.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(tag = "kind", rename_all = "snake_case", deny_unknown_fields)]
+pub enum Prediction {
+    /// Stance: every output is the value `lead_s` seconds after the newest input sample.
+    Lead {
+        /// Lead time, s.
+        lead_s: f64,
+    },
+    /// Swing: outputs cover the next `steps` samples.
+    Horizon {
+        /// Horizon length in samples.
+        steps: usize,
+    },
+}
+
+/// One offline evaluation number.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Metric {
+    /// What was measured, e.g. `rmse_knee_torque`.
+    pub name: String,
+    /// The value.
+    pub value: f64,
+    /// Unit of the value.
+    pub unit: String,
+    /// Data it was measured on, e.g. `held-out subjects`.
+    pub split: String,
+}
+
+/// Where the model came from.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct Provenance {
+    /// Free text: data set, training code and revision, who, when.
+    pub description: String,
+    /// Offline metrics table.
+    #[serde(default)]
+    pub metrics: Vec<Metric>,
+}
+
+/// The whole card. See the module docs for the TOML layout.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ModelCard {
+    /// Controller the model serves.
+    pub role: Role,
+    /// SHA-256 of the ONNX file, lowercase hex.
+    pub onnx_sha256: String,
+    /// Sample period the model was trained at, s.
+    pub sample_period_s: f64,
+    /// Receptive field of the network, samples (also the full-window length).
+    pub receptive_field: usize,
+    /// Input channels and z-score statistics.
+    pub input: InputSpec,
+    /// Outputs, in graph channel order.
+    pub outputs: Vec<OutputSpec>,
+    /// Lead (stance) or horizon (swing).
+    pub prediction: Prediction,
+    /// Training provenance and offline metrics.
+    pub provenance: Provenance,
+}
+
+/// Why a card could not be read or written.
+#[derive(Debug, thiserror::Error)]
+pub enum CardError {
+    /// The file could not be read or written.
+    #[error("model card {path}: {source}")]
+    Io {
+        /// The card's path.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The TOML does not parse into a card (syntax, missing or unknown field).
+    #[error("model card: {0}")]
+    Parse(#[from] toml::de::Error),
+    /// The card could not be serialised.
+    #[error("model card: {0}")]
+    Serialize(#[from] toml::ser::Error),
+}
+
+impl ModelCard {
+    /// A card for `onnx` serving `role` at the paper's 100 Hz, with the role's channel names
+    /// and [`Role::standard_outputs`], and the file's hash filled in. This is what an exporter
+    /// writes beside the `.onnx` after training.
+    pub fn for_role(
+        role: Role,
+        onnx: &[u8],
+        receptive_field: usize,
+        mean: Vec<f32>,
+        std: Vec<f32>,
+        prediction: Prediction,
+        provenance: Provenance,
+    ) -> Self {
+        Self {
+            role,
+            onnx_sha256: sha256_hex(onnx),
+            sample_period_s: osl_msgs::NOMINAL_PERIOD_NS as f64 * 1e-9,
+            receptive_field,
+            input: InputSpec {
+                channels: role.channels().into_iter().map(String::from).collect(),
+                mean,
+                std,
+            },
+            outputs: role.standard_outputs(),
+            prediction,
+            provenance,
+        }
+    }
+
+    /// Parses a card from TOML text; unknown fields are refused.
+    pub fn from_toml_str(text: &str) -> Result<Self, CardError> {
+        Ok(toml::from_str(text)?)
+    }
+
+    /// Reads and parses a card file.
+    pub fn read(path: &Path) -> Result<Self, CardError> {
+        let text = std::fs::read_to_string(path).map_err(|source| CardError::Io {
+            path: path.display().to_string(),
+            source,
+        })?;
+        Self::from_toml_str(&text)
+    }
+
+    /// Serialises the card as TOML.
+    pub fn to_toml_string(&self) -> Result<String, CardError> {
+        Ok(toml::to_string(self)?)
+    }
+
+    /// Writes the card as TOML.
+    pub fn write(&self, path: &Path) -> Result<(), CardError> {
+        std::fs::write(path, self.to_toml_string()?).map_err(|source| CardError::Io {
+            path: path.display().to_string(),
+            source,
+        })
+    }
+}
+
+/// Lowercase hex SHA-256 of `bytes`, the form [`ModelCard::onnx_sha256`] holds.
+pub fn sha256_hex(bytes: &[u8]) -> String {
+    Sha256::digest(bytes)
+        .iter()
+        .map(|b| format!("{b:02x}"))
+        .collect()
+}

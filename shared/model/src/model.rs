@@ -1,0 +1,616 @@
+//! Loading a model against its card and the caller's requirements, and running it.
+
+use std::path::Path;
+use std::sync::Arc;
+
+use tract_onnx::pb;
+use tract_onnx::pb::tensor_shape_proto::dimension;
+use tract_onnx::prelude::*;
+use tract_onnx::tract_core::dims;
+use tract_pulse::internal::{PulsedModel, PulsedModelExt};
+
+use crate::card::{CardError, ModelCard, Prediction, Role, sha256_hex};
+
+/// What the caller (the inference service) requires of a model, checked before the leg is
+/// armed.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Requirements {
+    /// Controller the model must serve; fixes channel names and output count.
+    pub role: Role,
+    /// Receptive field the history buffer and the controller were designed for, samples.
+    pub receptive_field: usize,
+    /// Control period, s; the model must have been trained at it.
+    pub sample_period_s: f64,
+}
+
+impl Requirements {
+    /// The paper's configuration: 187-sample receptive field at 100 Hz.
+    pub fn paper(role: Role) -> Self {
+        Self {
+            role,
+            receptive_field: 187,
+            sample_period_s: osl_msgs::NOMINAL_PERIOD_NS as f64 * 1e-9,
+        }
+    }
+}
+
+/// How [`Model::step`] computes each output.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ExecMode {
+    /// Reference: keep the last `receptive_field` z-scored samples, run the network on the
+    /// whole `[1, C, receptive_field]` window every tick and take the last time step.
+    FullWindow,
+    /// tract-pulse at pulse 1: feed only the new `[1, C, 1]` sample; the convolutions' past
+    /// inputs live in the state's delay lines. Equal to [`ExecMode::FullWindow`] once
+    /// `receptive_field` samples have been seen.
+    Streaming,
+}
+
+/// Why a model was refused or could not run. Every contract refusal names the card field.
+#[derive(Debug, thiserror::Error)]
+pub enum ModelError {
+    /// The ONNX file could not be read.
+    #[error("model file {path}: {source}")]
+    Io {
+        /// Path of the ONNX file.
+        path: String,
+        /// The I/O error.
+        source: std::io::Error,
+    },
+    /// The card could not be read or parsed.
+    #[error(transparent)]
+    Card(#[from] CardError),
+    /// The ONNX file's hash differs from `onnx_sha256`.
+    #[error("onnx_sha256: card says {card}, file hashes to {file}")]
+    Sha256 {
+        /// Hash in the card.
+        card: String,
+        /// Hash of the bytes given.
+        file: String,
+    },
+    /// A card field disagrees with what the caller requires.
+    #[error("{field}: caller requires {expected}, card has {found}")]
+    Requirement {
+        /// Card field, e.g. `receptive_field`.
+        field: &'static str,
+        /// What the caller requires.
+        expected: String,
+        /// What the card states.
+        found: String,
+    },
+    /// An input channel name differs from the role's channel at that position.
+    #[error("input.channels[{index}]: role requires {expected:?}, card has {found:?}")]
+    ChannelName {
+        /// Position in the channel list.
+        index: usize,
+        /// Name the role requires.
+        expected: String,
+        /// Name in the card.
+        found: String,
+    },
+    /// A z-score statistic is unusable (non-finite, or a standard deviation ≤ 0).
+    #[error("{field}[{index}] = {value}: {reason}")]
+    Statistic {
+        /// `input.mean` or `input.std`.
+        field: &'static str,
+        /// Channel index.
+        index: usize,
+        /// The offending value.
+        value: f32,
+        /// What is wrong with it.
+        reason: &'static str,
+    },
+    /// The graph's inputs or outputs disagree with the card.
+    #[error("{field}: graph has {found}, card implies {expected}")]
+    Graph {
+        /// Which graph property, e.g. `graph.input.shape[1]`.
+        field: &'static str,
+        /// What the card implies.
+        expected: String,
+        /// What the graph has.
+        found: String,
+    },
+    /// tract could not parse, type, pulsify or run the graph.
+    #[error("{stage}: {message}")]
+    Tract {
+        /// What was being done.
+        stage: &'static str,
+        /// tract's error chain.
+        message: String,
+    },
+    /// A sample given to [`Model::step`] is unusable; the state is left untouched.
+    #[error("sample: {0}")]
+    Sample(String),
+}
+
+impl ModelError {
+    /// The card or graph field the error names, if it is a contract refusal.
+    pub fn field(&self) -> Option<&'static str> {
+        match self {
+            ModelError::Sha256 { .. } => Some("onnx_sha256"),
+            ModelError::Requirement { field, .. }
+            | ModelError::Statistic { field, .. }
+            | ModelError::Graph { field, .. } => Some(field),
+            ModelError::ChannelName { .. } => Some("input.channels"),
+            _ => None,
+        }
+    }
+}
+
+fn tract_err(stage: &'static str) -> impl FnOnce(TractError) -> ModelError {
+    move |e| ModelError::Tract {
+        stage,
+        message: format!("{e:#}"),
+    }
+}
+
+fn require(
+    field: &'static str,
+    ok: bool,
+    expected: impl ToString,
+    found: impl ToString,
+) -> Result<(), ModelError> {
+    if ok {
+        Ok(())
+    } else {
+        Err(ModelError::Requirement {
+            field,
+            expected: expected.to_string(),
+            found: found.to_string(),
+        })
+    }
+}
+
+/// Checks the card alone against the caller's requirements (no graph involved).
+pub fn check_card(card: &ModelCard, req: &Requirements) -> Result<(), ModelError> {
+    require("role", card.role == req.role, req.role, card.role)?;
+    let channels = req.role.channels();
+    let n = channels.len();
+    require(
+        "input.channels",
+        card.input.channels.len() == n,
+        n,
+        card.input.channels.len(),
+    )?;
+    for (index, (expected, found)) in channels.iter().zip(&card.input.channels).enumerate() {
+        if expected != found {
+            return Err(ModelError::ChannelName {
+                index,
+                expected: (*expected).into(),
+                found: found.clone(),
+            });
+        }
+    }
+    for (field, values) in [
+        ("input.mean", &card.input.mean),
+        ("input.std", &card.input.std),
+    ] {
+        require(
+            field,
+            values.len() == n,
+            format!("{n} values"),
+            format!("{} values", values.len()),
+        )?;
+        for (index, &value) in values.iter().enumerate() {
+            let reason = if !value.is_finite() {
+                "not finite"
+            } else if field == "input.std" && value <= 0.0 {
+                "a standard deviation must be > 0"
+            } else {
+                continue;
+            };
+            return Err(ModelError::Statistic {
+                field,
+                index,
+                value,
+                reason,
+            });
+        }
+    }
+    require(
+        "receptive_field",
+        card.receptive_field == req.receptive_field,
+        req.receptive_field,
+        card.receptive_field,
+    )?;
+    // Periods are decimal literals like 0.01 in both places; a relative tolerance absorbs
+    // their binary representation without accepting a different rate.
+    require(
+        "sample_period_s",
+        card.sample_period_s.is_finite()
+            && (card.sample_period_s - req.sample_period_s).abs() <= 1e-9 * req.sample_period_s,
+        req.sample_period_s,
+        card.sample_period_s,
+    )?;
+    let outputs = req.role.output_count();
+    require(
+        "outputs",
+        card.outputs.len() == outputs,
+        outputs,
+        card.outputs.len(),
+    )?;
+    match (req.role, &card.prediction) {
+        (Role::Stance, Prediction::Lead { lead_s }) => require(
+            "prediction.lead_s",
+            lead_s.is_finite() && *lead_s >= 0.0,
+            "a finite lead >= 0 s",
+            lead_s,
+        ),
+        (Role::Swing, Prediction::Horizon { steps }) => require(
+            "prediction.steps",
+            *steps == osl_msgs::SWING_HORIZON,
+            osl_msgs::SWING_HORIZON,
+            steps,
+        ),
+        (role, p) => require(
+            "prediction.kind",
+            false,
+            match role {
+                Role::Stance => "lead",
+                Role::Swing => "horizon",
+            },
+            match p {
+                Prediction::Lead { .. } => "lead",
+                Prediction::Horizon { .. } => "horizon",
+            },
+        ),
+    }
+}
+
+fn describe_dims(shape: Option<&pb::TensorShapeProto>) -> Vec<Option<dimension::Value>> {
+    shape.map_or_else(Vec::new, |s| {
+        s.dim.iter().map(|d| d.value.clone()).collect()
+    })
+}
+
+fn tensor_shape(v: &pb::ValueInfoProto) -> Option<&pb::TensorShapeProto> {
+    match v.r#type.as_ref()?.value.as_ref()? {
+        pb::type_proto::Value::TensorType(t) => t.shape.as_ref(),
+    }
+}
+
+/// Compares a declared `[1, channels, time]` graph value with the card. Undeclared shapes are
+/// left to the typed check after loading; declared ones must agree.
+fn check_declared(
+    v: &pb::ValueInfoProto,
+    channels: usize,
+    rank_field: &'static str,
+    channel_field: &'static str,
+) -> Result<(), ModelError> {
+    let Some(shape) = tensor_shape(v) else {
+        return Ok(());
+    };
+    let dims = describe_dims(Some(shape));
+    if dims.len() != 3 {
+        return Err(ModelError::Graph {
+            field: rank_field,
+            expected: "rank 3 [1, channels, time]".into(),
+            found: format!("rank {}", dims.len()),
+        });
+    }
+    if let Some(dimension::Value::DimValue(c)) = &dims[1]
+        && *c != channels as i64
+    {
+        return Err(ModelError::Graph {
+            field: channel_field,
+            expected: channels.to_string(),
+            found: c.to_string(),
+        });
+    }
+    Ok(())
+}
+
+fn check_graph_io(proto: &pb::ModelProto, card: &ModelCard) -> Result<(), ModelError> {
+    let graph = proto.graph.as_ref().ok_or_else(|| ModelError::Graph {
+        field: "graph",
+        expected: "a graph".into(),
+        found: "none".into(),
+    })?;
+    // ONNX < IR 4 lists initializers among the inputs; only the others are fed by us.
+    let inputs: Vec<_> = graph
+        .input
+        .iter()
+        .filter(|i| !graph.initializer.iter().any(|t| t.name == i.name))
+        .collect();
+    if inputs.len() != 1 {
+        return Err(ModelError::Graph {
+            field: "graph.input",
+            expected: "1 input".into(),
+            found: format!("{} inputs", inputs.len()),
+        });
+    }
+    if graph.output.len() != 1 {
+        return Err(ModelError::Graph {
+            field: "graph.output",
+            expected: "1 output".into(),
+            found: format!("{} outputs", graph.output.len()),
+        });
+    }
+    check_declared(
+        inputs[0],
+        card.input.channels.len(),
+        "graph.input.rank",
+        "graph.input.shape[1]",
+    )?;
+    check_declared(
+        &graph.output[0],
+        card.outputs.len(),
+        "graph.output.rank",
+        "graph.output.shape[1]",
+    )
+}
+
+enum Exec {
+    Window {
+        /// Spawned once so a tick does not build a new state (value table) per run.
+        state: Box<TypedSimpleState>,
+        /// `[1, C, receptive_field]` z-scored history, oldest first; the newest sample is
+        /// the last column.
+        window: Arc<Tensor>,
+    },
+    Streaming {
+        state: Box<TypedSimpleState>,
+        /// `[1, C, 1]`, rewritten in place every tick.
+        input: Arc<Tensor>,
+    },
+}
+
+/// A loaded, contract-checked model with its execution state.
+pub struct Model {
+    card: ModelCard,
+    mode: ExecMode,
+    exec: Exec,
+    /// `1 / std` per channel, precomputed so a tick multiplies instead of divides.
+    inv_std: Vec<f32>,
+    output: Vec<f32>,
+    seen: u64,
+}
+
+impl std::fmt::Debug for Model {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        f.debug_struct("Model")
+            .field("role", &self.card.role)
+            .field("mode", &self.mode)
+            .field("samples_seen", &self.seen)
+            .finish_non_exhaustive()
+    }
+}
+
+impl Model {
+    /// Reads the ONNX file and its card and loads them with [`Model::from_bytes`].
+    pub fn load(
+        onnx_path: &Path,
+        card_path: &Path,
+        req: &Requirements,
+        mode: ExecMode,
+    ) -> Result<Self, ModelError> {
+        let bytes = std::fs::read(onnx_path).map_err(|source| ModelError::Io {
+            path: onnx_path.display().to_string(),
+            source,
+        })?;
+        let card = ModelCard::read(card_path)?;
+        Self::from_bytes(&bytes, card, req, mode)
+    }
+
+    /// Checks the ONNX bytes and the card against each other and against `req`, then
+    /// prepares the plan for `mode`. Refuses, before anything runs, any disagreement: hash,
+    /// role, channel names and count, statistics, receptive field, sample period, output
+    /// count, prediction kind, and declared or inferred graph input/output shapes.
+    pub fn from_bytes(
+        onnx: &[u8],
+        card: ModelCard,
+        req: &Requirements,
+        mode: ExecMode,
+    ) -> Result<Self, ModelError> {
+        let file = sha256_hex(onnx);
+        if !file.eq_ignore_ascii_case(card.onnx_sha256.trim()) {
+            return Err(ModelError::Sha256 {
+                card: card.onnx_sha256.clone(),
+                file,
+            });
+        }
+        check_card(&card, req)?;
+        let framework = tract_onnx::onnx();
+        let proto = framework
+            .proto_model_for_read(&mut &onnx[..])
+            .map_err(tract_err("parsing ONNX"))?;
+        check_graph_io(&proto, &card)?;
+        let model = framework
+            .model_for_proto_model(&proto)
+            .map_err(tract_err("loading ONNX"))?;
+
+        let c = card.input.channels.len();
+        let o = card.outputs.len();
+        let sym_model = model.clone();
+        let time = sym_model.symbols.sym("time");
+        let typed = sym_model
+            .with_input_fact(0, f32::fact(dims!(1, c, time)).into())
+            .and_then(|m| m.into_typed())
+            .and_then(|m| m.into_decluttered())
+            .map_err(tract_err("typing the graph with input [1, C, time]"))?;
+        // The declared output shape may be absent or lie; what counts is what the graph
+        // computes. Requiring the time axis through also refuses "last step only" graphs,
+        // which cannot stream.
+        let out_fact = typed
+            .output_fact(0)
+            .map_err(tract_err("reading output fact"))?;
+        let expected: TVec<TDim> = tvec![1.to_dim(), o.to_dim(), time.to_dim()];
+        if out_fact.shape.to_tvec() != expected {
+            return Err(ModelError::Graph {
+                field: "graph.output.shape (inferred)",
+                expected: format!("{expected:?}"),
+                found: format!("{:?}", out_fact.shape),
+            });
+        }
+
+        let rf = card.receptive_field;
+        let exec = match mode {
+            ExecMode::FullWindow => {
+                let plan = model
+                    .with_input_fact(0, f32::fact([1, c, rf]).into())
+                    .and_then(|m| m.into_optimized())
+                    .and_then(|m| m.into_runnable())
+                    .map_err(tract_err("optimising the full-window model"))?;
+                let state = Box::new(plan.spawn().map_err(tract_err("spawning the state"))?);
+                let window = Arc::new(
+                    Tensor::zero::<f32>(&[1, c, rf]).map_err(tract_err("allocating the window"))?,
+                );
+                Exec::Window { state, window }
+            }
+            ExecMode::Streaming => {
+                let pulsed = PulsedModel::new(&typed, time, &1.to_dim())
+                    .map_err(tract_err("pulsifying at pulse 1"))?;
+                let delay = pulsed
+                    .output_fact(0)
+                    .map_err(tract_err("reading pulsed output fact"))?
+                    .stream
+                    .as_ref()
+                    .map(|s| s.delay);
+                // A causal TCN pulsifies with no latency; any delay means the graph is not
+                // the causal network the card describes, and outputs would lag by that much.
+                if delay != Some(0) {
+                    return Err(ModelError::Graph {
+                        field: "graph (streaming delay)",
+                        expected: "a causal graph with stream delay 0".into(),
+                        found: format!("delay {delay:?}"),
+                    });
+                }
+                let plan = pulsed
+                    .into_typed()
+                    .and_then(|m| m.into_optimized())
+                    .and_then(|m| m.into_runnable())
+                    .map_err(tract_err("optimising the pulsed model"))?;
+                let state = Box::new(plan.spawn().map_err(tract_err("spawning the state"))?);
+                let input = Arc::new(
+                    Tensor::zero::<f32>(&[1, c, 1]).map_err(tract_err("allocating the input"))?,
+                );
+                Exec::Streaming { state, input }
+            }
+        };
+        let inv_std = card.input.std.iter().map(|s| 1.0 / s).collect();
+        Ok(Self {
+            output: vec![0.0; o],
+            card,
+            mode,
+            exec,
+            inv_std,
+            seen: 0,
+        })
+    }
+
+    /// The card the model was loaded with.
+    pub fn card(&self) -> &ModelCard {
+        &self.card
+    }
+
+    /// The execution mode.
+    pub fn mode(&self) -> ExecMode {
+        self.mode
+    }
+
+    /// Samples fed since loading or the last [`Model::reset`].
+    pub fn samples_seen(&self) -> u64 {
+        self.seen
+    }
+
+    /// Whether a full receptive field of real samples has been seen. Before that the two
+    /// modes differ: the window treats the missing past as zero-valued (mean) *inputs*, the
+    /// stream as zero *activations* in every layer; from then on they agree.
+    pub fn is_warm(&self) -> bool {
+        self.seen >= self.card.receptive_field as u64
+    }
+
+    /// Forgets all history (e.g. on re-arming). Streaming mode spawns a new state, which
+    /// allocates; do it outside the control loop's hot path.
+    pub fn reset(&mut self) -> Result<(), ModelError> {
+        match &mut self.exec {
+            Exec::Window { window, .. } => {
+                Arc::make_mut(window)
+                    .to_plain_array_view_mut::<f32>()
+                    .map_err(tract_err("window"))?
+                    .fill(0.0);
+            }
+            Exec::Streaming { state, .. } => {
+                let plan = state.plan().clone();
+                **state = plan.spawn().map_err(tract_err("spawning the state"))?;
+            }
+        }
+        self.seen = 0;
+        Ok(())
+    }
+
+    /// Feeds one raw sample (SI units, card channel order), z-scores it and returns the
+    /// model's outputs for that time step, in card output order.
+    ///
+    /// A sample of the wrong length or with a non-finite value is refused before it touches
+    /// the history, because one NaN in the delay lines would poison the next
+    /// `receptive_field` outputs.
+    ///
+    /// Allocation: the input tensor is reused (written in place once tract has dropped its
+    /// reference to it). tract itself still allocates inside `run`: every op's output tensor,
+    /// the per-turn value table, and the returned output tensor.
+    pub fn step(&mut self, sample: &[f32]) -> Result<&[f32], ModelError> {
+        let c = self.inv_std.len();
+        if sample.len() != c {
+            return Err(ModelError::Sample(format!(
+                "{} values, model has {c} channels",
+                sample.len()
+            )));
+        }
+        if let Some(i) = sample.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::Sample(format!(
+                "channel {i} ({}) is not finite",
+                self.card.input.channels[i]
+            )));
+        }
+        let mean = &self.card.input.mean;
+        let inv_std = &self.inv_std;
+        let z = |i: usize| (sample[i] - mean[i]) * inv_std[i];
+        let outputs = match &mut self.exec {
+            Exec::Window { state, window } => {
+                {
+                    // make_mut only copies if tract still holds the previous turn's Arc,
+                    // which it does not after `run` returns.
+                    let mut view = Arc::make_mut(window)
+                        .to_plain_array_view_mut::<f32>()
+                        .map_err(tract_err("window"))?;
+                    // Tensors tract allocates are always contiguous, row-major.
+                    let data = view
+                        .as_slice_mut()
+                        .expect("a freshly allocated tensor is contiguous");
+                    let rf = data.len() / c;
+                    for (i, row) in data.chunks_exact_mut(rf).enumerate() {
+                        row.copy_within(1.., 0);
+                        row[rf - 1] = z(i);
+                    }
+                }
+                state
+                    .run(tvec!(TValue::from_const(window.clone())))
+                    .map_err(tract_err("running the window"))?
+            }
+            Exec::Streaming { state, input } => {
+                {
+                    let mut view = Arc::make_mut(input)
+                        .to_plain_array_view_mut::<f32>()
+                        .map_err(tract_err("input"))?;
+                    for (i, v) in view.iter_mut().enumerate() {
+                        *v = z(i);
+                    }
+                }
+                state
+                    .run(tvec!(TValue::from_const(input.clone())))
+                    .map_err(tract_err("running one pulse"))?
+            }
+        };
+        let out = outputs[0]
+            .to_plain_array_view::<f32>()
+            .map_err(tract_err("reading the output"))?;
+        let shape = out.shape();
+        let last = shape[2] - 1;
+        for (o, dst) in self.output.iter_mut().enumerate() {
+            *dst = out[[0, o, last]];
+        }
+        self.seen += 1;
+        Ok(&self.output)
+    }
+}
