@@ -1,7 +1,9 @@
 //! Per-tick cost of the stance model: streaming (pulse 1) versus rerunning the full
 //! 187-sample window, measured in the same process on the same inputs.
 //!
-//! `cargo bench -p osl-model --bench step` (release profile). Prints p50/p99/max in µs.
+//! `cargo bench -p osl-model --bench step` (release profile). Prints p50/p99/max in µs, and the
+//! heap allocations tract makes per tick (counted, not timed), which the 10 ms path must get rid of
+//! before a TCN policy runs on it.
 
 use std::time::Instant;
 
@@ -9,6 +11,10 @@ use osl_model::{
     ExecMode, Model, ModelCard, PAPER_FILTERS, PAPER_KERNEL, PAPER_LEVELS, Prediction, Provenance,
     Requirements, Role, TcnWeights, tcn_onnx_bytes,
 };
+
+// Count allocations of the measured thread (a count, not a time: nothing is asserted here).
+#[global_allocator]
+static ALLOC: osl_rt::alloc_count::CountingAllocator = osl_rt::alloc_count::CountingAllocator;
 
 const WARMUP: usize = 200;
 const TICKS: usize = 3000;
@@ -71,6 +77,15 @@ fn main() {
         Model::from_bytes(&onnx, card, &req, ExecMode::FullWindow).expect("window loads");
     let s = measure(&mut stream, &inputs);
     let f = measure(&mut window, &inputs);
+    let allocs_per_tick = |m: &mut Model| {
+        let (_, n) = osl_rt::alloc_count::count_allocations(|| {
+            for x in &inputs[..100] {
+                std::hint::black_box(m.step(x).expect("step runs"));
+            }
+        });
+        n as f64 / 100.0
+    };
+    let (sa, fa) = (allocs_per_tick(&mut stream), allocs_per_tick(&mut window));
     println!(
         "stance TCN 28->2, k=4, 5 levels, 64 filters, {TICKS} ticks after {WARMUP} warm-up, one thread"
     );
@@ -82,6 +97,7 @@ fn main() {
             percentile(t, 1.0)
         );
     }
+    println!("heap allocations per tick: streaming {sa:.1}, full window {fa:.1}");
     println!(
         "full window / streaming: p50 {:.1}x  p99 {:.1}x",
         percentile(&f, 0.5) / percentile(&s, 0.5),
