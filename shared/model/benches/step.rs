@@ -12,9 +12,20 @@ use osl_model::{
     Requirements, Role, TcnWeights, tcn_onnx_bytes,
 };
 
-// Count allocations of the measured thread (a count, not a time: nothing is asserted here).
+// The services' allocator: counts, per thread, what reaches the system allocator and what its
+// pools serve (counts, not times: nothing is asserted here).
 #[global_allocator]
-static ALLOC: osl_rt::alloc_count::CountingAllocator = osl_rt::alloc_count::CountingAllocator;
+static ALLOC: osl_rt::rt_alloc::RtAllocator = osl_rt::rt_alloc::RtAllocator;
+
+/// (system, pool) allocations per tick over 100 ticks on the calling thread.
+fn allocs_per_tick(m: &mut Model, inputs: &[Vec<f32>]) -> (f64, f64) {
+    let (s0, p0) = osl_rt::rt_alloc::thread_counts();
+    for x in &inputs[..100] {
+        std::hint::black_box(m.step(x).expect("step runs"));
+    }
+    let (s1, p1) = osl_rt::rt_alloc::thread_counts();
+    ((s1 - s0) as f64 / 100.0, (p1 - p0) as f64 / 100.0)
+}
 
 const WARMUP: usize = 200;
 const TICKS: usize = 3000;
@@ -77,15 +88,21 @@ fn main() {
         Model::from_bytes(&onnx, card, &req, ExecMode::FullWindow).expect("window loads");
     let s = measure(&mut stream, &inputs);
     let f = measure(&mut window, &inputs);
-    let allocs_per_tick = |m: &mut Model| {
-        let (_, n) = osl_rt::alloc_count::count_allocations(|| {
-            for x in &inputs[..100] {
-                std::hint::black_box(m.step(x).expect("step runs"));
-            }
-        });
-        n as f64 / 100.0
-    };
-    let (sa, fa) = (allocs_per_tick(&mut stream), allocs_per_tick(&mut window));
+    // This thread has no pool: everything goes to the system allocator.
+    let (sa, _) = allocs_per_tick(&mut stream, &inputs);
+    let (fa, _) = allocs_per_tick(&mut window, &inputs);
+    // A thread with the services' pool, as the 10 ms thread of osl-infer would have.
+    let pooled = std::thread::scope(|sc| {
+        sc.spawn(|| {
+            osl_rt::rt_alloc::reserve_pool_for_this_thread([256, 256, 128, 32, 8]).expect("pool");
+            (
+                allocs_per_tick(&mut stream, &inputs),
+                allocs_per_tick(&mut window, &inputs),
+            )
+        })
+        .join()
+        .expect("pooled thread")
+    });
     println!(
         "stance TCN 28->2, k=4, 5 levels, 64 filters, {TICKS} ticks after {WARMUP} warm-up, one thread"
     );
@@ -97,7 +114,11 @@ fn main() {
             percentile(t, 1.0)
         );
     }
-    println!("heap allocations per tick: streaming {sa:.1}, full window {fa:.1}");
+    println!("heap allocations per tick without a pool: streaming {sa:.1}, full window {fa:.1}");
+    println!(
+        "with the services' pool (system / pool): streaming {:.1} / {:.1}, full window {:.1} / {:.1}",
+        pooled.0.0, pooled.0.1, pooled.1.0, pooled.1.1
+    );
     println!(
         "full window / streaming: p50 {:.1}x  p99 {:.1}x",
         percentile(&f, 0.5) / percentile(&s, 0.5),

@@ -2,7 +2,8 @@
 //!
 //! iceoryx2 0.10 allocates one small block (an `Rc` of 48 bytes) for every sample a publisher
 //! loans, and frees it when the sample is sent. Everything else on our control path is
-//! allocation-free. [`RtAllocator`] serves such small blocks from a per-thread pool reserved at
+//! allocation-free; tract, which runs the TCNs, allocates its op outputs on every run.
+//! [`RtAllocator`] serves such blocks from per-thread pools of a few size classes reserved at
 //! start-up ([`reserve_pool_for_this_thread`]): a pop or push on a lock-free free list, no lock,
 //! no system call, no page fault (the pool is touched when reserved, and `mlockall` keeps it
 //! resident). Threads without a pool, and requests that do not fit a block, go to the system
@@ -17,12 +18,14 @@ use std::cell::Cell;
 use std::ptr::null_mut;
 use std::sync::atomic::{AtomicPtr, AtomicUsize, Ordering};
 
-/// Size of a pool block; requests up to this size (and alignment up to [`BLOCK_ALIGN`]) are pooled.
-pub const BLOCK_SIZE: usize = 64;
+/// Block sizes of the pool's size classes; a request goes to the smallest class that holds it.
+pub const CLASS_SIZES: [usize; CLASSES] = [64, 256, 1024, 4096, 16384];
+/// Number of size classes.
+pub const CLASSES: usize = 5;
 /// Largest alignment a pool block satisfies.
 pub const BLOCK_ALIGN: usize = 64;
-/// Number of threads that can own a pool.
-const SLOTS: usize = 16;
+/// Number of (thread, size class) pools the process can have.
+const SLOTS: usize = 64;
 const NO_SLOT: usize = usize::MAX;
 
 #[repr(C)]
@@ -30,8 +33,8 @@ struct FreeBlock {
     next: *mut FreeBlock,
 }
 
-/// One thread's pool: an address range and a free list. Only the owner pops (so the Treiber
-/// stack has no ABA problem); any thread may push a block back.
+/// One thread's pool of one size class: an address range and a free list. Only the owner pops (so
+/// the Treiber stack has no ABA problem); any thread may push a block back.
 struct Slot {
     start: AtomicUsize,
     end: AtomicUsize,
@@ -50,7 +53,7 @@ static CLAIMED: AtomicUsize = AtomicUsize::new(0);
 
 thread_local! {
     // `const` initialisation: touching these never allocates, which matters inside an allocator.
-    static MY_SLOT: Cell<usize> = const { Cell::new(NO_SLOT) };
+    static MY_SLOTS: [Cell<usize>; CLASSES] = const { [const { Cell::new(NO_SLOT) }; CLASSES] };
     static SYSTEM_ALLOCS: Cell<u64> = const { Cell::new(0) };
     static POOL_ALLOCS: Cell<u64> = const { Cell::new(0) };
 }
@@ -78,39 +81,44 @@ impl std::fmt::Display for PoolError {
 
 impl std::error::Error for PoolError {}
 
-/// Reserves a pool of `blocks` blocks for the calling thread. Call it once, at start-up, on each
-/// thread that runs a 10 ms loop. Only effective when [`RtAllocator`] is the global allocator.
-pub fn reserve_pool_for_this_thread(blocks: usize) -> Result<(), PoolError> {
-    if MY_SLOT.with(|s| s.get()) != NO_SLOT {
+/// Reserves `blocks[c]` blocks of size `CLASS_SIZES[c]` for the calling thread. Call it once, at
+/// start-up, on each thread that runs a 10 ms loop. Only effective when [`RtAllocator`] is the
+/// global allocator.
+pub fn reserve_pool_for_this_thread(blocks: [usize; CLASSES]) -> Result<(), PoolError> {
+    if MY_SLOTS.with(|s| s.iter().any(|c| c.get() != NO_SLOT)) {
         return Err(PoolError::AlreadyReserved);
     }
-    let idx = CLAIMED.fetch_add(1, Ordering::SeqCst);
-    if idx >= SLOTS {
-        return Err(PoolError::NoSlotLeft);
+    for (class, &n) in blocks.iter().enumerate() {
+        if n == 0 {
+            continue;
+        }
+        let idx = CLAIMED.fetch_add(1, Ordering::SeqCst);
+        if idx >= SLOTS {
+            return Err(PoolError::NoSlotLeft);
+        }
+        let size = CLASS_SIZES[class];
+        let layout =
+            Layout::from_size_align(n * size, BLOCK_ALIGN).map_err(|_| PoolError::OutOfMemory)?;
+        // SAFETY: non-zero size; the arena lives for the rest of the process (never freed).
+        let arena = unsafe { System.alloc_zeroed(layout) };
+        if arena.is_null() {
+            return Err(PoolError::OutOfMemory);
+        }
+        // Thread the free list through the blocks (this also touches every page).
+        let mut head: *mut FreeBlock = null_mut();
+        for i in (0..n).rev() {
+            // SAFETY: i < n, so the block lies inside the arena; sizes are multiples of 64.
+            let b = unsafe { arena.add(i * size) }.cast::<FreeBlock>();
+            // SAFETY: b points to `size` writable bytes we own.
+            unsafe { b.write(FreeBlock { next: head }) };
+            head = b;
+        }
+        let slot = &REGISTRY[idx];
+        slot.head.store(head, Ordering::Release);
+        slot.end.store(arena as usize + n * size, Ordering::Release);
+        slot.start.store(arena as usize, Ordering::Release);
+        MY_SLOTS.with(|s| s[class].set(idx));
     }
-    let blocks = blocks.max(1);
-    let layout = Layout::from_size_align(blocks * BLOCK_SIZE, BLOCK_ALIGN)
-        .map_err(|_| PoolError::OutOfMemory)?;
-    // SAFETY: non-zero size; the arena lives for the rest of the process (never freed).
-    let arena = unsafe { System.alloc_zeroed(layout) };
-    if arena.is_null() {
-        return Err(PoolError::OutOfMemory);
-    }
-    // Thread the free list through the blocks (this also touches every page).
-    let mut head: *mut FreeBlock = null_mut();
-    for i in (0..blocks).rev() {
-        // SAFETY: i < blocks, so the block lies inside the arena and is suitably aligned.
-        let b = unsafe { arena.add(i * BLOCK_SIZE) }.cast::<FreeBlock>();
-        // SAFETY: b points to BLOCK_SIZE writable bytes we own.
-        unsafe { b.write(FreeBlock { next: head }) };
-        head = b;
-    }
-    let slot = &REGISTRY[idx];
-    slot.head.store(head, Ordering::Release);
-    slot.end
-        .store(arena as usize + blocks * BLOCK_SIZE, Ordering::Release);
-    slot.start.store(arena as usize, Ordering::Release);
-    MY_SLOT.with(|s| s.set(idx));
     Ok(())
 }
 
@@ -171,13 +179,15 @@ fn push(slot: &Slot, ptr: *mut u8) {
 /// The system allocator plus per-thread pools for small blocks (see the module docs).
 pub struct RtAllocator;
 
-// SAFETY: pooled blocks are BLOCK_SIZE bytes aligned to BLOCK_ALIGN, handed out only for layouts
-// that fit, returned to their own pool on dealloc (recognised by address); everything else is
-// forwarded unchanged to the system allocator.
+// SAFETY: pooled blocks are CLASS_SIZES[c] bytes aligned to BLOCK_ALIGN, handed out only for
+// layouts that fit, returned to their own pool on dealloc (recognised by address); everything else
+// is forwarded unchanged to the system allocator.
 unsafe impl GlobalAlloc for RtAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
-        if layout.size() <= BLOCK_SIZE && layout.align() <= BLOCK_ALIGN {
-            let idx = MY_SLOT.try_with(|s| s.get()).unwrap_or(NO_SLOT);
+        if layout.align() <= BLOCK_ALIGN
+            && let Some(class) = CLASS_SIZES.iter().position(|&c| layout.size() <= c)
+        {
+            let idx = MY_SLOTS.try_with(|s| s[class].get()).unwrap_or(NO_SLOT);
             if idx != NO_SLOT {
                 let p = pop(&REGISTRY[idx]);
                 if !p.is_null() {
@@ -209,9 +219,9 @@ mod tests {
         // Not installed as the global allocator here: exercise it directly.
         std::thread::spawn(|| {
             let a = RtAllocator;
-            reserve_pool_for_this_thread(2).expect("pool");
+            reserve_pool_for_this_thread([2, 0, 0, 0, 1]).expect("pool");
             assert_eq!(
-                reserve_pool_for_this_thread(2),
+                reserve_pool_for_this_thread([2, 0, 0, 0, 0]),
                 Err(PoolError::AlreadyReserved)
             );
             let l = Layout::from_size_align(48, 8).expect("layout");
@@ -223,14 +233,28 @@ mod tests {
                 assert!(slot_of(p1).is_some() && slot_of(p2).is_some());
                 assert!(slot_of(p3).is_none());
                 assert_eq!(p1 as usize % BLOCK_ALIGN, 0);
+                assert_eq!(p2 as usize - p1 as usize, CLASS_SIZES[0]);
                 assert_eq!(thread_counts(), (1, 2));
                 a.dealloc(p1, l);
                 let p4 = a.alloc(l);
                 assert_eq!(p4, p1, "a freed block is reused");
-                let big = Layout::from_size_align(256, 8).expect("layout");
-                let p5 = a.alloc(big);
-                assert!(slot_of(p5).is_none(), "large requests go to the system");
-                for (p, l) in [(p2, l), (p3, l), (p4, l), (p5, big)] {
+                let mid = Layout::from_size_align(256, 8).expect("layout");
+                let p5 = a.alloc(mid);
+                assert!(
+                    slot_of(p5).is_none(),
+                    "a class without a pool goes to the system"
+                );
+                let big = Layout::from_size_align(10_000, 16).expect("layout");
+                let p6 = a.alloc(big);
+                assert!(
+                    slot_of(p6).is_some(),
+                    "the 16 KiB class serves a 10 kB request"
+                );
+                let huge = Layout::from_size_align(20_000, 16).expect("layout");
+                let p7 = a.alloc(huge);
+                assert!(slot_of(p7).is_none(), "larger than every class: system");
+                assert_eq!(thread_counts(), (3, 4));
+                for (p, l) in [(p2, l), (p3, l), (p4, l), (p5, mid), (p6, big), (p7, huge)] {
                     a.dealloc(p, l);
                 }
             }
@@ -244,7 +268,7 @@ mod tests {
         let (tx, rx) = std::sync::mpsc::channel::<usize>();
         let owner = std::thread::spawn(move || {
             let a = RtAllocator;
-            reserve_pool_for_this_thread(1).expect("pool");
+            reserve_pool_for_this_thread([1, 0, 0, 0, 0]).expect("pool");
             let l = Layout::from_size_align(32, 8).expect("layout");
             // SAFETY: valid layout.
             let p = unsafe { a.alloc(l) };

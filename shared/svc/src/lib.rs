@@ -57,9 +57,11 @@ pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
     Ok((cfg, prefix))
 }
 
-/// Blocks in the per-thread pool of the 10 ms thread: a cycle holds at most a few loaned samples
-/// at once, so this is far more than needed; exhaustion would fall back to the system allocator.
-pub const RT_POOL_BLOCKS: usize = 256;
+/// Blocks per size class (64 B, 256 B, 1 KiB, 4 KiB, 16 KiB) in the pool of the 10 ms thread.
+/// A cycle of hwio or the impedance policy holds at most a few 64-byte iceoryx2 loans at once; the
+/// larger classes are for tract's per-run tensors (about 80 allocations per streaming tick).
+/// Exhaustion falls back to the system allocator, which the allocation tests would catch.
+pub const RT_POOL_BLOCKS: [usize; osl_rt::rt_alloc::CLASSES] = [256, 256, 128, 32, 8];
 
 /// Prepares the calling thread to run the 10 ms loop: reserves its small-block pool (see
 /// `osl_rt::rt_alloc`) and applies the real-time settings of the `[[process]]` entry `name`,
