@@ -7,8 +7,7 @@ use osl_config::RtConfig;
 use osl_control::gate::{Gate, JointLimits, SafeLaw, Verdict};
 use osl_ipc::{Bus, Publisher, Subscriber, Wake, topic};
 use osl_msgs::{
-    ActuatorCommand, JointCommand, RunState, SensorFrame, ServiceKind, ServiceStatus,
-    SupervisorState, SystemState,
+    ActuatorCommand, JointCommand, RunState, SensorFrame, ServiceKind, SupervisorState, SystemState,
 };
 use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
@@ -183,10 +182,7 @@ impl<B: Backend> Hwio<B> {
         let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
         let commands = bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?;
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
-        let status = StatusReporter::new(
-            bus.publisher::<ServiceStatus>(&topic::STATUS)?,
-            ServiceKind::Hwio,
-        );
+        let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
         Ok(Hwio {
             _bus: bus,
             frames,

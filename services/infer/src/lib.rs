@@ -8,7 +8,6 @@ use osl_control::impedance::ImpedanceController;
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
     ActuatorCommand, CommandSource, Estimate, Phase, RunState, SensorFrame, ServiceKind,
-    ServiceStatus,
 };
 use osl_rt::{Histogram, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
@@ -132,10 +131,7 @@ impl Infer {
         let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
         let commands = bus.publisher::<ActuatorCommand>(&topic::COMMAND)?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
-        let status = StatusReporter::new(
-            bus.publisher::<ServiceStatus>(&topic::STATUS)?,
-            ServiceKind::Infer,
-        );
+        let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
         Ok(Infer {
             _bus: bus,
             frames,

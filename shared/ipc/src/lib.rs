@@ -548,11 +548,6 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
         }
     }
 
-    /// Consumes pending notifications without blocking.
-    pub fn clear_notifications(&self) {
-        let _ = self.listener.try_wait(|_| {});
-    }
-
     /// Number of publishers currently connected to the topic.
     pub fn publishers(&self) -> usize {
         self.factory.dynamic_config().number_of_publishers()

@@ -17,12 +17,7 @@ pub fn install_stop_handlers() {
     }
 }
 
-/// True once SIGINT or SIGTERM arrived (or [`request_stop`] was called).
+/// True once SIGINT or SIGTERM arrived.
 pub fn stop_requested() -> bool {
     flag().load(Ordering::SeqCst)
-}
-
-/// Sets the stop flag from inside the process (end of a timed run).
-pub fn request_stop() {
-    flag().store(true, Ordering::SeqCst);
 }

@@ -6,7 +6,7 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use osl_config::RtConfig;
-use osl_ipc::Publisher;
+use osl_ipc::{Bus, Publisher, topic};
 use osl_msgs::{RunState, ServiceKind, ServiceStatus};
 use osl_rt::Histogram;
 use serde::Serialize;
@@ -133,6 +133,14 @@ pub struct StatusReporter {
 }
 
 impl StatusReporter {
+    /// A reporter for `kind` publishing on the status topic of `bus`.
+    pub fn open(bus: &Bus, kind: ServiceKind) -> Result<Self, osl_ipc::IpcError> {
+        Ok(Self::new(
+            bus.publisher::<ServiceStatus>(&topic::STATUS)?,
+            kind,
+        ))
+    }
+
     /// A reporter for `kind` publishing on `publisher`.
     pub fn new(publisher: Publisher<ServiceStatus>, kind: ServiceKind) -> Self {
         StatusReporter {
