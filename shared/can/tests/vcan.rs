@@ -63,8 +63,16 @@ fn error_frames_drive_bus_health() {
     let mut node = SocketCanBus::open(&v.0).expect("open node");
     let mut h = BusHealth::default();
     let frames = [
-        (class::CRTL | class::CNT, [0, 0x0C, 0, 0, 0, 0, 100, 0], BusState::ErrorWarning),
-        (class::CRTL, [0, 0x20, 0, 0, 0, 0, 0, 0], BusState::ErrorPassive),
+        (
+            class::CRTL | class::CNT,
+            [0, 0x0C, 0, 0, 0, 0, 100, 0],
+            BusState::ErrorWarning,
+        ),
+        (
+            class::CRTL,
+            [0, 0x20, 0, 0, 0, 0, 0, 0],
+            BusState::ErrorPassive,
+        ),
         (class::BUSOFF, [0; 8], BusState::BusOff),
         (class::RESTARTED, [0; 8], BusState::ErrorActive),
     ];
