@@ -81,6 +81,11 @@ impl Proc {
     }
 
     fn spawn(cmd: &mut Command) -> Proc {
+        // Recordings of test stacks go under target/, not into the source tree (the supervisor's
+        // default is logs/ in the working directory); a test that checks them sets its own.
+        if !cmd.get_envs().any(|(k, _)| k == "OSL_LOG_DIR") {
+            cmd.env("OSL_LOG_DIR", bin_dir().join("test-logs"));
+        }
         let child = cmd
             .stdin(Stdio::null())
             .stdout(Stdio::piped())

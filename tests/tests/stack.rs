@@ -179,8 +179,8 @@ fn timed_run_writes_the_summary() {
         .collect();
     assert_eq!(
         pids.len(),
-        3,
-        "supervisor, hwio and infer are separate processes"
+        4,
+        "supervisor, logger, hwio and infer are separate processes"
     );
     assert!(!pids.contains(&u64::from(std::process::id())));
     let names: Vec<&str> = j["processes"]
@@ -189,7 +189,10 @@ fn timed_run_writes_the_summary() {
         .iter()
         .map(|p| p["name"].as_str().expect("name"))
         .collect();
-    assert_eq!(names, ["osl-supervisor", "osl-hwio", "osl-infer"]);
+    assert_eq!(
+        names,
+        ["osl-supervisor", "osl-logger", "osl-hwio", "osl-infer"]
+    );
     assert!(human.contains("result: OK"), "{human}");
 
     // After a normal stop, the next run on the same prefix starts cleanly.
@@ -287,7 +290,11 @@ fn ctrl_c_stops_the_stack_cleanly() {
         .into_iter()
         .filter(|p| *p != me)
         .collect();
-    assert_eq!(pids.len(), 3, "supervisor, hwio and infer are up: {pids:?}");
+    assert_eq!(
+        pids.len(),
+        4,
+        "supervisor, logger, hwio and infer are up: {pids:?}"
+    );
     std::thread::sleep(Duration::from_millis(300));
     sup.ctrl_c();
     let out = sup

@@ -37,6 +37,8 @@ pub struct Options {
     pub policy: Option<String>,
     /// Prefix override.
     pub prefix: Option<String>,
+    /// Where the logger writes its MCAP files (`OSL_LOG_DIR` of every child).
+    pub log_dir: PathBuf,
 }
 
 /// Parses a run length such as `60s`, `2m`, `1m 30s` or `500ms` (humantime syntax); it must be
@@ -130,7 +132,8 @@ fn spawn(
         .arg(&report)
         .arg("--name")
         .arg(&p.name)
-        .args(&p.args);
+        .args(&p.args)
+        .env("OSL_LOG_DIR", &opts.log_dir);
     match p.role {
         ProcessRole::Hwio => {
             if let Some(n) = cycles {

@@ -30,6 +30,9 @@ struct Cli {
     /// Log as JSON lines.
     #[arg(long)]
     log_json: bool,
+    /// Directory for the MCAP recordings (passed to the logger in `OSL_LOG_DIR`).
+    #[arg(long, env = "OSL_LOG_DIR", default_value = "logs")]
+    log_dir: PathBuf,
 }
 
 fn main() -> std::process::ExitCode {
@@ -41,6 +44,7 @@ fn main() -> std::process::ExitCode {
         summary_json: cli.summary_json,
         policy: cli.policy,
         prefix: cli.prefix,
+        log_dir: cli.log_dir,
     };
     match osl_supervisor::run(&opts) {
         Ok(summary) => {

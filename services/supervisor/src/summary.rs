@@ -43,6 +43,14 @@ fn of_role(procs: &[ProcessSummary], role: ProcessRole) -> Option<&Value> {
         .and_then(|p| p.report.as_ref())
 }
 
+/// The logger's report, found by its schema (loggers have role `other`).
+fn logger_report(procs: &[ProcessSummary]) -> Option<&Value> {
+    procs
+        .iter()
+        .filter_map(|p| p.report.as_ref())
+        .find(|r| r.get("schema").and_then(Value::as_str) == Some("osl-logger-report/1"))
+}
+
 fn num(v: Option<&Value>, path: &[&str]) -> Value {
     let mut cur = v;
     for k in path {
@@ -81,6 +89,7 @@ impl RunSummary {
     pub fn json(&self) -> Value {
         let hw = of_role(&self.processes, ProcessRole::Hwio);
         let inf = of_role(&self.processes, ProcessRole::Infer);
+        let log = logger_report(&self.processes);
         json!({
             "schema": "osl-run-summary/1",
             "policy": self.policy,
@@ -99,6 +108,9 @@ impl RunSummary {
             "infer_late_answers": num(inf, &["late_answers"]),
             "strides": num(hw, &["backend", "strides"]),
             "phases": num(inf, &["phases"]),
+            "frames_logged": num(log, &["frames_logged"]),
+            "frames_lost": num(log, &["frames_lost"]),
+            "log_files": num(log, &["files"]),
             "ok": self.failure.is_none(),
             "failure": self.failure,
         "processes": std::iter::once(json!({
@@ -134,6 +146,12 @@ impl RunSummary {
         s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
         s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
+        if !j["frames_logged"].is_null() {
+            s += &format!(
+                "  frames logged {}, frames lost {}, files {}\n",
+                j["frames_logged"], j["frames_lost"], j["log_files"]
+            );
+        }
         s += &format!(
             "  {:<16} pid {:<8} (this process)\n",
             "osl-supervisor",

@@ -25,6 +25,7 @@ const PING: Topic = Topic {
     max_publishers: 1,
     max_subscribers: 2,
     buffer: 4,
+    max_buffer: 4,
     history: 0,
 };
 const PONG: Topic = Topic {

@@ -86,8 +86,12 @@ pub struct Topic {
     pub max_publishers: usize,
     /// Most subscribers allowed (room for the logger and monitors).
     pub max_subscribers: usize,
-    /// Samples kept per subscriber; the oldest is overwritten when full (latest wins).
+    /// Samples kept per subscriber by default; the oldest is overwritten when full (latest wins).
     pub buffer: usize,
+    /// Largest buffer a subscriber may ask for ([`Bus::subscriber_with_buffer`]); fixed in the
+    /// service, so every process opens the topic with the same value (the logger needs more room
+    /// than the control loop to ride out a slow disk write without losing samples).
+    pub max_buffer: usize,
     /// Samples a late-joining subscriber gets on connection.
     pub history: usize,
 }
@@ -97,6 +101,10 @@ pub mod topic {
     use super::Topic;
     use osl_msgs::topics;
 
+    /// Buffer of the logger's subscribers: 2.5 s of frames at 100 Hz, so a stalled disk write or a
+    /// descheduled logger loses nothing (publishers never block: a full buffer overwrites).
+    pub const LOGGER_BUFFER: usize = 256;
+
     /// Sensor frames: one writer (hwio); a small buffer since only the newest frame matters to
     /// control, the logger keeps up at 100 Hz.
     pub const SENSOR_FRAME: Topic = Topic {
@@ -104,6 +112,7 @@ pub mod topic {
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 8,
+        max_buffer: LOGGER_BUFFER,
         history: 0,
     };
     /// Actuator commands: one writer (infer).
@@ -112,6 +121,7 @@ pub mod topic {
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 4,
+        max_buffer: LOGGER_BUFFER,
         history: 0,
     };
     /// Estimates: one writer (infer).
@@ -120,6 +130,7 @@ pub mod topic {
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 8,
+        max_buffer: LOGGER_BUFFER,
         history: 0,
     };
     /// Service status: every service writes.
@@ -128,6 +139,7 @@ pub mod topic {
         max_publishers: 8,
         max_subscribers: 8,
         buffer: 32,
+        max_buffer: LOGGER_BUFFER,
         history: 0,
     };
     /// Supervisor state: one writer; history 1 so a (re)starting hwio learns the state at once.
@@ -136,6 +148,7 @@ pub mod topic {
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 2,
+        max_buffer: LOGGER_BUFFER,
         history: 1,
     };
 }
@@ -260,7 +273,7 @@ impl Bus {
             .publish_subscribe::<T>()
             .max_publishers(t.max_publishers)
             .max_subscribers(t.max_subscribers)
-            .subscriber_max_buffer_size(t.buffer)
+            .subscriber_max_buffer_size(t.max_buffer.max(t.buffer))
             .history_size(t.history)
             .enable_safe_overflow(true)
             .open_or_create()
@@ -324,9 +337,28 @@ impl Bus {
         &self,
         t: &Topic,
     ) -> Result<Subscriber<T>, IpcError> {
+        self.subscriber_with_buffer(t, t.buffer)
+    }
+
+    /// A subscriber on `t` keeping up to `buffer` unread samples (at most `t.max_buffer`).
+    pub fn subscriber_with_buffer<T: Debug + ZeroCopySend + Copy>(
+        &self,
+        t: &Topic,
+        buffer: usize,
+    ) -> Result<Subscriber<T>, IpcError> {
+        if buffer == 0 || buffer > t.max_buffer.max(t.buffer) {
+            return Err(IpcError::Port {
+                what: "subscriber",
+                topic: t.name,
+                detail: format!(
+                    "buffer of {buffer} samples requested, the topic allows 1 to {}",
+                    t.max_buffer.max(t.buffer)
+                ),
+            });
+        }
         let factory = self.pubsub::<T>(t)?;
         let subscriber = retry_after_cleanup(&factory, || {
-            factory.subscriber_builder().buffer_size(t.buffer).create()
+            factory.subscriber_builder().buffer_size(buffer).create()
         })
         .map_err(|e| IpcError::Port {
             what: "subscriber",

@@ -1,0 +1,588 @@
+//! How each bus message is written to MCAP: JSON with a JSON Schema per channel.
+//!
+//! Why JSON + JSON Schema rather than protobuf: every MCAP consumer the team uses (Foxglove, the
+//! `mcap` CLI, the `mcap` Python package, pandas via `json`) decodes it without generated code or a
+//! descriptor set, every numeric field is plottable by name in Foxglove, and the schema is derived
+//! from the same Rust structs that encode and decode (schemars), so it cannot drift. The cost is
+//! size (~3 KB per cycle before compression), which zstd chunk compression takes back.
+//!
+//! Floats are written as the exact `f64` value of the `f32` on the bus (e.g. `0.10000000149011612`
+//! for `0.1f32`): less pretty, but every reader gets back the very bits that were published, which
+//! deterministic replay needs. The bus types' reserved fields are zero by contract and not written.
+
+use osl_msgs::{
+    ActuatorCommand, CHANNEL_NAMES, Estimate, JointCommand, N_CHANNELS, SWING_HORIZON, SensorFrame,
+    ServiceStatus, SimTruth, SupervisorState, topics,
+};
+use schemars::JsonSchema;
+use serde::{Deserialize, Serialize};
+
+/// Message encoding of every channel.
+pub const MESSAGE_ENCODING: &str = "json";
+/// Schema encoding of every channel.
+pub const SCHEMA_ENCODING: &str = "jsonschema";
+
+macro_rules! named_channels {
+    ($($name:ident),* $(,)?) => {
+        /// The 28 model channels by name (see `osl_msgs::ch`), SI units.
+        #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+        #[serde(deny_unknown_fields)]
+        pub struct Channels {
+            $(#[allow(missing_docs)] pub $name: f64,)*
+        }
+
+        impl Channels {
+            fn from_array(a: &[f32; N_CHANNELS]) -> Self {
+                let mut it = a.iter();
+                Channels { $($name: f64::from(*it.next().expect("28 channels")),)* }
+            }
+
+            fn to_array(self) -> [f32; N_CHANNELS] {
+                [$(self.$name as f32,)*]
+            }
+
+            /// Field names in wire order (checked against `osl_msgs::CHANNEL_NAMES` by a test).
+            pub const NAMES: [&'static str; N_CHANNELS] = [$(stringify!($name),)*];
+        }
+    };
+}
+
+named_channels!(
+    knee_pos,
+    knee_vel,
+    ankle_pos,
+    ankle_vel,
+    shank_acc_x,
+    shank_acc_y,
+    shank_acc_z,
+    shank_gyro_x,
+    shank_gyro_y,
+    shank_gyro_z,
+    thigh_acc_x,
+    thigh_acc_y,
+    thigh_acc_z,
+    thigh_gyro_x,
+    thigh_gyro_y,
+    thigh_gyro_z,
+    foot_acc_x,
+    foot_acc_y,
+    foot_acc_z,
+    foot_gyro_x,
+    foot_gyro_y,
+    foot_gyro_z,
+    lc_fx,
+    lc_fy,
+    lc_fz,
+    lc_mx,
+    lc_my,
+    lc_mz,
+);
+
+const _: () = assert!(CHANNEL_NAMES.len() == N_CHANNELS);
+
+/// `osl_msgs::SimTruth` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TruthRec {
+    /// Mode wire value (`osl_msgs::Mode`).
+    pub mode: u8,
+    /// 1 in stance.
+    pub stance: u8,
+    /// Simulated subject index.
+    pub subject: u8,
+    /// Gait phase in [0, 1).
+    pub gait_phase: f64,
+    /// Walking speed, m/s.
+    pub speed_mps: f64,
+    /// Ramp grade (deg) or stair height (m).
+    pub terrain: f64,
+    /// Falls so far.
+    pub falls: u32,
+    /// Strides so far.
+    pub strides: u32,
+}
+
+/// `osl_msgs::SensorFrame` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FrameRec {
+    /// Cycle number.
+    pub seq: u64,
+    /// Publication time, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Model channels.
+    pub channels: Channels,
+    /// Thigh tilt, rad.
+    pub thigh_tilt_rad: f64,
+    /// Raw axial load, N.
+    pub axial_load_n: f64,
+    /// Device validity bits (`osl_msgs::valid`).
+    pub valid: u32,
+    /// Simulator truth (zero on hardware).
+    pub truth: TruthRec,
+}
+
+impl From<&SensorFrame> for FrameRec {
+    fn from(f: &SensorFrame) -> Self {
+        let t = &f.truth;
+        FrameRec {
+            seq: f.seq,
+            t_mono_ns: f.t_mono_ns,
+            channels: Channels::from_array(&f.channels),
+            thigh_tilt_rad: f64::from(f.thigh_tilt_rad),
+            axial_load_n: f64::from(f.axial_load_n),
+            valid: f.valid,
+            truth: TruthRec {
+                mode: t.mode,
+                stance: t.stance,
+                subject: t.subject,
+                gait_phase: f64::from(t.gait_phase),
+                speed_mps: f64::from(t.speed_mps),
+                terrain: f64::from(t.terrain),
+                falls: t.falls,
+                strides: t.strides,
+            },
+        }
+    }
+}
+
+impl From<&FrameRec> for SensorFrame {
+    fn from(r: &FrameRec) -> Self {
+        let t = &r.truth;
+        SensorFrame {
+            seq: r.seq,
+            t_mono_ns: r.t_mono_ns,
+            channels: r.channels.to_array(),
+            thigh_tilt_rad: r.thigh_tilt_rad as f32,
+            axial_load_n: r.axial_load_n as f32,
+            valid: r.valid,
+            _reserved: 0,
+            truth: SimTruth {
+                mode: t.mode,
+                stance: t.stance,
+                subject: t.subject,
+                _reserved: 0,
+                gait_phase: t.gait_phase as f32,
+                speed_mps: t.speed_mps as f32,
+                terrain: t.terrain as f32,
+                falls: t.falls,
+                strides: t.strides,
+            },
+        }
+    }
+}
+
+/// `osl_msgs::JointCommand` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JointRec {
+    /// 0 torque, 1 impedance.
+    pub mode: u8,
+    /// Feed-forward torque, Nm.
+    pub tau_ff_nm: f64,
+    /// Position set-point, rad.
+    pub pos_rad: f64,
+    /// Velocity set-point, rad/s.
+    pub vel_rad_s: f64,
+    /// Stiffness, Nm/rad.
+    pub kp: f64,
+    /// Damping, Nm s/rad.
+    pub kd: f64,
+}
+
+impl From<&JointCommand> for JointRec {
+    fn from(j: &JointCommand) -> Self {
+        JointRec {
+            mode: j.mode,
+            tau_ff_nm: f64::from(j.tau_ff_nm),
+            pos_rad: f64::from(j.pos_rad),
+            vel_rad_s: f64::from(j.vel_rad_s),
+            kp: f64::from(j.kp),
+            kd: f64::from(j.kd),
+        }
+    }
+}
+
+impl From<&JointRec> for JointCommand {
+    fn from(r: &JointRec) -> Self {
+        JointCommand {
+            mode: r.mode,
+            _reserved: [0; 3],
+            tau_ff_nm: r.tau_ff_nm as f32,
+            pos_rad: r.pos_rad as f32,
+            vel_rad_s: r.vel_rad_s as f32,
+            kp: r.kp as f32,
+            kd: r.kd as f32,
+        }
+    }
+}
+
+/// `osl_msgs::ActuatorCommand` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct CommandRec {
+    /// Seq of the frame answered.
+    pub seq: u64,
+    /// Publication time, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Knee command.
+    pub knee: JointRec,
+    /// Ankle command.
+    pub ankle: JointRec,
+    /// `osl_msgs::CommandSource` wire value.
+    pub source: u8,
+    /// `osl_msgs::Phase` wire value.
+    pub phase: u8,
+    /// Policy compute time, ns.
+    pub compute_ns: u32,
+}
+
+impl From<&ActuatorCommand> for CommandRec {
+    fn from(c: &ActuatorCommand) -> Self {
+        CommandRec {
+            seq: c.seq,
+            t_mono_ns: c.t_mono_ns,
+            knee: (&c.knee).into(),
+            ankle: (&c.ankle).into(),
+            source: c.source,
+            phase: c.phase,
+            compute_ns: c.compute_ns,
+        }
+    }
+}
+
+impl From<&CommandRec> for ActuatorCommand {
+    fn from(r: &CommandRec) -> Self {
+        ActuatorCommand {
+            seq: r.seq,
+            t_mono_ns: r.t_mono_ns,
+            knee: (&r.knee).into(),
+            ankle: (&r.ankle).into(),
+            source: r.source,
+            phase: r.phase,
+            _reserved: [0; 2],
+            compute_ns: r.compute_ns,
+        }
+    }
+}
+
+/// `osl_msgs::Estimate` as logged.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct EstimateRec {
+    /// Seq of the frame it was computed from.
+    pub seq: u64,
+    /// `CommandSource` wire value.
+    pub source: u8,
+    /// `Phase` wire value.
+    pub phase: u8,
+    /// `Mode` wire value.
+    pub mode: u8,
+    /// Policy sub-state.
+    pub substate: u8,
+    /// Stance model output (knee, ankle), Nm/kg.
+    pub stance_tau_nm_per_kg: [f64; 2],
+    /// Swing model output, 30 × (knee, ankle), rad.
+    pub swing_horizon_rad: Vec<[f64; 2]>,
+    /// Commanded torque at the frame's joint state (knee, ankle), Nm.
+    pub tau_cmd_nm: [f64; 2],
+}
+
+impl From<&Estimate> for EstimateRec {
+    fn from(e: &Estimate) -> Self {
+        let p2 = |a: &[f32; 2]| [f64::from(a[0]), f64::from(a[1])];
+        EstimateRec {
+            seq: e.seq,
+            source: e.source,
+            phase: e.phase,
+            mode: e.mode,
+            substate: e.substate,
+            stance_tau_nm_per_kg: p2(&e.stance_tau_nm_per_kg),
+            swing_horizon_rad: e.swing_horizon_rad.iter().map(p2).collect(),
+            tau_cmd_nm: p2(&e.tau_cmd_nm),
+        }
+    }
+}
+
+impl EstimateRec {
+    /// Back to the bus type; `None` when the horizon does not have 30 entries.
+    pub fn to_msg(&self) -> Option<Estimate> {
+        if self.swing_horizon_rad.len() != SWING_HORIZON {
+            return None;
+        }
+        let f2 = |a: &[f64; 2]| [a[0] as f32, a[1] as f32];
+        let mut h = [[0.0f32; 2]; SWING_HORIZON];
+        for (d, s) in h.iter_mut().zip(&self.swing_horizon_rad) {
+            *d = f2(s);
+        }
+        Some(Estimate {
+            seq: self.seq,
+            source: self.source,
+            phase: self.phase,
+            mode: self.mode,
+            substate: self.substate,
+            stance_tau_nm_per_kg: f2(&self.stance_tau_nm_per_kg),
+            swing_horizon_rad: h,
+            tau_cmd_nm: f2(&self.tau_cmd_nm),
+        })
+    }
+}
+
+/// `osl_msgs::ServiceStatus` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct StatusRec {
+    /// Publication time, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Progress counter.
+    pub heartbeat: u64,
+    /// Cycles since start.
+    pub cycles: u64,
+    /// Deadline misses since start.
+    pub deadline_misses: u64,
+    /// Last frame seq handled.
+    pub last_seq: u64,
+    /// Process id.
+    pub pid: u32,
+    /// Cycle compute time p50 over the last window, µs.
+    pub cycle_p50_us: f64,
+    /// p99, µs.
+    pub cycle_p99_us: f64,
+    /// Maximum, µs.
+    pub cycle_max_us: f64,
+    /// `ServiceKind` wire value.
+    pub kind: u8,
+    /// `RunState` wire value.
+    pub state: u8,
+}
+
+impl From<&ServiceStatus> for StatusRec {
+    fn from(s: &ServiceStatus) -> Self {
+        StatusRec {
+            t_mono_ns: s.t_mono_ns,
+            heartbeat: s.heartbeat,
+            cycles: s.cycles,
+            deadline_misses: s.deadline_misses,
+            last_seq: s.last_seq,
+            pid: s.pid,
+            cycle_p50_us: f64::from(s.cycle_p50_us),
+            cycle_p99_us: f64::from(s.cycle_p99_us),
+            cycle_max_us: f64::from(s.cycle_max_us),
+            kind: s.kind,
+            state: s.state,
+        }
+    }
+}
+
+/// `osl_msgs::SupervisorState` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct SupervisorRec {
+    /// Publication number.
+    pub seq: u64,
+    /// Publication time, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Restarts so far.
+    pub restarts: u32,
+    /// SAFE entries so far.
+    pub safe_entries: u32,
+    /// `SystemState` wire value.
+    pub state: u8,
+    /// `CommandSource` of the configured policy.
+    pub policy: u8,
+}
+
+impl From<&SupervisorState> for SupervisorRec {
+    fn from(s: &SupervisorState) -> Self {
+        SupervisorRec {
+            seq: s.seq,
+            t_mono_ns: s.t_mono_ns,
+            restarts: s.restarts,
+            safe_entries: s.safe_entries,
+            state: s.state,
+            policy: s.policy,
+        }
+    }
+}
+
+/// One message as it leaves the bus: a plain copy, so the receiving thread only moves bytes.
+#[derive(Debug, Clone, Copy)]
+pub enum BusMsg {
+    /// Sensor frame.
+    Frame(SensorFrame),
+    /// Actuator command.
+    Command(ActuatorCommand),
+    /// Policy estimate.
+    Estimate(Estimate),
+    /// Service status.
+    Status(ServiceStatus),
+    /// Supervisor state.
+    Supervisor(SupervisorState),
+}
+
+/// Every logged channel: topic, schema name and the JSON Schema text.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, PartialOrd, Ord)]
+pub enum Channel {
+    /// `osl/sensor/frame`.
+    Frame = 0,
+    /// `osl/ctrl/command`.
+    Command = 1,
+    /// `osl/ctrl/estimate`.
+    Estimate = 2,
+    /// `osl/service/status`.
+    Status = 3,
+    /// `osl/supervisor/state`.
+    Supervisor = 4,
+}
+
+impl Channel {
+    /// All channels, in id order.
+    pub const ALL: [Channel; 5] = [
+        Channel::Frame,
+        Channel::Command,
+        Channel::Estimate,
+        Channel::Status,
+        Channel::Supervisor,
+    ];
+
+    /// The topic (MCAP channel topic = iceoryx2 service name).
+    pub fn topic(self) -> &'static str {
+        match self {
+            Channel::Frame => topics::SENSOR_FRAME,
+            Channel::Command => topics::COMMAND,
+            Channel::Estimate => topics::ESTIMATE,
+            Channel::Status => topics::STATUS,
+            Channel::Supervisor => topics::SUPERVISOR_STATE,
+        }
+    }
+
+    /// The channel of `topic`, if it is one we log.
+    pub fn of_topic(topic: &str) -> Option<Channel> {
+        Channel::ALL.into_iter().find(|c| c.topic() == topic)
+    }
+
+    /// Schema name (the bus type name with its layout version).
+    pub fn schema_name(self) -> &'static str {
+        match self {
+            Channel::Frame => "osl.SensorFrame.v1",
+            Channel::Command => "osl.ActuatorCommand.v1",
+            Channel::Estimate => "osl.Estimate.v1",
+            Channel::Status => "osl.ServiceStatus.v1",
+            Channel::Supervisor => "osl.SupervisorState.v1",
+        }
+    }
+
+    /// The JSON Schema of this channel's messages.
+    pub fn schema(self) -> String {
+        let s = match self {
+            Channel::Frame => schemars::schema_for!(FrameRec),
+            Channel::Command => schemars::schema_for!(CommandRec),
+            Channel::Estimate => schemars::schema_for!(EstimateRec),
+            Channel::Status => schemars::schema_for!(StatusRec),
+            Channel::Supervisor => schemars::schema_for!(SupervisorRec),
+        };
+        serde_json::to_string(&s).expect("a schema serializes")
+    }
+}
+
+impl BusMsg {
+    /// Its channel.
+    pub fn channel(&self) -> Channel {
+        match self {
+            BusMsg::Frame(_) => Channel::Frame,
+            BusMsg::Command(_) => Channel::Command,
+            BusMsg::Estimate(_) => Channel::Estimate,
+            BusMsg::Status(_) => Channel::Status,
+            BusMsg::Supervisor(_) => Channel::Supervisor,
+        }
+    }
+
+    /// The sender's own CLOCK_MONOTONIC stamp (estimates have none: 0).
+    pub fn t_mono_ns(&self) -> u64 {
+        match self {
+            BusMsg::Frame(f) => f.t_mono_ns,
+            BusMsg::Command(c) => c.t_mono_ns,
+            BusMsg::Estimate(_) => 0,
+            BusMsg::Status(s) => s.t_mono_ns,
+            BusMsg::Supervisor(s) => s.t_mono_ns,
+        }
+    }
+
+    /// The JSON encoding written to MCAP.
+    pub fn to_json(&self, out: &mut Vec<u8>) {
+        out.clear();
+        let r = match self {
+            BusMsg::Frame(f) => serde_json::to_writer(&mut *out, &FrameRec::from(f)),
+            BusMsg::Command(c) => serde_json::to_writer(&mut *out, &CommandRec::from(c)),
+            BusMsg::Estimate(e) => serde_json::to_writer(&mut *out, &EstimateRec::from(e)),
+            BusMsg::Status(s) => serde_json::to_writer(&mut *out, &StatusRec::from(s)),
+            BusMsg::Supervisor(s) => serde_json::to_writer(&mut *out, &SupervisorRec::from(s)),
+        };
+        // Writing plain structs of numbers into a Vec cannot fail.
+        r.expect("JSON encoding of a bus message");
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn channel_names_match_the_contract() {
+        assert_eq!(Channels::NAMES, CHANNEL_NAMES);
+    }
+
+    #[test]
+    fn frames_and_commands_roundtrip_bit_for_bit() {
+        let mut f = SensorFrame {
+            seq: 41,
+            t_mono_ns: 123_456_789_012,
+            valid: 0x7f,
+            ..Default::default()
+        };
+        for (i, c) in f.channels.iter_mut().enumerate() {
+            // Values with long decimal expansions, subnormals and extremes.
+            *c = match i % 4 {
+                0 => 0.1 * i as f32,
+                1 => f32::MIN_POSITIVE / 3.0,
+                2 => -f32::MAX,
+                _ => 1.0 / 3.0 + i as f32,
+            };
+        }
+        f.truth.gait_phase = 0.7;
+        f.truth.mode = 3;
+        let mut buf = Vec::new();
+        BusMsg::Frame(f).to_json(&mut buf);
+        let back: FrameRec = serde_json::from_slice(&buf).expect("decode");
+        let g = SensorFrame::from(&back);
+        assert_eq!(g.channels.map(f32::to_bits), f.channels.map(f32::to_bits));
+        assert_eq!(g, f);
+
+        let c = ActuatorCommand {
+            seq: 5,
+            t_mono_ns: 9,
+            knee: JointCommand::impedance(0.3, -0.1, 123.4, 2.2, 0.01),
+            ankle: JointCommand::torque(-7.77),
+            source: 1,
+            phase: 1,
+            _reserved: [0; 2],
+            compute_ns: 777,
+        };
+        BusMsg::Command(c).to_json(&mut buf);
+        let back: CommandRec = serde_json::from_slice(&buf).expect("decode");
+        assert_eq!(ActuatorCommand::from(&back), c);
+    }
+
+    #[test]
+    fn schemas_name_every_field() {
+        let s: serde_json::Value =
+            serde_json::from_str(&Channel::Frame.schema()).expect("schema is JSON");
+        let props = &s["properties"];
+        for k in ["seq", "t_mono_ns", "channels", "axial_load_n", "truth"] {
+            assert!(props.get(k).is_some(), "schema lacks {k}: {s}");
+        }
+        let text = Channel::Frame.schema();
+        assert!(text.contains("knee_pos") && text.contains("lc_mz"));
+        assert!(Channel::Estimate.schema().contains("swing_horizon_rad"));
+    }
+}

@@ -1,0 +1,232 @@
+//! The logger in a real stack: every frame and command of a run is in one complete MCAP file with
+//! consecutive seq, the summary counts them, files rotate by age, and a logger killed mid-run
+//! leaves a file readable up to its last completed chunk.
+
+use std::path::{Path, PathBuf};
+use std::sync::Mutex;
+use std::time::Duration;
+
+use osl_logger::reader::{Completeness, Log, read_log};
+use osl_system_tests::{Proc, bin, config_with, tempdir, unique_prefix, wait_for};
+
+/// One stack of this file at a time: each checks that infer answered every frame, which a
+/// machine overloaded by parallel stacks could prevent.
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const LOGGER_ARGS: &str =
+    r#"args = ["--rotate-mib", "512", "--rotate-after", "1h", "--chunk-interval", "1s"]"#;
+
+fn supervisor(cfg: &Path, prefix: &str, log_dir: &Path, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        "--config",
+        cfg.to_str().expect("utf-8"),
+        "--prefix",
+        prefix,
+        "--log-dir",
+        log_dir.to_str().expect("utf-8"),
+    ];
+    args.extend_from_slice(extra);
+    Proc::start(&bin("osl-supervisor"), &args)
+}
+
+fn mcap_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
+fn assert_consecutive(what: &str, seqs: &[u64]) {
+    assert!(!seqs.is_empty(), "no {what}");
+    for w in seqs.windows(2) {
+        assert_eq!(w[1], w[0] + 1, "{what}: seq {} follows {}", w[1], w[0]);
+    }
+}
+
+/// Frames from 0 on without a gap, and one command per frame from infer's first answer to its last.
+fn assert_lossless(log: &Log) {
+    let f: Vec<u64> = log.frames.iter().map(|m| m.msg.seq).collect();
+    assert_eq!(
+        f[0], 0,
+        "the logger starts before hwio: the first frame is seq 0"
+    );
+    assert_consecutive("frames", &f);
+    let c: Vec<u64> = log.commands.iter().map(|m| m.msg.seq).collect();
+    assert_consecutive("commands", &c);
+    assert!(
+        c.len() as f64 > 0.9 * f.len() as f64,
+        "{} commands for {} frames",
+        c.len(),
+        f.len()
+    );
+}
+
+#[test]
+fn a_timed_run_is_recorded_completely_in_one_file() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let summary = dir.path().join("run.json");
+    let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
+    let prefix = unique_prefix("log");
+    let out = supervisor(
+        &cfg,
+        &prefix,
+        &logs,
+        &[
+            "--duration",
+            "2s",
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(60))
+    .expect("the timed run ends");
+    let stdout = String::from_utf8_lossy(&out.stdout);
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+
+    let files = mcap_files(&logs);
+    assert_eq!(files.len(), 1, "one file: {files:?}");
+    assert_eq!(
+        j["log_files"][0].as_str().map(PathBuf::from),
+        Some(files[0].clone())
+    );
+    let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
+    assert_lossless(&log);
+    assert_eq!(j["frames_lost"], 0, "{j}");
+    assert_eq!(j["frames_logged"].as_u64(), Some(log.frames.len() as u64));
+    // hwio also runs while STANDBY, so there are a few more frames than active cycles.
+    assert!(log.frames.len() as u64 >= j["cycles"].as_u64().expect("cycles"));
+    assert!(stdout.contains("frames lost 0"), "{stdout}");
+    // Every topic has its schema and was recorded.
+    for t in [
+        "osl/sensor/frame",
+        "osl/ctrl/command",
+        "osl/ctrl/estimate",
+        "osl/service/status",
+        "osl/supervisor/state",
+    ] {
+        let (name, enc, text) = log
+            .schemas
+            .get(t)
+            .unwrap_or_else(|| panic!("no schema for {t}"));
+        assert_eq!(enc, "jsonschema", "{t}");
+        assert!(name.starts_with("osl."), "{t}: {name}");
+        assert!(text.contains("\"properties\""), "{t}: {text}");
+        assert!(
+            log.counts.get(t).copied().unwrap_or(0) > 0,
+            "nothing on {t}"
+        );
+    }
+    assert_eq!(
+        log.estimates.len(),
+        log.commands.len(),
+        "one estimate per command"
+    );
+    assert!(
+        log.supervisor
+            .iter()
+            .any(|s| s.msg.state == osl_msgs::SystemState::Active as u8),
+        "the ACTIVE state is in the log"
+    );
+    // A recorded frame is what hwio published: the simulator's truth bit is there and the load
+    // channel carries body weight at some point.
+    assert!(
+        log.frames
+            .iter()
+            .all(|f| f.msg.valid & osl_msgs::valid::SIM_TRUTH != 0)
+    );
+    assert!(log.frames.iter().any(|f| f.msg.axial_load_n > 300.0));
+}
+
+#[test]
+fn files_rotate_by_age_without_losing_a_frame() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let cfg = config_with(
+        dir.path(),
+        &[(
+            LOGGER_ARGS,
+            r#"args = ["--rotate-after", "700ms", "--chunk-interval", "200ms"]"#,
+        )],
+    );
+    let prefix = unique_prefix("rot");
+    let out = supervisor(&cfg, &prefix, &logs, &["--duration", "2s"])
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the timed run ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let files = mcap_files(&logs);
+    assert!(files.len() >= 3, "2 s at 700 ms per file: {files:?}");
+    let mut all = Log::default();
+    for f in &files {
+        let l = read_log(f, Completeness::Complete).expect("every rotated file is complete");
+        assert!(!l.frames.is_empty(), "{} has frames", f.display());
+        assert_eq!(l.schemas.len(), 5, "each file carries its own schemas");
+        all.frames.extend(l.frames);
+        all.commands.extend(l.commands);
+    }
+    assert_lossless(&all);
+}
+
+#[test]
+fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let cfg = config_with(
+        dir.path(),
+        &[(LOGGER_ARGS, r#"args = ["--chunk-interval", "200ms"]"#)],
+    );
+    let prefix = unique_prefix("kill");
+    let sup = supervisor(&cfg, &prefix, &logs, &[]);
+    // Wait until more than a second of frames is on disk (the file grows chunk by chunk).
+    let file = wait_for(Duration::from_secs(30), || {
+        mcap_files(&logs)
+            .into_iter()
+            .next()
+            .filter(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 60_000))
+    })
+    .expect("the logger writes chunks while running");
+    let logger = osl_ipc::list_alive(&prefix)
+        .expect("nodes")
+        .into_iter()
+        .find(|n| n.name == "osl-logger")
+        .expect("logger node");
+    // SAFETY: the pid of our stack's logger, alive a moment ago.
+    unsafe { libc::kill(logger.pid, libc::SIGKILL) };
+    let out = sup
+        .wait_timeout(Duration::from_secs(20))
+        .expect("the stack stops");
+    assert!(!out.status.success(), "a killed logger fails the run");
+
+    // Strict reading names the offset where the file stops being valid, and does not panic.
+    let err = read_log(&file, Completeness::Complete).expect_err("the file was never finished");
+    let len = std::fs::metadata(&file).expect("file").len();
+    assert!(err.offset > 8 && err.offset <= len, "{err}");
+    assert!(err.to_string().contains("byte offset"), "{err}");
+    // Everything up to the last completed chunk is there, from seq 0 without gaps.
+    let log = read_log(&file, Completeness::UpToDamage).expect("readable up to the damage");
+    assert!(log.damage.is_some());
+    assert!(
+        log.frames.len() >= 100,
+        "{} frames recovered",
+        log.frames.len()
+    );
+    assert_lossless(&log);
+}

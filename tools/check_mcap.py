@@ -1,0 +1,95 @@
+#!/usr/bin/env python3
+"""Independent check of an osl-rt recording with the `mcap` Python package (not our Rust reader).
+
+    python tools/check_mcap.py RUN_SUMMARY.json
+
+Reads the run summary written by `osl-supervisor --summary-json`, opens the single MCAP file it
+names and checks: one sensor frame per hwio cycle with consecutive seq from 0, one command per
+frame from the first frame osl-infer answered on (consecutive seq), the JSON Schema of each channel
+naming the fields the messages carry, frames_logged equal to the frames in the file, frames_lost 0.
+Exits non-zero with the reason on the first failed check; prints one line per check otherwise.
+"""
+
+import json
+import sys
+
+from mcap.reader import make_reader
+
+
+def fail(msg):
+    print(f"FAILED: {msg}")
+    sys.exit(1)
+
+
+def main():
+    if len(sys.argv) != 2:
+        fail("usage: check_mcap.py RUN_SUMMARY.json")
+    summary = json.load(open(sys.argv[1]))
+    files = summary.get("log_files") or []
+    if len(files) != 1:
+        fail(f"expected exactly one MCAP file in the summary, got {files}")
+    if summary.get("frames_lost") != 0:
+        fail(f"frames_lost is {summary.get('frames_lost')}, expected 0")
+
+    frames, commands, schemas = [], [], {}
+    with open(files[0], "rb") as f:
+        reader = make_reader(f)
+        for schema, channel, message in reader.iter_messages():
+            schemas[channel.topic] = (schema.name, schema.encoding, json.loads(schema.data))
+            doc = json.loads(message.data)
+            if channel.topic == "osl/sensor/frame":
+                frames.append(doc)
+            elif channel.topic == "osl/ctrl/command":
+                commands.append(doc)
+        stats = reader.get_summary().statistics
+
+    seqs = [f["seq"] for f in frames]
+    if seqs != list(range(len(seqs))):
+        fail("sensor frame seqs are not 0, 1, 2, ... without gaps or repeats")
+    print(f"ok: {len(frames)} sensor frames, seq 0..{len(frames) - 1} consecutive")
+    if len(frames) != summary.get("frames_logged"):
+        fail(f"{len(frames)} frames in the file, summary says {summary.get('frames_logged')}")
+    # hwio runs cycles while STANDBY too; the summary's "cycles" counts the ACTIVE ones only.
+    if len(frames) < summary["cycles"]:
+        fail(f"{len(frames)} frames for {summary['cycles']} active cycles")
+    print(f"ok: frames_logged {summary['frames_logged']} = frames in the file, "
+          f">= {summary['cycles']} active cycles, frames_lost 0")
+
+    cseq = [c["seq"] for c in commands]
+    if not cseq:
+        fail("no commands")
+    first = cseq[0]
+    if cseq != list(range(first, first + len(cseq))):
+        fail("command seqs are not consecutive")
+    last_frame = seqs[-1]
+    # After infer stops (it stops before hwio), the last frames are unanswered.
+    answered = set(cseq)
+    if any(s not in answered for s in range(first, cseq[-1] + 1)):
+        fail("a frame between the first and last answered one has no command")
+    print(f"ok: {len(commands)} commands, one per frame for seq {first}..{cseq[-1]} "
+          f"(frames run to {last_frame})")
+
+    want = {
+        "osl/sensor/frame": ["seq", "t_mono_ns", "channels", "thigh_tilt_rad", "axial_load_n",
+                             "valid", "truth"],
+        "osl/ctrl/command": ["seq", "t_mono_ns", "knee", "ankle", "source", "phase"],
+    }
+    for topic, fields in want.items():
+        name, enc, schema = schemas[topic]
+        if enc != "jsonschema":
+            fail(f"{topic}: schema encoding {enc}")
+        props = schema.get("properties", {})
+        missing = [k for k in fields if k not in props]
+        if missing:
+            fail(f"{topic}: schema {name} lacks {missing}")
+        doc = frames[0] if topic == "osl/sensor/frame" else commands[0]
+        extra = [k for k in doc if k not in props]
+        if extra:
+            fail(f"{topic}: messages carry fields the schema does not name: {extra}")
+    print("ok: schemas " + ", ".join(f"{t}={schemas[t][0]}" for t in want) +
+          " name every field of the messages")
+    print(f"ok: file statistics: {stats.message_count} messages on {stats.channel_count} channels")
+
+
+if __name__ == "__main__":
+    main()
