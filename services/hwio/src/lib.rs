@@ -13,6 +13,7 @@ use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
+pub mod replay_backend;
 pub mod sim_backend;
 
 /// Which sensors and actuators hwio talks to.
@@ -20,6 +21,8 @@ pub mod sim_backend;
 pub enum BackendKind {
     /// The in-process simulator (default).
     Sim,
+    /// Sensor frames of an MCAP recording (`--backend replay FILE`).
+    Replay,
 }
 
 /// The sensor/actuator side of hwio. Implementations must not allocate in `sense` or `actuate`.
@@ -30,6 +33,29 @@ pub trait Backend {
     fn actuate(&mut self, knee: &JointCommand, ankle: &JointCommand, dt_s: f32);
     /// Backend-specific part of the exit report.
     fn report(&self) -> serde_json::Value;
+    /// Sets the frame's `seq` and `t_mono_ns` (hwio's cycle count and clock; a replay keeps the
+    /// recorded ones).
+    fn stamp(&mut self, frame: &mut SensorFrame, seq: u64, now_ns: u64) {
+        frame.seq = seq;
+        frame.t_mono_ns = now_ns;
+    }
+    /// Whether cycles follow the clock (a fast replay runs them back to back).
+    fn paced(&self) -> bool {
+        true
+    }
+    /// How long to wait for the command after publishing a frame, given the configured deadline.
+    fn command_wait_ns(&self, configured_ns: u64) -> u64 {
+        configured_ns
+    }
+    /// Whether to publish nothing until the supervisor arms the stack (replay: so the policy
+    /// sees the first frame first).
+    fn waits_for_arming(&self) -> bool {
+        false
+    }
+    /// Whether the backend has nothing more to deliver (end of a recording): the run ends.
+    fn finished(&self) -> bool {
+        false
+    }
 }
 
 /// Counters of one hwio run (reported on exit).
@@ -129,6 +155,8 @@ pub struct Hwio<B: Backend> {
     frame: SensorFrame,
     sup_state: SystemState,
     sup_seen_ns: u64,
+    playing: bool,
+    hold_ticks: u64,
     /// Counters so far.
     pub counters: HwioCounters,
     latency: Histogram,
@@ -183,6 +211,7 @@ impl<B: Backend> Hwio<B> {
         let commands = bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?;
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
+        let backend_waits = backend.waits_for_arming();
         Ok(Hwio {
             _bus: bus,
             frames,
@@ -199,6 +228,8 @@ impl<B: Backend> Hwio<B> {
             frame: SensorFrame::default(),
             sup_state: SystemState::Standby,
             sup_seen_ns: 0,
+            playing: !backend_waits,
+            hold_ticks: 0,
             counters: HwioCounters::default(),
             latency: Histogram::new(),
             lateness: Histogram::new(),
@@ -254,17 +285,27 @@ impl<B: Backend> Hwio<B> {
 
     /// One full control cycle. Allocation-free after the first cycles.
     pub fn cycle(&mut self) -> CycleOutcome {
-        let tick = self.clock.wait();
-        self.lateness.record(tick.lateness_ns());
-        self.counters.overruns = self.clock.overruns();
+        if self.backend.paced() || !self.playing {
+            let tick = self.clock.wait();
+            self.lateness.record(tick.lateness_ns());
+            self.counters.overruns = self.clock.overruns();
+        }
         let t0 = now_ns();
-        let seq = self.counters.cycles_total;
+        if !self.playing {
+            if self.armed(t0) {
+                self.playing = true;
+            } else {
+                return self.hold();
+            }
+        }
         self.backend.sense(&mut self.frame);
-        self.frame.seq = seq;
-        self.frame.t_mono_ns = now_ns();
+        let sent_ns = now_ns();
+        self.backend
+            .stamp(&mut self.frame, self.counters.cycles_total, sent_ns);
+        let seq = self.frame.seq;
         // A failed send only means nobody listens; the gate below still keeps the leg safe.
         let _ = self.frames.send(&self.frame);
-        let deadline = self.frame.t_mono_ns + self.deadline_ns;
+        let deadline = sent_ns + self.backend.command_wait_ns(self.deadline_ns);
         let cmd = self.await_command(seq, deadline);
         let accepted_ns = now_ns();
         // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
@@ -275,10 +316,10 @@ impl<B: Backend> Hwio<B> {
         if armed {
             self.counters.cycles_active += 1;
             match out.verdict {
-                Verdict::Applied => self.latency.record(accepted_ns - self.frame.t_mono_ns),
+                Verdict::Applied => self.latency.record(accepted_ns - sent_ns),
                 Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
                     self.counters.deadline_misses += 1;
-                    let us = |t: u64| t.saturating_sub(self.frame.t_mono_ns) as f64 / 1e3;
+                    let us = |t: u64| t.saturating_sub(sent_ns) as f64 / 1e3;
                     self.counters.first_misses.push(MissRecord {
                         cycle: self.counters.cycles_active,
                         kind: match out.verdict {
@@ -316,6 +357,25 @@ impl<B: Backend> Hwio<B> {
         }
     }
 
+    /// A cycle of a backend waiting to be armed: no frame, nothing to actuate, status kept alive.
+    fn hold(&mut self) -> CycleOutcome {
+        self.hold_ticks += 1;
+        if self.hold_ticks.is_multiple_of(self.status_every) {
+            self.status.set_counters(self.hold_ticks, 0, 0, 0);
+            self.status.publish(RunState::Ready);
+        }
+        CycleOutcome {
+            seq: self.frame.seq,
+            verdict: Verdict::NotArmed,
+            armed: false,
+        }
+    }
+
+    /// True when the backend has nothing more to deliver.
+    pub fn backend_finished(&self) -> bool {
+        self.backend.finished()
+    }
+
     /// The exit report.
     pub fn report(&self, completed: bool) -> HwioReport {
         HwioReport {
@@ -335,20 +395,60 @@ impl<B: Backend> Hwio<B> {
     }
 }
 
-/// The whole process: set up, run until `cycles` active cycles or SIGTERM, write the report.
-pub fn run(args: &CommonArgs, backend: BackendKind, cycles: Option<u64>) -> anyhow::Result<()> {
+/// Backend selection from the command line.
+#[derive(Debug, Clone)]
+pub struct BackendArgs {
+    /// Which backend.
+    pub kind: BackendKind,
+    /// Recording to replay (`--backend replay`).
+    pub replay_file: Option<std::path::PathBuf>,
+    /// Replay as fast as the stack answers instead of at the configured period.
+    pub fast: bool,
+}
+
+/// The whole process: set up, run until `cycles` active cycles, the end of a replay or SIGTERM,
+/// write the report.
+pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> anyhow::Result<()> {
     osl_rt::signals::install_stop_handlers();
     let (cfg, prefix) = osl_svc::load(args)?;
-    let backend = match backend {
-        BackendKind::Sim => sim_backend::SimBackend::from_config(&cfg),
-    };
-    let mut hwio = Hwio::new(&cfg, &prefix, backend).context("setting up the bus")?;
-    osl_svc::apply_rt(&cfg, args.name.as_deref().unwrap_or("osl-hwio"));
+    match backend.kind {
+        BackendKind::Sim => run_with(
+            args,
+            &cfg,
+            &prefix,
+            sim_backend::SimBackend::from_config(&cfg),
+            cycles,
+        ),
+        BackendKind::Replay => {
+            let Some(file) = &backend.replay_file else {
+                anyhow::bail!(
+                    "--backend replay needs the recording: osl-hwio --backend replay FILE"
+                );
+            };
+            let b = replay_backend::ReplayBackend::load(file, backend.fast)?;
+            run_with(args, &cfg, &prefix, b, cycles)
+        }
+    }
+}
+
+fn run_with<B: Backend>(
+    args: &CommonArgs,
+    cfg: &RtConfig,
+    prefix: &str,
+    backend: B,
+    cycles: Option<u64>,
+) -> anyhow::Result<()> {
+    let mut hwio = Hwio::new(cfg, prefix, backend).context("setting up the bus")?;
+    osl_svc::apply_rt(cfg, args.name.as_deref().unwrap_or("osl-hwio"));
     hwio.announce_ready();
     tracing::info!(prefix, period_ms = cfg.system.period_ms, "osl-hwio running");
     let mut completed = false;
     while !osl_rt::signals::stop_requested() {
         hwio.cycle();
+        if hwio.backend_finished() {
+            completed = true;
+            break;
+        }
         if let Some(n) = cycles
             && hwio.counters.cycles_active >= n
         {

@@ -23,6 +23,12 @@ struct Cli {
     /// Sensor/actuator backend.
     #[arg(long, value_enum, default_value = "sim")]
     backend: osl_hwio::BackendKind,
+    /// MCAP recording to play back (`--backend replay FILE`).
+    #[arg(required_if_eq("backend", "replay"))]
+    replay_file: Option<std::path::PathBuf>,
+    /// Replay as fast as the stack answers instead of at the configured period.
+    #[arg(long)]
+    fast: bool,
     /// Stop after this many cycles of the ACTIVE state (a timed run); runs until SIGTERM without.
     #[arg(long)]
     cycles: Option<u64>,
@@ -31,7 +37,12 @@ struct Cli {
 fn main() -> std::process::ExitCode {
     let cli = Cli::parse();
     osl_svc::init_logging(cli.common.log_json);
-    match osl_hwio::run(&cli.common, cli.backend, cli.cycles) {
+    let backend = osl_hwio::BackendArgs {
+        kind: cli.backend,
+        replay_file: cli.replay_file,
+        fast: cli.fast,
+    };
+    match osl_hwio::run(&cli.common, &backend, cli.cycles) {
         Ok(()) => std::process::ExitCode::SUCCESS,
         Err(e) => {
             tracing::error!("{e:#}");

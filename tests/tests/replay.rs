@@ -1,0 +1,223 @@
+//! Replay through the real stack: `osl-hwio --backend replay FILE` plays a recording back and
+//! osl-infer, with the same config, answers with bit-identical commands; a truncated or damaged
+//! recording is refused with the byte offset, without a panic.
+
+use std::path::{Path, PathBuf};
+use std::sync::{Mutex, OnceLock};
+use std::time::Duration;
+
+use osl_logger::reader::{Completeness, Log, read_log};
+use osl_msgs::{ActuatorCommand, JointCommand};
+use osl_system_tests::{Proc, bin, config_with, unique_prefix};
+
+/// One stack of this file at a time (bit-identity needs infer to answer every frame).
+static SERIAL: Mutex<()> = Mutex::new(());
+
+const HWIO_ARGS: &str = r#"args = ["--backend", "sim"]"#;
+
+fn mcap_in(dir: &Path) -> PathBuf {
+    let files: Vec<PathBuf> = std::fs::read_dir(dir)
+        .expect("log dir")
+        .filter_map(|e| e.ok().map(|e| e.path()))
+        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+        .collect();
+    assert_eq!(
+        files.len(),
+        1,
+        "one recording in {}: {files:?}",
+        dir.display()
+    );
+    files[0].clone()
+}
+
+/// Runs the supervisor to its end with `cfg`, recording into `logs`; returns the summary.
+fn run_stack(cfg: &Path, logs: &Path, duration: &str) -> serde_json::Value {
+    let summary = logs.with_extension("json");
+    let prefix = unique_prefix("rpl");
+    let out = Proc::start(
+        &bin("osl-supervisor"),
+        &[
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "--prefix",
+            &prefix,
+            "--log-dir",
+            logs.to_str().expect("utf-8"),
+            "--duration",
+            duration,
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(90))
+    .expect("the run ends");
+    assert!(
+        out.status.success(),
+        "{}\n{}",
+        String::from_utf8_lossy(&out.stdout),
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json")
+}
+
+/// A 2 s recording of the simulated stack, made once for this test binary.
+fn recording() -> &'static (PathBuf, Log) {
+    static REC: OnceLock<(PathBuf, Log)> = OnceLock::new();
+    REC.get_or_init(|| {
+        let dir = tempfile::tempdir().expect("tempdir").keep();
+        let logs = dir.join("recorded");
+        let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
+        let j = run_stack(&cfg, &logs, "2s");
+        assert_eq!(j["frames_lost"], 0);
+        let file = mcap_in(&logs);
+        let log = read_log(&file, Completeness::Complete).expect("recording");
+        (file, log)
+    })
+}
+
+/// A joint command's mode and the bits of its five floats.
+type JointBits = (u8, [u32; 5]);
+
+fn joint_bits(j: &JointCommand) -> JointBits {
+    (
+        j.mode,
+        [j.tau_ff_nm, j.pos_rad, j.vel_rad_s, j.kp, j.kd].map(f32::to_bits),
+    )
+}
+
+/// What the policy decided, bit for bit (not its time stamp or compute time).
+fn decision(c: &ActuatorCommand) -> (u64, JointBits, JointBits, u8, u8) {
+    (
+        c.seq,
+        joint_bits(&c.knee),
+        joint_bits(&c.ankle),
+        c.source,
+        c.phase,
+    )
+}
+
+fn replay(file: &Path, fast: bool, dir: &Path) -> (serde_json::Value, Log) {
+    let mut args = format!(r#"args = ["--backend", "replay", "{}""#, file.display());
+    if fast {
+        args += r#", "--fast""#;
+    }
+    args += "]";
+    let cfg = config_with(dir, &[(HWIO_ARGS, &args)]);
+    let logs = dir.join("replayed");
+    // The replay ends with the recording; the duration only bounds a run that would not.
+    let j = run_stack(&cfg, &logs, "10m");
+    let log = read_log(&mcap_in(&logs), Completeness::Complete).expect("replay recording");
+    (j, log)
+}
+
+#[test]
+fn fast_replay_gives_bit_identical_commands() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (file, rec) = recording();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (j, rep) = replay(file, true, dir.path());
+    assert_eq!(j["ok"], true, "{j}");
+
+    let want: Vec<_> = rec.commands.iter().map(|c| decision(&c.msg)).collect();
+    let got: Vec<_> = rep.commands.iter().map(|c| decision(&c.msg)).collect();
+    assert!(want.len() > 150, "{} recorded commands", want.len());
+    assert_eq!(
+        got.len(),
+        want.len(),
+        "one replayed command per recorded one"
+    );
+    for (g, w) in got.iter().zip(&want) {
+        assert_eq!(g, w, "replayed command differs from the recording");
+    }
+    // The replayed frames are the recorded ones from infer's first answer on, bits and stamps.
+    let first = rec.commands[0].msg.seq;
+    let rec_frames: Vec<_> = rec
+        .frames
+        .iter()
+        .filter(|f| f.msg.seq >= first)
+        .map(|f| f.msg)
+        .collect();
+    let rep_frames: Vec<_> = rep.frames.iter().map(|f| f.msg).collect();
+    assert_eq!(rep_frames, rec_frames);
+    assert_eq!(j["cycles"].as_u64(), Some(rec_frames.len() as u64));
+}
+
+#[test]
+fn paced_replay_plays_every_recorded_frame() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (file, rec) = recording();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (j, rep) = replay(file, false, dir.path());
+    assert_eq!(j["ok"], true, "{j}");
+    let first = rec.commands[0].msg.seq;
+    let n = rec.frames.iter().filter(|f| f.msg.seq >= first).count();
+    assert_eq!(rep.frames.len(), n);
+    assert_eq!(j["cycles"].as_u64(), Some(n as u64));
+    assert!(rep.commands.len() as f64 > 0.9 * n as f64);
+}
+
+/// Runs `osl-hwio --backend replay FILE` alone and returns its exit code and stderr.
+fn hwio_replay(file: &Path) -> (Option<i32>, String) {
+    let out = Proc::start(
+        &bin("osl-hwio"),
+        &[
+            "--config",
+            osl_system_tests::repo_root()
+                .join("rt-config/sim.toml")
+                .to_str()
+                .expect("utf-8"),
+            "--prefix",
+            &unique_prefix("bad"),
+            "--backend",
+            "replay",
+            file.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("hwio exits");
+    (
+        out.status.code(),
+        String::from_utf8_lossy(&out.stderr).to_string(),
+    )
+}
+
+fn assert_refused(file: &Path, expect: &[&str]) {
+    let (code, err) = hwio_replay(file);
+    assert_eq!(code, Some(2), "{err}");
+    assert!(!err.contains("panicked"), "{err}");
+    assert!(
+        err.contains(&file.display().to_string()),
+        "names the file: {err}"
+    );
+    for e in expect {
+        assert!(err.contains(e), "{e:?} not in: {err}");
+    }
+}
+
+#[test]
+fn truncated_or_damaged_recordings_are_refused_with_the_offset() {
+    let (file, _) = recording();
+    let bytes = std::fs::read(file).expect("recording");
+    let dir = tempfile::tempdir().expect("tempdir");
+
+    let cut = dir.path().join("truncated.mcap");
+    std::fs::write(&cut, &bytes[..bytes.len() / 2]).expect("write");
+    assert_refused(&cut, &["at byte offset", "truncated"]);
+
+    // Flip bytes in the middle of the data (inside a compressed chunk).
+    let mut bad = bytes.clone();
+    let mid = bad.len() / 3;
+    for b in &mut bad[mid..mid + 64] {
+        *b ^= 0x5a;
+    }
+    let damaged = dir.path().join("damaged.mcap");
+    std::fs::write(&damaged, &bad).expect("write");
+    assert_refused(&damaged, &["at byte offset"]);
+
+    let text = dir.path().join("notes.mcap");
+    std::fs::write(&text, "not a recording").expect("write");
+    assert_refused(&text, &["at byte offset 0", "not an MCAP file"]);
+
+    let missing = dir.path().join("missing.mcap");
+    assert_refused(&missing, &["cannot read the file"]);
+}
