@@ -282,8 +282,11 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
     let mut last_status = osl_rt::now_ns();
     while !osl_rt::signals::stop_requested() {
         let _ = subs.frames.wait_until(osl_rt::now_ns() + 10_000_000);
+        let t0 = osl_rt::now_ns();
         subs.drain(|m| rx_side.take(m));
         let now = osl_rt::now_ns();
+        // The receiving side's own work per wake-up (what osl-top shows as its cycle time).
+        status.record_cycle_ns(now - t0);
         if now - last_status >= 100_000_000 {
             let f = &rx_side.stats[Channel::Frame as usize];
             status.set_counters(
