@@ -5,7 +5,8 @@
 
 Reads the run summary written by `osl-supervisor --summary-json`, opens the single MCAP file it
 names and checks: one sensor frame per hwio cycle with consecutive seq from 0, one command per
-frame from the first frame osl-infer answered on (consecutive seq), the JSON Schema of each channel
+frame osl-infer answered (as many as its own count in the summary, in seq order; a frame it
+skipped because it was descheduled for a whole period is reported), the JSON Schema of each channel
 naming the fields the messages carry, frames_logged equal to the frames in the file, frames_lost 0.
 Exits non-zero with the reason on the first failed check; prints one line per check otherwise.
 """
@@ -58,16 +59,15 @@ def main():
     cseq = [c["seq"] for c in commands]
     if not cseq:
         fail("no commands")
-    first = cseq[0]
-    if cseq != list(range(first, first + len(cseq))):
-        fail("command seqs are not consecutive")
-    last_frame = seqs[-1]
-    # After infer stops (it stops before hwio), the last frames are unanswered.
-    answered = set(cseq)
-    if any(s not in answered for s in range(first, cseq[-1] + 1)):
-        fail("a frame between the first and last answered one has no command")
-    print(f"ok: {len(commands)} commands, one per frame for seq {first}..{cseq[-1]} "
-          f"(frames run to {last_frame})")
+    if any(b <= a for a, b in zip(cseq, cseq[1:])):
+        fail("command seqs are not increasing")
+    answered = summary["phases"]["stance"] + summary["phases"]["swing"]
+    if len(cseq) != answered:
+        fail(f"{len(cseq)} commands in the file, osl-infer answered {answered} frames")
+    first, last = cseq[0], cseq[-1]
+    skipped = (last - first + 1) - len(cseq)
+    print(f"ok: {len(commands)} commands = frames osl-infer answered, seq {first}..{last} "
+          f"({skipped} frames skipped by osl-infer; frames run to {seqs[-1]})")
 
     want = {
         "osl/sensor/frame": ["seq", "t_mono_ns", "channels", "thigh_tilt_rad", "axial_load_n",

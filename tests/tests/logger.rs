@@ -1,6 +1,6 @@
 //! The logger in a real stack: every frame and command of a run is in one complete MCAP file with
 //! consecutive seq, the summary counts them, files rotate by age, and a logger killed mid-run
-//! leaves a file readable up to its last completed chunk.
+//! leaves a file readable up to its last completed chunk (by the reader and the CSV converter).
 
 use std::path::{Path, PathBuf};
 use std::sync::Mutex;
@@ -48,7 +48,8 @@ fn assert_consecutive(what: &str, seqs: &[u64]) {
     }
 }
 
-/// Frames from 0 on without a gap, and one command per frame from infer's first answer to its last.
+/// Frames from 0 on without a gap; commands in order (infer itself may skip a frame when it is
+/// descheduled for a whole period, so the command count is checked against infer's own count).
 fn assert_lossless(log: &Log) {
     let f: Vec<u64> = log.frames.iter().map(|m| m.msg.seq).collect();
     assert_eq!(
@@ -57,13 +58,15 @@ fn assert_lossless(log: &Log) {
     );
     assert_consecutive("frames", &f);
     let c: Vec<u64> = log.commands.iter().map(|m| m.msg.seq).collect();
-    assert_consecutive("commands", &c);
-    assert!(
-        c.len() as f64 > 0.9 * f.len() as f64,
-        "{} commands for {} frames",
-        c.len(),
-        f.len()
-    );
+    assert!(c.windows(2).all(|w| w[1] > w[0]), "commands in seq order");
+    assert!(!c.is_empty(), "no commands");
+}
+
+/// Every command infer published (its answered ticks, `phases` in the summary) is in the log.
+fn assert_every_command_logged(log: &Log, summary: &serde_json::Value) {
+    let answered = summary["phases"]["stance"].as_u64().expect("stance")
+        + summary["phases"]["swing"].as_u64().expect("swing");
+    assert_eq!(log.commands.len() as u64, answered, "{summary}");
 }
 
 #[test]
@@ -104,6 +107,7 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
     );
     let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
     assert_lossless(&log);
+    assert_every_command_logged(&log, &j);
     assert_eq!(j["frames_lost"], 0, "{j}");
     assert_eq!(j["frames_logged"].as_u64(), Some(log.frames.len() as u64));
     // hwio also runs while STANDBY, so there are a few more frames than active cycles.
@@ -163,9 +167,20 @@ fn files_rotate_by_age_without_losing_a_frame() {
         )],
     );
     let prefix = unique_prefix("rot");
-    let out = supervisor(&cfg, &prefix, &logs, &["--duration", "2s"])
-        .wait_timeout(Duration::from_secs(60))
-        .expect("the timed run ends");
+    let summary = dir.path().join("run.json");
+    let out = supervisor(
+        &cfg,
+        &prefix,
+        &logs,
+        &[
+            "--duration",
+            "2s",
+            "--summary-json",
+            summary.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(60))
+    .expect("the timed run ends");
     assert!(
         out.status.success(),
         "{}",
@@ -182,6 +197,11 @@ fn files_rotate_by_age_without_losing_a_frame() {
         all.commands.extend(l.commands);
     }
     assert_lossless(&all);
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    assert_every_command_logged(&all, &j);
+    assert_eq!(j["frames_lost"], 0, "{j}");
+    assert_eq!(j["frames_logged"].as_u64(), Some(all.frames.len() as u64));
 }
 
 #[test]
@@ -229,4 +249,60 @@ fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
         log.frames.len()
     );
     assert_lossless(&log);
+
+    // The CSV converter takes the readable part, warns with the offset, and keeps every frame.
+    let csv = dir.path().join("csv");
+    let out = Proc::start(
+        &bin("osl-mcap-csv"),
+        &[
+            file.to_str().expect("utf-8"),
+            "--out",
+            csv.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("converter ends");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(out.status.success(), "{err}");
+    assert!(
+        err.contains("warning") && err.contains("byte offset"),
+        "{err}"
+    );
+    let text = std::fs::read_to_string(csv.join("sensor_frame.csv")).expect("frames csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    for col in [
+        "log_time_ns",
+        "seq",
+        "channels.knee_pos",
+        "truth.mode",
+        "axial_load_n",
+    ] {
+        assert!(header.contains(&col), "no column {col}: {header:?}");
+    }
+    let seq_col = header.iter().position(|c| *c == "seq").expect("seq");
+    let seqs: Vec<u64> = lines
+        .map(|l| {
+            l.split(',')
+                .nth(seq_col)
+                .expect("cell")
+                .parse()
+                .expect("seq")
+        })
+        .collect();
+    let want: Vec<u64> = log.frames.iter().map(|f| f.msg.seq).collect();
+    assert_eq!(seqs, want, "one CSV row per recovered frame, in order");
+    // --strict refuses the same file.
+    let out = Proc::start(
+        &bin("osl-mcap-csv"),
+        &[
+            "--strict",
+            file.to_str().expect("utf-8"),
+            "--out",
+            csv.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("converter ends");
+    assert_eq!(out.status.code(), Some(2));
 }

@@ -99,7 +99,7 @@ fn decision(c: &ActuatorCommand) -> (u64, JointBits, JointBits, u8, u8) {
 fn replay(file: &Path, fast: bool, dir: &Path) -> (serde_json::Value, Log) {
     let mut args = format!(r#"args = ["--backend", "replay", "{}""#, file.display());
     if fast {
-        args += r#", "--fast""#;
+        args += r#", "--fast", "--answered-only""#;
     }
     args += "]";
     let cfg = config_with(dir, &[(HWIO_ARGS, &args)]);
@@ -129,12 +129,13 @@ fn fast_replay_gives_bit_identical_commands() {
     for (g, w) in got.iter().zip(&want) {
         assert_eq!(g, w, "replayed command differs from the recording");
     }
-    // The replayed frames are the recorded ones from infer's first answer on, bits and stamps.
-    let first = rec.commands[0].msg.seq;
+    // The replayed frames are the recorded ones infer answered, bits and stamps.
+    let answered: std::collections::BTreeSet<u64> =
+        rec.commands.iter().map(|c| c.msg.seq).collect();
     let rec_frames: Vec<_> = rec
         .frames
         .iter()
-        .filter(|f| f.msg.seq >= first)
+        .filter(|f| answered.contains(&f.msg.seq))
         .map(|f| f.msg)
         .collect();
     let rep_frames: Vec<_> = rep.frames.iter().map(|f| f.msg).collect();
@@ -153,7 +154,13 @@ fn paced_replay_plays_every_recorded_frame() {
     let n = rec.frames.iter().filter(|f| f.msg.seq >= first).count();
     assert_eq!(rep.frames.len(), n);
     assert_eq!(j["cycles"].as_u64(), Some(n as u64));
-    assert!(rep.commands.len() as f64 > 0.9 * n as f64);
+    let answered = j["phases"]["stance"].as_u64().expect("stance")
+        + j["phases"]["swing"].as_u64().expect("swing");
+    assert_eq!(
+        rep.commands.len() as u64,
+        answered,
+        "every replayed answer is recorded"
+    );
 }
 
 /// Runs `osl-hwio --backend replay FILE` alone and returns its exit code and stderr.

@@ -404,6 +404,8 @@ pub struct BackendArgs {
     pub replay_file: Option<std::path::PathBuf>,
     /// Replay as fast as the stack answers instead of at the configured period.
     pub fast: bool,
+    /// Replay only the frames the recorded policy answered.
+    pub answered_only: bool,
 }
 
 /// The whole process: set up, run until `cycles` active cycles, the end of a replay or SIGTERM,
@@ -425,7 +427,7 @@ pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> any
                     "--backend replay needs the recording: osl-hwio --backend replay FILE"
                 );
             };
-            let b = replay_backend::ReplayBackend::load(file, backend.fast)?;
+            let b = replay_backend::ReplayBackend::load(file, backend.fast, backend.answered_only)?;
             run_with(args, &cfg, &prefix, b, cycles)
         }
     }

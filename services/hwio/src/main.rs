@@ -29,6 +29,9 @@ struct Cli {
     /// Replay as fast as the stack answers instead of at the configured period.
     #[arg(long)]
     fast: bool,
+    /// Replay only the frames the recorded policy answered (reproduces its input sequence).
+    #[arg(long)]
+    answered_only: bool,
     /// Stop after this many cycles of the ACTIVE state (a timed run); runs until SIGTERM without.
     #[arg(long)]
     cycles: Option<u64>,
@@ -41,6 +44,7 @@ fn main() -> std::process::ExitCode {
         kind: cli.backend,
         replay_file: cli.replay_file,
         fast: cli.fast,
+        answered_only: cli.answered_only,
     };
     match osl_hwio::run(&cli.common, &backend, cli.cycles) {
         Ok(()) => std::process::ExitCode::SUCCESS,

@@ -6,7 +6,10 @@
 //!   deadline bookkeeping uses its clock, not these stamps.
 //! * Playback starts with the first frame the recorded policy answered, and only once the
 //!   supervisor has armed the stack (so osl-infer is connected and sees that frame first, as it
-//!   did in the recording); frames the policy never saw would change its state.
+//!   did in the recording); frames the policy never saw would change its state. With
+//!   `--answered-only` the frames the recorded policy skipped later on (descheduled for a whole
+//!   period, it answers only the newest frame) are left out as well, so the policy gets exactly
+//!   its recorded input sequence.
 //! * Paced at the configured period, or with `--fast` as fast as the stack answers: each frame
 //!   then waits (up to [`FAST_COMMAND_WAIT_NS`]) for its command before the next is sent, so no
 //!   frame is skipped by a policy that is momentarily slower than the replay.
@@ -37,7 +40,7 @@ pub struct ReplayBackend {
 impl ReplayBackend {
     /// Loads `file`; refuses a truncated or damaged file (naming the byte offset) and a file
     /// without sensor frames.
-    pub fn load(file: &Path, fast: bool) -> anyhow::Result<Self> {
+    pub fn load(file: &Path, fast: bool, answered_only: bool) -> anyhow::Result<Self> {
         let log = read_log(file, Completeness::Complete)
             .with_context(|| format!("cannot replay {}", file.display()))?;
         if log.frames.is_empty() {
@@ -51,13 +54,26 @@ impl ReplayBackend {
         let start = first_answered
             .and_then(|s| log.frames.iter().position(|f| f.msg.seq == s))
             .unwrap_or(0);
+        let answered: std::collections::BTreeSet<u64> =
+            log.commands.iter().map(|c| c.msg.seq).collect();
+        let frames: Vec<SensorFrame> = log.frames[start..]
+            .iter()
+            .map(|f| f.msg)
+            .filter(|f| !answered_only || answered.contains(&f.seq))
+            .collect();
+        if frames.is_empty() {
+            bail!(
+                "cannot replay {}: none of its frames was answered by the recorded policy",
+                file.display()
+            );
+        }
         Ok(ReplayBackend {
             file: file.to_path_buf(),
-            frames: log.frames[start..].iter().map(|f| f.msg).collect(),
+            skipped_unanswered: frames_in_file - frames.len(),
+            frames,
             next: 0,
             fast,
             frames_in_file,
-            skipped_unanswered: start,
             actuated: 0,
         })
     }
@@ -81,7 +97,7 @@ impl Backend for ReplayBackend {
             "file": self.file,
             "fast": self.fast,
             "frames_in_file": self.frames_in_file,
-            "skipped_before_first_answer": self.skipped_unanswered,
+            "frames_left_out": self.skipped_unanswered,
             "frames_played": self.next.min(self.frames.len()),
             "cycles_actuated": self.actuated,
         })

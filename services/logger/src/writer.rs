@@ -66,8 +66,11 @@ impl RotatingWriter {
     pub fn new(dir: &Path, prefix: &str, rotation: Rotation) -> anyhow::Result<Self> {
         std::fs::create_dir_all(dir)
             .with_context(|| format!("creating the log directory {}", dir.display()))?;
+        // Absolute, so the file names in reports and the run summary work from any directory.
+        let dir = std::path::absolute(dir)
+            .with_context(|| format!("resolving the log directory {}", dir.display()))?;
         Ok(RotatingWriter {
-            dir: dir.to_path_buf(),
+            dir,
             prefix: prefix.to_string(),
             started: utc_stamp(SystemTime::now()),
             rotation,
