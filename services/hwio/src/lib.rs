@@ -13,6 +13,7 @@ use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
+pub mod can_backend;
 pub mod replay_backend;
 pub mod sim_backend;
 
@@ -23,6 +24,8 @@ pub enum BackendKind {
     Sim,
     /// Sensor frames of an MCAP recording (`--backend replay FILE`).
     Replay,
+    /// The real leg: AK actuators on SocketCAN, encoders and load cell on Linux I²C (`[hw]`).
+    Can,
 }
 
 /// The sensor/actuator side of hwio. Implementations must not allocate in `sense` or `actuate`.
@@ -54,6 +57,15 @@ pub trait Backend {
     }
     /// Whether the backend has nothing more to deliver (end of a recording): the run ends.
     fn finished(&self) -> bool {
+        false
+    }
+    /// Hardware fault bits (`osl_msgs::hw_fault`) for the status topic; 0 when healthy.
+    fn hw_fault(&self) -> u8 {
+        0
+    }
+    /// True while the backend holds policy commands off (after a bus fault, until the supervisor
+    /// re-arms); given the supervisor's latest state each cycle.
+    fn policy_blocked(&mut self, _supervisor: SystemState) -> bool {
         false
     }
 }
@@ -311,7 +323,7 @@ impl<B: Backend> Hwio<B> {
         // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
         // a command seen late (even because hwio itself was preempted) acts on a stale frame.
         let on_time = accepted_ns <= deadline;
-        let armed = self.armed(accepted_ns);
+        let armed = self.armed(accepted_ns) && !self.backend.policy_blocked(self.sup_state);
         let out = self.gate.decide(&self.frame, cmd.as_ref(), on_time, armed);
         if armed {
             self.counters.cycles_active += 1;
@@ -348,6 +360,7 @@ impl<B: Backend> Hwio<B> {
                 self.counters.deadline_misses,
                 seq,
             );
+            self.status.set_hw_fault(self.backend.hw_fault());
             self.status.publish(RunState::Ready);
         }
         CycleOutcome {
@@ -428,6 +441,11 @@ pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> any
                 );
             };
             let b = replay_backend::ReplayBackend::load(file, backend.fast, backend.answered_only)?;
+            run_with(args, &cfg, &prefix, b, cycles)
+        }
+        BackendKind::Can => {
+            let b = can_backend::CanBackend::open(&cfg, &args.config)
+                .context("starting the CAN backend")?;
             run_with(args, &cfg, &prefix, b, cycles)
         }
     }

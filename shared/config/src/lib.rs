@@ -14,6 +14,8 @@ pub use osl_control::impedance::ImpedanceParams;
 pub use osl_control::tcn_law::TcnLawParams;
 use osl_control::tcn_law::phase::PhaseThresholds;
 
+pub mod hw;
+
 /// Why a configuration was refused.
 #[derive(Debug, thiserror::Error)]
 pub enum ConfigError {
@@ -266,6 +268,9 @@ pub struct RtConfig {
     /// `[[process]]`: the process table.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessCfg>,
+    /// `[hw]`: the real leg's devices (only for `osl-hwio --backend can`).
+    #[serde(default)]
+    pub hw: Option<hw::HwCfg>,
 }
 
 struct Checker<'a> {
@@ -450,6 +455,9 @@ impl RtConfig {
             allowed: e.allowed.clone(),
         })?;
         self.tcn_law.validate().map_err(to_range)?;
+        if let Some(h) = &self.hw {
+            h.validate(&c)?;
+        }
         if self.processes.is_empty() {
             return Err(c.fail("process", "an empty table", "at least one [[process]]"));
         }

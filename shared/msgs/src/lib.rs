@@ -535,8 +535,29 @@ pub struct ServiceStatus {
     pub kind: u8,
     /// [`RunState`] as u8.
     pub state: u8,
+    /// hwio: hardware fault bits ([`hw_fault`]); 0 when healthy (and always 0 on the simulator).
+    pub hw_fault: u8,
     /// Reserved, zero.
-    pub _reserved: [u8; 6],
+    pub _reserved: [u8; 5],
+}
+
+/// Bits of [`ServiceStatus::hw_fault`]: what hwio's hardware backend reports. Any bit set means
+/// the backend has stopped (or never started) applying commands to the affected actuators; the
+/// supervisor should latch SAFE and re-arm only after the bits clear.
+pub mod hw_fault {
+    /// The CAN bus is bus-off or down: no command reaches any actuator.
+    pub const BUS: u8 = 1 << 0;
+    /// The knee actuator reports an error code or its feedback is stale.
+    pub const KNEE_ACTUATOR: u8 = 1 << 1;
+    /// The ankle actuator reports an error code or its feedback is stale.
+    pub const ANKLE_ACTUATOR: u8 = 1 << 2;
+    /// A joint encoder is not responding or invalid.
+    pub const ENCODER: u8 = 1 << 3;
+    /// The load cell is not responding, saturated or has a broken wire.
+    pub const LOADCELL: u8 = 1 << 4;
+    /// The bus came back; commands stay held off until the supervisor re-arms (leaves ACTIVE and
+    /// enters it again).
+    pub const AWAITING_REARM: u8 = 1 << 5;
 }
 
 /// System state decided by the supervisor.

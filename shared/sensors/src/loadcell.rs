@@ -230,6 +230,17 @@ impl<D: I2cDevice> Loadcell<D> {
         self.fails.total
     }
 
+    /// One raw read for a start-up check: neither part of the zero nor of the rail tracking.
+    pub fn probe(&mut self) -> Result<[u16; 6], SensorError> {
+        let mut b = [0u8; 12];
+        let len = self.cfg.format.read_len();
+        self.dev
+            .read_block(strain_amp::REG_CH1_H, &mut b[..len])
+            .map_err(SensorError::Io)?;
+        strain_amp::unpack(self.cfg.format, &b[..len])
+            .ok_or(SensorError::Invalid("short amplifier read"))
+    }
+
     /// Calibrated wrench in the leg's frame, before zero subtraction.
     pub fn wrench_of(&self, counts: &[u16; 6]) -> [f32; 6] {
         let mut mvv = [0f32; 6];

@@ -174,6 +174,11 @@ impl StatusReporter {
         self.status.last_seq = last_seq;
     }
 
+    /// Sets the hardware fault bits (`osl_msgs::hw_fault`) that go out with the next status.
+    pub fn set_hw_fault(&mut self, bits: u8) {
+        self.status.hw_fault = bits;
+    }
+
     /// Publishes the status in `state` and starts a new statistics window. Errors are counted by
     /// the caller's absence on the bus, not propagated: status is telemetry, never a reason to stop
     /// the control loop.

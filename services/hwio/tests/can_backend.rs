@@ -1,0 +1,358 @@
+//! The CAN backend on the in-memory bus and register files, in front of simulated AK drives
+//! (`osl-ak-sim`'s `LegNode`): frames and validity bits, commands on the wire byte for byte, bus
+//! faults (bus-off, interface down) → commands stop → recovery → re-arm, actuator error codes,
+//! load-cell zeroing and broken wire, and the start-up refusal when a device does not answer.
+//! The same backend on the kernel's SocketCAN and i2c-stub runs in the VM (`tests/vm/run.sh`).
+
+use std::path::Path;
+
+use osl_ak_sim::LegNode;
+use osl_can::ak::servo;
+use osl_can::frame::class;
+use osl_can::mem::{MemBus, MemHub};
+use osl_can::{CanFrame, ErrorFrame};
+use osl_config::RtConfig;
+use osl_config::hw::{ActuatorMode, HwCfg};
+use osl_hwio::Backend;
+use osl_hwio::can_backend::CanBackend;
+use osl_msgs::{JointCommand, SensorFrame, SystemState, hw_fault, valid};
+use osl_sensors::as5048b::{self, diag};
+use osl_sensors::i2c::MemI2c;
+use osl_sensors::loadcell::Calibration;
+use osl_sensors::strain_amp::{self, MID};
+
+fn hw(mode: ActuatorMode) -> HwCfg {
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-hw.toml");
+    let mut h = RtConfig::load(&p).expect("osl-hw.toml").hw.expect("[hw]");
+    h.can.mode = mode;
+    h.can.recover_after_ms = 0.0;
+    h.can.probe_every_ms = 10.0;
+    h.can.startup_timeout_ms = 100.0;
+    h.loadcell.zero_samples = 3;
+    h
+}
+
+fn calibration() -> Calibration {
+    let t = "model = \"t\"\nserial = \"t\"\nexample = true\nmatrix = [[10,0,0,0,0,0],\
+        [0,10,0,0,0,0],[0,0,-1000,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]]\n";
+    Calibration::parse(t, Path::new("t.toml")).expect("valid")
+}
+
+struct Rig {
+    hub: MemHub,
+    node: LegNode<MemBus>,
+    be: CanBackend<MemBus, MemI2c>,
+    be_index: usize,
+    knee_enc: MemI2c,
+    amp: MemI2c,
+    frame: SensorFrame,
+}
+
+impl Rig {
+    fn new(mode: ActuatorMode) -> Rig {
+        let h = hw(mode);
+        let hub = MemHub::new();
+        let mut node = LegNode::new(&h, hub.endpoint(), 7);
+        // As after the start-up check's power-on (`check_devices`, tested on its own below).
+        for m in &mut node.motors {
+            m.enabled = true;
+        }
+        let bus = hub.endpoint();
+        let be_index = bus.index();
+        let (knee_enc, ankle_enc, amp) = (MemI2c::new(), MemI2c::new(), MemI2c::new());
+        knee_enc.set(
+            as5048b::REG_AGC,
+            &as5048b::registers(1000, 100, diag::OCF, 4000),
+        );
+        ankle_enc.set(
+            as5048b::REG_AGC,
+            &as5048b::registers(200, 100, diag::OCF, 4000),
+        );
+        amp.set(strain_amp::REG_CH1_H, &strain_amp::pack(&[MID; 6]));
+        let be = CanBackend::with_devices(
+            &h,
+            bus,
+            Some(knee_enc.clone()),
+            Some(ankle_enc),
+            amp.clone(),
+            calibration(),
+        )
+        .expect("backend");
+        Rig {
+            hub,
+            node,
+            be,
+            be_index,
+            knee_enc,
+            amp,
+            frame: SensorFrame::default(),
+        }
+    }
+
+    /// One 10 ms cycle: the drives upload feedback, hwio senses and actuates, the drives take the
+    /// commands. Returns the frames hwio put on the wire in this cycle.
+    fn cycle(&mut self, knee: JointCommand, ankle: JointCommand) -> Vec<CanFrame> {
+        let before = self.hub.wire_log().len();
+        self.node.step(0.01);
+        self.be.sense(&mut self.frame);
+        self.be.actuate(&knee, &ankle, 0.01);
+        self.node.poll();
+        self.hub.wire_log()[before..]
+            .iter()
+            .filter(|(i, _)| *i == self.be_index)
+            .map(|(_, f)| *f)
+            .collect()
+    }
+}
+
+/// The servo current frame for a joint torque, computed from the protocol tables by hand:
+/// I = τ / (Kt · 9 · 83/18), int32 big-endian mA, id (1 << 8) | can_id.
+fn expected_current_frame(can_id: u8, tau: f32) -> CanFrame {
+    let amps = tau / (0.115 * 9.0 * 4.611111);
+    let ma = (amps * 1000.0).round() as i32;
+    CanFrame::new_ext((1 << 8) | u32::from(can_id), &ma.to_be_bytes()).expect("fits")
+}
+
+#[test]
+fn servo_commands_on_the_wire_and_validity() {
+    let mut r = Rig::new(ActuatorMode::Servo);
+    let mut sent = vec![];
+    for k in 0..5 {
+        let tau = 5.0 + k as f32;
+        sent = r.cycle(JointCommand::torque(tau), JointCommand::torque(-2.0));
+        assert_eq!(
+            sent,
+            [
+                expected_current_frame(0x68, tau),
+                expected_current_frame(0x69, -2.0)
+            ]
+        );
+    }
+    assert_eq!(sent.len(), 2);
+    // Encoders and load cell (zeroed after 3 samples) valid, no IMU bits.
+    let v = r.frame.valid;
+    assert_eq!(
+        v & (valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::LOADCELL),
+        valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::LOADCELL,
+        "{v:#x}"
+    );
+    assert_eq!(
+        v & (valid::IMU_SHANK | valid::IMU_THIGH | valid::IMU_FOOT | valid::SIM_TRUTH),
+        0
+    );
+    assert!((r.frame.knee_pos() - as5048b::counts_to_rad(1000)).abs() < 1e-6);
+    assert_eq!(r.be.hw_fault(), 0);
+    // The drive applied what hwio sent: -2 Nm at the joint within one mA of quantisation.
+    assert!((r.node.motors[1].torque_nm + 2.0).abs() < 0.01);
+    // The impedance terms are evaluated on the sensed state in servo mode.
+    let theta = r.frame.knee_pos();
+    let sent = r.cycle(
+        JointCommand::impedance(theta + 0.1, 0.0, 100.0, 0.0, 1.0),
+        JointCommand::torque(0.0),
+    );
+    let (_, cmd) = servo::decode_command(&sent[0]).expect("current");
+    let servo::Command::Current(a) = cmd else {
+        panic!("{cmd:?}")
+    };
+    let tau = a * 0.115 * 41.5;
+    assert!((tau - 11.0).abs() < 0.3, "1 + 100 * 0.1 = 11 Nm, got {tau}");
+}
+
+#[test]
+fn bus_off_stops_commands_until_restart_and_rearm() {
+    let mut r = Rig::new(ActuatorMode::Servo);
+    let c = JointCommand::torque(3.0);
+    for _ in 0..3 {
+        r.cycle(c, c);
+    }
+    assert!(!r.be.policy_blocked(SystemState::Active));
+    r.hub.inject_error(ErrorFrame::from_raw(class::BUSOFF, &[]));
+    // The cycle that sees bus-off sends nothing but (rate-limited) power-on probes.
+    for _ in 0..5 {
+        let sent = r.cycle(c, c);
+        for f in &sent {
+            let (_, cmd) = servo::decode_command(f).expect("decodes");
+            assert_eq!(cmd, servo::Command::PowerOn, "only probes while bus-off");
+        }
+        assert_ne!(r.be.hw_fault() & hw_fault::BUS, 0);
+        assert!(r.be.policy_blocked(SystemState::Active));
+        std::thread::sleep(std::time::Duration::from_millis(3));
+    }
+    assert_eq!(r.be.counters.bus_faults, 1);
+    assert!(r.be.counters.suppressed_cycles >= 5);
+    // The controller restarts: zero torque while recovering, then the gated commands again, but
+    // policy stays blocked until the supervisor leaves ACTIVE and re-enters it.
+    r.hub
+        .inject_error(ErrorFrame::from_raw(class::RESTARTED, &[]));
+    let mut saw_zero = false;
+    for _ in 0..5 {
+        let sent = r.cycle(c, c);
+        if sent.first() == Some(&expected_current_frame(0x68, 0.0)) {
+            saw_zero = true;
+        }
+    }
+    assert!(saw_zero, "zero-torque commands during recovery");
+    assert_eq!(r.be.counters.recoveries, 1);
+    assert_eq!(r.cycle(c, c)[0], expected_current_frame(0x68, 3.0));
+    assert_eq!(r.be.hw_fault() & hw_fault::BUS, 0);
+    assert_ne!(r.be.hw_fault() & hw_fault::AWAITING_REARM, 0);
+    assert!(
+        r.be.policy_blocked(SystemState::Active),
+        "no silent return to policy control"
+    );
+    assert!(r.be.policy_blocked(SystemState::Standby));
+    assert!(
+        !r.be.policy_blocked(SystemState::Active),
+        "re-armed by the supervisor"
+    );
+    assert_eq!(r.be.hw_fault(), 0);
+}
+
+#[test]
+fn interface_down_is_a_bus_fault_with_probing_recovery() {
+    let mut r = Rig::new(ActuatorMode::Servo);
+    let c = JointCommand::torque(1.0);
+    r.cycle(c, c);
+    r.hub.set_down(true);
+    r.cycle(c, c); // the failing sends put the link down
+    assert_ne!(r.be.hw_fault() & hw_fault::BUS, 0);
+    for _ in 0..3 {
+        assert!(
+            r.cycle(c, c).is_empty(),
+            "a downed interface carries nothing"
+        );
+        std::thread::sleep(std::time::Duration::from_millis(11));
+    }
+    r.hub.set_down(false);
+    let mut back = false;
+    for _ in 0..20 {
+        std::thread::sleep(std::time::Duration::from_millis(11));
+        if r.cycle(c, c).first() == Some(&expected_current_frame(0x68, 1.0)) {
+            back = true;
+            break;
+        }
+    }
+    assert!(back, "commands resume after the link returns");
+    assert_eq!(r.be.counters.recoveries, 1);
+}
+
+#[test]
+fn actuator_error_code_gets_zero_torque() {
+    let mut r = Rig::new(ActuatorMode::Servo);
+    let c = JointCommand::torque(4.0);
+    r.cycle(c, c);
+    r.node.motors[0].fault_code = 6; // motor over-temperature
+    r.cycle(c, c);
+    let sent = r.cycle(c, c);
+    assert_eq!(
+        sent,
+        [
+            expected_current_frame(0x68, 0.0),
+            expected_current_frame(0x69, 4.0)
+        ]
+    );
+    assert_ne!(r.be.hw_fault() & hw_fault::KNEE_ACTUATOR, 0);
+    assert_eq!(r.be.hw_fault() & hw_fault::ANKLE_ACTUATOR, 0);
+    assert!(r.be.counters.actuator_fault_reports >= 1);
+}
+
+#[test]
+fn sensor_faults_clear_their_bits() {
+    let mut r = Rig::new(ActuatorMode::Servo);
+    let c = JointCommand::torque(0.0);
+    for _ in 0..4 {
+        r.cycle(c, c);
+    }
+    assert_ne!(r.frame.valid & valid::LOADCELL, 0);
+    // Encoder loses offset compensation: knee bit clears, the knee gets zero torque.
+    r.knee_enc.set(as5048b::REG_AGC + 1, &[0]);
+    let sent = r.cycle(JointCommand::torque(2.0), c);
+    assert_eq!(r.frame.valid & valid::KNEE_ENCODER, 0);
+    assert_ne!(r.be.hw_fault() & hw_fault::ENCODER, 0);
+    assert_eq!(sent[0], expected_current_frame(0x68, 0.0));
+    // A load-cell wire breaks: 5 samples at a rail.
+    r.amp.set(
+        strain_amp::REG_CH1_H,
+        &strain_amp::pack(&[MID, MID, MID, 0, MID, MID]),
+    );
+    for _ in 0..5 {
+        r.cycle(c, c);
+        assert_eq!(r.frame.valid & valid::LOADCELL, 0);
+    }
+    assert_ne!(r.be.hw_fault() & hw_fault::LOADCELL, 0);
+    r.amp
+        .set(strain_amp::REG_CH1_H, &strain_amp::pack(&[MID; 6]));
+    r.cycle(c, c);
+    assert_eq!(
+        r.frame.valid & valid::LOADCELL,
+        0,
+        "a broken wire stays latched"
+    );
+}
+
+#[test]
+fn mit_mode_maps_joint_impedance_across_the_belt() {
+    use osl_can::ak::mit;
+    let mut r = Rig::new(ActuatorMode::Mit);
+    let cmd = JointCommand::impedance(0.3, 0.5, 461.1111, 9.22222, 4.611111);
+    let mut sent = vec![];
+    for _ in 0..3 {
+        sent = r.cycle(cmd, JointCommand::torque(0.0));
+    }
+    let l = osl_can::ak::AK80_9.mit;
+    let (id, req) = mit::decode_request(&sent[0], &l).expect("decodes");
+    assert_eq!(id, 0x68);
+    let mit::Request::Command(m) = req else {
+        panic!("{req:?}")
+    };
+    let n = 4.611111f32;
+    // θ_m = nθ, ω_m = nω, k_m = k/n², b_m = b/n², τ_m = τ/n (one LSB of each field).
+    assert!((m.p - 0.3 * n).abs() < 1e-3, "{m:?}");
+    assert!((m.v - 0.5 * n).abs() < 0.03, "{m:?}");
+    assert!((m.kp - 461.1111 / (n * n)).abs() < 0.13, "{m:?}");
+    assert!((m.kd - 9.22222 / (n * n)).abs() < 0.002, "{m:?}");
+    assert!((m.t_ff - 1.0).abs() < 0.01, "{m:?}");
+    assert_ne!(r.frame.valid & valid::KNEE_ENCODER, 0);
+    assert_eq!(r.be.hw_fault(), 0);
+}
+
+#[test]
+fn start_refused_when_an_actuator_does_not_answer() {
+    let h = hw(ActuatorMode::Servo);
+    let hub = MemHub::new();
+    // Only a knee drive on the bus: the ankle id has nobody behind it.
+    let mut only_knee = h.clone();
+    only_knee.ankle.actuator.can_id = 0x70;
+    let node_bus = hub.endpoint();
+    let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
+    let s2 = stop.clone();
+    let t = std::thread::spawn(move || {
+        let mut node = LegNode::new(&only_knee, node_bus, 1);
+        while !s2.load(std::sync::atomic::Ordering::Relaxed) {
+            node.poll();
+            std::thread::sleep(std::time::Duration::from_millis(1));
+        }
+    });
+    let regs = || {
+        let m = MemI2c::new();
+        m.set(as5048b::REG_AGC, &as5048b::registers(0, 0, diag::OCF, 0));
+        m
+    };
+    let mut be = CanBackend::with_devices(
+        &h,
+        hub.endpoint(),
+        Some(regs()),
+        Some(regs()),
+        regs(),
+        calibration(),
+    )
+    .expect("backend");
+    let e = be.check_devices(&h).expect_err("ankle missing");
+    stop.store(true, std::sync::atomic::Ordering::Relaxed);
+    t.join().expect("node thread");
+    let msg = e.to_string();
+    assert!(
+        msg.contains("ankle actuator") && msg.contains("0x69") && msg.contains("did not answer"),
+        "{msg}"
+    );
+}

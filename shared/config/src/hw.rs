@@ -1,0 +1,240 @@
+//! `[hw]`: the devices of a real leg for `osl-hwio --backend can` (see `rt-config/osl-hw.toml`).
+//! Every device address, CAN id, transmission ratio and calibration file is named here; nothing
+//! defaults silently.
+
+use serde::{Deserialize, Serialize};
+
+use crate::{Checker, ConfigError};
+
+/// How the AK actuators are driven.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ActuatorMode {
+    /// Servo mode: current commands (joint torque through Kt and the transmission), the gate's
+    /// impedance terms evaluated by hwio each cycle.
+    Servo,
+    /// MIT mode: impedance evaluated by the drive itself at its own rate.
+    Mit,
+}
+
+/// `[hw.can]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CanBusCfg {
+    /// SocketCAN interface (`can0`; `vcan0` in the VM tests).
+    pub interface: String,
+    /// Bit rate the interface must be configured with (`ip link set can0 type can bitrate …`;
+    /// hwio does not configure the interface, that needs root).
+    pub bitrate: u32,
+    /// Actuator protocol mode.
+    pub mode: ActuatorMode,
+    /// Actuator feedback older than this is stale: the joint's reading is invalid.
+    pub feedback_timeout_ms: f64,
+    /// At start every actuator must answer within this, or hwio refuses to start.
+    pub startup_timeout_ms: f64,
+    /// While the bus is faulted, probe it this often (one power-on frame per actuator).
+    pub probe_every_ms: f64,
+    /// After the bus is usable again, every actuator must deliver fresh feedback for this long
+    /// before commands resume.
+    pub recover_after_ms: f64,
+}
+
+/// `[hw.<joint>.actuator]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActuatorCfg {
+    /// `"AK80-9"` or `"AK10-9"`.
+    pub model: String,
+    /// Controller id on the bus (CubeMars default 104 = 0x68).
+    pub can_id: u8,
+    /// Ratio between the actuator's output shaft and the joint (OSL belt 83/18; with the AK's
+    /// internal 9:1 the joint sees 41.5:1).
+    pub belt_ratio: f64,
+    /// Rotor-side q-axis torque constant, Nm/A, in the driver's current convention.
+    pub kt_nm_per_a: f64,
+    /// +1 or -1: joint direction per positive motor direction.
+    pub direction: i8,
+    /// Actuator output position (deg, servo feedback) at the joint's zero.
+    pub zero_deg: f64,
+    /// Command timeout configured on the drive itself (CubeMars tool; not settable over CAN).
+    /// Recorded here so the deployment states it; hwio cannot read it back.
+    pub drive_timeout_ms: f64,
+}
+
+/// An I²C device's place.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EncoderHwCfg {
+    /// Adapter: a device file (`/dev/i2c-2`) or `name:<sysfs adapter name>`.
+    pub bus: String,
+    /// 7-bit address (AS5048B: 0x40–0x43).
+    pub address: u8,
+    /// Chip angle (rad) at the joint's zero.
+    pub zero_rad: f64,
+    /// +1 or -1.
+    pub direction: i8,
+}
+
+/// `[hw.<joint>]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct JointHwCfg {
+    /// The CAN actuator.
+    pub actuator: ActuatorCfg,
+    /// The joint encoder; without one the joint angle comes from the actuator's feedback.
+    pub encoder: Option<EncoderHwCfg>,
+}
+
+/// `[hw.loadcell]`: SRI cell through the Dephy strain amplifier.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct LoadcellHwCfg {
+    /// Adapter (as for encoders).
+    pub bus: String,
+    /// Amplifier address (0x66).
+    pub address: u8,
+    /// The unit's calibration sheet (TOML), relative to this config file's directory.
+    pub calibration_file: String,
+    /// Amplifier gain.
+    pub gain: f64,
+    /// `"packed12"` (current firmware) or `"legacy16"`.
+    pub format: String,
+    /// Samples averaged for the zero at start-up (leg unloaded).
+    pub zero_samples: u32,
+    /// Consecutive samples at a rail that make a broken wire.
+    pub broken_wire_samples: u32,
+    /// Accept a calibration file marked `example = true` (only for the VM tests).
+    #[serde(default)]
+    pub allow_example_calibration: bool,
+}
+
+/// `[hw]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct HwCfg {
+    /// The CAN bus.
+    pub can: CanBusCfg,
+    /// Knee devices.
+    pub knee: JointHwCfg,
+    /// Ankle devices.
+    pub ankle: JointHwCfg,
+    /// The load cell.
+    pub loadcell: LoadcellHwCfg,
+    /// Consecutive failed I²C transfers before a device counts as not responding.
+    pub i2c_fail_limit: u32,
+}
+
+/// Actuator models the CAN backend knows.
+pub const AK_MODELS: [&str; 2] = ["AK80-9", "AK10-9"];
+
+impl HwCfg {
+    pub(crate) fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let b = &self.can;
+        if b.interface.is_empty() || b.interface.len() > 15 {
+            return Err(c.fail(
+                "hw.can.interface",
+                format!("{:?}", b.interface),
+                "1 to 15 characters (a Linux interface name)",
+            ));
+        }
+        if ![125_000, 250_000, 500_000, 1_000_000].contains(&b.bitrate) {
+            return Err(c.fail(
+                "hw.can.bitrate",
+                b.bitrate,
+                "125000, 250000, 500000 or 1000000",
+            ));
+        }
+        c.range(
+            "hw.can.feedback_timeout_ms",
+            b.feedback_timeout_ms,
+            5.0,
+            500.0,
+        )?;
+        c.range(
+            "hw.can.startup_timeout_ms",
+            b.startup_timeout_ms,
+            10.0,
+            10_000.0,
+        )?;
+        c.range("hw.can.probe_every_ms", b.probe_every_ms, 10.0, 5_000.0)?;
+        c.range("hw.can.recover_after_ms", b.recover_after_ms, 0.0, 10_000.0)?;
+        for (j, cfg) in [("knee", &self.knee), ("ankle", &self.ankle)] {
+            let a = &cfg.actuator;
+            let k = |f: &str| format!("hw.{j}.actuator.{f}");
+            if !AK_MODELS.contains(&a.model.as_str()) {
+                return Err(c.fail(&k("model"), format!("{:?}", a.model), AK_MODELS.join(" | ")));
+            }
+            c.range(&k("belt_ratio"), a.belt_ratio, 0.1, 50.0)?;
+            c.range(&k("kt_nm_per_a"), a.kt_nm_per_a, 0.01, 2.0)?;
+            if a.direction != 1 && a.direction != -1 {
+                return Err(c.fail(&k("direction"), a.direction, "1 or -1"));
+            }
+            c.range(&k("zero_deg"), a.zero_deg, -3200.0, 3200.0)?;
+            c.range(&k("drive_timeout_ms"), a.drive_timeout_ms, 1.0, 1000.0)?;
+            if let Some(e) = &cfg.encoder {
+                let k = |f: &str| format!("hw.{j}.encoder.{f}");
+                check_bus(c, &k("bus"), &e.bus)?;
+                if !(0x40..=0x43).contains(&e.address) {
+                    return Err(c.fail(&k("address"), e.address, "0x40 ..= 0x43 (AS5048B)"));
+                }
+                c.range(&k("zero_rad"), e.zero_rad, -3.15, 3.15)?;
+                if e.direction != 1 && e.direction != -1 {
+                    return Err(c.fail(&k("direction"), e.direction, "1 or -1"));
+                }
+            }
+        }
+        if self.knee.actuator.can_id == self.ankle.actuator.can_id {
+            return Err(c.fail(
+                "hw.ankle.actuator.can_id",
+                self.ankle.actuator.can_id,
+                "different from hw.knee.actuator.can_id",
+            ));
+        }
+        let l = &self.loadcell;
+        check_bus(c, "hw.loadcell.bus", &l.bus)?;
+        if l.address > 0x77 || l.address < 0x08 {
+            return Err(c.fail("hw.loadcell.address", l.address, "0x08 ..= 0x77"));
+        }
+        if l.calibration_file.is_empty() {
+            return Err(c.fail("hw.loadcell.calibration_file", "\"\"", "a file name"));
+        }
+        c.range("hw.loadcell.gain", l.gain, 1.0, 10_000.0)?;
+        if l.format != "packed12" && l.format != "legacy16" {
+            return Err(c.fail(
+                "hw.loadcell.format",
+                format!("{:?}", l.format),
+                "packed12 | legacy16",
+            ));
+        }
+        c.range(
+            "hw.loadcell.zero_samples",
+            f64::from(l.zero_samples),
+            1.0,
+            10_000.0,
+        )?;
+        c.range(
+            "hw.loadcell.broken_wire_samples",
+            f64::from(l.broken_wire_samples),
+            1.0,
+            1000.0,
+        )?;
+        c.range(
+            "hw.i2c_fail_limit",
+            f64::from(self.i2c_fail_limit),
+            1.0,
+            100.0,
+        )
+    }
+}
+
+fn check_bus(c: &Checker<'_>, key: &str, bus: &str) -> Result<(), ConfigError> {
+    if bus.starts_with("/dev/") || bus.strip_prefix("name:").is_some_and(|n| !n.is_empty()) {
+        Ok(())
+    } else {
+        Err(c.fail(
+            key,
+            format!("{bus:?}"),
+            "\"/dev/i2c-N\" or \"name:<adapter name>\"",
+        ))
+    }
+}
