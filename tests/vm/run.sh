@@ -78,13 +78,15 @@ MODS=$KDIR/lib/modules/$KVER/kernel
 say "building test binaries"
 cargo build --release --workspace --bins -q
 test_exes() { # $1 = package, $2 = test target
+  # First visibly (compile errors show), then for the executable's path.
+  cargo test --release -p "$1" --test "$2" --no-run -q >&2 || return 1
   cargo test --release -p "$1" --test "$2" --no-run --message-format=json -q 2>/dev/null \
     | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p'
 }
 VM_TESTS=()
-for spec in "osl-can vcan" "osl-sensors i2c_stub"; do
+for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm"; do
   set -- $spec
-  exe=$(test_exes "$1" "$2")
+  exe=$(test_exes "$1" "$2") || fail "building $1 --test $2"
   [ -n "$exe" ] || fail "no test executable for $1 --test $2"
   VM_TESTS+=("$2:$exe")
 done
@@ -111,8 +113,9 @@ copy_with_libs() { # $1 = binary, $2 = destination path inside the root
 for t in "${VM_TESTS[@]}"; do
   copy_with_libs "${t#*:}" "/t/deps/${t%%:*}"
 done
-for b in osl-hwio; do
-  [ -x "target/release/$b" ] && copy_with_libs "target/release/$b" "/t/$b"
+for b in osl-hwio osl-ak-sim; do
+  [ -x "target/release/$b" ] || fail "target/release/$b not built"
+  copy_with_libs "target/release/$b" "/t/$b"
 done
 {
   echo '#!/bin/sh'
@@ -126,7 +129,7 @@ done
   for t in "${VM_TESTS[@]}"; do
     n=${t%%:*}
     echo "echo \"=== vm test $n\""
-    echo "/t/deps/$n --ignored --test-threads=1 || rc=1"
+    echo "/t/deps/$n --ignored --test-threads=1 --nocapture || rc=1"
   done
   echo 'echo "OSL-VM-EXIT=$rc"'
   echo 'poweroff -f'

@@ -323,7 +323,10 @@ impl<B: Backend> Hwio<B> {
         // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
         // a command seen late (even because hwio itself was preempted) acts on a stale frame.
         let on_time = accepted_ns <= deadline;
-        let armed = self.armed(accepted_ns) && !self.backend.policy_blocked(self.sup_state);
+        let sup_armed = self.armed(accepted_ns);
+        // Asked every cycle (not only when armed): the backend must see the supervisor leave ACTIVE.
+        let blocked = self.backend.policy_blocked(self.sup_state);
+        let armed = sup_armed && !blocked;
         let out = self.gate.decide(&self.frame, cmd.as_ref(), on_time, armed);
         if armed {
             self.counters.cycles_active += 1;
