@@ -178,7 +178,8 @@ impl Ctx<'_> {
                                 cycle_max_us: r.cycle_max_us as f32,
                                 kind: r.kind,
                                 state: r.state,
-                                _reserved: [0; 6],
+                                hw_fault: r.hw_fault,
+                                _reserved: [0; 5],
                             },
                         });
                     }

@@ -354,6 +354,9 @@ pub struct StatusRec {
     pub kind: u8,
     /// `RunState` wire value.
     pub state: u8,
+    /// hwio's hardware fault bits (`osl_msgs::hw_fault`); absent in older recordings.
+    #[serde(default)]
+    pub hw_fault: u8,
 }
 
 impl From<&ServiceStatus> for StatusRec {
@@ -370,6 +373,7 @@ impl From<&ServiceStatus> for StatusRec {
             cycle_max_us: f64::from(s.cycle_max_us),
             kind: s.kind,
             state: s.state,
+            hw_fault: s.hw_fault,
         }
     }
 }

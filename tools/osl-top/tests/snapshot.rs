@@ -24,7 +24,8 @@ fn status(kind: ServiceKind, pid: u32, t_ms: u64, cycles: u64, misses: u64) -> S
         cycle_max_us: 120.0,
         kind: kind as u8,
         state: RunState::Ready as u8,
-        _reserved: [0; 6],
+        hw_fault: 0,
+        _reserved: [0; 5],
     }
 }
 
