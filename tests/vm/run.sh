@@ -84,7 +84,7 @@ test_exes() { # $1 = package, $2 = test target
     | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p'
 }
 VM_TESTS=()
-for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm"; do
+for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm" "osl-system-tests no_alloc_can"; do
   set -- $spec
   exe=$(test_exes "$1" "$2") || fail "building $1 --test $2"
   [ -n "$exe" ] || fail "no test executable for $1 --test $2"

@@ -1,0 +1,82 @@
+//! Random-input fuzzing of the I²C payload decoders (AS5048B register block, strain amplifier in
+//! both firmware layouts, and the load-cell driver's read path on a register file that returns
+//! random bytes): N executions each, outcomes counted. Not coverage-guided.
+//!
+//! `cargo run --release -p osl-sensors --example fuzz_payloads -- 10000000`
+
+use std::path::Path;
+
+use osl_sensors::as5048b;
+use osl_sensors::i2c::MemI2c;
+use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
+use osl_sensors::strain_amp::{self, Format};
+use osl_sensors::{SensorDevice, SensorError};
+use rand::{Rng, SeedableRng};
+
+fn main() {
+    let n: u64 = std::env::args()
+        .nth(1)
+        .and_then(|a| a.parse().ok())
+        .unwrap_or(1_000_000);
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x12C0_0006);
+    let cal = Calibration::parse(
+        "model = \"f\"\nserial = \"f\"\nmatrix = [[1,2,3,4,5,6],[6,5,4,3,2,1],[1,0,1,0,1,0],\
+         [0,1,0,1,0,1],[1,1,1,1,1,1],[-1,2,-3,4,-5,6]]\n",
+        Path::new("fuzz.toml"),
+    )
+    .expect("calibration");
+    let regs = MemI2c::new();
+    let mut lc = Loadcell::new(
+        regs.clone(),
+        LoadcellCfg {
+            calibration: cal,
+            gain: 125.0,
+            format: Format::Packed12,
+            axes: OSL_STANDARD_MOUNTING,
+            fail_limit: 5,
+            broken_wire_samples: 1_000_000_000,
+        },
+    );
+    lc.start_zeroing(1000);
+    let (mut enc_ok, mut enc_bad, mut amp_ok, mut lc_ok, mut lc_bad) =
+        (0u64, 0u64, 0u64, 0u64, 0u64);
+    let t0 = std::time::Instant::now();
+    for _ in 0..n {
+        let mut b = [0u8; 12];
+        rng.fill(&mut b);
+        match as5048b::decode(&[b[0], b[1], b[2], b[3], b[4], b[5]]) {
+            Ok(r) => {
+                assert!(r.angle < 16384);
+                enc_ok += 1;
+            }
+            Err(_) => enc_bad += 1,
+        }
+        let len = rng.random_range(0..=12usize);
+        for f in [Format::Packed12, Format::Legacy16] {
+            if let Some(ch) = strain_amp::unpack(f, &b[..len]) {
+                assert!(ch.iter().all(|c| *c <= strain_amp::FULL_SCALE));
+                amp_ok += 1;
+            }
+        }
+        regs.set(strain_amp::REG_CH1_H, &b[..10]);
+        match lc.read(0) {
+            Ok(r) => {
+                assert!(r.wrench.iter().all(|x| x.is_finite()));
+                lc_ok += 1;
+            }
+            Err(SensorError::Saturated(_) | SensorError::BrokenWire(_)) => lc_bad += 1,
+            Err(e) => panic!("unexpected {e}"),
+        }
+    }
+    println!(
+        "AS5048B block   {n} executions: {enc_ok} valid, {enc_bad} refused (OCF/COF), 0 panics"
+    );
+    println!(
+        "strain amp      {} executions (both layouts): {amp_ok} unpacked, rest too short, 0 panics",
+        2 * n
+    );
+    println!(
+        "load-cell read  {n} executions: {lc_ok} finite wrenches, {lc_bad} at a rail (counted), 0 panics"
+    );
+    println!("{:.1} s", t0.elapsed().as_secs_f64());
+}
