@@ -200,11 +200,16 @@ fn timed_run_writes_the_summary() {
     assert_eq!(again["cycles"], 100);
 }
 
-/// SIGKILL one process of a running stack, then check that the stack went down completely and
-/// that a fresh start on the same prefix runs normally.
+/// With restart policy `never`: SIGKILL one process of a running stack, then check that the stack
+/// went down completely and that a fresh start on the same prefix runs normally. (The shipped
+/// policy `permanent` restarts it instead, and a killed supervisor leaves hwio running: both in
+/// `fault_process.rs`.)
 fn kill_then_restart(victim: &str) {
     let dir = tempdir();
-    let cfg = sim_config();
+    let cfg = osl_system_tests::config_with(
+        dir.path(),
+        &[("restart = \"permanent\"", "restart = \"never\"")],
+    );
     let prefix = unique_prefix(&victim[4..8]);
     let sup = supervisor(&cfg, &prefix, &[]);
     let bus = Bus::open(&prefix, "test-observer").expect("bus");
@@ -213,15 +218,11 @@ fn kill_then_restart(victim: &str) {
         .expect("states");
     assert!(wait_active(&states), "stack never became ACTIVE");
     let nodes = osl_ipc::list_alive(&prefix).expect("nodes");
-    let pid = if victim == "osl-supervisor" {
-        sup.pid() as i32
-    } else {
-        nodes
-            .iter()
-            .find(|n| n.name == victim)
-            .expect("victim node")
-            .pid
-    };
+    let pid = nodes
+        .iter()
+        .find(|n| n.name == victim)
+        .expect("victim node")
+        .pid;
     let all: Vec<i32> = nodes
         .iter()
         .map(|n| n.pid)
@@ -234,11 +235,9 @@ fn kill_then_restart(victim: &str) {
     let out = sup
         .wait_timeout(Duration::from_secs(20))
         .expect("supervisor ends");
-    if victim != "osl-supervisor" {
-        assert!(!out.status.success(), "a crashed process fails the run");
-        let text = String::from_utf8_lossy(&out.stdout);
-        assert!(text.contains(victim) && text.contains("signal 9"), "{text}");
-    }
+    assert!(!out.status.success(), "a crashed process fails the run");
+    let text = String::from_utf8_lossy(&out.stdout);
+    assert!(text.contains(victim) && text.contains("signal 9"), "{text}");
     let gone = wait_for(Duration::from_secs(10), || {
         all.iter().all(|p| !pid_alive(*p as u32)).then_some(())
     });
@@ -260,11 +259,6 @@ fn restart_after_sigkill_of_hwio() {
 #[test]
 fn restart_after_sigkill_of_infer() {
     kill_then_restart("osl-infer");
-}
-
-#[test]
-fn restart_after_sigkill_of_supervisor() {
-    kill_then_restart("osl-supervisor");
 }
 
 #[test]

@@ -2,18 +2,21 @@
 
 use std::path::Path;
 
-use anyhow::Context;
+use anyhow::{Context, bail};
 use osl_config::RtConfig;
-use osl_control::gate::{Gate, JointLimits, SafeLaw, Verdict};
+use osl_control::gate::{Checks, Gate, JointLimits, SafeLaw, Verdict};
+use osl_control::plausibility::{FrozenDetector, SensorCheck, SensorLimits};
 use osl_ipc::{Bus, Publisher, Subscriber, Wake, topic};
 use osl_msgs::{
-    ActuatorCommand, JointCommand, RunState, SensorFrame, ServiceKind, SupervisorState, SystemState,
+    ActuatorCommand, CycleTrace, JointCommand, RunState, SensorFrame, ServiceKind, SupervisorState,
+    SystemState, valid,
 };
 use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
 pub mod can_backend;
+pub mod fault_hooks;
 pub mod replay_backend;
 pub mod sim_backend;
 
@@ -68,6 +71,10 @@ pub trait Backend {
     fn policy_blocked(&mut self, _supervisor: SystemState) -> bool {
         false
     }
+    /// True only for a simulated leg: fault hooks are refused on anything else.
+    fn is_simulated(&self) -> bool {
+        false
+    }
 }
 
 /// Counters of one hwio run (reported on exit).
@@ -79,8 +86,13 @@ pub struct HwioCounters {
     pub cycles_active: u64,
     /// Active cycles without a fresh command by the deadline (missing, for another frame, or late).
     pub deadline_misses: u64,
-    /// Active cycles whose command was refused for its content (not finite, unknown mode).
+    /// Active cycles whose command was refused for its content (not finite, unknown mode, beyond
+    /// the limits, frozen).
     pub invalid_commands: u64,
+    /// Cycles whose sensor frame was implausible (safe law on the last good state).
+    pub sensor_faults: u64,
+    /// Fault-injection requests acted on (always 0 unless `[faults] enabled`).
+    pub faults_injected: u64,
     /// Switches from a policy command to the safe law while active.
     pub safe_entries: u64,
     /// Clock deadlines skipped because a cycle overran.
@@ -156,9 +168,13 @@ pub struct Hwio<B: Backend> {
     frames: Publisher<SensorFrame>,
     commands: Subscriber<ActuatorCommand>,
     supervisor: Subscriber<SupervisorState>,
+    trace_pub: Publisher<CycleTrace>,
     status: StatusReporter,
     backend: B,
     gate: Gate,
+    frozen: FrozenDetector,
+    sensors: SensorCheck,
+    hooks: Option<fault_hooks::SensorHooks>,
     clock: PeriodicClock,
     period_s: f32,
     deadline_ns: u64,
@@ -197,6 +213,46 @@ fn limits(l: &osl_config::JointLimitsCfg) -> JointLimits {
     }
 }
 
+/// Cycles a policy command may stay bit-identical after a stance/swing transition (or, in
+/// torque mode, at all) before it counts as frozen: longer than the impedance controller's
+/// dwell in a state after the load crosses its threshold.
+pub const FROZEN_CYCLES: u32 = 15;
+/// Cycles a policy command may stay bit-identical after a landing: a swing command held under
+/// load flexes the knee while it carries the body, so the policy must react at once.
+pub const FROZEN_LANDING_CYCLES: u32 = 3;
+
+/// The frozen-command detector configured from `cfg` (load thresholds of `[phase]`).
+pub fn frozen_detector_from_config(cfg: &RtConfig) -> FrozenDetector {
+    let bw = (cfg.user.body_mass_kg * osl_sim::G) as f32;
+    FrozenDetector::new(
+        FROZEN_CYCLES,
+        FROZEN_LANDING_CYCLES,
+        cfg.phase.stance_entry_frac_bw as f32 * bw,
+        cfg.phase.swing_entry_frac_bw as f32 * bw,
+    )
+}
+
+/// The sensor plausibility limits for `cfg`: joint ranges of `[limits]` with a 0.2 rad margin;
+/// velocities and load-cell bounds wide enough for what the simulated leg really does under the
+/// impedance baseline (swing knee velocities up to 27 rad/s with 29 rad/s changes in one cycle at
+/// the end stops, inertial tension peaks of 16 body weights): these catch broken sensors, the
+/// gate's limits judge commands.
+pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
+    let bw = (cfg.user.body_mass_kg * osl_sim::G) as f32;
+    let r = |l: &osl_config::JointLimitsCfg| {
+        (l.angle_min_rad as f32 - 0.2, l.angle_max_rad as f32 + 0.2)
+    };
+    let (k, a) = (&cfg.limits.knee, &cfg.limits.ankle);
+    SensorCheck::new(SensorLimits {
+        angle_rad: [r(k), r(a)],
+        velocity_rad_s: 40.0,
+        velocity_step_rad_s: 35.0,
+        axial_load_n: (-25.0 * bw, 2.5 * bw),
+        axial_load_step_n: 0.8 * bw,
+        stuck_cycles: 5,
+    })
+}
+
 /// The gate configured from `cfg`.
 pub fn gate_from_config(cfg: &RtConfig) -> Gate {
     let m = cfg.user.body_mass_kg as f32;
@@ -206,6 +262,9 @@ pub fn gate_from_config(cfg: &RtConfig) -> Gate {
         knee_extension_damping: s.knee_extension_damping_per_kg as f32 * m,
         ankle_stiffness: s.ankle_stiffness_per_kg as f32 * m,
         ankle_damping: s.ankle_damping_per_kg as f32 * m,
+        knee_stance_stiffness: s.knee_stance_stiffness_per_kg as f32 * m,
+        knee_swing_stiffness: s.knee_swing_stiffness_per_kg as f32 * m,
+        stance_load_n: (cfg.phase.stance_entry_frac_bw * cfg.user.body_mass_kg * osl_sim::G) as f32,
     };
     Gate::new(
         limits(&cfg.limits.knee),
@@ -216,22 +275,40 @@ pub fn gate_from_config(cfg: &RtConfig) -> Gate {
 }
 
 impl<B: Backend> Hwio<B> {
-    /// Creates the ports on stack `prefix` and reports Starting.
+    /// Creates the ports on stack `prefix` and reports Starting. Refuses `[faults] enabled` on a
+    /// backend that is not simulated (the config loader refuses it too: two independent checks).
     pub fn new(cfg: &RtConfig, prefix: &str, backend: B) -> anyhow::Result<Self> {
+        if cfg.faults.enabled && !backend.is_simulated() {
+            bail!(
+                "[faults] enabled = true with a hardware backend: fault hooks exist only for the \
+                 simulator"
+            );
+        }
         let bus = Bus::open(prefix, "osl-hwio")?;
         let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
         let commands = bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?;
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
+        let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
         let backend_waits = backend.waits_for_arming();
+        let hooks = if cfg.faults.enabled {
+            tracing::warn!("fault-injection hooks enabled (simulator)");
+            Some(fault_hooks::SensorHooks::open(&bus)?)
+        } else {
+            None
+        };
         Ok(Hwio {
             _bus: bus,
             frames,
             commands,
             supervisor,
+            trace_pub,
             status,
             backend,
             gate: gate_from_config(cfg),
+            frozen: frozen_detector_from_config(cfg),
+            sensors: sensor_check_from_config(cfg),
+            hooks,
             clock: PeriodicClock::new(cfg.period_ns()),
             period_s: cfg.period_ns() as f32 * 1e-9,
             deadline_ns: cfg.command_deadline_ns(),
@@ -311,6 +388,12 @@ impl<B: Backend> Hwio<B> {
             }
         }
         self.backend.sense(&mut self.frame);
+        let mut frame_fault_mark = 0;
+        if let Some(h) = self.hooks.as_mut() {
+            frame_fault_mark = u8::from(h.apply(&mut self.frame, t0));
+            self.counters.faults_injected = h.injected();
+        }
+        let sensors_ok = self.sensors.judge(&self.frame).is_ok();
         let sent_ns = now_ns();
         self.backend
             .stamp(&mut self.frame, self.counters.cycles_total, sent_ns);
@@ -327,7 +410,17 @@ impl<B: Backend> Hwio<B> {
         // Asked every cycle (not only when armed): the backend must see the supervisor leave ACTIVE.
         let blocked = self.backend.policy_blocked(self.sup_state);
         let armed = sup_armed && !blocked;
-        let out = self.gate.decide(&self.frame, cmd.as_ref(), on_time, armed);
+        let frozen = self.frozen.update(&self.frame, cmd.as_ref());
+        let checks = Checks {
+            on_time,
+            armed,
+            frozen,
+            sensors_ok,
+        };
+        let out = self.gate.decide_checked(&self.frame, cmd.as_ref(), checks);
+        if !sensors_ok {
+            self.counters.sensor_faults += 1;
+        }
         if armed {
             self.counters.cycles_active += 1;
             match out.verdict {
@@ -346,14 +439,48 @@ impl<B: Backend> Hwio<B> {
                         seen_after_us: us(accepted_ns),
                     });
                 }
-                Verdict::NotFinite | Verdict::UnknownMode => self.counters.invalid_commands += 1,
-                Verdict::NotArmed => {}
+                Verdict::NotFinite
+                | Verdict::UnknownMode
+                | Verdict::OutOfRange
+                | Verdict::Frozen => self.counters.invalid_commands += 1,
+                Verdict::NotArmed | Verdict::BadSensors => {}
             }
             if out.entered_safe {
                 self.counters.safe_entries += 1;
             }
         }
         self.backend.actuate(&out.knee, &out.ankle, self.period_s);
+        let f = &self.frame;
+        let trace = CycleTrace {
+            seq,
+            frame_t_mono_ns: sent_ns,
+            t_mono_ns: now_ns(),
+            cmd_seq: cmd.map_or(u64::MAX, |c| c.seq),
+            tau_nm: [
+                out.knee
+                    .torque_at(f.knee_pos(), f.knee_vel())
+                    .unwrap_or(0.0),
+                out.ankle
+                    .torque_at(f.ankle_pos(), f.ankle_vel())
+                    .unwrap_or(0.0),
+            ],
+            axial_load_n: f.axial_load_n,
+            knee_vel_rad_s: f.knee_vel(),
+            verdict: out.verdict.code(),
+            source: out.source as u8,
+            armed: u8::from(armed),
+            entered_safe: u8::from(out.entered_safe),
+            cmd_fault_mark: cmd.map_or(0, |c| c.fault_mark),
+            truth_stance: if f.valid & valid::SIM_TRUTH != 0 {
+                f.truth.stance
+            } else {
+                0
+            },
+            frame_fault_mark,
+            _reserved: [0; 1],
+        };
+        // Telemetry: a failed send changes nothing on the leg.
+        let _ = self.trace_pub.send(&trace);
         self.counters.cycles_total += 1;
         self.status.record_cycle_ns(now_ns() - t0);
         if self.counters.cycles_total.is_multiple_of(self.status_every) {

@@ -37,6 +37,10 @@ impl Backend for SimBackend {
         self.sim.step(knee, ankle, dt_s);
     }
 
+    fn is_simulated(&self) -> bool {
+        true
+    }
+
     fn report(&self) -> serde_json::Value {
         let s = self.sim.stats();
         let mut strides = serde_json::Map::new();

@@ -13,6 +13,8 @@ use osl_rt::{Histogram, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
+pub mod fault_hooks;
+
 /// `--policy` values.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum PolicyArg {
@@ -121,6 +123,7 @@ pub struct Infer {
     phases: PhaseCounts,
     ready: bool,
     last_status_ns: u64,
+    hooks: Option<fault_hooks::InferHooks>,
 }
 
 impl Infer {
@@ -132,6 +135,15 @@ impl Infer {
         let commands = bus.publisher::<ActuatorCommand>(&topic::COMMAND)?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
+        let hooks = if cfg.faults.enabled {
+            tracing::warn!("fault-injection hooks enabled (simulator)");
+            Some(fault_hooks::InferHooks::open(
+                &bus,
+                cfg.limits.knee.torque_nm as f32,
+            )?)
+        } else {
+            None
+        };
         Ok(Infer {
             _bus: bus,
             frames,
@@ -153,6 +165,7 @@ impl Infer {
             phases: PhaseCounts::default(),
             ready: false,
             last_status_ns: 0,
+            hooks,
         })
     }
 
@@ -178,6 +191,11 @@ impl Infer {
         let t1 = now_ns();
         self.cmd.seq = frame.seq;
         self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
+        if let Some(h) = self.hooks.as_mut()
+            && let fault_hooks::Effect::Delay(d) = h.apply(frame, &mut self.cmd, t1)
+        {
+            std::thread::sleep(d);
+        }
         self.cmd.t_mono_ns = now_ns();
         self.est.seq = frame.seq;
         let _ = self.commands.send(&self.cmd);

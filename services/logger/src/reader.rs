@@ -195,7 +195,9 @@ impl Ctx<'_> {
                                 safe_entries: r.safe_entries,
                                 state: r.state,
                                 policy: r.policy,
-                                _reserved: [0; 6],
+                                // Not recorded by this logger version.
+                                reason: 0,
+                                _reserved: [0; 5],
                             },
                         });
                     }

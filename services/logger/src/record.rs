@@ -260,7 +260,9 @@ impl From<&CommandRec> for ActuatorCommand {
             ankle: (&r.ankle).into(),
             source: r.source,
             phase: r.phase,
-            _reserved: [0; 2],
+            // Not recorded by this logger version (a fault-injection mark, evaluation only).
+            fault_mark: 0,
+            _reserved: [0; 1],
             compute_ns: r.compute_ns,
         }
     }
@@ -569,7 +571,8 @@ mod tests {
             ankle: JointCommand::torque(-7.77),
             source: 1,
             phase: 1,
-            _reserved: [0; 2],
+            fault_mark: 0,
+            _reserved: [0; 1],
             compute_ns: 777,
         };
         BusMsg::Command(c).to_json(&mut buf);

@@ -1,14 +1,23 @@
-//! The supervisor: process table → running stack → run summary.
+//! The supervisor: process table → running, watched stack → run summary.
 //!
-//! System states (published on `osl/supervisor/state`, obeyed by hwio):
-//! * `STANDBY` while processes start and connect; hwio applies the safe law.
-//! * `ACTIVE` once every process reported ready; hwio applies gated policy commands.
-//! * On shutdown the supervisor publishes `STANDBY` again before stopping the processes, so hwio's
-//!   last cycles run the safe law.
+//! It starts the `[[process]]` table in order (each must report ready before the next starts),
+//! then watches every process and decides the system state it publishes on
+//! `osl/supervisor/state` (obeyed by hwio; states and transitions in [`monitor`]):
+//! * **deadline monitoring**: hwio's per-cycle trace tells every refused or missing command; the
+//!   miss latch turns repeated misses into SAFE;
+//! * **progress monitoring**: a process whose heartbeat (hwio: its cycle trace) stops advancing
+//!   is hung even though it is alive (a SIGSTOPped process keeps its iceoryx2 node alive); it is
+//!   killed and handled like a crash;
+//! * **one-for-one restarts** of a process that exited or hung (policy `permanent`), within the
+//!   restart intensity; beyond it the system goes to FAULT and stays in the safe law;
+//! * **re-arm** from SAFE only when everything is healthy and the leg is in a safe posture.
 //!
-//! A process that exits unexpectedly (restart policy `never`) stops the whole stack and the run is
-//! reported as failed. Children get SIGTERM if the supervisor itself dies (PR_SET_PDEATHSIG), so no
-//! process outlives it.
+//! hwio does not need the supervisor to keep the leg safe: its gate falls back to the safe law
+//! when the state is not a fresh ACTIVE. So hwio is the one child that does **not** get
+//! PR_SET_PDEATHSIG: it outlives a crashed supervisor (in the safe law after
+//! `system.supervisor_state_timeout_ms`), and a restarted supervisor replaces it (SIGTERM, its
+//! exit leaves the actuators to their own command timeout for the moment of the swap). Every
+//! other child gets SIGTERM when the supervisor dies.
 
 use std::collections::BTreeMap;
 use std::os::unix::process::CommandExt;
@@ -17,12 +26,16 @@ use std::process::{Child, Command};
 use std::time::{Duration, Instant};
 
 use anyhow::{Context, bail};
-use osl_config::{ProcessCfg, ProcessRole, RtConfig};
+use osl_config::{ProcessCfg, ProcessRole, RestartPolicy, RtConfig};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
-use osl_msgs::{CommandSource, RunState, ServiceStatus, SupervisorState, SystemState};
+use osl_msgs::{
+    CommandSource, CycleTrace, RunState, ServiceStatus, StateReason, SupervisorState, SystemState,
+};
 
+pub mod monitor;
 mod summary;
-pub use summary::{ProcessSummary, RunSummary};
+use monitor::{Event, Fsm, MissLatch, Rearm, RestartBudget, acceptable};
+pub use summary::{ProcessSummary, RunSummary, SupervisorSummary};
 
 /// What `run` needs (the command line).
 #[derive(Debug, Clone)]
@@ -53,12 +66,31 @@ pub fn parse_duration(s: &str) -> Result<Duration, String> {
     }
 }
 
+/// Where a supervised process is in its life.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Phase {
+    /// Spawned, not yet ready.
+    Starting,
+    /// Reported ready.
+    Ready,
+    /// Exited (or killed); waiting for a restart decision.
+    Exited,
+}
+
 struct Running {
     cfg: ProcessCfg,
+    exe: PathBuf,
     child: Child,
     pid: u32,
     report: PathBuf,
     exit: Option<std::process::ExitStatus>,
+    phase: Phase,
+    started: Instant,
+    restarts: u32,
+    heartbeat: u64,
+    progress_at: Instant,
+    /// Killed by the supervisor because it stopped making progress.
+    hung: bool,
 }
 
 /// Finds the executable of `command`: a bare name is looked up beside our own executable.
@@ -85,14 +117,19 @@ struct Stack {
     bus: Bus,
     state_pub: Publisher<SupervisorState>,
     status_sub: Subscriber<ServiceStatus>,
+    trace_sub: Subscriber<CycleTrace>,
     state: SupervisorState,
     last_state_pub: Option<Instant>,
+    state_period: Duration,
+    fsm: Fsm,
     latest_status: BTreeMap<u32, ServiceStatus>,
 }
 
 impl Stack {
-    fn publish_state(&mut self, s: SystemState) {
-        self.state.state = s as u8;
+    fn publish_state(&mut self) {
+        self.state.state = self.fsm.state() as u8;
+        self.state.reason = self.fsm.reason() as u8;
+        self.state.safe_entries = self.fsm.safe_entries;
         self.state.seq += 1;
         self.state.t_mono_ns = osl_rt::now_ns();
         self.state_pub.update_connections();
@@ -100,12 +137,31 @@ impl Stack {
         self.last_state_pub = Some(Instant::now());
     }
 
+    /// Applies `e`; a changed state is published at once (hwio acts on it in its next cycle).
+    fn event(&mut self, e: Event) {
+        let from = self.fsm.state();
+        if self.fsm.apply(e, osl_rt::now_ns()) {
+            let (to, reason) = (self.fsm.state(), self.fsm.reason());
+            if to == SystemState::Active || to == SystemState::Standby {
+                tracing::info!(from = from.as_str(), to = to.as_str(), "system state");
+            } else {
+                tracing::warn!(
+                    from = from.as_str(),
+                    to = to.as_str(),
+                    reason = reason.as_str(),
+                    "system state"
+                );
+            }
+            self.publish_state();
+        }
+    }
+
     fn tick(&mut self) {
         if self
             .last_state_pub
-            .is_none_or(|t| t.elapsed() >= Duration::from_millis(100))
+            .is_none_or(|t| t.elapsed() >= self.state_period)
         {
-            self.publish_state(SystemState::from_u8(self.state.state));
+            self.publish_state();
         }
         self.status_sub.update_connections();
         while let Ok(Some(s)) = self.status_sub.try_recv() {
@@ -147,20 +203,23 @@ fn spawn(
         }
         ProcessRole::Other => {}
     }
+    let deathsig = p.role != ProcessRole::Hwio;
     // SAFETY: setpgid and prctl are async-signal-safe. Own process group: a Ctrl-C in the
     // terminal reaches only the supervisor, which then stops the stack in order (hwio last, so the
-    // final cycles run the safe law). PDEATHSIG: the kernel sends SIGTERM to the child when the
-    // supervisor dies, so nothing of the stack outlives a crashed supervisor.
+    // final cycles run the safe law). PDEATHSIG for everything but hwio: those stop when the
+    // supervisor dies, while hwio keeps the leg in its safe law (see the crate docs).
     unsafe {
-        cmd.pre_exec(|| {
+        cmd.pre_exec(move || {
             libc::setpgid(0, 0);
-            libc::prctl(
-                libc::PR_SET_PDEATHSIG,
-                libc::SIGTERM as libc::c_ulong,
-                0,
-                0,
-                0,
-            );
+            if deathsig {
+                libc::prctl(
+                    libc::PR_SET_PDEATHSIG,
+                    libc::SIGTERM as libc::c_ulong,
+                    0,
+                    0,
+                    0,
+                );
+            }
             Ok(())
         });
     }
@@ -171,10 +230,17 @@ fn spawn(
     tracing::info!(process = p.name, pid, "started");
     Ok(Running {
         cfg: p.clone(),
+        exe: exe.to_path_buf(),
         child,
         pid,
         report,
         exit: None,
+        phase: Phase::Starting,
+        started: Instant::now(),
+        restarts: 0,
+        heartbeat: 0,
+        progress_at: Instant::now(),
+        hung: false,
     })
 }
 
@@ -183,8 +249,51 @@ fn signal(pid: u32, sig: libc::c_int) {
     unsafe { libc::kill(pid as libc::pid_t, sig) };
 }
 
-/// Stops every process that still runs, in reverse start order: SIGTERM, then SIGKILL after 3 s.
-fn stop_all(procs: &mut [Running]) {
+/// True while `pid` exists and is not a zombie.
+fn pid_alive(pid: i32) -> bool {
+    match std::fs::read_to_string(format!("/proc/{pid}/stat")) {
+        // The state follows the parenthesised command name, which may itself contain spaces.
+        Ok(s) => s
+            .rsplit_once(')')
+            .and_then(|(_, rest)| rest.split_whitespace().next())
+            .is_some_and(|st| st != "Z" && st != "X"),
+        Err(_) => false,
+    }
+}
+
+/// Stops processes of our table left running on `prefix` by a supervisor that died (hwio
+/// outlives it by design): SIGTERM, then SIGKILL after `grace`.
+fn replace_orphans(orphans: &[osl_ipc::NodeInfo], grace: Duration) {
+    for n in orphans {
+        tracing::warn!(
+            process = n.name,
+            pid = n.pid,
+            "replacing a process left running by a supervisor that died"
+        );
+        // SAFETY: plain kill on a pid the bus reports as a live node of this stack.
+        unsafe { libc::kill(n.pid, libc::SIGTERM) };
+    }
+    let t0 = Instant::now();
+    while orphans.iter().any(|n| pid_alive(n.pid)) {
+        if t0.elapsed() > grace {
+            for n in orphans.iter().filter(|n| pid_alive(n.pid)) {
+                tracing::warn!(process = n.name, pid = n.pid, "did not stop, killing");
+                // SAFETY: as above.
+                unsafe { libc::kill(n.pid, libc::SIGKILL) };
+            }
+            break;
+        }
+        std::thread::sleep(Duration::from_millis(5));
+    }
+    let t1 = Instant::now();
+    while orphans.iter().any(|n| pid_alive(n.pid)) && t1.elapsed() < Duration::from_secs(2) {
+        std::thread::sleep(Duration::from_millis(5));
+    }
+}
+
+/// Stops every process that still runs, in reverse start order: SIGTERM, then SIGKILL after
+/// `grace`.
+fn stop_all(procs: &mut [Running], grace: Duration) {
     for r in procs.iter_mut().rev() {
         if r.exit.is_some() {
             continue;
@@ -201,13 +310,11 @@ fn stop_all(procs: &mut [Running]) {
                     r.exit = Some(st);
                     break;
                 }
-                Ok(None) if t0.elapsed() < Duration::from_secs(3) => {
-                    std::thread::sleep(Duration::from_millis(5))
-                }
+                Ok(None) if t0.elapsed() < grace => std::thread::sleep(Duration::from_millis(5)),
                 _ => {
                     tracing::warn!(
                         process = r.cfg.name,
-                        "did not stop on SIGTERM within 3 s, killing"
+                        "did not stop on SIGTERM in time, killing"
                     );
                     let _ = r.child.kill();
                     r.exit = r.child.wait().ok();
@@ -227,12 +334,46 @@ fn exit_text(st: &std::process::ExitStatus) -> String {
     }
 }
 
+/// The process table in start order: by `start_order`, dependencies first (the config loader
+/// guarantees they have a smaller `start_order` and no cycles).
+fn start_order(cfg: &RtConfig) -> Vec<ProcessCfg> {
+    let mut table = cfg.processes.clone();
+    table.sort_by_key(|p| p.start_order);
+    table
+}
+
+/// systemd's watchdog, fed only while hwio's 100 Hz loop makes progress.
+struct SdWatchdog {
+    every: Option<Duration>,
+    last: Instant,
+}
+
+impl SdWatchdog {
+    fn new() -> Self {
+        SdWatchdog {
+            every: sd_notify::watchdog_enabled().map(|d| d / 2),
+            last: Instant::now(),
+        }
+    }
+
+    fn feed(&mut self, hwio_progressing: bool) {
+        if let Some(every) = self.every
+            && hwio_progressing
+            && self.last.elapsed() >= every
+        {
+            let _ = sd_notify::notify(&[sd_notify::NotifyState::Watchdog]);
+            self.last = Instant::now();
+        }
+    }
+}
+
 /// Runs the stack. Errors before anything started (bad config, missing executables, a stack
 /// already running on the prefix) are `Err`; failures of a running stack are reported in the
 /// summary's `failure`.
 pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
     osl_rt::signals::install_stop_handlers();
     let cfg = RtConfig::load(&opts.config)?;
+    let sup = cfg.supervisor.clone();
     let prefix = opts
         .prefix
         .clone()
@@ -241,26 +382,31 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
         .policy
         .clone()
         .unwrap_or_else(|| cfg.system.policy.as_str().to_string());
-    let mut table = cfg.processes.clone();
-    table.sort_by_key(|p| p.start_order);
+    let table = start_order(&cfg);
     let exes = table
         .iter()
         .map(|p| resolve(&p.command))
         .collect::<anyhow::Result<Vec<_>>>()?;
+    let grace = Duration::from_secs_f64(sup.stop_grace_ms / 1000.0);
+    if cfg.faults.enabled {
+        tracing::warn!("[faults] enabled: the services accept fault-injection requests");
+    }
 
-    // Monitors and loggers may attach to a stack at any time; only a supervisor or one of our own
-    // processes means another stack owns the prefix.
+    // Monitors and loggers may attach to a stack at any time; only a supervisor means another
+    // stack owns the prefix. Our own processes without a supervisor were left by one that died.
     let others = osl_ipc::list_alive(&prefix)?;
-    let conflict = others
-        .iter()
-        .find(|n| n.name == "osl-supervisor" || table.iter().any(|p| p.name == n.name));
-    if let Some(n) = conflict {
+    if let Some(n) = others.iter().find(|n| n.name == "osl-supervisor") {
         bail!(
             "another osl-rt stack is running on prefix {prefix:?} ({} pid {}); stop it or use --prefix",
             n.name,
             n.pid
         );
     }
+    let orphans: Vec<_> = others
+        .into_iter()
+        .filter(|n| table.iter().any(|p| p.name == n.name))
+        .collect();
+    replace_orphans(&orphans, grace);
     let removed = osl_ipc::cleanup_stack(&prefix)?;
     if removed > 0 {
         tracing::warn!(
@@ -272,10 +418,12 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
     let bus = Bus::open(&prefix, "osl-supervisor")?;
     let state_pub = bus.publisher::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
     let status_sub = bus.subscriber::<ServiceStatus>(&topic::STATUS)?;
+    let trace_sub = bus.subscriber::<CycleTrace>(&topic::CYCLE_TRACE)?;
     let mut stack = Stack {
         bus,
         state_pub,
         status_sub,
+        trace_sub,
         state: SupervisorState {
             policy: if policy == "tcn" {
                 CommandSource::Tcn
@@ -285,9 +433,11 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
             ..Default::default()
         },
         last_state_pub: None,
+        state_period: Duration::from_secs_f64(sup.state_period_ms / 1000.0),
+        fsm: Fsm::default(),
         latest_status: BTreeMap::new(),
     };
-    stack.publish_state(SystemState::Standby);
+    stack.publish_state();
 
     let run_dir = std::env::temp_dir().join(format!("osl-run-{}-{}", prefix, std::process::id()));
     std::fs::create_dir_all(&run_dir).with_context(|| format!("creating {}", run_dir.display()))?;
@@ -312,18 +462,24 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
         let t0 = Instant::now();
         loop {
             stack.tick();
+            let _ = stack.trace_sub.latest();
             if stack
                 .latest_status
                 .get(&pid)
                 .is_some_and(|s| s.state == RunState::Ready as u8)
             {
                 tracing::info!(process = p.name, pid, "ready");
+                if let Some(r) = procs.last_mut() {
+                    r.phase = Phase::Ready;
+                    r.progress_at = Instant::now();
+                }
                 break;
             }
             if let Some(r) = procs.last_mut()
                 && let Ok(Some(st)) = r.child.try_wait()
             {
                 r.exit = Some(st);
+                r.phase = Phase::Exited;
                 failure = Some(format!(
                     "{} exited during start-up ({})",
                     p.name,
@@ -346,49 +502,277 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
     }
 
     let mut armed_at = None;
+    let mut armed_cycles = 0u64;
     if failure.is_none() && !osl_rt::signals::stop_requested() {
-        stack.publish_state(SystemState::Active);
+        stack.event(Event::AllReady);
         armed_at = Some(Instant::now());
         tracing::info!(prefix, policy, "all processes ready: ACTIVE");
-        'run: loop {
-            stack.tick();
-            if osl_rt::signals::stop_requested() {
-                tracing::info!("stop requested");
-                break;
-            }
-            for r in procs.iter_mut() {
-                if let Ok(Some(st)) = r.child.try_wait() {
-                    r.exit = Some(st);
-                    if r.cfg.role == ProcessRole::Hwio && st.success() && cycles.is_some() {
-                        tracing::info!("timed run complete");
-                    } else {
-                        failure = Some(format!(
-                            "{} (pid {}) exited unexpectedly ({})",
-                            r.cfg.name,
-                            r.pid,
-                            exit_text(&st)
-                        ));
-                    }
-                    break 'run;
-                }
-            }
-            std::thread::sleep(Duration::from_millis(5));
+        let _ = sd_notify::notify(&[sd_notify::NotifyState::Ready]);
+        let mut w = Watch {
+            latch: MissLatch::new(&sup),
+            budget: RestartBudget::new(&sup),
+            rearm: Rearm::new(&sup, cfg.user.body_mass_kg),
+            progress_timeout: Duration::from_secs_f64(sup.progress_timeout_ms / 1000.0),
+            ready_timeout,
+            cycles,
+            armed_cycles: 0,
+            period_s: cfg.period_ns() as f64 * 1e-9,
+            fault: None,
+        };
+        let mut sd = SdWatchdog::new();
+        let ctx = SpawnCtx {
+            opts,
+            prefix: &prefix,
+            run_dir: &run_dir,
+        };
+        failure = w.watch(&mut stack, &mut procs, &ctx, &mut sd, armed_at);
+        armed_cycles = w.armed_cycles;
+        if failure.is_none() {
+            failure = w.fault;
         }
     }
     let active_s = armed_at.map(|t| t.elapsed().as_secs_f64()).unwrap_or(0.0);
-    stack.publish_state(SystemState::Standby);
-    stop_all(&mut procs);
+    stack.event(Event::Stop);
+    stack.publish_state();
+    let _ = sd_notify::notify(&[sd_notify::NotifyState::Stopping]);
+    stop_all(&mut procs, grace);
     if let Some(f) = &failure {
         tracing::error!("{f}");
     }
+    let t0 = stack.fsm.transitions.first().map_or(0, |t| t.t_ns);
+    let sup_summary = SupervisorSummary {
+        transitions: stack
+            .fsm
+            .transitions
+            .iter()
+            .map(|t| {
+                (
+                    (t.t_ns.saturating_sub(t0)) as f64 * 1e-9,
+                    t.from.as_str(),
+                    t.to.as_str(),
+                    t.reason.as_str(),
+                )
+            })
+            .collect(),
+        safe_entries: stack.fsm.safe_entries,
+        restarts: procs.iter().map(|r| r.restarts).sum(),
+        armed_cycles,
+    };
     drop(stack.bus);
 
-    let summary = RunSummary::collect(&cfg, &policy, &procs_summaries(&procs), failure, active_s);
+    let summary = RunSummary::collect(&cfg, &policy, &procs_summaries(&procs), failure, active_s)
+        .with_supervisor(sup_summary);
     let _ = std::fs::remove_dir_all(&run_dir);
     if let Some(path) = &opts.summary_json {
         osl_svc::write_report(path, &summary.json())?;
     }
     Ok(summary)
+}
+
+struct SpawnCtx<'a> {
+    opts: &'a Options,
+    prefix: &'a str,
+    run_dir: &'a Path,
+}
+
+/// The watching half of the supervisor (after the first ACTIVE).
+struct Watch {
+    latch: MissLatch,
+    budget: RestartBudget,
+    rearm: Rearm,
+    progress_timeout: Duration,
+    ready_timeout: Duration,
+    cycles: Option<u64>,
+    armed_cycles: u64,
+    period_s: f64,
+    /// Set when the system went to FAULT.
+    fault: Option<String>,
+}
+
+impl Watch {
+    /// Watches until a stop request, the end of a timed run, or a failure of a process whose
+    /// policy is `never` (returned).
+    fn watch(
+        &mut self,
+        stack: &mut Stack,
+        procs: &mut [Running],
+        ctx: &SpawnCtx<'_>,
+        sd: &mut SdWatchdog,
+        armed_at: Option<Instant>,
+    ) -> Option<String> {
+        let hwio_i = procs.iter().position(|r| r.cfg.role == ProcessRole::Hwio);
+        loop {
+            let _ = stack.trace_sub.wait_until(osl_rt::now_ns() + 5_000_000);
+            stack.tick();
+            if osl_rt::signals::stop_requested() {
+                tracing::info!("stop requested");
+                return None;
+            }
+            let now = Instant::now();
+            for r in procs.iter_mut() {
+                let Some(st) = stack.latest_status.get(&r.pid) else {
+                    continue;
+                };
+                if st.heartbeat != r.heartbeat {
+                    r.heartbeat = st.heartbeat;
+                    r.progress_at = now;
+                }
+                if r.phase == Phase::Starting && st.state == RunState::Ready as u8 {
+                    tracing::info!(process = r.cfg.name, pid = r.pid, "ready again");
+                    r.phase = Phase::Ready;
+                    r.progress_at = now;
+                }
+            }
+            while let Ok(Some(t)) = stack.trace_sub.try_recv() {
+                if let Some(i) = hwio_i {
+                    procs[i].progress_at = now;
+                }
+                if t.armed == 1 {
+                    self.armed_cycles += 1;
+                    if self.latch.feed(t.t_mono_ns, !acceptable(t.verdict)) {
+                        stack.event(Event::Latch(StateReason::Misses));
+                        self.latch.reset();
+                        self.rearm.reset();
+                    }
+                }
+                self.rearm.feed(&t);
+            }
+            for i in 0..procs.len() {
+                if procs[i].phase == Phase::Exited {
+                    continue;
+                }
+                let Ok(Some(st)) = procs[i].child.try_wait() else {
+                    continue;
+                };
+                procs[i].exit = Some(st);
+                procs[i].phase = Phase::Exited;
+                let r = &procs[i];
+                // hwio ends a timed run itself, with success, after its active cycles.
+                if r.cfg.role == ProcessRole::Hwio && st.success() && self.cycles.is_some() {
+                    tracing::info!("timed run complete");
+                    return None;
+                }
+                let reason = if r.hung {
+                    StateReason::ProcessHung
+                } else {
+                    StateReason::ProcessExited
+                };
+                let what = format!(
+                    "{} (pid {}) {} ({})",
+                    r.cfg.name,
+                    r.pid,
+                    if r.hung {
+                        "stopped making progress and was killed"
+                    } else {
+                        "exited unexpectedly"
+                    },
+                    exit_text(&st)
+                );
+                if let Some(f) = self.failed(stack, procs, i, reason, &what, ctx) {
+                    return Some(f);
+                }
+            }
+            let hwio_progressing = hwio_i.is_some_and(|i| {
+                procs[i].phase == Phase::Ready
+                    && procs[i].progress_at.elapsed() < self.progress_timeout
+            });
+            for r in procs.iter_mut() {
+                let stalled = match r.phase {
+                    Phase::Ready => {
+                        // Without frames nothing downstream of hwio can make progress.
+                        (r.cfg.role == ProcessRole::Hwio || hwio_progressing)
+                            && r.progress_at.elapsed() > self.progress_timeout
+                    }
+                    Phase::Starting => r.started.elapsed() > self.ready_timeout,
+                    Phase::Exited => false,
+                };
+                if stalled && !r.hung {
+                    tracing::warn!(
+                        process = r.cfg.name,
+                        pid = r.pid,
+                        "no progress for {} ms: killing it",
+                        r.progress_at.elapsed().as_millis()
+                    );
+                    r.hung = true;
+                    signal(r.pid, libc::SIGKILL);
+                    stack.event(Event::Latch(StateReason::ProcessHung));
+                    self.rearm.reset();
+                }
+            }
+            let healthy =
+                hwio_progressing && procs.iter().all(|r| r.phase == Phase::Ready && !r.hung);
+            if stack.fsm.state() == SystemState::Safe && self.rearm.ready(healthy) {
+                stack.event(Event::Rearm);
+                self.latch.reset();
+            }
+            if stack.fsm.state() == SystemState::Fault
+                && let (Some(n), Some(t)) = (self.cycles, armed_at)
+                && t.elapsed().as_secs_f64() >= n as f64 * self.period_s
+            {
+                tracing::error!("timed run ends in FAULT");
+                return None;
+            }
+            sd.feed(hwio_progressing);
+        }
+    }
+
+    /// A process exited or was killed: restart it alone if its policy and the intensity allow.
+    /// Returns the run's failure for policy `never`.
+    fn failed(
+        &mut self,
+        stack: &mut Stack,
+        procs: &mut [Running],
+        i: usize,
+        reason: StateReason,
+        what: &str,
+        ctx: &SpawnCtx<'_>,
+    ) -> Option<String> {
+        tracing::error!("{what}");
+        if procs[i].cfg.restart == RestartPolicy::Never {
+            return Some(what.to_string());
+        }
+        stack.event(Event::Latch(reason));
+        self.rearm.reset();
+        self.latch.reset();
+        if stack.fsm.state() == SystemState::Fault {
+            return None;
+        }
+        if !self.budget.allow(osl_rt::now_ns()) {
+            let msg = format!(
+                "restart intensity exceeded ({} restarts in {} s): {what}; staying in the safe law (FAULT)",
+                self.budget.intensity(),
+                self.budget.period_s()
+            );
+            tracing::error!("{msg}");
+            stack.event(Event::GiveUp(StateReason::RestartIntensity));
+            self.fault = Some(msg);
+            return None;
+        }
+        let r = &procs[i];
+        let remaining = self
+            .cycles
+            .map(|n| n.saturating_sub(self.armed_cycles).max(1));
+        match spawn(&r.cfg, &r.exe, ctx.opts, ctx.prefix, ctx.run_dir, remaining) {
+            Ok(mut new) => {
+                new.restarts = r.restarts + 1;
+                tracing::warn!(
+                    process = new.cfg.name,
+                    pid = new.pid,
+                    restarts = new.restarts,
+                    "restarted (one-for-one)"
+                );
+                stack.state.restarts += 1;
+                procs[i] = new;
+                None
+            }
+            Err(e) => {
+                let msg = format!("restarting {}: {e:#}", r.cfg.name);
+                stack.event(Event::GiveUp(StateReason::StartFailed));
+                self.fault = Some(msg);
+                None
+            }
+        }
+    }
 }
 
 fn procs_summaries(procs: &[Running]) -> Vec<ProcessSummary> {
@@ -398,7 +782,7 @@ fn procs_summaries(procs: &[Running]) -> Vec<ProcessSummary> {
             name: r.cfg.name.clone(),
             role: r.cfg.role,
             pid: r.pid,
-            restarts: 0,
+            restarts: r.restarts,
             exit: r.exit.as_ref().map(exit_text),
             report: std::fs::read_to_string(&r.report)
                 .ok()

@@ -20,6 +20,19 @@ pub struct ProcessSummary {
     pub report: Option<Value>,
 }
 
+/// What the supervisor itself saw and did.
+#[derive(Debug, Clone, Default)]
+pub struct SupervisorSummary {
+    /// State changes: seconds since the first, from, to, reason.
+    pub transitions: Vec<(f64, &'static str, &'static str, &'static str)>,
+    /// Entries into SAFE.
+    pub safe_entries: u32,
+    /// Restarts of all processes.
+    pub restarts: u32,
+    /// hwio cycles the supervisor saw armed (ACTIVE), across hwio restarts.
+    pub armed_cycles: u64,
+}
+
 /// The whole run.
 #[derive(Debug, Clone)]
 pub struct RunSummary {
@@ -33,6 +46,8 @@ pub struct RunSummary {
     pub processes: Vec<ProcessSummary>,
     /// Why the run failed, if it did.
     pub failure: Option<String>,
+    /// The supervisor's own account.
+    pub supervisor: SupervisorSummary,
     period_s: f64,
 }
 
@@ -81,8 +96,15 @@ impl RunSummary {
             wall_active_s,
             processes: processes.to_vec(),
             failure,
+            supervisor: SupervisorSummary::default(),
             period_s,
         }
+    }
+
+    /// The summary with the supervisor's account.
+    pub fn with_supervisor(mut self, s: SupervisorSummary) -> Self {
+        self.supervisor = s;
+        self
     }
 
     /// The `osl-run-summary/1` JSON document.
@@ -113,7 +135,16 @@ impl RunSummary {
             "log_files": num(log, &["files"]),
             "ok": self.failure.is_none(),
             "failure": self.failure,
-        "processes": std::iter::once(json!({
+            "supervisor": {
+                "safe_entries": self.supervisor.safe_entries,
+                "restarts": self.supervisor.restarts,
+                "armed_cycles": self.supervisor.armed_cycles,
+                "state_at_stop": self.supervisor.transitions.last().map_or("STANDBY", |t| t.1),
+                "transitions": self.supervisor.transitions.iter().map(|t| json!({
+                    "t_s": (t.0 * 1000.0).round() / 1000.0, "from": t.1, "to": t.2, "reason": t.3,
+                })).collect::<Vec<_>>(),
+            },
+            "processes": std::iter::once(json!({
                 "name": "osl-supervisor", "pid": std::process::id(), "restarts": 0, "exit": null,
             }))
             .chain(self.processes.iter().map(|p| json!({
@@ -152,6 +183,23 @@ impl RunSummary {
                 j["frames_logged"], j["frames_lost"], j["log_files"]
             );
         }
+        let sv = &self.supervisor;
+        let unsafe_states: Vec<String> = sv
+            .transitions
+            .iter()
+            .filter(|t| t.2 == "SAFE" || t.2 == "FAULT")
+            .map(|t| format!("{} at {:.2} s ({})", t.2, t.0, t.3))
+            .collect();
+        s += &format!(
+            "  supervisor: {} SAFE entries, {} restarts{}\n",
+            sv.safe_entries,
+            sv.restarts,
+            if unsafe_states.is_empty() {
+                String::new()
+            } else {
+                format!(": {}", unsafe_states.join(", "))
+            }
+        );
         s += &format!(
             "  {:<16} pid {:<8} (this process)\n",
             "osl-supervisor",

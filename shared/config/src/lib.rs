@@ -167,6 +167,14 @@ pub struct SafeLawCfg {
     pub ankle_damping_per_kg: f64,
     /// Cycles over which the torque moves from the last applied command to the safe law.
     pub ramp_cycles: u32,
+    /// Knee stiffness toward full extension while the foot is loaded, Nm/rad/kg (0: damping
+    /// only). Loaded means an axial load above `phase.stance_entry_frac_bw`.
+    #[serde(default)]
+    pub knee_stance_stiffness_per_kg: f64,
+    /// Knee stiffness toward full extension while the foot is unloaded, Nm/rad/kg (0: damping
+    /// only).
+    #[serde(default)]
+    pub knee_swing_stiffness_per_kg: f64,
 }
 
 /// `[sim]`: the simulator behind `osl-hwio --backend sim`.
@@ -201,12 +209,71 @@ pub enum ReadyCondition {
     Status,
 }
 
-/// What the supervisor does when the process exits unexpectedly.
+/// What the supervisor does when the process exits unexpectedly or hangs.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
 pub enum RestartPolicy {
     /// Stop the whole stack and report the failure.
     Never,
+    /// Restart this process alone (one-for-one), within `[supervisor]`'s restart intensity; the
+    /// system is SAFE meanwhile and re-arms only in a safe posture.
+    Permanent,
+}
+
+/// `[supervisor]`: watchdog, miss latch, restart intensity and re-arm rules (DESIGN.md §4).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct SupervisorCfg {
+    /// SAFE latches after this many consecutive refused or missing commands.
+    pub latch_consecutive_misses: u32,
+    /// ... or after more than `latch_window_misses` of them within this window, ms.
+    pub latch_window_ms: f64,
+    /// Misses tolerated within `latch_window_ms` (more latch SAFE).
+    pub latch_window_misses: u32,
+    /// A process whose progress (heartbeat; hwio: cycle trace) has not advanced for this long is
+    /// hung and is killed (and restarted per its policy), ms.
+    pub progress_timeout_ms: f64,
+    /// At most this many restarts ...
+    pub restart_intensity: u32,
+    /// ... within this period, s; one more puts the system in FAULT (safe law, no re-arm).
+    pub restart_period_s: f64,
+    /// Re-arm needs healthy processes and acceptable commands for this long, ms.
+    pub rearm_hold_ms: f64,
+    /// Re-arm in swing: axial load below this fraction of body weight ...
+    pub rearm_max_load_frac_bw: f64,
+    /// ... or standing still: |knee velocity| and |ankle velocity| below this for the hold, rad/s.
+    pub rearm_still_vel_rad_s: f64,
+    /// How often the state is republished when nothing changes, ms (below hwio's
+    /// `system.supervisor_state_timeout_ms`).
+    pub state_period_ms: f64,
+    /// Grace between SIGTERM and SIGKILL when stopping a process, ms.
+    pub stop_grace_ms: f64,
+}
+
+impl Default for SupervisorCfg {
+    fn default() -> Self {
+        SupervisorCfg {
+            latch_consecutive_misses: 2,
+            latch_window_ms: 1000.0,
+            latch_window_misses: 3,
+            progress_timeout_ms: 300.0,
+            restart_intensity: 3,
+            restart_period_s: 30.0,
+            rearm_hold_ms: 200.0,
+            rearm_max_load_frac_bw: 0.05,
+            rearm_still_vel_rad_s: 0.2,
+            state_period_ms: 50.0,
+            stop_grace_ms: 3000.0,
+        }
+    }
+}
+
+/// `[faults]`: the fault-injection hooks of the services.
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct FaultsCfg {
+    /// Hooks listen for `osl-fault` requests. Refused unless hwio runs the simulator.
+    pub enabled: bool,
 }
 
 /// What a process is to the supervisor (which extra arguments it gets).
@@ -240,6 +307,10 @@ pub struct ProcessCfg {
     pub ready: ReadyCondition,
     /// Restart policy.
     pub restart: RestartPolicy,
+    /// Names of processes that must be running (and ready) before this one starts; they must
+    /// have a smaller `start_order`.
+    #[serde(default)]
+    pub depends_on: Vec<String>,
     /// Real-time settings.
     #[serde(default)]
     pub rt: ProcessRtCfg,
@@ -265,6 +336,12 @@ pub struct RtConfig {
     pub impedance: ImpedanceParams,
     /// `[tcn_law]`: the TCN controller's stance damping and swing gains.
     pub tcn_law: TcnLawParams,
+    /// `[supervisor]` (defaults when absent).
+    #[serde(default)]
+    pub supervisor: SupervisorCfg,
+    /// `[faults]` (hooks off when absent).
+    #[serde(default)]
+    pub faults: FaultsCfg,
     /// `[[process]]`: the process table.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessCfg>,
@@ -443,6 +520,18 @@ impl RtConfig {
             2.0,
         )?;
         c.range(
+            "safe_law.knee_stance_stiffness_per_kg",
+            sl.knee_stance_stiffness_per_kg,
+            0.0,
+            10.0,
+        )?;
+        c.range(
+            "safe_law.knee_swing_stiffness_per_kg",
+            sl.knee_swing_stiffness_per_kg,
+            0.0,
+            5.0,
+        )?;
+        c.range(
             "safe_law.ramp_cycles",
             f64::from(sl.ramp_cycles),
             1.0,
@@ -491,8 +580,177 @@ impl RtConfig {
             if let Some(prio) = pr.rt.fifo_priority {
                 c.range(&k("rt.fifo_priority"), f64::from(prio), 1.0, 98.0)?;
             }
+            for dep in &pr.depends_on {
+                if !self.processes.iter().any(|o| &o.name == dep) {
+                    return Err(c.fail(
+                        &k("depends_on"),
+                        format!("{dep:?}"),
+                        "names of other [[process]] entries",
+                    ));
+                }
+            }
+        }
+        for (i, pr) in self.processes.iter().enumerate() {
+            let k = |f: &str| format!("process[{i}].{f}");
+            if let Some(cycle) = self.depends_on_cycle(i) {
+                return Err(c.fail(
+                    &k("depends_on"),
+                    format!("a dependency cycle {}", cycle.join(" -> ")),
+                    "dependencies without cycles",
+                ));
+            }
+            for dep in &pr.depends_on {
+                let order = self.process(dep).map_or(0, |d| d.start_order);
+                if order >= pr.start_order {
+                    return Err(c.fail(
+                        &k("depends_on"),
+                        format!("{dep:?} (start_order {order})"),
+                        format!(
+                            "processes with a start_order below this one's ({})",
+                            pr.start_order
+                        ),
+                    ));
+                }
+            }
+        }
+        self.validate_supervisor(&c)?;
+        self.validate_faults(&c)
+    }
+
+    /// The dependency cycle through process `i`, if any (names, starting and ending at `i`).
+    fn depends_on_cycle(&self, i: usize) -> Option<Vec<String>> {
+        fn dfs(cfg: &RtConfig, start: &str, at: &str, path: &mut Vec<String>) -> bool {
+            let Some(p) = cfg.process(at) else {
+                return false;
+            };
+            for d in &p.depends_on {
+                if path.iter().any(|x| x == d) && d != start {
+                    continue;
+                }
+                path.push(d.clone());
+                if d == start || dfs(cfg, start, d, path) {
+                    return true;
+                }
+                path.pop();
+            }
+            false
+        }
+        let start = &self.processes[i].name;
+        let mut path = vec![start.clone()];
+        dfs(self, start, start, &mut path).then_some(path)
+    }
+
+    fn validate_supervisor(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let s = &self.supervisor;
+        c.range(
+            "supervisor.latch_consecutive_misses",
+            f64::from(s.latch_consecutive_misses),
+            1.0,
+            100.0,
+        )?;
+        c.range(
+            "supervisor.latch_window_ms",
+            s.latch_window_ms,
+            10.0,
+            60_000.0,
+        )?;
+        c.range(
+            "supervisor.latch_window_misses",
+            f64::from(s.latch_window_misses),
+            0.0,
+            1000.0,
+        )?;
+        c.range(
+            "supervisor.progress_timeout_ms",
+            s.progress_timeout_ms,
+            3.0 * self.system.period_ms,
+            10_000.0,
+        )
+        .map_err(|_| {
+            c.fail(
+                "supervisor.progress_timeout_ms",
+                s.progress_timeout_ms,
+                format!(
+                    "{} ..= 10000 (at least 3 periods)",
+                    3.0 * self.system.period_ms
+                ),
+            )
+        })?;
+        c.range(
+            "supervisor.restart_intensity",
+            f64::from(s.restart_intensity),
+            0.0,
+            100.0,
+        )?;
+        c.range(
+            "supervisor.restart_period_s",
+            s.restart_period_s,
+            1.0,
+            3600.0,
+        )?;
+        c.range("supervisor.rearm_hold_ms", s.rearm_hold_ms, 0.0, 10_000.0)?;
+        c.range(
+            "supervisor.rearm_max_load_frac_bw",
+            s.rearm_max_load_frac_bw,
+            0.0,
+            0.5,
+        )?;
+        c.range(
+            "supervisor.rearm_still_vel_rad_s",
+            s.rearm_still_vel_rad_s,
+            0.0,
+            2.0,
+        )?;
+        // hwio must see a fresh state well before it declares the supervisor lost.
+        let max_period = self.system.supervisor_state_timeout_ms / 2.0;
+        c.range(
+            "supervisor.state_period_ms",
+            s.state_period_ms,
+            5.0,
+            max_period,
+        )
+        .map_err(|_| {
+            c.fail(
+                "supervisor.state_period_ms",
+                s.state_period_ms,
+                format!("5 ..= {max_period} (half of system.supervisor_state_timeout_ms)"),
+            )
+        })?;
+        c.range("supervisor.stop_grace_ms", s.stop_grace_ms, 10.0, 60_000.0)
+    }
+
+    fn validate_faults(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        if !self.faults.enabled {
+            return Ok(());
+        }
+        if let Some(b) = self.hardware_backend() {
+            return Err(c.fail(
+                "faults.enabled",
+                format!("true with hwio backend {b:?}"),
+                "false unless hwio runs the simulator (--backend sim): fault hooks are never \
+                 enabled on hardware",
+            ));
         }
         Ok(())
+    }
+
+    /// The hwio backend named in the process table when it is not the simulator (`None` for
+    /// `sim`, also the default when no `--backend` is given).
+    pub fn hardware_backend(&self) -> Option<String> {
+        let hwio = self
+            .processes
+            .iter()
+            .find(|p| p.role == ProcessRole::Hwio)?;
+        let mut backend = "sim".to_string();
+        let mut it = hwio.args.iter();
+        while let Some(a) = it.next() {
+            if a == "--backend" {
+                backend = it.next().cloned().unwrap_or_default();
+            } else if let Some(v) = a.strip_prefix("--backend=") {
+                backend = v.to_string();
+            }
+        }
+        (backend != "sim").then_some(backend)
     }
 
     /// The control period in ns.
@@ -627,5 +885,79 @@ kp = 1.0",
             msg.contains("no/such/file.toml") && msg.contains("cannot read"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn dependency_cycles_and_unknown_dependencies_are_refused() {
+        let text = sim_toml().replace(
+            "start_order = 1\n",
+            "start_order = 1\ndepends_on = [\"osl-infer\"]\n",
+        );
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("depends_on")
+                && msg.contains("cycle")
+                && msg.contains("osl-hwio -> osl-infer -> osl-hwio"),
+            "{msg}"
+        );
+        let text = sim_toml().replace(
+            "depends_on = [\"osl-hwio\"]",
+            "depends_on = [\"osl-logger\"]",
+        );
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("process[1].depends_on") && msg.contains("osl-logger"),
+            "{msg}"
+        );
+        // A dependency that starts later than its dependant.
+        let text = sim_toml().replace("start_order = 2", "start_order = 0");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("start_order below"), "{msg}");
+    }
+
+    #[test]
+    fn fault_hooks_are_refused_on_a_hardware_backend() {
+        let text = sim_toml().replace("[faults]\nenabled = false", "[faults]\nenabled = true");
+        let cfg = RtConfig::parse(&text, Path::new("sim.toml")).expect("sim backend: allowed");
+        assert!(cfg.faults.enabled);
+        let hw = text.replace(
+            "args = [\"--backend\", \"sim\"]",
+            "args = [\"--backend\", \"can\"]",
+        );
+        let msg = RtConfig::parse(&hw, Path::new("leg.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("leg.toml") && msg.contains("faults.enabled") && msg.contains("\"can\""),
+            "{msg}"
+        );
+        let hw = text.replace(
+            "args = [\"--backend\", \"sim\"]",
+            "args = [\"--backend=can\"]",
+        );
+        assert!(RtConfig::parse(&hw, Path::new("leg.toml")).is_err());
+    }
+
+    #[test]
+    fn supervisor_ranges_name_the_key() {
+        let text = sim_toml().replace("progress_timeout_ms = 300", "progress_timeout_ms = 5");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("supervisor.progress_timeout_ms") && msg.contains("3 periods"),
+            "{msg}"
+        );
+        let text = sim_toml().replace("state_period_ms = 50", "state_period_ms = 200");
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(msg.contains("supervisor.state_period_ms"), "{msg}");
     }
 }

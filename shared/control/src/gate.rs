@@ -10,7 +10,11 @@
 //! dropped network never causes a torque step.
 //!
 //! The safe law (DESIGN.md §4): knee flexion damping, small extension damping (never zero torque
-//! in stance, never a locked position); ankle a soft spring-damper toward neutral.
+//! in stance, never a locked position) plus soft springs toward extension, stiffer while the foot
+//! is loaded (damping only slows a loaded flexed knee, it cannot hold it) and softer in swing (so
+//! the next landing is on an extended knee); ankle a soft spring-damper toward neutral. Every term
+//! is passive: a spring-damper toward a fixed posture stores and dissipates energy, it never
+//! drives the leg.
 
 use osl_msgs::{ActuatorCommand, CommandSource, JointCommand, JointMode, SensorFrame};
 
@@ -32,6 +36,15 @@ pub struct JointLimits {
 }
 
 impl JointLimits {
+    /// True when `cmd` asks for nothing beyond these limits (torque, gains, velocity set-point;
+    /// position set-points are only clamped: a target just past the range is harmless).
+    pub fn admits(&self, cmd: &JointCommand) -> bool {
+        cmd.tau_ff_nm.abs() <= self.torque_nm
+            && (0.0..=self.kp_max).contains(&cmd.kp)
+            && (0.0..=self.kd_max).contains(&cmd.kd)
+            && cmd.vel_rad_s.abs() <= self.velocity_rad_s
+    }
+
     /// `cmd` with every set-point and gain clamped into the limits. Gains below zero become zero:
     /// a negative gain would make the joint unstable.
     pub fn clamp(&self, cmd: &JointCommand) -> JointCommand {
@@ -60,6 +73,16 @@ pub struct SafeLaw {
     pub ankle_stiffness: f32,
     /// Ankle damping, Nm·s/rad.
     pub ankle_damping: f32,
+    /// Knee stiffness toward full extension while the foot is loaded, Nm/rad: damping alone
+    /// only slows a loaded flexed knee (stair ascent, a landing on a flexed knee) on its way to
+    /// buckling; a soft spring holds it. 0 for damping only.
+    pub knee_stance_stiffness: f32,
+    /// Knee stiffness toward full extension while the foot is unloaded, Nm/rad: brings the knee
+    /// out of swing flexion before the next landing (landing on a flexed knee buckles it). 0 for
+    /// damping only.
+    pub knee_swing_stiffness: f32,
+    /// Axial load above which the foot counts as loaded, N.
+    pub stance_load_n: f32,
 }
 
 impl SafeLaw {
@@ -68,13 +91,25 @@ impl SafeLaw {
     /// The knee's damping depends on the direction of motion; the actuator evaluates one `kd`, so
     /// the direction is chosen from the velocity at this cycle.
     pub fn commands(&self, frame: &SensorFrame) -> (JointCommand, JointCommand) {
-        let kd = if frame.knee_vel() >= 0.0 {
+        self.commands_at(frame.knee_vel(), frame.axial_load_n)
+    }
+
+    /// The safe commands for knee velocity `knee_vel` and axial load `load_n`; an unknown
+    /// (non-finite) velocity or load gets the flexion damping and the stance spring, the ones
+    /// that support the user.
+    pub fn commands_at(&self, knee_vel: f32, load_n: f32) -> (JointCommand, JointCommand) {
+        let kd = if knee_vel >= 0.0 || !knee_vel.is_finite() {
             self.knee_flexion_damping
         } else {
             self.knee_extension_damping
         };
+        let kp = if load_n > self.stance_load_n || !load_n.is_finite() {
+            self.knee_stance_stiffness
+        } else {
+            self.knee_swing_stiffness
+        };
         (
-            JointCommand::impedance(0.0, 0.0, 0.0, kd, 0.0),
+            JointCommand::impedance(0.0, 0.0, kp, kd, 0.0),
             JointCommand::impedance(0.0, 0.0, self.ankle_stiffness, self.ankle_damping, 0.0),
         )
     }
@@ -97,6 +132,46 @@ pub enum Verdict {
     UnknownMode,
     /// The supervisor does not allow policy commands (standby, safe, fault, or its state is stale).
     NotArmed,
+    /// A torque, gain or velocity set-point beyond the joint limits, or a negative gain: a policy
+    /// asking for that is broken, so none of its values are trusted (clamping is for what is
+    /// applied, not a repair of garbage).
+    OutOfRange,
+    /// The command stopped changing although the gait phase did (see [`crate::plausibility::FrozenDetector`]).
+    Frozen,
+    /// The frame's sensors are invalid; the safe law runs on the last good joint state.
+    BadSensors,
+}
+
+impl Verdict {
+    /// The wire code (`osl_msgs::verdict`).
+    pub fn code(self) -> u8 {
+        use osl_msgs::verdict as v;
+        match self {
+            Verdict::Applied => v::APPLIED,
+            Verdict::Missing => v::MISSING,
+            Verdict::WrongSeq => v::WRONG_SEQ,
+            Verdict::Late => v::LATE,
+            Verdict::NotFinite => v::NOT_FINITE,
+            Verdict::UnknownMode => v::UNKNOWN_MODE,
+            Verdict::NotArmed => v::NOT_ARMED,
+            Verdict::OutOfRange => v::OUT_OF_RANGE,
+            Verdict::Frozen => v::FROZEN,
+            Verdict::BadSensors => v::BAD_SENSORS,
+        }
+    }
+}
+
+/// What the gate knows about a cycle besides the frame and the command.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Checks {
+    /// The command was seen before the deadline.
+    pub on_time: bool,
+    /// A fresh supervisor state allows policy commands.
+    pub armed: bool,
+    /// The command is frozen ([`crate::plausibility::FrozenDetector`]).
+    pub frozen: bool,
+    /// The frame's sensors passed hwio's plausibility checks.
+    pub sensors_ok: bool,
 }
 
 /// What to send to the actuators this cycle.
@@ -125,24 +200,36 @@ pub struct Gate {
     ramp_left: u32,
     ramp_offset: [f32; 2],
     last_tau: [f32; 2],
+    /// Joint state (angle, velocity of knee and ankle) and axial load of the last frame with
+    /// good sensors.
+    last_good: [f32; 5],
 }
 
-fn check(cmd: Option<&ActuatorCommand>, seq: u64, on_time: bool, armed: bool) -> Verdict {
-    let Some(c) = cmd else {
-        return Verdict::Missing;
-    };
-    if c.seq != seq {
-        Verdict::WrongSeq
-    } else if !on_time {
-        Verdict::Late
-    } else if !(c.knee.is_finite() && c.ankle.is_finite()) {
-        Verdict::NotFinite
-    } else if c.knee.joint_mode().is_none() || c.ankle.joint_mode().is_none() {
-        Verdict::UnknownMode
-    } else if !armed {
-        Verdict::NotArmed
-    } else {
-        Verdict::Applied
+impl Gate {
+    fn check(&self, cmd: Option<&ActuatorCommand>, seq: u64, k: Checks) -> Verdict {
+        if !k.sensors_ok {
+            return Verdict::BadSensors;
+        }
+        let Some(c) = cmd else {
+            return Verdict::Missing;
+        };
+        if c.seq != seq {
+            Verdict::WrongSeq
+        } else if !k.on_time {
+            Verdict::Late
+        } else if !(c.knee.is_finite() && c.ankle.is_finite()) {
+            Verdict::NotFinite
+        } else if c.knee.joint_mode().is_none() || c.ankle.joint_mode().is_none() {
+            Verdict::UnknownMode
+        } else if !(self.knee.admits(&c.knee) && self.ankle.admits(&c.ankle)) {
+            Verdict::OutOfRange
+        } else if k.frozen {
+            Verdict::Frozen
+        } else if !k.armed {
+            Verdict::NotArmed
+        } else {
+            Verdict::Applied
+        }
     }
 }
 
@@ -158,6 +245,7 @@ impl Gate {
             ramp_left: 0,
             ramp_offset: [0.0; 2],
             last_tau: [0.0; 2],
+            last_good: [0.0; 5],
         }
     }
 
@@ -178,11 +266,37 @@ impl Gate {
         on_time: bool,
         armed: bool,
     ) -> GateOutput {
-        let verdict = check(cmd, frame.seq, on_time, armed);
-        let (th, thd) = (
-            [frame.knee_pos(), frame.ankle_pos()],
-            [frame.knee_vel(), frame.ankle_vel()],
-        );
+        let checks = Checks {
+            on_time,
+            armed,
+            frozen: false,
+            sensors_ok: true,
+        };
+        self.decide_checked(frame, cmd, checks)
+    }
+
+    /// [`Gate::decide`] with hwio's frozen-command and sensor verdicts. With bad sensors the
+    /// safe law takes its supporting variant (flexion damping, stance spring) and ramps from the
+    /// joint state of the last good frame (the actuator closes its impedance loop on its own
+    /// encoder; the frame only picks the variant and the ramp).
+    pub fn decide_checked(
+        &mut self,
+        frame: &SensorFrame,
+        cmd: Option<&ActuatorCommand>,
+        checks: Checks,
+    ) -> GateOutput {
+        let verdict = self.check(cmd, frame.seq, checks);
+        if checks.sensors_ok {
+            self.last_good = [
+                frame.knee_pos(),
+                frame.knee_vel(),
+                frame.ankle_pos(),
+                frame.ankle_vel(),
+                frame.axial_load_n,
+            ];
+        }
+        let g = self.last_good;
+        let (th, thd) = ([g[0], g[2]], [g[1], g[3]]);
         let mut out = match (verdict, cmd) {
             (Verdict::Applied, Some(c)) => {
                 self.in_safe = false;
@@ -196,7 +310,13 @@ impl Gate {
                 }
             }
             _ => {
-                let (mut knee, mut ankle) = self.safe.commands(frame);
+                // With bad sensors the load and velocity are unknown: take the supporting choice
+                // (flexion damping and the stance spring), the foot may have landed meanwhile.
+                let (mut knee, mut ankle) = if checks.sensors_ok {
+                    self.safe.commands_at(thd[0], g[4])
+                } else {
+                    self.safe.commands_at(f32::NAN, f32::NAN)
+                };
                 let entered = !self.in_safe;
                 if entered {
                     // Start the ramp from the torque the last policy command produced here.
@@ -254,6 +374,9 @@ mod tests {
             knee_extension_damping: 2.0,
             ankle_stiffness: 100.0,
             ankle_damping: 5.0,
+            knee_stance_stiffness: 0.0,
+            knee_swing_stiffness: 0.0,
+            stance_load_n: 100.0,
         };
         Gate::new(limits(), limits(), safe, 4)
     }
@@ -349,21 +472,81 @@ mod tests {
     }
 
     #[test]
-    fn limits_clamp_every_source() {
+    fn out_of_range_commands_are_refused_and_everything_applied_is_clamped() {
         let mut g = gate();
         let cmd = ActuatorCommand {
             seq: 3,
-            knee: JointCommand::impedance(5.0, 50.0, 9000.0, -3.0, 500.0),
+            knee: JointCommand::impedance(5.0, 5.0, 900.0, 3.0, 50.0),
             ankle: JointCommand::torque(-1000.0),
             ..Default::default()
         };
         let o = g.decide(&frame(3, 0.0), Some(&cmd), true, true);
+        assert_eq!(
+            (o.verdict, o.source),
+            (Verdict::OutOfRange, CommandSource::SafeLaw)
+        );
+        for bad in [
+            JointCommand::impedance(0.0, 0.0, 1001.0, 0.0, 0.0),
+            JointCommand::impedance(0.0, 0.0, 0.0, -1.0, 0.0),
+            JointCommand::impedance(0.0, 11.0, 0.0, 0.0, 0.0),
+        ] {
+            let c = ActuatorCommand {
+                knee: bad,
+                ..torque_cmd(4, 0.0)
+            };
+            let o = g.decide(&frame(4, 0.0), Some(&c), true, true);
+            assert_eq!(o.verdict, Verdict::OutOfRange, "{bad:?}");
+        }
+        // A position target past the range is only clamped.
+        let ok = ActuatorCommand {
+            knee: JointCommand::impedance(5.0, 5.0, 900.0, 3.0, 50.0),
+            ..torque_cmd(5, 0.0)
+        };
+        let o = g.decide(&frame(5, 0.0), Some(&ok), true, true);
+        assert_eq!(o.verdict, Verdict::Applied);
         assert_eq!(o.knee.pos_rad, 2.0);
-        assert_eq!(o.knee.vel_rad_s, 10.0);
-        assert_eq!(o.knee.kp, 1000.0);
-        assert_eq!(o.knee.kd, 0.0);
-        assert_eq!(o.knee.tau_ff_nm, 100.0);
-        assert_eq!(o.ankle.tau_ff_nm, -100.0);
+        let l = limits();
+        let c = l.clamp(&JointCommand::impedance(5.0, 50.0, 9000.0, -3.0, 500.0));
+        assert_eq!(
+            (c.pos_rad, c.vel_rad_s, c.kp, c.kd, c.tau_ff_nm),
+            (2.0, 10.0, 1000.0, 0.0, 100.0)
+        );
+    }
+
+    #[test]
+    fn bad_sensors_run_the_safe_law_on_the_last_good_state() {
+        let mut g = gate();
+        // Flexing at 1 rad/s with good sensors, then a NaN frame.
+        g.decide(&frame(1, 1.0), Some(&torque_cmd(1, 0.0)), true, true);
+        let mut bad = frame(2, f32::NAN);
+        bad.channels[osl_msgs::ch::KNEE_POS] = f32::NAN;
+        let checks = Checks {
+            on_time: true,
+            armed: true,
+            frozen: false,
+            sensors_ok: false,
+        };
+        let o = g.decide_checked(&bad, Some(&torque_cmd(2, 0.0)), checks);
+        assert_eq!(o.verdict, Verdict::BadSensors);
+        assert!(o.knee.is_finite() && o.ankle.is_finite(), "{o:?}");
+        // Flexion damping (the supporting one), evaluated by the actuator on its own encoder.
+        assert_eq!(o.knee.kd, 20.0);
+    }
+
+    #[test]
+    fn frozen_commands_are_refused() {
+        let mut g = gate();
+        let checks = Checks {
+            on_time: true,
+            armed: true,
+            frozen: true,
+            sensors_ok: true,
+        };
+        let o = g.decide_checked(&frame(1, 0.0), Some(&torque_cmd(1, 5.0)), checks);
+        assert_eq!(
+            (o.verdict, o.source),
+            (Verdict::Frozen, CommandSource::SafeLaw)
+        );
     }
 
     #[test]
@@ -373,6 +556,9 @@ mod tests {
             knee_extension_damping: 2.0,
             ankle_stiffness: 100.0,
             ankle_damping: 5.0,
+            knee_stance_stiffness: 0.0,
+            knee_swing_stiffness: 0.0,
+            stance_load_n: 100.0,
         };
         let (k, a) = s.commands(&frame(0, 1.0));
         assert_eq!(k.torque_at(0.3, 1.0), Some(-20.0));

@@ -1,6 +1,8 @@
 //! Pure control logic of osl-rt: no I/O, no allocation on the per-cycle paths.
 //!
 //! * [`gate`]: hwio's command gate, joint limits and the local safe law.
+//! * [`plausibility`]: hwio's checks of what it cannot trust: frozen policy output, implausible
+//!   or stuck sensor frames.
 //! * [`impedance`]: the finite-state impedance controller (the conventional, mode-classified
 //!   baseline the paper replaces, and the demonstrator that generates training data in the
 //!   simulator).
@@ -9,4 +11,5 @@
 
 pub mod gate;
 pub mod impedance;
+pub mod plausibility;
 pub mod tcn_law;

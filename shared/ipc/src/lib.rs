@@ -151,6 +151,25 @@ pub mod topic {
         max_buffer: LOGGER_BUFFER,
         history: 1,
     };
+    /// hwio's per-cycle trace: one writer; buffer for 160 ms so a reader polling every few
+    /// milliseconds (supervisor, fault harness) sees every cycle.
+    pub const CYCLE_TRACE: Topic = Topic {
+        name: topics::CYCLE_TRACE,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 16,
+        max_buffer: LOGGER_BUFFER,
+        history: 0,
+    };
+    /// Fault-injection requests: no history, so a restarted service never replays an old fault.
+    pub const FAULT: Topic = Topic {
+        name: topics::FAULT,
+        max_publishers: 2,
+        max_subscribers: 4,
+        buffer: 4,
+        max_buffer: LOGGER_BUFFER,
+        history: 0,
+    };
 }
 
 /// A node of this process on one stack.

@@ -423,8 +423,11 @@ pub struct ActuatorCommand {
     pub source: u8,
     /// [`Phase`] as u8.
     pub phase: u8,
+    /// Non-zero when a fault-injection hook altered this command (evaluation only: the gate never
+    /// reads it, it judges the content).
+    pub fault_mark: u8,
     /// Reserved, zero.
-    pub _reserved: [u8; 2],
+    pub _reserved: [u8; 1],
     /// Policy compute time for this command, ns (saturating).
     pub compute_ns: u32,
 }
@@ -603,6 +606,241 @@ pub struct SupervisorState {
     pub state: u8,
     /// [`CommandSource`] of the configured policy.
     pub policy: u8,
+    /// [`StateReason`] as u8: why the system is in this state.
+    pub reason: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 5],
+}
+
+/// Why the supervisor is in its current state.
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum StateReason {
+    /// Starting or stopping (STANDBY), or everything healthy (ACTIVE).
+    None = 0,
+    /// Repeated deadline misses or refused commands latched SAFE.
+    Misses = 1,
+    /// A supervised process exited.
+    ProcessExited = 2,
+    /// A supervised process stopped making progress (heartbeat or cycles).
+    ProcessHung = 3,
+    /// More restarts than the restart intensity allows (FAULT).
+    RestartIntensity = 4,
+    /// A process could not be (re)started or did not become ready (FAULT).
+    StartFailed = 5,
+}
+
+impl StateReason {
+    /// Decodes the wire value.
+    pub fn from_u8(v: u8) -> StateReason {
+        match v {
+            1 => StateReason::Misses,
+            2 => StateReason::ProcessExited,
+            3 => StateReason::ProcessHung,
+            4 => StateReason::RestartIntensity,
+            5 => StateReason::StartFailed,
+            _ => StateReason::None,
+        }
+    }
+
+    /// Lower-case name for logs and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            StateReason::None => "none",
+            StateReason::Misses => "misses",
+            StateReason::ProcessExited => "process_exited",
+            StateReason::ProcessHung => "process_hung",
+            StateReason::RestartIntensity => "restart_intensity",
+            StateReason::StartFailed => "start_failed",
+        }
+    }
+}
+
+impl SystemState {
+    /// Upper-case name for logs and reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            SystemState::Standby => "STANDBY",
+            SystemState::Active => "ACTIVE",
+            SystemState::Safe => "SAFE",
+            SystemState::Fault => "FAULT",
+        }
+    }
+}
+
+/// What hwio's gate decided in one cycle, on the wire (`CycleTrace::verdict`).
+pub mod verdict {
+    /// The policy's command was applied.
+    pub const APPLIED: u8 = 0;
+    /// No command for this frame by the deadline.
+    pub const MISSING: u8 = 1;
+    /// The newest command answers another frame.
+    pub const WRONG_SEQ: u8 = 2;
+    /// The command for this frame was seen after the deadline.
+    pub const LATE: u8 = 3;
+    /// NaN or infinite values.
+    pub const NOT_FINITE: u8 = 4;
+    /// Unknown joint mode.
+    pub const UNKNOWN_MODE: u8 = 5;
+    /// The supervisor does not allow policy commands (the command itself was acceptable).
+    pub const NOT_ARMED: u8 = 6;
+    /// Torque, gain or set-point beyond the joint limits.
+    pub const OUT_OF_RANGE: u8 = 7;
+    /// The command did not change although the gait phase did (a stuck policy).
+    pub const FROZEN: u8 = 8;
+    /// The frame's sensors were invalid; the safe law ran on the last good joint state.
+    pub const BAD_SENSORS: u8 = 9;
+    /// Lower-case names, indexed by the codes above.
+    pub const NAMES: [&str; 10] = [
+        "applied",
+        "missing",
+        "wrong_seq",
+        "late",
+        "not_finite",
+        "unknown_mode",
+        "not_armed",
+        "out_of_range",
+        "frozen",
+        "bad_sensors",
+    ];
+}
+
+/// hwio's account of one cycle: what reached the actuators and why. Published every cycle; the
+/// supervisor's miss latch, the logger and fault evaluation read it (the black-box truth of what
+/// the leg got).
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::CycleTrace.v1")]
+pub struct CycleTrace {
+    /// Seq of the cycle's frame.
+    pub seq: u64,
+    /// When the frame was published (CLOCK_MONOTONIC ns).
+    pub frame_t_mono_ns: u64,
+    /// When the commands went to the actuators (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// Seq of the newest command seen this cycle, `u64::MAX` if none.
+    pub cmd_seq: u64,
+    /// Torque the applied commands produce at the frame's joint state, Nm (knee, ankle).
+    pub tau_nm: [f32; 2],
+    /// Axial load of the frame, N.
+    pub axial_load_n: f32,
+    /// Knee velocity of the frame, rad/s.
+    pub knee_vel_rad_s: f32,
+    /// Gate verdict, see [`verdict`].
+    pub verdict: u8,
+    /// [`CommandSource`] of what was applied.
+    pub source: u8,
+    /// 1 when a fresh ACTIVE supervisor state allowed policy commands.
+    pub armed: u8,
+    /// 1 on the cycle the gate switched from a policy command to the safe law.
+    pub entered_safe: u8,
+    /// The command seen carried a fault-injection mark (see [`ActuatorCommand::fault_mark`]).
+    pub cmd_fault_mark: u8,
+    /// 1 when the simulator says the foot is on the ground (0 on hardware).
+    pub truth_stance: u8,
+    /// 1 when a fault-injection hook corrupted this cycle's frame (evaluation only).
+    pub frame_fault_mark: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 1],
+}
+
+/// Faults the injection hooks know (`FaultCommand::fault`).
+#[repr(u8)]
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum FaultKind {
+    /// Clear every active fault of the target.
+    Clear = 0,
+    /// infer: publish each answer `param` ms late.
+    Late = 1,
+    /// infer: NaN knee torque.
+    NaN = 2,
+    /// infer: a knee torque `param` times the joint's torque limit.
+    OutOfRange = 3,
+    /// infer: repeat the command computed when the fault began (fresh seq, frozen values).
+    Frozen = 4,
+    /// infer: answer with the seq of the previous frame.
+    WrongSeq = 5,
+    /// hwio (sim): every device reports invalid (dropout).
+    SensorDropout = 10,
+    /// hwio (sim): every reading stuck at its value when the fault began.
+    SensorStuck = 11,
+    /// hwio (sim): a spike of `param` (rad/s on the knee velocity, x10 N on the load) every
+    /// other cycle.
+    SensorSpike = 12,
+    /// hwio (sim): NaN joint readings.
+    SensorNaN = 13,
+    /// hwio (sim): the load cell saturates at its full-scale reading.
+    LoadSaturation = 14,
+}
+
+impl FaultKind {
+    /// Every fault, for tools and matrices.
+    pub const ALL: [FaultKind; 10] = [
+        FaultKind::Late,
+        FaultKind::NaN,
+        FaultKind::OutOfRange,
+        FaultKind::Frozen,
+        FaultKind::WrongSeq,
+        FaultKind::SensorDropout,
+        FaultKind::SensorStuck,
+        FaultKind::SensorSpike,
+        FaultKind::SensorNaN,
+        FaultKind::LoadSaturation,
+    ];
+
+    /// Decodes the wire value.
+    pub fn from_u8(v: u8) -> Option<FaultKind> {
+        Self::ALL
+            .into_iter()
+            .chain([FaultKind::Clear])
+            .find(|k| *k as u8 == v)
+    }
+
+    /// The name used on the command line and in reports.
+    pub fn as_str(self) -> &'static str {
+        match self {
+            FaultKind::Clear => "clear",
+            FaultKind::Late => "late",
+            FaultKind::NaN => "nan",
+            FaultKind::OutOfRange => "out_of_range",
+            FaultKind::Frozen => "frozen",
+            FaultKind::WrongSeq => "wrong_seq",
+            FaultKind::SensorDropout => "sensor_dropout",
+            FaultKind::SensorStuck => "sensor_stuck",
+            FaultKind::SensorSpike => "sensor_spike",
+            FaultKind::SensorNaN => "sensor_nan",
+            FaultKind::LoadSaturation => "load_saturation",
+        }
+    }
+
+    /// Which service's hook implements it.
+    pub fn target(self) -> ServiceKind {
+        if self as u8 >= 10 {
+            ServiceKind::Hwio
+        } else {
+            ServiceKind::Infer
+        }
+    }
+}
+
+/// A fault-injection request from `osl-fault` to a service's hooks. Hooks exist only when the
+/// rt-config enables them, which is refused on hardware configurations.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::FaultCommand.v1")]
+pub struct FaultCommand {
+    /// Increasing per injector; each seq is acted on once.
+    pub seq: u64,
+    /// When it was sent (CLOCK_MONOTONIC ns); the fault lasts from here for `duration_ms`.
+    pub t_mono_ns: u64,
+    /// How long the fault lasts, ms.
+    pub duration_ms: u32,
+    /// Fault parameter (see [`FaultKind`]).
+    pub param: f32,
+    /// [`ServiceKind`] of the target.
+    pub target: u8,
+    /// [`FaultKind`] as u8.
+    pub fault: u8,
     /// Reserved, zero.
     pub _reserved: [u8; 6],
 }
@@ -619,6 +857,10 @@ pub mod topics {
     pub const STATUS: &str = "osl/service/status";
     /// supervisor → hwio/all: [`super::SupervisorState`].
     pub const SUPERVISOR_STATE: &str = "osl/supervisor/state";
+    /// hwio → supervisor/logger/monitor: [`super::CycleTrace`].
+    pub const CYCLE_TRACE: &str = "osl/hwio/trace";
+    /// osl-fault → services with fault hooks: [`super::FaultCommand`].
+    pub const FAULT: &str = "osl/fault/inject";
 }
 
 // Layout is part of the contract: a change here must bump the type_name versions above.
@@ -630,6 +872,8 @@ const _: () = assert!(core::mem::size_of::<ActuatorCommand>() == 72);
 const _: () = assert!(core::mem::size_of::<Estimate>() == 268 + 4);
 const _: () = assert!(core::mem::size_of::<ServiceStatus>() == 64);
 const _: () = assert!(core::mem::size_of::<SupervisorState>() == 32);
+const _: () = assert!(core::mem::size_of::<CycleTrace>() == 56);
+const _: () = assert!(core::mem::size_of::<FaultCommand>() == 32);
 
 #[cfg(test)]
 mod tests {
@@ -668,5 +912,10 @@ mod tests {
         }
         assert_eq!(SystemState::from_u8(200), SystemState::Fault);
         assert_eq!(CommandSource::from_u8(2), CommandSource::Tcn);
+        for k in FaultKind::ALL {
+            assert_eq!(FaultKind::from_u8(k as u8), Some(k));
+        }
+        assert_eq!(FaultKind::from_u8(99), None);
+        assert_eq!(StateReason::from_u8(4), StateReason::RestartIntensity);
     }
 }

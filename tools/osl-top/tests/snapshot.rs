@@ -40,7 +40,8 @@ fn known_state() -> App {
         safe_entries: safe,
         state: state as u8,
         policy: CommandSource::Impedance as u8,
-        _reserved: [0; 6],
+        reason: 0,
+        _reserved: [0; 5],
     };
     app.on_supervisor(&sup(1, SystemState::Standby, 0), "10:00:00.000");
     app.on_node("osl-supervisor", 100, 0, "10:00:00.000");

@@ -1,0 +1,77 @@
+//! The safe law must hold the user up on its own: the shipped `rt-config/sim.toml` is run
+//! in-process (simulator → impedance policy → gate → simulator) with the policy's commands
+//! withheld in patterns the supervisor produces (a fault of 300 ms or 1 s, then the safe law until
+//! the next swing, where re-arming is allowed), and with the safe law alone for the whole circuit
+//! (FAULT). None may cause a fall. The same patterns with damping only (no stance and swing
+//! springs) do cause falls in the simulator, which is why the springs are there.
+
+use std::path::Path;
+
+use osl_config::RtConfig;
+use osl_control::impedance::ImpedanceController;
+use osl_hwio::Backend;
+use osl_hwio::sim_backend::SimBackend;
+use osl_msgs::{ActuatorCommand, CommandSource, SensorFrame};
+
+/// Falls over 60 s with a fallback of `len` cycles every `every` cycles (after 3 s of walking).
+fn falls(cfg: &RtConfig, every: u64, len: u64) -> u64 {
+    let mut backend = SimBackend::from_config(cfg);
+    let mut gate = osl_hwio::gate_from_config(cfg);
+    let mut ctrl = ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32);
+    let mut frame = SensorFrame::default();
+    let dt = cfg.period_ns() as f32 * 1e-9;
+    let unloaded_n = (cfg.supervisor.rearm_max_load_frac_bw * cfg.user.body_mass_kg * 9.81) as f32;
+    let (mut fault_end, mut until_swing) = (0, false);
+    for seq in 0..6000u64 {
+        backend.sense(&mut frame);
+        frame.seq = seq;
+        let out = ctrl.step(&frame);
+        let cmd = ActuatorCommand {
+            seq,
+            knee: out.knee,
+            ankle: out.ankle,
+            source: CommandSource::Impedance as u8,
+            ..Default::default()
+        };
+        if seq >= 300 && (seq - 300).is_multiple_of(every) {
+            fault_end = seq + len;
+            until_swing = true;
+        }
+        if seq >= fault_end && until_swing && frame.axial_load_n < unloaded_n {
+            until_swing = false;
+        }
+        let withheld = seq < fault_end || until_swing;
+        let g = gate.decide(&frame, (!withheld).then_some(&cmd), true, true);
+        backend.actuate(&g.knee, &g.ankle, dt);
+    }
+    backend.report()["falls"].as_u64().expect("falls")
+}
+
+fn shipped() -> RtConfig {
+    RtConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml"))
+        .expect("config")
+}
+
+#[test]
+fn the_safe_law_keeps_the_user_up_through_repeated_fallbacks_and_alone() {
+    let cfg = shipped();
+    for (every, len) in [(97, 30), (61, 30), (173, 100), (6000, 6000)] {
+        assert_eq!(
+            falls(&cfg, every, len),
+            0,
+            "fallback of {len} cycles every {every}"
+        );
+    }
+}
+
+#[test]
+fn damping_alone_would_let_the_knee_buckle() {
+    let mut cfg = shipped();
+    cfg.safe_law.knee_stance_stiffness_per_kg = 0.0;
+    cfg.safe_law.knee_swing_stiffness_per_kg = 0.0;
+    let n: u64 = [(97, 30), (61, 30)]
+        .iter()
+        .map(|(e, l)| falls(&cfg, *e, *l))
+        .sum();
+    assert!(n > 0, "damping only: {n} falls");
+}

@@ -1,0 +1,327 @@
+//! Plausibility checks hwio runs every cycle on what it cannot trust: the policy's output (a
+//! frozen command) and the sensor frame (dropouts, NaN, implausible values and jumps, a stuck
+//! device). Pure, allocation-free; their verdicts feed [`crate::gate::Checks`].
+
+use osl_msgs::{ActuatorCommand, JointCommand, JointMode, SensorFrame, valid};
+
+/// Detects a policy whose output stopped changing.
+///
+/// Two rules, because a constant command is legitimate in impedance mode (the actuator closes
+/// the loop and the finite-state controller holds its set-points for a whole gait state):
+/// * a **torque-mode** joint whose feed-forward torque is bit-identical for `limit` cycles (a
+///   torque computed from noisy sensors never repeats exactly);
+/// * a command bit-identical from `limit` cycles before the last stance/swing transition of the
+///   load cell to `limit` cycles after it (every policy changes its command around the moment
+///   the foot lands or lifts off, though not necessarily exactly when this detector's thresholds
+///   are crossed). Around a landing the window is `landing_limit` cycles on either side: a swing
+///   command held under load flexes the knee while it carries the body.
+///
+/// Not detectable here: an impedance command frozen in swing until the landing (the impedance
+/// controller itself holds one swing target for most of a swing), which lands the user on the
+/// frozen target; the landing rule fires 3 cycles later.
+#[derive(Debug, Clone)]
+pub struct FrozenDetector {
+    limit: u32,
+    landing_limit: u32,
+    stance_on_n: f32,
+    swing_on_n: f32,
+    prev: Option<[JointCommand; 2]>,
+    /// Cycles the command has been identical to `prev`.
+    unchanged: u32,
+    loaded: bool,
+    /// Cycles since the last phase transition (saturating).
+    since_transition: u32,
+}
+
+impl FrozenDetector {
+    /// `limit` and `landing_limit` cycles; the load thresholds of the phase machine in N.
+    pub fn new(limit: u32, landing_limit: u32, stance_on_n: f32, swing_on_n: f32) -> Self {
+        FrozenDetector {
+            limit: limit.max(2),
+            landing_limit: landing_limit.clamp(1, limit.max(2)),
+            stance_on_n,
+            swing_on_n,
+            prev: None,
+            unchanged: 0,
+            loaded: true,
+            since_transition: u32::MAX,
+        }
+    }
+
+    /// Feeds this cycle's frame and the command that answers it (`None` if none did); true when
+    /// that command is frozen.
+    pub fn update(&mut self, frame: &SensorFrame, cmd: Option<&ActuatorCommand>) -> bool {
+        let load = frame.axial_load_n;
+        let flipped = if self.loaded {
+            load < self.swing_on_n
+        } else {
+            load > self.stance_on_n
+        };
+        if flipped {
+            self.loaded = !self.loaded;
+            self.since_transition = 0;
+        } else {
+            self.since_transition = self.since_transition.saturating_add(1);
+        }
+        let Some(c) = cmd.filter(|c| c.seq == frame.seq) else {
+            return false;
+        };
+        let now = [c.knee, c.ankle];
+        if self.prev.is_some_and(|p| bits_eq(&p, &now)) {
+            self.unchanged = self.unchanged.saturating_add(1);
+        } else {
+            self.unchanged = 0;
+        }
+        self.prev = Some(now);
+        let torque_frozen = self.unchanged >= self.limit
+            && now
+                .iter()
+                .any(|j| j.joint_mode() == Some(JointMode::Torque) && j.tau_ff_nm != 0.0);
+        // Unchanged throughout the window around the transition: it did not react to it.
+        let after = if self.loaded {
+            self.landing_limit
+        } else {
+            self.limit
+        };
+        let phase_frozen = self.since_transition >= after
+            && self.since_transition != u32::MAX
+            && self.unchanged >= self.since_transition.saturating_add(after);
+        torque_frozen || phase_frozen
+    }
+}
+
+fn bits_eq(a: &[JointCommand; 2], b: &[JointCommand; 2]) -> bool {
+    a.iter().zip(b).all(|(x, y)| {
+        x.mode == y.mode
+            && [x.tau_ff_nm, x.pos_rad, x.vel_rad_s, x.kp, x.kd]
+                .iter()
+                .zip([y.tau_ff_nm, y.pos_rad, y.vel_rad_s, y.kp, y.kd])
+                .all(|(u, v)| u.to_bits() == v.to_bits())
+    })
+}
+
+/// Limits of a plausible sensor frame.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct SensorLimits {
+    /// Joint angles must lie in these ranges (rad, knee then ankle), with the margin applied.
+    pub angle_rad: [(f32, f32); 2],
+    /// Largest plausible joint velocity, rad/s.
+    pub velocity_rad_s: f32,
+    /// Largest plausible change of a joint velocity in one cycle, rad/s.
+    pub velocity_step_rad_s: f32,
+    /// Plausible axial load range, N (compression positive); a saturated load cell reads at its
+    /// full scale, outside this range.
+    pub axial_load_n: (f32, f32),
+    /// Largest plausible rise of the axial load in one cycle, N.
+    pub axial_load_step_n: f32,
+    /// A frame whose 28 channels are all bit-identical to the previous one for this many cycles
+    /// is stuck (real sensors always carry some noise).
+    pub stuck_cycles: u32,
+}
+
+/// Why a frame was judged implausible.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum SensorFault {
+    /// A device needed for control reported no fresh reading (valid bit clear).
+    Dropout,
+    /// NaN or infinite values.
+    NotFinite,
+    /// A value outside its plausible range (includes a saturated load cell).
+    OutOfRange,
+    /// A jump no real joint or load makes in one cycle.
+    Jump,
+    /// Every channel identical for too long.
+    Stuck,
+}
+
+/// Judges each frame against [`SensorLimits`] and the previous good frame.
+#[derive(Debug, Clone)]
+pub struct SensorCheck {
+    limits: SensorLimits,
+    /// The previous frame and whether it was plausible (jumps are judged only from a plausible
+    /// one).
+    prev: Option<(SensorFrame, bool)>,
+    identical: u32,
+}
+
+/// Devices control cannot do without.
+const NEEDED: u32 = valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::LOADCELL;
+
+impl SensorCheck {
+    /// A checker with `limits`.
+    pub fn new(limits: SensorLimits) -> Self {
+        SensorCheck {
+            limits,
+            prev: None,
+            identical: 0,
+        }
+    }
+
+    /// Judges `frame`; `Ok` when it is plausible.
+    pub fn judge(&mut self, frame: &SensorFrame) -> Result<(), SensorFault> {
+        let r = self.judge_inner(frame);
+        self.prev = Some((*frame, r.is_ok()));
+        r
+    }
+
+    fn judge_inner(&mut self, f: &SensorFrame) -> Result<(), SensorFault> {
+        let l = &self.limits;
+        if f.valid & NEEDED != NEEDED {
+            return Err(SensorFault::Dropout);
+        }
+        if !(f.channels.iter().all(|v| v.is_finite())
+            && f.axial_load_n.is_finite()
+            && f.thigh_tilt_rad.is_finite())
+        {
+            return Err(SensorFault::NotFinite);
+        }
+        let angles = [f.knee_pos(), f.ankle_pos()];
+        let vels = [f.knee_vel(), f.ankle_vel()];
+        for j in 0..2 {
+            let (lo, hi) = l.angle_rad[j];
+            if !(lo..=hi).contains(&angles[j]) || vels[j].abs() > l.velocity_rad_s {
+                return Err(SensorFault::OutOfRange);
+            }
+        }
+        let (lo, hi) = l.axial_load_n;
+        if !(lo..=hi).contains(&f.axial_load_n) {
+            return Err(SensorFault::OutOfRange);
+        }
+        if let Some((p, p_ok)) = &self.prev {
+            let pv = [p.knee_vel(), p.ankle_vel()];
+            // Only a rise into compression is judged: a spike that fakes a heel strike is the
+            // harmful one (impacts at the end stops give brief tension peaks in swing, and the
+            // return from one is no jump).
+            if *p_ok
+                && ((0..2).any(|j| (vels[j] - pv[j]).abs() > l.velocity_step_rad_s)
+                    || f.axial_load_n - p.axial_load_n.max(0.0) > l.axial_load_step_n)
+            {
+                return Err(SensorFault::Jump);
+            }
+            let same = f
+                .channels
+                .iter()
+                .zip(&p.channels)
+                .all(|(a, b)| a.to_bits() == b.to_bits());
+            self.identical = if same { self.identical + 1 } else { 0 };
+            if self.identical >= l.stuck_cycles {
+                return Err(SensorFault::Stuck);
+            }
+        }
+        Ok(())
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use osl_msgs::ch;
+
+    fn frame(seq: u64, load: f32, knee_vel: f32) -> SensorFrame {
+        let mut f = SensorFrame {
+            seq,
+            valid: valid::ALL_DEVICES,
+            axial_load_n: load,
+            ..Default::default()
+        };
+        f.channels[ch::KNEE_POS] = 0.2;
+        f.channels[ch::KNEE_VEL] = knee_vel;
+        f.channels[ch::LC_FZ] = load;
+        // Noise, as every real sensor has.
+        f.channels[ch::IMU_SHANK] = (seq as f32 * 0.37).sin();
+        f
+    }
+
+    fn imp(seq: u64, pos: f32) -> ActuatorCommand {
+        ActuatorCommand {
+            seq,
+            knee: JointCommand::impedance(pos, 0.0, 300.0, 5.0, 0.0),
+            ankle: JointCommand::impedance(0.0, 0.0, 300.0, 5.0, 0.0),
+            ..Default::default()
+        }
+    }
+
+    #[test]
+    fn constant_impedance_within_a_phase_is_not_frozen_but_ignoring_a_transition_is() {
+        let mut d = FrozenDetector::new(10, 3, 120.0, 200.0);
+        // 50 cycles of stance with a constant impedance command: legitimate.
+        for s in 0..50 {
+            assert!(!d.update(&frame(s, 800.0, 0.1), Some(&imp(s, 0.1))));
+        }
+        // The command changes 4 cycles before the load says the foot lifted off (the policy
+        // has its own idea of toe-off): a working policy.
+        for s in 50..54 {
+            assert!(!d.update(&frame(s, 800.0, 0.1), Some(&imp(s, 0.9))));
+        }
+        for s in 54..120 {
+            assert!(!d.update(&frame(s, 10.0, 0.1), Some(&imp(s, 0.9))));
+        }
+        // Heel strike, but the command stays: frozen once the 3 landing cycles have passed.
+        let mut first = None;
+        for s in 120..140 {
+            if d.update(&frame(s, 800.0, 0.1), Some(&imp(s, 0.9))) && first.is_none() {
+                first = Some(s);
+            }
+        }
+        assert_eq!(first, Some(123));
+    }
+
+    #[test]
+    fn repeated_torque_is_frozen() {
+        let mut d = FrozenDetector::new(5, 5, 120.0, 200.0);
+        let t = |s: u64, tau: f32| ActuatorCommand {
+            seq: s,
+            knee: JointCommand::torque(tau),
+            ankle: JointCommand::torque(tau),
+            ..Default::default()
+        };
+        for s in 0..20 {
+            assert!(!d.update(&frame(s, 800.0, 0.1), Some(&t(s, s as f32))));
+        }
+        let hits: Vec<bool> = (20..30)
+            .map(|s| d.update(&frame(s, 800.0, 0.1), Some(&t(s, 7.5))))
+            .collect();
+        assert_eq!(hits.iter().position(|h| *h), Some(5));
+    }
+
+    fn limits() -> SensorLimits {
+        SensorLimits {
+            angle_rad: [(-0.2, 2.3), (-0.7, 0.6)],
+            velocity_rad_s: 24.0,
+            velocity_step_rad_s: 15.0,
+            axial_load_n: (-800.0, 2000.0),
+            axial_load_step_n: 500.0,
+            stuck_cycles: 3,
+        }
+    }
+
+    #[test]
+    fn sensor_faults_are_recognised() {
+        let mut c = SensorCheck::new(limits());
+        assert_eq!(c.judge(&frame(0, 700.0, 0.5)), Ok(()));
+        let mut f = frame(1, 700.0, 0.5);
+        f.valid &= !valid::KNEE_ENCODER;
+        assert_eq!(c.judge(&f), Err(SensorFault::Dropout));
+        let mut f = frame(2, 700.0, 0.5);
+        f.channels[ch::ANKLE_VEL] = f32::NAN;
+        assert_eq!(c.judge(&f), Err(SensorFault::NotFinite));
+        assert_eq!(
+            c.judge(&frame(3, 5000.0, 0.5)),
+            Err(SensorFault::OutOfRange)
+        );
+        assert_eq!(c.judge(&frame(4, 700.0, 0.5)), Ok(()));
+        assert_eq!(c.judge(&frame(5, 700.0, 20.0)), Err(SensorFault::Jump));
+        // After an implausible frame, no jump is judged against it.
+        assert_eq!(c.judge(&frame(6, 700.0, 0.6)), Ok(()));
+        assert_eq!(c.judge(&frame(7, 1300.0, 0.5)), Err(SensorFault::Jump));
+        assert_eq!(c.judge(&frame(8, 1300.0, 0.5)), Ok(()));
+        // A fall of the load (tension peak) is no jump.
+        assert_eq!(c.judge(&frame(9, 100.0, 0.5)), Ok(()));
+        let stuck = frame(10, 100.0, 0.6);
+        // The first copy of a frame plus 3 repeats.
+        let got: Vec<_> = (0..5).map(|_| c.judge(&stuck)).collect();
+        assert_eq!(got[..3], [Ok(()), Ok(()), Ok(())]);
+        assert_eq!(got[3..], [Err(SensorFault::Stuck), Err(SensorFault::Stuck)]);
+        assert_eq!(c.judge(&frame(11, 100.0, 0.6)), Ok(()));
+    }
+}

@@ -1,0 +1,196 @@
+//! `osl-fault`: inject one fault into a running stack, or run the whole fault matrix.
+
+use std::path::PathBuf;
+
+use anyhow::{Context, bail};
+use clap::{Parser, Subcommand};
+use osl_msgs::FaultKind;
+
+/// Command line of osl-fault.
+#[derive(Debug, Parser)]
+#[command(
+    name = "osl-fault",
+    about = "Fault injection and the fault matrix for osl-rt"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Debug, Subcommand)]
+enum Cmd {
+    /// Requests a hook fault from a running stack (its config must have `[faults] enabled`).
+    Inject {
+        /// Stack prefix.
+        #[arg(long, default_value = "osl")]
+        prefix: String,
+        /// Fault (see `osl-fault list`).
+        #[arg(long)]
+        fault: String,
+        /// How long it lasts, ms.
+        #[arg(long, default_value_t = 300)]
+        duration_ms: u32,
+        /// Fault parameter (late: delay in ms; out_of_range: multiple of the torque limit;
+        /// sensor_spike: rad/s); 0 for the default.
+        #[arg(long, default_value_t = 0.0)]
+        param: f32,
+    },
+    /// Sends a signal to one process of a running stack.
+    Signal {
+        /// Stack prefix.
+        #[arg(long, default_value = "osl")]
+        prefix: String,
+        /// Process (node) name, e.g. osl-infer.
+        #[arg(long)]
+        process: String,
+        /// kill, stop or cont.
+        #[arg(long, value_parser = ["kill", "stop", "cont"])]
+        signal: String,
+    },
+    /// Lists the faults.
+    List,
+    /// Runs every fault in stance and in swing, `--runs` times each, on fresh stacks.
+    Matrix {
+        /// Deployment config (must use the simulator).
+        #[arg(long, default_value = "rt-config/sim.toml")]
+        config: PathBuf,
+        /// Runs per fault and phase.
+        #[arg(long, default_value_t = 20)]
+        runs: usize,
+        /// Only these faults (comma-separated names).
+        #[arg(long, value_delimiter = ',')]
+        faults: Vec<String>,
+        /// Seed of the injection points.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Prefix stem for the stacks.
+        #[arg(long, default_value = "fm")]
+        prefix: String,
+        /// Write `osl-fault-matrix/1` JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the markdown table here.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
+}
+
+fn main() -> std::process::ExitCode {
+    let cli = Cli::parse();
+    match run(cli) {
+        Ok(code) => code,
+        Err(e) => {
+            eprintln!("osl-fault: error: {e:#}");
+            std::process::ExitCode::from(2)
+        }
+    }
+}
+
+fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
+    match cli.cmd {
+        Cmd::List => {
+            for f in osl_fault::Fault::all() {
+                println!("{}", f.name());
+            }
+        }
+        Cmd::Inject {
+            prefix,
+            fault,
+            duration_ms,
+            param,
+        } => {
+            let Some(osl_fault::Fault::Hook(kind)) = osl_fault::Fault::parse(&fault) else {
+                bail!(
+                    "{fault:?} is not a hook fault; hook faults: {}",
+                    FaultKind::ALL.map(|k| k.as_str()).join(", ")
+                );
+            };
+            osl_fault::inject_once(&prefix, kind, duration_ms, param)?;
+            println!(
+                "{} requested from {} for {duration_ms} ms",
+                kind.as_str(),
+                osl_fault::target_name(kind)
+            );
+        }
+        Cmd::Signal {
+            prefix,
+            process,
+            signal,
+        } => {
+            let sig = match signal.as_str() {
+                "kill" => libc::SIGKILL,
+                "stop" => libc::SIGSTOP,
+                _ => libc::SIGCONT,
+            };
+            let pid = osl_fault::signal_node(&prefix, &process, sig)?;
+            println!("SIG{} sent to {process} (pid {pid})", signal.to_uppercase());
+        }
+        Cmd::Matrix {
+            config,
+            runs,
+            faults,
+            seed,
+            prefix,
+            json,
+            markdown,
+        } => {
+            let faults = faults
+                .iter()
+                .map(|n| {
+                    osl_fault::Fault::parse(n)
+                        .with_context(|| format!("unknown fault {n:?} (see `osl-fault list`)"))
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let me = std::env::current_exe()?;
+            let supervisor = me
+                .parent()
+                .map(|d| d.join("osl-supervisor"))
+                .context("locating osl-supervisor")?;
+            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            let opts = osl_fault::MatrixOptions {
+                config,
+                supervisor,
+                runs,
+                faults,
+                seed,
+                prefix,
+            };
+            let mut n = 0;
+            let rows = osl_fault::matrix(&opts, |r| {
+                n += 1;
+                eprintln!(
+                    "[{n}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
+                    r.fault,
+                    r.phase.name(),
+                    r.detected,
+                    r.detect_ms,
+                    r.safe_ms,
+                    r.unsafe_commands,
+                    r.falls,
+                    r.recovered,
+                    r.recover_ms
+                );
+            })?;
+            let md = osl_fault::matrix_markdown(&rows, &command);
+            if let Some(p) = &json {
+                std::fs::write(
+                    p,
+                    serde_json::to_string_pretty(&osl_fault::matrix_json(&rows, &command))?,
+                )?;
+            }
+            if let Some(p) = &markdown {
+                std::fs::write(p, &md)?;
+            }
+            println!("{md}");
+            let bad = rows.iter().any(|r| {
+                r.unsafe_commands > 0 || r.falls > 0 || r.detected < r.runs && r.fault != "cpu_hog"
+            });
+            return Ok(if bad {
+                std::process::ExitCode::from(1)
+            } else {
+                std::process::ExitCode::SUCCESS
+            });
+        }
+    }
+    Ok(std::process::ExitCode::SUCCESS)
+}
