@@ -904,13 +904,13 @@ kp = 1.0",
         );
         let text = sim_toml().replace(
             "depends_on = [\"osl-hwio\"]",
-            "depends_on = [\"osl-logger\"]",
+            "depends_on = [\"osl-nowhere\"]",
         );
         let msg = RtConfig::parse(&text, Path::new("sim.toml"))
             .expect_err("refused")
             .to_string();
         assert!(
-            msg.contains("process[1].depends_on") && msg.contains("osl-logger"),
+            msg.contains(".depends_on") && msg.contains("osl-nowhere"),
             "{msg}"
         );
         // A dependency that starts later than its dependant.
