@@ -6,6 +6,10 @@
 //! thread's pre-reserved pool. So: zero system allocations, and pool allocations exactly equal to
 //! the samples published.
 //!
+//! The TCN policy additionally allocates inside tract on every `run` (each op's output tensor,
+//! ~83 blocks per tick, all below 16 KiB): with the pool those are pool allocations too, so
+//! for it the claim is zero system allocations.
+//!
 //! Both services run their real cycles over real iceoryx2 on a private stack, each in its own
 //! thread (iceoryx2 ports are per thread, as they would be per process), while this thread plays
 //! the supervisor and arms the stack. The counting allocator counts per thread, so each service's
@@ -35,9 +39,20 @@ const WARMUP: usize = 100;
 
 const COUNTED: usize = 300;
 
-#[test]
-fn hwio_and_infer_cycles_do_not_allocate() {
-    let cfg = RtConfig::load(&repo_root().join("rt-config/sim.toml")).expect("config");
+struct Counts {
+    applied: usize,
+    answered: usize,
+    hw_allocs: u64,
+    hw_pooled: u64,
+    hw_sent: u64,
+    inf_allocs: u64,
+    inf_pooled: u64,
+    inf_sent: u64,
+}
+
+fn run_stack(policy: Policy) -> Counts {
+    let cfg_path = repo_root().join("rt-config/sim.toml");
+    let cfg = RtConfig::load(&cfg_path).expect("config");
     let prefix = unique_prefix("alloc");
     let bus = Bus::open(&prefix, "test-supervisor").expect("bus");
     let state = bus
@@ -45,9 +60,9 @@ fn hwio_and_infer_cycles_do_not_allocate() {
         .expect("state");
     let stop = Arc::new(AtomicBool::new(false));
 
-    let (c1, p1, s1) = (cfg.clone(), prefix.clone(), stop.clone());
+    let (c1, p1, s1, f1) = (cfg.clone(), prefix.clone(), stop.clone(), cfg_path.clone());
     let infer = std::thread::spawn(move || {
-        let mut inf = osl_infer::Infer::new(&c1, &p1, Policy::Impedance).expect("infer");
+        let mut inf = osl_infer::Infer::new(&c1, &f1, &p1, policy).expect("infer");
         reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         let mut answered = 0usize;
         while answered < WARMUP && !s1.load(Ordering::Relaxed) {
@@ -113,7 +128,29 @@ fn hwio_and_infer_cycles_do_not_allocate() {
     let (_, applied, hw_allocs, hw_pooled, hw_sent) = hwio.join().expect("hwio thread");
     stop.store(true, Ordering::Relaxed);
     let (answered, inf_allocs, inf_pooled, inf_sent) = infer.join().expect("infer thread");
+    Counts {
+        applied,
+        answered,
+        hw_allocs,
+        hw_pooled,
+        hw_sent,
+        inf_allocs,
+        inf_pooled,
+        inf_sent,
+    }
+}
 
+fn check_common(c: &Counts) {
+    let Counts {
+        applied,
+        answered,
+        hw_allocs,
+        hw_pooled,
+        hw_sent,
+        inf_allocs,
+        inf_sent,
+        ..
+    } = *c;
     assert!(
         applied >= COUNTED / 2,
         "the counted hwio cycles applied policy commands ({applied}/{COUNTED})"
@@ -133,8 +170,27 @@ fn hwio_and_infer_cycles_do_not_allocate() {
         hw_pooled, hw_sent,
         "hwio: pool allocations other than the iceoryx2 loans"
     );
+}
+
+#[test]
+fn hwio_and_infer_cycles_do_not_allocate_impedance() {
+    let c = run_stack(Policy::Impedance);
+    check_common(&c);
     assert_eq!(
-        inf_pooled, inf_sent,
+        c.inf_pooled, c.inf_sent,
         "infer: pool allocations other than the iceoryx2 loans"
+    );
+}
+
+#[test]
+fn hwio_and_infer_cycles_do_not_allocate_tcn() {
+    let c = run_stack(Policy::Tcn);
+    check_common(&c);
+    // tract's per-op tensors come from the pool: more pool blocks than published samples.
+    assert!(
+        c.inf_pooled > c.inf_sent,
+        "the TCN tick ran tract ({} pooled, {} sent)",
+        c.inf_pooled,
+        c.inf_sent
     );
 }

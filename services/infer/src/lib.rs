@@ -1,8 +1,10 @@
 //! The inference service: frame in, command and estimate out.
 
+pub mod tcn_policy;
+
 use std::path::Path;
 
-use anyhow::{Context, bail};
+use anyhow::Context;
 use osl_config::{Policy, RtConfig};
 use osl_control::impedance::ImpedanceController;
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
@@ -29,6 +31,12 @@ pub trait ControlPolicy {
     /// Computes the command answering `frame` into `cmd` (everything but seq/timestamps) and
     /// fills `est`.
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate);
+
+    /// Frames the policy could not use (e.g. a non-finite channel the models refused); each was
+    /// answered with a non-finite command, which hwio's gate replaces with its safe law.
+    fn refused_samples(&self) -> u64 {
+        0
+    }
 }
 
 /// The impedance baseline as a [`ControlPolicy`].
@@ -56,17 +64,19 @@ impl ControlPolicy for ImpedancePolicy {
     }
 }
 
-/// Builds the configured policy, or explains why it cannot run.
-pub fn make_policy(cfg: &RtConfig, policy: Policy) -> anyhow::Result<Box<dyn ControlPolicy>> {
+/// Builds the configured policy, or explains why it cannot run (for the TCN: which model file
+/// or card field is wrong). `config_file` anchors the relative paths of `[models]`.
+pub fn make_policy(
+    cfg: &RtConfig,
+    config_file: &Path,
+    policy: Policy,
+) -> anyhow::Result<Box<dyn ControlPolicy>> {
     match policy {
         Policy::Impedance => Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
             cfg.impedance.clone(),
             cfg.user.body_mass_kg as f32,
         )))),
-        Policy::Tcn => bail!(
-            "policy `tcn` is not available in this build: the TCN models and their streaming runtime \
-             are not part of it yet; use --policy impedance"
-        ),
+        Policy::Tcn => Ok(Box::new(tcn_policy::TcnPolicy::load(cfg, config_file)?)),
     }
 }
 
@@ -83,6 +93,10 @@ pub struct InferReport {
     pub cycles: u64,
     /// Answers published after the command deadline of their frame.
     pub late_answers: u64,
+    /// Ticks whose policy computation exceeded `models.compute_deadline_ms`.
+    pub compute_overruns: u64,
+    /// Frames the policy refused (non-finite input); answered with a command the gate refuses.
+    pub refused_samples: u64,
     /// Frames that were overwritten before infer could read them.
     pub frames_skipped: u64,
     /// Policy compute time per frame, µs.
@@ -110,6 +124,8 @@ pub struct Infer {
     policy: Box<dyn ControlPolicy>,
     policy_name: &'static str,
     deadline_ns: u64,
+    compute_deadline_ns: u64,
+    overruns: u64,
     wait_ns: u64,
     status_every: u64,
     last_seq: Option<u64>,
@@ -128,8 +144,14 @@ pub struct Infer {
 
 impl Infer {
     /// Creates the ports on stack `prefix`.
-    pub fn new(cfg: &RtConfig, prefix: &str, policy: Policy) -> anyhow::Result<Self> {
-        let pol = make_policy(cfg, policy)?;
+    /// `config_file` is where `cfg` was read from (anchors the model paths).
+    pub fn new(
+        cfg: &RtConfig,
+        config_file: &Path,
+        prefix: &str,
+        policy: Policy,
+    ) -> anyhow::Result<Self> {
+        let pol = make_policy(cfg, config_file, policy)?;
         let bus = Bus::open(prefix, "osl-infer")?;
         let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
         let commands = bus.publisher::<ActuatorCommand>(&topic::COMMAND)?;
@@ -153,6 +175,8 @@ impl Infer {
             policy: pol,
             policy_name: policy.as_str(),
             deadline_ns: cfg.command_deadline_ns(),
+            compute_deadline_ns: (cfg.models.compute_deadline_ms * 1e6) as u64,
+            overruns: 0,
             wait_ns: 2 * cfg.period_ns(),
             status_every: u64::from(cfg.system.status_every_cycles),
             last_seq: None,
@@ -203,6 +227,9 @@ impl Infer {
         if self.cmd.t_mono_ns > frame.t_mono_ns + self.deadline_ns {
             self.late += 1;
         }
+        if t1 - t0 > self.compute_deadline_ns {
+            self.overruns += 1;
+        }
         self.compute.record(t1 - t0);
         self.status.record_cycle_ns(t1 - t0);
         if self.cmd.phase == Phase::Stance as u8 {
@@ -250,6 +277,8 @@ impl Infer {
             policy: self.policy_name,
             cycles: self.cycles,
             late_answers: self.late,
+            compute_overruns: self.overruns,
+            refused_samples: self.policy.refused_samples(),
             frames_skipped: self.skipped,
             infer_tick_us: Percentiles::of_ns(&self.compute),
             phases: self.phases,
@@ -271,7 +300,8 @@ pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
         Some(PolicyArg::Tcn) => Policy::Tcn,
         None => cfg.system.policy,
     };
-    let mut infer = Infer::new(&cfg, &prefix, policy).context("setting up osl-infer")?;
+    let mut infer =
+        Infer::new(&cfg, &args.config, &prefix, policy).context("setting up osl-infer")?;
     osl_svc::apply_rt(&cfg, args.name.as_deref().unwrap_or("osl-infer"));
     tracing::info!(prefix, policy = policy.as_str(), "osl-infer running");
     while !osl_rt::signals::stop_requested() {

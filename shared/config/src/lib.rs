@@ -316,6 +316,64 @@ pub struct ProcessCfg {
     pub rt: ProcessRtCfg,
 }
 
+/// How osl-infer runs the networks.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "snake_case")]
+pub enum ModelExec {
+    /// One new sample per tick through tract-pulse (cached convolution state).
+    Streaming,
+    /// The whole 187-sample window every tick (the reference; ~25x the cost).
+    FullWindow,
+}
+
+/// `[models]`: where the TCN policy's ONNX files and cards are, and how they run. Relative
+/// paths are relative to the directory of the config file.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct ModelsCfg {
+    /// Stance model.
+    pub stance_onnx: PathBuf,
+    /// Its card.
+    pub stance_card: PathBuf,
+    /// Swing model.
+    pub swing_onnx: PathBuf,
+    /// Its card.
+    pub swing_card: PathBuf,
+    /// Execution mode.
+    pub exec: ModelExec,
+    /// Compute budget of one policy tick (both networks and the law), ms; a tick over it is
+    /// counted and reported as a compute overrun (the command is still sent: hwio's deadline
+    /// decides whether it is used).
+    pub compute_deadline_ms: f64,
+}
+
+impl Default for ModelsCfg {
+    fn default() -> Self {
+        ModelsCfg {
+            stance_onnx: "../models/stance.onnx".into(),
+            stance_card: "../models/stance.card.toml".into(),
+            swing_onnx: "../models/swing.onnx".into(),
+            swing_card: "../models/swing.card.toml".into(),
+            exec: ModelExec::Streaming,
+            compute_deadline_ms: 2.0,
+        }
+    }
+}
+
+impl ModelsCfg {
+    /// `p` resolved against the directory of `config_file` when relative.
+    pub fn resolve(config_file: &Path, p: &Path) -> PathBuf {
+        if p.is_absolute() {
+            p.to_path_buf()
+        } else {
+            config_file
+                .parent()
+                .unwrap_or_else(|| Path::new("."))
+                .join(p)
+        }
+    }
+}
+
 /// A whole deployment configuration.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -342,6 +400,9 @@ pub struct RtConfig {
     /// `[faults]` (hooks off when absent).
     #[serde(default)]
     pub faults: FaultsCfg,
+    /// `[models]`: the TCN policy's networks (optional; defaults to the shipped `models/`).
+    #[serde(default)]
+    pub models: ModelsCfg,
     /// `[[process]]`: the process table.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessCfg>,
@@ -455,6 +516,12 @@ impl RtConfig {
             f64::from(s.status_every_cycles),
             1.0,
             1000.0,
+        )?;
+        c.range(
+            "models.compute_deadline_ms",
+            self.models.compute_deadline_ms,
+            0.05,
+            s.period_ms * 0.9,
         )?;
         c.range("user.body_mass_kg", self.user.body_mass_kg, 30.0, 200.0)?;
         c.range("user.height_m", self.user.height_m, 1.0, 2.3)?;

@@ -70,6 +70,7 @@ fn main() {
         Provenance {
             description: "benchmark, random weights".into(),
             metrics: vec![],
+            ..Default::default()
         },
     );
     let req = Requirements::paper(role);

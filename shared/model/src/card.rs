@@ -6,28 +6,31 @@
 //! onnx_sha256 = "3f5a…"          # lowercase hex of the .onnx file's SHA-256
 //! sample_period_s = 0.01
 //! receptive_field = 187
-//!
-//! [input]
-//! channels = ["knee_pos", …]     # in graph channel order
-//! mean = [ … ]                   # z-score: x_model = (x - mean) / std
-//! std = [ … ]
+//! inputs = ["knee_pos", …]       # channel names in graph channel order
+//! norm_mean = [ … ]              # z-score: x_model = (x - norm_mean) / norm_std
+//! norm_std = [ … ]
+//! lead_ms = 40.0                 # stance: outputs are the values 40 ms ahead
+//! # horizon_steps = 30           # swing instead: outputs cover the next 30 samples
 //!
 //! [[outputs]]                    # in graph channel order
 //! name = "knee_torque"
 //! unit = "N*m/kg"
 //!
-//! [prediction]
-//! kind = "lead"                  # stance: output is the value lead_s ahead
-//! lead_s = 0.04                  # swing: kind = "horizon", steps = 30
-//!
 //! [provenance]
 //! description = "who trained it on what, code revision"
+//! seed = 1                       # optional: training seed, data set, epochs, CV folds
+//! data = "demos.parquet, subjects 1-16"
+//! epochs = 12
+//! folds = 18
 //! [[provenance.metrics]]
-//! name = "rmse_knee_torque"
-//! value = 0.12
-//! unit = "N*m/kg"
+//! name = "r2_knee_torque"
+//! value = 0.8
+//! unit = "1"
 //! split = "held-out subjects"
 //! ```
+//!
+//! In Rust the statistics are grouped in [`InputSpec`] and the lead or horizon in [`Prediction`];
+//! errors name the file's keys.
 
 use std::path::Path;
 
@@ -149,11 +152,23 @@ pub struct Metric {
 }
 
 /// Where the model came from.
-#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct Provenance {
     /// Free text: data set, training code and revision, who, when.
     pub description: String,
+    /// Seed of the training run.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub seed: Option<u64>,
+    /// Training data: file and subjects.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub data: Option<String>,
+    /// Epochs trained (including the ones early stopping discarded).
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub epochs: Option<u32>,
+    /// Folds of the cross-validation the metrics come from.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub folds: Option<u32>,
     /// Offline metrics table.
     #[serde(default)]
     pub metrics: Vec<Metric>,
@@ -161,7 +176,7 @@ pub struct Provenance {
 
 /// The whole card. See the module docs for the TOML layout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
-#[serde(deny_unknown_fields)]
+#[serde(try_from = "CardFile", into = "CardFile")]
 pub struct ModelCard {
     /// Controller the model serves.
     pub role: Role,
@@ -254,6 +269,78 @@ impl ModelCard {
             path: path.display().to_string(),
             source,
         })
+    }
+}
+
+/// The card as its TOML file spells it (flat keys, lead in ms).
+#[derive(Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+struct CardFile {
+    role: Role,
+    onnx_sha256: String,
+    sample_period_s: f64,
+    receptive_field: usize,
+    inputs: Vec<String>,
+    norm_mean: Vec<f32>,
+    norm_std: Vec<f32>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    lead_ms: Option<f64>,
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    horizon_steps: Option<usize>,
+    outputs: Vec<OutputSpec>,
+    provenance: Provenance,
+}
+
+impl TryFrom<CardFile> for ModelCard {
+    type Error = String;
+
+    fn try_from(f: CardFile) -> Result<Self, String> {
+        let prediction = match (f.lead_ms, f.horizon_steps) {
+            (Some(ms), None) => Prediction::Lead { lead_s: ms * 1e-3 },
+            (None, Some(steps)) => Prediction::Horizon { steps },
+            _ => {
+                return Err(
+                    "exactly one of `lead_ms` (stance) and `horizon_steps` (swing) must be given"
+                        .into(),
+                );
+            }
+        };
+        Ok(ModelCard {
+            role: f.role,
+            onnx_sha256: f.onnx_sha256,
+            sample_period_s: f.sample_period_s,
+            receptive_field: f.receptive_field,
+            input: InputSpec {
+                channels: f.inputs,
+                mean: f.norm_mean,
+                std: f.norm_std,
+            },
+            outputs: f.outputs,
+            prediction,
+            provenance: f.provenance,
+        })
+    }
+}
+
+impl From<ModelCard> for CardFile {
+    fn from(c: ModelCard) -> Self {
+        let (lead_ms, horizon_steps) = match c.prediction {
+            Prediction::Lead { lead_s } => (Some(lead_s * 1e3), None),
+            Prediction::Horizon { steps } => (None, Some(steps)),
+        };
+        CardFile {
+            role: c.role,
+            onnx_sha256: c.onnx_sha256,
+            sample_period_s: c.sample_period_s,
+            receptive_field: c.receptive_field,
+            inputs: c.input.channels,
+            norm_mean: c.input.mean,
+            norm_std: c.input.std,
+            lead_ms,
+            horizon_steps,
+            outputs: c.outputs,
+            provenance: c.provenance,
+        }
     }
 }
 

@@ -79,7 +79,7 @@ pub enum ModelError {
         found: String,
     },
     /// An input channel name differs from the role's channel at that position.
-    #[error("input.channels[{index}]: role requires {expected:?}, card has {found:?}")]
+    #[error("inputs[{index}]: role requires {expected:?}, card has {found:?}")]
     ChannelName {
         /// Position in the channel list.
         index: usize,
@@ -131,7 +131,7 @@ impl ModelError {
             ModelError::Requirement { field, .. }
             | ModelError::Statistic { field, .. }
             | ModelError::Graph { field, .. } => Some(field),
-            ModelError::ChannelName { .. } => Some("input.channels"),
+            ModelError::ChannelName { .. } => Some("inputs"),
             _ => None,
         }
     }
@@ -167,7 +167,7 @@ pub fn check_card(card: &ModelCard, req: &Requirements) -> Result<(), ModelError
     let channels = req.role.channels();
     let n = channels.len();
     require(
-        "input.channels",
+        "inputs",
         card.input.channels.len() == n,
         n,
         card.input.channels.len(),
@@ -182,8 +182,8 @@ pub fn check_card(card: &ModelCard, req: &Requirements) -> Result<(), ModelError
         }
     }
     for (field, values) in [
-        ("input.mean", &card.input.mean),
-        ("input.std", &card.input.std),
+        ("norm_mean", &card.input.mean),
+        ("norm_std", &card.input.std),
     ] {
         require(
             field,
@@ -194,7 +194,7 @@ pub fn check_card(card: &ModelCard, req: &Requirements) -> Result<(), ModelError
         for (index, &value) in values.iter().enumerate() {
             let reason = if !value.is_finite() {
                 "not finite"
-            } else if field == "input.std" && value <= 0.0 {
+            } else if field == "norm_std" && value <= 0.0 {
                 "a standard deviation must be > 0"
             } else {
                 continue;
@@ -231,19 +231,19 @@ pub fn check_card(card: &ModelCard, req: &Requirements) -> Result<(), ModelError
     )?;
     match (req.role, &card.prediction) {
         (Role::Stance, Prediction::Lead { lead_s }) => require(
-            "prediction.lead_s",
+            "lead_ms",
             lead_s.is_finite() && *lead_s >= 0.0,
-            "a finite lead >= 0 s",
-            lead_s,
+            "a finite lead >= 0 ms",
+            lead_s * 1e3,
         ),
         (Role::Swing, Prediction::Horizon { steps }) => require(
-            "prediction.steps",
+            "horizon_steps",
             *steps == osl_msgs::SWING_HORIZON,
             osl_msgs::SWING_HORIZON,
             steps,
         ),
         (role, p) => require(
-            "prediction.kind",
+            "lead_ms/horizon_steps",
             false,
             match role {
                 Role::Stance => "lead",

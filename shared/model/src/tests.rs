@@ -62,6 +62,7 @@ fn card(role: Role, onnx: &[u8], rf: usize) -> ModelCard {
                 unit: "N*m/kg".into(),
                 split: "none".into(),
             }],
+            ..Default::default()
         },
     )
 }
@@ -429,7 +430,7 @@ fn card_round_trips_through_toml_and_refuses_unknown_fields() {
         ModelCard::from_toml_str(&extra),
         Err(CardError::Parse(_))
     ));
-    let extra = text.replacen("kind = \"horizon\"", "kind = \"horizon\"\nlead_s = 0.1", 1);
+    let extra = text.replacen("horizon_steps = 30", "horizon_steps = 30\nlead_ms = 40.0", 1);
     assert!(matches!(
         ModelCard::from_toml_str(&extra),
         Err(CardError::Parse(_))
@@ -488,26 +489,26 @@ fn refuses_channel_count() {
     f.card.input.channels.pop();
     f.card.input.mean.pop();
     f.card.input.std.pop();
-    refused(f.load(ExecMode::Streaming), "input.channels");
+    refused(f.load(ExecMode::Streaming), "inputs");
     // A stance model (28 channels, no thigh tilt) offered as the swing model.
     let mut f = fixture(Role::Stance);
     f.req = Requirements::paper(Role::Swing);
     f.card.role = Role::Swing;
-    refused(f.load(ExecMode::Streaming), "input.channels");
+    refused(f.load(ExecMode::Streaming), "inputs");
 }
 
 #[test]
 fn refuses_channel_name_or_order() {
     let mut f = fixture(Role::Swing);
     f.card.input.channels.swap(0, 1);
-    let err = refused(f.load(ExecMode::Streaming), "input.channels");
+    let err = refused(f.load(ExecMode::Streaming), "inputs");
     assert!(
         matches!(err, ModelError::ChannelName { index: 0, .. }),
         "{err}"
     );
     let mut f = fixture(Role::Swing);
     f.card.input.channels[28] = "thigh_angle".into();
-    let err = refused(f.load(ExecMode::Streaming), "input.channels");
+    let err = refused(f.load(ExecMode::Streaming), "inputs");
     assert!(
         matches!(err, ModelError::ChannelName { index: 28, .. }),
         "{err}"
@@ -518,24 +519,24 @@ fn refuses_channel_name_or_order() {
 fn refuses_statistics_of_wrong_length() {
     let mut f = fixture(Role::Stance);
     f.card.input.mean.push(0.0);
-    refused(f.load(ExecMode::Streaming), "input.mean");
+    refused(f.load(ExecMode::Streaming), "norm_mean");
     let mut f = fixture(Role::Stance);
     f.card.input.std.pop();
-    refused(f.load(ExecMode::Streaming), "input.std");
+    refused(f.load(ExecMode::Streaming), "norm_std");
 }
 
 #[test]
 fn refuses_non_finite_or_non_positive_statistics() {
     for (field, value) in [
-        ("input.mean", f32::NAN),
-        ("input.mean", f32::INFINITY),
-        ("input.std", f32::NAN),
-        ("input.std", f32::INFINITY),
-        ("input.std", 0.0),
-        ("input.std", -1.0),
+        ("norm_mean", f32::NAN),
+        ("norm_mean", f32::INFINITY),
+        ("norm_std", f32::NAN),
+        ("norm_std", f32::INFINITY),
+        ("norm_std", 0.0),
+        ("norm_std", -1.0),
     ] {
         let mut f = fixture(Role::Stance);
-        let v = if field == "input.mean" {
+        let v = if field == "norm_mean" {
             &mut f.card.input.mean
         } else {
             &mut f.card.input.std
@@ -581,13 +582,13 @@ fn refuses_card_output_count() {
 fn refuses_prediction_of_the_wrong_kind() {
     let mut f = fixture(Role::Stance);
     f.card.prediction = Prediction::Horizon { steps: 30 };
-    refused(f.load(ExecMode::Streaming), "prediction.kind");
+    refused(f.load(ExecMode::Streaming), "lead_ms/horizon_steps");
     let mut f = fixture(Role::Swing);
     f.card.prediction = Prediction::Horizon { steps: 29 };
-    refused(f.load(ExecMode::Streaming), "prediction.steps");
+    refused(f.load(ExecMode::Streaming), "horizon_steps");
     let mut f = fixture(Role::Stance);
     f.card.prediction = Prediction::Lead { lead_s: f64::NAN };
-    refused(f.load(ExecMode::Streaming), "prediction.lead_s");
+    refused(f.load(ExecMode::Streaming), "lead_ms");
 }
 
 #[test]

@@ -1,0 +1,641 @@
+//! The demonstration dataset: simulated subjects walking every mode under the impedance
+//! controller, recorded at 100 Hz with the labels both networks learn.
+//!
+//! # Layout (`demos.parquet`)
+//!
+//! One Parquet file, one row group per subject, rows in time order (one row = one 10 ms
+//! sample). Every column is `REQUIRED` (no nulls); the last [`SWING_HORIZON`] samples of each
+//! recording are dropped so every row carries all of its labels.
+//!
+//! | column | type | meaning |
+//! |---|---|---|
+//! | `subject` | INT32 | subject id (1–18) |
+//! | `t` | INT32 | sample index in the subject's recording (10 ms steps, consecutive) |
+//! | `mode` | INT32 | `osl_msgs::Mode` (simulator truth; in swing the mode of the next stride) |
+//! | `stance` | INT32 | 1 while the prosthetic foot is on the ground (simulator truth) |
+//! | `phase` | INT32 | `osl_msgs::Phase` of the TCN law's load-cell phase machine (0 stance, 1 swing) |
+//! | `near_fall` | INT32 | 1 within ±1 s of a fall of the demonstrator (knee buckling the simulator counted); training and evaluation skip these samples |
+//! | `gait_phase`, `speed_mps`, `terrain` | FLOAT | simulator truth of the current stride |
+//! | 28 names of `osl_msgs::CHANNEL_NAMES` | FLOAT | the stance model's inputs, SI units, with sensor noise |
+//! | `thigh_tilt` | FLOAT | the swing model's 29th input, rad |
+//! | `axial_load_n` | FLOAT | raw axial load (what the phase machine reads), N |
+//! | `knee_pos_true`, `ankle_pos_true` | FLOAT | noise-free joint angles at this sample, rad |
+//! | `tau_knee`, `tau_ankle` | FLOAT | torque the actuators delivered in answer to this sample, Nm/kg |
+//! | `y_knee_tau_40ms`, `y_ankle_tau_40ms` | FLOAT | stance labels: `tau_*` 4 samples (40 ms) later, Nm/kg |
+//! | `y_knee_pos_{010..300}ms`, `y_ankle_pos_{010..300}ms` | FLOAT | swing labels: true joint angle 1..30 samples later, rad |
+//!
+//! Key-value metadata: `osl.dataset` (schema name and version) and `osl.subjects` (JSON array of
+//! the subjects' parameters, stride counts per mode and falls).
+
+use std::fs::File;
+use std::path::Path;
+use std::sync::Arc;
+
+use anyhow::{Context, bail, ensure};
+use osl_control::impedance::{ImpedanceController, ImpedanceParams};
+use osl_control::tcn_law::phase::{PhaseMachine, PhaseThresholds};
+use osl_msgs::{CHANNEL_NAMES, Mode, N_CHANNELS, SWING_HORIZON, SensorFrame, THIGH_TILT_NAME};
+use osl_sim::{Circuit, Lead, Segment, SegmentLength, SimConfig, Simulator, SubjectParams};
+use parquet::basic::Compression;
+use parquet::column::reader::ColumnReader;
+use parquet::column::writer::ColumnWriter;
+use parquet::file::metadata::KeyValue;
+use parquet::file::properties::WriterProperties;
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::file::writer::SerializedFileWriter;
+use parquet::schema::parser::parse_message_type;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
+use serde::{Deserialize, Serialize};
+
+/// Schema name and version written into the file's metadata and checked on reading.
+pub const SCHEMA: &str = "osl-demos/1";
+
+/// Sample period of the recordings, s.
+pub const DT_S: f32 = 0.01;
+
+/// Stance label lead in samples (40 ms).
+pub const STANCE_LEAD: usize = 4;
+
+/// Names of the integer columns, in file order.
+pub const INT_COLUMNS: [&str; 6] = ["subject", "t", "mode", "stance", "phase", "near_fall"];
+
+/// Samples on each side of a fall that `near_fall` marks (1 s).
+pub const FALL_MARGIN: usize = 100;
+
+/// Index of each float column in [`Recording::cols`].
+pub mod col {
+    use super::N_CHANNELS;
+    /// Gait phase of the stride, [0, 1).
+    pub const GAIT_PHASE: usize = 0;
+    /// Walking speed, m/s.
+    pub const SPEED: usize = 1;
+    /// Ramp grade (deg) or stair height (m).
+    pub const TERRAIN: usize = 2;
+    /// First of the 28 model channels.
+    pub const CH0: usize = 3;
+    /// Thigh tilt (swing model's 29th input).
+    pub const THIGH_TILT: usize = CH0 + N_CHANNELS;
+    /// Raw axial load.
+    pub const AXIAL_LOAD: usize = THIGH_TILT + 1;
+    /// True knee angle.
+    pub const KNEE_TRUE: usize = AXIAL_LOAD + 1;
+    /// True ankle angle.
+    pub const ANKLE_TRUE: usize = KNEE_TRUE + 1;
+    /// Delivered knee torque, Nm/kg.
+    pub const TAU_KNEE: usize = ANKLE_TRUE + 1;
+    /// Delivered ankle torque, Nm/kg.
+    pub const TAU_ANKLE: usize = TAU_KNEE + 1;
+    /// Stance label, knee.
+    pub const Y_KNEE_TAU: usize = TAU_ANKLE + 1;
+    /// Stance label, ankle.
+    pub const Y_ANKLE_TAU: usize = Y_KNEE_TAU + 1;
+    /// First swing label (knee +10 ms); knee 1..30 then ankle 1..30.
+    pub const Y_POS0: usize = Y_ANKLE_TAU + 1;
+    /// Number of float columns.
+    pub const COUNT: usize = Y_POS0 + 2 * osl_msgs::SWING_HORIZON;
+}
+
+/// The float column names, in file order (index = [`col`] constant).
+pub fn float_columns() -> Vec<String> {
+    let mut v: Vec<String> = ["gait_phase", "speed_mps", "terrain"]
+        .iter()
+        .map(|s| s.to_string())
+        .collect();
+    v.extend(CHANNEL_NAMES.iter().map(|s| s.to_string()));
+    v.push(THIGH_TILT_NAME.to_string());
+    for s in [
+        "axial_load_n",
+        "knee_pos_true",
+        "ankle_pos_true",
+        "tau_knee",
+        "tau_ankle",
+        "y_knee_tau_40ms",
+        "y_ankle_tau_40ms",
+    ] {
+        v.push(s.to_string());
+    }
+    for joint in ["knee", "ankle"] {
+        for k in 1..=SWING_HORIZON {
+            v.push(format!("y_{joint}_pos_{:03}ms", k * 10));
+        }
+    }
+    debug_assert_eq!(v.len(), col::COUNT);
+    v
+}
+
+/// What is known about one recorded subject besides the samples.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct SubjectInfo {
+    /// Subject id.
+    pub id: u8,
+    /// Body mass, kg.
+    pub mass_kg: f32,
+    /// Height, m.
+    pub height_m: f32,
+    /// Cadence, loading and step-length scales of the simulated person.
+    pub cadence_scale: f32,
+    /// See [`SubjectParams::loading_scale`].
+    pub loading_scale: f32,
+    /// See [`SubjectParams::step_length_scale`].
+    pub step_length_scale: f32,
+    /// Completed prosthetic strides per mode, in `osl_msgs::Mode` order (index = wire value).
+    pub strides: [u32; 7],
+    /// Falls the simulator counted (must be 0 for a usable demonstration).
+    pub falls: u32,
+    /// Falls per mode (index = `osl_msgs::Mode` wire value).
+    #[serde(default)]
+    pub falls_per_mode: [u32; 7],
+}
+
+/// One subject's recording, column-major.
+#[derive(Debug, Clone, PartialEq)]
+pub struct Recording {
+    /// The subject.
+    pub info: SubjectInfo,
+    /// `mode` column.
+    pub mode: Vec<u8>,
+    /// `stance` column (truth).
+    pub stance: Vec<u8>,
+    /// `phase` column (load phase machine; 0 stance, 1 swing).
+    pub phase: Vec<u8>,
+    /// `near_fall` column.
+    pub near_fall: Vec<u8>,
+    /// Float columns, indexed by [`col`].
+    pub cols: Vec<Vec<f32>>,
+}
+
+impl Recording {
+    /// Number of samples.
+    pub fn len(&self) -> usize {
+        self.mode.len()
+    }
+
+    /// Whether the recording has no samples.
+    pub fn is_empty(&self) -> bool {
+        self.mode.is_empty()
+    }
+}
+
+/// How to generate the dataset.
+#[derive(Debug, Clone, PartialEq)]
+pub struct GenConfig {
+    /// Seed of subjects, circuits and sensor noise.
+    pub seed: u64,
+    /// Number of subjects (ids 1..=n).
+    pub subjects: u8,
+    /// Walking strides to record per subject (all modes together).
+    pub strides_per_subject: u32,
+    /// Impedance controller (the demonstrator).
+    pub impedance: ImpedanceParams,
+    /// The TCN law's phase thresholds, for the `phase` column.
+    pub phase: PhaseThresholds,
+}
+
+/// A subject's walking circuit: level walking at varied speeds between ramps and stairs, so
+/// that every mode is entered from and left to level walking many times.
+///
+/// Stairs are always ascended with the intact side leading and descended with the prosthetic
+/// side leading, as in the paper's training data; the other leading limbs are left for the
+/// evaluation.
+pub fn subject_circuit(seed: u64, id: u8, strides: u32) -> Circuit {
+    let mut r = ChaCha8Rng::seed_from_u64(seed ^ (u64::from(id) << 32) ^ 0xD5E3_0C1F);
+    let mut segs = vec![Segment::standing(2.0)];
+    let mut total = 0u32;
+    // Strides are counted on the prosthetic side; segments overshoot the target a little so the
+    // recording is cut by the stride count, not by the end of the circuit.
+    while total < strides + 40 {
+        if r.random_bool(0.15) {
+            segs.push(Segment::standing(r.random_range(1.0..=3.0)));
+        }
+        let n = r.random_range(3..=9);
+        segs.push(Segment::level(
+            r.random_range(0.4..=0.9),
+            SegmentLength::Strides(n),
+        ));
+        total += n;
+        let n = r.random_range(3..=8);
+        let seg = match r.random_range(0..4) {
+            0 => Segment::ramp_ascent(
+                r.random_range(7.8..=12.4),
+                r.random_range(0.4..=0.6),
+                SegmentLength::Strides(n),
+            ),
+            1 => Segment::ramp_descent(
+                r.random_range(7.8..=12.4),
+                r.random_range(0.4..=0.6),
+                SegmentLength::Strides(n),
+            ),
+            2 => Segment::stair_ascent(
+                r.random_range(0.102..=0.178),
+                SegmentLength::Strides(n),
+                Lead::Intact,
+            ),
+            _ => Segment::stair_descent(
+                r.random_range(0.102..=0.178),
+                SegmentLength::Strides(n),
+                Lead::Prosthetic,
+            ),
+        };
+        segs.push(seg);
+        total += n;
+    }
+    segs.push(Segment::level(0.6, SegmentLength::Strides(3)));
+    segs.push(Segment::standing(2.0));
+    Circuit::new(segs, false).expect("generated segments are within the simulator's ranges")
+}
+
+/// Simulates and records one subject. `progress` is called with the stride count as it grows.
+pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) -> Recording {
+    let subject = SubjectParams::sample(cfg.seed, id);
+    let circuit = subject_circuit(cfg.seed, id, cfg.strides_per_subject);
+    let mut sim = Simulator::new(SimConfig::new(
+        cfg.seed ^ u64::from(id).wrapping_mul(0x9E37_79B9),
+        subject,
+        circuit,
+    ));
+    let mass = subject.mass_kg;
+    let mut ctl = ImpedanceController::new(cfg.impedance.clone(), mass);
+    let mut pm = PhaseMachine::new(cfg.phase, mass);
+    let mut frame = SensorFrame::default();
+    let mut mode = Vec::new();
+    let mut stance = Vec::new();
+    let mut phase = Vec::new();
+    let mut fall_at = Vec::new();
+    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); col::COUNT];
+    let walking = |s: &osl_sim::SimStats| -> u32 {
+        Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
+    };
+    let mut t = 0u64;
+    let mut last_reported = 0;
+    // Hard stop in case a circuit ends early: twice the time the strides would take at 1 Hz.
+    let max_samples = u64::from(cfg.strides_per_subject) * 200 + 10_000;
+    while walking(&sim.stats()) < cfg.strides_per_subject && t < max_samples {
+        let js = sim.joint_state();
+        sim.sense(&mut frame);
+        frame.seq = t;
+        frame.t_mono_ns = t * 10_000_000;
+        let out = ctl.step(&frame);
+        let ph = pm.step(frame.axial_load_n, frame.t_mono_ns);
+        sim.step(&out.knee, &out.ankle, DT_S);
+        let tau = sim.applied_torque_nm();
+        if sim.stats().falls > frame.truth.falls {
+            fall_at.push(mode.len());
+        }
+        mode.push(frame.truth.mode);
+        stance.push(frame.truth.stance);
+        phase.push(ph as u8);
+        cols[col::GAIT_PHASE].push(frame.truth.gait_phase);
+        cols[col::SPEED].push(frame.truth.speed_mps);
+        cols[col::TERRAIN].push(frame.truth.terrain);
+        for c in 0..N_CHANNELS {
+            cols[col::CH0 + c].push(frame.channels[c]);
+        }
+        cols[col::THIGH_TILT].push(frame.thigh_tilt_rad);
+        cols[col::AXIAL_LOAD].push(frame.axial_load_n);
+        cols[col::KNEE_TRUE].push(js[0]);
+        cols[col::ANKLE_TRUE].push(js[1]);
+        cols[col::TAU_KNEE].push(tau[0] / mass);
+        cols[col::TAU_ANKLE].push(tau[1] / mass);
+        t += 1;
+        let w = walking(&sim.stats());
+        if w != last_reported {
+            last_reported = w;
+            progress(w);
+        }
+    }
+    let n = mode.len().saturating_sub(SWING_HORIZON);
+    let mut near_fall = vec![0u8; n];
+    for &t in &fall_at {
+        for v in near_fall
+            .iter_mut()
+            .take((t + FALL_MARGIN + 1).min(n))
+            .skip(t.saturating_sub(FALL_MARGIN))
+        {
+            *v = 1;
+        }
+    }
+    // Labels are later samples of the same recording.
+    for i in 0..n {
+        let yk = cols[col::TAU_KNEE][i + STANCE_LEAD];
+        let ya = cols[col::TAU_ANKLE][i + STANCE_LEAD];
+        cols[col::Y_KNEE_TAU].push(yk);
+        cols[col::Y_ANKLE_TAU].push(ya);
+        for k in 1..=SWING_HORIZON {
+            let v = cols[col::KNEE_TRUE][i + k];
+            cols[col::Y_POS0 + k - 1].push(v);
+            let v = cols[col::ANKLE_TRUE][i + k];
+            cols[col::Y_POS0 + SWING_HORIZON + k - 1].push(v);
+        }
+    }
+    for c in cols.iter_mut() {
+        c.truncate(n);
+    }
+    mode.truncate(n);
+    stance.truncate(n);
+    phase.truncate(n);
+    let stats = sim.stats();
+    let mut strides = [0u32; 7];
+    strides.copy_from_slice(&stats.strides);
+    Recording {
+        info: SubjectInfo {
+            id,
+            mass_kg: mass,
+            height_m: subject.height_m,
+            cadence_scale: subject.cadence_scale,
+            loading_scale: subject.loading_scale,
+            step_length_scale: subject.step_length_scale,
+            strides,
+            falls: stats.falls,
+            falls_per_mode: stats.falls_per_mode,
+        },
+        mode,
+        stance,
+        phase,
+        near_fall,
+        cols,
+    }
+}
+
+fn message_type() -> String {
+    let mut s = String::from("message osl_demos {\n");
+    for c in INT_COLUMNS {
+        s.push_str(&format!("  REQUIRED INT32 {c};\n"));
+    }
+    for c in float_columns() {
+        s.push_str(&format!("  REQUIRED FLOAT {c};\n"));
+    }
+    s.push('}');
+    s
+}
+
+/// Writes the recordings as one Parquet file (one row group per subject).
+pub fn write_parquet(path: &Path, recs: &[Recording]) -> anyhow::Result<()> {
+    let schema = Arc::new(parse_message_type(&message_type())?);
+    let infos: Vec<&SubjectInfo> = recs.iter().map(|r| &r.info).collect();
+    let props = WriterProperties::builder()
+        .set_compression(Compression::SNAPPY)
+        .set_key_value_metadata(Some(vec![
+            KeyValue::new("osl.dataset".to_string(), SCHEMA.to_string()),
+            KeyValue::new("osl.subjects".to_string(), serde_json::to_string(&infos)?),
+        ]))
+        .build();
+    // Written to a temporary name first so a crash never leaves a truncated file under the real one.
+    let tmp = path.with_extension("parquet.tmp");
+    let file = File::create(&tmp).with_context(|| format!("creating {}", tmp.display()))?;
+    let mut w = SerializedFileWriter::new(file, schema, Arc::new(props))?;
+    for rec in recs {
+        let mut rg = w.next_row_group()?;
+        let n = rec.len();
+        let ints: [Vec<i32>; 6] = [
+            vec![i32::from(rec.info.id); n],
+            (0..n as i32).collect(),
+            rec.mode.iter().map(|&v| i32::from(v)).collect(),
+            rec.stance.iter().map(|&v| i32::from(v)).collect(),
+            rec.phase.iter().map(|&v| i32::from(v)).collect(),
+            rec.near_fall.iter().map(|&v| i32::from(v)).collect(),
+        ];
+        let mut idx = 0usize;
+        while let Some(mut cw) = rg.next_column()? {
+            match cw.untyped() {
+                ColumnWriter::Int32ColumnWriter(c) => {
+                    c.write_batch(&ints[idx], None, None)?;
+                }
+                ColumnWriter::FloatColumnWriter(c) => {
+                    c.write_batch(&rec.cols[idx - INT_COLUMNS.len()], None, None)?;
+                }
+                _ => bail!("unexpected column type in schema"),
+            }
+            cw.close()?;
+            idx += 1;
+        }
+        rg.close()?;
+    }
+    w.close()?;
+    std::fs::rename(&tmp, path).with_context(|| format!("renaming to {}", path.display()))?;
+    Ok(())
+}
+
+/// Reads a dataset written by [`write_parquet`], checking schema name, column names and types,
+/// row counts and that every float is finite. Errors name the file and what is wrong.
+pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
+    let ctx = || format!("dataset {}", path.display());
+    let file = File::open(path).with_context(ctx)?;
+    let reader = SerializedFileReader::new(file)
+        .with_context(|| format!("{}: not a readable Parquet file", ctx()))?;
+    let meta = reader.metadata();
+    let kv = meta.file_metadata().key_value_metadata();
+    let get = |k: &str| {
+        kv.and_then(|v| v.iter().find(|e| e.key == k))
+            .and_then(|e| e.value.clone())
+    };
+    let schema = get("osl.dataset").unwrap_or_default();
+    ensure!(
+        schema == SCHEMA,
+        "{}: metadata `osl.dataset` is {schema:?}, expected {SCHEMA:?}",
+        ctx()
+    );
+    let infos: Vec<SubjectInfo> = serde_json::from_str(&get("osl.subjects").unwrap_or_default())
+        .with_context(|| format!("{}: metadata `osl.subjects` is not valid", ctx()))?;
+    let names: Vec<String> = INT_COLUMNS
+        .iter()
+        .map(|s| s.to_string())
+        .chain(float_columns())
+        .collect();
+    let descr = meta.file_metadata().schema_descr();
+    ensure!(
+        descr.num_columns() == names.len(),
+        "{}: {} columns, expected {}",
+        ctx(),
+        descr.num_columns(),
+        names.len()
+    );
+    for (i, n) in names.iter().enumerate() {
+        ensure!(
+            descr.column(i).name() == n,
+            "{}: column {i} is `{}`, expected `{n}`",
+            ctx(),
+            descr.column(i).name()
+        );
+    }
+    ensure!(
+        meta.num_row_groups() == infos.len(),
+        "{}: {} row groups but {} subjects in metadata",
+        ctx(),
+        meta.num_row_groups(),
+        infos.len()
+    );
+    let mut recs = Vec::with_capacity(infos.len());
+    for (g, info) in infos.into_iter().enumerate() {
+        let rg = reader
+            .get_row_group(g)
+            .with_context(|| format!("{}: row group {g}", ctx()))?;
+        let n = rg.metadata().num_rows() as usize;
+        let mut ints: Vec<Vec<i32>> = Vec::new();
+        let mut cols: Vec<Vec<f32>> = Vec::new();
+        for (i, name) in names.iter().enumerate() {
+            let cr = rg
+                .get_column_reader(i)
+                .with_context(|| format!("{}: row group {g}, column `{name}`", ctx()))?;
+            let got = match cr {
+                ColumnReader::Int32ColumnReader(mut r) if i < INT_COLUMNS.len() => {
+                    let mut v = Vec::with_capacity(n);
+                    while v.len() < n {
+                        let (recs, _, _) = r
+                            .read_records(n - v.len(), None, None, &mut v)
+                            .with_context(|| {
+                                format!("{}: subject {}, column `{name}`", ctx(), info.id)
+                            })?;
+                        if recs == 0 {
+                            break;
+                        }
+                    }
+                    let len = v.len();
+                    ints.push(v);
+                    len
+                }
+                ColumnReader::FloatColumnReader(mut r) if i >= INT_COLUMNS.len() => {
+                    let mut v = Vec::with_capacity(n);
+                    while v.len() < n {
+                        let (recs, _, _) = r
+                            .read_records(n - v.len(), None, None, &mut v)
+                            .with_context(|| {
+                                format!("{}: subject {}, column `{name}`", ctx(), info.id)
+                            })?;
+                        if recs == 0 {
+                            break;
+                        }
+                    }
+                    if let Some(k) = v.iter().position(|x| !x.is_finite()) {
+                        bail!(
+                            "{}: subject {}, column `{name}`, row {k}: non-finite value {}",
+                            ctx(),
+                            info.id,
+                            v[k]
+                        );
+                    }
+                    let len = v.len();
+                    cols.push(v);
+                    len
+                }
+                _ => bail!("{}: column `{name}` has the wrong type", ctx()),
+            };
+            ensure!(
+                got == n,
+                "{}: subject {}, column `{name}`: {got} values, row group has {n} rows",
+                ctx(),
+                info.id
+            );
+        }
+        ensure!(
+            ints[0].iter().all(|&s| s == i32::from(info.id)),
+            "{}: row group {g}: `subject` column does not match metadata id {}",
+            ctx(),
+            info.id
+        );
+        ensure!(
+            ints[1].iter().enumerate().all(|(k, &t)| t == k as i32),
+            "{}: subject {}: `t` is not consecutive from 0",
+            ctx(),
+            info.id
+        );
+        let to_u8 = |v: &[i32], what: &str| -> anyhow::Result<Vec<u8>> {
+            v.iter()
+                .map(|&x| {
+                    u8::try_from(x).map_err(|_| {
+                        anyhow::anyhow!("{}: subject {}: `{what}` value {x}", ctx(), info.id)
+                    })
+                })
+                .collect()
+        };
+        recs.push(Recording {
+            mode: to_u8(&ints[2], "mode")?,
+            stance: to_u8(&ints[3], "stance")?,
+            phase: to_u8(&ints[4], "phase")?,
+            near_fall: to_u8(&ints[5], "near_fall")?,
+            info,
+            cols,
+        });
+    }
+    Ok(recs)
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn cfg(strides: u32) -> GenConfig {
+        GenConfig {
+            seed: 7,
+            subjects: 2,
+            strides_per_subject: strides,
+            impedance: ImpedanceParams::default(),
+            phase: crate::shipped_config().phase.thresholds(),
+        }
+    }
+
+    #[test]
+    fn labels_are_shifted_samples_of_the_same_recording() {
+        let rec = record_subject(&cfg(12), 3, |_| {});
+        assert!(rec.len() > 500, "{} samples", rec.len());
+        assert_eq!(rec.info.falls, 0);
+        for i in [0, 100, rec.len() - 1] {
+            // The last label row still has its future samples: the recording was cut before them.
+            if i + STANCE_LEAD < rec.len() {
+                assert_eq!(
+                    rec.cols[col::Y_KNEE_TAU][i],
+                    rec.cols[col::TAU_KNEE][i + STANCE_LEAD]
+                );
+            }
+            if i + 30 < rec.len() {
+                assert_eq!(
+                    rec.cols[col::Y_POS0 + 29][i],
+                    rec.cols[col::KNEE_TRUE][i + 30]
+                );
+                assert_eq!(
+                    rec.cols[col::Y_POS0 + SWING_HORIZON][i],
+                    rec.cols[col::ANKLE_TRUE][i + 1]
+                );
+            }
+        }
+        // Every mode of the paper appears (12 strides are enough for one pass of the blocks).
+        let modes: std::collections::BTreeSet<u8> = rec.mode.iter().copied().collect();
+        assert!(modes.contains(&(Mode::LevelWalk as u8)));
+        assert!(modes.len() >= 3, "{modes:?}");
+    }
+
+    #[test]
+    fn parquet_round_trip_and_corruption_is_refused() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let path = dir.path().join("d.parquet");
+        let c = cfg(4);
+        let recs: Vec<Recording> = (1..=2).map(|id| record_subject(&c, id, |_| {})).collect();
+        write_parquet(&path, &recs).expect("write");
+        let back = read_parquet(&path).expect("read");
+        assert_eq!(back, recs);
+
+        // Truncate the footer away: the reader must say which file is bad.
+        let bytes = std::fs::read(&path).expect("read bytes");
+        let bad = dir.path().join("bad.parquet");
+        std::fs::write(&bad, &bytes[..bytes.len() / 2]).expect("write bad");
+        let err = format!(
+            "{:#}",
+            read_parquet(&bad).expect_err("truncated file accepted")
+        );
+        assert!(err.contains("bad.parquet"), "{err}");
+        assert!(err.contains("not a readable Parquet file"), "{err}");
+
+        // Flip bytes inside the data pages: either Parquet's decoder or our checks refuse it.
+        let mut flipped = bytes.clone();
+        for b in flipped[200..4000].iter_mut() {
+            *b ^= 0x5A;
+        }
+        let bad2 = dir.path().join("flipped.parquet");
+        std::fs::write(&bad2, &flipped).expect("write flipped");
+        let err = format!(
+            "{:#}",
+            read_parquet(&bad2).expect_err("corrupted data accepted")
+        );
+        assert!(err.contains("flipped.parquet"), "{err}");
+    }
+}

@@ -1,0 +1,431 @@
+//! `osl-ml`: generate the demonstration dataset, train and export the stance and swing TCNs,
+//! evaluate them leave-one-subject-out, and write the report.
+//!
+//! `osl-ml all` regenerates everything the repository ships under `models/`.
+
+use std::path::{Path, PathBuf};
+use std::time::Instant;
+
+use anyhow::{Context, ensure};
+use clap::{Args, Parser, Subcommand};
+use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use osl_ml::dataset::{self, GenConfig, Recording};
+use osl_ml::eval::{EvalReport, FoldResult, run_fold};
+use osl_ml::export::{onnx_and_card, parity, write};
+use osl_ml::train::{RoleSpec, TrainConfig, Trained, train};
+use osl_model::{Metric, Provenance, Role};
+use osl_msgs::Mode;
+
+#[derive(Parser)]
+#[command(
+    name = "osl-ml",
+    about = "Dataset, TCN training, export and evaluation"
+)]
+struct Cli {
+    #[command(subcommand)]
+    cmd: Cmd,
+}
+
+#[derive(Subcommand)]
+enum Cmd {
+    /// Record the demonstration dataset from the simulator.
+    Dataset {
+        #[command(flatten)]
+        data: DataArgs,
+    },
+    /// Leave-one-subject-out evaluation (writes eval.json and the plots).
+    Eval {
+        #[command(flatten)]
+        data: DataArgs,
+        #[command(flatten)]
+        train: TrainArgs,
+        /// Number of folds (held-out subjects 1..=N).
+        #[arg(long, default_value_t = 18)]
+        folds: u8,
+        /// Output directory.
+        #[arg(long, default_value = "models")]
+        out: PathBuf,
+    },
+    /// Everything: dataset, both shipped models with cards, evaluation, report.
+    All {
+        #[command(flatten)]
+        data: DataArgs,
+        #[command(flatten)]
+        train: TrainArgs,
+        /// Folds of the evaluation (held-out subjects 1..=N).
+        #[arg(long, default_value_t = 18)]
+        folds: u8,
+        /// Output directory for models, cards, eval.json, plots and REPORT.md.
+        #[arg(long, default_value = "models")]
+        out: PathBuf,
+    },
+}
+
+#[derive(Args, Clone)]
+struct DataArgs {
+    /// Dataset file (written by `dataset`/`all`, read by `eval`).
+    #[arg(long, default_value = "data/demos.parquet")]
+    data: PathBuf,
+    /// Seed of subjects, circuits and noise.
+    #[arg(long, default_value_t = 1)]
+    seed: u64,
+    /// Subjects.
+    #[arg(long, default_value_t = 18)]
+    subjects: u8,
+    /// Walking strides per subject.
+    #[arg(long, default_value_t = 1650)]
+    strides: u32,
+    /// Simulator config the demonstrator's gains and the phase thresholds come from.
+    #[arg(long, default_value = "rt-config/sim.toml")]
+    config: PathBuf,
+}
+
+#[derive(Args, Clone)]
+struct TrainArgs {
+    /// Batches per epoch.
+    #[arg(long)]
+    steps_per_epoch: Option<usize>,
+    /// Largest number of epochs.
+    #[arg(long)]
+    max_epochs: Option<usize>,
+    /// Sequences per batch.
+    #[arg(long)]
+    batch: Option<usize>,
+    /// Training seed.
+    #[arg(long, default_value_t = 1)]
+    train_seed: u64,
+}
+
+impl TrainArgs {
+    fn config(&self) -> TrainConfig {
+        let mut c = TrainConfig::shipped(self.train_seed);
+        if let Some(v) = self.steps_per_epoch {
+            c.steps_per_epoch = v;
+        }
+        if let Some(v) = self.max_epochs {
+            c.max_epochs = v;
+        }
+        if let Some(v) = self.batch {
+            c.batch = v;
+        }
+        c
+    }
+}
+
+fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
+    let cfg = osl_config::RtConfig::load(&a.config)?;
+    let gen_cfg = GenConfig {
+        seed: a.seed,
+        subjects: a.subjects,
+        strides_per_subject: a.strides,
+        impedance: cfg.impedance.clone(),
+        phase: cfg.phase.thresholds(),
+    };
+    let t0 = Instant::now();
+    let multi = MultiProgress::new();
+    let total = ProgressBar::new(u64::from(a.subjects) * u64::from(a.strides));
+    total.set_style(
+        ProgressStyle::with_template(
+            "dataset [{elapsed_precise}] {wide_bar} {pos}/{len} strides  {msg}",
+        )
+        .unwrap_or_else(|_| ProgressStyle::default_bar()),
+    );
+    let total = multi.add(total);
+    // Subjects are independent simulations: two workers keep both cores busy.
+    let ids: Vec<u8> = (1..=a.subjects).collect();
+    let mut recs: Vec<Recording> = Vec::new();
+    std::thread::scope(|s| -> anyhow::Result<()> {
+        let chunks: Vec<Vec<u8>> = ids
+            .chunks(ids.len().div_ceil(2).max(1))
+            .map(|c| c.to_vec())
+            .collect();
+        let handles: Vec<_> = chunks
+            .into_iter()
+            .map(|chunk| {
+                let total = total.clone();
+                let gen_cfg = gen_cfg.clone();
+                s.spawn(move || {
+                    chunk
+                        .into_iter()
+                        .map(|id| {
+                            let mut last = 0;
+                            let r = dataset::record_subject(&gen_cfg, id, |n| {
+                                total.inc(u64::from(n - last));
+                                last = n;
+                            });
+                            total.set_message(format!("subject {id} done"));
+                            r
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        for h in handles {
+            recs.extend(
+                h.join()
+                    .map_err(|_| anyhow::anyhow!("a generator thread panicked"))?,
+            );
+        }
+        Ok(())
+    })?;
+    total.finish();
+    recs.sort_by_key(|r| r.info.id);
+    let falls: u32 = recs.iter().map(|r| r.info.falls).sum();
+    let strides: u32 = recs
+        .iter()
+        .map(|r| {
+            Mode::WALKING
+                .iter()
+                .map(|m| r.info.strides[*m as usize])
+                .sum::<u32>()
+        })
+        .sum();
+    let mut per_mode = [0u32; 7];
+    for r in &recs {
+        for (a, b) in per_mode.iter_mut().zip(r.info.falls_per_mode) {
+            *a += b;
+        }
+    }
+    // Strides with a fall are kept in the file (marked `near_fall`) but never trained on; a
+    // demonstrator that falls often would leave too little of some mode, so refuse past 10 %.
+    eprintln!("demonstrator falls: {falls} in {strides} strides, per mode {per_mode:?}");
+    ensure!(
+        f64::from(falls) <= 0.1 * f64::from(strides),
+        "the demonstrator fell in {falls} of {strides} strides; refusing to build a dataset from it"
+    );
+    if let Some(dir) = a.data.parent() {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    dataset::write_parquet(&a.data, &recs)?;
+    eprintln!(
+        "dataset: {} subjects, {} samples, written to {} in {:.0} s",
+        recs.len(),
+        recs.iter().map(|r| r.len()).sum::<usize>(),
+        a.data.display(),
+        t0.elapsed().as_secs_f64()
+    );
+    Ok(recs)
+}
+
+/// Stance and swing steps (phase-machine phases) per mode, for the report.
+fn step_counts(recs: &[Recording]) -> ([u64; 5], [u64; 5]) {
+    let mut st = [0u64; 5];
+    let mut sw = [0u64; 5];
+    for r in recs {
+        for t in 1..r.len() {
+            if r.phase[t] != r.phase[t - 1]
+                && let Some(m) = Mode::WALKING.iter().position(|m| *m as u8 == r.mode[t])
+            {
+                if r.phase[t] == 0 {
+                    st[m] += 1;
+                } else {
+                    sw[m] += 1;
+                }
+            }
+        }
+    }
+    (st, sw)
+}
+
+fn evaluate(
+    recs: &[Recording],
+    cfg: &TrainConfig,
+    folds: u8,
+    out: &Path,
+) -> anyhow::Result<EvalReport> {
+    let mut results: Vec<FoldResult> = Vec::new();
+    for id in 1..=folds {
+        eprintln!("fold {id}/{folds}: holding out subject {id}");
+        let r = run_fold(recs, id, cfg, true)?;
+        eprintln!("fold {id}/{folds} done in {:.0} s", r.wall_s);
+        results.push(r);
+        // Written after every fold so an interrupted run keeps what it computed.
+        let rep = EvalReport::new(&results, cfg);
+        std::fs::create_dir_all(out)?;
+        rep.write(&out.join("eval.json"))?;
+    }
+    let rep = EvalReport::new(&results, cfg);
+    osl_ml::report::swing_horizon_png(&rep, &out.join("swing_horizon.png"))?;
+    osl_ml::report::stance_bars_png(&rep, &out.join("stance_r2.png"))?;
+    Ok(rep)
+}
+
+struct Shipped {
+    role: Role,
+    trained: Trained,
+    bytes: Vec<u8>,
+    parity: osl_ml::export::Parity,
+}
+
+fn train_shipped(
+    recs: &[Recording],
+    cfg: &TrainConfig,
+) -> anyhow::Result<(Vec<Shipped>, Vec<u8>, Vec<u8>)> {
+    let n = recs.len();
+    ensure!(n >= 3, "need at least 3 subjects (training + 2 validation)");
+    // The last two subjects are the validation set for early stopping; the rest train.
+    let val: Vec<&Recording> = recs[n - 2..].iter().collect();
+    let tr: Vec<&Recording> = recs[..n - 2].iter().collect();
+    let tr_ids = tr.iter().map(|r| r.info.id).collect::<Vec<_>>();
+    let val_ids = val.iter().map(|r| r.info.id).collect::<Vec<_>>();
+    let mut out = Vec::new();
+    for role in [Role::Stance, Role::Swing] {
+        let spec = RoleSpec { role };
+        let trained = train(spec, &tr, &val, cfg, true)?;
+        eprintln!(
+            "{role:?}: {} epochs (best {}), val loss {:.5} from {:.5}, {:.0} s",
+            trained.epochs.len(),
+            trained.best_epoch,
+            trained.epochs[trained.best_epoch - 1].val_loss,
+            trained.initial_val_loss,
+            trained.wall_s
+        );
+        let (bytes, card) =
+            onnx_and_card(&trained.model, &trained.norm, role, Provenance::default())?;
+        // Parity on a subject the network never trained on.
+        let p = parity(&trained.model, &bytes, &card, spec, val[0], 3000)?;
+        eprintln!(
+            "{role:?}: tract streaming vs burn max |diff| {:.2e} over {} steps",
+            p.max_abs_diff, p.steps
+        );
+        ensure!(
+            p.max_abs_diff <= 1e-4,
+            "{role:?}: parity {} > 1e-4",
+            p.max_abs_diff
+        );
+        out.push(Shipped {
+            role,
+            trained,
+            bytes,
+            parity: p,
+        });
+    }
+    Ok((out, tr_ids, val_ids))
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    match cli.cmd {
+        Cmd::Dataset { data } => {
+            generate(&data)?;
+        }
+        Cmd::Eval {
+            data,
+            train,
+            folds,
+            out,
+        } => {
+            let recs = dataset::read_parquet(&data.data)?;
+            evaluate(&recs, &train.config(), folds, &out)?;
+        }
+        Cmd::All {
+            data,
+            train,
+            folds,
+            out,
+        } => {
+            let t_all = Instant::now();
+            let t0 = Instant::now();
+            let recs = generate(&data)?;
+            let t_data = t0.elapsed().as_secs_f64();
+            let cfg = train.config();
+            let t0 = Instant::now();
+            let (shipped, tr_ids, val_ids) = train_shipped(&recs, &cfg)?;
+            let t_train = t0.elapsed().as_secs_f64();
+            let t0 = Instant::now();
+            let rep = evaluate(&recs, &cfg, folds, &out)?;
+            let t_eval = t0.elapsed().as_secs_f64();
+            let mut cards = Vec::new();
+            for s in &shipped {
+                let name = match s.role {
+                    Role::Stance => "stance",
+                    Role::Swing => "swing",
+                };
+                let metrics = card_metrics(&rep, s.role);
+                let prov = Provenance {
+                    description: format!(
+                        "osl-ml all: simulated demonstrations under the impedance controller \
+                         (dataset seed {}, {} subjects x {} strides); trained on subjects {:?}, \
+                         early stopping on {:?}; best epoch {} of {}; streaming parity vs burn {:.1e}",
+                        data.seed,
+                        data.subjects,
+                        data.strides,
+                        tr_ids,
+                        val_ids,
+                        s.trained.best_epoch,
+                        s.trained.epochs.len(),
+                        s.parity.max_abs_diff
+                    ),
+                    seed: Some(cfg.seed),
+                    data: Some(format!("demos.parquet (osl-demos/1), seed {}", data.seed)),
+                    epochs: Some(s.trained.epochs.len() as u32),
+                    folds: Some(u32::from(folds)),
+                    metrics,
+                };
+                let (bytes, card) = onnx_and_card(&s.trained.model, &s.trained.norm, s.role, prov)?;
+                ensure!(bytes == s.bytes, "export is not deterministic");
+                write(&out, name, &bytes, &card)?;
+                cards.push((name, card));
+            }
+            let (st, sw) = step_counts(&recs);
+            let md = osl_ml::report::markdown(&osl_ml::report::ReportInputs {
+                rep: &rep,
+                stance_steps: st,
+                swing_steps: sw,
+                samples: recs.iter().map(|r| r.len()).sum(),
+                subjects: recs.len(),
+                strides: data.strides,
+                dataset_s: t_data,
+                train_s: t_train,
+                eval_s: t_eval,
+                shipped: shipped
+                    .iter()
+                    .map(|s| osl_ml::report::ShippedSummary {
+                        role: s.role,
+                        epochs: s.trained.epochs.clone(),
+                        best_epoch: s.trained.best_epoch,
+                        wall_s: s.trained.wall_s,
+                        parity: s.parity,
+                        sha256: osl_model::sha256_hex(&s.bytes),
+                    })
+                    .collect(),
+                command: std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+            });
+            std::fs::write(out.join("REPORT.md"), md)?;
+            eprintln!("all done in {:.0} s", t_all.elapsed().as_secs_f64());
+        }
+    }
+    Ok(())
+}
+
+fn card_metrics(rep: &EvalReport, role: Role) -> Vec<Metric> {
+    let split = format!(
+        "leave-one-subject-out, {} folds, mean over held-out subjects",
+        rep.folds
+    );
+    let mut v = Vec::new();
+    for mode in osl_ml::eval::MODE_NAMES {
+        for joint in ["knee", "ankle"] {
+            let value = match role {
+                Role::Stance => rep.stance_cell("tcn", mode, joint).map(|c| c.mean),
+                Role::Swing => rep
+                    .swing_curve("tcn", mode, joint)
+                    .last()
+                    .copied()
+                    .filter(|v| v.is_finite()),
+            };
+            if let Some(value) = value {
+                v.push(Metric {
+                    name: match role {
+                        Role::Stance => format!("r2_{joint}_torque_{mode}"),
+                        Role::Swing => format!("r2_{joint}_position_300ms_{mode}"),
+                    },
+                    value,
+                    unit: "1".into(),
+                    split: split.clone(),
+                });
+            }
+        }
+    }
+    v
+}

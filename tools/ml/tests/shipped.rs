@@ -1,0 +1,110 @@
+//! The shipped models in `models/`: they load under the runtime's contract checks (so their hashes
+//! match their cards), streaming equals the full-window reference on a held-out recording, and a
+//! card that disagrees with its ONNX is refused naming the field.
+
+use std::path::{Path, PathBuf};
+
+use osl_ml::dataset::{self, GenConfig};
+use osl_ml::train::RoleSpec;
+use osl_model::{ExecMode, Model, ModelCard, ModelError, Requirements, Role};
+
+fn models_dir() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
+}
+
+fn paths(role: Role) -> (PathBuf, PathBuf) {
+    let d = models_dir();
+    (
+        d.join(format!("{role}.onnx")),
+        d.join(format!("{role}.card.toml")),
+    )
+}
+
+fn load(role: Role, mode: ExecMode) -> Model {
+    let (onnx, card) = paths(role);
+    Model::load(&onnx, &card, &Requirements::paper(role), mode)
+        .unwrap_or_else(|e| panic!("shipped {role} model refused: {e}"))
+}
+
+#[test]
+fn shipped_models_stream_exactly_like_the_full_window() {
+    let cfg = osl_ml::shipped_config();
+    // A subject outside the shipped training set (ids 1..=18), walking every mode.
+    let gen_cfg = GenConfig {
+        seed: 99,
+        subjects: 1,
+        strides_per_subject: 12,
+        impedance: cfg.impedance.clone(),
+        phase: cfg.phase.thresholds(),
+    };
+    let rec = dataset::record_subject(&gen_cfg, 40, |_| {});
+    for role in [Role::Stance, Role::Swing] {
+        let mut s = load(role, ExecMode::Streaming);
+        let mut w = load(role, ExecMode::FullWindow);
+        let inputs = RoleSpec { role }.inputs();
+        let mut sample = vec![0f32; inputs.len()];
+        let mut max = 0f32;
+        let n = rec.len().min(1500);
+        for t in 0..n {
+            for (k, &c) in inputs.iter().enumerate() {
+                sample[k] = rec.cols[c][t];
+            }
+            let a = s.step(&sample).expect("stream").to_vec();
+            let b = w.step(&sample).expect("window");
+            if t >= 186 {
+                for (x, y) in a.iter().zip(b) {
+                    max = max.max((x - y).abs());
+                }
+            }
+        }
+        assert!(max <= 1e-4, "{role}: streaming vs window max |diff| {max}");
+    }
+}
+
+fn refused_field(role: Role, edit: impl FnOnce(&mut ModelCard)) -> String {
+    let (onnx, card_path) = paths(role);
+    let bytes = std::fs::read(&onnx).expect("onnx");
+    let mut card = ModelCard::read(&card_path).expect("card");
+    edit(&mut card);
+    match Model::from_bytes(
+        &bytes,
+        card,
+        &Requirements::paper(role),
+        ExecMode::Streaming,
+    ) {
+        Ok(_) => panic!("{role}: a tampered card was accepted"),
+        Err(e @ ModelError::Sha256 { .. }) => format!("onnx_sha256 {e}"),
+        Err(e) => format!("{} {e}", e.field().unwrap_or("?")),
+    }
+}
+
+#[test]
+fn a_card_that_disagrees_with_its_onnx_is_refused_naming_the_field() {
+    for role in [Role::Stance, Role::Swing] {
+        let e = refused_field(role, |c| c.onnx_sha256 = "00".repeat(32));
+        assert!(e.starts_with("onnx_sha256"), "{e}");
+        // One channel fewer: the card no longer matches the role nor the graph's input width.
+        let e = refused_field(role, |c| {
+            c.input.channels.pop();
+            c.input.mean.pop();
+            c.input.std.pop();
+        });
+        assert!(e.starts_with("inputs"), "{e}");
+        let e = refused_field(role, |c| c.input.std[3] = 0.0);
+        assert!(e.starts_with("norm_std"), "{e}");
+        let e = refused_field(role, |c| c.input.mean[0] = f32::NAN);
+        assert!(e.starts_with("norm_mean"), "{e}");
+    }
+}
+
+#[test]
+fn shipped_cards_carry_provenance_and_metrics() {
+    for role in [Role::Stance, Role::Swing] {
+        let (_, card) = paths(role);
+        let c = ModelCard::read(&card).expect("card");
+        let p = &c.provenance;
+        assert!(p.seed.is_some() && p.data.is_some() && p.epochs.is_some() && p.folds.is_some());
+        assert!(!p.metrics.is_empty(), "{role}: no metrics");
+        assert!(p.metrics.iter().all(|m| m.value.is_finite()));
+    }
+}
