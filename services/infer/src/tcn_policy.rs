@@ -39,16 +39,14 @@ impl TcnPolicy {
         let load = |role: Role, onnx: &Path, card: &Path| -> anyhow::Result<Model> {
             let onnx = ModelsCfg::resolve(config_file, onnx);
             let card = ModelsCfg::resolve(config_file, card);
-            Model::load(&onnx, &card, &Requirements::paper(role), exec(m.exec)).with_context(
-                || {
-                    format!(
-                        "{role} model {} with card {} (from [models] in {})",
-                        onnx.display(),
-                        card.display(),
-                        config_file.display()
-                    )
-                },
-            )
+            Model::load(&onnx, &card, &Requirements::paper(role), exec(m.exec)).with_context(|| {
+                format!(
+                    "{role} model {} with card {} (from [models] in {})",
+                    onnx.display(),
+                    card.display(),
+                    config_file.display()
+                )
+            })
         };
         Ok(TcnPolicy {
             stance: load(Role::Stance, &m.stance_onnx, &m.stance_card)?,

@@ -430,7 +430,11 @@ fn card_round_trips_through_toml_and_refuses_unknown_fields() {
         ModelCard::from_toml_str(&extra),
         Err(CardError::Parse(_))
     ));
-    let extra = text.replacen("horizon_steps = 30", "horizon_steps = 30\nlead_ms = 40.0", 1);
+    let extra = text.replacen(
+        "horizon_steps = 30",
+        "horizon_steps = 30\nlead_ms = 40.0",
+        1,
+    );
     assert!(matches!(
         ModelCard::from_toml_str(&extra),
         Err(CardError::Parse(_))
