@@ -98,18 +98,66 @@ fn missing_executable_is_refused_before_anything_starts() {
     );
 }
 
+/// A config whose `[models]` point at the shipped models, except the stance card, which is a copy
+/// edited by `edit`.
+fn config_with_stance_card(dir: &std::path::Path, edit: impl FnOnce(String) -> String) -> String {
+    let models = repo_root().join("models");
+    let card = std::fs::read_to_string(models.join("stance.card.toml")).expect("shipped card");
+    let bad = dir.join("stance.card.toml");
+    std::fs::write(&bad, edit(card)).expect("write card");
+    let abs = |p: std::path::PathBuf| p.to_str().expect("utf-8").to_string();
+    let cfg = config_with(
+        dir,
+        &[
+            (
+                "stance_onnx = \"../models/stance.onnx\"",
+                &format!("stance_onnx = {:?}", abs(models.join("stance.onnx"))),
+            ),
+            (
+                "stance_card = \"../models/stance.card.toml\"",
+                &format!("stance_card = {:?}", abs(bad)),
+            ),
+            (
+                "swing_onnx = \"../models/swing.onnx\"",
+                &format!("swing_onnx = {:?}", abs(models.join("swing.onnx"))),
+            ),
+            (
+                "swing_card = \"../models/swing.card.toml\"",
+                &format!("swing_card = {:?}", abs(models.join("swing.card.toml"))),
+            ),
+        ],
+    );
+    abs(cfg)
+}
+
 #[test]
-fn unavailable_policy_fails_the_start_cleanly() {
-    let cfg = repo_root().join("rt-config/sim.toml");
-    let prefix = unique_prefix("pol");
+fn a_model_card_that_disagrees_with_its_onnx_stops_the_start_naming_the_field() {
+    let dir = tempdir();
+    // Wrong hash.
+    let cfg = config_with_stance_card(dir.path(), |c| {
+        let i = c.find("onnx_sha256 = \"").expect("hash line") + 15;
+        format!("{}{}{}", &c[..i], "0".repeat(64), &c[i + 64..])
+    });
     let t = refused(
-        &["--config", cfg.to_str().expect("utf-8"), "--policy", "tcn"],
-        &prefix,
+        &["--config", &cfg, "--policy", "tcn"],
+        &unique_prefix("hash"),
     );
     assert!(
-        t.contains("tcn") && t.contains("osl-infer exited during start-up"),
+        t.contains("onnx_sha256") && t.contains("stance.card.toml"),
         "{t}"
     );
+    // A zero standard deviation.
+    let dir = tempdir();
+    let cfg = config_with_stance_card(dir.path(), |c| {
+        let i = c.find("norm_std = [").expect("norm_std") + 12;
+        let j = i + c[i..].find(',').expect("comma");
+        format!("{}0.0{}", &c[..i], &c[j..])
+    });
+    let t = refused(
+        &["--config", &cfg, "--policy", "tcn"],
+        &unique_prefix("std"),
+    );
+    assert!(t.contains("norm_std"), "{t}");
 }
 
 #[test]

@@ -58,6 +58,9 @@ enum Cmd {
         /// Output directory for models, cards, eval.json, plots and REPORT.md.
         #[arg(long, default_value = "models")]
         out: PathBuf,
+        /// Read the dataset file instead of generating it (it must come from the same arguments).
+        #[arg(long)]
+        reuse_data: bool,
     },
 }
 
@@ -323,10 +326,15 @@ fn main() -> anyhow::Result<()> {
             train,
             folds,
             out,
+            reuse_data,
         } => {
             let t_all = Instant::now();
             let t0 = Instant::now();
-            let recs = generate(&data)?;
+            let recs = if reuse_data {
+                dataset::read_parquet(&data.data)?
+            } else {
+                generate(&data)?
+            };
             let t_data = t0.elapsed().as_secs_f64();
             let cfg = train.config();
             let t0 = Instant::now();

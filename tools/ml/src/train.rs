@@ -441,6 +441,13 @@ pub fn train(
             val_loss,
             best.0.min(val_loss)
         ));
+        if show_progress {
+            // One line per epoch as well: the bar is invisible when stderr is not a terminal.
+            eprintln!(
+                "{:?} epoch {epoch}: train {:.5} val {:.5} ({:.0} s)",
+                spec.role, log.train_loss, val_loss, log.wall_s
+            );
+        }
         epochs.push(log);
         if val_loss < best.0 {
             best = (val_loss, epoch, model.valid());
