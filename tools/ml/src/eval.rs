@@ -240,13 +240,18 @@ pub fn run_fold(
     })
 }
 
+/// Method → mode → joint → mean ± sd.
+pub type StanceTable = BTreeMap<String, BTreeMap<String, BTreeMap<String, MeanSd>>>;
+/// Method → mode → horizon (ms) → joint → mean R².
+pub type SwingTable = BTreeMap<String, BTreeMap<String, BTreeMap<String, BTreeMap<String, f64>>>>;
+
 /// `models/eval.json`.
 #[derive(Debug, Clone, Serialize)]
 pub struct EvalReport {
     /// Stance R² by method, mode and joint.
-    pub stance: BTreeMap<String, BTreeMap<String, BTreeMap<String, MeanSd>>>,
+    pub stance: StanceTable,
     /// Swing R² by method, mode, horizon (ms) and joint (mean across subjects).
-    pub swing: BTreeMap<String, BTreeMap<String, BTreeMap<String, BTreeMap<String, f64>>>>,
+    pub swing: SwingTable,
     /// Folds (held-out subjects) evaluated.
     pub folds: usize,
     /// The held-out subjects.

@@ -371,7 +371,7 @@ pub fn train(
     let sampler = Sampler::new(&tr, cfg, warm)?;
     let vsampler = Sampler::new(&va, cfg, warm)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
-    let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5EED_0F_0A11);
+    let mut vrng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x005E_ED0F_0A11);
     let val_chunks: Vec<Chunk> = (0..cfg.val_sequences)
         .map(|_| vsampler.draw(&mut vrng))
         .collect();
