@@ -6,8 +6,9 @@
 //! thread's pre-reserved pool. So: zero system allocations, and pool allocations exactly equal to
 //! the samples published.
 //!
-//! The TCN policy is not covered yet: with both shipped models stepped per tick it was measured
-//! at 8 system allocations per tick beyond the pool (open in issue 4).
+//! The TCN policy additionally allocates inside tract on every `run` (each op's output tensor,
+//! the per-turn value table): with the pool those are pool allocations too, so for it the claim
+//! is zero system allocations, with both shipped models stepped on every tick.
 //!
 //! Both services run their real cycles over real iceoryx2 on a private stack, each in its own
 //! thread (iceoryx2 ports are per thread, as they would be per process), while this thread plays
@@ -20,18 +21,36 @@ use std::sync::atomic::{AtomicBool, Ordering};
 use osl_config::{Policy, RtConfig};
 use osl_ipc::{Bus, topic};
 use osl_msgs::{SupervisorState, SystemState};
-use osl_rt::rt_alloc::{RtAllocator, reserve_pool_for_this_thread, thread_counts};
+use osl_rt::rt_alloc::{
+    RtAllocator, reserve_pool_for_this_thread, thread_counts, thread_system_allocs_by_class,
+};
 use osl_system_tests::{repo_root, unique_prefix};
 
 #[global_allocator]
 static A: RtAllocator = RtAllocator;
 
-/// Runs `f`; returns its result with the system and pool allocations of this thread meanwhile.
-fn count<R>(f: impl FnOnce() -> R) -> (R, u64, u64) {
+/// What one thread allocated while counted.
+#[derive(Debug, Clone, Copy)]
+struct Allocs {
+    system: u64,
+    pooled: u64,
+    /// System allocations by the pool class that ran dry (last: larger than every class).
+    system_by_class: [u64; osl_rt::rt_alloc::CLASSES + 1],
+}
+
+/// Runs `f`; returns its result with the allocations of this thread meanwhile.
+fn count<R>(f: impl FnOnce() -> R) -> (R, Allocs) {
     let (s0, p0) = thread_counts();
+    let c0 = thread_system_allocs_by_class();
     let r = f();
     let (s1, p1) = thread_counts();
-    (r, s1 - s0, p1 - p0)
+    let c1 = thread_system_allocs_by_class();
+    let a = Allocs {
+        system: s1 - s0,
+        pooled: p1 - p0,
+        system_by_class: std::array::from_fn(|i| c1[i] - c0[i]),
+    };
+    (r, a)
 }
 
 const WARMUP: usize = 100;
@@ -41,11 +60,9 @@ const COUNTED: usize = 300;
 struct Counts {
     applied: usize,
     answered: usize,
-    hw_allocs: u64,
-    hw_pooled: u64,
+    hw: Allocs,
     hw_sent: u64,
-    inf_allocs: u64,
-    inf_pooled: u64,
+    inf: Allocs,
     inf_sent: u64,
 }
 
@@ -68,7 +85,7 @@ fn run_stack(policy: Policy) -> Counts {
             answered += usize::from(inf.cycle().is_some());
         }
         let sent0 = osl_ipc::samples_sent_by_this_thread();
-        let (n, allocs, pooled) = count(|| {
+        let (n, allocs) = count(|| {
             // Keep answering until hwio is done, so every counted hwio cycle has a partner.
             let mut n = 0usize;
             while !s1.load(Ordering::Relaxed) {
@@ -76,12 +93,7 @@ fn run_stack(policy: Policy) -> Counts {
             }
             n
         });
-        (
-            n,
-            allocs,
-            pooled,
-            osl_ipc::samples_sent_by_this_thread() - sent0,
-        )
+        (n, allocs, osl_ipc::samples_sent_by_this_thread() - sent0)
     });
     let (c2, p2) = (cfg.clone(), prefix.clone());
     let hwio = std::thread::spawn(move || {
@@ -89,13 +101,11 @@ fn run_stack(policy: Policy) -> Counts {
         let mut hw = osl_hwio::Hwio::new(&c2, &p2, backend).expect("hwio");
         reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         hw.announce_ready();
-        let mut applied_warm = 0;
         for _ in 0..WARMUP + 50 {
-            let o = hw.cycle();
-            applied_warm += usize::from(o.verdict == osl_control::gate::Verdict::Applied);
+            hw.cycle();
         }
         let sent0 = osl_ipc::samples_sent_by_this_thread();
-        let (applied, allocs, pooled) = count(|| {
+        let (applied, allocs) = count(|| {
             let mut applied = 0usize;
             for _ in 0..COUNTED {
                 let o = hw.cycle();
@@ -104,10 +114,8 @@ fn run_stack(policy: Policy) -> Counts {
             applied
         });
         (
-            applied_warm,
             applied,
             allocs,
-            pooled,
             osl_ipc::samples_sent_by_this_thread() - sent0,
         )
     });
@@ -124,17 +132,15 @@ fn run_stack(policy: Policy) -> Counts {
         let _ = state.send(&s);
         std::thread::sleep(std::time::Duration::from_millis(20));
     }
-    let (_, applied, hw_allocs, hw_pooled, hw_sent) = hwio.join().expect("hwio thread");
+    let (applied, hw, hw_sent) = hwio.join().expect("hwio thread");
     stop.store(true, Ordering::Relaxed);
-    let (answered, inf_allocs, inf_pooled, inf_sent) = infer.join().expect("infer thread");
+    let (answered, inf, inf_sent) = infer.join().expect("infer thread");
     Counts {
         applied,
         answered,
-        hw_allocs,
-        hw_pooled,
+        hw,
         hw_sent,
-        inf_allocs,
-        inf_pooled,
+        inf,
         inf_sent,
     }
 }
@@ -143,12 +149,10 @@ fn check_common(c: &Counts) {
     let Counts {
         applied,
         answered,
-        hw_allocs,
-        hw_pooled,
+        hw,
         hw_sent,
-        inf_allocs,
+        inf,
         inf_sent,
-        ..
     } = *c;
     assert!(
         applied >= COUNTED / 2,
@@ -160,13 +164,18 @@ fn check_common(c: &Counts) {
     );
     // One frame per cycle plus a status every 10 cycles; each answer is a command and an estimate.
     assert!(hw_sent >= COUNTED as u64 && inf_sent >= 2 * answered as u64);
-    assert_eq!(hw_allocs, 0, "hwio: system allocations in {COUNTED} cycles");
     assert_eq!(
-        inf_allocs, 0,
-        "infer: system allocations in {answered} cycles"
+        hw.system, 0,
+        "hwio: system allocations in {COUNTED} cycles (by pool class: {:?})",
+        hw.system_by_class
     );
     assert_eq!(
-        hw_pooled, hw_sent,
+        inf.system, 0,
+        "infer: system allocations in {answered} cycles (by pool class: {:?})",
+        inf.system_by_class
+    );
+    assert_eq!(
+        hw.pooled, hw_sent,
         "hwio: pool allocations other than the iceoryx2 loans"
     );
 }
@@ -176,7 +185,20 @@ fn hwio_and_infer_cycles_do_not_allocate_impedance() {
     let c = run_stack(Policy::Impedance);
     check_common(&c);
     assert_eq!(
-        c.inf_pooled, c.inf_sent,
+        c.inf.pooled, c.inf_sent,
         "infer: pool allocations other than the iceoryx2 loans"
+    );
+}
+
+#[test]
+fn hwio_and_infer_cycles_do_not_allocate_tcn() {
+    let c = run_stack(Policy::Tcn);
+    check_common(&c);
+    // tract's per-op tensors come from the pool: more pool blocks than published samples.
+    assert!(
+        c.inf.pooled > c.inf_sent,
+        "the TCN tick ran tract ({} pooled, {} sent)",
+        c.inf.pooled,
+        c.inf_sent
     );
 }

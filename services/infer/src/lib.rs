@@ -29,12 +29,20 @@ pub enum PolicyArg {
 /// A control policy: one frame in, one command (and estimate) out. Must not allocate.
 pub trait ControlPolicy {
     /// Computes the command answering `frame` into `cmd` (everything but seq/timestamps) and
-    /// fills `est`.
-    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate);
+    /// fills `est`. Returns false when the policy has no usable command for this frame (a sample
+    /// its models refused, a non-finite network output): infer then publishes the estimate but
+    /// no command, so nothing a broken network produced reaches hwio, whose gate applies its
+    /// safe law for that cycle at the command deadline.
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate)
+    -> bool;
 
-    /// Frames the policy could not use (e.g. a non-finite channel the models refused); each was
-    /// answered with a non-finite command, which hwio's gate replaces with its safe law.
+    /// Frames whose sample the policy's models refused (a non-finite channel).
     fn refused_samples(&self) -> u64 {
+        0
+    }
+
+    /// Frames on which a model produced a NaN or infinite output.
+    fn nonfinite_outputs(&self) -> u64 {
         0
     }
 }
@@ -43,7 +51,12 @@ pub trait ControlPolicy {
 pub struct ImpedancePolicy(pub ImpedanceController);
 
 impl ControlPolicy for ImpedancePolicy {
-    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) {
+    fn step(
+        &mut self,
+        frame: &SensorFrame,
+        cmd: &mut ActuatorCommand,
+        est: &mut Estimate,
+    ) -> bool {
         let out = self.0.step(frame);
         cmd.knee = out.knee;
         cmd.ankle = out.ankle;
@@ -61,6 +74,7 @@ impl ControlPolicy for ImpedancePolicy {
                 .torque_at(frame.ankle_pos(), frame.ankle_vel())
                 .unwrap_or(0.0),
         ];
+        true
     }
 }
 
@@ -95,8 +109,13 @@ pub struct InferReport {
     pub late_answers: u64,
     /// Ticks whose policy computation exceeded `models.compute_deadline_ms`.
     pub compute_overruns: u64,
-    /// Frames the policy refused (non-finite input); answered with a command the gate refuses.
+    /// Frames whose sample the models refused (non-finite input); no command was published for
+    /// them, so hwio applied its safe law.
     pub refused_samples: u64,
+    /// Frames on which a model output was NaN or infinite; no command was published for them.
+    pub nonfinite_outputs: u64,
+    /// Frames answered without a command (the two counts above).
+    pub withheld_commands: u64,
     /// Frames that were overwritten before infer could read them.
     pub frames_skipped: u64,
     /// Policy compute time per frame, µs.
@@ -126,6 +145,7 @@ pub struct Infer {
     deadline_ns: u64,
     compute_deadline_ns: u64,
     overruns: u64,
+    withheld: u64,
     wait_ns: u64,
     status_every: u64,
     last_seq: Option<u64>,
@@ -177,6 +197,7 @@ impl Infer {
             deadline_ns: cfg.command_deadline_ns(),
             compute_deadline_ns: (cfg.models.compute_deadline_ms * 1e6) as u64,
             overruns: 0,
+            withheld: 0,
             wait_ns: 2 * cfg.period_ns(),
             status_every: u64::from(cfg.system.status_every_cycles),
             last_seq: None,
@@ -211,7 +232,7 @@ impl Infer {
 
     fn answer(&mut self, frame: &SensorFrame) {
         let t0 = now_ns();
-        self.policy.step(frame, &mut self.cmd, &mut self.est);
+        let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
         let t1 = now_ns();
         self.cmd.seq = frame.seq;
         self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
@@ -222,7 +243,11 @@ impl Infer {
         }
         self.cmd.t_mono_ns = now_ns();
         self.est.seq = frame.seq;
-        let _ = self.commands.send(&self.cmd);
+        if usable {
+            let _ = self.commands.send(&self.cmd);
+        } else {
+            self.withheld += 1;
+        }
         let _ = self.estimates.send(&self.est);
         if self.cmd.t_mono_ns > frame.t_mono_ns + self.deadline_ns {
             self.late += 1;
@@ -279,6 +304,8 @@ impl Infer {
             late_answers: self.late,
             compute_overruns: self.overruns,
             refused_samples: self.policy.refused_samples(),
+            nonfinite_outputs: self.policy.nonfinite_outputs(),
+            withheld_commands: self.withheld,
             frames_skipped: self.skipped,
             infer_tick_us: Percentiles::of_ns(&self.compute),
             phases: self.phases,

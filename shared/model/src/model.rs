@@ -118,9 +118,29 @@ pub enum ModelError {
         /// tract's error chain.
         message: String,
     },
-    /// A sample given to [`Model::step`] is unusable; the state is left untouched.
-    #[error("sample: {0}")]
-    Sample(String),
+    /// A sample given to [`Model::step`] has the wrong number of values; the state is left
+    /// untouched. (Step errors carry numbers, not text: the 10 ms path must not format.)
+    #[error("sample: {got} values, model has {channels} channels")]
+    SampleLength {
+        /// Values given.
+        got: usize,
+        /// Channels of the model.
+        channels: usize,
+    },
+    /// A sample given to [`Model::step`] has a NaN or infinite value; the state is left
+    /// untouched.
+    #[error("sample: channel {channel} is not finite")]
+    SampleNotFinite {
+        /// Index of the first offending channel, in card order.
+        channel: usize,
+    },
+    /// The model produced a NaN or infinite output for this step. The history has taken the
+    /// sample (it was finite), so the caller must not use this step's outputs.
+    #[error("output {output} is not finite")]
+    OutputNotFinite {
+        /// Index of the first offending output, in card order.
+        output: usize,
+    },
 }
 
 impl ModelError {
@@ -552,16 +572,13 @@ impl Model {
     pub fn step(&mut self, sample: &[f32]) -> Result<&[f32], ModelError> {
         let c = self.inv_std.len();
         if sample.len() != c {
-            return Err(ModelError::Sample(format!(
-                "{} values, model has {c} channels",
-                sample.len()
-            )));
+            return Err(ModelError::SampleLength {
+                got: sample.len(),
+                channels: c,
+            });
         }
-        if let Some(i) = sample.iter().position(|v| !v.is_finite()) {
-            return Err(ModelError::Sample(format!(
-                "channel {i} ({}) is not finite",
-                self.card.input.channels[i]
-            )));
+        if let Some(channel) = sample.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::SampleNotFinite { channel });
         }
         let mean = &self.card.input.mean;
         let inv_std = &self.inv_std;
@@ -611,6 +628,9 @@ impl Model {
             *dst = out[[0, o, last]];
         }
         self.seen += 1;
+        if let Some(output) = self.output.iter().position(|v| !v.is_finite()) {
+            return Err(ModelError::OutputNotFinite { output });
+        }
         Ok(&self.output)
     }
 }

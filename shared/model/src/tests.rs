@@ -451,8 +451,14 @@ fn step_refuses_bad_samples_without_touching_history() {
     bad[5] = f32::NAN;
     for (t, x) in raw.iter().enumerate() {
         if t == 100 {
-            assert!(matches!(a.step(&bad), Err(ModelError::Sample(_))));
-            assert!(matches!(a.step(&x[..27]), Err(ModelError::Sample(_))));
+            assert!(matches!(
+                a.step(&bad),
+                Err(ModelError::SampleNotFinite { channel: 5 })
+            ));
+            assert!(matches!(
+                a.step(&x[..27]),
+                Err(ModelError::SampleLength { got: 27, .. })
+            ));
         }
         let ya = a.step(x).expect("steps").to_vec();
         assert_eq!(ya, b.step(x).expect("steps"));

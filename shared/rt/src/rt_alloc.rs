@@ -56,6 +56,8 @@ thread_local! {
     static MY_SLOTS: [Cell<usize>; CLASSES] = const { [const { Cell::new(NO_SLOT) }; CLASSES] };
     static SYSTEM_ALLOCS: Cell<u64> = const { Cell::new(0) };
     static POOL_ALLOCS: Cell<u64> = const { Cell::new(0) };
+    static SYSTEM_BY_CLASS: [Cell<u64>; CLASSES + 1] =
+        const { [const { Cell::new(0) }; CLASSES + 1] };
 }
 
 /// Why a pool could not be reserved.
@@ -130,6 +132,13 @@ pub fn thread_counts() -> (u64, u64) {
     )
 }
 
+/// The calling thread's system allocations by the size class they would have used (index
+/// `CLASSES`: larger than every class or over-aligned), so a test that finds system allocations
+/// can say which pool class ran dry.
+pub fn thread_system_allocs_by_class() -> [u64; CLASSES + 1] {
+    SYSTEM_BY_CLASS.with(|c| std::array::from_fn(|i| c[i].get()))
+}
+
 fn bump(c: &'static std::thread::LocalKey<Cell<u64>>) {
     let _ = c.try_with(|n| n.set(n.get() + 1));
 }
@@ -184,10 +193,12 @@ pub struct RtAllocator;
 // is forwarded unchanged to the system allocator.
 unsafe impl GlobalAlloc for RtAllocator {
     unsafe fn alloc(&self, layout: Layout) -> *mut u8 {
+        let mut class = CLASSES;
         if layout.align() <= BLOCK_ALIGN
-            && let Some(class) = CLASS_SIZES.iter().position(|&c| layout.size() <= c)
+            && let Some(c) = CLASS_SIZES.iter().position(|&c| layout.size() <= c)
         {
-            let idx = MY_SLOTS.try_with(|s| s[class].get()).unwrap_or(NO_SLOT);
+            class = c;
+            let idx = MY_SLOTS.try_with(|s| s[c].get()).unwrap_or(NO_SLOT);
             if idx != NO_SLOT {
                 let p = pop(&REGISTRY[idx]);
                 if !p.is_null() {
@@ -197,6 +208,7 @@ unsafe impl GlobalAlloc for RtAllocator {
             }
         }
         bump(&SYSTEM_ALLOCS);
+        let _ = SYSTEM_BY_CLASS.try_with(|c| c[class].set(c[class].get() + 1));
         // SAFETY: forwarded with the caller's layout.
         unsafe { System.alloc(layout) }
     }
@@ -254,6 +266,7 @@ mod tests {
                 let p7 = a.alloc(huge);
                 assert!(slot_of(p7).is_none(), "larger than every class: system");
                 assert_eq!(thread_counts(), (3, 4));
+                assert_eq!(thread_system_allocs_by_class(), [1, 1, 0, 0, 0, 1]);
                 for (p, l) in [(p2, l), (p3, l), (p4, l), (p5, mid), (p6, big), (p7, huge)] {
                     a.dealloc(p, l);
                 }

@@ -57,11 +57,14 @@ pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
     Ok((cfg, prefix))
 }
 
-/// Blocks per size class (64 B, 256 B, 1 KiB, 4 KiB, 16 KiB) in the pool of the 10 ms thread.
+/// Blocks per size class (64 B, 256 B, 1 KiB, 4 KiB, 16 KiB) in the pool of the 10 ms thread
+/// (about 1.1 MiB, touched at reservation and kept resident by `mlockall`).
 /// A cycle of hwio or the impedance policy holds at most a few 64-byte iceoryx2 loans at once; the
-/// larger classes are for tract's per-run tensors (about 80 allocations per streaming tick).
-/// Exhaustion falls back to the system allocator, which the allocation tests would catch.
-pub const RT_POOL_BLOCKS: [usize; osl_rt::rt_alloc::CLASSES] = [256, 256, 128, 32, 8];
+/// larger classes are for tract's per-run tensors: with both shipped TCNs stepped per tick, the
+/// 16 KiB class needs more than 8 blocks (8 were measured to overflow by 8 per tick) and 32 leave
+/// headroom. Exhaustion falls back to the system allocator, which `tests/tests/no_alloc.rs`
+/// catches and attributes to the class that ran dry.
+pub const RT_POOL_BLOCKS: [usize; osl_rt::rt_alloc::CLASSES] = [256, 256, 128, 64, 32];
 
 /// Prepares the calling thread to run the 10 ms loop: reserves its small-block pool (see
 /// `osl_rt::rt_alloc`) and applies the real-time settings of the `[[process]]` entry `name`,
