@@ -28,6 +28,13 @@ impl SimBackend {
     }
 }
 
+impl SimBackend {
+    /// The simulator, for in-process evaluation (truth, reference, statistics).
+    pub fn simulator(&self) -> &Simulator {
+        &self.sim
+    }
+}
+
 impl Backend for SimBackend {
     fn sense(&mut self, frame: &mut SensorFrame) {
         self.sim.sense(frame);

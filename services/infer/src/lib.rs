@@ -33,8 +33,7 @@ pub trait ControlPolicy {
     /// its models refused, a non-finite network output): infer then publishes the estimate but
     /// no command, so nothing a broken network produced reaches hwio, whose gate applies its
     /// safe law for that cycle at the command deadline.
-    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate)
-    -> bool;
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool;
 
     /// Frames whose sample the policy's models refused (a non-finite channel).
     fn refused_samples(&self) -> u64 {
@@ -51,12 +50,7 @@ pub trait ControlPolicy {
 pub struct ImpedancePolicy(pub ImpedanceController);
 
 impl ControlPolicy for ImpedancePolicy {
-    fn step(
-        &mut self,
-        frame: &SensorFrame,
-        cmd: &mut ActuatorCommand,
-        est: &mut Estimate,
-    ) -> bool {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         let out = self.0.step(frame);
         cmd.knee = out.knee;
         cmd.ankle = out.ankle;

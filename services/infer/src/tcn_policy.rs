@@ -49,9 +49,18 @@ impl TcnPolicy {
                 )
             })
         };
-        Ok(TcnPolicy {
-            stance: load(Role::Stance, &m.stance_onnx, &m.stance_card)?,
-            swing: load(Role::Swing, &m.swing_onnx, &m.swing_card)?,
+        Ok(Self::from_models(
+            cfg,
+            load(Role::Stance, &m.stance_onnx, &m.stance_card)?,
+            load(Role::Swing, &m.swing_onnx, &m.swing_card)?,
+        ))
+    }
+
+    /// The policy on already validated models (the law's parameters come from `cfg`).
+    pub fn from_models(cfg: &RtConfig, stance: Model, swing: Model) -> Self {
+        TcnPolicy {
+            stance,
+            swing,
             law: TcnLaw::new(
                 &cfg.tcn_law,
                 cfg.phase.thresholds(),
@@ -61,7 +70,7 @@ impl TcnPolicy {
             horizon: [[0.0; 2]; SWING_HORIZON],
             refused: 0,
             nonfinite: 0,
-        })
+        }
     }
 }
 
@@ -75,12 +84,7 @@ fn failure<T>(r: &Result<T, ModelError>) -> Option<bool> {
 }
 
 impl ControlPolicy for TcnPolicy {
-    fn step(
-        &mut self,
-        frame: &SensorFrame,
-        cmd: &mut ActuatorCommand,
-        est: &mut Estimate,
-    ) -> bool {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         // Both models are stepped whatever the other did, so neither's history goes stale. A
         // refused sample (non-finite channel) leaves a model's history untouched; a non-finite
         // output is never passed on: no command is published for this frame, and hwio's gate
@@ -140,5 +144,119 @@ impl ControlPolicy for TcnPolicy {
 
     fn nonfinite_outputs(&self) -> u64 {
         self.nonfinite
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use osl_model::{
+        ModelCard, PAPER_FILTERS, PAPER_KERNEL, PAPER_LEVELS, Prediction, Provenance, TcnWeights,
+        tcn_onnx_bytes,
+    };
+
+    /// A paper-shaped model of `role` with random weights; with `overflow` its head weights and
+    /// biases are all `f32::MAX`, so any positive activation overflows to infinity.
+    fn model(role: Role, overflow: bool) -> Model {
+        let c = role.channels().len();
+        let mut w = TcnWeights::random(
+            3,
+            c,
+            role.output_count(),
+            PAPER_FILTERS,
+            PAPER_KERNEL,
+            PAPER_LEVELS,
+        );
+        if overflow {
+            w.head.weight.fill(f32::MAX);
+            w.head.bias.fill(f32::MAX);
+        }
+        let onnx = tcn_onnx_bytes(&w).expect("valid weights");
+        let prediction = match role {
+            Role::Stance => Prediction::Lead { lead_s: 0.04 },
+            Role::Swing => Prediction::Horizon {
+                steps: SWING_HORIZON,
+            },
+        };
+        let card = ModelCard::for_role(
+            role,
+            &onnx,
+            w.receptive_field(),
+            vec![0.0; c],
+            vec![1.0; c],
+            prediction,
+            Provenance::default(),
+        );
+        Model::from_bytes(&onnx, card, &Requirements::paper(role), ExecMode::Streaming)
+            .expect("loads")
+    }
+
+    fn frame(seq: u64) -> SensorFrame {
+        let mut f = SensorFrame {
+            seq,
+            t_mono_ns: seq * 10_000_000,
+            axial_load_n: 600.0,
+            ..Default::default()
+        };
+        for (i, v) in f.channels.iter_mut().enumerate() {
+            *v = ((seq as usize * 7 + i * 13) as f32 * 0.01).sin();
+        }
+        f
+    }
+
+    fn policy(stance_overflows: bool) -> TcnPolicy {
+        let cfg =
+            RtConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml"))
+                .expect("config");
+        TcnPolicy::from_models(
+            &cfg,
+            model(Role::Stance, stance_overflows),
+            model(Role::Swing, false),
+        )
+    }
+
+    #[test]
+    fn finite_models_give_a_command_every_frame() {
+        let mut p = policy(false);
+        let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
+        for seq in 0..50 {
+            assert!(p.step(&frame(seq), &mut cmd, &mut est));
+            assert!(cmd.knee.is_finite() && cmd.ankle.is_finite());
+        }
+        assert_eq!((p.refused_samples(), p.nonfinite_outputs()), (0, 0));
+    }
+
+    #[test]
+    fn a_non_finite_network_output_is_counted_and_never_sent() {
+        let mut p = policy(true);
+        let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
+        let mut withheld = 0;
+        for seq in 0..20 {
+            if !p.step(&frame(seq), &mut cmd, &mut est) {
+                withheld += 1;
+                assert!(est.tau_cmd_nm.iter().all(|v| v.is_nan()));
+            }
+        }
+        assert_eq!(withheld, 20, "every tick's output overflowed");
+        assert_eq!((p.nonfinite_outputs(), p.refused_samples()), (20, 0));
+    }
+
+    #[test]
+    fn a_non_finite_sample_is_refused_once_per_frame_and_leaves_history_alone() {
+        let mut p = policy(false);
+        let mut q = policy(false);
+        let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
+        let (mut cmd_q, mut est_q) = (ActuatorCommand::default(), Estimate::default());
+        for seq in 0..30 {
+            if seq == 10 {
+                let mut bad = frame(seq);
+                bad.channels[4] = f32::NAN;
+                assert!(!p.step(&bad, &mut cmd, &mut est));
+            }
+            assert!(p.step(&frame(seq), &mut cmd, &mut est));
+            assert!(q.step(&frame(seq), &mut cmd_q, &mut est_q));
+            assert_eq!(est.stance_tau_nm_per_kg, est_q.stance_tau_nm_per_kg);
+        }
+        assert_eq!((p.refused_samples(), p.nonfinite_outputs()), (1, 0));
     }
 }

@@ -293,8 +293,9 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
         }
         cols[col::THIGH_TILT].push(frame.thigh_tilt_rad);
         cols[col::AXIAL_LOAD].push(frame.axial_load_n);
+        // joint_state is [knee angle, knee velocity, ankle angle, ankle velocity].
         cols[col::KNEE_TRUE].push(js[0]);
-        cols[col::ANKLE_TRUE].push(js[1]);
+        cols[col::ANKLE_TRUE].push(js[2]);
         cols[col::TAU_KNEE].push(tau[0] / mass);
         cols[col::TAU_ANKLE].push(tau[1] / mass);
         t += 1;
@@ -597,6 +598,19 @@ mod tests {
                     rec.cols[col::ANKLE_TRUE][i + 1]
                 );
             }
+        }
+        // The true angles are what the encoders measure, up to sensor noise: the swing labels are
+        // joint angles (a velocity here once made the ankle labels knee velocities).
+        for (truth, channel) in [
+            (col::KNEE_TRUE, col::CH0 + osl_msgs::ch::KNEE_POS),
+            (col::ANKLE_TRUE, col::CH0 + osl_msgs::ch::ANKLE_POS),
+        ] {
+            let worst = rec.cols[truth]
+                .iter()
+                .zip(&rec.cols[channel])
+                .map(|(a, b)| (a - b).abs())
+                .fold(0f32, f32::max);
+            assert!(worst < 0.05, "column {truth}: {worst} rad from its encoder");
         }
         // Every mode of the paper appears (12 strides are enough for one pass of the blocks).
         let modes: std::collections::BTreeSet<u8> = rec.mode.iter().copied().collect();

@@ -300,7 +300,7 @@ pub fn markdown(i: &ReportInputs) -> String {
         i.dataset_s / 60.0,
         i.eval_s / 60.0
     );
-    s.push_str("| model | epochs (best) | best val MSE | wall time | tract streaming vs burn, max abs diff (t ≥ 186) | onnx sha256 |\n|---|---|---|---|---|---|\n");
+    s.push_str("| model | epochs (best) | best val MSE (z-scored labels) | wall time | tract streaming vs burn, max abs diff (t ≥ 186) | onnx sha256 |\n|---|---|---|---|---|---|\n");
     for m in &i.shipped {
         let best = m
             .epochs

@@ -222,6 +222,38 @@ impl Tcn {
         self.head.forward(h)
     }
 
+    /// The same network with its outputs mapped `y -> y * scale[o] + bias[o]`, folded into the
+    /// head (training runs on z-scored labels; the shipped network predicts physical units).
+    pub fn with_output_affine(self, scale: &[f32], bias: &[f32]) -> anyhow::Result<Tcn> {
+        let w = self.head.w.val();
+        let [out, inp, _] = w.dims();
+        anyhow::ensure!(
+            scale.len() == out && bias.len() == out,
+            "output affine for {} outputs, head has {out}",
+            scale.len()
+        );
+        let dev = w.device();
+        let wv = values(w)?;
+        let bv = values(self.head.b.val())?;
+        let w2: Vec<f32> = wv
+            .iter()
+            .enumerate()
+            .map(|(i, v)| v * scale[i / inp])
+            .collect();
+        let b2: Vec<f32> = bv
+            .iter()
+            .enumerate()
+            .map(|(o, v)| v * scale[o] + bias[o])
+            .collect();
+        Ok(Tcn {
+            blocks: self.blocks,
+            head: Conv1x1 {
+                w: Param::from_tensor(tensor3(w2, [out, inp, 1], &dev)),
+                b: Param::from_tensor(tensor1(b2, &dev)),
+            },
+        })
+    }
+
     /// The trained weights with weight norm folded, in the layout the ONNX writer takes.
     pub fn to_weights(&self) -> anyhow::Result<TcnWeights> {
         let blocks = self

@@ -93,6 +93,49 @@ impl Norm {
     }
 }
 
+/// Per-output z-score statistics of the labels, over the loss-bearing samples of the training
+/// subjects. Training runs on z-scored labels so that every output weighs the same in the loss
+/// (raw swing labels would let the knee, whose excursion is several times the ankle's, dominate,
+/// and the head would start far off the labels' scale); the trained head is then mapped back to
+/// physical units ([`Tcn::with_output_affine`]), so the shipped network and the card carry no
+/// output statistics.
+#[derive(Debug, Clone, PartialEq, Serialize)]
+pub struct OutNorm {
+    /// Mean per output.
+    pub mean: Vec<f32>,
+    /// Standard deviation per output (> 0).
+    pub std: Vec<f32>,
+}
+
+impl OutNorm {
+    /// Statistics of the labels of `data` on its loss-bearing samples (in phase, not near a
+    /// fall).
+    pub fn fit(data: &[Prepared]) -> OutNorm {
+        let o = data.first().map_or(0, |p| p.y.len() / p.len.max(1));
+        let mut mean = Vec::with_capacity(o);
+        let mut std = Vec::with_capacity(o);
+        for j in 0..o {
+            let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
+            for p in data {
+                let row = &p.y[j * p.len..(j + 1) * p.len];
+                for (v, on) in row.iter().zip(&p.in_phase) {
+                    if *on {
+                        let v = f64::from(*v);
+                        n += 1.0;
+                        s += v;
+                        s2 += v * v;
+                    }
+                }
+            }
+            let m = s / n.max(1.0);
+            let var = (s2 / n.max(1.0) - m * m).max(0.0);
+            mean.push(m as f32);
+            std.push(if var > 1e-12 { var.sqrt() as f32 } else { 1.0 });
+        }
+        OutNorm { mean, std }
+    }
+}
+
 /// One subject prepared for a role: z-scored inputs and labels, channel-major.
 #[derive(Debug, Clone)]
 pub struct Prepared {
@@ -188,9 +231,9 @@ impl TrainConfig {
 pub struct EpochLog {
     /// Epoch number from 1.
     pub epoch: usize,
-    /// Mean training loss (MSE) over the epoch.
+    /// Mean training loss over the epoch (MSE of z-scored labels, see [`OutNorm`]).
     pub train_loss: f64,
-    /// Validation loss (MSE) on the fixed validation sequences.
+    /// Validation loss on the fixed validation sequences (MSE of z-scored labels).
     pub val_loss: f64,
     /// Loss-bearing samples per mode this epoch (LW, RA, RD, SA, SD).
     pub samples_per_mode: [u64; 5],
@@ -298,6 +341,7 @@ impl Sampler {
 /// Returns also the number of loss-bearing samples per mode.
 fn batch(
     data: &[Prepared],
+    out_norm: &OutNorm,
     chunks: &[Chunk],
     len: usize,
     warm: usize,
@@ -318,7 +362,8 @@ fn batch(
         }
         for i in 0..o {
             let row = &p.y[i * p.len..(i + 1) * p.len];
-            y.extend_from_slice(&row[ch.start..ch.start + len]);
+            let (m, sd) = (out_norm.mean[i], out_norm.std[i]);
+            y.extend(row[ch.start..ch.start + len].iter().map(|v| (v - m) / sd));
         }
         let m = Mode::WALKING
             .iter()
@@ -368,6 +413,7 @@ pub fn train(
         .map(|r| Prepared::new(r, spec, &norm))
         .collect();
     let va: Vec<Prepared> = val.iter().map(|r| Prepared::new(r, spec, &norm)).collect();
+    let out_norm = OutNorm::fit(&tr);
     let sampler = Sampler::new(&tr, cfg, warm)?;
     let vsampler = Sampler::new(&va, cfg, warm)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -381,7 +427,7 @@ pub fn train(
     let mut model = Tcn::new(shape, cfg.dropout, cfg.seed, &device);
     let mut optim = AdamConfig::new().init();
     let outputs = shape.out_ch;
-    let (vx, vy, vw, vcount, _) = batch(&va, &val_chunks, sampler.len, warm, &plain);
+    let (vx, vy, vw, vcount, _) = batch(&va, &out_norm, &val_chunks, sampler.len, warm, &plain);
     let validate = |m: &Tcn| -> anyhow::Result<f64> {
         let v = m.valid();
         let l = loss(
@@ -415,7 +461,7 @@ pub fn train(
         let mut per_mode = [0u64; 5];
         for _ in 0..cfg.steps_per_epoch {
             let chunks: Vec<Chunk> = (0..cfg.batch).map(|_| sampler.draw(&mut rng)).collect();
-            let (x, y, w, count, pm) = batch(&tr, &chunks, sampler.len, warm, &device);
+            let (x, y, w, count, pm) = batch(&tr, &out_norm, &chunks, sampler.len, warm, &device);
             for (a, b) in per_mode.iter_mut().zip(pm) {
                 *a += b;
             }
@@ -457,7 +503,7 @@ pub fn train(
     }
     bar.finish();
     Ok(Trained {
-        model: best.2,
+        model: best.2.with_output_affine(&out_norm.std, &out_norm.mean)?,
         norm,
         epochs,
         best_epoch: best.1,

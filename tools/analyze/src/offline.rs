@@ -1,0 +1,194 @@
+//! The closed loop in one process, faster than real time, built from the services' own parts:
+//! hwio's simulated backend, sensor check, frozen-command detector and command gate, and
+//! osl-infer's policy. What is left out is only the transport (iceoryx2) and the clock: every
+//! frame gets its command on time and the supervisor is taken as ACTIVE throughout, so a run here
+//! shows what the policy does, and the real-time multi-process run (`osl-supervisor`) shows what
+//! the deployment adds.
+
+use std::path::Path;
+use std::time::Instant;
+
+use osl_config::{Policy, RtConfig};
+use osl_control::gate::{Checks, Verdict};
+use osl_hwio::Backend;
+use osl_hwio::sim_backend::SimBackend;
+use osl_msgs::{ActuatorCommand, Estimate, Mode, SensorFrame};
+use osl_sim::SimStats;
+use serde::Serialize;
+
+/// One control cycle as the evaluation needs it.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    /// Simulated time, s.
+    pub t_s: f32,
+    /// The simulator's truth mode.
+    pub mode: Mode,
+    /// The prosthetic foot is loaded (truth).
+    pub stance: bool,
+    /// Knee and ankle angle, rad (truth).
+    pub angles_rad: [f32; 2],
+    /// Knee and ankle torque the actuators applied, Nm.
+    pub tau_nm: [f32; 2],
+    /// The gate's verdict on the policy's command.
+    pub verdict: Verdict,
+    /// The shadow policy's predictions for this frame (NaN without a shadow).
+    pub shadow: ShadowTick,
+}
+
+/// What a policy run in shadow mode (stepped on every frame, its commands discarded) predicted.
+#[derive(Debug, Clone, Copy)]
+pub struct ShadowTick {
+    /// Stance torque 40 ms ahead, knee and ankle, Nm/kg.
+    pub stance_tau_nm_per_kg: [f32; 2],
+    /// Swing position +10 ms, knee and ankle, rad.
+    pub swing_10ms_rad: [f32; 2],
+    /// Swing position +100 ms, knee and ankle, rad.
+    pub swing_100ms_rad: [f32; 2],
+}
+
+impl ShadowTick {
+    const NONE: ShadowTick = ShadowTick {
+        stance_tau_nm_per_kg: [f32::NAN; 2],
+        swing_10ms_rad: [f32::NAN; 2],
+        swing_100ms_rad: [f32::NAN; 2],
+    };
+}
+
+/// What the gate did over a run.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct GateCounts {
+    /// Control cycles.
+    pub cycles: u64,
+    /// Cycles that applied the policy's command.
+    pub applied: u64,
+    /// Cycles without a command (the policy withheld it: a refused sample or a non-finite
+    /// network output).
+    pub withheld: u64,
+    /// Commands refused for their content (the four counts below).
+    pub invalid: u64,
+    /// Of those: a NaN or infinite value.
+    pub not_finite: u64,
+    /// Of those: an unknown joint mode.
+    pub unknown_mode: u64,
+    /// Of those: a torque, gain or velocity beyond the joint limits.
+    pub out_of_range: u64,
+    /// Of those: a command that stopped changing while the gait phase did.
+    pub frozen: u64,
+    /// Cycles with implausible sensors.
+    pub bad_sensors: u64,
+    /// Switches from the policy to the safe law.
+    pub safe_entries: u64,
+}
+
+/// A finished in-process run.
+pub struct OfflineRun {
+    /// The policy that ran.
+    pub policy: Policy,
+    /// Every cycle.
+    pub ticks: Vec<Tick>,
+    /// The simulator's statistics (strides, falls).
+    pub stats: SimStats,
+    /// The gate's counts.
+    pub gate: GateCounts,
+    /// Body mass of the simulated user, kg.
+    pub mass_kg: f32,
+    /// Wall-clock time of the run, s.
+    pub wall_s: f64,
+}
+
+/// Runs `policy` on the simulated circuit of `cfg` for `seconds` of simulated time, with
+/// `shadow` (if any) stepped on the same frames and only its predictions kept. `progress` gets
+/// the fraction done about once per simulated second.
+pub fn run(
+    cfg: &RtConfig,
+    config_file: &Path,
+    policy: Policy,
+    shadow: Option<Policy>,
+    seconds: f64,
+    mut progress: impl FnMut(f64),
+) -> anyhow::Result<OfflineRun> {
+    let mut backend = SimBackend::from_config(cfg);
+    let mut gate = osl_hwio::gate_from_config(cfg);
+    let mut sensors = osl_hwio::sensor_check_from_config(cfg);
+    let mut frozen = osl_hwio::frozen_detector_from_config(cfg);
+    let mut pol = osl_infer::make_policy(cfg, config_file, policy)?;
+    let mut shadow = shadow
+        .map(|p| osl_infer::make_policy(cfg, config_file, p))
+        .transpose()?;
+    let (mut shadow_cmd, mut shadow_est) = (ActuatorCommand::default(), Estimate::default());
+    let period_ns = cfg.period_ns();
+    let period_s = period_ns as f32 * 1e-9;
+    let n = (seconds / f64::from(period_s)).round() as u64;
+    let per_second = (1.0 / f64::from(period_s)).round().max(1.0) as u64;
+    let mut frame = SensorFrame::default();
+    let mut cmd = ActuatorCommand::default();
+    let mut est = Estimate::default();
+    let mut ticks = Vec::with_capacity(n as usize);
+    let mut g = GateCounts::default();
+    let t0 = Instant::now();
+    for seq in 0..n {
+        backend.sense(&mut frame);
+        backend.stamp(&mut frame, seq, seq * period_ns);
+        let sensors_ok = sensors.judge(&frame).is_ok();
+        let usable = pol.step(&frame, &mut cmd, &mut est);
+        let shadow_tick = match shadow.as_mut() {
+            Some(s) => {
+                s.step(&frame, &mut shadow_cmd, &mut shadow_est);
+                let h = &shadow_est.swing_horizon_rad;
+                ShadowTick {
+                    stance_tau_nm_per_kg: shadow_est.stance_tau_nm_per_kg,
+                    swing_10ms_rad: h[0],
+                    swing_100ms_rad: h[9],
+                }
+            }
+            None => ShadowTick::NONE,
+        };
+        cmd.seq = seq;
+        let c = usable.then_some(&cmd);
+        let checks = Checks {
+            on_time: true,
+            armed: true,
+            frozen: frozen.update(&frame, c),
+            sensors_ok,
+        };
+        let out = gate.decide_checked(&frame, c, checks);
+        backend.actuate(&out.knee, &out.ankle, period_s);
+        g.cycles += 1;
+        match out.verdict {
+            Verdict::Applied => g.applied += 1,
+            Verdict::Missing => g.withheld += 1,
+            Verdict::BadSensors => g.bad_sensors += 1,
+            Verdict::NotFinite => g.not_finite += 1,
+            Verdict::UnknownMode => g.unknown_mode += 1,
+            Verdict::OutOfRange => g.out_of_range += 1,
+            Verdict::Frozen => g.frozen += 1,
+            Verdict::WrongSeq | Verdict::Late | Verdict::NotArmed => {}
+        }
+        g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
+        g.safe_entries += u64::from(out.entered_safe);
+        let sim = backend.simulator();
+        let js = sim.joint_state();
+        ticks.push(Tick {
+            t_s: sim.time_s() as f32,
+            mode: sim.mode(),
+            stance: sim.in_stance(),
+            angles_rad: [js[0], js[2]],
+            tau_nm: sim.applied_torque_nm(),
+            verdict: out.verdict,
+            shadow: shadow_tick,
+        });
+        if seq % per_second == 0 {
+            progress(seq as f64 / n as f64);
+        }
+    }
+    progress(1.0);
+    let sim = backend.simulator();
+    Ok(OfflineRun {
+        policy,
+        ticks,
+        stats: sim.stats(),
+        gate: g,
+        mass_kg: sim.subject().mass_kg,
+        wall_s: t0.elapsed().as_secs_f64(),
+    })
+}
