@@ -319,4 +319,21 @@ mod tests {
         }
         assert!((0..2).any(|o| ya[o * 300 + 200] != yb[o * 300 + 200]));
     }
+
+    #[test]
+    fn output_affine_maps_each_output() {
+        let dev = Device::default();
+        let net = Tcn::new(TcnShape::paper(3, 2), 0.0, 1, &dev);
+        let mut rng = ChaCha8Rng::seed_from_u64(3);
+        let x: Vec<f32> = (0..3 * 50).map(|_| rng.random_range(-1.0..1.0)).collect();
+        let y = values(net.forward(tensor3(x.clone(), [1, 3, 50], &dev))).expect("y");
+        let mapped = net
+            .with_output_affine(&[2.0, 0.5], &[1.0, -3.0])
+            .expect("two outputs");
+        let z = values(mapped.forward(tensor3(x, [1, 3, 50], &dev))).expect("z");
+        for t in 0..50 {
+            assert!((z[t] - (2.0 * y[t] + 1.0)).abs() < 1e-5);
+            assert!((z[50 + t] - (0.5 * y[50 + t] - 3.0)).abs() < 1e-5);
+        }
+    }
 }

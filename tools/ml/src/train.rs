@@ -71,26 +71,27 @@ pub struct Norm {
 impl Norm {
     /// Statistics over every sample of `recs` (the training subjects only).
     pub fn fit(recs: &[&Recording], inputs: &[usize]) -> Norm {
-        let mut mean = Vec::new();
-        let mut std = Vec::new();
-        for &c in inputs {
-            let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
-            for r in recs {
-                for &x in &r.cols[c] {
-                    let x = f64::from(x);
-                    n += 1.0;
-                    s += x;
-                    s2 += x * x;
-                }
-            }
-            let m = s / n.max(1.0);
-            let var = (s2 / n.max(1.0) - m * m).max(0.0);
-            mean.push(m as f32);
-            // A constant channel (possible in tiny test sets) gets unit scale, not a division by 0.
-            std.push(if var > 1e-12 { var.sqrt() as f32 } else { 1.0 });
-        }
+        let (mean, std) = inputs
+            .iter()
+            .map(|&c| mean_std(recs.iter().flat_map(|r| r.cols[c].iter().copied())))
+            .unzip();
         Norm { mean, std }
     }
+}
+
+/// Mean and standard deviation of `values`; a constant (or empty) series gets unit scale, not a
+/// division by 0 later (possible in tiny test sets).
+fn mean_std(values: impl Iterator<Item = f32>) -> (f32, f32) {
+    let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
+    for x in values {
+        let x = f64::from(x);
+        n += 1.0;
+        s += x;
+        s2 += x * x;
+    }
+    let m = s / n.max(1.0);
+    let var = (s2 / n.max(1.0) - m * m).max(0.0);
+    (m as f32, if var > 1e-12 { var.sqrt() as f32 } else { 1.0 })
 }
 
 /// Per-output z-score statistics of the labels, over the loss-bearing samples of the training
@@ -112,26 +113,17 @@ impl OutNorm {
     /// fall).
     pub fn fit(data: &[Prepared]) -> OutNorm {
         let o = data.first().map_or(0, |p| p.y.len() / p.len.max(1));
-        let mut mean = Vec::with_capacity(o);
-        let mut std = Vec::with_capacity(o);
-        for j in 0..o {
-            let (mut n, mut s, mut s2) = (0f64, 0f64, 0f64);
-            for p in data {
-                let row = &p.y[j * p.len..(j + 1) * p.len];
-                for (v, on) in row.iter().zip(&p.in_phase) {
-                    if *on {
-                        let v = f64::from(*v);
-                        n += 1.0;
-                        s += v;
-                        s2 += v * v;
-                    }
-                }
-            }
-            let m = s / n.max(1.0);
-            let var = (s2 / n.max(1.0) - m * m).max(0.0);
-            mean.push(m as f32);
-            std.push(if var > 1e-12 { var.sqrt() as f32 } else { 1.0 });
-        }
+        let (mean, std) = (0..o)
+            .map(|j| {
+                mean_std(data.iter().flat_map(|p| {
+                    p.y[j * p.len..(j + 1) * p.len]
+                        .iter()
+                        .zip(&p.in_phase)
+                        .filter(|(_, on)| **on)
+                        .map(|(v, _)| *v)
+                }))
+            })
+            .unzip();
         OutNorm { mean, std }
     }
 }
