@@ -8,7 +8,8 @@ use osl_config::{ModelExec, ModelsCfg, RtConfig};
 use osl_control::tcn_law::TcnLaw;
 use osl_model::{ExecMode, Model, ModelError, Requirements, Role};
 use osl_msgs::{
-    ActuatorCommand, CommandSource, Estimate, Mode, N_CHANNELS, SWING_HORIZON, SensorFrame,
+    ActuatorCommand, CommandSource, Estimate, JointCommand, Mode, N_CHANNELS, SWING_HORIZON,
+    SensorFrame,
 };
 
 use crate::ControlPolicy;
@@ -22,6 +23,8 @@ pub struct TcnPolicy {
     horizon: [[f32; 2]; SWING_HORIZON],
     refused: u64,
     nonfinite: u64,
+    /// Torque and velocity set-point bounds per joint (knee, ankle) from `[limits]`.
+    bounds: [(f32, f32); 2],
 }
 
 fn exec(e: ModelExec) -> ExecMode {
@@ -70,8 +73,17 @@ impl TcnPolicy {
             horizon: [[0.0; 2]; SWING_HORIZON],
             refused: 0,
             nonfinite: 0,
+            bounds: [&cfg.limits.knee, &cfg.limits.ankle]
+                .map(|l| (l.torque_nm as f32, l.velocity_rad_s as f32)),
         }
     }
+}
+
+/// `c` with its feed-forward torque and velocity set-point clamped to `(torque, velocity)`.
+fn saturate(mut c: JointCommand, (torque, velocity): (f32, f32)) -> JointCommand {
+    c.tau_ff_nm = c.tau_ff_nm.clamp(-torque, torque);
+    c.vel_rad_s = c.vel_rad_s.clamp(-velocity, velocity);
+    c
 }
 
 /// What went wrong with one model's step, for the per-frame counts.
@@ -121,17 +133,21 @@ impl ControlPolicy for TcnPolicy {
             }
         }
         let out = self.law.step(frame, tau, &self.horizon);
-        cmd.knee = out.knee;
-        cmd.ankle = out.ankle;
+        // The law saturates at the joint limits, as the actuators would: a fitted swing velocity
+        // or a stance torque just past a limit is a legitimate command at the limit, not a broken
+        // one (the gate refuses commands beyond the limits outright, which is for policies
+        // producing garbage).
+        cmd.knee = saturate(out.knee, self.bounds[0]);
+        cmd.ankle = saturate(out.ankle, self.bounds[1]);
         cmd.source = CommandSource::Tcn as u8;
         cmd.phase = out.phase as u8;
         est.phase = out.phase as u8;
         est.substate = u8::from(self.law.phase_machine().armed());
         est.tau_cmd_nm = [
-            out.knee
+            cmd.knee
                 .torque_at(frame.knee_pos(), frame.knee_vel())
                 .unwrap_or(f32::NAN),
-            out.ankle
+            cmd.ankle
                 .torque_at(frame.ankle_pos(), frame.ankle_vel())
                 .unwrap_or(f32::NAN),
         ];

@@ -26,6 +26,8 @@ pub struct PolicyRow {
     pub strides: serde_json::Map<String, serde_json::Value>,
     /// Falls.
     pub falls: u32,
+    /// Falls per mode, by mode abbreviation.
+    pub falls_per_mode: serde_json::Map<String, serde_json::Value>,
     /// The gate's counts.
     pub gate: GateCounts,
 }
@@ -135,8 +137,10 @@ pub struct Comparison {
 
 fn row(r: &OfflineRun) -> PolicyRow {
     let mut strides = serde_json::Map::new();
+    let mut falls_per_mode = serde_json::Map::new();
     for m in Mode::WALKING {
         strides.insert(m.abbrev().into(), r.stats.strides[m as usize].into());
+        falls_per_mode.insert(m.abbrev().into(), r.stats.falls_per_mode[m as usize].into());
     }
     PolicyRow {
         policy: format!("{:?}", r.policy).to_lowercase(),
@@ -144,6 +148,7 @@ fn row(r: &OfflineRun) -> PolicyRow {
         wall_s: r.wall_s,
         strides,
         falls: r.stats.falls,
+        falls_per_mode,
         gate: r.gate,
     }
 }
