@@ -269,7 +269,7 @@ pub fn profiles_png(
     means: &[(Mode, Option<ModeMean>, Option<ModeMean>)],
     path: &Path,
 ) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (1000, 1400)).into_drawing_area();
+    let root = BitMapBackend::new(path, (900, 1150)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((means.len(), 2));
     let blue = RGBColor(31, 119, 180);
