@@ -862,15 +862,22 @@ mod tests {
     }
 
     #[test]
-    fn shipped_sim_config_carries_the_tcn_law_defaults() {
+    fn shipped_sim_config_tunes_the_tcn_law_for_the_simulated_user() {
+        // The code's defaults are the paper's values; the simulated deployment raises the
+        // anti-buckling damping and softens the swing knee (see the comments in sim.toml).
         let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
-        assert_eq!(cfg.tcn_law, TcnLawParams::default());
+        let mut expected = TcnLawParams::default();
+        expected.stance.b_d = 15.0;
+        expected.stance.tau_max_nm_per_kg = 0.3;
+        expected.swing.knee.kp = 50.0;
+        expected.swing.knee.kd = 4.0;
+        assert_eq!(cfg.tcn_law, expected);
         assert_eq!(cfg.phase.thresholds(), PhaseThresholds::default());
     }
 
     #[test]
     fn tcn_law_and_phase_errors_name_the_key() {
-        let text = sim_toml().replace("b_d = 5.0", "b_d = -5.0");
+        let text = sim_toml().replace("b_d = 15.0", "b_d = -5.0");
         let msg = RtConfig::parse(&text, Path::new("sim.toml"))
             .expect_err("refused")
             .to_string();
