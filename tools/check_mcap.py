@@ -6,8 +6,10 @@
 Reads the run summary written by `osl-supervisor --summary-json`, opens the single MCAP file it
 names and checks: one sensor frame per hwio cycle with consecutive seq from 0, one command per
 frame osl-infer answered (as many as its own count in the summary, in seq order; a frame it
-skipped because it was descheduled for a whole period is reported), the JSON Schema of each channel
-naming the fields the messages carry, frames_logged equal to the frames in the file, frames_lost 0.
+skipped because it was descheduled for a whole period is reported), one hwio cycle trace per
+frame (the same seqs), the fault-injection channel declared (also when nothing was injected),
+the JSON Schema of each channel naming the fields the messages carry,
+frames_logged equal to the frames in the file, frames_lost and traces_lost 0.
 Exits non-zero with the reason on the first failed check; prints one line per check otherwise.
 """
 
@@ -29,10 +31,11 @@ def main():
     files = summary.get("log_files") or []
     if len(files) != 1:
         fail(f"expected exactly one MCAP file in the summary, got {files}")
-    if summary.get("frames_lost") != 0:
-        fail(f"frames_lost is {summary.get('frames_lost')}, expected 0")
+    for key in ("frames_lost", "traces_lost"):
+        if summary.get(key) != 0:
+            fail(f"{key} is {summary.get(key)}, expected 0")
 
-    frames, commands, schemas = [], [], {}
+    frames, commands, traces, faults, schemas = [], [], [], [], {}
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
@@ -42,7 +45,17 @@ def main():
                 frames.append(doc)
             elif channel.topic == "osl/ctrl/command":
                 commands.append(doc)
-        stats = reader.get_summary().statistics
+            elif channel.topic == "osl/hwio/trace":
+                traces.append(doc)
+            elif channel.topic == "osl/fault/inject":
+                faults.append(doc)
+        file_summary = reader.get_summary()
+        stats = file_summary.statistics
+        # Channels without messages (no fault injected) are only in the summary section.
+        for channel in file_summary.channels.values():
+            schema = file_summary.schemas[channel.schema_id]
+            schemas.setdefault(channel.topic,
+                               (schema.name, schema.encoding, json.loads(schema.data)))
 
     seqs = [f["seq"] for f in frames]
     if seqs != list(range(len(seqs))):
@@ -69,12 +82,28 @@ def main():
     print(f"ok: {len(commands)} commands = frames osl-infer answered, seq {first}..{last} "
           f"({skipped} frames skipped by osl-infer; frames run to {seqs[-1]})")
 
+    tseq = [t["seq"] for t in traces]
+    if tseq != seqs:
+        fail(f"{len(traces)} cycle traces for {len(seqs)} frames: not one trace per frame seq")
+    verdicts = {t["verdict"] for t in traces}
+    print(f"ok: {len(traces)} cycle traces, one per frame seq (verdicts seen: {sorted(verdicts)})")
+
+    print(f"ok: {len(faults)} fault-injection requests")
+
     want = {
-        "osl/sensor/frame": ["seq", "t_mono_ns", "channels", "thigh_tilt_rad", "axial_load_n",
-                             "valid", "truth"],
-        "osl/ctrl/command": ["seq", "t_mono_ns", "knee", "ankle", "source", "phase"],
+        "osl/sensor/frame": (frames, ["seq", "t_mono_ns", "channels", "thigh_tilt_rad",
+                                      "axial_load_n", "valid", "truth"]),
+        "osl/ctrl/command": (commands, ["seq", "t_mono_ns", "knee", "ankle", "source", "phase"]),
+        "osl/hwio/trace": (traces, ["seq", "frame_t_mono_ns", "t_mono_ns", "cmd_seq", "tau_nm",
+                                    "axial_load_n", "knee_vel_rad_s", "verdict", "source",
+                                    "armed", "entered_safe", "cmd_fault_mark", "truth_stance",
+                                    "frame_fault_mark"]),
+        "osl/fault/inject": (faults, ["seq", "t_mono_ns", "duration_ms", "param", "target",
+                                      "fault"]),
     }
-    for topic, fields in want.items():
+    for topic, (docs, fields) in want.items():
+        if topic not in schemas:
+            fail(f"no channel {topic} in the file")
         name, enc, schema = schemas[topic]
         if enc != "jsonschema":
             fail(f"{topic}: schema encoding {enc}")
@@ -82,10 +111,10 @@ def main():
         missing = [k for k in fields if k not in props]
         if missing:
             fail(f"{topic}: schema {name} lacks {missing}")
-        doc = frames[0] if topic == "osl/sensor/frame" else commands[0]
-        extra = [k for k in doc if k not in props]
-        if extra:
-            fail(f"{topic}: messages carry fields the schema does not name: {extra}")
+        for doc in docs[:1]:
+            extra = [k for k in doc if k not in props]
+            if extra:
+                fail(f"{topic}: messages carry fields the schema does not name: {extra}")
     print("ok: schemas " + ", ".join(f"{t}={schemas[t][0]}" for t in want) +
           " name every field of the messages")
     print(f"ok: file statistics: {stats.message_count} messages on {stats.channel_count} channels")

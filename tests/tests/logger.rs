@@ -1,5 +1,6 @@
-//! The logger in a real stack: every frame and command of a run is in one complete MCAP file with
-//! consecutive seq, the summary counts them, files rotate by age, and a logger killed mid-run
+//! The logger in a real stack: every frame, command and hwio cycle trace of a run is in one
+//! complete MCAP file with consecutive seq, the summary counts them, files rotate by age, an
+//! injected fault request is recorded with the cycles it corrupted, and a logger killed mid-run
 //! leaves a file readable up to its last completed chunk (by the reader and the CSV converter).
 
 use std::path::{Path, PathBuf};
@@ -62,6 +63,15 @@ fn assert_lossless(log: &Log) {
     assert!(!c.is_empty(), "no commands");
 }
 
+/// One trace per hwio cycle: the traces carry exactly the frames' seqs (hwio publishes one of
+/// each per cycle), so none is missing or repeated.
+fn assert_one_trace_per_cycle(log: &Log) {
+    let f: Vec<u64> = log.frames.iter().map(|m| m.msg.seq).collect();
+    let t: Vec<u64> = log.traces.iter().map(|m| m.msg.seq).collect();
+    assert_consecutive("traces", &t);
+    assert_eq!(t, f, "one cycle trace per sensor frame");
+}
+
 /// Every command infer published (its answered ticks, `phases` in the summary) is in the log.
 fn assert_every_command_logged(log: &Log, summary: &serde_json::Value) {
     let answered = summary["phases"]["stance"].as_u64().expect("stance")
@@ -107,8 +117,10 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
     );
     let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
     assert_lossless(&log);
+    assert_one_trace_per_cycle(&log);
     assert_every_command_logged(&log, &j);
     assert_eq!(j["frames_lost"], 0, "{j}");
+    assert_eq!(j["traces_lost"], 0, "{j}");
     assert_eq!(j["frames_logged"].as_u64(), Some(log.frames.len() as u64));
     // hwio also runs while STANDBY, so there are a few more frames than active cycles.
     assert!(log.frames.len() as u64 >= j["cycles"].as_u64().expect("cycles"));
@@ -120,6 +132,8 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         "osl/ctrl/estimate",
         "osl/service/status",
         "osl/supervisor/state",
+        "osl/hwio/trace",
+        "osl/fault/inject",
     ] {
         let (name, enc, text) = log
             .schemas
@@ -128,11 +142,22 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         assert_eq!(enc, "jsonschema", "{t}");
         assert!(name.starts_with("osl."), "{t}: {name}");
         assert!(text.contains("\"properties\""), "{t}: {text}");
-        assert!(
+        // Nobody injects faults in this run: that channel is declared but empty.
+        let want_messages = t != "osl/fault/inject";
+        assert_eq!(
             log.counts.get(t).copied().unwrap_or(0) > 0,
-            "nothing on {t}"
+            want_messages,
+            "messages on {t}: {:?}",
+            log.counts
         );
     }
+    assert!(log.faults.is_empty());
+    // The traces are hwio's account of the run: it applied the policy's commands while ACTIVE.
+    assert!(
+        log.traces
+            .iter()
+            .any(|t| t.msg.verdict == osl_msgs::verdict::APPLIED && t.msg.armed == 1)
+    );
     assert_eq!(
         log.estimates.len(),
         log.commands.len(),
@@ -192,16 +217,190 @@ fn files_rotate_by_age_without_losing_a_frame() {
     for f in &files {
         let l = read_log(f, Completeness::Complete).expect("every rotated file is complete");
         assert!(!l.frames.is_empty(), "{} has frames", f.display());
-        assert_eq!(l.schemas.len(), 5, "each file carries its own schemas");
+        assert_eq!(l.schemas.len(), 7, "each file carries its own schemas");
         all.frames.extend(l.frames);
         all.commands.extend(l.commands);
+        all.traces.extend(l.traces);
     }
     assert_lossless(&all);
+    assert_one_trace_per_cycle(&all);
     let j: serde_json::Value =
         serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
     assert_every_command_logged(&all, &j);
     assert_eq!(j["frames_lost"], 0, "{j}");
+    assert_eq!(j["traces_lost"], 0, "{j}");
     assert_eq!(j["frames_logged"].as_u64(), Some(all.frames.len() as u64));
+}
+
+#[test]
+fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let cfg = config_with(
+        dir.path(),
+        &[("[faults]\nenabled = false", "[faults]\nenabled = true")],
+    );
+    let prefix = unique_prefix("logf");
+    let summary = dir.path().join("run.json");
+    let sup = supervisor(
+        &cfg,
+        &prefix,
+        &logs,
+        &["--summary-json", summary.to_str().expect("utf-8")],
+    );
+    let mut obs = wait_for(Duration::from_secs(20), || {
+        osl_fault::Observer::open(&prefix).ok()
+    })
+    .expect("the stack's bus");
+    assert!(
+        obs.wait_applied(50, Duration::from_secs(30)),
+        "the stack applies policy commands"
+    );
+    // The command-line injector, as a person would use it: its own process and request seq.
+    let out = Proc::start(
+        &bin("osl-fault"),
+        &[
+            "inject",
+            "--prefix",
+            &prefix,
+            "--fault",
+            "sensor_dropout",
+            "--duration-ms",
+            "200",
+        ],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("osl-fault ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    assert!(
+        obs.until(Duration::from_secs(10), |l| l
+            .traces
+            .iter()
+            .any(|t| t.frame_fault_mark == 1)),
+        "hwio acted on the request"
+    );
+    assert!(
+        obs.wait_applied(50, Duration::from_secs(30)),
+        "the stack re-arms after the fault"
+    );
+    drop(obs);
+    sup.signal(libc::SIGTERM);
+    let out = sup
+        .wait_timeout(Duration::from_secs(30))
+        .expect("the stack stops");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    assert_eq!(j["frames_lost"], 0, "{j}");
+    assert_eq!(j["traces_lost"], 0, "{j}");
+
+    let files = mcap_files(&logs);
+    assert_eq!(files.len(), 1, "one file: {files:?}");
+    let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
+    assert_lossless(&log);
+    assert_one_trace_per_cycle(&log);
+    // The request exactly as osl-fault sent it.
+    assert_eq!(log.faults.len(), 1, "{:?}", log.faults);
+    let req = &log.faults[0];
+    assert_eq!(req.msg.fault, osl_msgs::FaultKind::SensorDropout as u8);
+    assert_eq!(req.msg.target, osl_msgs::ServiceKind::Hwio as u8);
+    assert_eq!(req.msg.duration_ms, 200);
+    assert_eq!(req.msg.seq, 1, "the first request of its injector");
+    assert_eq!(req.publish_time, req.msg.t_mono_ns);
+    // The cycles it corrupted are in the recording: marked, refused as bad sensors, and all
+    // within the requested window (hwio judges the window on the same CLOCK_MONOTONIC when a
+    // cycle starts, so the frame's stamp, taken just after, may pass its end by one period).
+    let end = req.msg.t_mono_ns + (u64::from(req.msg.duration_ms) + 10) * 1_000_000;
+    let hit: Vec<_> = log
+        .traces
+        .iter()
+        .filter(|t| t.msg.frame_fault_mark == 1)
+        .collect();
+    assert!(!hit.is_empty(), "no corrupted cycle in the recording");
+    for t in &hit {
+        assert_eq!(t.msg.verdict, osl_msgs::verdict::BAD_SENSORS, "{t:?}");
+        assert!(
+            t.msg.frame_t_mono_ns >= req.msg.t_mono_ns && t.msg.frame_t_mono_ns < end,
+            "{t:?} outside the fault window"
+        );
+    }
+
+    // The CSV converter exports both topics, one row per message.
+    let csv = dir.path().join("csv");
+    let out = Proc::start(
+        &bin("osl-mcap-csv"),
+        &[
+            files[0].to_str().expect("utf-8"),
+            "--out",
+            csv.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(30))
+    .expect("converter ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let faults = std::fs::read_to_string(csv.join("fault_command.csv")).expect("faults csv");
+    let mut lines = faults.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let row: Vec<&str> = lines.next().expect("one row").split(',').collect();
+    assert!(lines.next().is_none(), "one request: {faults}");
+    let cell = |name: &str| row[header.iter().position(|c| *c == name).expect(name)];
+    assert_eq!(
+        cell("fault"),
+        (osl_msgs::FaultKind::SensorDropout as u8).to_string()
+    );
+    assert_eq!(cell("duration_ms"), "200");
+    let traces = std::fs::read_to_string(csv.join("cycle_trace.csv")).expect("traces csv");
+    let mut lines = traces.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    for col in ["seq", "verdict", "tau_nm.0", "tau_nm.1", "frame_fault_mark"] {
+        assert!(header.contains(&col), "no column {col}: {header:?}");
+    }
+    assert_eq!(lines.count(), log.traces.len(), "one row per trace");
+}
+
+#[test]
+fn with_the_logger_listening_osl_fault_still_refuses_a_stack_without_hooks() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
+    let prefix = unique_prefix("lognf");
+    let sup = supervisor(&cfg, &prefix, &dir.path().join("logs"), &[]);
+    // The logger starts first and subscribes to fault requests before it reports ready; hwio
+    // alive means it is listening.
+    wait_for(Duration::from_secs(30), || {
+        osl_ipc::list_alive(&prefix)
+            .ok()
+            .filter(|n| n.iter().any(|n| n.name == "osl-hwio"))
+    })
+    .expect("hwio runs");
+    let out = Proc::start(
+        &bin("osl-fault"),
+        &["inject", "--prefix", &prefix, "--fault", "sensor_nan"],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("osl-fault ends");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert_eq!(out.status.code(), Some(2), "{err}");
+    assert!(
+        err.contains("osl-hwio") && err.contains("[faults] enabled = true"),
+        "{err}"
+    );
+    sup.signal(libc::SIGTERM);
+    sup.wait_timeout(Duration::from_secs(30))
+        .expect("the stack stops");
 }
 
 #[test]
@@ -215,12 +414,13 @@ fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
     );
     let prefix = unique_prefix("kill");
     let sup = supervisor(&cfg, &prefix, &logs, &[]);
-    // Wait until more than a second of frames is on disk (the file grows chunk by chunk).
+    // Wait until more than a second of frames is on disk (the file grows chunk by chunk), counted
+    // in the file itself: its size per frame depends on how many topics are recorded.
     let file = wait_for(Duration::from_secs(30), || {
         mcap_files(&logs)
             .into_iter()
             .next()
-            .filter(|f| std::fs::metadata(f).is_ok_and(|m| m.len() > 60_000))
+            .filter(|f| read_log(f, Completeness::UpToDamage).is_ok_and(|l| l.frames.len() > 120))
     })
     .expect("the logger writes chunks while running");
     let logger = osl_ipc::list_alive(&prefix)

@@ -19,7 +19,8 @@ use std::time::Duration;
 use anyhow::Context;
 use osl_ipc::{Bus, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, Estimate, RunState, SensorFrame, ServiceKind, ServiceStatus, SupervisorState,
+    ActuatorCommand, CycleTrace, Estimate, FaultCommand, RunState, SensorFrame, ServiceKind,
+    ServiceStatus, SupervisorState,
 };
 use osl_svc::{CommonArgs, StatusReporter};
 use serde::Serialize;
@@ -91,6 +92,14 @@ pub struct TopicStats {
     pub seq: SeqTrack,
 }
 
+impl TopicStats {
+    /// Messages published but not in the log, for a topic whose publisher counts its seq from 0:
+    /// those before the first one seen, seq gaps, queue drops and failed writes.
+    pub fn lost_from_zero(&self) -> u64 {
+        self.seq.first.unwrap_or(0) + self.seq.gaps + self.queue_dropped + self.write_failed
+    }
+}
+
 /// Exit report of osl-logger (`osl-logger-report/1`).
 #[derive(Debug, Serialize)]
 pub struct LoggerReport {
@@ -105,6 +114,9 @@ pub struct LoggerReport {
     /// Sensor frames published but not in the log: seq gaps, frames before the first one seen
     /// (hwio counts from 0), queue drops and failed writes.
     pub frames_lost: u64,
+    /// hwio cycle traces published but not in the log, counted like `frames_lost` (a trace
+    /// carries its cycle's frame seq, so hwio's traces also count from 0).
+    pub traces_lost: u64,
     /// Most messages waiting in the queue at once.
     pub queue_high_water: usize,
     /// Queue capacity.
@@ -155,6 +167,8 @@ struct Subs {
     estimates: Subscriber<Estimate>,
     status: Subscriber<ServiceStatus>,
     supervisor: Subscriber<SupervisorState>,
+    traces: Subscriber<CycleTrace>,
+    faults: Subscriber<FaultCommand>,
 }
 
 impl Subs {
@@ -166,6 +180,8 @@ impl Subs {
             estimates: bus.subscriber_with_buffer(&topic::ESTIMATE, n)?,
             status: bus.subscriber_with_buffer(&topic::STATUS, n)?,
             supervisor: bus.subscriber_with_buffer(&topic::SUPERVISOR_STATE, n)?,
+            traces: bus.subscriber_with_buffer(&topic::CYCLE_TRACE, n)?,
+            faults: bus.subscriber_with_buffer(&topic::FAULT, n)?,
         })
     }
 
@@ -186,6 +202,12 @@ impl Subs {
         while let Ok(Some(m)) = self.supervisor.try_recv() {
             each(BusMsg::Supervisor(m));
         }
+        while let Ok(Some(m)) = self.traces.try_recv() {
+            each(BusMsg::Trace(m));
+        }
+        while let Ok(Some(m)) = self.faults.try_recv() {
+            each(BusMsg::Fault(m));
+        }
     }
 }
 
@@ -195,7 +217,12 @@ fn seq_of(m: &BusMsg) -> Option<u64> {
         BusMsg::Command(c) => Some(c.seq),
         BusMsg::Estimate(e) => Some(e.seq),
         BusMsg::Supervisor(s) => Some(s.seq),
-        BusMsg::Status(_) => None,
+        // hwio numbers its traces by the cycle's frame seq, so gaps are lost cycles.
+        BusMsg::Trace(t) => Some(t.seq),
+        // A fault request's seq counts per injector (every `osl-fault inject` process starts at
+        // 1, and two injectors may interleave), so it has no topic-wide continuity to check; a
+        // lost request still shows as a queue drop or a failed write.
+        BusMsg::Status(_) | BusMsg::Fault(_) => None,
     }
 }
 
@@ -320,12 +347,14 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
         topics.insert(c.topic(), *s);
     }
     let f = stats[Channel::Frame as usize];
+    let t = stats[Channel::Trace as usize];
     let report = LoggerReport {
         schema: "osl-logger-report/1",
         pid: std::process::id(),
         files: out.files,
         frames_logged: f.written,
-        frames_lost: f.seq.first.unwrap_or(0) + f.seq.gaps + f.queue_dropped + f.write_failed,
+        frames_lost: f.lost_from_zero(),
+        traces_lost: t.lost_from_zero(),
         queue_high_water: high_water,
         queue_capacity: args.queue,
         write_error: out.error.clone(),
@@ -334,6 +363,7 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
     tracing::info!(
         frames_logged = report.frames_logged,
         frames_lost = report.frames_lost,
+        traces_lost = report.traces_lost,
         "osl-logger stopping"
     );
     if let Some(p) = &common.report {

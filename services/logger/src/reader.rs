@@ -9,10 +9,13 @@ use std::path::{Path, PathBuf};
 
 use mcap::read::{ChunkReader, parse_record};
 use mcap::records::Record;
-use osl_msgs::{ActuatorCommand, SensorFrame, ServiceStatus, SupervisorState};
+use osl_msgs::{
+    ActuatorCommand, CycleTrace, FaultCommand, SensorFrame, ServiceStatus, SupervisorState,
+};
 
 use crate::record::{
-    Channel, CommandRec, EstimateRec, FrameRec, MESSAGE_ENCODING, StatusRec, SupervisorRec,
+    Channel, CommandRec, EstimateRec, FaultRec, FrameRec, MESSAGE_ENCODING, StatusRec,
+    SupervisorRec, TraceRec,
 };
 
 /// A log that cannot be read: the file, the byte offset of the record concerned, and what is wrong.
@@ -61,6 +64,10 @@ pub struct Log {
     pub statuses: Vec<Logged<ServiceStatus>>,
     /// Supervisor states.
     pub supervisor: Vec<Logged<SupervisorState>>,
+    /// hwio's cycle traces (absent from recordings of loggers before they were recorded).
+    pub traces: Vec<Logged<CycleTrace>>,
+    /// Fault-injection requests.
+    pub faults: Vec<Logged<FaultCommand>>,
     /// Schema of each topic: (schema name, schema encoding, schema text).
     pub schemas: BTreeMap<String, (String, String, String)>,
     /// Messages per topic.
@@ -199,6 +206,22 @@ impl Ctx<'_> {
                                 reason: 0,
                                 _reserved: [0; 5],
                             },
+                        });
+                    }
+                    Channel::Trace => {
+                        let r: TraceRec = serde_json::from_slice(&data).map_err(bad)?;
+                        log.traces.push(Logged {
+                            log_time: lt,
+                            publish_time: pt,
+                            msg: CycleTrace::from(&r),
+                        });
+                    }
+                    Channel::Fault => {
+                        let r: FaultRec = serde_json::from_slice(&data).map_err(bad)?;
+                        log.faults.push(Logged {
+                            log_time: lt,
+                            publish_time: pt,
+                            msg: FaultCommand::from(&r),
                         });
                     }
                 }
@@ -365,6 +388,8 @@ fn merge(log: &mut Log, s: Log) {
     log.estimates.extend(s.estimates);
     log.statuses.extend(s.statuses);
     log.supervisor.extend(s.supervisor);
+    log.traces.extend(s.traces);
+    log.faults.extend(s.faults);
     log.schemas.extend(s.schemas);
     for (k, v) in s.counts {
         *log.counts.entry(k).or_insert(0) += v;

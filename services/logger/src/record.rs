@@ -11,8 +11,8 @@
 //! deterministic replay needs. The bus types' reserved fields are zero by contract and not written.
 
 use osl_msgs::{
-    ActuatorCommand, CHANNEL_NAMES, Estimate, JointCommand, N_CHANNELS, SWING_HORIZON, SensorFrame,
-    ServiceStatus, SimTruth, SupervisorState, topics,
+    ActuatorCommand, CHANNEL_NAMES, CycleTrace, Estimate, FaultCommand, JointCommand, N_CHANNELS,
+    SWING_HORIZON, SensorFrame, ServiceStatus, SimTruth, SupervisorState, topics,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -411,6 +411,129 @@ impl From<&SupervisorState> for SupervisorRec {
     }
 }
 
+/// `osl_msgs::CycleTrace` as logged: what hwio applied in one cycle and why.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct TraceRec {
+    /// Seq of the cycle's frame.
+    pub seq: u64,
+    /// When the frame was published, CLOCK_MONOTONIC ns.
+    pub frame_t_mono_ns: u64,
+    /// When the commands went to the actuators, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Seq of the newest command seen this cycle; 18446744073709551615 (`u64::MAX`) if none.
+    /// Kept as the wire value rather than `null` so a replay gets back the published bits.
+    pub cmd_seq: u64,
+    /// Torque the applied commands produce at the frame's joint state (knee, ankle), Nm.
+    pub tau_nm: [f64; 2],
+    /// Axial load of the frame, N.
+    pub axial_load_n: f64,
+    /// Knee velocity of the frame, rad/s.
+    pub knee_vel_rad_s: f64,
+    /// Gate verdict (`osl_msgs::verdict`).
+    pub verdict: u8,
+    /// `CommandSource` wire value of what was applied.
+    pub source: u8,
+    /// 1 when the supervisor allowed policy commands.
+    pub armed: u8,
+    /// 1 on the cycle the gate switched to the safe law.
+    pub entered_safe: u8,
+    /// The command seen carried a fault-injection mark.
+    pub cmd_fault_mark: u8,
+    /// Simulator truth: 1 with the foot on the ground (0 on hardware).
+    pub truth_stance: u8,
+    /// 1 when a fault-injection hook corrupted this cycle's frame.
+    pub frame_fault_mark: u8,
+}
+
+impl From<&CycleTrace> for TraceRec {
+    fn from(t: &CycleTrace) -> Self {
+        TraceRec {
+            seq: t.seq,
+            frame_t_mono_ns: t.frame_t_mono_ns,
+            t_mono_ns: t.t_mono_ns,
+            cmd_seq: t.cmd_seq,
+            tau_nm: [f64::from(t.tau_nm[0]), f64::from(t.tau_nm[1])],
+            axial_load_n: f64::from(t.axial_load_n),
+            knee_vel_rad_s: f64::from(t.knee_vel_rad_s),
+            verdict: t.verdict,
+            source: t.source,
+            armed: t.armed,
+            entered_safe: t.entered_safe,
+            cmd_fault_mark: t.cmd_fault_mark,
+            truth_stance: t.truth_stance,
+            frame_fault_mark: t.frame_fault_mark,
+        }
+    }
+}
+
+impl From<&TraceRec> for CycleTrace {
+    fn from(r: &TraceRec) -> Self {
+        CycleTrace {
+            seq: r.seq,
+            frame_t_mono_ns: r.frame_t_mono_ns,
+            t_mono_ns: r.t_mono_ns,
+            cmd_seq: r.cmd_seq,
+            tau_nm: [r.tau_nm[0] as f32, r.tau_nm[1] as f32],
+            axial_load_n: r.axial_load_n as f32,
+            knee_vel_rad_s: r.knee_vel_rad_s as f32,
+            verdict: r.verdict,
+            source: r.source,
+            armed: r.armed,
+            entered_safe: r.entered_safe,
+            cmd_fault_mark: r.cmd_fault_mark,
+            truth_stance: r.truth_stance,
+            frame_fault_mark: r.frame_fault_mark,
+            _reserved: [0; 1],
+        }
+    }
+}
+
+/// `osl_msgs::FaultCommand` as logged: a fault-injection request.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct FaultRec {
+    /// The injector's request number (each `osl-fault` process counts from 1).
+    pub seq: u64,
+    /// When it was sent, CLOCK_MONOTONIC ns; the fault lasts from here.
+    pub t_mono_ns: u64,
+    /// How long the fault lasts, ms.
+    pub duration_ms: u32,
+    /// Fault parameter (0: the hook's default).
+    pub param: f64,
+    /// `ServiceKind` wire value of the target.
+    pub target: u8,
+    /// `FaultKind` wire value.
+    pub fault: u8,
+}
+
+impl From<&FaultCommand> for FaultRec {
+    fn from(f: &FaultCommand) -> Self {
+        FaultRec {
+            seq: f.seq,
+            t_mono_ns: f.t_mono_ns,
+            duration_ms: f.duration_ms,
+            param: f64::from(f.param),
+            target: f.target,
+            fault: f.fault,
+        }
+    }
+}
+
+impl From<&FaultRec> for FaultCommand {
+    fn from(r: &FaultRec) -> Self {
+        FaultCommand {
+            seq: r.seq,
+            t_mono_ns: r.t_mono_ns,
+            duration_ms: r.duration_ms,
+            param: r.param as f32,
+            target: r.target,
+            fault: r.fault,
+            _reserved: [0; 6],
+        }
+    }
+}
+
 /// One message as it leaves the bus: a plain copy, so the receiving thread only moves bytes.
 #[derive(Debug, Clone, Copy)]
 pub enum BusMsg {
@@ -424,6 +547,10 @@ pub enum BusMsg {
     Status(ServiceStatus),
     /// Supervisor state.
     Supervisor(SupervisorState),
+    /// hwio's per-cycle trace.
+    Trace(CycleTrace),
+    /// Fault-injection request.
+    Fault(FaultCommand),
 }
 
 /// Every logged channel: topic, schema name and the JSON Schema text.
@@ -439,16 +566,22 @@ pub enum Channel {
     Status = 3,
     /// `osl/supervisor/state`.
     Supervisor = 4,
+    /// `osl/hwio/trace`.
+    Trace = 5,
+    /// `osl/fault/inject`.
+    Fault = 6,
 }
 
 impl Channel {
     /// All channels, in id order.
-    pub const ALL: [Channel; 5] = [
+    pub const ALL: [Channel; 7] = [
         Channel::Frame,
         Channel::Command,
         Channel::Estimate,
         Channel::Status,
         Channel::Supervisor,
+        Channel::Trace,
+        Channel::Fault,
     ];
 
     /// The topic (MCAP channel topic = iceoryx2 service name).
@@ -459,6 +592,8 @@ impl Channel {
             Channel::Estimate => topics::ESTIMATE,
             Channel::Status => topics::STATUS,
             Channel::Supervisor => topics::SUPERVISOR_STATE,
+            Channel::Trace => topics::CYCLE_TRACE,
+            Channel::Fault => topics::FAULT,
         }
     }
 
@@ -475,6 +610,8 @@ impl Channel {
             Channel::Estimate => "osl.Estimate.v1",
             Channel::Status => "osl.ServiceStatus.v1",
             Channel::Supervisor => "osl.SupervisorState.v1",
+            Channel::Trace => "osl.CycleTrace.v1",
+            Channel::Fault => "osl.FaultCommand.v1",
         }
     }
 
@@ -486,6 +623,8 @@ impl Channel {
             Channel::Estimate => schemars::schema_for!(EstimateRec),
             Channel::Status => schemars::schema_for!(StatusRec),
             Channel::Supervisor => schemars::schema_for!(SupervisorRec),
+            Channel::Trace => schemars::schema_for!(TraceRec),
+            Channel::Fault => schemars::schema_for!(FaultRec),
         };
         serde_json::to_string(&s).expect("a schema serializes")
     }
@@ -500,6 +639,8 @@ impl BusMsg {
             BusMsg::Estimate(_) => Channel::Estimate,
             BusMsg::Status(_) => Channel::Status,
             BusMsg::Supervisor(_) => Channel::Supervisor,
+            BusMsg::Trace(_) => Channel::Trace,
+            BusMsg::Fault(_) => Channel::Fault,
         }
     }
 
@@ -511,6 +652,8 @@ impl BusMsg {
             BusMsg::Estimate(_) => 0,
             BusMsg::Status(s) => s.t_mono_ns,
             BusMsg::Supervisor(s) => s.t_mono_ns,
+            BusMsg::Trace(t) => t.t_mono_ns,
+            BusMsg::Fault(f) => f.t_mono_ns,
         }
     }
 
@@ -523,6 +666,8 @@ impl BusMsg {
             BusMsg::Estimate(e) => serde_json::to_writer(&mut *out, &EstimateRec::from(e)),
             BusMsg::Status(s) => serde_json::to_writer(&mut *out, &StatusRec::from(s)),
             BusMsg::Supervisor(s) => serde_json::to_writer(&mut *out, &SupervisorRec::from(s)),
+            BusMsg::Trace(t) => serde_json::to_writer(&mut *out, &TraceRec::from(t)),
+            BusMsg::Fault(f) => serde_json::to_writer(&mut *out, &FaultRec::from(f)),
         };
         // Writing plain structs of numbers into a Vec cannot fail.
         r.expect("JSON encoding of a bus message");
@@ -581,6 +726,66 @@ mod tests {
     }
 
     #[test]
+    fn traces_and_fault_requests_roundtrip_bit_for_bit() {
+        let t = CycleTrace {
+            seq: 1234,
+            frame_t_mono_ns: 55_000_000_001,
+            t_mono_ns: 55_000_400_002,
+            // No command seen: the wire value must survive JSON, not become a float or null.
+            cmd_seq: u64::MAX,
+            tau_nm: [0.1, -f32::MAX],
+            axial_load_n: 1.0 / 3.0,
+            knee_vel_rad_s: f32::MIN_POSITIVE / 7.0,
+            verdict: osl_msgs::verdict::BAD_SENSORS,
+            source: 2,
+            armed: 1,
+            entered_safe: 1,
+            cmd_fault_mark: 1,
+            truth_stance: 1,
+            frame_fault_mark: 1,
+            _reserved: [0; 1],
+        };
+        let mut buf = Vec::new();
+        BusMsg::Trace(t).to_json(&mut buf);
+        let back: TraceRec = serde_json::from_slice(&buf).expect("decode");
+        let u = CycleTrace::from(&back);
+        assert_eq!(u.tau_nm.map(f32::to_bits), t.tau_nm.map(f32::to_bits));
+        assert_eq!(u, t);
+        assert_eq!(BusMsg::Trace(t).t_mono_ns(), t.t_mono_ns);
+
+        let f = FaultCommand {
+            seq: 3,
+            t_mono_ns: 77,
+            duration_ms: 300,
+            param: 0.1,
+            target: osl_msgs::ServiceKind::Hwio as u8,
+            fault: osl_msgs::FaultKind::SensorSpike as u8,
+            _reserved: [0; 6],
+        };
+        BusMsg::Fault(f).to_json(&mut buf);
+        let back: FaultRec = serde_json::from_slice(&buf).expect("decode");
+        assert_eq!(FaultCommand::from(&back), f);
+        assert_eq!(BusMsg::Fault(f).channel(), Channel::Fault);
+    }
+
+    #[test]
+    fn every_channel_has_its_own_topic_and_schema() {
+        for (i, c) in Channel::ALL.into_iter().enumerate() {
+            // The writer indexes per-channel arrays by the discriminant.
+            assert_eq!(c as usize, i);
+            assert_eq!(Channel::of_topic(c.topic()), Some(c));
+            let s: serde_json::Value = serde_json::from_str(&c.schema()).expect("schema is JSON");
+            assert!(s["properties"].is_object(), "{}: {s}", c.topic());
+        }
+        let mut topics: Vec<_> = Channel::ALL.iter().map(|c| c.topic()).collect();
+        topics.sort();
+        topics.dedup();
+        assert_eq!(topics.len(), Channel::ALL.len());
+        assert_eq!(Channel::Trace.topic(), topics::CYCLE_TRACE);
+        assert_eq!(Channel::Fault.topic(), topics::FAULT);
+    }
+
+    #[test]
     fn schemas_name_every_field() {
         let s: serde_json::Value =
             serde_json::from_str(&Channel::Frame.schema()).expect("schema is JSON");
@@ -591,5 +796,17 @@ mod tests {
         let text = Channel::Frame.schema();
         assert!(text.contains("knee_pos") && text.contains("lc_mz"));
         assert!(Channel::Estimate.schema().contains("swing_horizon_rad"));
+        for k in ["seq", "cmd_seq", "verdict", "tau_nm", "frame_fault_mark"] {
+            assert!(
+                Channel::Trace.schema().contains(k),
+                "trace schema lacks {k}"
+            );
+        }
+        for k in ["seq", "duration_ms", "param", "target", "fault"] {
+            assert!(
+                Channel::Fault.schema().contains(k),
+                "fault schema lacks {k}"
+            );
+        }
     }
 }

@@ -189,3 +189,67 @@ impl RotatingWriter {
         Ok(())
     }
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::reader::{Completeness, read_log};
+    use osl_msgs::{CycleTrace, SensorFrame};
+
+    /// Size rotation (what `--rotate-mib` sets): once a file reaches `max_bytes` the next message
+    /// goes to a new file, each file is complete with its own schemas, and the messages of all
+    /// files together are every message written, in order, none twice.
+    #[test]
+    fn size_rotation_starts_a_new_file_without_losing_a_message() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let rotation = Rotation {
+            max_bytes: 16 << 10,
+            // Never by age; every tick closes the chunk, so the size is checked after each message.
+            max_age: Duration::from_secs(3600),
+            chunk_interval: Duration::ZERO,
+        };
+        let mut w = RotatingWriter::new(dir.path(), "rot", rotation).expect("writer");
+        const N: u64 = 600;
+        for seq in 0..N {
+            let mut f = SensorFrame {
+                seq,
+                t_mono_ns: 1_000 + seq,
+                ..Default::default()
+            };
+            // Values that change every message, so zstd cannot shrink the file to nothing.
+            for (i, c) in f.channels.iter_mut().enumerate() {
+                *c = (seq as f32 * 0.37 + i as f32).sin();
+            }
+            w.write(&BusMsg::Frame(f), seq).expect("write frame");
+            let t = CycleTrace {
+                seq,
+                ..Default::default()
+            };
+            w.write(&BusMsg::Trace(t), seq).expect("write trace");
+            w.tick().expect("tick");
+        }
+        w.close().expect("close");
+        let files = w.files().to_vec();
+        assert!(files.len() >= 3, "16 KiB per file: {files:?}");
+        let mut frames = Vec::new();
+        let mut traces = Vec::new();
+        for (i, f) in files.iter().enumerate() {
+            assert!(f.starts_with(dir.path()), "{}", f.display());
+            assert!(f.to_string_lossy().ends_with(&format!("-{i:03}.mcap")));
+            let len = std::fs::metadata(f).expect("file").len();
+            let log = read_log(f, Completeness::Complete).expect("each file is complete");
+            assert!(!log.frames.is_empty(), "{} is empty", f.display());
+            assert_eq!(log.schemas.len(), Channel::ALL.len(), "{}", f.display());
+            // Rotation happens at the first chunk boundary past the limit, so every file but the
+            // last has reached it.
+            if i + 1 < files.len() {
+                assert!(len >= rotation.max_bytes, "{}: {len} bytes", f.display());
+            }
+            frames.extend(log.frames.iter().map(|m| m.msg.seq));
+            traces.extend(log.traces.iter().map(|m| m.msg.seq));
+        }
+        let want: Vec<u64> = (0..N).collect();
+        assert_eq!(frames, want, "every frame once, in order, across the files");
+        assert_eq!(traces, want, "every trace once, in order, across the files");
+    }
+}

@@ -132,6 +132,7 @@ impl RunSummary {
             "phases": num(inf, &["phases"]),
             "frames_logged": num(log, &["frames_logged"]),
             "frames_lost": num(log, &["frames_lost"]),
+            "traces_lost": num(log, &["traces_lost"]),
             "log_files": num(log, &["files"]),
             "ok": self.failure.is_none(),
             "failure": self.failure,

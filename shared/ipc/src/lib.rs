@@ -279,6 +279,24 @@ impl Bus {
             .collect()
     }
 
+    /// The live nodes with a subscriber on `p`'s topic (one entry per subscriber). Lets a sender
+    /// check that the intended receiver listens, when other subscribers (the logger, monitors)
+    /// would make a count of receivers meaningless. Not for the 10 ms path: it allocates.
+    pub fn subscriber_nodes<T: Debug + ZeroCopySend + Copy>(
+        &self,
+        p: &Publisher<T>,
+    ) -> Vec<NodeInfo> {
+        let mut ids = Vec::new();
+        p.factory.dynamic_config().list_subscribers(|d| {
+            ids.push(d.node_id);
+            CallbackProgression::Continue
+        });
+        let alive = alive_nodes(&self.config);
+        ids.iter()
+            .filter_map(|id| alive.iter().find(|(a, _)| a == id).map(|(_, n)| n.clone()))
+            .collect()
+    }
+
     fn pubsub<T: Debug + ZeroCopySend>(
         &self,
         t: &Topic,

@@ -1,7 +1,9 @@
 //! `osl-mcap-csv LOG.mcap [--out DIR]`: one CSV per topic of an osl-rt recording, for analysis
 //! scripts (pandas, MATLAB, R). Columns: `log_time_ns`, `publish_time_ns`, then every field of the
 //! message's JSON flattened with dots (`channels.knee_pos`, `knee.tau_ff_nm`,
-//! `swing_horizon_rad.3.0`), in the alphabetical order of the field paths.
+//! `swing_horizon_rad.3.0`), in the alphabetical order of the field paths. Topics:
+//! `sensor_frame`, `command`, `estimate`, `service_status`, `supervisor_state`, `cycle_trace`
+//! (hwio's per-cycle verdict and applied torque) and `fault_command` (injection requests).
 //!
 //! A file cut short (a killed logger) is converted up to its last complete chunk, with a warning
 //! naming the byte offset; `--strict` refuses it instead.
@@ -11,7 +13,8 @@ use std::path::{Path, PathBuf};
 use anyhow::Context;
 use clap::Parser;
 use osl_logger::reader::{Completeness, Logged, read_log};
-use osl_logger::record::{CommandRec, FrameRec, StatusRec, SupervisorRec};
+use osl_logger::record::{CommandRec, FaultRec, FrameRec, StatusRec, SupervisorRec, TraceRec};
+use osl_msgs::{CycleTrace, FaultCommand};
 use serde_json::Value;
 
 /// Command line.
@@ -50,15 +53,27 @@ fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, String)>) {
     }
 }
 
-/// Writes `rows` (already JSON) to `path`; returns the number of rows.
+/// Writes `rows` (already JSON) to `path`; returns the number of rows. When there are none and
+/// a `blank` message is given, the header is taken from it, so a topic that is usually empty (fault
+/// requests) still gives a file that `pd.read_csv` reads.
 fn write_csv<T>(
     path: &Path,
     rows: &[Logged<T>],
     to_json: impl Fn(&T) -> Value,
+    blank: Option<T>,
 ) -> anyhow::Result<usize> {
     let mut w =
         csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
     let mut header: Option<Vec<String>> = None;
+    if rows.is_empty()
+        && let Some(b) = &blank
+    {
+        let mut cells = Vec::new();
+        flatten("", &to_json(b), &mut cells);
+        let mut h = vec!["log_time_ns".to_string(), "publish_time_ns".to_string()];
+        h.extend(cells.into_iter().map(|(k, _)| k));
+        w.write_record(&h)?;
+    }
     for r in rows {
         let mut cells = Vec::new();
         flatten("", &to_json(&r.msg), &mut cells);
@@ -105,33 +120,66 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     let n = [
         (
             "sensor_frame.csv",
-            write_csv(&out.join("sensor_frame.csv"), &log.frames, |m| {
-                j(serde_json::to_value(FrameRec::from(m)))
-            })?,
+            write_csv(
+                &out.join("sensor_frame.csv"),
+                &log.frames,
+                |m| j(serde_json::to_value(FrameRec::from(m))),
+                None,
+            )?,
         ),
         (
             "command.csv",
-            write_csv(&out.join("command.csv"), &log.commands, |m| {
-                j(serde_json::to_value(CommandRec::from(m)))
-            })?,
+            write_csv(
+                &out.join("command.csv"),
+                &log.commands,
+                |m| j(serde_json::to_value(CommandRec::from(m))),
+                None,
+            )?,
         ),
         (
             "estimate.csv",
-            write_csv(&out.join("estimate.csv"), &log.estimates, |m| {
-                j(serde_json::to_value(m))
-            })?,
+            write_csv(
+                &out.join("estimate.csv"),
+                &log.estimates,
+                |m| j(serde_json::to_value(m)),
+                None,
+            )?,
         ),
         (
             "service_status.csv",
-            write_csv(&out.join("service_status.csv"), &log.statuses, |m| {
-                j(serde_json::to_value(StatusRec::from(m)))
-            })?,
+            write_csv(
+                &out.join("service_status.csv"),
+                &log.statuses,
+                |m| j(serde_json::to_value(StatusRec::from(m))),
+                None,
+            )?,
         ),
         (
             "supervisor_state.csv",
-            write_csv(&out.join("supervisor_state.csv"), &log.supervisor, |m| {
-                j(serde_json::to_value(SupervisorRec::from(m)))
-            })?,
+            write_csv(
+                &out.join("supervisor_state.csv"),
+                &log.supervisor,
+                |m| j(serde_json::to_value(SupervisorRec::from(m))),
+                None,
+            )?,
+        ),
+        (
+            "cycle_trace.csv",
+            write_csv(
+                &out.join("cycle_trace.csv"),
+                &log.traces,
+                |m| j(serde_json::to_value(TraceRec::from(m))),
+                Some(CycleTrace::default()),
+            )?,
+        ),
+        (
+            "fault_command.csv",
+            write_csv(
+                &out.join("fault_command.csv"),
+                &log.faults,
+                |m| j(serde_json::to_value(FaultRec::from(m))),
+                Some(FaultCommand::default()),
+            )?,
         ),
     ];
     for (f, rows) in n {

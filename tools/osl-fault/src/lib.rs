@@ -304,7 +304,7 @@ impl Log {
 
 /// Watches a stack and injects hook faults into it.
 pub struct Observer {
-    _bus: Bus,
+    bus: Bus,
     traces: Subscriber<CycleTrace>,
     states: Subscriber<SupervisorState>,
     frames: Subscriber<SensorFrame>,
@@ -325,7 +325,7 @@ impl Observer {
             faults: bus.publisher::<FaultCommand>(&topic::FAULT)?,
             seq: 0,
             log: Log::default(),
-            _bus: bus,
+            bus,
         })
     }
 
@@ -421,13 +421,21 @@ impl Observer {
             fault: kind as u8,
             _reserved: [0; 6],
         };
-        self.faults.update_connections();
-        let n = self.faults.send(&cmd)?;
-        if n == 0 {
+        // Asked by name, not by counting receivers: the logger records fault requests too, so a
+        // delivered request says nothing about whether the target's hooks exist.
+        let target = target_name(kind);
+        if !self
+            .bus
+            .subscriber_nodes(&self.faults)
+            .iter()
+            .any(|n| n.name == target)
+        {
             bail!(
-                "no service listens for fault requests: is `[faults] enabled = true` in the stack's config?"
+                "{target} does not listen for fault requests: is `[faults] enabled = true` in the stack's config?"
             );
         }
+        self.faults.update_connections();
+        self.faults.send(&cmd)?;
         Ok(())
     }
 }
