@@ -153,12 +153,12 @@ fn row(r: &OfflineRun) -> PolicyRow {
     }
 }
 
+/// One mode's mean profiles: the demonstrator's and the TCN's (None without strides).
+pub type ModeMeans = (Mode, Option<ModeMean>, Option<ModeMean>);
+
 /// Compares `demo` (the impedance baseline) with `tcn`; returns the comparison and the mean
 /// profiles per mode (demonstrator, TCN) for the plot.
-pub fn compare(
-    demo: &OfflineRun,
-    tcn: &OfflineRun,
-) -> (Comparison, Vec<(Mode, Option<ModeMean>, Option<ModeMean>)>) {
+pub fn compare(demo: &OfflineRun, tcn: &OfflineRun) -> (Comparison, Vec<ModeMeans>) {
     let sd = strides::strides(&demo.ticks, demo.mass_kg);
     let st = strides::strides(&tcn.ticks, tcn.mass_kg);
     let means: Vec<_> = Mode::WALKING
@@ -265,10 +265,7 @@ pub fn markdown(c: &Comparison) -> String {
 }
 
 /// Mean knee and ankle angle per mode, demonstrator (blue) and TCN (red), one row per mode.
-pub fn profiles_png(
-    means: &[(Mode, Option<ModeMean>, Option<ModeMean>)],
-    path: &Path,
-) -> anyhow::Result<()> {
+pub fn profiles_png(means: &[ModeMeans], path: &Path) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (900, 1150)).into_drawing_area();
     root.fill(&WHITE)?;
     let panels = root.split_evenly((means.len(), 2));
