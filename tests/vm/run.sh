@@ -76,12 +76,25 @@ MODS=$KDIR/lib/modules/$KVER/kernel
 
 # --- binaries -------------------------------------------------------------------------------
 say "building test binaries"
-cargo build --release --workspace --bins -q
-test_exes() { # $1 = package, $2 = test target
-  # First visibly (compile errors show), then for the executable's path.
-  cargo test --release -p "$1" --test "$2" --no-run -q >&2 || return 1
-  cargo test --release -p "$1" --test "$2" --no-run --message-format=json -q 2>/dev/null \
-    | sed -n 's/.*"executable":"\([^"]*\)".*/\1/p'
+# The README's target selection (whole workspace, all targets): it reuses what the test step
+# built. A `-p` or `--bins` selection resolves features differently and recompiles tract and burn.
+cargo build --release --workspace --all-targets -q
+ARTIFACTS=$(cargo test --release --workspace --no-run --message-format=json -q 2>/dev/null)
+test_exes() { # $1 = package, $2 = integration test target: prints its executable
+  printf '%s\n' "$ARTIFACTS" | python3 -c '
+import json, sys
+pkg, name = sys.argv[1], sys.argv[2]
+for line in sys.stdin:
+    try:
+        m = json.loads(line)
+    except ValueError:
+        continue
+    t = m.get("target") or {}
+    if (m.get("reason") == "compiler-artifact" and m.get("executable")
+            and t.get("name") == name and "test" in t.get("kind", [])
+            and ("#" + pkg + "@") in m.get("package_id", "")):
+        print(m["executable"])
+' "$1" "$2"
 }
 VM_TESTS=()
 for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm" "osl-system-tests no_alloc_can"; do
