@@ -164,7 +164,6 @@ pub fn run(
             Verdict::Frozen => g.frozen += 1,
             Verdict::WrongSeq | Verdict::Late | Verdict::NotArmed => {}
         }
-        g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
         g.safe_entries += u64::from(out.entered_safe);
         let sim = backend.simulator();
         let js = sim.joint_state();
@@ -182,6 +181,7 @@ pub fn run(
         }
     }
     progress(1.0);
+    g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
     let sim = backend.simulator();
     Ok(OfflineRun {
         policy,
