@@ -258,36 +258,43 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         "the stack applies policy commands"
     );
     // The command-line injector, as a person would use it: its own process and request seq.
-    let out = Proc::start(
-        &bin("osl-fault"),
-        &[
-            "inject",
-            "--prefix",
-            &prefix,
-            "--fault",
-            "sensor_dropout",
-            "--duration-ms",
-            "200",
-        ],
-    )
-    .wait_timeout(Duration::from_secs(20))
-    .expect("osl-fault ends");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    assert!(
-        obs.until(Duration::from_secs(10), |l| l
-            .traces
-            .iter()
-            .any(|t| t.frame_fault_mark == 1)),
-        "hwio acted on the request"
-    );
-    assert!(
-        obs.wait_applied(50, Duration::from_secs(30)),
-        "the stack re-arms after the fault"
-    );
+    // Twice, from two processes that both number their request 1: hwio must act on both.
+    let marked =
+        |l: &osl_fault::Log| l.traces.iter().filter(|t| t.frame_fault_mark == 1).count();
+    let mut seen_marked = 0;
+    for round in 1..=2 {
+        let out = Proc::start(
+            &bin("osl-fault"),
+            &[
+                "inject",
+                "--prefix",
+                &prefix,
+                "--fault",
+                "sensor_nan",
+                "--duration-ms",
+                "200",
+            ],
+        )
+        .wait_timeout(Duration::from_secs(20))
+        .expect("osl-fault ends");
+        assert!(
+            out.status.success(),
+            "{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        assert!(
+            obs.until(Duration::from_secs(10), |l| marked(l) > seen_marked),
+            "hwio acted on request {round}"
+        );
+        assert!(
+            obs.wait_applied(50, Duration::from_secs(30)),
+            "the stack re-arms after fault {round}"
+        );
+        obs.until(Duration::from_secs(1), |l| {
+            seen_marked = marked(l);
+            true
+        });
+    }
     drop(obs);
     sup.signal(libc::SIGTERM);
     let out = sup
@@ -308,24 +315,56 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
     let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
     assert_lossless(&log);
     assert_one_trace_per_cycle(&log);
-    // The request exactly as osl-fault sent it.
-    assert_eq!(log.faults.len(), 1, "{:?}", log.faults);
-    let req = &log.faults[0];
-    assert_eq!(req.msg.fault, osl_msgs::FaultKind::SensorDropout as u8);
-    assert_eq!(req.msg.target, osl_msgs::ServiceKind::Hwio as u8);
-    assert_eq!(req.msg.duration_ms, 200);
-    assert_eq!(req.msg.seq, 1, "the first request of its injector");
-    assert_eq!(req.publish_time, req.msg.t_mono_ns);
+    // The requests exactly as osl-fault sent them.
+    assert_eq!(log.faults.len(), 2, "{:?}", log.faults);
+    for req in &log.faults {
+        assert_eq!(req.msg.fault, osl_msgs::FaultKind::SensorNaN as u8);
+        assert_eq!(req.msg.target, osl_msgs::ServiceKind::Hwio as u8);
+        assert_eq!(req.msg.duration_ms, 200);
+        assert_eq!(req.msg.seq, 1, "the first request of its injector");
+        assert_eq!(req.publish_time, req.msg.t_mono_ns);
+    }
     // The cycles it corrupted are in the recording: marked, refused as bad sensors, and all
     // within the requested window (hwio judges the window on the same CLOCK_MONOTONIC when a
     // cycle starts, so the frame's stamp, taken just after, may pass its end by one period).
-    let end = req.msg.t_mono_ns + (u64::from(req.msg.duration_ms) + 10) * 1_000_000;
+    let windows: Vec<(u64, u64)> = log
+        .faults
+        .iter()
+        .map(|r| {
+            let end = r.msg.t_mono_ns + (u64::from(r.msg.duration_ms) + 10) * 1_000_000;
+            (r.msg.t_mono_ns, end)
+        })
+        .collect();
     let hit: Vec<_> = log
         .traces
         .iter()
         .filter(|t| t.msg.frame_fault_mark == 1)
         .collect();
     assert!(!hit.is_empty(), "no corrupted cycle in the recording");
+    for t in &hit {
+        assert_eq!(t.msg.verdict, osl_msgs::verdict::BAD_SENSORS, "{t:?}");
+        assert!(
+            windows
+                .iter()
+                .any(|(a, b)| t.msg.frame_t_mono_ns >= *a && t.msg.frame_t_mono_ns < *b),
+            "{t:?} outside the fault windows"
+        );
+    }
+    for (a, b) in &windows {
+        assert!(
+            hit.iter()
+                .any(|t| t.msg.frame_t_mono_ns >= *a && t.msg.frame_t_mono_ns < *b),
+            "hwio did not act on the request at {a}"
+        );
+    }
+    // The NaN frames themselves are in the recording as NaN (JSON has no NaN: they are written
+    // as "NaN" strings; a `null` would have made the whole file unreadable above).
+    let nan_frames = log
+        .frames
+        .iter()
+        .filter(|f| f.msg.channels.iter().any(|c| c.is_nan()))
+        .count();
+    assert!(nan_frames > 0, "no NaN frame recorded");
     for t in &hit {
         assert_eq!(t.msg.verdict, osl_msgs::verdict::BAD_SENSORS, "{t:?}");
         assert!(
@@ -354,12 +393,12 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
     let faults = std::fs::read_to_string(csv.join("fault_command.csv")).expect("faults csv");
     let mut lines = faults.lines();
     let header: Vec<&str> = lines.next().expect("header").split(',').collect();
-    let row: Vec<&str> = lines.next().expect("one row").split(',').collect();
-    assert!(lines.next().is_none(), "one request: {faults}");
+    let row: Vec<&str> = lines.next().expect("a row").split(',').collect();
+    assert_eq!(lines.count(), 1, "two requests: {faults}");
     let cell = |name: &str| row[header.iter().position(|c| *c == name).expect(name)];
     assert_eq!(
         cell("fault"),
-        (osl_msgs::FaultKind::SensorDropout as u8).to_string()
+        (osl_msgs::FaultKind::SensorNaN as u8).to_string()
     );
     assert_eq!(cell("duration_ms"), "200");
     let traces = std::fs::read_to_string(csv.join("cycle_trace.csv")).expect("traces csv");
@@ -369,6 +408,8 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         assert!(header.contains(&col), "no column {col}: {header:?}");
     }
     assert_eq!(lines.count(), log.traces.len(), "one row per trace");
+    let frames = std::fs::read_to_string(csv.join("sensor_frame.csv")).expect("frames csv");
+    assert!(frames.contains(",NaN"), "the NaN frames reach the CSV as NaN");
 }
 
 #[test]

@@ -14,7 +14,10 @@ pub const LOADCELL_FULL_SCALE_N: f32 = 4500.0;
 /// The active sensor fault and how to apply it.
 pub struct SensorHooks {
     requests: Subscriber<FaultCommand>,
-    last_seq: u64,
+    /// (send time, request seq) of the newest request acted on: every `osl-fault` process
+    /// numbers its requests from 1, so the seq alone would drop a second injector's request;
+    /// CLOCK_MONOTONIC orders requests of all injectors on the machine.
+    last: (u64, u64),
     active: Option<(FaultKind, f32, u64)>,
     stuck: Option<SensorFrame>,
     cycle: u64,
@@ -26,7 +29,7 @@ impl SensorHooks {
     pub fn open(bus: &Bus) -> Result<Self, osl_ipc::IpcError> {
         Ok(SensorHooks {
             requests: bus.subscriber::<FaultCommand>(&topic::FAULT)?,
-            last_seq: 0,
+            last: (0, 0),
             active: None,
             stuck: None,
             cycle: 0,
@@ -43,10 +46,10 @@ impl SensorHooks {
     /// ns); true when it did.
     pub fn apply(&mut self, frame: &mut SensorFrame, now: u64) -> bool {
         while let Ok(Some(r)) = self.requests.try_recv() {
-            if r.target != ServiceKind::Hwio as u8 || r.seq <= self.last_seq {
+            if r.target != ServiceKind::Hwio as u8 || (r.t_mono_ns, r.seq) <= self.last {
                 continue;
             }
-            self.last_seq = r.seq;
+            self.last = (r.t_mono_ns, r.seq);
             match FaultKind::from_u8(r.fault) {
                 Some(FaultKind::Clear) => self.active = None,
                 Some(k) if k.target() == ServiceKind::Hwio => {

@@ -12,16 +12,29 @@ pub struct SimBackend {
 }
 
 impl SimBackend {
-    /// The demo circuit with the configured seed, user and actuator torque limits.
+    /// The demo circuit with the configured seed, user and actuator torque limits; or, when
+    /// `[sim] participant` and `condition` are set, that protocol participant walking that
+    /// condition once (the same simulator `osl-analyze paper` builds in-process).
     pub fn from_config(cfg: &RtConfig) -> Self {
-        let mut sc = SimConfig::demo(cfg.sim.seed);
-        sc.subject.mass_kg = cfg.user.body_mass_kg as f32;
-        sc.subject.height_m = cfg.user.height_m as f32;
+        let mut sc = match cfg.sim.protocol() {
+            Some((p, c)) => SimConfig::new(cfg.sim.seed, p.subject, c.circuit()),
+            None => {
+                let mut sc = SimConfig::demo(cfg.sim.seed);
+                sc.subject.mass_kg = cfg.user.body_mass_kg as f32;
+                sc.subject.height_m = cfg.user.height_m as f32;
+                sc
+            }
+        };
         sc.noise = cfg.sim.noise;
         sc.torque_limit_nm = [
             cfg.limits.knee.torque_nm as f32,
             cfg.limits.ankle.torque_nm as f32,
         ];
+        Self::new(sc)
+    }
+
+    /// The simulator of `sc` as it is.
+    pub fn new(sc: SimConfig) -> Self {
         SimBackend {
             sim: Simulator::new(sc),
         }

@@ -14,7 +14,10 @@ use osl_msgs::{
 /// The active inference fault.
 pub struct InferHooks {
     requests: Subscriber<FaultCommand>,
-    last_seq: u64,
+    /// (send time, request seq) of the newest request acted on: every `osl-fault` process
+    /// numbers its requests from 1, so the seq alone would drop a second injector's request;
+    /// CLOCK_MONOTONIC orders requests of all injectors on the machine.
+    last: (u64, u64),
     active: Option<(FaultKind, f32, u64)>,
     frozen: Option<(JointCommand, JointCommand)>,
     knee_torque_limit_nm: f32,
@@ -35,7 +38,7 @@ impl InferHooks {
     pub fn open(bus: &Bus, knee_torque_limit_nm: f32) -> Result<Self, osl_ipc::IpcError> {
         Ok(InferHooks {
             requests: bus.subscriber::<FaultCommand>(&topic::FAULT)?,
-            last_seq: 0,
+            last: (0, 0),
             active: None,
             frozen: None,
             knee_torque_limit_nm,
@@ -50,10 +53,10 @@ impl InferHooks {
 
     fn poll(&mut self, now: u64) {
         while let Ok(Some(r)) = self.requests.try_recv() {
-            if r.target != ServiceKind::Infer as u8 || r.seq <= self.last_seq {
+            if r.target != ServiceKind::Infer as u8 || (r.t_mono_ns, r.seq) <= self.last {
                 continue;
             }
-            self.last_seq = r.seq;
+            self.last = (r.t_mono_ns, r.seq);
             match FaultKind::from_u8(r.fault) {
                 Some(FaultKind::Clear) => self.active = None,
                 Some(k) if k.target() == ServiceKind::Infer => {

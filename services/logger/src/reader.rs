@@ -180,9 +180,9 @@ impl Ctx<'_> {
                                 deadline_misses: r.deadline_misses,
                                 last_seq: r.last_seq,
                                 pid: r.pid,
-                                cycle_p50_us: r.cycle_p50_us as f32,
-                                cycle_p99_us: r.cycle_p99_us as f32,
-                                cycle_max_us: r.cycle_max_us as f32,
+                                cycle_p50_us: r.cycle_p50_us.f32(),
+                                cycle_p99_us: r.cycle_p99_us.f32(),
+                                cycle_max_us: r.cycle_max_us.f32(),
                                 kind: r.kind,
                                 state: r.state,
                                 hw_fault: r.hw_fault,
@@ -202,8 +202,7 @@ impl Ctx<'_> {
                                 safe_entries: r.safe_entries,
                                 state: r.state,
                                 policy: r.policy,
-                                // Not recorded by this logger version.
-                                reason: 0,
+                                reason: r.reason,
                                 _reserved: [0; 5],
                             },
                         });

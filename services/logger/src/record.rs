@@ -9,6 +9,10 @@
 //! Floats are written as the exact `f64` value of the `f32` on the bus (e.g. `0.10000000149011612`
 //! for `0.1f32`): less pretty, but every reader gets back the very bits that were published, which
 //! deterministic replay needs. The bus types' reserved fields are zero by contract and not written.
+//! JSON has no NaN or infinity (serde_json writes `null`, which no reader can turn back into the
+//! value), so non-finite floats are written as the strings `"NaN"`, `"Infinity"` and
+//! `"-Infinity"` ([`Num`]); a NaN's payload bits are not kept (every NaN reads back as the
+//! canonical quiet NaN). A fault-injected NaN is thereby recorded as what it was.
 
 use osl_msgs::{
     ActuatorCommand, CHANNEL_NAMES, CycleTrace, Estimate, FaultCommand, JointCommand, N_CHANNELS,
@@ -16,6 +20,92 @@ use osl_msgs::{
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
+
+/// A logged float: a JSON number when finite, else `"NaN"`, `"Infinity"` or `"-Infinity"`.
+#[derive(Debug, Clone, Copy, PartialEq, Default)]
+pub struct Num(pub f64);
+
+impl From<f32> for Num {
+    fn from(v: f32) -> Self {
+        Num(f64::from(v))
+    }
+}
+
+impl Num {
+    /// The bus value (every logged float is an `f32` on the bus).
+    pub fn f32(self) -> f32 {
+        self.0 as f32
+    }
+}
+
+/// The spellings of the non-finite values (those of JavaScript and Python's `json` module).
+const NAN: &str = "NaN";
+const INF: &str = "Infinity";
+const NEG_INF: &str = "-Infinity";
+
+impl Serialize for Num {
+    fn serialize<S: serde::Serializer>(&self, s: S) -> Result<S::Ok, S::Error> {
+        let v = self.0;
+        if v.is_finite() {
+            s.serialize_f64(v)
+        } else if v.is_nan() {
+            s.serialize_str(NAN)
+        } else if v > 0.0 {
+            s.serialize_str(INF)
+        } else {
+            s.serialize_str(NEG_INF)
+        }
+    }
+}
+
+impl<'de> Deserialize<'de> for Num {
+    fn deserialize<D: serde::Deserializer<'de>>(d: D) -> Result<Self, D::Error> {
+        struct V;
+        impl serde::de::Visitor<'_> for V {
+            type Value = Num;
+            fn expecting(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+                write!(f, "a number or one of \"{NAN}\", \"{INF}\", \"{NEG_INF}\"")
+            }
+            fn visit_f64<E: serde::de::Error>(self, v: f64) -> Result<Num, E> {
+                Ok(Num(v))
+            }
+            fn visit_i64<E: serde::de::Error>(self, v: i64) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+            fn visit_u64<E: serde::de::Error>(self, v: u64) -> Result<Num, E> {
+                Ok(Num(v as f64))
+            }
+            fn visit_str<E: serde::de::Error>(self, v: &str) -> Result<Num, E> {
+                match v {
+                    NAN => Ok(Num(f64::NAN)),
+                    INF => Ok(Num(f64::INFINITY)),
+                    NEG_INF => Ok(Num(f64::NEG_INFINITY)),
+                    _ => Err(E::invalid_value(serde::de::Unexpected::Str(v), &self)),
+                }
+            }
+        }
+        d.deserialize_any(V)
+    }
+}
+
+impl JsonSchema for Num {
+    fn inline_schema() -> bool {
+        true
+    }
+
+    fn schema_name() -> std::borrow::Cow<'static, str> {
+        "Num".into()
+    }
+
+    fn json_schema(_: &mut schemars::SchemaGenerator) -> schemars::Schema {
+        schemars::json_schema!({
+            "anyOf": [
+                { "type": "number", "format": "double" },
+                { "type": "string", "enum": [NAN, INF, NEG_INF] }
+            ]
+        })
+    }
+}
 
 /// Message encoding of every channel.
 pub const MESSAGE_ENCODING: &str = "json";
@@ -28,17 +118,17 @@ macro_rules! named_channels {
         #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
         #[serde(deny_unknown_fields)]
         pub struct Channels {
-            $(#[allow(missing_docs)] pub $name: f64,)*
+            $(#[allow(missing_docs)] pub $name: Num,)*
         }
 
         impl Channels {
             fn from_array(a: &[f32; N_CHANNELS]) -> Self {
                 let mut it = a.iter();
-                Channels { $($name: f64::from(*it.next().expect("28 channels")),)* }
+                Channels { $($name: Num::from(*it.next().expect("28 channels")),)* }
             }
 
             fn to_array(self) -> [f32; N_CHANNELS] {
-                [$(self.$name as f32,)*]
+                [$(self.$name.f32(),)*]
             }
 
             /// Field names in wire order (checked against `osl_msgs::CHANNEL_NAMES` by a test).
@@ -91,11 +181,11 @@ pub struct TruthRec {
     /// Simulated subject index.
     pub subject: u8,
     /// Gait phase in [0, 1).
-    pub gait_phase: f64,
+    pub gait_phase: Num,
     /// Walking speed, m/s.
-    pub speed_mps: f64,
+    pub speed_mps: Num,
     /// Ramp grade (deg) or stair height (m).
-    pub terrain: f64,
+    pub terrain: Num,
     /// Falls so far.
     pub falls: u32,
     /// Strides so far.
@@ -113,9 +203,9 @@ pub struct FrameRec {
     /// Model channels.
     pub channels: Channels,
     /// Thigh tilt, rad.
-    pub thigh_tilt_rad: f64,
+    pub thigh_tilt_rad: Num,
     /// Raw axial load, N.
-    pub axial_load_n: f64,
+    pub axial_load_n: Num,
     /// Device validity bits (`osl_msgs::valid`).
     pub valid: u32,
     /// Simulator truth (zero on hardware).
@@ -129,16 +219,16 @@ impl From<&SensorFrame> for FrameRec {
             seq: f.seq,
             t_mono_ns: f.t_mono_ns,
             channels: Channels::from_array(&f.channels),
-            thigh_tilt_rad: f64::from(f.thigh_tilt_rad),
-            axial_load_n: f64::from(f.axial_load_n),
+            thigh_tilt_rad: Num::from(f.thigh_tilt_rad),
+            axial_load_n: Num::from(f.axial_load_n),
             valid: f.valid,
             truth: TruthRec {
                 mode: t.mode,
                 stance: t.stance,
                 subject: t.subject,
-                gait_phase: f64::from(t.gait_phase),
-                speed_mps: f64::from(t.speed_mps),
-                terrain: f64::from(t.terrain),
+                gait_phase: Num::from(t.gait_phase),
+                speed_mps: Num::from(t.speed_mps),
+                terrain: Num::from(t.terrain),
                 falls: t.falls,
                 strides: t.strides,
             },
@@ -153,8 +243,8 @@ impl From<&FrameRec> for SensorFrame {
             seq: r.seq,
             t_mono_ns: r.t_mono_ns,
             channels: r.channels.to_array(),
-            thigh_tilt_rad: r.thigh_tilt_rad as f32,
-            axial_load_n: r.axial_load_n as f32,
+            thigh_tilt_rad: r.thigh_tilt_rad.f32(),
+            axial_load_n: r.axial_load_n.f32(),
             valid: r.valid,
             _reserved: 0,
             truth: SimTruth {
@@ -162,9 +252,9 @@ impl From<&FrameRec> for SensorFrame {
                 stance: t.stance,
                 subject: t.subject,
                 _reserved: 0,
-                gait_phase: t.gait_phase as f32,
-                speed_mps: t.speed_mps as f32,
-                terrain: t.terrain as f32,
+                gait_phase: t.gait_phase.f32(),
+                speed_mps: t.speed_mps.f32(),
+                terrain: t.terrain.f32(),
                 falls: t.falls,
                 strides: t.strides,
             },
@@ -179,26 +269,26 @@ pub struct JointRec {
     /// 0 torque, 1 impedance.
     pub mode: u8,
     /// Feed-forward torque, Nm.
-    pub tau_ff_nm: f64,
+    pub tau_ff_nm: Num,
     /// Position set-point, rad.
-    pub pos_rad: f64,
+    pub pos_rad: Num,
     /// Velocity set-point, rad/s.
-    pub vel_rad_s: f64,
+    pub vel_rad_s: Num,
     /// Stiffness, Nm/rad.
-    pub kp: f64,
+    pub kp: Num,
     /// Damping, Nm s/rad.
-    pub kd: f64,
+    pub kd: Num,
 }
 
 impl From<&JointCommand> for JointRec {
     fn from(j: &JointCommand) -> Self {
         JointRec {
             mode: j.mode,
-            tau_ff_nm: f64::from(j.tau_ff_nm),
-            pos_rad: f64::from(j.pos_rad),
-            vel_rad_s: f64::from(j.vel_rad_s),
-            kp: f64::from(j.kp),
-            kd: f64::from(j.kd),
+            tau_ff_nm: Num::from(j.tau_ff_nm),
+            pos_rad: Num::from(j.pos_rad),
+            vel_rad_s: Num::from(j.vel_rad_s),
+            kp: Num::from(j.kp),
+            kd: Num::from(j.kd),
         }
     }
 }
@@ -208,11 +298,11 @@ impl From<&JointRec> for JointCommand {
         JointCommand {
             mode: r.mode,
             _reserved: [0; 3],
-            tau_ff_nm: r.tau_ff_nm as f32,
-            pos_rad: r.pos_rad as f32,
-            vel_rad_s: r.vel_rad_s as f32,
-            kp: r.kp as f32,
-            kd: r.kd as f32,
+            tau_ff_nm: r.tau_ff_nm.f32(),
+            pos_rad: r.pos_rad.f32(),
+            vel_rad_s: r.vel_rad_s.f32(),
+            kp: r.kp.f32(),
+            kd: r.kd.f32(),
         }
     }
 }
@@ -235,6 +325,10 @@ pub struct CommandRec {
     pub phase: u8,
     /// Policy compute time, ns.
     pub compute_ns: u32,
+    /// Non-zero when an inference fault hook altered this command (evaluation only); absent in
+    /// older recordings.
+    #[serde(default)]
+    pub fault_mark: u8,
 }
 
 impl From<&ActuatorCommand> for CommandRec {
@@ -247,6 +341,7 @@ impl From<&ActuatorCommand> for CommandRec {
             source: c.source,
             phase: c.phase,
             compute_ns: c.compute_ns,
+            fault_mark: c.fault_mark,
         }
     }
 }
@@ -260,8 +355,7 @@ impl From<&CommandRec> for ActuatorCommand {
             ankle: (&r.ankle).into(),
             source: r.source,
             phase: r.phase,
-            // Not recorded by this logger version (a fault-injection mark, evaluation only).
-            fault_mark: 0,
+            fault_mark: r.fault_mark,
             _reserved: [0; 1],
             compute_ns: r.compute_ns,
         }
@@ -283,16 +377,16 @@ pub struct EstimateRec {
     /// Policy sub-state.
     pub substate: u8,
     /// Stance model output (knee, ankle), Nm/kg.
-    pub stance_tau_nm_per_kg: [f64; 2],
+    pub stance_tau_nm_per_kg: [Num; 2],
     /// Swing model output, 30 × (knee, ankle), rad.
-    pub swing_horizon_rad: Vec<[f64; 2]>,
+    pub swing_horizon_rad: Vec<[Num; 2]>,
     /// Commanded torque at the frame's joint state (knee, ankle), Nm.
-    pub tau_cmd_nm: [f64; 2],
+    pub tau_cmd_nm: [Num; 2],
 }
 
 impl From<&Estimate> for EstimateRec {
     fn from(e: &Estimate) -> Self {
-        let p2 = |a: &[f32; 2]| [f64::from(a[0]), f64::from(a[1])];
+        let p2 = |a: &[f32; 2]| [Num::from(a[0]), Num::from(a[1])];
         EstimateRec {
             seq: e.seq,
             source: e.source,
@@ -312,7 +406,7 @@ impl EstimateRec {
         if self.swing_horizon_rad.len() != SWING_HORIZON {
             return None;
         }
-        let f2 = |a: &[f64; 2]| [a[0] as f32, a[1] as f32];
+        let f2 = |a: &[Num; 2]| [a[0].f32(), a[1].f32()];
         let mut h = [[0.0f32; 2]; SWING_HORIZON];
         for (d, s) in h.iter_mut().zip(&self.swing_horizon_rad) {
             *d = f2(s);
@@ -347,11 +441,11 @@ pub struct StatusRec {
     /// Process id.
     pub pid: u32,
     /// Cycle compute time p50 over the last window, µs.
-    pub cycle_p50_us: f64,
+    pub cycle_p50_us: Num,
     /// p99, µs.
-    pub cycle_p99_us: f64,
+    pub cycle_p99_us: Num,
     /// Maximum, µs.
-    pub cycle_max_us: f64,
+    pub cycle_max_us: Num,
     /// `ServiceKind` wire value.
     pub kind: u8,
     /// `RunState` wire value.
@@ -370,9 +464,9 @@ impl From<&ServiceStatus> for StatusRec {
             deadline_misses: s.deadline_misses,
             last_seq: s.last_seq,
             pid: s.pid,
-            cycle_p50_us: f64::from(s.cycle_p50_us),
-            cycle_p99_us: f64::from(s.cycle_p99_us),
-            cycle_max_us: f64::from(s.cycle_max_us),
+            cycle_p50_us: Num::from(s.cycle_p50_us),
+            cycle_p99_us: Num::from(s.cycle_p99_us),
+            cycle_max_us: Num::from(s.cycle_max_us),
             kind: s.kind,
             state: s.state,
             hw_fault: s.hw_fault,
@@ -396,6 +490,9 @@ pub struct SupervisorRec {
     pub state: u8,
     /// `CommandSource` of the configured policy.
     pub policy: u8,
+    /// `osl_msgs::StateReason` wire value of the last transition; absent in older recordings.
+    #[serde(default)]
+    pub reason: u8,
 }
 
 impl From<&SupervisorState> for SupervisorRec {
@@ -407,6 +504,7 @@ impl From<&SupervisorState> for SupervisorRec {
             safe_entries: s.safe_entries,
             state: s.state,
             policy: s.policy,
+            reason: s.reason,
         }
     }
 }
@@ -425,11 +523,11 @@ pub struct TraceRec {
     /// Kept as the wire value rather than `null` so a replay gets back the published bits.
     pub cmd_seq: u64,
     /// Torque the applied commands produce at the frame's joint state (knee, ankle), Nm.
-    pub tau_nm: [f64; 2],
+    pub tau_nm: [Num; 2],
     /// Axial load of the frame, N.
-    pub axial_load_n: f64,
+    pub axial_load_n: Num,
     /// Knee velocity of the frame, rad/s.
-    pub knee_vel_rad_s: f64,
+    pub knee_vel_rad_s: Num,
     /// Gate verdict (`osl_msgs::verdict`).
     pub verdict: u8,
     /// `CommandSource` wire value of what was applied.
@@ -453,9 +551,9 @@ impl From<&CycleTrace> for TraceRec {
             frame_t_mono_ns: t.frame_t_mono_ns,
             t_mono_ns: t.t_mono_ns,
             cmd_seq: t.cmd_seq,
-            tau_nm: [f64::from(t.tau_nm[0]), f64::from(t.tau_nm[1])],
-            axial_load_n: f64::from(t.axial_load_n),
-            knee_vel_rad_s: f64::from(t.knee_vel_rad_s),
+            tau_nm: [Num::from(t.tau_nm[0]), Num::from(t.tau_nm[1])],
+            axial_load_n: Num::from(t.axial_load_n),
+            knee_vel_rad_s: Num::from(t.knee_vel_rad_s),
             verdict: t.verdict,
             source: t.source,
             armed: t.armed,
@@ -474,9 +572,9 @@ impl From<&TraceRec> for CycleTrace {
             frame_t_mono_ns: r.frame_t_mono_ns,
             t_mono_ns: r.t_mono_ns,
             cmd_seq: r.cmd_seq,
-            tau_nm: [r.tau_nm[0] as f32, r.tau_nm[1] as f32],
-            axial_load_n: r.axial_load_n as f32,
-            knee_vel_rad_s: r.knee_vel_rad_s as f32,
+            tau_nm: [r.tau_nm[0].f32(), r.tau_nm[1].f32()],
+            axial_load_n: r.axial_load_n.f32(),
+            knee_vel_rad_s: r.knee_vel_rad_s.f32(),
             verdict: r.verdict,
             source: r.source,
             armed: r.armed,
@@ -500,7 +598,7 @@ pub struct FaultRec {
     /// How long the fault lasts, ms.
     pub duration_ms: u32,
     /// Fault parameter (0: the hook's default).
-    pub param: f64,
+    pub param: Num,
     /// `ServiceKind` wire value of the target.
     pub target: u8,
     /// `FaultKind` wire value.
@@ -513,7 +611,7 @@ impl From<&FaultCommand> for FaultRec {
             seq: f.seq,
             t_mono_ns: f.t_mono_ns,
             duration_ms: f.duration_ms,
-            param: f64::from(f.param),
+            param: Num::from(f.param),
             target: f.target,
             fault: f.fault,
         }
@@ -526,7 +624,7 @@ impl From<&FaultRec> for FaultCommand {
             seq: r.seq,
             t_mono_ns: r.t_mono_ns,
             duration_ms: r.duration_ms,
-            param: r.param as f32,
+            param: r.param.f32(),
             target: r.target,
             fault: r.fault,
             _reserved: [0; 6],
@@ -716,13 +814,56 @@ mod tests {
             ankle: JointCommand::torque(-7.77),
             source: 1,
             phase: 1,
-            fault_mark: 0,
+            fault_mark: 2,
             _reserved: [0; 1],
             compute_ns: 777,
         };
         BusMsg::Command(c).to_json(&mut buf);
         let back: CommandRec = serde_json::from_slice(&buf).expect("decode");
         assert_eq!(ActuatorCommand::from(&back), c);
+    }
+
+    #[test]
+    fn non_finite_values_are_written_as_strings_and_read_back() {
+        let mut f = SensorFrame::default();
+        f.channels[0] = f32::NAN;
+        f.channels[1] = f32::INFINITY;
+        f.channels[2] = f32::NEG_INFINITY;
+        f.axial_load_n = f32::NAN;
+        let mut buf = Vec::new();
+        BusMsg::Frame(f).to_json(&mut buf);
+        let text = std::str::from_utf8(&buf).expect("utf-8");
+        assert!(!text.contains("null"), "{text}");
+        assert!(
+            text.contains("\"knee_pos\":\"NaN\"")
+                && text.contains("\"knee_vel\":\"Infinity\"")
+                && text.contains("\"ankle_pos\":\"-Infinity\""),
+            "{text}"
+        );
+        let g = SensorFrame::from(&serde_json::from_slice::<FrameRec>(&buf).expect("decode"));
+        assert!(g.channels[0].is_nan() && g.axial_load_n.is_nan());
+        assert_eq!(g.channels[1], f32::INFINITY);
+        assert_eq!(g.channels[2], f32::NEG_INFINITY);
+        assert_eq!(g.channels[3..], f.channels[3..]);
+
+        let c = ActuatorCommand {
+            knee: JointCommand::torque(f32::NAN),
+            ankle: JointCommand::torque(f32::INFINITY),
+            ..Default::default()
+        };
+        BusMsg::Command(c).to_json(&mut buf);
+        let back = ActuatorCommand::from(&serde_json::from_slice::<CommandRec>(&buf).expect("decode"));
+        assert!(back.knee.tau_ff_nm.is_nan());
+        assert_eq!(back.ankle.tau_ff_nm, f32::INFINITY);
+
+        // Anything else in a number's place is refused with what was expected.
+        let bad = String::from_utf8(buf.clone())
+            .expect("utf-8")
+            .replace("\"Infinity\"", "\"inf\"");
+        let e = serde_json::from_str::<CommandRec>(&bad).expect_err("refused");
+        assert!(e.to_string().contains("\"Infinity\""), "{e}");
+        let schema = Channel::Command.schema();
+        assert!(schema.contains("\"NaN\"") && schema.contains("\"number\""), "{schema}");
     }
 
     #[test]

@@ -185,6 +185,26 @@ pub struct SimCfg {
     pub seed: u64,
     /// Sensor noise on or off.
     pub noise: bool,
+    /// A participant of the paper's deployment protocol (`AB01`, `AB02`, `AB03`, `TF01`, see
+    /// `osl_sim::protocol`) instead of the demo subject; needs `condition`, and `[user]` must
+    /// hold the participant's mass and height (the controllers scale by them).
+    #[serde(default)]
+    pub participant: Option<String>,
+    /// A protocol condition (`lw-0.6`, `ra-9.2`, `rd-12.4`, `stairs-intact-prosthetic`, …)
+    /// walked once instead of the repeating demo circuit; needs `participant`.
+    #[serde(default)]
+    pub condition: Option<String>,
+}
+
+impl SimCfg {
+    /// The protocol participant and condition, when both are set and valid (checked by
+    /// [`RtConfig::validate`]).
+    pub fn protocol(&self) -> Option<(osl_sim::protocol::Participant, osl_sim::protocol::Condition)> {
+        let name = self.participant.as_deref()?;
+        let p = osl_sim::protocol::cohort().into_iter().find(|p| p.name == name)?;
+        let c = osl_sim::protocol::Condition::parse(self.condition.as_deref()?)?;
+        Some((p, c))
+    }
 }
 
 /// Real-time settings of one process.
@@ -681,6 +701,7 @@ impl RtConfig {
             }
         }
         self.validate_supervisor(&c)?;
+        self.validate_protocol(&c)?;
         self.validate_faults(&c)
     }
 
@@ -784,6 +805,57 @@ impl RtConfig {
             )
         })?;
         c.range("supervisor.stop_grace_ms", s.stop_grace_ms, 10.0, 60_000.0)
+    }
+
+    fn validate_protocol(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let sim = &self.sim;
+        let cohort = osl_sim::protocol::cohort();
+        let names: Vec<&str> = cohort.iter().map(|p| p.name).collect();
+        let conditions: Vec<String> = osl_sim::protocol::conditions()
+            .iter()
+            .map(|c| c.name())
+            .collect();
+        match (&sim.participant, &sim.condition) {
+            (None, None) => Ok(()),
+            (Some(p), None) => Err(c.fail(
+                "sim.condition",
+                "(missing)",
+                format!("one of {} when sim.participant = {p:?} is set", conditions.join(", ")),
+            )),
+            (None, Some(_)) => Err(c.fail(
+                "sim.participant",
+                "(missing)",
+                format!("one of {} when sim.condition is set", names.join(", ")),
+            )),
+            (Some(p), Some(cond)) => {
+                let Some(who) = cohort.iter().find(|q| q.name == p) else {
+                    return Err(c.fail("sim.participant", format!("{p:?}"), names.join(", ")));
+                };
+                if osl_sim::protocol::Condition::parse(cond).is_none() {
+                    return Err(c.fail(
+                        "sim.condition",
+                        format!("{cond:?}"),
+                        conditions.join(", "),
+                    ));
+                }
+                let (m, h) = (f64::from(who.subject.mass_kg), f64::from(who.subject.height_m));
+                if (self.user.body_mass_kg - m).abs() > 0.05 {
+                    return Err(c.fail(
+                        "user.body_mass_kg",
+                        self.user.body_mass_kg,
+                        format!("{m:.1} (the mass of sim.participant {p})"),
+                    ));
+                }
+                if (self.user.height_m - h).abs() > 0.005 {
+                    return Err(c.fail(
+                        "user.height_m",
+                        self.user.height_m,
+                        format!("{h:.2} (the height of sim.participant {p})"),
+                    ));
+                }
+                Ok(())
+            }
+        }
     }
 
     fn validate_faults(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
@@ -935,6 +1007,39 @@ kp = 1.0",
             msg.contains("system.command_deadline_ms") && msg.contains("90 %"),
             "{msg}"
         );
+    }
+
+    #[test]
+    fn protocol_participant_and_condition_are_checked_together() {
+        let with = |extra: &str, mass: &str, height: &str| {
+            sim_toml()
+                .replace("noise = true", &format!("noise = true\n{extra}"))
+                .replace("body_mass_kg = 82.0", &format!("body_mass_kg = {mass}"))
+                .replace("height_m = 1.75", &format!("height_m = {height}"))
+        };
+        let err = |text: String| {
+            RtConfig::parse(&text, Path::new("sim.toml"))
+                .expect_err("refused")
+                .to_string()
+        };
+        let ok = with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "65.7", "1.65");
+        let cfg = RtConfig::parse(&ok, Path::new("sim.toml")).expect("valid");
+        let (p, c) = cfg.sim.protocol().expect("protocol set");
+        assert_eq!((p.name, c), ("TF01", osl_sim::protocol::Condition::Level(0.6)));
+        let msg = err(with("participant = \"TF01\"", "65.7", "1.65"));
+        assert!(msg.contains("sim.condition") && msg.contains("lw-0.6"), "{msg}");
+        let msg = err(with("condition = \"lw-0.6\"", "65.7", "1.65"));
+        assert!(msg.contains("sim.participant") && msg.contains("AB02"), "{msg}");
+        let msg = err(with("participant = \"XX\"\ncondition = \"lw-0.6\"", "65.7", "1.65"));
+        assert!(msg.contains("sim.participant") && msg.contains("TF01"), "{msg}");
+        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-2\"", "65.7", "1.65"));
+        assert!(msg.contains("sim.condition") && msg.contains("ra-9.2"), "{msg}");
+        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "82.0", "1.65"));
+        assert!(msg.contains("user.body_mass_kg") && msg.contains("65.7"), "{msg}");
+        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "65.7", "1.75"));
+        assert!(msg.contains("user.height_m") && msg.contains("1.65"), "{msg}");
+        let plain = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        assert!(plain.sim.protocol().is_none());
     }
 
     #[test]

@@ -415,7 +415,13 @@ fn template(g: &Gait, s: &SubjectParams, x: f64) -> Profile {
     let in_stance = x < X_TOE_OFF;
     // Stance-only channels are forced to zero in swing: the spline would ring past toe-off.
     let stance_only = |y: &[f64; 10]| if in_stance { spline(y, x) } else { 0.0 };
-    let load = f64::from(s.loading_scale);
+    let load = f64::from(s.loading_scale)
+        * match g.mode {
+            Mode::LevelWalk | Mode::RampAscent | Mode::RampDescent => {
+                (1.0 + f64::from(s.loading_speed_slope_per_mps) * (g.speed - 0.6)).max(0.2)
+            }
+            _ => 1.0,
+        };
     let fz = if standing {
         if in_stance {
             f64::from(s.standing_share)

@@ -86,6 +86,7 @@
 
 mod circuit;
 mod gait;
+pub mod protocol;
 mod sim;
 mod subject;
 

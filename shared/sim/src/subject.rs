@@ -40,6 +40,12 @@ pub struct SubjectParams {
     /// Largest knee-stabilising torque the user can produce through hip extension, Nm/kg.
     /// Deliberately below what body weight needs, so an unpowered knee still buckles.
     pub hip_compensation_nm_per_kg: f32,
+    /// Change of the prosthetic-side loading per m/s of walking speed away from 0.6 m/s, as a
+    /// fraction of `loading_scale` (level walking and ramps). 0 for every sampled subject: the
+    /// training population loads the prosthesis the same way at every speed. Negative values
+    /// model a user who offloads the prosthesis as they walk faster, like the paper's AB02,
+    /// whose atypical loading inverted the controller's speed scaling.
+    pub loading_speed_slope_per_mps: f32,
 }
 
 /// Segment geometry and inertia derived from height and mass (Winter 2009, table 4.1).
@@ -84,6 +90,7 @@ impl SubjectParams {
             stance_fraction_offset: 0.0,
             standing_share: 0.45,
             hip_compensation_nm_per_kg: 0.2,
+            loading_speed_slope_per_mps: 0.0,
         }
     }
 
@@ -127,6 +134,7 @@ impl SubjectParams {
             stance_fraction_offset,
             standing_share,
             hip_compensation_nm_per_kg,
+            loading_speed_slope_per_mps: 0.0,
         }
     }
 

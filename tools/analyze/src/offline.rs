@@ -33,6 +33,11 @@ pub struct Tick {
     pub verdict: Verdict,
     /// The shadow policy's predictions for this frame (NaN without a shadow).
     pub shadow: ShadowTick,
+    /// The running policy's own stance-torque estimate, knee and ankle, Nm/kg (NaN for a policy
+    /// without one, such as the impedance demonstrator).
+    pub predicted_tau_nm_per_kg: [f32; 2],
+    /// Falls so far in the run.
+    pub falls: u32,
 }
 
 /// What a policy run in shadow mode (stepped on every frame, its commands discarded) predicted.
@@ -94,6 +99,8 @@ pub struct OfflineRun {
     pub mass_kg: f32,
     /// Wall-clock time of the run, s.
     pub wall_s: f64,
+    /// Every sensor frame's 28 channels (card order), when the run was asked to keep them.
+    pub frames: Vec<[f32; osl_msgs::N_CHANNELS]>,
 }
 
 /// Runs `policy` on the simulated circuit of `cfg` for `seconds` of simulated time, with
@@ -105,9 +112,45 @@ pub fn run(
     policy: Policy,
     shadow: Option<Policy>,
     seconds: f64,
+    progress: impl FnMut(f64),
+) -> anyhow::Result<OfflineRun> {
+    let opts = RunOptions {
+        policy,
+        shadow,
+        seconds,
+        keep_frames: false,
+    };
+    run_on(cfg, config_file, SimBackend::from_config(cfg), opts, progress)
+}
+
+/// What [`run_on`] runs and keeps.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions {
+    /// The policy whose commands drive the leg.
+    pub policy: Policy,
+    /// A policy stepped on the same frames whose commands are discarded.
+    pub shadow: Option<Policy>,
+    /// Simulated seconds.
+    pub seconds: f64,
+    /// Keep every frame's channels in [`OfflineRun::frames`] (for attribution and ablations).
+    pub keep_frames: bool,
+}
+
+/// Runs the loop on `backend` (any simulated user and circuit) with the gate, sensor check,
+/// frozen-command detector and policies of `cfg`.
+pub fn run_on(
+    cfg: &RtConfig,
+    config_file: &Path,
+    mut backend: SimBackend,
+    opts: RunOptions,
     mut progress: impl FnMut(f64),
 ) -> anyhow::Result<OfflineRun> {
-    let mut backend = SimBackend::from_config(cfg);
+    let RunOptions {
+        policy,
+        shadow,
+        seconds,
+        keep_frames,
+    } = opts;
     let mut gate = osl_hwio::gate_from_config(cfg);
     let mut sensors = osl_hwio::sensor_check_from_config(cfg);
     let mut frozen = osl_hwio::frozen_detector_from_config(cfg);
@@ -124,12 +167,17 @@ pub fn run(
     let mut cmd = ActuatorCommand::default();
     let mut est = Estimate::default();
     let mut ticks = Vec::with_capacity(n as usize);
+    let mut frames = Vec::with_capacity(if keep_frames { n as usize } else { 0 });
     let mut g = GateCounts::default();
     let t0 = Instant::now();
     for seq in 0..n {
         backend.sense(&mut frame);
         backend.stamp(&mut frame, seq, seq * period_ns);
         let sensors_ok = sensors.judge(&frame).is_ok();
+        if keep_frames {
+            frames.push(frame.channels);
+        }
+        est.stance_tau_nm_per_kg = [f32::NAN; 2];
         let usable = pol.step(&frame, &mut cmd, &mut est);
         let shadow_tick = match shadow.as_mut() {
             Some(s) => {
@@ -175,6 +223,8 @@ pub fn run(
             tau_nm: sim.applied_torque_nm(),
             verdict: out.verdict,
             shadow: shadow_tick,
+            predicted_tau_nm_per_kg: est.stance_tau_nm_per_kg,
+            falls: sim.stats().falls,
         });
         if seq % per_second == 0 {
             progress(seq as f64 / n as f64);
@@ -190,5 +240,6 @@ pub fn run(
         gate: g,
         mass_kg: sim.subject().mass_kg,
         wall_s: t0.elapsed().as_secs_f64(),
+        frames,
     })
 }
