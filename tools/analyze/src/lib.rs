@@ -1,8 +1,11 @@
 //! Evaluation on the closed loop: the services' own crates stepped in-process, faster than real
 //! time ([`offline`]), stride segmentation ([`strides`]), the comparison of the TCN policy with
-//! the impedance demonstrator ([`compare`]) and the paper's deployment protocol ([`protocol`]).
+//! the impedance demonstrator ([`compare`]), and the paper's evaluation: the deployment protocol
+//! ([`protocol`]), its statistics, attribution and report ([`paper`], [`figures`]).
 
 pub mod compare;
+pub mod figures;
 pub mod offline;
+pub mod paper;
 pub mod protocol;
 pub mod strides;

@@ -401,7 +401,7 @@ pub fn attribution(
         std::fs::read(&onnx_path).with_context(|| format!("reading {}", onnx_path.display()))?;
     let weights = osl_model::read_tcn_weights(&bytes)
         .with_context(|| format!("weights of {}", onnx_path.display()))?;
-    let net = osl_ml::ig::network(&weights)?;
+    let net = osl_ml::tcn::Tcn::from_weights(&weights, &Default::default())?;
     let rf = card.receptive_field;
     let (mean, std) = (&card.input.mean, &card.input.std);
     let z = |c: usize, v: f32| (v - mean[c]) / std[c];
@@ -1054,6 +1054,7 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
           circuit the training data has (intact side leads the ascent, prosthetic side the \
           descent) and in the reverse one the training data never shows, against the training \
           subjects' mean stair strides (grey).\n\n![stairs](stairs.png)\n\n";
+    s += &discussion(r);
     if let Some(c) = &inp.rt_check {
         let fmt = |m: &BTreeMap<String, u64>| {
             m.iter()
@@ -1275,4 +1276,123 @@ pub fn run_paper(
     let path = o.out.join("REPORT.md");
     std::fs::write(&path, md).with_context(|| format!("writing {}", path.display()))?;
     Ok(results)
+}
+
+fn ci_within(inner: &Fit, outer: &Fit) -> bool {
+    inner.ci[0] >= outer.ci[0] && inner.ci[1] <= outer.ci[1]
+}
+
+fn fit_short(f: Option<&Fit>, digits: usize) -> String {
+    f.map_or("not fitted".to_string(), |f| {
+        format!(
+            "{:.d$} [{:.d$}, {:.d$}], p {}",
+            f.beta,
+            f.ci[0],
+            f.ci[1],
+            p_text(f.p),
+            d = digits
+        )
+    })
+}
+
+/// The section saying where our loop reproduces the paper's relations and where not, from the
+/// numbers, followed by what the simulation can and cannot show.
+pub fn discussion(r: &Results) -> String {
+    let mut s = "## Where our loop agrees with the paper, and where it does not\n\n".to_string();
+    let lw = &r.lw_speed_slope;
+    if let (Some(t), Some(d)) = (lw.training.as_ref(), lw.deployed.as_ref()) {
+        s += &format!(
+            "* **Speed scaling.** Training {}; deployed {}{}. ",
+            fit_short(Some(t), 2),
+            fit_short(Some(d), 2),
+            lw.deployed_excl_atypical
+                .as_ref()
+                .map_or(String::new(), |e| format!("; without AB02 {}", fit_short(Some(e), 2)))
+        );
+        s += if d.beta > 0.0 && d.p < 0.05 {
+            "The deployed controller reproduces a positive, significant speed scaling"
+        } else if d.beta > 0.0 {
+            "The deployed slope is positive but not significant"
+        } else {
+            "The deployed slope does **not** reproduce the training scaling"
+        };
+        if let Some(e) = lw.deployed_excl_atypical.as_ref() {
+            s += if ci_within(e, t) {
+                "; without AB02 its CI lies inside the training CI, as in the paper. "
+            } else {
+                "; without AB02 its CI is not inside the training CI (the paper's was). "
+            };
+            s += if e.beta > d.beta {
+                "Excluding AB02 raises the slope, as in the paper: our AB02 offloads the \
+                 prosthesis as speed rises, and the network follows the load.\n"
+            } else {
+                "Excluding AB02 does not raise the slope here, unlike the paper.\n"
+            };
+        } else {
+            s += ".\n";
+        }
+    }
+    if let Some(ig) = &r.ig {
+        s += &format!(
+            "* **Attribution.** M_y carries {:.0} % of the predicted peak-torque rise (paper ~72 %); \
+             the top channel is `{}`. ",
+            ig.my_share * 100.0,
+            ig.top10.first().map_or("?", |c| c.channel.as_str())
+        );
+        if let Some(d) = r.my_zeroing_drop {
+            s += &format!(
+                "Zeroing M_y removes {:.0} % of the predicted peak (paper 76 %){}.\n",
+                d * 100.0,
+                if (d - ig.my_share).abs() < 0.15 {
+                    ", close to the IG share, as in the paper"
+                } else {
+                    "; here the ablation and the IG share differ by more than 15 points \
+                     (zeroing M_y is a large move off the training distribution, so the \
+                     network's response to it is not the path integral IG measures)"
+                }
+            );
+        } else {
+            s += "\n";
+        }
+    }
+    let pre = &r.ra_minus_lw_preflex;
+    s += &format!(
+        "* **Ramp ascent pre-flexion.** RA − LW: training {}, deployed {} (paper: deployed 5.03°, \
+         p 0.019). Grade slope: training {}, deployed {} (paper 3.30 training, 2.92 deployed).\n",
+        fit_short(pre.training.as_ref(), 2),
+        fit_short(pre.deployed.as_ref(), 2),
+        fit_short(r.ra_grade_slope.training.as_ref(), 2),
+        fit_short(r.ra_grade_slope.deployed.as_ref(), 2)
+    );
+    let rd = &r.rd_minus_lw_knee;
+    s += &format!(
+        "* **Ramp descent knee torque.** RD − LW: training {}, deployed {} (paper 0.164 and \
+         0.162 Nm/kg). Within-RD grade slope (training): {} (paper 0.014, p 0.097, not \
+         significant).\n",
+        fit_short(rd.training.as_ref(), 3),
+        fit_short(rd.deployed.as_ref(), 3),
+        fit_short(r.rd_grade_slope.training.as_ref(), 3)
+    );
+    let dep_falls: u32 = r.falls.get("deployed").map_or(0, |m| m.values().sum());
+    s += &format!(
+        "* **Falls.** The deployed TCN fell {dep_falls} times over the protocol ({}); the \
+         paper reports none. Falls are simulator events (knee flexion 25° past the user's \
+         expectation under load), and strides with a fall are not in any statistic.\n\n",
+        r.falls.get("deployed").map_or(String::new(), |m| m
+            .iter()
+            .filter(|(_, v)| **v > 0)
+            .map(|(k, v)| format!("{k} {v}"))
+            .collect::<Vec<_>>()
+            .join(", "))
+    );
+    s += "What this can and cannot show. The simulated user's gait (thigh motion, ground \
+          reaction, the joint moments that hold the expected posture) is prescribed by templates \
+          whose speed, grade and mode relations were set from the paper and the literature \
+          (`osl_sim` docs): the *training* column reproducing the paper is a check of the \
+          generator, not a finding. The *deployed* column is a real closed-loop result: the \
+          joint torques and angles there are what the TCN policy and its law produced on a \
+          physical plant, for people the networks never saw. The bypass fitting is a shift of \
+          loading parameters, not a model of a bypass adapter's mechanics, and four simulated \
+          participants give the same few degrees of freedom as the paper's four people.\n\n";
+    s
 }

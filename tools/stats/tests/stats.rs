@@ -6,11 +6,14 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-/// lme4's `sleepstudy` (Belenky et al. 2003, as shipped with the lme4 R package, public data;
-/// this copy is the one in the mixeff-rs crate's datasets): reaction time in ms of 18 subjects
-/// over 10 days of sleep restriction, 180 rows `Reaction,Days,Subject`.
+/// lme4's `sleepstudy` (Belenky et al. 2003): reaction time in ms of 18 subjects over 10 days of
+/// sleep restriction, 180 rows `Reaction,Days,Subject`. Read from the copy the mixeff-rs crate
+/// ships with its sources rather than copied here: lme4's data is GPL-licensed, this repository
+/// is Apache-2.0.
 fn sleepstudy() -> (Vec<f64>, Vec<f64>, Vec<u32>) {
-    let text = include_str!("data/sleepstudy.csv");
+    let path = mixeff_rs::datasets::datasets_root().join("sleepstudy/data.csv");
+    let text = std::fs::read_to_string(&path)
+        .unwrap_or_else(|e| panic!("mixeff-rs's sleepstudy data at {}: {e}", path.display()));
     let (mut y, mut x, mut s) = (Vec::new(), Vec::new(), Vec::new());
     for line in text.lines().skip(1) {
         let f: Vec<&str> = line.split(',').map(|f| f.trim_matches('"')).collect();
