@@ -3,6 +3,8 @@
 //! - [`weights`]: framework-free weights of a Bai et al. (2018) TCN ([`TcnWeights`]).
 //! - [`onnx`]: writes those weights as ONNX in the structure `torch.onnx.export` gives the
 //!   locuslab `TemporalConvNet` (symmetric-pad `Conv` + chomp `Slice`), with a dynamic time axis.
+//! - [`onnx_read`]: reads such a file back into [`TcnWeights`] ([`read_tcn_weights`]), refusing
+//!   any graph that is not exactly the written structure.
 //! - [`card`]: the model card ([`ModelCard`]) and its TOML form.
 //! - [`model`]: [`Model::load`] refuses any card/graph/caller disagreement with an error naming
 //!   the field, then runs the model per tick either on the full receptive-field window or
@@ -17,6 +19,7 @@
 pub mod card;
 pub mod model;
 pub mod onnx;
+pub mod onnx_read;
 pub mod reference;
 pub mod weights;
 
@@ -25,6 +28,7 @@ pub use card::{
 };
 pub use model::{ExecMode, Model, ModelError, Requirements, check_card};
 pub use onnx::{tcn_model_proto, tcn_onnx_bytes};
+pub use onnx_read::{OnnxReadError, read_tcn_weights};
 pub use weights::{BlockWeights, Conv1dWeights, TcnWeights, WeightsError};
 
 /// The paper's network: 64 filters, kernel 4, 5 levels (dilations 1..16), receptive field 187.
