@@ -115,6 +115,31 @@ impl WnConv {
         )
     }
 
+    /// A convolution whose effective weight is `w`: `v = w` and `g = ‖w‖` per output channel,
+    /// so `g · v / ‖v‖` gives back `w` up to float rounding.
+    fn from_weights(w: &Conv1dWeights, dilation: usize, dev: &Device) -> Self {
+        let row = w.in_ch * w.kernel;
+        let mut v = w.weight.clone();
+        let mut g = Vec::with_capacity(w.out_ch);
+        for r in v.chunks_exact_mut(row) {
+            let norm = r.iter().map(|x| f64::from(*x).powi(2)).sum::<f64>().sqrt();
+            if norm > 0.0 {
+                g.push(norm as f32);
+            } else {
+                // An all-zero filter has no direction; any v with g = 0 gives the zero weight
+                // without the 0/0 of ‖v‖ = 0.
+                r.fill(1.0);
+                g.push(0.0);
+            }
+        }
+        WnConv {
+            v: Param::from_tensor(tensor3(v, [w.out_ch, w.in_ch, w.kernel], dev)),
+            g: Param::from_tensor(tensor1(g, dev)),
+            b: Param::from_tensor(tensor1(w.bias.clone(), dev)),
+            dilation,
+        }
+    }
+
     fn to_weights(&self) -> anyhow::Result<Conv1dWeights> {
         let [_, inp, k] = self.v.val().dims();
         Ok(Conv1dWeights::from_weight_norm(
@@ -139,6 +164,13 @@ impl Conv1x1 {
         Conv1x1 {
             w: Param::from_tensor(tensor3(uniform(rng, out * inp, inp), [out, inp, 1], dev)),
             b: Param::from_tensor(tensor1(uniform(rng, out, inp), dev)),
+        }
+    }
+
+    fn from_weights(w: &Conv1dWeights, dev: &Device) -> Self {
+        Conv1x1 {
+            w: Param::from_tensor(tensor3(w.weight.clone(), [w.out_ch, w.in_ch, 1], dev)),
+            b: Param::from_tensor(tensor1(w.bias.clone(), dev)),
         }
     }
 
@@ -213,6 +245,49 @@ impl Tcn {
         Tcn { blocks, head }
     }
 
+    /// The network with the given (folded) weights, for evaluation: dropout probability 0, and
+    /// every weight-normalised convolution set to `v = w`, `g = ‖w‖` per output channel, so the
+    /// forward pass computes `w` again (up to float rounding). Gives the same function as the
+    /// ONNX written from `weights`, e.g. to run gradient-based analyses on a shipped file
+    /// ([`osl_model::read_tcn_weights`]).
+    pub fn from_weights(weights: &TcnWeights, device: &Device) -> anyhow::Result<Tcn> {
+        weights.validate()?;
+        let blocks = weights
+            .blocks
+            .iter()
+            .map(|b| Block {
+                conv1: WnConv::from_weights(&b.conv1, b.dilation, device),
+                conv2: WnConv::from_weights(&b.conv2, b.dilation, device),
+                downsample: b
+                    .downsample
+                    .as_ref()
+                    .map(|d| Conv1x1::from_weights(d, device)),
+                dropout: DropoutConfig::new(0.0).init(),
+            })
+            .collect();
+        Ok(Tcn {
+            blocks,
+            head: Conv1x1::from_weights(&weights.head, device),
+        })
+    }
+
+    /// Input channels.
+    pub fn in_ch(&self) -> usize {
+        self.blocks
+            .first()
+            .map_or(self.head.w.val().dims()[1], |b| b.conv1.v.val().dims()[1])
+    }
+
+    /// Outputs per time step.
+    pub fn out_ch(&self) -> usize {
+        self.head.w.val().dims()[0]
+    }
+
+    /// The device the parameters live on.
+    pub fn device(&self) -> Device {
+        self.head.w.val().device()
+    }
+
     /// Runs the network over whole sequences.
     pub fn forward(&self, x: Tensor<3>) -> Tensor<3> {
         let mut h = x;
@@ -259,10 +334,9 @@ impl Tcn {
         let blocks = self
             .blocks
             .iter()
-            .enumerate()
-            .map(|(i, b)| {
+            .map(|b| {
                 Ok(BlockWeights {
-                    dilation: 1 << i,
+                    dilation: b.conv1.dilation,
                     conv1: b.conv1.to_weights()?,
                     conv2: b.conv2.to_weights()?,
                     downsample: b.downsample.as_ref().map(|d| d.to_weights()).transpose()?,
@@ -318,6 +392,68 @@ mod tests {
             }
         }
         assert!((0..2).any(|o| ya[o * 300 + 200] != yb[o * 300 + 200]));
+    }
+
+    fn max_diff(a: &[f32], b: &[f32]) -> f32 {
+        assert_eq!(a.len(), b.len());
+        a.iter()
+            .zip(b)
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0, f32::max)
+    }
+
+    #[test]
+    fn from_weights_reproduces_the_trained_network() {
+        let dev = Device::default();
+        let mut rng = ChaCha8Rng::seed_from_u64(4);
+        let x: Vec<f32> = (0..28 * 300).map(|_| rng.random_range(-2.0..2.0)).collect();
+        for seed in [1, 2] {
+            let net = Tcn::new(TcnShape::paper(28, 2), 0.0, seed, &dev);
+            let w = net.to_weights().expect("weights");
+            let back = Tcn::from_weights(&w, &dev).expect("valid weights");
+            assert_eq!((back.in_ch(), back.out_ch()), (28, 2));
+            let ya = values(net.forward(tensor3(x.clone(), [1, 28, 300], &dev))).expect("a");
+            let yb = values(back.forward(tensor3(x.clone(), [1, 28, 300], &dev))).expect("b");
+            let d = max_diff(&ya, &yb);
+            assert!(d < 1e-5, "seed {seed}: max |diff| {d}");
+            // Folding the rebuilt network gives the same weights again, to rounding.
+            let w2 = back.to_weights().expect("weights");
+            for (b1, b2) in w.blocks.iter().zip(&w2.blocks) {
+                assert_eq!(b1.dilation, b2.dilation);
+                assert!(max_diff(&b1.conv1.weight, &b2.conv1.weight) < 1e-6);
+                assert!(max_diff(&b1.conv2.weight, &b2.conv2.weight) < 1e-6);
+            }
+        }
+    }
+
+    #[test]
+    fn from_weights_matches_the_plain_reference() {
+        // An independent forward pass (plain loops in osl-model), on weights burn never saw,
+        // with an all-zero filter (g = 0 path) and a non-paper shape.
+        let mut w = TcnWeights::random(6, 5, 3, 8, 3, 3);
+        w.blocks[1].conv2.weight[..8 * 3].fill(0.0);
+        let dev = Device::default();
+        let net = Tcn::from_weights(&w, &dev).expect("valid weights");
+        let mut rng = ChaCha8Rng::seed_from_u64(7);
+        let x: Vec<Vec<f32>> = (0..5)
+            .map(|_| (0..80).map(|_| rng.random_range(-2.0..2.0)).collect())
+            .collect();
+        let rows: Vec<&[f32]> = x.iter().map(|r| r.as_slice()).collect();
+        let y = values(net.forward(sequence_tensor(&rows, &dev))).expect("y");
+        let r = osl_model::reference::forward_sequence(&w, &x);
+        let flat: Vec<f32> = r.iter().flatten().map(|v| *v as f32).collect();
+        let d = max_diff(&y, &flat);
+        assert!(d < 1e-4, "burn vs reference max |diff| {d}");
+        assert!(
+            Tcn::from_weights(
+                &TcnWeights {
+                    blocks: vec![],
+                    ..w
+                },
+                &dev
+            )
+            .is_err()
+        );
     }
 
     #[test]

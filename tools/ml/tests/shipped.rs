@@ -1,12 +1,17 @@
 //! The shipped models in `models/`: they load under the runtime's contract checks (so their hashes
-//! match their cards), streaming equals the full-window reference on a held-out recording, and a
-//! card that disagrees with its ONNX is refused naming the field.
+//! match their cards), streaming equals the full-window reference on a held-out recording, a
+//! card that disagrees with its ONNX is refused naming the field, and burn rebuilt from the ONNX
+//! computes what tract computes.
 
 use std::path::{Path, PathBuf};
+use std::sync::OnceLock;
 
-use osl_ml::dataset::{self, GenConfig};
+use burn::tensor::Device;
+use osl_ml::dataset::{self, GenConfig, Recording};
+use osl_ml::export;
+use osl_ml::tcn::Tcn;
 use osl_ml::train::RoleSpec;
-use osl_model::{ExecMode, Model, ModelCard, ModelError, Requirements, Role};
+use osl_model::{ExecMode, Model, ModelCard, ModelError, Requirements, Role, read_tcn_weights};
 
 fn models_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
@@ -26,18 +31,26 @@ fn load(role: Role, mode: ExecMode) -> Model {
         .unwrap_or_else(|e| panic!("shipped {role} model refused: {e}"))
 }
 
+/// A subject outside the shipped training set (ids 1..=18), walking every mode; recorded once
+/// for all tests of this file.
+fn held_out() -> &'static Recording {
+    static REC: OnceLock<Recording> = OnceLock::new();
+    REC.get_or_init(|| {
+        let cfg = osl_ml::shipped_config();
+        let gen_cfg = GenConfig {
+            seed: 99,
+            subjects: 1,
+            strides_per_subject: 12,
+            impedance: cfg.impedance.clone(),
+            phase: cfg.phase.thresholds(),
+        };
+        dataset::record_subject(&gen_cfg, 40, |_| {})
+    })
+}
+
 #[test]
 fn shipped_models_stream_exactly_like_the_full_window() {
-    let cfg = osl_ml::shipped_config();
-    // A subject outside the shipped training set (ids 1..=18), walking every mode.
-    let gen_cfg = GenConfig {
-        seed: 99,
-        subjects: 1,
-        strides_per_subject: 12,
-        impedance: cfg.impedance.clone(),
-        phase: cfg.phase.thresholds(),
-    };
-    let rec = dataset::record_subject(&gen_cfg, 40, |_| {});
+    let rec = held_out();
     for role in [Role::Stance, Role::Swing] {
         let mut s = load(role, ExecMode::Streaming);
         let mut w = load(role, ExecMode::FullWindow);
@@ -106,5 +119,34 @@ fn shipped_cards_carry_provenance_and_metrics() {
         assert!(p.seed.is_some() && p.data.is_some() && p.epochs.is_some() && p.folds.is_some());
         assert!(!p.metrics.is_empty(), "{role}: no metrics");
         assert!(p.metrics.iter().all(|m| m.value.is_finite()));
+    }
+}
+
+fn shipped_in_burn(role: Role) -> (Tcn, Vec<u8>, ModelCard) {
+    let (onnx, card) = paths(role);
+    let bytes = std::fs::read(&onnx).expect("onnx");
+    let card = ModelCard::read(&card).expect("card");
+    let w = read_tcn_weights(&bytes).unwrap_or_else(|e| panic!("{role}: {e}"));
+    let net = Tcn::from_weights(&w, &Device::default()).expect("valid weights");
+    (net, bytes, card)
+}
+
+#[test]
+fn burn_rebuilt_from_the_shipped_onnx_computes_what_tract_computes() {
+    let rec = held_out();
+    for role in [Role::Stance, Role::Swing] {
+        let (net, bytes, card) = shipped_in_burn(role);
+        let p = export::parity(&net, &bytes, &card, RoleSpec { role }, rec, 1500)
+            .unwrap_or_else(|e| panic!("{role}: {e}"));
+        eprintln!(
+            "{role}: burn (from ONNX) vs tract streaming: max |diff| {:.3e} over {} steps",
+            p.max_abs_diff, p.steps
+        );
+        assert!(p.steps > 1000);
+        assert!(
+            p.max_abs_diff < 1e-4,
+            "{role}: max |diff| {}",
+            p.max_abs_diff
+        );
     }
 }
