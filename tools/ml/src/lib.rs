@@ -1,10 +1,12 @@
 //! The learning side of osl-rt: the demonstration dataset recorded from the simulator under the
 //! impedance controller, the paper's TCNs trained with burn, their ONNX export with model cards,
-//! and the offline evaluation (leave-one-subject-out R², no-history ridge baseline).
+//! the offline evaluation (leave-one-subject-out R², no-history ridge baseline), and integrated
+//! gradients on the shipped networks ([`ig`]).
 
 pub mod dataset;
 pub mod eval;
 pub mod export;
+pub mod ig;
 pub mod report;
 pub mod tcn;
 pub mod train;

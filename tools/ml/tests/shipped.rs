@@ -1,17 +1,20 @@
 //! The shipped models in `models/`: they load under the runtime's contract checks (so their hashes
 //! match their cards), streaming equals the full-window reference on a held-out recording, a
-//! card that disagrees with its ONNX is refused naming the field, and burn rebuilt from the ONNX
-//! computes what tract computes.
+//! card that disagrees with its ONNX is refused naming the field, burn rebuilt from the ONNX
+//! computes what tract computes, and integrated gradients on the stance model are complete.
 
 use std::path::{Path, PathBuf};
 use std::sync::OnceLock;
+use std::time::Instant;
 
 use burn::tensor::Device;
 use osl_ml::dataset::{self, GenConfig, Recording};
 use osl_ml::export;
+use osl_ml::ig::integrated_gradients;
 use osl_ml::tcn::Tcn;
 use osl_ml::train::RoleSpec;
 use osl_model::{ExecMode, Model, ModelCard, ModelError, Requirements, Role, read_tcn_weights};
+use osl_msgs::Phase;
 
 fn models_dir() -> PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../models")
@@ -148,5 +151,88 @@ fn burn_rebuilt_from_the_shipped_onnx_computes_what_tract_computes() {
             "{role}: max |diff| {}",
             p.max_abs_diff
         );
+    }
+}
+
+#[test]
+fn integrated_gradients_on_the_shipped_stance_model_are_complete() {
+    let role = Role::Stance;
+    let rec = held_out();
+    let (net, bytes, card) = shipped_in_burn(role);
+    let rf = card.receptive_field;
+    let inputs = RoleSpec { role }.inputs();
+    // Window ends in stance (the phase the stance model serves), spread over the recording.
+    let stance: Vec<usize> = (rf - 1..rec.len())
+        .filter(|&t| rec.phase[t] == Phase::Stance as u8)
+        .collect();
+    assert!(stance.len() > 300, "{} stance samples", stance.len());
+    let ends: Vec<usize> = [0.2, 0.5, 0.8]
+        .iter()
+        .map(|q| stance[(q * stance.len() as f64) as usize])
+        .collect();
+    // What the deployed runtime predicts at those ends (tract, full window, raw samples in).
+    let mut tract = Model::from_bytes(
+        &bytes,
+        card.clone(),
+        &Requirements::paper(role),
+        ExecMode::FullWindow,
+    )
+    .expect("loads");
+    let mut deployed = Vec::new();
+    let mut sample = vec![0f32; inputs.len()];
+    for t in 0..=*ends.iter().max().expect("ends") {
+        for (k, &c) in inputs.iter().enumerate() {
+            sample[k] = rec.cols[c][t];
+        }
+        let out = tract.step(&sample).expect("step");
+        if ends.contains(&t) {
+            deployed.push(out.to_vec());
+        }
+    }
+    let baseline = vec![vec![0f32; rf]; inputs.len()];
+    for (w, &end) in ends.iter().enumerate() {
+        let x: Vec<Vec<f32>> = inputs
+            .iter()
+            .enumerate()
+            .map(|(k, &c)| {
+                let (m, s) = (card.input.mean[k], card.input.std[k]);
+                rec.cols[c][end + 1 - rf..=end]
+                    .iter()
+                    .map(|v| (v - m) / s)
+                    .collect()
+            })
+            .collect();
+        for (o, name) in ["knee", "ankle"].iter().enumerate() {
+            let t0 = Instant::now();
+            let r = integrated_gradients(&net, &x, &baseline, o, 100).expect("ig");
+            let secs = t0.elapsed().as_secs_f64();
+            let sums = r.channel_sums();
+            let mut top: Vec<usize> = (0..sums.len()).collect();
+            top.sort_by(|&a, &b| sums[b].abs().total_cmp(&sums[a].abs()));
+            let top: Vec<String> = top[..3]
+                .iter()
+                .map(|&c| format!("{} {:+.4}", card.input.channels[c], sums[c]))
+                .collect();
+            eprintln!(
+                "window {w} (t = {end}) {name}: F(x) {:.5} F(x') {:.5} sum IG {:.5} \
+                 completeness error {:.3e}, {secs:.2} s; top channels {}",
+                r.f_x,
+                r.f_baseline,
+                r.total(),
+                r.completeness_error,
+                top.join(", ")
+            );
+            assert!(
+                (r.f_x - deployed[w][o]).abs() < 1e-4,
+                "window {w} {name}: burn F(x) {} vs tract {}",
+                r.f_x,
+                deployed[w][o]
+            );
+            assert!(
+                r.completeness_error < 0.01,
+                "window {w} {name}: completeness error {}",
+                r.completeness_error
+            );
+        }
     }
 }
