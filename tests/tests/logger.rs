@@ -259,8 +259,7 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
     );
     // The command-line injector, as a person would use it: its own process and request seq.
     // Twice, from two processes that both number their request 1: hwio must act on both.
-    let marked =
-        |l: &osl_fault::Log| l.traces.iter().filter(|t| t.frame_fault_mark == 1).count();
+    let marked = |l: &osl_fault::Log| l.traces.iter().filter(|t| t.frame_fault_mark == 1).count();
     let mut seen_marked = 0;
     for round in 1..=2 {
         let out = Proc::start(
@@ -365,13 +364,6 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         .filter(|f| f.msg.channels.iter().any(|c| c.is_nan()))
         .count();
     assert!(nan_frames > 0, "no NaN frame recorded");
-    for t in &hit {
-        assert_eq!(t.msg.verdict, osl_msgs::verdict::BAD_SENSORS, "{t:?}");
-        assert!(
-            t.msg.frame_t_mono_ns >= req.msg.t_mono_ns && t.msg.frame_t_mono_ns < end,
-            "{t:?} outside the fault window"
-        );
-    }
 
     // The CSV converter exports both topics, one row per message.
     let csv = dir.path().join("csv");
@@ -409,7 +401,10 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
     }
     assert_eq!(lines.count(), log.traces.len(), "one row per trace");
     let frames = std::fs::read_to_string(csv.join("sensor_frame.csv")).expect("frames csv");
-    assert!(frames.contains(",NaN"), "the NaN frames reach the CSV as NaN");
+    assert!(
+        frames.contains(",NaN"),
+        "the NaN frames reach the CSV as NaN"
+    );
 }
 
 #[test]

@@ -852,7 +852,8 @@ mod tests {
             ..Default::default()
         };
         BusMsg::Command(c).to_json(&mut buf);
-        let back = ActuatorCommand::from(&serde_json::from_slice::<CommandRec>(&buf).expect("decode"));
+        let back =
+            ActuatorCommand::from(&serde_json::from_slice::<CommandRec>(&buf).expect("decode"));
         assert!(back.knee.tau_ff_nm.is_nan());
         assert_eq!(back.ankle.tau_ff_nm, f32::INFINITY);
 
@@ -863,7 +864,10 @@ mod tests {
         let e = serde_json::from_str::<CommandRec>(&bad).expect_err("refused");
         assert!(e.to_string().contains("\"Infinity\""), "{e}");
         let schema = Channel::Command.schema();
-        assert!(schema.contains("\"NaN\"") && schema.contains("\"number\""), "{schema}");
+        assert!(
+            schema.contains("\"NaN\"") && schema.contains("\"number\""),
+            "{schema}"
+        );
     }
 
     #[test]

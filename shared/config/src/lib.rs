@@ -199,9 +199,13 @@ pub struct SimCfg {
 impl SimCfg {
     /// The protocol participant and condition, when both are set and valid (checked by
     /// [`RtConfig::validate`]).
-    pub fn protocol(&self) -> Option<(osl_sim::protocol::Participant, osl_sim::protocol::Condition)> {
+    pub fn protocol(
+        &self,
+    ) -> Option<(osl_sim::protocol::Participant, osl_sim::protocol::Condition)> {
         let name = self.participant.as_deref()?;
-        let p = osl_sim::protocol::cohort().into_iter().find(|p| p.name == name)?;
+        let p = osl_sim::protocol::cohort()
+            .into_iter()
+            .find(|p| p.name == name)?;
         let c = osl_sim::protocol::Condition::parse(self.condition.as_deref()?)?;
         Some((p, c))
     }
@@ -820,7 +824,10 @@ impl RtConfig {
             (Some(p), None) => Err(c.fail(
                 "sim.condition",
                 "(missing)",
-                format!("one of {} when sim.participant = {p:?} is set", conditions.join(", ")),
+                format!(
+                    "one of {} when sim.participant = {p:?} is set",
+                    conditions.join(", ")
+                ),
             )),
             (None, Some(_)) => Err(c.fail(
                 "sim.participant",
@@ -838,7 +845,10 @@ impl RtConfig {
                         conditions.join(", "),
                     ));
                 }
-                let (m, h) = (f64::from(who.subject.mass_kg), f64::from(who.subject.height_m));
+                let (m, h) = (
+                    f64::from(who.subject.mass_kg),
+                    f64::from(who.subject.height_m),
+                );
                 if (self.user.body_mass_kg - m).abs() > 0.05 {
                     return Err(c.fail(
                         "user.body_mass_kg",
@@ -1022,22 +1032,63 @@ kp = 1.0",
                 .expect_err("refused")
                 .to_string()
         };
-        let ok = with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "65.7", "1.65");
+        let ok = with(
+            "participant = \"TF01\"\ncondition = \"lw-0.6\"",
+            "65.7",
+            "1.65",
+        );
         let cfg = RtConfig::parse(&ok, Path::new("sim.toml")).expect("valid");
         let (p, c) = cfg.sim.protocol().expect("protocol set");
-        assert_eq!((p.name, c), ("TF01", osl_sim::protocol::Condition::Level(0.6)));
+        assert_eq!(
+            (p.name, c),
+            ("TF01", osl_sim::protocol::Condition::Level(0.6))
+        );
         let msg = err(with("participant = \"TF01\"", "65.7", "1.65"));
-        assert!(msg.contains("sim.condition") && msg.contains("lw-0.6"), "{msg}");
+        assert!(
+            msg.contains("sim.condition") && msg.contains("lw-0.6"),
+            "{msg}"
+        );
         let msg = err(with("condition = \"lw-0.6\"", "65.7", "1.65"));
-        assert!(msg.contains("sim.participant") && msg.contains("AB02"), "{msg}");
-        let msg = err(with("participant = \"XX\"\ncondition = \"lw-0.6\"", "65.7", "1.65"));
-        assert!(msg.contains("sim.participant") && msg.contains("TF01"), "{msg}");
-        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-2\"", "65.7", "1.65"));
-        assert!(msg.contains("sim.condition") && msg.contains("ra-9.2"), "{msg}");
-        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "82.0", "1.65"));
-        assert!(msg.contains("user.body_mass_kg") && msg.contains("65.7"), "{msg}");
-        let msg = err(with("participant = \"TF01\"\ncondition = \"lw-0.6\"", "65.7", "1.75"));
-        assert!(msg.contains("user.height_m") && msg.contains("1.65"), "{msg}");
+        assert!(
+            msg.contains("sim.participant") && msg.contains("AB02"),
+            "{msg}"
+        );
+        let msg = err(with(
+            "participant = \"XX\"\ncondition = \"lw-0.6\"",
+            "65.7",
+            "1.65",
+        ));
+        assert!(
+            msg.contains("sim.participant") && msg.contains("TF01"),
+            "{msg}"
+        );
+        let msg = err(with(
+            "participant = \"TF01\"\ncondition = \"lw-2\"",
+            "65.7",
+            "1.65",
+        ));
+        assert!(
+            msg.contains("sim.condition") && msg.contains("ra-9.2"),
+            "{msg}"
+        );
+        let msg = err(with(
+            "participant = \"TF01\"\ncondition = \"lw-0.6\"",
+            "82.0",
+            "1.65",
+        ));
+        assert!(
+            msg.contains("user.body_mass_kg") && msg.contains("65.7"),
+            "{msg}"
+        );
+        let msg = err(with(
+            "participant = \"TF01\"\ncondition = \"lw-0.6\"",
+            "65.7",
+            "1.75",
+        ));
+        assert!(
+            msg.contains("user.height_m") && msg.contains("1.65"),
+            "{msg}"
+        );
         let plain = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
         assert!(plain.sim.protocol().is_none());
     }

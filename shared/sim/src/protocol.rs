@@ -247,7 +247,10 @@ mod tests {
         assert_eq!(c[3].fitting, Fitting::Transfemoral);
         assert!((c[3].subject.mass_kg - 65.7).abs() < 1e-4);
         assert!(c[1].subject.loading_speed_slope_per_mps < 0.0);
-        assert!(c.iter().all(|p| p.atypical == (p.subject.loading_speed_slope_per_mps != 0.0)));
+        assert!(
+            c.iter()
+                .all(|p| p.atypical == (p.subject.loading_speed_slope_per_mps != 0.0))
+        );
     }
 
     #[test]

@@ -109,9 +109,8 @@ where
                 .draw_series(LineSeries::new(pts.clone(), c.stroke_width(2)))
                 .map_err(|e| anyhow::anyhow!("{e}"))?,
         };
-        anno.label(s.name.clone()).legend(move |(x, y)| {
-            PathElement::new([(x, y), (x + 18, y)], c.stroke_width(3))
-        });
+        anno.label(s.name.clone())
+            .legend(move |(x, y)| PathElement::new([(x, y), (x + 18, y)], c.stroke_width(3)));
     }
     chart
         .configure_series_labels()
@@ -146,8 +145,7 @@ pub fn grid_png(
     cols: usize,
     panels: &[(String, &str, &str, Vec<Series>)],
 ) -> anyhow::Result<()> {
-    let root =
-        BitMapBackend::new(path, (560 * cols as u32, 380 * rows as u32)).into_drawing_area();
+    let root = BitMapBackend::new(path, (560 * cols as u32, 380 * rows as u32)).into_drawing_area();
     root.fill(&WHITE)?;
     for (area, (title, x, y, series)) in root.split_evenly((rows, cols)).iter().zip(panels) {
         draw_xy(area, title, x, y, series)?;
@@ -158,7 +156,12 @@ pub fn grid_png(
 }
 
 /// A bar chart of signed values with their labels (`bars` in display order).
-pub fn bars_png(path: &Path, title: &str, y_desc: &str, bars: &[(String, f64)]) -> anyhow::Result<()> {
+pub fn bars_png(
+    path: &Path,
+    title: &str,
+    y_desc: &str,
+    bars: &[(String, f64)],
+) -> anyhow::Result<()> {
     let root = BitMapBackend::new(path, (900, 560)).into_drawing_area();
     root.fill(&WHITE)?;
     let lo = bars.iter().map(|b| b.1).fold(0.0, f64::min);
@@ -195,13 +198,17 @@ pub fn bars_png(path: &Path, title: &str, y_desc: &str, bars: &[(String, f64)]) 
     Ok(())
 }
 
-/// Means with error bars for groups within panels: `panels` of (title, [(label, mean, lo, hi)]).
+/// One bar with its interval: (label, mean, lower, upper).
+pub type MeanBar = (String, f64, f64, f64);
+
+/// Means with error bars for groups within panels: `panels` of (title, bars).
 pub fn means_png(
     path: &Path,
     y_desc: &str,
-    panels: &[(String, Vec<(String, f64, f64, f64)>)],
+    panels: &[(String, Vec<MeanBar>)],
 ) -> anyhow::Result<()> {
-    let root = BitMapBackend::new(path, (420 * panels.len().max(1) as u32, 520)).into_drawing_area();
+    let root =
+        BitMapBackend::new(path, (420 * panels.len().max(1) as u32, 520)).into_drawing_area();
     root.fill(&WHITE)?;
     let lo = panels
         .iter()
@@ -214,7 +221,11 @@ pub fn means_png(
         .fold(f64::MIN, f64::max)
         .max(0.0);
     let pad = ((hi - lo) * 0.1).max(1e-3);
-    for (area, (title, groups)) in root.split_evenly((1, panels.len().max(1))).iter().zip(panels) {
+    for (area, (title, groups)) in root
+        .split_evenly((1, panels.len().max(1)))
+        .iter()
+        .zip(panels)
+    {
         let n = groups.len().max(1);
         let labels: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
         let mut chart = ChartBuilder::on(area)

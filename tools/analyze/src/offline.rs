@@ -120,7 +120,13 @@ pub fn run(
         seconds,
         keep_frames: false,
     };
-    run_on(cfg, config_file, SimBackend::from_config(cfg), opts, progress)
+    run_on(
+        cfg,
+        config_file,
+        SimBackend::from_config(cfg),
+        opts,
+        progress,
+    )
 }
 
 /// What [`run_on`] runs and keeps.

@@ -124,6 +124,8 @@ pub struct Results {
     pub falls: BTreeMap<String, BTreeMap<String, u32>>,
     /// Completed strides per cohort and mode.
     pub strides: BTreeMap<String, BTreeMap<String, usize>>,
+    /// Falls per cohort and condition (conditions without a fall left out).
+    pub falls_by_condition: BTreeMap<String, BTreeMap<String, u32>>,
 }
 
 /// One observation for a model: outcome, predictor or group, subject.
@@ -158,10 +160,12 @@ fn strides_of<'a>(
     keep: &'a dyn Fn(&Trial) -> bool,
     mode: Mode,
 ) -> impl Iterator<Item = (&'a Trial, &'a StrideMetrics)> + 'a {
-    trials
-        .iter()
-        .filter(move |t| keep(t))
-        .flat_map(move |t| t.strides.iter().filter(move |s| s.mode == mode).map(move |s| (t, s)))
+    trials.iter().filter(move |t| keep(t)).flat_map(move |t| {
+        t.strides
+            .iter()
+            .filter(move |s| s.mode == mode)
+            .map(move |s| (t, s))
+    })
 }
 
 fn slope_obs(
@@ -200,7 +204,11 @@ fn contrast_obs(
     o
 }
 
-fn note_err(notes: &mut Vec<String>, what: &str, r: Result<Effect, osl_stats::StatsError>) -> Option<Fit> {
+fn note_err(
+    notes: &mut Vec<String>,
+    what: &str,
+    r: Result<Effect, osl_stats::StatsError>,
+) -> Option<Fit> {
     match r {
         Ok(e) => Some(e.into()),
         Err(e) => {
@@ -240,7 +248,11 @@ fn slopes(
         return r;
     }
     r.deployed = note_err(&mut r.notes, "deployed", fit(deployed, &all));
-    r.deployed_excl_atypical = note_err(&mut r.notes, "deployed_excl_atypical", fit(deployed, &typical));
+    r.deployed_excl_atypical = note_err(
+        &mut r.notes,
+        "deployed_excl_atypical",
+        fit(deployed, &typical),
+    );
     r
 }
 
@@ -259,7 +271,11 @@ fn contrasts(
     };
     r.training = note_err(&mut r.notes, "training", fit(training, &all));
     r.deployed = note_err(&mut r.notes, "deployed", fit(deployed, &all));
-    r.deployed_excl_atypical = note_err(&mut r.notes, "deployed_excl_atypical", fit(deployed, &typical));
+    r.deployed_excl_atypical = note_err(
+        &mut r.notes,
+        "deployed_excl_atypical",
+        fit(deployed, &typical),
+    );
     r
 }
 
@@ -273,7 +289,8 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
         let mut strides = BTreeMap::new();
         for t in trials {
             for m in Mode::WALKING {
-                *falls.entry(m.abbrev().to_string()).or_insert(0) += t.run.stats.falls_per_mode[m as usize];
+                *falls.entry(m.abbrev().to_string()).or_insert(0) +=
+                    t.run.stats.falls_per_mode[m as usize];
                 *strides.entry(m.abbrev().to_string()).or_insert(0) +=
                     t.strides.iter().filter(|s| s.mode == m).count();
             }
@@ -282,6 +299,13 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
     };
     let (tf, ts) = count(training);
     let (df, ds) = count(deployed);
+    let by_condition = |trials: &[Trial]| {
+        let mut m: BTreeMap<String, u32> = BTreeMap::new();
+        for t in trials.iter().filter(|t| t.run.stats.falls > 0) {
+            *m.entry(t.condition.name()).or_insert(0) += t.run.stats.falls;
+        }
+        m
+    };
     Results {
         schema: "osl-paper/1",
         lw_speed_slope: slopes(training, deployed, Mode::LevelWalk, ankle, false, true),
@@ -294,6 +318,10 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
         my_replay_bit_identical: false,
         falls: BTreeMap::from([("training".into(), tf), ("deployed".into(), df)]),
         strides: BTreeMap::from([("training".into(), ts), ("deployed".into(), ds)]),
+        falls_by_condition: BTreeMap::from([
+            ("training".into(), by_condition(training)),
+            ("deployed".into(), by_condition(deployed)),
+        ]),
     }
 }
 
@@ -303,8 +331,13 @@ pub fn stance_model(cfg: &RtConfig, config_file: &Path) -> anyhow::Result<Model>
     let m = &cfg.models;
     let onnx = ModelsCfg::resolve(config_file, &m.stance_onnx);
     let card = ModelsCfg::resolve(config_file, &m.stance_card);
-    Model::load(&onnx, &card, &Requirements::paper(Role::Stance), ExecMode::Streaming)
-        .with_context(|| format!("stance model {}", onnx.display()))
+    Model::load(
+        &onnx,
+        &card,
+        &Requirements::paper(Role::Stance),
+        ExecMode::Streaming,
+    )
+    .with_context(|| format!("stance model {}", onnx.display()))
 }
 
 /// Replays a deployed LW trial's frames through the stance model, once as recorded and once
@@ -379,7 +412,11 @@ pub fn standing_baseline(deployed: &[Trial]) -> anyhow::Result<[f32; N_CHANNELS]
     let k = per_subject.len() as f64;
     let mut out = [0f32; N_CHANNELS];
     for (c, o) in out.iter_mut().enumerate() {
-        *o = (per_subject.values().map(|(s, n)| s[c] / *n as f64).sum::<f64>() / k) as f32;
+        *o = (per_subject
+            .values()
+            .map(|(s, n)| s[c] / *n as f64)
+            .sum::<f64>()
+            / k) as f32;
     }
     Ok(out)
 }
@@ -403,8 +440,8 @@ pub fn attribution(
         .with_context(|| format!("weights of {}", onnx_path.display()))?;
     let net = osl_ml::tcn::Tcn::from_weights(&weights, &Default::default())?;
     let rf = card.receptive_field;
-    let (mean, std) = (&card.input.mean, &card.input.std);
-    let z = |c: usize, v: f32| (v - mean[c]) / std[c];
+    let (mu, std) = (&card.input.mean, &card.input.std);
+    let z = |c: usize, v: f32| (v - mu[c]) / std[c];
     let base_raw = standing_baseline(deployed)?;
     let baseline: Vec<Vec<f32>> = (0..N_CHANNELS)
         .map(|c| vec![z(c, base_raw[c]); rf])
@@ -423,13 +460,23 @@ pub fn attribution(
             .iter()
             .filter(|s| s.mode == Mode::LevelWalk && s.peak_pred_tick + 1 >= rf)
             .collect();
-        anyhow::ensure!(!picks.is_empty(), "{} {}: no level strides", t.walker.name, t.condition.name());
+        anyhow::ensure!(
+            !picks.is_empty(),
+            "{} {}: no level strides",
+            t.walker.name,
+            t.condition.name()
+        );
         let step = (picks.len() / IG_STRIDES_PER_TRIAL).max(1);
         let (mut sums, mut rise, mut n) = (vec![0f64; N_CHANNELS], 0f64, 0usize);
         for s in picks.iter().step_by(step).take(IG_STRIDES_PER_TRIAL) {
             let end = s.peak_pred_tick;
             let x: Vec<Vec<f32>> = (0..N_CHANNELS)
-                .map(|c| t.run.frames[end + 1 - rf..=end].iter().map(|f| z(c, f[c])).collect())
+                .map(|c| {
+                    t.run.frames[end + 1 - rf..=end]
+                        .iter()
+                        .map(|f| z(c, f[c]))
+                        .collect()
+                })
                 .collect();
             let r = osl_ml::ig::integrated_gradients(&net, &x, &baseline, 1, IG_STEPS)?;
             let recorded = t.run.ticks[end].predicted_tau_nm_per_kg[1];
@@ -485,7 +532,9 @@ pub fn ablation(
     let mut rows = Vec::new();
     let mut identical = true;
     for t in deployed {
-        let Condition::Level(v) = t.condition else { continue };
+        let Condition::Level(v) = t.condition else {
+            continue;
+        };
         let (peaks, same) = my_ablation(&mut model, t)?;
         identical &= same;
         let real: Vec<f64> = peaks.iter().map(|p| f64::from(p.0)).collect();
@@ -502,6 +551,9 @@ pub fn zeroing_drop(rows: &[AblationRow]) -> f64 {
     1.0 - mean(&zero) / mean(&real)
 }
 
+/// x–y points of a figure.
+pub type Points = Vec<(f64, f64)>;
+
 /// Mean of `y` over the strides of `mode` for each (subject, condition key), then the mean over
 /// subjects per key: (per-subject points, cohort mean line).
 pub fn by_condition(
@@ -509,7 +561,7 @@ pub fn by_condition(
     mode: Mode,
     key: fn(&Condition) -> Option<f32>,
     y: fn(&StrideMetrics) -> f32,
-) -> (BTreeMap<u32, Vec<(f64, f64)>>, Vec<(f64, f64)>) {
+) -> (BTreeMap<u32, Points>, Points) {
     let mut subj: BTreeMap<u32, Vec<(f64, f64)>> = BTreeMap::new();
     let mut per_key: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
     for t in trials {
@@ -525,8 +577,13 @@ pub fn by_condition(
             continue;
         }
         let m = mean(&v);
-        subj.entry(t.walker.index).or_default().push((f64::from(x), m));
-        per_key.entry((x * 100.0).round() as i64).or_default().push(m);
+        subj.entry(t.walker.index)
+            .or_default()
+            .push((f64::from(x), m));
+        per_key
+            .entry((x * 100.0).round() as i64)
+            .or_default()
+            .push(m);
     }
     let line = per_key
         .into_iter()
@@ -560,7 +617,9 @@ fn subject_mean_ci(
     let mut subj: BTreeMap<u32, Vec<f64>> = BTreeMap::new();
     for t in trials.iter().filter(|t| keep(t)) {
         for s in t.strides.iter().filter(|s| s.mode == mode) {
-            subj.entry(t.walker.index).or_default().push(f64::from(y(s)));
+            subj.entry(t.walker.index)
+                .or_default()
+                .push(f64::from(y(s)));
         }
     }
     let means: Vec<f64> = subj.values().map(|v| mean(v)).collect();
@@ -628,9 +687,13 @@ pub fn figures(
     let by_speed = |f: fn(&AblationRow) -> f64| -> Vec<(f64, f64)> {
         let mut m: BTreeMap<i64, Vec<f64>> = BTreeMap::new();
         for r in ablation_rows {
-            m.entry((r.1 * 100.0).round() as i64).or_default().push(f(r));
+            m.entry((r.1 * 100.0).round() as i64)
+                .or_default()
+                .push(f(r));
         }
-        m.into_iter().map(|(k, v)| (k as f64 / 100.0, mean(&v))).collect()
+        m.into_iter()
+            .map(|(k, v)| (k as f64 / 100.0, mean(&v)))
+            .collect()
     };
     crate::figures::xy_png(
         &out.join("my_zeroed.png"),
@@ -663,7 +726,10 @@ pub fn figures(
     let group = |trials: &[Trial]| {
         let (a, al, ah) = subject_mean_ci(trials, &lw, Mode::LevelWalk, knee);
         let (b, bl, bh) = subject_mean_ci(trials, &rd, Mode::RampDescent, knee);
-        vec![("LW 0.4".to_string(), a, al, ah), ("RD".to_string(), b, bl, bh)]
+        vec![
+            ("LW 0.4".to_string(), a, al, ah),
+            ("RD".to_string(), b, bl, bh),
+        ]
     };
     crate::figures::means_png(
         &out.join("rd_lw_knee.png"),
@@ -675,8 +741,7 @@ pub fn figures(
     )?;
     // IG top 10.
     if let Some(ig) = ig {
-        let bars: Vec<(String, f64)> =
-            ig.top10.iter().map(|c| (c.channel.clone(), c.ig)).collect();
+        let bars: Vec<(String, f64)> = ig.top10.iter().map(|c| (c.channel.clone(), c.ig)).collect();
         crate::figures::bars_png(
             &out.join("ig_top10.png"),
             "Integrated gradients: predicted peak ankle torque, LW (top 10 channels)",
@@ -719,16 +784,20 @@ fn stairs_png(
                 continue;
             };
             let pct = |v: &[f32; POINTS]| -> Vec<(f64, f64)> {
-                v.iter().enumerate().map(|(k, y)| (k as f64, f64::from(*y))).collect()
+                v.iter()
+                    .enumerate()
+                    .map(|(k, y)| (k as f64, f64::from(*y)))
+                    .collect()
             };
-            for (quantity, unit, pick) in [
-                ("angle", "deg", 0usize),
-                ("torque", "Nm/kg", 1usize),
-            ] {
+            for (quantity, unit, pick) in [("angle", "deg", 0usize), ("torque", "Nm/kg", 1usize)] {
                 let mut s = Vec::new();
                 for (j, joint) in ["knee", "ankle"].iter().enumerate() {
                     let of = |mm: &crate::strides::ModeMean| {
-                        if pick == 0 { pct(&mm.angles_deg[j]) } else { pct(&mm.tau_nm_per_kg[j]) }
+                        if pick == 0 {
+                            pct(&mm.angles_deg[j])
+                        } else {
+                            pct(&mm.tau_nm_per_kg[j])
+                        }
                     };
                     s.push(Series {
                         name: format!("{joint} ({} strides)", m.n),
@@ -746,7 +815,12 @@ fn stairs_png(
                     }
                 }
                 panels.push((
-                    format!("{} {}: {} {quantity}", names[&tf], t.condition.name(), mode.abbrev()),
+                    format!(
+                        "{} {}: {} {quantity}",
+                        names[&tf],
+                        t.condition.name(),
+                        mode.abbrev()
+                    ),
                     "% stride",
                     unit,
                     s,
@@ -829,7 +903,7 @@ fn side_table(
     paper_significant: [bool; 3],
 ) -> String {
     let mut s = format!(
-        "**{title}** ({unit})\n\n| data | estimate | 95 % CI | df | p | subjects | paper: estimate | 95 % CI | df | p | agreement |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
+        "**{title}** ({unit})\n\n| data | estimate | 95 % CI | df | p | subjects | paper: estimate | 95 % CI | df | p | sign and p < 0.05 as the paper? |\n|---|---|---|---|---|---|---|---|---|---|---|\n"
     );
     for (i, (label, f)) in [
         ("training", r.training.as_ref()),
@@ -943,8 +1017,10 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
         let m = ["LW", "RA", "RD", "SA", "SD"];
         s += &format!(
             "| {cohort} | {} | {} |\n",
-            m.map(|k| st.get(k).copied().unwrap_or(0).to_string()).join(" | "),
-            m.map(|k| fa.get(k).copied().unwrap_or(0).to_string()).join(" | ")
+            m.map(|k| st.get(k).copied().unwrap_or(0).to_string())
+                .join(" | "),
+            m.map(|k| fa.get(k).copied().unwrap_or(0).to_string())
+                .join(" | ")
         );
     }
     s += "\n## Level walking: peak ankle torque scales with speed\n\n";
@@ -999,7 +1075,11 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
              (paper: 76 %). The replay with M_y intact reproduces the loop's predictions bit \
              for bit: {}.\n\n![M_y vs speed](my_speed.png)\n![real vs M_y zeroed](my_zeroed.png)\n\n",
             d * 100.0,
-            if r.my_replay_bit_identical { "yes" } else { "**no**" }
+            if r.my_replay_bit_identical {
+                "yes"
+            } else {
+                "**no**"
+            }
         );
     }
     s += "## Ramps\n\n";
@@ -1008,7 +1088,11 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
         "deg",
         &r.ra_minus_lw_preflex,
         2,
-        [&NONE, &published("5.03", "[1.25, 8.81]", "5.0", "0.019"), &NONE],
+        [
+            &NONE,
+            &published("5.03", "[1.25, 8.81]", "5.0", "0.019"),
+            &NONE,
+        ],
         true,
         [true, true, true],
     );
@@ -1109,7 +1193,12 @@ pub fn realtime_run(
     }
     let s = &participant.subject;
     set(&mut doc, "system", "policy", "tcn".into());
-    set(&mut doc, "user", "body_mass_kg", f64::from(s.mass_kg).into());
+    set(
+        &mut doc,
+        "user",
+        "body_mass_kg",
+        f64::from(s.mass_kg).into(),
+    );
     set(&mut doc, "user", "height_m", f64::from(s.height_m).into());
     set(&mut doc, "sim", "participant", participant.name.into());
     set(&mut doc, "sim", "condition", condition.name().into());
@@ -1121,7 +1210,11 @@ pub fn realtime_run(
         .parent()
         .context("executable directory")?
         .join("osl-supervisor");
-    anyhow::ensure!(sup.exists(), "{} not found (build the workspace first)", sup.display());
+    anyhow::ensure!(
+        sup.exists(),
+        "{} not found (build the workspace first)",
+        sup.display()
+    );
     let summary = work.join("rt-check.json");
     let prefix = format!("paper{}", std::process::id());
     let status = std::process::Command::new(&sup)
@@ -1136,6 +1229,7 @@ pub fn realtime_run(
         .arg("--summary-json")
         .arg(&summary)
         .stdout(std::process::Stdio::null())
+        .stderr(std::fs::File::create(work.join("rt-check.log"))?)
         .status()
         .with_context(|| format!("running {}", sup.display()))?;
     let text = std::fs::read_to_string(&summary)
@@ -1220,7 +1314,14 @@ pub fn run_paper(
         progress("integrated gradients", d, n)
     })?;
     results.ig = Some(ig);
-    figures(o.out, &training, &deployed, &names, &rows, results.ig.as_ref())?;
+    figures(
+        o.out,
+        &training,
+        &deployed,
+        &names,
+        &rows,
+        results.ig.as_ref(),
+    )?;
     let rt_check = if o.realtime_check {
         let p = &cohort[3];
         let c = Condition::Level(0.6);
@@ -1235,7 +1336,12 @@ pub fn run_paper(
             .context("the in-process trial of the real-time check")?;
         let offline_strides = Mode::WALKING
             .iter()
-            .map(|m| (m.abbrev().to_string(), u64::from(off.run.stats.strides[*m as usize])))
+            .map(|m| {
+                (
+                    m.abbrev().to_string(),
+                    u64::from(off.run.stats.strides[*m as usize]),
+                )
+            })
             .collect();
         let realtime_strides = j["strides"]
             .as_object()
@@ -1250,7 +1356,10 @@ pub fn run_paper(
             condition: c.name(),
             offline_strides,
             realtime_strides,
-            falls: [u64::from(off.run.stats.falls), j["falls"].as_u64().unwrap_or(0)],
+            falls: [
+                u64::from(off.run.stats.falls),
+                j["falls"].as_u64().unwrap_or(0),
+            ],
             deadline_misses: j["deadline_misses"].as_u64().unwrap_or(0),
             safe_entries: j["safe_entries"].as_u64().unwrap_or(0),
         })
@@ -1307,7 +1416,10 @@ pub fn discussion(r: &Results) -> String {
             fit_short(Some(d), 2),
             lw.deployed_excl_atypical
                 .as_ref()
-                .map_or(String::new(), |e| format!("; without AB02 {}", fit_short(Some(e), 2)))
+                .map_or(String::new(), |e| format!(
+                    "; without AB02 {}",
+                    fit_short(Some(e), 2)
+                ))
         );
         s += if d.beta > 0.0 && d.p < 0.05 {
             "The deployed controller reproduces a positive, significant speed scaling"
@@ -1374,16 +1486,23 @@ pub fn discussion(r: &Results) -> String {
         fit_short(r.rd_grade_slope.training.as_ref(), 3)
     );
     let dep_falls: u32 = r.falls.get("deployed").map_or(0, |m| m.values().sum());
+    let list = |cohort: &str| {
+        r.falls_by_condition.get(cohort).map_or(String::new(), |m| {
+            m.iter()
+                .map(|(k, v)| format!("`{k}` {v}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        })
+    };
     s += &format!(
-        "* **Falls.** The deployed TCN fell {dep_falls} times over the protocol ({}); the \
-         paper reports none. Falls are simulator events (knee flexion 25° past the user's \
-         expectation under load), and strides with a fall are not in any statistic.\n\n",
-        r.falls.get("deployed").map_or(String::new(), |m| m
-            .iter()
-            .filter(|(_, v)| **v > 0)
-            .map(|(k, v)| format!("{k} {v}"))
-            .collect::<Vec<_>>()
-            .join(", "))
+        "* **Falls.** The deployed TCN fell {dep_falls} times over the protocol (by condition, \
+         all participants: {}); the paper reports none. The demonstrator fell too ({}). Falls \
+         are simulator events (knee flexion 25° past the user's expectation under load), and \
+         strides with a fall are in no statistic, so a condition where nearly every stride \
+         falls has no strides to fit: where a table above says *not fitted* for lack of \
+         subjects, that is the reason.\n\n",
+        list("deployed"),
+        list("training")
     );
     s += "What this can and cannot show. The simulated user's gait (thigh motion, ground \
           reaction, the joint moments that hold the expected posture) is prescribed by templates \

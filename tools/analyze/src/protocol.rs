@@ -338,7 +338,11 @@ mod tests {
             assert_eq!((s.stance_len, s.len), (60, 100));
             assert!((s.peak_ankle_nm_per_kg - 1.2).abs() < 1e-6);
             assert!((s.peak_knee_resist_nm_per_kg - 0.5).abs() < 1e-6);
-            assert!((s.preflexion_deg - 15.0).abs() < 1e-4, "{}", s.preflexion_deg);
+            assert!(
+                (s.preflexion_deg - 15.0).abs() < 1e-4,
+                "{}",
+                s.preflexion_deg
+            );
             assert!((s.peak_my_nm_per_kg - 0.8).abs() < 1e-6);
             assert!((s.peak_pred_ankle_nm_per_kg - 1.1).abs() < 1e-6);
             assert_eq!(s.peak_pred_tick, s.start + 48);

@@ -116,6 +116,8 @@ mod tests {
                 swing_10ms_rad: [f32::NAN; 2],
                 swing_100ms_rad: [f32::NAN; 2],
             },
+            predicted_tau_nm_per_kg: [f32::NAN; 2],
+            falls: 0,
         }
     }
 

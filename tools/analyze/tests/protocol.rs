@@ -18,14 +18,22 @@ fn a_configured_protocol_condition_walks_the_in_process_trial() {
     let tf01 = cohort()[3];
     let cond = Condition::Level(0.6);
     let walker = protocol::Walker::from((4, &tf01));
-    let trial = protocol::walk(&cfg, &path, &walker, cond, Policy::Impedance, false).expect("walks");
+    let trial =
+        protocol::walk(&cfg, &path, &walker, cond, Policy::Impedance, false).expect("walks");
     // What hwio's sim backend builds from `[sim] participant/condition`.
     let mut c = protocol::config_for(&cfg, &tf01.subject);
     c.sim.participant = Some("TF01".into());
     c.sim.condition = Some(cond.name());
     c.validate(&path).expect("a valid protocol config");
-    let run = offline::run(&c, &path, Policy::Impedance, None, cond.duration_s(), |_| {})
-        .expect("runs");
+    let run = offline::run(
+        &c,
+        &path,
+        Policy::Impedance,
+        None,
+        cond.duration_s(),
+        |_| {},
+    )
+    .expect("runs");
     assert_eq!(run.ticks.len(), trial.run.ticks.len());
     assert!(
         run.ticks
@@ -39,7 +47,11 @@ fn a_configured_protocol_condition_walks_the_in_process_trial() {
     let lw = trial.run.stats.strides[osl_msgs::Mode::LevelWalk as usize];
     assert!((35..=60).contains(&lw), "{lw} strides");
     assert_eq!(trial.run.stats.falls, 0);
-    assert!(trial.strides.len() + 4 >= lw as usize, "{} metrics", trial.strides.len());
+    assert!(
+        trial.strides.len() + 4 >= lw as usize,
+        "{} metrics",
+        trial.strides.len()
+    );
 }
 
 #[test]
@@ -56,12 +68,19 @@ fn demonstrated_ankle_push_off_rises_with_speed_and_ramp_ascent_pre_flexes_the_k
     let ankle = |s: &protocol::StrideMetrics| s.peak_ankle_nm_per_kg;
     let pre = |s: &protocol::StrideMetrics| s.preflexion_deg;
     let (a_slow, a_fast) = (mean(&slow, ankle), mean(&fast, ankle));
-    assert!(a_slow > 0.2 && a_fast > a_slow + 0.1, "{a_slow} -> {a_fast} Nm/kg");
+    assert!(
+        a_slow > 0.2 && a_fast > a_slow + 0.1,
+        "{a_slow} -> {a_fast} Nm/kg"
+    );
     let (p_lw, p_ra) = (mean(&slow, pre), mean(&ramp, pre));
     assert!(p_ra > p_lw + 5.0, "pre-flexion LW {p_lw} vs RA {p_ra} deg");
     // Frames are kept on request, one per tick, and M_y is measured.
     assert_eq!(slow.run.frames.len(), slow.run.ticks.len());
     assert!(slow.strides.iter().all(|s| s.peak_my_nm_per_kg > 0.0));
     // The demonstrator has no stance network.
-    assert!(slow.strides.iter().all(|s| s.peak_pred_ankle_nm_per_kg.is_nan()));
+    assert!(
+        slow.strides
+            .iter()
+            .all(|s| s.peak_pred_ankle_nm_per_kg.is_nan())
+    );
 }

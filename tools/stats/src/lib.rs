@@ -319,10 +319,12 @@ fn fit_one(df: &DataFrame, formula: &str, coef: &str) -> Result<Fit, String> {
 mod tests {
     use super::*;
 
-    /// The sleepstudy data (see the integration tests for its source), parsed here too because
-    /// only the crate itself can reach the intercept row of the fitted table.
+    /// The sleepstudy data from mixeff-rs's own copy (see the integration tests), parsed here
+    /// too because only the crate itself can reach the intercept row of the fitted table.
     fn sleepstudy() -> (Vec<f64>, Vec<f64>, Vec<u32>) {
-        let text = include_str!("../tests/data/sleepstudy.csv");
+        let path = mixeff_rs::datasets::datasets_root().join("sleepstudy/data.csv");
+        let text = std::fs::read_to_string(&path)
+            .unwrap_or_else(|e| panic!("mixeff-rs's sleepstudy data at {}: {e}", path.display()));
         let (mut y, mut x, mut s) = (Vec::new(), Vec::new(), Vec::new());
         for line in text.lines().skip(1) {
             let f: Vec<&str> = line.split(',').map(|f| f.trim_matches('"')).collect();
