@@ -2,9 +2,19 @@
 
 use osl_config::RtConfig;
 use osl_msgs::{JointCommand, Mode, SensorFrame};
-use osl_sim::{SimConfig, Simulator};
+use osl_sim::{Circuit, SimConfig, Simulator, SubjectParams};
 
 use crate::Backend;
+
+/// `sc` with the configured sensor noise and actuator torque limits.
+fn with_plant(cfg: &RtConfig, mut sc: SimConfig) -> SimConfig {
+    sc.noise = cfg.sim.noise;
+    sc.torque_limit_nm = [
+        cfg.limits.knee.torque_nm as f32,
+        cfg.limits.ankle.torque_nm as f32,
+    ];
+    sc
+}
 
 /// The simulator as an hwio backend.
 pub struct SimBackend {
@@ -16,21 +26,24 @@ impl SimBackend {
     /// `[sim] participant` and `condition` are set, that protocol participant walking that
     /// condition once (the same simulator `osl-analyze paper` builds in-process).
     pub fn from_config(cfg: &RtConfig) -> Self {
-        let mut sc = match cfg.sim.protocol() {
-            Some((p, c)) => SimConfig::new(cfg.sim.seed, p.subject, c.circuit()),
+        match cfg.sim.protocol() {
+            Some((p, c)) => Self::for_subject(cfg, p.subject, c.circuit()),
             None => {
                 let mut sc = SimConfig::demo(cfg.sim.seed);
                 sc.subject.mass_kg = cfg.user.body_mass_kg as f32;
                 sc.subject.height_m = cfg.user.height_m as f32;
-                sc
+                Self::new(with_plant(cfg, sc))
             }
-        };
-        sc.noise = cfg.sim.noise;
-        sc.torque_limit_nm = [
-            cfg.limits.knee.torque_nm as f32,
-            cfg.limits.ankle.torque_nm as f32,
-        ];
-        Self::new(sc)
+        }
+    }
+
+    /// `subject` walking `circuit` with the configured seed, sensor noise and actuator torque
+    /// limits.
+    pub fn for_subject(cfg: &RtConfig, subject: SubjectParams, circuit: Circuit) -> Self {
+        Self::new(with_plant(
+            cfg,
+            SimConfig::new(cfg.sim.seed, subject, circuit),
+        ))
     }
 
     /// The simulator of `sc` as it is.

@@ -155,6 +155,17 @@ pub fn grid_png(
     Ok(())
 }
 
+/// The label of the category at axis position `x` (categories sit on the integers; the axis
+/// also asks for labels between them, which stay empty).
+fn category_label(labels: &[String], x: f64) -> String {
+    let i = x.round();
+    if (x - i).abs() < 1e-6 && i >= 0.0 {
+        labels.get(i as usize).cloned().unwrap_or_default()
+    } else {
+        String::new()
+    }
+}
+
 /// A bar chart of signed values with their labels (`bars` in display order).
 pub fn bars_png(
     path: &Path,
@@ -179,14 +190,7 @@ pub fn bars_png(
         .configure_mesh()
         .disable_x_mesh()
         .x_labels(n)
-        .x_label_formatter(&|x| {
-            let i = x.round();
-            if (x - i).abs() < 1e-6 && i >= 0.0 {
-                labels.get(i as usize).cloned().unwrap_or_default()
-            } else {
-                String::new()
-            }
-        })
+        .x_label_formatter(&|x| category_label(&labels, *x))
         .y_desc(y_desc)
         .draw()?;
     chart.draw_series(bars.iter().enumerate().map(|(i, (_, v))| {
@@ -238,14 +242,7 @@ pub fn means_png(
             .configure_mesh()
             .disable_x_mesh()
             .x_labels(n)
-            .x_label_formatter(&|x| {
-                let i = x.round();
-                if (x - i).abs() < 1e-6 && i >= 0.0 {
-                    labels.get(i as usize).cloned().unwrap_or_default()
-                } else {
-                    String::new()
-                }
-            })
+            .x_label_formatter(&|x| category_label(&labels, *x))
             .y_desc(y_desc)
             .draw()?;
         for (i, (_, m, l, h)) in groups.iter().enumerate() {

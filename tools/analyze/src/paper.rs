@@ -949,14 +949,11 @@ pub struct ReportInputs<'a> {
     pub command: String,
     /// The results.
     pub results: &'a Results,
-    /// Participants (index → name).
-    pub names: &'a BTreeMap<u32, &'static str>,
     /// Wall time of the whole command, s.
     pub wall_s: f64,
     /// Simulated seconds (deployed, training).
     pub simulated_s: (f64, f64),
-    /// The real-time check, if it ran: (condition, participant, in-process strides, real-time
-    /// strides, in-process falls, real-time falls, deadline misses).
+    /// The real-time check, if it ran.
     pub rt_check: Option<RtCheck>,
 }
 
@@ -1377,7 +1374,6 @@ pub fn run_paper(
     let md = markdown(&ReportInputs {
         command: o.command.clone(),
         results: &results,
-        names: &names,
         wall_s: t0.elapsed().as_secs_f64(),
         simulated_s: (simulated(&deployed), simulated(&training)),
         rt_check,

@@ -14,8 +14,8 @@ use std::path::Path;
 use osl_config::{Policy, RtConfig};
 use osl_hwio::sim_backend::SimBackend;
 use osl_msgs::{Mode, N_CHANNELS, ch};
+use osl_sim::SubjectParams;
 use osl_sim::protocol::{Condition, Participant};
-use osl_sim::{SimConfig, SubjectParams};
 
 use crate::offline::{self, OfflineRun, RunOptions, Tick};
 
@@ -197,19 +197,14 @@ pub fn walk(
     keep_frames: bool,
 ) -> anyhow::Result<Trial> {
     let c = config_for(cfg, &walker.subject);
-    let mut sc = SimConfig::new(cfg.sim.seed, walker.subject, condition.circuit());
-    sc.noise = cfg.sim.noise;
-    sc.torque_limit_nm = [
-        cfg.limits.knee.torque_nm as f32,
-        cfg.limits.ankle.torque_nm as f32,
-    ];
+    let backend = SimBackend::for_subject(cfg, walker.subject, condition.circuit());
     let opts = RunOptions {
         policy,
         shadow: None,
         seconds: condition.duration_s(),
         keep_frames,
     };
-    let run = offline::run_on(&c, config_file, SimBackend::new(sc), opts, |_| {})?;
+    let run = offline::run_on(&c, config_file, backend, opts, |_| {})?;
     let strides = stride_metrics(&run.ticks, &run.frames, walker.subject.mass_kg);
     Ok(Trial {
         walker: *walker,
