@@ -9,6 +9,9 @@ use std::time::Duration;
 
 use osl_logger::reader::{Completeness, Log, read_log};
 use osl_system_tests::{Proc, bin, config_with, tempdir, unique_prefix, wait_for};
+use parquet::basic::Type as PhysicalType;
+use parquet::file::reader::{FileReader, SerializedFileReader};
+use parquet::record::RowAccessor;
 
 /// One stack of this file at a time: each checks that infer answered every frame, which a
 /// machine overloaded by parallel stacks could prevent.
@@ -405,6 +408,61 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         frames.contains(",NaN"),
         "the NaN frames reach the CSV as NaN"
     );
+
+    // The Parquet export of the same file: typed columns, one row per frame, the seqs of the
+    // recording, and the NaN frames as IEEE NaN in DOUBLE columns.
+    let pq = dir.path().join("parquet");
+    let out = Proc::start(
+        &bin("osl-mcap-csv"),
+        &[
+            files[0].to_str().expect("utf-8"),
+            "--format",
+            "parquet",
+            "--out",
+            pq.to_str().expect("utf-8"),
+        ],
+    )
+    .wait_timeout(Duration::from_secs(30))
+    .expect("converter ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let file = std::fs::File::open(pq.join("sensor_frame.parquet")).expect("frames parquet");
+    let reader = SerializedFileReader::new(file).expect("a readable Parquet file");
+    let schema = reader.metadata().file_metadata().schema_descr_ptr();
+    let col = |name: &str| {
+        (0..schema.num_columns())
+            .find(|&i| schema.column(i).name() == name)
+            .unwrap_or_else(|| panic!("no column {name}"))
+    };
+    assert_eq!(
+        schema.column(col("seq")).physical_type(),
+        PhysicalType::INT64
+    );
+    assert_eq!(
+        schema.column(col("channels.knee_pos")).physical_type(),
+        PhysicalType::DOUBLE
+    );
+    let (seq_i, knee_i) = (col("seq"), col("channels.knee_pos"));
+    let (mut seqs, mut nan_rows) = (Vec::new(), 0usize);
+    for row in reader.get_row_iter(None).expect("rows") {
+        let row = row.expect("row");
+        seqs.push(row.get_long(seq_i).expect("seq") as u64);
+        if row.get_double(knee_i).expect("knee_pos").is_nan() {
+            nan_rows += 1;
+        }
+    }
+    let want: Vec<u64> = log.frames.iter().map(|f| f.msg.seq).collect();
+    assert_eq!(seqs, want, "one Parquet row per recorded frame, in order");
+    let want_nan = log
+        .frames
+        .iter()
+        .filter(|f| f.msg.channels[osl_msgs::ch::KNEE_POS].is_nan())
+        .count();
+    assert!(want_nan > 0, "no NaN knee angle recorded");
+    assert_eq!(nan_rows, want_nan, "NaN knee angles survive as NaN");
 }
 
 #[test]

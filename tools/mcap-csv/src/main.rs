@@ -1,9 +1,15 @@
-//! `osl-mcap-csv LOG.mcap [--out DIR]`: one CSV per topic of an osl-rt recording, for analysis
-//! scripts (pandas, MATLAB, R). Columns: `log_time_ns`, `publish_time_ns`, then every field of the
-//! message's JSON flattened with dots (`channels.knee_pos`, `knee.tau_ff_nm`,
-//! `swing_horizon_rad.3.0`), in the alphabetical order of the field paths. Topics:
-//! `sensor_frame`, `command`, `estimate`, `service_status`, `supervisor_state`, `cycle_trace`
-//! (hwio's per-cycle verdict and applied torque) and `fault_command` (injection requests).
+//! `osl-mcap-csv LOG.mcap [--out DIR] [--format csv|parquet]`: one CSV or Parquet file per topic
+//! of an osl-rt recording, for analysis scripts (pandas, polars, MATLAB, R). Columns:
+//! `log_time_ns`, `publish_time_ns`, then every field of the message's JSON flattened with dots
+//! (`channels.knee_pos`, `knee.tau_ff_nm`, `swing_horizon_rad.3.0`), in the alphabetical order of
+//! the field paths. Topics: `sensor_frame`, `command`, `estimate`, `service_status`,
+//! `supervisor_state`, `cycle_trace` (hwio's per-cycle verdict and applied torque) and
+//! `fault_command` (injection requests).
+//!
+//! Parquet columns are typed from the values of the whole topic: INT64 where every value is an
+//! integer, DOUBLE where every value is a number or one of the recorder's non-finite markers
+//! ("NaN", "Infinity", "-Infinity", read back as the IEEE values), BOOLEAN, else UTF-8 strings;
+//! every column is REQUIRED, one row group per file, Snappy pages.
 //!
 //! A file cut short (a killed logger) is converted up to its last complete chunk, with a warning
 //! naming the byte offset; `--strict` refuses it instead.
@@ -16,6 +22,8 @@ use osl_logger::reader::{Completeness, Logged, read_log};
 use osl_logger::record::{CommandRec, FaultRec, FrameRec, StatusRec, SupervisorRec, TraceRec};
 use osl_msgs::{CycleTrace, FaultCommand};
 use serde_json::Value;
+
+mod parquet_out;
 
 /// Command line.
 #[derive(Debug, Parser)]
@@ -32,9 +40,30 @@ struct Cli {
     /// Refuse a file that is cut short or damaged instead of converting its readable part.
     #[arg(long)]
     strict: bool,
+    /// Output format.
+    #[arg(long, value_enum, default_value_t = Format::Csv)]
+    format: Format,
 }
 
-fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, String)>) {
+/// Output file format.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
+enum Format {
+    /// One CSV file per topic.
+    Csv,
+    /// One Parquet file per topic.
+    Parquet,
+}
+
+impl Format {
+    fn ext(self) -> &'static str {
+        match self {
+            Format::Csv => "csv",
+            Format::Parquet => "parquet",
+        }
+    }
+}
+
+fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, Value)>) {
     let key = |k: &str| {
         if prefix.is_empty() {
             k.to_string()
@@ -48,47 +77,90 @@ fn flatten(prefix: &str, v: &Value, out: &mut Vec<(String, String)>) {
             .iter()
             .enumerate()
             .for_each(|(i, v)| flatten(&key(&i.to_string()), v, out)),
-        Value::String(s) => out.push((prefix.to_string(), s.clone())),
-        other => out.push((prefix.to_string(), other.to_string())),
+        leaf => out.push((prefix.to_string(), leaf.clone())),
     }
 }
 
-/// Writes `rows` (already JSON) to `path`; returns the number of rows. When there are none and
-/// a `blank` message is given, the header is taken from it, so a topic that is usually empty (fault
-/// requests) still gives a file that `pd.read_csv` reads.
-fn write_csv<T>(
-    path: &Path,
+/// A leaf as a CSV cell: strings without their quotes.
+fn cell(v: Value) -> String {
+    match v {
+        Value::String(s) => s,
+        other => other.to_string(),
+    }
+}
+
+/// A topic flattened: the header (`log_time_ns`, `publish_time_ns`, then the message's fields),
+/// the rows, and for an empty topic with a blank message, that message as the row that types
+/// the columns.
+struct Table {
+    header: Vec<String>,
+    rows: Vec<Vec<Value>>,
+    template: Option<Vec<Value>>,
+}
+
+/// Flattens a topic. An empty topic takes its header (and column types) from `blank` when given.
+fn table<T>(
     rows: &[Logged<T>],
     to_json: impl Fn(&T) -> Value,
     blank: Option<T>,
-) -> anyhow::Result<usize> {
-    let mut w =
-        csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
+) -> anyhow::Result<Table> {
+    let times = |a: u64, b: u64| vec![Value::from(a), Value::from(b)];
     let mut header: Option<Vec<String>> = None;
+    let mut template = None;
     if rows.is_empty()
         && let Some(b) = &blank
     {
         let mut cells = Vec::new();
         flatten("", &to_json(b), &mut cells);
         let mut h = vec!["log_time_ns".to_string(), "publish_time_ns".to_string()];
-        h.extend(cells.into_iter().map(|(k, _)| k));
-        w.write_record(&h)?;
+        let mut t = times(0, 0);
+        for (k, v) in cells {
+            h.push(k);
+            t.push(v);
+        }
+        header = Some(h);
+        template = Some(t);
     }
-    for r in rows {
+    let mut out = Vec::with_capacity(rows.len());
+    for (i, r) in rows.iter().enumerate() {
         let mut cells = Vec::new();
         flatten("", &to_json(&r.msg), &mut cells);
-        if header.is_none() {
+        let h = header.get_or_insert_with(|| {
             let mut h = vec!["log_time_ns".to_string(), "publish_time_ns".to_string()];
             h.extend(cells.iter().map(|(k, _)| k.clone()));
-            w.write_record(&h)?;
-            header = Some(h);
-        }
-        let mut rec = vec![r.log_time.to_string(), r.publish_time.to_string()];
-        rec.extend(cells.into_iter().map(|(_, v)| v));
-        w.write_record(&rec)?;
+            h
+        });
+        // Every message of a topic has the same fixed-size fields; anything else would shift
+        // columns silently.
+        anyhow::ensure!(
+            cells.len() + 2 == h.len() && cells.iter().zip(&h[2..]).all(|((k, _), n)| k == n),
+            "message {i} has other fields than the first"
+        );
+        let mut row = times(r.log_time, r.publish_time);
+        row.extend(cells.into_iter().map(|(_, v)| v));
+        out.push(row);
+    }
+    Ok(Table {
+        header: header.unwrap_or_default(),
+        rows: out,
+        template,
+    })
+}
+
+/// Writes a topic to `path` as CSV; returns the number of rows. A topic without rows and
+/// without a `blank` message gives an empty file.
+fn write_csv(path: &Path, header: &[String], rows: Vec<Vec<Value>>) -> anyhow::Result<usize> {
+    let mut w =
+        csv::Writer::from_path(path).with_context(|| format!("creating {}", path.display()))?;
+    if !header.is_empty() {
+        w.write_record(header)?;
+    }
+    let n = rows.len();
+    for r in rows {
+        w.write_record(r.into_iter().map(cell))?;
     }
     w.flush()?;
-    Ok(rows.len())
+    Ok(n)
 }
 
 fn main() -> std::process::ExitCode {
@@ -114,76 +186,71 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
     let out = cli
         .out
         .clone()
-        .unwrap_or_else(|| cli.log.with_extension("csv.d"));
+        .unwrap_or_else(|| cli.log.with_extension(format!("{}.d", cli.format.ext())));
     std::fs::create_dir_all(&out).with_context(|| format!("creating {}", out.display()))?;
     let j = |v: Result<Value, serde_json::Error>| v.expect("plain records serialize");
-    let n = [
+    let tables = [
         (
-            "sensor_frame.csv",
-            write_csv(
-                &out.join("sensor_frame.csv"),
+            "sensor_frame",
+            table(
                 &log.frames,
                 |m| j(serde_json::to_value(FrameRec::from(m))),
                 None,
             )?,
         ),
         (
-            "command.csv",
-            write_csv(
-                &out.join("command.csv"),
+            "command",
+            table(
                 &log.commands,
                 |m| j(serde_json::to_value(CommandRec::from(m))),
                 None,
             )?,
         ),
         (
-            "estimate.csv",
-            write_csv(
-                &out.join("estimate.csv"),
-                &log.estimates,
-                |m| j(serde_json::to_value(m)),
-                None,
-            )?,
+            "estimate",
+            table(&log.estimates, |m| j(serde_json::to_value(m)), None)?,
         ),
         (
-            "service_status.csv",
-            write_csv(
-                &out.join("service_status.csv"),
+            "service_status",
+            table(
                 &log.statuses,
                 |m| j(serde_json::to_value(StatusRec::from(m))),
                 None,
             )?,
         ),
         (
-            "supervisor_state.csv",
-            write_csv(
-                &out.join("supervisor_state.csv"),
+            "supervisor_state",
+            table(
                 &log.supervisor,
                 |m| j(serde_json::to_value(SupervisorRec::from(m))),
                 None,
             )?,
         ),
         (
-            "cycle_trace.csv",
-            write_csv(
-                &out.join("cycle_trace.csv"),
+            "cycle_trace",
+            table(
                 &log.traces,
                 |m| j(serde_json::to_value(TraceRec::from(m))),
                 Some(CycleTrace::default()),
             )?,
         ),
         (
-            "fault_command.csv",
-            write_csv(
-                &out.join("fault_command.csv"),
+            "fault_command",
+            table(
                 &log.faults,
                 |m| j(serde_json::to_value(FaultRec::from(m))),
                 Some(FaultCommand::default()),
             )?,
         ),
     ];
-    for (f, rows) in n {
-        println!("{}: {rows} rows", out.join(f).display());
+    for (topic, t) in tables {
+        let path = out.join(format!("{topic}.{}", cli.format.ext()));
+        let n = match cli.format {
+            Format::Csv => write_csv(&path, &t.header, t.rows),
+            Format::Parquet => parquet_out::write(&path, &t.header, t.rows, t.template),
+        }
+        .with_context(|| format!("topic {topic}"))?;
+        println!("{}: {n} rows", path.display());
     }
     Ok(())
 }
