@@ -5,7 +5,7 @@
 
 pub mod compare;
 pub mod figures;
-pub mod offline;
+pub use osl_loop as offline;
 pub mod paper;
 pub mod protocol;
 pub mod strides;

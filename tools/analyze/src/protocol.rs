@@ -178,13 +178,7 @@ pub struct Trial {
     pub strides: Vec<StrideMetrics>,
 }
 
-/// `cfg` with the user replaced by `s` (the controllers scale by body mass).
-pub fn config_for(cfg: &RtConfig, s: &SubjectParams) -> RtConfig {
-    let mut c = cfg.clone();
-    c.user.body_mass_kg = f64::from(s.mass_kg);
-    c.user.height_m = f64::from(s.height_m);
-    c
-}
+pub use osl_loop::config_for;
 
 /// Walks `condition` with `walker` under `policy` (seeded by the walker and condition, so every
 /// trial is reproducible on its own).
@@ -304,11 +298,7 @@ mod tests {
                         if j == 50 { -96.0 } else { -1.0 },
                     ],
                     verdict: Verdict::Applied,
-                    shadow: ShadowTick {
-                        stance_tau_nm_per_kg: [f32::NAN; 2],
-                        swing_10ms_rad: [f32::NAN; 2],
-                        swing_100ms_rad: [f32::NAN; 2],
-                    },
+                    shadow: ShadowTick::NONE,
                     predicted_tau_nm_per_kg: [0.0, if j == 48 { -1.1 } else { -0.1 }],
                     falls,
                 }

@@ -111,11 +111,7 @@ mod tests {
             angles_rad: [knee, 0.0],
             tau_nm: [10.0, -20.0],
             verdict: Verdict::Applied,
-            shadow: crate::offline::ShadowTick {
-                stance_tau_nm_per_kg: [f32::NAN; 2],
-                swing_10ms_rad: [f32::NAN; 2],
-                swing_100ms_rad: [f32::NAN; 2],
-            },
+            shadow: crate::offline::ShadowTick::NONE,
             predicted_tau_nm_per_kg: [f32::NAN; 2],
             falls: 0,
         }

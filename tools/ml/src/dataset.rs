@@ -146,6 +146,11 @@ pub struct SubjectInfo {
     /// Falls per mode (index = `osl_msgs::Mode` wire value).
     #[serde(default)]
     pub falls_per_mode: [u32; 7],
+    /// 0 for a demonstration (the impedance controller drove the leg); `k` ≥ 1 for the `k`-th
+    /// round of on-policy data (the TCN policy drove, the labels are the demonstrator's torque at
+    /// the visited states, see [`crate::dagger`]); only stance trains on those.
+    #[serde(default)]
+    pub on_policy_round: u8,
 }
 
 /// One subject's recording, column-major.
@@ -349,6 +354,7 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
             strides,
             falls: stats.falls,
             falls_per_mode: stats.falls_per_mode,
+            on_policy_round: 0,
         },
         mode,
         stance,

@@ -3,6 +3,7 @@
 //! the offline evaluation (leave-one-subject-out R², no-history ridge baseline), and integrated
 //! gradients on the shipped networks ([`ig`]).
 
+pub mod dagger;
 pub mod dataset;
 pub mod eval;
 pub mod export;

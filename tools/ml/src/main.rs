@@ -9,11 +9,12 @@ use std::time::Instant;
 use anyhow::{Context, ensure};
 use clap::{Args, Parser, Subcommand};
 use indicatif::{MultiProgress, ProgressBar, ProgressStyle};
+use osl_ml::dagger::RoundSummary;
 use osl_ml::dataset::{self, GenConfig, Recording};
 use osl_ml::eval::{EvalReport, FoldResult, run_fold};
 use osl_ml::export::{onnx_and_card, parity, write};
 use osl_ml::train::{RoleSpec, TrainConfig, Trained, train};
-use osl_model::{Metric, Provenance, Role};
+use osl_model::{ExecMode, Metric, Model, Provenance, Requirements, Role};
 use osl_msgs::Mode;
 
 #[derive(Parser)]
@@ -61,6 +62,8 @@ enum Cmd {
         /// Read the dataset file instead of generating it (it must come from the same arguments).
         #[arg(long)]
         reuse_data: bool,
+        #[command(flatten)]
+        dagger: DaggerArgs,
     },
 }
 
@@ -115,15 +118,20 @@ impl TrainArgs {
     }
 }
 
-fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
-    let cfg = osl_config::RtConfig::load(&a.config)?;
-    let gen_cfg = GenConfig {
+/// The generator settings of `a` with the demonstrator and phase thresholds of `cfg`.
+fn gen_config(a: &DataArgs, cfg: &osl_config::RtConfig) -> GenConfig {
+    GenConfig {
         seed: a.seed,
         subjects: a.subjects,
         strides_per_subject: a.strides,
         impedance: cfg.impedance.clone(),
         phase: cfg.phase.thresholds(),
-    };
+    }
+}
+
+fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
+    let cfg = osl_config::RtConfig::load(&a.config)?;
+    let gen_cfg = gen_config(a, &cfg);
     let t0 = Instant::now();
     let multi = MultiProgress::new();
     let total = ProgressBar::new(u64::from(a.subjects) * u64::from(a.strides));
@@ -258,12 +266,85 @@ struct Shipped {
     trained: Trained,
     bytes: Vec<u8>,
     parity: osl_ml::export::Parity,
+    card: osl_model::ModelCard,
+}
+
+/// On-policy rounds of the stance model (see `osl_ml::dagger`).
+#[derive(Args, Clone)]
+struct DaggerArgs {
+    /// On-policy rounds after the demonstration-only stance model (0: demonstrations only).
+    #[arg(long, default_value_t = 2)]
+    dagger_rounds: u8,
+    /// Walking strides per training subject and round.
+    #[arg(long, default_value_t = 300)]
+    dagger_strides: u32,
+}
+
+/// The shipped stance model's demonstration-only start and on-policy rounds.
+struct Rounds {
+    summaries: Vec<RoundSummary>,
+    recordings: Vec<Recording>,
+}
+
+/// Exports `trained` and checks tract's streaming output against burn's on `val`.
+fn export_checked(role: Role, trained: Trained, val: &Recording) -> anyhow::Result<Shipped> {
+    let spec = RoleSpec { role };
+    eprintln!(
+        "{role:?}: {} epochs (best {}), val loss {:.5} from {:.5}, {:.0} s",
+        trained.epochs.len(),
+        trained.best_epoch,
+        trained.epochs[trained.best_epoch - 1].val_loss,
+        trained.initial_val_loss,
+        trained.wall_s
+    );
+    let (bytes, card) = onnx_and_card(&trained.model, &trained.norm, role, Provenance::default())?;
+    // Parity on a subject the network never trained on.
+    let p = parity(&trained.model, &bytes, &card, spec, val, 3000)?;
+    eprintln!(
+        "{role:?}: tract streaming vs burn max |diff| {:.2e} over {} steps",
+        p.max_abs_diff, p.steps
+    );
+    ensure!(
+        p.max_abs_diff <= 1e-4,
+        "{role:?}: parity {} > 1e-4",
+        p.max_abs_diff
+    );
+    Ok(Shipped {
+        role,
+        trained,
+        bytes,
+        parity: p,
+        card,
+    })
+}
+
+/// The TCN policy on two exported networks, for the subject whose config is `cfg`.
+fn tcn_policy(
+    cfg: &osl_config::RtConfig,
+    stance: &Shipped,
+    swing: &Shipped,
+) -> anyhow::Result<Box<dyn osl_infer::ControlPolicy>> {
+    let load = |s: &Shipped| {
+        Model::from_bytes(
+            &s.bytes,
+            s.card.clone(),
+            &Requirements::paper(s.role),
+            ExecMode::Streaming,
+        )
+    };
+    Ok(Box::new(osl_infer::tcn_policy::TcnPolicy::from_models(
+        cfg,
+        load(stance)?,
+        load(swing)?,
+    )))
 }
 
 fn train_shipped(
     recs: &[Recording],
     cfg: &TrainConfig,
-) -> anyhow::Result<(Vec<Shipped>, Vec<u8>, Vec<u8>)> {
+    data: &DataArgs,
+    dagger: &DaggerArgs,
+) -> anyhow::Result<(Vec<Shipped>, Vec<u8>, Vec<u8>, Rounds)> {
     let n = recs.len();
     ensure!(n >= 3, "need at least 3 subjects (training + 2 validation)");
     // The last two subjects are the validation set for early stopping; the rest train.
@@ -271,39 +352,61 @@ fn train_shipped(
     let tr: Vec<&Recording> = recs[..n - 2].iter().collect();
     let tr_ids = tr.iter().map(|r| r.info.id).collect::<Vec<_>>();
     let val_ids = val.iter().map(|r| r.info.id).collect::<Vec<_>>();
-    let mut out = Vec::new();
-    for role in [Role::Stance, Role::Swing] {
-        let spec = RoleSpec { role };
-        let trained = train(spec, &tr, &val, cfg, true)?;
+    let swing = export_checked(
+        Role::Swing,
+        train(RoleSpec { role: Role::Swing }, &tr, &val, cfg, true)?,
+        val[0],
+    )?;
+    let stance_spec = RoleSpec { role: Role::Stance };
+    let mut stance = export_checked(
+        Role::Stance,
+        train(stance_spec, &tr, &val, cfg, true)?,
+        val[0],
+    )?;
+    let rt = osl_config::RtConfig::load(&data.config)?;
+    let demo_cfg = gen_config(data, &rt);
+    let mut rounds = Rounds {
+        summaries: Vec::new(),
+        recordings: Vec::new(),
+    };
+    for round in 1..=dagger.dagger_rounds {
+        let t0 = Instant::now();
+        let bar = ProgressBar::new(tr_ids.len() as u64 * u64::from(dagger.dagger_strides));
+        bar.set_style(
+            ProgressStyle::with_template(&format!(
+                "on-policy round {round} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} strides"
+            ))
+            .unwrap_or_else(|_| ProgressStyle::default_bar()),
+        );
+        let current = &stance;
+        let recs_k = osl_ml::dagger::record_round(
+            &rt,
+            &demo_cfg,
+            &tr_ids,
+            round,
+            dagger.dagger_strides,
+            2,
+            &|c| tcn_policy(c, current, &swing),
+            &|walked| bar.set_position(walked),
+        )?;
+        bar.finish();
+        let summary = RoundSummary::of(round, &recs_k, t0.elapsed().as_secs_f64());
         eprintln!(
-            "{role:?}: {} epochs (best {}), val loss {:.5} from {:.5}, {:.0} s",
-            trained.epochs.len(),
-            trained.best_epoch,
-            trained.epochs[trained.best_epoch - 1].val_loss,
-            trained.initial_val_loss,
-            trained.wall_s
+            "on-policy round {round}: strides {:?}, falls {:?} (LW RA RD SA SD) in {:.0} s",
+            summary.strides, summary.falls, summary.wall_s
         );
-        let (bytes, card) =
-            onnx_and_card(&trained.model, &trained.norm, role, Provenance::default())?;
-        // Parity on a subject the network never trained on.
-        let p = parity(&trained.model, &bytes, &card, spec, val[0], 3000)?;
-        eprintln!(
-            "{role:?}: tract streaming vs burn max |diff| {:.2e} over {} steps",
-            p.max_abs_diff, p.steps
-        );
-        ensure!(
-            p.max_abs_diff <= 1e-4,
-            "{role:?}: parity {} > 1e-4",
-            p.max_abs_diff
-        );
-        out.push(Shipped {
-            role,
-            trained,
-            bytes,
-            parity: p,
-        });
+        rounds.summaries.push(summary);
+        rounds.recordings.extend(recs_k);
+        // Aggregated, as DAgger prescribes: every round so far plus the demonstrations.
+        let mut all: Vec<&Recording> = tr.clone();
+        all.extend(rounds.recordings.iter());
+        stance = export_checked(
+            Role::Stance,
+            train(stance_spec, &all, &val, cfg, true)?,
+            val[0],
+        )?;
     }
-    Ok((out, tr_ids, val_ids))
+    Ok((vec![stance, swing], tr_ids, val_ids, rounds))
 }
 
 fn main() -> anyhow::Result<()> {
@@ -327,6 +430,7 @@ fn main() -> anyhow::Result<()> {
             folds,
             out,
             reuse_data,
+            dagger,
         } => {
             let t_all = Instant::now();
             let t0 = Instant::now();
@@ -338,7 +442,12 @@ fn main() -> anyhow::Result<()> {
             let t_data = t0.elapsed().as_secs_f64();
             let cfg = train.config();
             let t0 = Instant::now();
-            let (shipped, tr_ids, val_ids) = train_shipped(&recs, &cfg)?;
+            let (shipped, tr_ids, val_ids, rounds) = train_shipped(&recs, &cfg, &data, &dagger)?;
+            if !rounds.recordings.is_empty() {
+                let p = data.data.with_file_name("onpolicy.parquet");
+                dataset::write_parquet(&p, &rounds.recordings)?;
+                eprintln!("on-policy recordings written to {}", p.display());
+            }
             let t_train = t0.elapsed().as_secs_f64();
             let t0 = Instant::now();
             let rep = evaluate(&recs, &cfg, folds, &out)?;
@@ -350,11 +459,20 @@ fn main() -> anyhow::Result<()> {
                     Role::Swing => "swing",
                 };
                 let metrics = card_metrics(&rep, s.role);
+                let on_policy = match (s.role, rounds.summaries.len()) {
+                    (Role::Stance, k) if k > 0 => format!(
+                        " plus {k} on-policy rounds of {} strides per training subject (TCN \
+                         in the loop, labels: the demonstrator's torque at the visited states)",
+                        dagger.dagger_strides
+                    ),
+                    _ => String::new(),
+                };
                 let prov = Provenance {
                     description: format!(
                         "osl-ml all: simulated demonstrations under the impedance controller \
-                         (dataset seed {}, {} subjects x {} strides); trained on subjects {:?}, \
-                         early stopping on {:?}; best epoch {} of {}; streaming parity vs burn {:.1e}",
+                         (dataset seed {}, {} subjects x {} strides){on_policy}; trained on \
+                         subjects {:?}, early stopping on {:?}; best epoch {} of {}; streaming \
+                         parity vs burn {:.1e}",
                         data.seed,
                         data.subjects,
                         data.strides,
@@ -398,6 +516,7 @@ fn main() -> anyhow::Result<()> {
                     })
                     .collect(),
                 command: std::env::args().skip(1).collect::<Vec<_>>().join(" "),
+                rounds: &rounds.summaries,
             });
             std::fs::write(out.join("REPORT.md"), md)?;
             eprintln!("all done in {:.0} s", t_all.elapsed().as_secs_f64());

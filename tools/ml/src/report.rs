@@ -248,6 +248,8 @@ pub struct ReportInputs<'a> {
     pub shipped: Vec<ShippedSummary>,
     /// The arguments `osl-ml` was run with.
     pub command: String,
+    /// The stance model's on-policy rounds (empty: demonstrations only).
+    pub rounds: &'a [crate::dagger::RoundSummary],
 }
 
 /// `models/REPORT.md`.
@@ -318,6 +320,32 @@ pub fn markdown(i: &ReportInputs) -> String {
             m.parity.steps,
             &m.sha256[..16]
         );
+    }
+    if !i.rounds.is_empty() {
+        let _ = writeln!(
+            s,
+            "\nThe stance model then went through {} on-policy rounds (DAgger, `osl_ml::dagger`): \
+             the training subjects walked new circuits with the TCN policy and hwio's gate in \
+             the loop, every visited state was labelled with the demonstrator's torque there, \
+             and the stance model was retrained from scratch on the demonstrations plus all \
+             rounds so far. Falls in each round are those of the stance model of the previous \
+             round (round 1: the demonstration-only model); the swing model is trained on \
+             demonstrations only (its labels would be the running policy's own trajectory).\n",
+            i.rounds.len()
+        );
+        s.push_str("| round | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | samples | wall time |\n|---|---|---|---|---|\n");
+        for r in i.rounds {
+            let j = |v: &[u32; 5]| v.map(|x| x.to_string()).join(" / ");
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} | {} | {:.1} min |",
+                r.round,
+                j(&r.strides),
+                j(&r.falls),
+                r.samples,
+                r.wall_s / 60.0
+            );
+        }
     }
     let c = &rep.train_config;
     let _ = writeln!(

@@ -528,6 +528,7 @@ mod tests {
                 strides: [0; 7],
                 falls: 0,
                 falls_per_mode: [0; 7],
+                on_policy_round: 0,
             },
             mode: vec![2; 4],
             stance: vec![1; 4],

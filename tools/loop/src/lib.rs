@@ -1,0 +1,344 @@
+//! The closed loop in one process, faster than real time, built from the services' own parts:
+//! hwio's simulated backend, sensor check, frozen-command detector and command gate, and
+//! osl-infer's policy. What is left out is only the transport (iceoryx2) and the clock: every
+//! frame gets its command on time and the supervisor is taken as ACTIVE throughout, so a run here
+//! shows what the policy does, and the real-time multi-process run (`osl-supervisor`) shows what
+//! the deployment adds.
+
+use std::path::Path;
+use std::time::Instant;
+
+use osl_config::{Policy, RtConfig};
+use osl_control::gate::{Checks, Gate, Verdict};
+use osl_control::plausibility::{FrozenDetector, SensorCheck};
+use osl_hwio::Backend;
+use osl_hwio::sim_backend::SimBackend;
+use osl_infer::ControlPolicy;
+use osl_msgs::{ActuatorCommand, Estimate, Mode, SensorFrame};
+use osl_sim::{SimStats, Simulator};
+use serde::Serialize;
+
+/// One control cycle as the evaluation needs it.
+#[derive(Debug, Clone, Copy)]
+pub struct Tick {
+    /// Simulated time, s.
+    pub t_s: f32,
+    /// The simulator's truth mode.
+    pub mode: Mode,
+    /// The prosthetic foot is loaded (truth).
+    pub stance: bool,
+    /// Knee and ankle angle, rad (truth).
+    pub angles_rad: [f32; 2],
+    /// Knee and ankle torque the actuators applied, Nm.
+    pub tau_nm: [f32; 2],
+    /// The gate's verdict on the policy's command.
+    pub verdict: Verdict,
+    /// The shadow policy's predictions for this frame (NaN without a shadow).
+    pub shadow: ShadowTick,
+    /// The running policy's own stance-torque estimate, knee and ankle, Nm/kg (NaN for a policy
+    /// without one, such as the impedance demonstrator).
+    pub predicted_tau_nm_per_kg: [f32; 2],
+    /// Falls so far in the run.
+    pub falls: u32,
+}
+
+/// What a policy run in shadow mode (stepped on every frame, its commands discarded) predicted.
+#[derive(Debug, Clone, Copy)]
+pub struct ShadowTick {
+    /// Stance torque 40 ms ahead, knee and ankle, Nm/kg.
+    pub stance_tau_nm_per_kg: [f32; 2],
+    /// Swing position +10 ms, knee and ankle, rad.
+    pub swing_10ms_rad: [f32; 2],
+    /// Swing position +100 ms, knee and ankle, rad.
+    pub swing_100ms_rad: [f32; 2],
+    /// Torque the shadow's command would have applied at the joint state this cycle ended in
+    /// (knee, ankle, Nm, after the actuators' clamp): what the shadow would have done in the
+    /// state the running policy led to (on-policy labels for retraining).
+    pub tau_at_state_nm: [f32; 2],
+}
+
+impl ShadowTick {
+    /// A cycle without a shadow policy: every value NaN.
+    pub const NONE: ShadowTick = ShadowTick {
+        stance_tau_nm_per_kg: [f32::NAN; 2],
+        swing_10ms_rad: [f32::NAN; 2],
+        swing_100ms_rad: [f32::NAN; 2],
+        tau_at_state_nm: [f32::NAN; 2],
+    };
+}
+
+/// What the gate did over a run.
+#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
+pub struct GateCounts {
+    /// Control cycles.
+    pub cycles: u64,
+    /// Cycles that applied the policy's command.
+    pub applied: u64,
+    /// Cycles without a command (the policy withheld it: a refused sample or a non-finite
+    /// network output).
+    pub withheld: u64,
+    /// Commands refused for their content (the four counts below).
+    pub invalid: u64,
+    /// Of those: a NaN or infinite value.
+    pub not_finite: u64,
+    /// Of those: an unknown joint mode.
+    pub unknown_mode: u64,
+    /// Of those: a torque, gain or velocity beyond the joint limits.
+    pub out_of_range: u64,
+    /// Of those: a command that stopped changing while the gait phase did.
+    pub frozen: u64,
+    /// Cycles with implausible sensors.
+    pub bad_sensors: u64,
+    /// Switches from the policy to the safe law.
+    pub safe_entries: u64,
+}
+
+/// A finished in-process run.
+pub struct OfflineRun {
+    /// The policy that ran.
+    pub policy: Policy,
+    /// Every cycle.
+    pub ticks: Vec<Tick>,
+    /// The simulator's statistics (strides, falls).
+    pub stats: SimStats,
+    /// The gate's counts.
+    pub gate: GateCounts,
+    /// Body mass of the simulated user, kg.
+    pub mass_kg: f32,
+    /// Wall-clock time of the run, s.
+    pub wall_s: f64,
+    /// Every sensor frame's 28 channels (card order), when the run was asked to keep them.
+    pub frames: Vec<[f32; osl_msgs::N_CHANNELS]>,
+}
+
+/// Runs `policy` on the simulated circuit of `cfg` for `seconds` of simulated time, with
+/// `shadow` (if any) stepped on the same frames and only its predictions kept. `progress` gets
+/// the fraction done about once per simulated second.
+pub fn run(
+    cfg: &RtConfig,
+    config_file: &Path,
+    policy: Policy,
+    shadow: Option<Policy>,
+    seconds: f64,
+    progress: impl FnMut(f64),
+) -> anyhow::Result<OfflineRun> {
+    let opts = RunOptions {
+        policy,
+        shadow,
+        seconds,
+        keep_frames: false,
+    };
+    run_on(
+        cfg,
+        config_file,
+        SimBackend::from_config(cfg),
+        opts,
+        progress,
+    )
+}
+
+/// `cfg` for simulating `s`: `[user]` holds the subject's mass and height (the law, the gate and
+/// the sensor checks scale with them).
+pub fn config_for(cfg: &RtConfig, s: &osl_sim::SubjectParams) -> RtConfig {
+    let mut c = cfg.clone();
+    c.user.body_mass_kg = f64::from(s.mass_kg);
+    c.user.height_m = f64::from(s.height_m);
+    c
+}
+
+/// What [`run_on`] runs and keeps.
+#[derive(Debug, Clone, Copy)]
+pub struct RunOptions {
+    /// The policy whose commands drive the leg.
+    pub policy: Policy,
+    /// A policy stepped on the same frames whose commands are discarded.
+    pub shadow: Option<Policy>,
+    /// Simulated seconds.
+    pub seconds: f64,
+    /// Keep every frame's channels in [`OfflineRun::frames`] (for attribution and ablations).
+    pub keep_frames: bool,
+}
+
+/// The loop one cycle at a time: the simulated leg, hwio's sensor check, frozen-command detector
+/// and gate, the running policy and an optional shadow policy.
+pub struct ClosedLoop {
+    backend: SimBackend,
+    gate: Gate,
+    sensors: SensorCheck,
+    frozen: FrozenDetector,
+    policy: Box<dyn ControlPolicy>,
+    shadow: Option<Box<dyn ControlPolicy>>,
+    frame: SensorFrame,
+    cmd: ActuatorCommand,
+    est: Estimate,
+    shadow_cmd: ActuatorCommand,
+    shadow_est: Estimate,
+    seq: u64,
+    period_ns: u64,
+    counts: GateCounts,
+}
+
+impl ClosedLoop {
+    /// The loop on `backend` with the gate and checks of `cfg` (whose `[user]` must be the
+    /// simulated person's), driven by `policy`, with `shadow` stepped on the same frames.
+    pub fn new(
+        cfg: &RtConfig,
+        backend: SimBackend,
+        policy: Box<dyn ControlPolicy>,
+        shadow: Option<Box<dyn ControlPolicy>>,
+    ) -> Self {
+        ClosedLoop {
+            backend,
+            gate: osl_hwio::gate_from_config(cfg),
+            sensors: osl_hwio::sensor_check_from_config(cfg),
+            frozen: osl_hwio::frozen_detector_from_config(cfg),
+            policy,
+            shadow,
+            frame: SensorFrame::default(),
+            cmd: ActuatorCommand::default(),
+            est: Estimate::default(),
+            shadow_cmd: ActuatorCommand::default(),
+            shadow_est: Estimate::default(),
+            seq: 0,
+            period_ns: cfg.period_ns(),
+            counts: GateCounts::default(),
+        }
+    }
+
+    /// Runs one control cycle: sense, both policies, gate, actuate for one period.
+    pub fn step(&mut self) -> Tick {
+        let period_s = self.period_ns as f32 * 1e-9;
+        let seq = self.seq;
+        self.seq += 1;
+        let frame = &mut self.frame;
+        self.backend.sense(frame);
+        self.backend.stamp(frame, seq, seq * self.period_ns);
+        let sensors_ok = self.sensors.judge(frame).is_ok();
+        self.est.stance_tau_nm_per_kg = [f32::NAN; 2];
+        let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
+        if let Some(s) = self.shadow.as_mut() {
+            s.step(frame, &mut self.shadow_cmd, &mut self.shadow_est);
+        }
+        self.cmd.seq = seq;
+        let c = usable.then_some(&self.cmd);
+        let checks = Checks {
+            on_time: true,
+            armed: true,
+            frozen: self.frozen.update(frame, c),
+            sensors_ok,
+        };
+        let out = self.gate.decide_checked(frame, c, checks);
+        self.backend.actuate(&out.knee, &out.ankle, period_s);
+        let g = &mut self.counts;
+        g.cycles += 1;
+        match out.verdict {
+            Verdict::Applied => g.applied += 1,
+            Verdict::Missing => g.withheld += 1,
+            Verdict::BadSensors => g.bad_sensors += 1,
+            Verdict::NotFinite => g.not_finite += 1,
+            Verdict::UnknownMode => g.unknown_mode += 1,
+            Verdict::OutOfRange => g.out_of_range += 1,
+            Verdict::Frozen => g.frozen += 1,
+            Verdict::WrongSeq | Verdict::Late | Verdict::NotArmed => {}
+        }
+        g.safe_entries += u64::from(out.entered_safe);
+        g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
+        let sim = self.backend.simulator();
+        let js = sim.joint_state();
+        let shadow = match self.shadow {
+            Some(_) => {
+                let h = &self.shadow_est.swing_horizon_rad;
+                let lim = sim.config().torque_limit_nm;
+                let at = |c: &osl_msgs::JointCommand, q: f32, qd: f32, lim: f32| {
+                    c.torque_at(q, qd)
+                        .filter(|t| t.is_finite())
+                        .map_or(0.0, |t| t.clamp(-lim.abs(), lim.abs()))
+                };
+                ShadowTick {
+                    stance_tau_nm_per_kg: self.shadow_est.stance_tau_nm_per_kg,
+                    swing_10ms_rad: h[0],
+                    swing_100ms_rad: h[9],
+                    tau_at_state_nm: [
+                        at(&self.shadow_cmd.knee, js[0], js[1], lim[0]),
+                        at(&self.shadow_cmd.ankle, js[2], js[3], lim[1]),
+                    ],
+                }
+            }
+            None => ShadowTick::NONE,
+        };
+        Tick {
+            t_s: sim.time_s() as f32,
+            mode: sim.mode(),
+            stance: sim.in_stance(),
+            angles_rad: [js[0], js[2]],
+            tau_nm: sim.applied_torque_nm(),
+            verdict: out.verdict,
+            shadow,
+            predicted_tau_nm_per_kg: self.est.stance_tau_nm_per_kg,
+            falls: sim.stats().falls,
+        }
+    }
+
+    /// The sensor frame the last [`step`](Self::step) answered.
+    pub fn frame(&self) -> &SensorFrame {
+        &self.frame
+    }
+
+    /// The simulator (truth, statistics).
+    pub fn simulator(&self) -> &Simulator {
+        self.backend.simulator()
+    }
+
+    /// What the gate did so far.
+    pub fn counts(&self) -> GateCounts {
+        self.counts
+    }
+}
+
+/// Runs the loop on `backend` (any simulated user and circuit) with the gate, sensor check,
+/// frozen-command detector and policies of `cfg`.
+pub fn run_on(
+    cfg: &RtConfig,
+    config_file: &Path,
+    backend: SimBackend,
+    opts: RunOptions,
+    mut progress: impl FnMut(f64),
+) -> anyhow::Result<OfflineRun> {
+    let RunOptions {
+        policy,
+        shadow,
+        seconds,
+        keep_frames,
+    } = opts;
+    let pol = osl_infer::make_policy(cfg, config_file, policy)?;
+    let shadow = shadow
+        .map(|p| osl_infer::make_policy(cfg, config_file, p))
+        .transpose()?;
+    let mut lp = ClosedLoop::new(cfg, backend, pol, shadow);
+    let period_s = cfg.period_ns() as f64 * 1e-9;
+    let n = (seconds / period_s).round() as u64;
+    let per_second = (1.0 / period_s).round().max(1.0) as u64;
+    let mut ticks = Vec::with_capacity(n as usize);
+    let mut frames = Vec::with_capacity(if keep_frames { n as usize } else { 0 });
+    let t0 = Instant::now();
+    for seq in 0..n {
+        ticks.push(lp.step());
+        if keep_frames {
+            frames.push(lp.frame().channels);
+        }
+        if seq % per_second == 0 {
+            progress(seq as f64 / n as f64);
+        }
+    }
+    progress(1.0);
+    let sim = lp.simulator();
+    Ok(OfflineRun {
+        policy,
+        ticks,
+        stats: sim.stats(),
+        gate: lp.counts(),
+        mass_kg: sim.subject().mass_kg,
+        wall_s: t0.elapsed().as_secs_f64(),
+        frames,
+    })
+}

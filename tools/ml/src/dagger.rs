@@ -1,0 +1,242 @@
+//! On-policy stance data (DAgger, Ross, Gordon & Bagnell 2011): the training subjects walk new
+//! circuits with the TCN policy in the loop (hwio's gate and checks included, as deployed), and
+//! every visited state is labelled with what the demonstrator would have done there.
+//!
+//! Why: a network trained only on the demonstrator's own trajectories has never seen the states
+//! its small errors lead to. Our stance model under-predicts knee extension torque on its own
+//! states, the knee flexes further than in any demonstration, and on shallow ramps it buckles
+//! (`reports/paper/`). The demonstrator is an impedance law, a function of the current state
+//! and its own phase, so it can label any state: its command for the frame, evaluated at the
+//! joint state the cycle ended in and clamped like the actuators clamp it, is the on-policy
+//! counterpart of the delivered torque the demonstrations record (`tau_*`), and the label is
+//! that torque [`STANCE_LEAD`] samples later, exactly as in the demonstrations.
+//!
+//! Only the stance model learns from these recordings: the swing labels (future joint angles)
+//! are a trajectory of the running policy, not of the demonstrator, so they are kept in the
+//! columns for analysis but never trained on.
+
+use osl_config::RtConfig;
+use osl_control::impedance::ImpedanceController;
+use osl_control::tcn_law::phase::PhaseMachine;
+use osl_hwio::sim_backend::SimBackend;
+use osl_infer::{ControlPolicy, ImpedancePolicy};
+use osl_loop::{ClosedLoop, config_for};
+use osl_msgs::{Mode, N_CHANNELS, SWING_HORIZON};
+use osl_sim::SubjectParams;
+
+use crate::dataset::{
+    FALL_MARGIN, GenConfig, Recording, STANCE_LEAD, SubjectInfo, col, subject_circuit,
+};
+
+/// Samples before a fall that are left out of training as well as the [`FALL_MARGIN`] after
+/// it: the simulator catches the person at the fall, and the last instants before that
+/// already carry the catch's discontinuity. The approach to the fall stays in: those are the
+/// states where the demonstrator's corrective torque matters most.
+pub const PRE_FALL_MARGIN: usize = 10;
+
+/// Circuit seed of on-policy round `round` (1, 2, …): a different circuit from the subject's
+/// demonstration (round 0) and from every other round.
+pub fn round_seed(seed: u64, round: u8) -> u64 {
+    seed ^ (u64::from(round) << 48) ^ 0x0DA6_6E70_0000_0000
+}
+
+/// Walks training subject `id` (the same person as in the demonstrations) over a new circuit of
+/// `strides` walking strides with the policy `make_policy` builds for the subject's config
+/// driving the leg and the demonstrator in shadow; returns the recording with
+/// [`SubjectInfo::on_policy_round`] = `round`. `progress` gets the stride count as it grows.
+pub fn record_on_policy(
+    rt: &RtConfig,
+    demo: &GenConfig,
+    id: u8,
+    round: u8,
+    strides: u32,
+    make_policy: &dyn Fn(&RtConfig) -> anyhow::Result<Box<dyn ControlPolicy>>,
+    mut progress: impl FnMut(u32),
+) -> anyhow::Result<Recording> {
+    let subject = SubjectParams::sample(demo.seed, id);
+    let seed = round_seed(demo.seed, round);
+    let circuit = subject_circuit(seed, id, strides);
+    let mut cfg = config_for(rt, &subject);
+    cfg.sim.seed = seed ^ u64::from(id).wrapping_mul(0x9E37_79B9);
+    let mass = subject.mass_kg;
+    let backend = SimBackend::for_subject(&cfg, subject, circuit);
+    let shadow = ImpedancePolicy(ImpedanceController::new(demo.impedance.clone(), mass));
+    let mut lp = ClosedLoop::new(&cfg, backend, make_policy(&cfg)?, Some(Box::new(shadow)));
+    let mut pm = PhaseMachine::new(demo.phase, mass);
+    let (mut mode, mut stance, mut phase) = (Vec::new(), Vec::new(), Vec::new());
+    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); col::COUNT];
+    // The demonstrator's torque at each visited state, Nm/kg (the on-policy `tau_*`).
+    let mut demo_tau: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
+    let mut fall_at = Vec::new();
+    let walking = |s: &osl_sim::SimStats| -> u32 {
+        Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
+    };
+    let max_samples = u64::from(strides) * 200 + 10_000;
+    // The true angles at the frame's instant are those the previous cycle ended in.
+    let js = lp.simulator().joint_state();
+    let mut angles = [js[0], js[2]];
+    let (mut falls, mut t, mut last_reported) = (0u32, 0u64, 0u32);
+    while walking(&lp.simulator().stats()) < strides && t < max_samples {
+        let tick = lp.step();
+        let frame = lp.frame();
+        if tick.falls > falls {
+            falls = tick.falls;
+            fall_at.push(mode.len());
+        }
+        mode.push(frame.truth.mode);
+        stance.push(frame.truth.stance);
+        phase.push(pm.step(frame.axial_load_n, frame.t_mono_ns) as u8);
+        cols[col::GAIT_PHASE].push(frame.truth.gait_phase);
+        cols[col::SPEED].push(frame.truth.speed_mps);
+        cols[col::TERRAIN].push(frame.truth.terrain);
+        for c in 0..N_CHANNELS {
+            cols[col::CH0 + c].push(frame.channels[c]);
+        }
+        cols[col::THIGH_TILT].push(frame.thigh_tilt_rad);
+        cols[col::AXIAL_LOAD].push(frame.axial_load_n);
+        cols[col::KNEE_TRUE].push(angles[0]);
+        cols[col::ANKLE_TRUE].push(angles[1]);
+        cols[col::TAU_KNEE].push(tick.tau_nm[0] / mass);
+        cols[col::TAU_ANKLE].push(tick.tau_nm[1] / mass);
+        demo_tau[0].push(tick.shadow.tau_at_state_nm[0] / mass);
+        demo_tau[1].push(tick.shadow.tau_at_state_nm[1] / mass);
+        angles = tick.angles_rad;
+        t += 1;
+        let w = walking(&lp.simulator().stats());
+        if w != last_reported {
+            last_reported = w;
+            progress(w);
+        }
+    }
+    let n = mode.len().saturating_sub(SWING_HORIZON);
+    let mut near_fall = vec![0u8; n];
+    for &f in &fall_at {
+        let (a, b) = (
+            f.saturating_sub(PRE_FALL_MARGIN),
+            (f + FALL_MARGIN + 1).min(n),
+        );
+        for v in near_fall.iter_mut().take(b).skip(a) {
+            *v = 1;
+        }
+    }
+    for i in 0..n {
+        cols[col::Y_KNEE_TAU].push(demo_tau[0][i + STANCE_LEAD]);
+        cols[col::Y_ANKLE_TAU].push(demo_tau[1][i + STANCE_LEAD]);
+        for k in 1..=SWING_HORIZON {
+            let v = cols[col::KNEE_TRUE][i + k];
+            cols[col::Y_POS0 + k - 1].push(v);
+            let v = cols[col::ANKLE_TRUE][i + k];
+            cols[col::Y_POS0 + SWING_HORIZON + k - 1].push(v);
+        }
+    }
+    for c in cols.iter_mut() {
+        c.truncate(n);
+    }
+    mode.truncate(n);
+    stance.truncate(n);
+    phase.truncate(n);
+    let stats = lp.simulator().stats();
+    Ok(Recording {
+        info: SubjectInfo {
+            id,
+            mass_kg: mass,
+            height_m: subject.height_m,
+            cadence_scale: subject.cadence_scale,
+            loading_scale: subject.loading_scale,
+            step_length_scale: subject.step_length_scale,
+            strides: stats.strides,
+            falls: stats.falls,
+            falls_per_mode: stats.falls_per_mode,
+            on_policy_round: round,
+        },
+        mode,
+        stance,
+        phase,
+        near_fall,
+        cols,
+    })
+}
+
+/// What one on-policy round saw (for the report): the running stance model's falls on the
+/// training subjects are the learning curve of the rounds.
+#[derive(Debug, Clone, PartialEq, serde::Serialize)]
+pub struct RoundSummary {
+    /// Round number from 1.
+    pub round: u8,
+    /// Subjects walked.
+    pub subjects: usize,
+    /// Walking strides per mode (LW, RA, RD, SA, SD), all subjects.
+    pub strides: [u32; 5],
+    /// Falls per mode (LW, RA, RD, SA, SD), all subjects.
+    pub falls: [u32; 5],
+    /// Samples recorded.
+    pub samples: usize,
+    /// Wall time, s.
+    pub wall_s: f64,
+}
+
+impl RoundSummary {
+    /// Totals over `recs` (the recordings of one round).
+    pub fn of(round: u8, recs: &[Recording], wall_s: f64) -> Self {
+        let mut strides = [0u32; 5];
+        let mut falls = [0u32; 5];
+        for r in recs {
+            for (k, m) in Mode::WALKING.iter().enumerate() {
+                strides[k] += r.info.strides[*m as usize];
+                falls[k] += r.info.falls_per_mode[*m as usize];
+            }
+        }
+        RoundSummary {
+            round,
+            subjects: recs.len(),
+            strides,
+            falls,
+            samples: recs.iter().map(Recording::len).sum(),
+            wall_s,
+        }
+    }
+}
+
+/// Runs [`record_on_policy`] for every subject of `ids` on `threads` worker threads; the
+/// result is in `ids` order whatever the scheduling. `progress` gets strides walked so far in
+/// this call.
+pub fn record_round(
+    rt: &RtConfig,
+    demo: &GenConfig,
+    ids: &[u8],
+    round: u8,
+    strides: u32,
+    threads: usize,
+    make_policy: &(dyn Fn(&RtConfig) -> anyhow::Result<Box<dyn ControlPolicy>> + Sync),
+    progress: &(dyn Fn(u64) + Sync),
+) -> anyhow::Result<Vec<Recording>> {
+    let next = std::sync::atomic::AtomicUsize::new(0);
+    let walked = std::sync::atomic::AtomicU64::new(0);
+    let slots: std::sync::Mutex<Vec<Option<anyhow::Result<Recording>>>> =
+        std::sync::Mutex::new((0..ids.len()).map(|_| None).collect());
+    std::thread::scope(|s| {
+        for _ in 0..threads.max(1) {
+            s.spawn(|| {
+                loop {
+                    let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                    let Some(&id) = ids.get(k) else { break };
+                    let mut last = 0u32;
+                    let r = record_on_policy(rt, demo, id, round, strides, make_policy, |n| {
+                        let all = walked
+                            .fetch_add(u64::from(n - last), std::sync::atomic::Ordering::Relaxed)
+                            + u64::from(n - last);
+                        last = n;
+                        progress(all);
+                    });
+                    slots.lock().unwrap_or_else(|e| e.into_inner())[k] = Some(r);
+                }
+            });
+        }
+    });
+    slots
+        .into_inner()
+        .unwrap_or_else(|e| e.into_inner())
+        .into_iter()
+        .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("an on-policy worker died"))))
+        .collect()
+}

@@ -1,0 +1,90 @@
+//! On-policy recordings (`osl_ml::dagger`): their labels are the demonstrator's torque at the
+//! visited states, aligned like the demonstrations' labels; with the shipped TCN policy driving,
+//! the leg follows the TCN, not the demonstrator.
+
+use osl_config::RtConfig;
+use osl_control::impedance::ImpedanceController;
+use osl_infer::{ControlPolicy, ImpedancePolicy};
+use osl_ml::dagger::record_on_policy;
+use osl_ml::dataset::{GenConfig, Recording, STANCE_LEAD, col};
+use osl_msgs::Phase;
+
+fn setup() -> (RtConfig, GenConfig) {
+    let rt = osl_ml::shipped_config();
+    let demo = GenConfig {
+        seed: 1,
+        subjects: 18,
+        strides_per_subject: 30,
+        impedance: rt.impedance.clone(),
+        phase: rt.phase.thresholds(),
+    };
+    (rt, demo)
+}
+
+fn stance_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
+    (0..r.len()).filter(|&i| r.phase[i] == Phase::Stance as u8 && r.near_fall[i] == 0)
+}
+
+/// With the demonstrator itself driving, the on-policy label (its command evaluated at the state
+/// each cycle ended in, 40 ms later) must match the torque the actuators delivered 40 ms later
+/// to within the change of state inside one 10 ms cycle; a label shifted by one cycle or in Nm
+/// instead of Nm/kg would be far off.
+#[test]
+fn with_the_demonstrator_driving_labels_are_the_delivered_torque_40_ms_later() {
+    let (rt, demo) = setup();
+    let imp = rt.impedance.clone();
+    let make = move |c: &RtConfig| -> anyhow::Result<Box<dyn ControlPolicy>> {
+        Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
+            imp.clone(),
+            c.user.body_mass_kg as f32,
+        ))))
+    };
+    let r = record_on_policy(&rt, &demo, 3, 1, 30, &make, |_| {}).expect("record");
+    assert_eq!(r.info.on_policy_round, 1);
+    assert_eq!(r.info.falls, 0);
+    let (mut worst_aligned, mut sum_aligned, mut sum_shifted, mut n) = (0f32, 0f64, 0f64, 0usize);
+    for i in stance_rows(&r).filter(|&i| i + STANCE_LEAD + 1 < r.len()) {
+        let y = r.cols[col::Y_KNEE_TAU][i];
+        let d = (y - r.cols[col::TAU_KNEE][i + STANCE_LEAD]).abs();
+        worst_aligned = worst_aligned.max(d);
+        sum_aligned += f64::from(d);
+        sum_shifted += f64::from((y - r.cols[col::TAU_KNEE][i + STANCE_LEAD + 1]).abs());
+        n += 1;
+    }
+    assert!(n > 1000, "{n} stance samples");
+    let (aligned, shifted) = (sum_aligned / n as f64, sum_shifted / n as f64);
+    eprintln!("mean |label - delivered|: aligned {aligned:.5}, one cycle off {shifted:.5} Nm/kg");
+    assert!(
+        aligned < 0.5 * shifted,
+        "mean |label - delivered(t+40 ms)| {aligned:.4} Nm/kg vs one cycle later {shifted:.4}"
+    );
+    assert!(
+        aligned < 0.01,
+        "mean deviation {aligned:.4} Nm/kg (worst {worst_aligned:.3})"
+    );
+}
+
+/// With the shipped TCN policy driving, the delivered torque is the TCN's, and the labels are
+/// the demonstrator's answer to those states: the two differ, and both are finite.
+#[test]
+fn with_the_tcn_driving_the_labels_are_the_demonstrators_answer() {
+    let (rt, demo) = setup();
+    let cfg_path = osl_ml::shipped_config_path();
+    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
+    let r = record_on_policy(&rt, &demo, 3, 1, 20, &make, |_| {}).expect("record");
+    let mut diff = 0f64;
+    let mut n = 0usize;
+    for i in stance_rows(&r).filter(|&i| i + STANCE_LEAD < r.len()) {
+        let y = r.cols[col::Y_KNEE_TAU][i];
+        assert!(y.is_finite());
+        diff += f64::from((y - r.cols[col::TAU_KNEE][i + STANCE_LEAD]).abs());
+        n += 1;
+    }
+    assert!(n > 500, "{n} stance samples");
+    let mean = diff / n as f64;
+    eprintln!("mean |demonstrator label - TCN's delivered torque| {mean:.4} Nm/kg");
+    assert!(
+        mean > 0.01,
+        "labels equal the TCN's own torque ({mean:.4} Nm/kg apart): not the demonstrator's"
+    );
+}
