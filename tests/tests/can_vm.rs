@@ -7,7 +7,9 @@
 //! validity bits; every command frame exactly as the servo protocol encodes the commanded torque;
 //! bus-off injected by an error frame → the fault on the status topic and no more commands;
 //! interface down and up again → recovery, zero torque, commands only after the supervisor
-//! re-arms; and the start-up refusal when a configured device does not answer.
+//! re-arms; the start-up refusal when a configured device does not answer; and hwio SIGKILLed
+//! while ACTIVE → no more frames on the wire, and the drives' own command timeout replaces the
+//! last torque with damping.
 
 use std::path::{Path, PathBuf};
 use std::process::Command;
@@ -268,7 +270,16 @@ fn hwio_can_backend_end_to_end() {
     let dir = tempdir();
     let cfg = config(dir.path(), "hw.toml", &[]);
     let cfg_s = cfg.to_str().expect("utf-8 path");
-    let sim = Proc::start(&bin("osl-ak-sim"), &["--config", cfg_s]);
+    let sim_report = dir.path().join("ak-sim.json");
+    let sim = Proc::start(
+        &bin("osl-ak-sim"),
+        &[
+            "--config",
+            cfg_s,
+            "--report",
+            sim_report.to_str().expect("utf-8"),
+        ],
+    );
     std::thread::sleep(Duration::from_millis(300));
 
     // --- refusals: a drive that does not answer, an encoder that is not there.
@@ -445,7 +456,58 @@ fn hwio_can_backend_end_to_end() {
     assert!(c["bus_faults"].as_u64() >= Some(1));
     assert!(c["recoveries"].as_u64() >= Some(1));
     assert_eq!(c["corrupt_frames"], 0);
+
+    // --- a dead hwio: SIGKILL while ACTIVE. Nothing on Linux sends another frame; the drives'
+    // own command timeout must stop the last torque and damp the joints.
+    let prefix = unique_prefix("cvk");
+    let mut peer = Peer::new(&prefix);
+    let hwio = Proc::start(
+        &bin("osl-hwio"),
+        &["--backend", "can", "--config", cfg_s, "--prefix", &prefix],
+    );
+    let t0 = now_ns();
+    while peer.seqs.len() < 20 && now_ns() - t0 < 20_000_000_000 {
+        peer.run(Duration::from_millis(100), SystemState::Standby);
+    }
+    assert!(peer.seqs.len() >= 20, "the second hwio publishes frames");
+    let cap = Capture::start();
+    let t_armed = now_ns();
+    peer.run(Duration::from_secs(1), SystemState::Active);
+    let (knee, _, _) = policy_frames(&cap.commands(t_armed, now_ns()));
+    assert!(
+        knee >= 20,
+        "the second hwio commands the drives ({knee} frames)"
+    );
+    hwio.signal(libc::SIGKILL);
+    let _ = hwio.wait_timeout(Duration::from_secs(5));
+    let t_dead = now_ns();
+    std::thread::sleep(Duration::from_millis(600));
+    let late = cap.commands(t_dead + 20_000_000, now_ns());
+    assert!(late.is_empty(), "no command after hwio died: {late:?}");
     sim.signal(libc::SIGTERM);
-    let _ = sim.wait_timeout(Duration::from_secs(5));
+    let out = sim
+        .wait_timeout(Duration::from_secs(10))
+        .expect("ak-sim exits");
+    let err = String::from_utf8_lossy(&out.stderr);
+    assert!(
+        err.contains("no command within the drive timeout"),
+        "the drives log their timeout: {err}"
+    );
+    let rep: serde_json::Value =
+        serde_json::from_str(&std::fs::read_to_string(&sim_report).expect("ak-sim report"))
+            .expect("json");
+    eprintln!("ak-sim after the hwio kill: {rep}");
+    for d in rep["drives"].as_array().expect("drives") {
+        // A command clears the timeout state: still in it at exit means the silence after the
+        // kill put it there.
+        assert_eq!(d["timed_out"], true, "{d}");
+        let f = |k: &str| d[k].as_f64().unwrap_or(f64::NAN);
+        let want = (-f("timeout_damping") * f("velocity_rad_s"))
+            .clamp(-f("timeout_max_torque_nm"), f("timeout_max_torque_nm"));
+        assert!(
+            (f("torque_nm") - want).abs() < 1e-3,
+            "damping torque, not the last command: {d}"
+        );
+    }
     let _ = Command::new("ip").args(["link", "del", IFACE]).status();
 }

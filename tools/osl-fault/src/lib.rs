@@ -477,7 +477,8 @@ pub struct RunResult {
     /// Injection → first refused command or first non-ACTIVE supervisor state, ms.
     pub detect_ms: Option<f64>,
     /// Injection → first cycle hwio applied its safe law, ms (none for hwio_sigkill: the
-    /// simulated actuators die with hwio, see the README).
+    /// simulated actuators of `--backend sim` die with hwio; the drives' own timeout is tested
+    /// on the CAN path, see the README).
     pub safe_ms: Option<f64>,
     /// The first safe-law cycle was sent this long after that frame's command deadline, ms
     /// (negative when the command was refused before the deadline).
