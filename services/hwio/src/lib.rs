@@ -95,6 +95,9 @@ pub struct HwioCounters {
     pub faults_injected: u64,
     /// Switches from a policy command to the safe law while active.
     pub safe_entries: u64,
+    /// Cycles on which the joint-state guard replaced a command (a joint past its angle range
+    /// or over its velocity limit, being pushed further), whatever the command's source.
+    pub joint_limited_cycles: u64,
     /// Clock deadlines skipped because a cycle overran.
     pub overruns: u64,
     /// The first deadline misses (up to 16), to tell start-up from steady state and a late
@@ -449,6 +452,9 @@ impl<B: Backend> Hwio<B> {
                 self.counters.safe_entries += 1;
             }
         }
+        if out.limited != 0 {
+            self.counters.joint_limited_cycles += 1;
+        }
         self.backend.actuate(&out.knee, &out.ankle, self.period_s);
         let f = &self.frame;
         let trace = CycleTrace {
@@ -477,7 +483,7 @@ impl<B: Backend> Hwio<B> {
                 0
             },
             frame_fault_mark,
-            _reserved: [0; 1],
+            joint_limited: out.limited,
         };
         // Telemetry: a failed send changes nothing on the leg.
         let _ = self.trace_pub.send(&trace);

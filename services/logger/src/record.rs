@@ -542,6 +542,9 @@ pub struct TraceRec {
     pub truth_stance: u8,
     /// 1 when a fault-injection hook corrupted this cycle's frame.
     pub frame_fault_mark: u8,
+    /// Joints whose command the joint-state guard replaced (1 knee, 2 ankle).
+    #[serde(default)]
+    pub joint_limited: u8,
 }
 
 impl From<&CycleTrace> for TraceRec {
@@ -561,6 +564,7 @@ impl From<&CycleTrace> for TraceRec {
             cmd_fault_mark: t.cmd_fault_mark,
             truth_stance: t.truth_stance,
             frame_fault_mark: t.frame_fault_mark,
+            joint_limited: t.joint_limited,
         }
     }
 }
@@ -582,7 +586,7 @@ impl From<&TraceRec> for CycleTrace {
             cmd_fault_mark: r.cmd_fault_mark,
             truth_stance: r.truth_stance,
             frame_fault_mark: r.frame_fault_mark,
-            _reserved: [0; 1],
+            joint_limited: r.joint_limited,
         }
     }
 }
@@ -888,7 +892,7 @@ mod tests {
             cmd_fault_mark: 1,
             truth_stance: 1,
             frame_fault_mark: 1,
-            _reserved: [0; 1],
+            joint_limited: 3,
         };
         let mut buf = Vec::new();
         BusMsg::Trace(t).to_json(&mut buf);

@@ -45,6 +45,20 @@ impl JointLimits {
             && cmd.vel_rad_s.abs() <= self.velocity_rad_s
     }
 
+    /// The joint-state guard, applied to every command whatever its source: `None` when `cmd`
+    /// may act at joint state (`theta`, `theta_dot`); otherwise zero torque, because the
+    /// command's torque there would push the joint further past its angle range (above
+    /// `angle_max_rad` with a positive torque, below `angle_min_rad` with a negative one) or
+    /// accelerate it further while it already moves faster than `velocity_rad_s`. Torque back
+    /// into the range or against the motion is left alone.
+    pub fn guard(&self, cmd: &JointCommand, theta: f32, theta_dot: f32) -> Option<JointCommand> {
+        let tau = cmd.torque_at(theta, theta_dot)?;
+        let outward =
+            (theta > self.angle_max_rad && tau > 0.0) || (theta < self.angle_min_rad && tau < 0.0);
+        let overspeed = theta_dot.abs() > self.velocity_rad_s && tau * theta_dot > 0.0;
+        (outward || overspeed).then(|| JointCommand::torque(0.0))
+    }
+
     /// `cmd` with every set-point and gain clamped into the limits. Gains below zero become zero:
     /// a negative gain would make the joint unstable.
     pub fn clamp(&self, cmd: &JointCommand) -> JointCommand {
@@ -187,6 +201,9 @@ pub struct GateOutput {
     pub verdict: Verdict,
     /// True on the cycle the gate switched from a policy command to the safe law.
     pub entered_safe: bool,
+    /// Joints whose command the joint-state guard replaced ([`JointLimits::guard`]), bits of
+    /// [`osl_msgs::joint_limited`].
+    pub limited: u8,
 }
 
 /// The command gate. Pure: no I/O, no allocation.
@@ -307,6 +324,7 @@ impl Gate {
                     source: CommandSource::from_u8(c.source),
                     verdict,
                     entered_safe: false,
+                    limited: 0,
                 }
             }
             _ => {
@@ -339,9 +357,27 @@ impl Gate {
                     source: CommandSource::SafeLaw,
                     verdict,
                     entered_safe: entered,
+                    limited: 0,
                 }
             }
         };
+        // The frame's joint state is only known with good sensors; otherwise the actuator's own
+        // end stops and the safe law's damping are what is left.
+        if checks.sensors_ok {
+            let bits = [
+                osl_msgs::joint_limited::KNEE,
+                osl_msgs::joint_limited::ANKLE,
+            ];
+            for (j, (jc, lim)) in [(&mut out.knee, &self.knee), (&mut out.ankle, &self.ankle)]
+                .into_iter()
+                .enumerate()
+            {
+                if let Some(g) = lim.guard(jc, th[j], thd[j]) {
+                    *jc = g;
+                    out.limited |= bits[j];
+                }
+            }
+        }
         for (j, jc) in [&mut out.knee, &mut out.ankle].into_iter().enumerate() {
             if jc.joint_mode() == Some(JointMode::Torque) {
                 jc.kp = 0.0;
@@ -399,6 +435,72 @@ mod tests {
             source: CommandSource::Impedance as u8,
             ..Default::default()
         }
+    }
+
+    /// The guard by hand: only torque that drives the joint further past its range (or
+    /// accelerates it past the velocity limit) is replaced, and it is replaced by zero torque.
+    #[test]
+    fn the_joint_state_guard_removes_only_outward_torque() {
+        let l = limits();
+        let push = |t: f32| JointCommand::torque(t);
+        // Inside the range: anything goes.
+        assert_eq!(l.guard(&push(50.0), 1.0, 0.0), None);
+        // Past the upper end (2.0 rad): flexion torque refused, extension torque kept.
+        assert_eq!(
+            l.guard(&push(5.0), 2.1, 0.0),
+            Some(JointCommand::torque(0.0))
+        );
+        assert_eq!(l.guard(&push(-5.0), 2.1, 0.0), None);
+        // Past the lower end (-0.05 rad): the other way round.
+        assert_eq!(
+            l.guard(&push(-5.0), -0.1, 0.0),
+            Some(JointCommand::torque(0.0))
+        );
+        assert_eq!(l.guard(&push(5.0), -0.1, 0.0), None);
+        // An impedance command is judged by the torque it makes at the state: a set-point past
+        // the end pulls outward (kp 100 × 0.3 rad = +30 Nm at 2.1 rad).
+        let imp = JointCommand::impedance(2.4, 0.0, 100.0, 0.0, 0.0);
+        assert_eq!(l.guard(&imp, 2.1, 0.0), Some(JointCommand::torque(0.0)));
+        assert_eq!(l.guard(&imp, 1.0, 0.0), None);
+        // Over the velocity limit (10 rad/s): torque along the motion refused, braking kept.
+        assert_eq!(
+            l.guard(&push(5.0), 1.0, 11.0),
+            Some(JointCommand::torque(0.0))
+        );
+        assert_eq!(l.guard(&push(-5.0), 1.0, 11.0), None);
+        assert_eq!(
+            l.guard(&push(-5.0), 1.0, -11.0),
+            Some(JointCommand::torque(0.0))
+        );
+        // At the limit exactly, nothing happens (strictly past it does).
+        assert_eq!(l.guard(&push(5.0), 2.0, 10.0), None);
+    }
+
+    /// The guard acts on the policy's command and on the safe law alike, and says so.
+    #[test]
+    fn the_guard_applies_whatever_the_source() {
+        let mut g = gate();
+        let mut f = frame(1, 0.0);
+        f.channels[osl_msgs::ch::KNEE_POS] = 2.2;
+        let o = g.decide(&f, Some(&torque_cmd(1, 40.0)), true, true);
+        assert_eq!(o.verdict, Verdict::Applied);
+        assert_eq!(o.knee, JointCommand::torque(0.0));
+        assert_eq!(o.limited, osl_msgs::joint_limited::KNEE);
+        // The ankle (at 0 rad) keeps its command.
+        assert_eq!(o.ankle.tau_ff_nm, 0.0);
+        // Safe law, knee flexing fast past the velocity limit: its damping brakes (kept)...
+        let mut f = frame(2, 12.0);
+        f.channels[osl_msgs::ch::KNEE_POS] = 1.0;
+        let o = g.decide(&f, None, true, true);
+        assert_eq!(o.source, CommandSource::SafeLaw);
+        assert_eq!(o.limited, 0, "{o:?}");
+        // ...but a policy torque along that motion is removed.
+        let o = g.decide(&frame(3, 12.0), Some(&torque_cmd(3, 40.0)), true, true);
+        assert_eq!(o.limited, osl_msgs::joint_limited::KNEE);
+        assert_eq!(o.knee, JointCommand::torque(0.0));
+        // In range and slow: untouched.
+        let o = g.decide(&frame(4, 0.0), Some(&torque_cmd(4, 40.0)), true, true);
+        assert_eq!((o.limited, o.knee.tau_ff_nm), (0, 40.0));
     }
 
     #[test]

@@ -740,8 +740,18 @@ pub struct CycleTrace {
     pub truth_stance: u8,
     /// 1 when a fault-injection hook corrupted this cycle's frame (evaluation only).
     pub frame_fault_mark: u8,
-    /// Reserved, zero.
-    pub _reserved: [u8; 1],
+    /// Joints whose command hwio's joint-state guard replaced with zero torque this cycle
+    /// (past the angle range or over the velocity limit, pushing further), bits of
+    /// [`joint_limited`].
+    pub joint_limited: u8,
+}
+
+/// Bits of [`CycleTrace::joint_limited`].
+pub mod joint_limited {
+    /// The knee's command was replaced.
+    pub const KNEE: u8 = 1;
+    /// The ankle's command was replaced.
+    pub const ANKLE: u8 = 2;
 }
 
 /// Faults the injection hooks know (`FaultCommand::fault`).

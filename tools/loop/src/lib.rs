@@ -91,6 +91,8 @@ pub struct GateCounts {
     pub bad_sensors: u64,
     /// Switches from the policy to the safe law.
     pub safe_entries: u64,
+    /// Cycles on which the joint-state guard replaced a command.
+    pub joint_limited: u64,
 }
 
 /// A finished in-process run.
@@ -242,6 +244,7 @@ impl ClosedLoop {
             Verdict::WrongSeq | Verdict::Late | Verdict::NotArmed => {}
         }
         g.safe_entries += u64::from(out.entered_safe);
+        g.joint_limited += u64::from(out.limited != 0);
         g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
         let sim = self.backend.simulator();
         let js = sim.joint_state();
