@@ -197,19 +197,34 @@ impl RoundSummary {
     }
 }
 
-/// Runs [`record_on_policy`] for every subject of `ids` on `threads` worker threads; the
-/// result is in `ids` order whatever the scheduling. `progress` gets strides walked so far in
-/// this call.
+/// Which subjects one on-policy round walks, and how.
+#[derive(Debug, Clone, Copy)]
+pub struct RoundPlan<'a> {
+    /// Training subjects (ids of the demonstration dataset).
+    pub ids: &'a [u8],
+    /// Round number from 1.
+    pub round: u8,
+    /// Walking strides per subject.
+    pub strides: u32,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// Runs [`record_on_policy`] for every subject of `plan` on its worker threads; the result is in
+/// `plan.ids` order whatever the scheduling. `progress` gets strides walked so far in this call.
 pub fn record_round(
     rt: &RtConfig,
     demo: &GenConfig,
-    ids: &[u8],
-    round: u8,
-    strides: u32,
-    threads: usize,
+    plan: RoundPlan<'_>,
     make_policy: &(dyn Fn(&RtConfig) -> anyhow::Result<Box<dyn ControlPolicy>> + Sync),
     progress: &(dyn Fn(u64) + Sync),
 ) -> anyhow::Result<Vec<Recording>> {
+    let RoundPlan {
+        ids,
+        round,
+        strides,
+        threads,
+    } = plan;
     let next = std::sync::atomic::AtomicUsize::new(0);
     let walked = std::sync::atomic::AtomicU64::new(0);
     let slots: std::sync::Mutex<Vec<Option<anyhow::Result<Recording>>>> =

@@ -280,7 +280,16 @@ struct DaggerArgs {
     dagger_strides: u32,
 }
 
-/// The shipped stance model's demonstration-only start and on-policy rounds.
+/// What [`train_shipped`] produced: both models, the training and validation subject ids, and
+/// the stance model's on-policy rounds.
+struct TrainedSet {
+    shipped: Vec<Shipped>,
+    tr_ids: Vec<u8>,
+    val_ids: Vec<u8>,
+    rounds: Rounds,
+}
+
+/// The shipped stance model's on-policy rounds.
 struct Rounds {
     summaries: Vec<RoundSummary>,
     recordings: Vec<Recording>,
@@ -344,7 +353,7 @@ fn train_shipped(
     cfg: &TrainConfig,
     data: &DataArgs,
     dagger: &DaggerArgs,
-) -> anyhow::Result<(Vec<Shipped>, Vec<u8>, Vec<u8>, Rounds)> {
+) -> anyhow::Result<TrainedSet> {
     let n = recs.len();
     ensure!(n >= 3, "need at least 3 subjects (training + 2 validation)");
     // The last two subjects are the validation set for early stopping; the rest train.
@@ -379,13 +388,16 @@ fn train_shipped(
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
         let current = &stance;
+        let plan = osl_ml::dagger::RoundPlan {
+            ids: &tr_ids,
+            round,
+            strides: dagger.dagger_strides,
+            threads: 2,
+        };
         let recs_k = osl_ml::dagger::record_round(
             &rt,
             &demo_cfg,
-            &tr_ids,
-            round,
-            dagger.dagger_strides,
-            2,
+            plan,
             &|c| tcn_policy(c, current, &swing),
             &|walked| bar.set_position(walked),
         )?;
@@ -406,7 +418,12 @@ fn train_shipped(
             val[0],
         )?;
     }
-    Ok((vec![stance, swing], tr_ids, val_ids, rounds))
+    Ok(TrainedSet {
+        shipped: vec![stance, swing],
+        tr_ids,
+        val_ids,
+        rounds,
+    })
 }
 
 fn main() -> anyhow::Result<()> {
@@ -442,7 +459,12 @@ fn main() -> anyhow::Result<()> {
             let t_data = t0.elapsed().as_secs_f64();
             let cfg = train.config();
             let t0 = Instant::now();
-            let (shipped, tr_ids, val_ids, rounds) = train_shipped(&recs, &cfg, &data, &dagger)?;
+            let TrainedSet {
+                shipped,
+                tr_ids,
+                val_ids,
+                rounds,
+            } = train_shipped(&recs, &cfg, &data, &dagger)?;
             if !rounds.recordings.is_empty() {
                 let p = data.data.with_file_name("onpolicy.parquet");
                 dataset::write_parquet(&p, &rounds.recordings)?;
