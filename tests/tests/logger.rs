@@ -82,6 +82,13 @@ fn assert_every_command_logged(log: &Log, summary: &serde_json::Value) {
     assert_eq!(log.commands.len() as u64, answered, "{summary}");
 }
 
+/// Runs `osl-mcap-csv` with `args` to its end.
+fn convert(args: &[&str]) -> std::process::Output {
+    Proc::start(&bin("osl-mcap-csv"), args)
+        .wait_timeout(Duration::from_secs(30))
+        .expect("converter ends")
+}
+
 #[test]
 fn a_timed_run_is_recorded_completely_in_one_file() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -370,16 +377,11 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
 
     // The CSV converter exports both topics, one row per message.
     let csv = dir.path().join("csv");
-    let out = Proc::start(
-        &bin("osl-mcap-csv"),
-        &[
-            files[0].to_str().expect("utf-8"),
-            "--out",
-            csv.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(30))
-    .expect("converter ends");
+    let out = convert(&[
+        files[0].to_str().expect("utf-8"),
+        "--out",
+        csv.to_str().expect("utf-8"),
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -412,18 +414,13 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
     // The Parquet export of the same file: typed columns, one row per frame, the seqs of the
     // recording, and the NaN frames as IEEE NaN in DOUBLE columns.
     let pq = dir.path().join("parquet");
-    let out = Proc::start(
-        &bin("osl-mcap-csv"),
-        &[
-            files[0].to_str().expect("utf-8"),
-            "--format",
-            "parquet",
-            "--out",
-            pq.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(30))
-    .expect("converter ends");
+    let out = convert(&[
+        files[0].to_str().expect("utf-8"),
+        "--format",
+        "parquet",
+        "--out",
+        pq.to_str().expect("utf-8"),
+    ]);
     assert!(
         out.status.success(),
         "{}",
@@ -546,16 +543,11 @@ fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
 
     // The CSV converter takes the readable part, warns with the offset, and keeps every frame.
     let csv = dir.path().join("csv");
-    let out = Proc::start(
-        &bin("osl-mcap-csv"),
-        &[
-            file.to_str().expect("utf-8"),
-            "--out",
-            csv.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(20))
-    .expect("converter ends");
+    let out = convert(&[
+        file.to_str().expect("utf-8"),
+        "--out",
+        csv.to_str().expect("utf-8"),
+    ]);
     let err = String::from_utf8_lossy(&out.stderr);
     assert!(out.status.success(), "{err}");
     assert!(
@@ -587,16 +579,11 @@ fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
     let want: Vec<u64> = log.frames.iter().map(|f| f.msg.seq).collect();
     assert_eq!(seqs, want, "one CSV row per recovered frame, in order");
     // --strict refuses the same file.
-    let out = Proc::start(
-        &bin("osl-mcap-csv"),
-        &[
-            "--strict",
-            file.to_str().expect("utf-8"),
-            "--out",
-            csv.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(20))
-    .expect("converter ends");
+    let out = convert(&[
+        "--strict",
+        file.to_str().expect("utf-8"),
+        "--out",
+        csv.to_str().expect("utf-8"),
+    ]);
     assert_eq!(out.status.code(), Some(2));
 }

@@ -9,7 +9,8 @@
 //! and its own phase, so it can label any state: its command for the frame, evaluated at the
 //! joint state the cycle ended in and clamped like the actuators clamp it, is the on-policy
 //! counterpart of the delivered torque the demonstrations record (`tau_*`), and the label is
-//! that torque [`STANCE_LEAD`] samples later, exactly as in the demonstrations.
+//! that torque [`STANCE_LEAD`](crate::dataset::STANCE_LEAD) samples later, exactly as in the
+//! demonstrations.
 //!
 //! Only the stance model learns from these recordings: the swing labels (future joint angles)
 //! are a trajectory of the running policy, not of the demonstrator, so they are kept in the
@@ -21,17 +22,16 @@ use osl_control::tcn_law::phase::PhaseMachine;
 use osl_hwio::sim_backend::SimBackend;
 use osl_infer::{ControlPolicy, ImpedancePolicy};
 use osl_loop::{ClosedLoop, config_for};
-use osl_msgs::{Mode, N_CHANNELS, SWING_HORIZON};
+use osl_msgs::Mode;
 use osl_sim::SubjectParams;
 
-use crate::dataset::{
-    FALL_MARGIN, GenConfig, Recording, STANCE_LEAD, SubjectInfo, col, subject_circuit,
-};
+use crate::dataset::{GenConfig, Recording, RecordingBuilder, SubjectInfo, subject_circuit};
 
-/// Samples before a fall that are left out of training as well as the [`FALL_MARGIN`] after
-/// it: the simulator catches the person at the fall, and the last instants before that
-/// already carry the catch's discontinuity. The approach to the fall stays in: those are the
-/// states where the demonstrator's corrective torque matters most.
+/// Samples before a fall that are left out of training, besides the
+/// [`FALL_MARGIN`](crate::dataset::FALL_MARGIN) after it: the simulator catches the person at
+/// the fall, and the last instants before that already carry the catch's discontinuity. The
+/// approach to the fall stays in: those are the states where the demonstrator's corrective
+/// torque matters most.
 pub const PRE_FALL_MARGIN: usize = 10;
 
 /// Circuit seed of on-policy round `round` (1, 2, …): a different circuit from the subject's
@@ -63,11 +63,9 @@ pub fn record_on_policy(
     let shadow = ImpedancePolicy(ImpedanceController::new(demo.impedance.clone(), mass));
     let mut lp = ClosedLoop::new(&cfg, backend, make_policy(&cfg)?, Some(Box::new(shadow)));
     let mut pm = PhaseMachine::new(demo.phase, mass);
-    let (mut mode, mut stance, mut phase) = (Vec::new(), Vec::new(), Vec::new());
-    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); col::COUNT];
+    let mut rec = RecordingBuilder::default();
     // The demonstrator's torque at each visited state, Nm/kg (the on-policy `tau_*`).
     let mut demo_tau: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
-    let mut fall_at = Vec::new();
     let walking = |s: &osl_sim::SimStats| -> u32 {
         Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
     };
@@ -81,25 +79,13 @@ pub fn record_on_policy(
         let frame = lp.frame();
         if tick.falls > falls {
             falls = tick.falls;
-            fall_at.push(mode.len());
+            rec.fall();
         }
-        mode.push(frame.truth.mode);
-        stance.push(frame.truth.stance);
-        phase.push(pm.step(frame.axial_load_n, frame.t_mono_ns) as u8);
-        cols[col::GAIT_PHASE].push(frame.truth.gait_phase);
-        cols[col::SPEED].push(frame.truth.speed_mps);
-        cols[col::TERRAIN].push(frame.truth.terrain);
-        for c in 0..N_CHANNELS {
-            cols[col::CH0 + c].push(frame.channels[c]);
+        let ph = pm.step(frame.axial_load_n, frame.t_mono_ns) as u8;
+        rec.push(frame, ph, angles, tick.tau_nm.map(|x| x / mass));
+        for (d, x) in demo_tau.iter_mut().zip(tick.shadow.tau_at_state_nm) {
+            d.push(x / mass);
         }
-        cols[col::THIGH_TILT].push(frame.thigh_tilt_rad);
-        cols[col::AXIAL_LOAD].push(frame.axial_load_n);
-        cols[col::KNEE_TRUE].push(angles[0]);
-        cols[col::ANKLE_TRUE].push(angles[1]);
-        cols[col::TAU_KNEE].push(tick.tau_nm[0] / mass);
-        cols[col::TAU_ANKLE].push(tick.tau_nm[1] / mass);
-        demo_tau[0].push(tick.shadow.tau_at_state_nm[0] / mass);
-        demo_tau[1].push(tick.shadow.tau_at_state_nm[1] / mass);
         angles = tick.angles_rad;
         t += 1;
         let w = walking(&lp.simulator().stats());
@@ -108,53 +94,8 @@ pub fn record_on_policy(
             progress(w);
         }
     }
-    let n = mode.len().saturating_sub(SWING_HORIZON);
-    let mut near_fall = vec![0u8; n];
-    for &f in &fall_at {
-        let (a, b) = (
-            f.saturating_sub(PRE_FALL_MARGIN),
-            (f + FALL_MARGIN + 1).min(n),
-        );
-        for v in near_fall.iter_mut().take(b).skip(a) {
-            *v = 1;
-        }
-    }
-    for i in 0..n {
-        cols[col::Y_KNEE_TAU].push(demo_tau[0][i + STANCE_LEAD]);
-        cols[col::Y_ANKLE_TAU].push(demo_tau[1][i + STANCE_LEAD]);
-        for k in 1..=SWING_HORIZON {
-            let v = cols[col::KNEE_TRUE][i + k];
-            cols[col::Y_POS0 + k - 1].push(v);
-            let v = cols[col::ANKLE_TRUE][i + k];
-            cols[col::Y_POS0 + SWING_HORIZON + k - 1].push(v);
-        }
-    }
-    for c in cols.iter_mut() {
-        c.truncate(n);
-    }
-    mode.truncate(n);
-    stance.truncate(n);
-    phase.truncate(n);
-    let stats = lp.simulator().stats();
-    Ok(Recording {
-        info: SubjectInfo {
-            id,
-            mass_kg: mass,
-            height_m: subject.height_m,
-            cadence_scale: subject.cadence_scale,
-            loading_scale: subject.loading_scale,
-            step_length_scale: subject.step_length_scale,
-            strides: stats.strides,
-            falls: stats.falls,
-            falls_per_mode: stats.falls_per_mode,
-            on_policy_round: round,
-        },
-        mode,
-        stance,
-        phase,
-        near_fall,
-        cols,
-    })
+    let info = SubjectInfo::of(id, &subject, &lp.simulator().stats(), round);
+    Ok(rec.finish(info, Some(demo_tau), PRE_FALL_MARGIN))
 }
 
 /// What one on-policy round saw (for the report): the running stance model's falls on the

@@ -263,11 +263,7 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
     let mut ctl = ImpedanceController::new(cfg.impedance.clone(), mass);
     let mut pm = PhaseMachine::new(cfg.phase, mass);
     let mut frame = SensorFrame::default();
-    let mut mode = Vec::new();
-    let mut stance = Vec::new();
-    let mut phase = Vec::new();
-    let mut fall_at = Vec::new();
-    let mut cols: Vec<Vec<f32>> = vec![Vec::new(); col::COUNT];
+    let mut rec = RecordingBuilder::default();
     let walking = |s: &osl_sim::SimStats| -> u32 {
         Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
     };
@@ -276,6 +272,7 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
     // Hard stop in case a circuit ends early: twice the time the strides would take at 1 Hz.
     let max_samples = u64::from(cfg.strides_per_subject) * 200 + 10_000;
     while walking(&sim.stats()) < cfg.strides_per_subject && t < max_samples {
+        // joint_state is [knee angle, knee velocity, ankle angle, ankle velocity].
         let js = sim.joint_state();
         sim.sense(&mut frame);
         frame.seq = t;
@@ -285,11 +282,49 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
         sim.step(&out.knee, &out.ankle, DT_S);
         let tau = sim.applied_torque_nm();
         if sim.stats().falls > frame.truth.falls {
-            fall_at.push(mode.len());
+            rec.fall();
         }
-        mode.push(frame.truth.mode);
-        stance.push(frame.truth.stance);
-        phase.push(ph as u8);
+        rec.push(
+            &frame,
+            ph as u8,
+            [js[0], js[2]],
+            [tau[0] / mass, tau[1] / mass],
+        );
+        t += 1;
+        let w = walking(&sim.stats());
+        if w != last_reported {
+            last_reported = w;
+            progress(w);
+        }
+    }
+    let info = SubjectInfo::of(id, &subject, &sim.stats(), 0);
+    // Labels are later samples of the same recording: the delivered torque 40 ms on.
+    rec.finish(info, None, FALL_MARGIN)
+}
+
+/// A recording as it is simulated, one sample at a time; [`finish`](Self::finish) attaches the
+/// labels. Shared by the demonstrations and the on-policy rounds ([`crate::dagger`]) so both
+/// have exactly the same columns and label alignment.
+#[derive(Debug, Default)]
+pub struct RecordingBuilder {
+    mode: Vec<u8>,
+    stance: Vec<u8>,
+    phase: Vec<u8>,
+    cols: Vec<Vec<f32>>,
+    fall_at: Vec<usize>,
+}
+
+impl RecordingBuilder {
+    /// Appends the sample of `frame`: `phase` from the load-cell phase machine, the true knee
+    /// and ankle angles at the frame's instant, and the delivered torque answering it (Nm/kg).
+    pub fn push(&mut self, frame: &SensorFrame, phase: u8, true_angles: [f32; 2], tau: [f32; 2]) {
+        if self.cols.is_empty() {
+            self.cols = vec![Vec::new(); col::COUNT];
+        }
+        let cols = &mut self.cols;
+        self.mode.push(frame.truth.mode);
+        self.stance.push(frame.truth.stance);
+        self.phase.push(phase);
         cols[col::GAIT_PHASE].push(frame.truth.gait_phase);
         cols[col::SPEED].push(frame.truth.speed_mps);
         cols[col::TERRAIN].push(frame.truth.terrain);
@@ -298,69 +333,98 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
         }
         cols[col::THIGH_TILT].push(frame.thigh_tilt_rad);
         cols[col::AXIAL_LOAD].push(frame.axial_load_n);
-        // joint_state is [knee angle, knee velocity, ankle angle, ankle velocity].
-        cols[col::KNEE_TRUE].push(js[0]);
-        cols[col::ANKLE_TRUE].push(js[2]);
-        cols[col::TAU_KNEE].push(tau[0] / mass);
-        cols[col::TAU_ANKLE].push(tau[1] / mass);
-        t += 1;
-        let w = walking(&sim.stats());
-        if w != last_reported {
-            last_reported = w;
-            progress(w);
+        cols[col::KNEE_TRUE].push(true_angles[0]);
+        cols[col::ANKLE_TRUE].push(true_angles[1]);
+        cols[col::TAU_KNEE].push(tau[0]);
+        cols[col::TAU_ANKLE].push(tau[1]);
+    }
+
+    /// A fall happened at the next sample to be pushed.
+    pub fn fall(&mut self) {
+        self.fall_at.push(self.mode.len());
+    }
+
+    /// Samples pushed so far.
+    pub fn len(&self) -> usize {
+        self.mode.len()
+    }
+
+    /// Whether nothing was pushed.
+    pub fn is_empty(&self) -> bool {
+        self.mode.is_empty()
+    }
+
+    /// The recording: stance labels are `stance_torque` (knee, ankle, Nm/kg, one per sample;
+    /// the delivered torque when `None`) [`STANCE_LEAD`] samples later, swing labels the true
+    /// angles 1..[`SWING_HORIZON`] samples later; `near_fall` marks `before` samples before each
+    /// fall and [`FALL_MARGIN`] after it; the last [`SWING_HORIZON`] samples, which lack labels,
+    /// are cut.
+    pub fn finish(
+        mut self,
+        info: SubjectInfo,
+        stance_torque: Option<[Vec<f32>; 2]>,
+        before: usize,
+    ) -> Recording {
+        if self.cols.is_empty() {
+            self.cols = vec![Vec::new(); col::COUNT];
+        }
+        let cols = &mut self.cols;
+        let n = self.mode.len().saturating_sub(SWING_HORIZON);
+        let mut near_fall = vec![0u8; n];
+        for &t in &self.fall_at {
+            for v in near_fall
+                .iter_mut()
+                .take((t + FALL_MARGIN + 1).min(n))
+                .skip(t.saturating_sub(before))
+            {
+                *v = 1;
+            }
+        }
+        let [tk, ta] = stance_torque
+            .unwrap_or_else(|| [cols[col::TAU_KNEE].clone(), cols[col::TAU_ANKLE].clone()]);
+        for i in 0..n {
+            cols[col::Y_KNEE_TAU].push(tk[i + STANCE_LEAD]);
+            cols[col::Y_ANKLE_TAU].push(ta[i + STANCE_LEAD]);
+            for k in 1..=SWING_HORIZON {
+                let v = cols[col::KNEE_TRUE][i + k];
+                cols[col::Y_POS0 + k - 1].push(v);
+                let v = cols[col::ANKLE_TRUE][i + k];
+                cols[col::Y_POS0 + SWING_HORIZON + k - 1].push(v);
+            }
+        }
+        for c in cols.iter_mut() {
+            c.truncate(n);
+        }
+        self.mode.truncate(n);
+        self.stance.truncate(n);
+        self.phase.truncate(n);
+        Recording {
+            info,
+            mode: self.mode,
+            stance: self.stance,
+            phase: self.phase,
+            near_fall,
+            cols: self.cols,
         }
     }
-    let n = mode.len().saturating_sub(SWING_HORIZON);
-    let mut near_fall = vec![0u8; n];
-    for &t in &fall_at {
-        for v in near_fall
-            .iter_mut()
-            .take((t + FALL_MARGIN + 1).min(n))
-            .skip(t.saturating_sub(FALL_MARGIN))
-        {
-            *v = 1;
-        }
-    }
-    // Labels are later samples of the same recording.
-    for i in 0..n {
-        let yk = cols[col::TAU_KNEE][i + STANCE_LEAD];
-        let ya = cols[col::TAU_ANKLE][i + STANCE_LEAD];
-        cols[col::Y_KNEE_TAU].push(yk);
-        cols[col::Y_ANKLE_TAU].push(ya);
-        for k in 1..=SWING_HORIZON {
-            let v = cols[col::KNEE_TRUE][i + k];
-            cols[col::Y_POS0 + k - 1].push(v);
-            let v = cols[col::ANKLE_TRUE][i + k];
-            cols[col::Y_POS0 + SWING_HORIZON + k - 1].push(v);
-        }
-    }
-    for c in cols.iter_mut() {
-        c.truncate(n);
-    }
-    mode.truncate(n);
-    stance.truncate(n);
-    phase.truncate(n);
-    let stats = sim.stats();
-    let mut strides = [0u32; 7];
-    strides.copy_from_slice(&stats.strides);
-    Recording {
-        info: SubjectInfo {
+}
+
+impl SubjectInfo {
+    /// The record of `subject` (id `id`) after a simulation that ended with `stats`; `round` 0
+    /// for a demonstration.
+    pub fn of(id: u8, subject: &SubjectParams, stats: &osl_sim::SimStats, round: u8) -> Self {
+        SubjectInfo {
             id,
-            mass_kg: mass,
+            mass_kg: subject.mass_kg,
             height_m: subject.height_m,
             cadence_scale: subject.cadence_scale,
             loading_scale: subject.loading_scale,
             step_length_scale: subject.step_length_scale,
-            strides,
+            strides: stats.strides,
             falls: stats.falls,
             falls_per_mode: stats.falls_per_mode,
-            on_policy_round: 0,
-        },
-        mode,
-        stance,
-        phase,
-        near_fall,
-        cols,
+            on_policy_round: round,
+        }
     }
 }
 
