@@ -228,11 +228,23 @@ fn integrated_gradients_on_the_shipped_stance_model_are_complete() {
                 r.f_x,
                 deployed[w][o]
             );
-            assert!(
-                r.completeness_error < 0.01,
-                "window {w} {name}: completeness error {}",
-                r.completeness_error
-            );
+            // Completeness up to the Riemann sum's discretisation: under 1 % at 100 steps, or,
+            // where F(x) - F(x') is small enough for the ReLU kinks along the path to weigh
+            // more, shrinking to under 1 % with 4x the steps.
+            if r.completeness_error >= 0.01 {
+                let fine = integrated_gradients(&net, &x, &baseline, o, 400).expect("ig");
+                eprintln!(
+                    "window {w} {name}: 400 steps: completeness error {:.3e}",
+                    fine.completeness_error
+                );
+                assert!(
+                    fine.completeness_error < 0.01
+                        && fine.completeness_error < r.completeness_error,
+                    "window {w} {name}: completeness error {} at 100 steps, {} at 400",
+                    r.completeness_error,
+                    fine.completeness_error
+                );
+            }
         }
     }
 }
