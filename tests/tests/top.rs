@@ -102,7 +102,7 @@ fn osl_top_in_tmux_shows_the_stack_and_survives_a_restart() {
     });
 
     // A new stack on the same prefix: new pids, and frames flow again on the same screen.
-    let _sup2 = stack(&prefix);
+    let sup2 = stack(&prefix);
     let s = wait_screen(&t, "the restarted hwio is picked up", |s| {
         s.contains("osl-hwio restarted") && !s.contains("GONE")
     });
@@ -110,6 +110,11 @@ fn osl_top_in_tmux_shows_the_stack_and_survives_a_restart() {
     wait_screen(&t, "frames flow after the restart", |s| {
         frames(s).is_some_and(|n| n > n1 + 20)
     });
+    // A clean stop: a SIGKILLed supervisor (what dropping the handle does) leaves hwio running
+    // its safe law on purpose (no PDEATHSIG), which in a test would leak a process per run.
+    sup2.signal(libc::SIGTERM);
+    sup2.wait_timeout(Duration::from_secs(20))
+        .expect("the second stack stops");
 }
 
 fn shell_path(p: &Path) -> String {
