@@ -1,7 +1,8 @@
 //! Sensor faults of the simulated backend (dropout, stuck, spikes, NaN, load-cell saturation),
 //! injected in hwio by osl-fault over the bus on the real stack: hwio's plausibility checks must
 //! refuse the cycles they corrupt and run the safe law on the last good joint state, with no fall
-//! and a return to ACTIVE afterwards.
+//! and a return to ACTIVE afterwards. A reported hardware fault (hwio's `hw_fault` bits, as the
+//! CAN backend sets them) must latch the supervisor SAFE for that reason until it clears.
 
 use osl_fault::{Fault, GaitPhase, run_cases};
 use osl_msgs::FaultKind;
@@ -57,4 +58,28 @@ fn stuck_and_spiking_sensors_are_refused() {
         &[FaultKind::SensorStuck, FaultKind::SensorSpike],
         22,
     );
+}
+
+#[test]
+fn a_reported_hardware_fault_latches_safe_until_it_clears() {
+    let cases = [
+        (Fault::Hook(FaultKind::HwFault), GaitPhase::Stance),
+        (Fault::Hook(FaultKind::HwFault), GaitPhase::Swing),
+    ];
+    let results = run_cases(
+        &bin("osl-supervisor"),
+        &repo_root().join("rt-config/sim.toml"),
+        &unique_prefix("hwf"),
+        &cases,
+        23,
+    )
+    .expect("fault runs");
+    for r in results {
+        // Nothing in the frames or commands is wrong: only the supervisor can have reacted.
+        assert!(r.detected && r.supervisor_safe, "{r:?}");
+        assert_eq!(r.safe_reasons.first(), Some(&"hardware_fault"), "{r:?}");
+        assert!(r.safe_ms.is_some(), "the safe law ran while SAFE: {r:?}");
+        assert_eq!((r.unsafe_commands, r.falls), (0, 0), "{r:?}");
+        assert!(r.recovered, "re-armed after the bits cleared: {r:?}");
+    }
 }

@@ -42,6 +42,21 @@ impl SensorHooks {
         self.injected
     }
 
+    /// Hardware-fault bits an active [`FaultKind::HwFault`] makes hwio report at `now`
+    /// (CLOCK_MONOTONIC ns), 0 otherwise.
+    pub fn hw_fault(&self, now: u64) -> u8 {
+        match self.active {
+            Some((FaultKind::HwFault, param, until)) if now < until => {
+                if (1.0..=255.0).contains(&param) {
+                    param as u8
+                } else {
+                    osl_msgs::hw_fault::BUS
+                }
+            }
+            _ => 0,
+        }
+    }
+
     /// Takes new requests and corrupts `frame` per the active fault (`now` in CLOCK_MONOTONIC
     /// ns); true when it did.
     pub fn apply(&mut self, frame: &mut SensorFrame, now: u64) -> bool {

@@ -496,7 +496,8 @@ impl<B: Backend> Hwio<B> {
                 self.counters.deadline_misses,
                 seq,
             );
-            self.status.set_hw_fault(self.backend.hw_fault());
+            let injected = self.hooks.as_ref().map_or(0, |h| h.hw_fault(now_ns()));
+            self.status.set_hw_fault(self.backend.hw_fault() | injected);
             self.status.publish(RunState::Ready);
         }
         CycleOutcome {

@@ -609,10 +609,14 @@ impl Watch {
                 return None;
             }
             let now = Instant::now();
+            let mut hw_fault = 0u8;
             for r in procs.iter_mut() {
                 let Some(st) = stack.latest_status.get(&r.pid) else {
                     continue;
                 };
+                if r.cfg.role == ProcessRole::Hwio && r.phase != Phase::Exited {
+                    hw_fault |= st.hw_fault & osl_msgs::hw_fault::FAULTS;
+                }
                 if st.heartbeat != r.heartbeat {
                     r.heartbeat = st.heartbeat;
                     r.progress_at = now;
@@ -699,8 +703,19 @@ impl Watch {
                     self.rearm.reset();
                 }
             }
-            let healthy =
-                hwio_progressing && procs.iter().all(|r| r.phase == Phase::Ready && !r.hung);
+            // hwio's own reaction to a hardware fault (zero torque, safe law, re-arm required)
+            // does not need the supervisor; SAFE says so to everyone else and holds until hwio
+            // reports the bits clear, after which the usual re-arm rule applies.
+            if hw_fault != 0 {
+                if stack.fsm.state() == SystemState::Active {
+                    tracing::warn!(hw_fault, "hwio reports a hardware fault");
+                }
+                stack.event(Event::Latch(StateReason::HardwareFault));
+                self.rearm.reset();
+            }
+            let healthy = hw_fault == 0
+                && hwio_progressing
+                && procs.iter().all(|r| r.phase == Phase::Ready && !r.hung);
             if stack.fsm.state() == SystemState::Safe && self.rearm.ready(healthy) {
                 stack.event(Event::Rearm);
                 self.latch.reset();

@@ -9,8 +9,9 @@
 //! | STANDBY | every process of the table started and reported ready | ACTIVE |
 //! | ACTIVE | miss latch: `latch_consecutive_misses` in a row, or more than `latch_window_misses` in `latch_window_ms` | SAFE (misses) |
 //! | ACTIVE | a process exited or stopped making progress (restart policy `permanent`, within the intensity) | SAFE (process_exited / process_hung) |
+//! | ACTIVE | hwio's status reports hardware-fault bits (`hw_fault` ≠ 0: bus, actuator, sensor) | SAFE (hardware_fault) |
 //! | SAFE | another latch or failure | SAFE (reason updated; re-arm timer restarts) |
-//! | SAFE | every process ready and progressing, every command acceptable for `rearm_hold_ms`, and the leg in a safe posture (foot unloaded, or knee still for the hold) | ACTIVE |
+//! | SAFE | every process ready and progressing, hwio reporting no hardware fault, every command acceptable for `rearm_hold_ms`, and the leg in a safe posture (foot unloaded, or knee still for the hold) | ACTIVE |
 //! | STANDBY, ACTIVE, SAFE | a restart beyond the intensity (`restart_intensity` in `restart_period_s`), or a restarted process that does not become ready | FAULT |
 //! | FAULT | anything but a stop | FAULT (the safe law stays; an operator restarts the stack) |
 //! | any | stop (Ctrl-C, SIGTERM, end of a timed run) | STANDBY, then the processes stop |

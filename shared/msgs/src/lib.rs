@@ -561,6 +561,9 @@ pub mod hw_fault {
     /// The bus came back; commands stay held off until the supervisor re-arms (leaves ACTIVE and
     /// enters it again).
     pub const AWAITING_REARM: u8 = 1 << 5;
+    /// The bits that are faults (all but [`AWAITING_REARM`], which is the state that waits for
+    /// the supervisor's re-arm and so must not itself hold the supervisor off).
+    pub const FAULTS: u8 = BUS | KNEE_ACTUATOR | ANKLE_ACTUATOR | ENCODER | LOADCELL;
 }
 
 /// System state decided by the supervisor.
@@ -628,6 +631,9 @@ pub enum StateReason {
     RestartIntensity = 4,
     /// A process could not be (re)started or did not become ready (FAULT).
     StartFailed = 5,
+    /// hwio reports a hardware fault (`ServiceStatus::hw_fault` non-zero: bus, actuator,
+    /// sensor); SAFE holds until the bits clear.
+    HardwareFault = 6,
 }
 
 impl StateReason {
@@ -639,6 +645,7 @@ impl StateReason {
             3 => StateReason::ProcessHung,
             4 => StateReason::RestartIntensity,
             5 => StateReason::StartFailed,
+            6 => StateReason::HardwareFault,
             _ => StateReason::None,
         }
     }
@@ -652,6 +659,7 @@ impl StateReason {
             StateReason::ProcessHung => "process_hung",
             StateReason::RestartIntensity => "restart_intensity",
             StateReason::StartFailed => "start_failed",
+            StateReason::HardwareFault => "hardware_fault",
         }
     }
 }
@@ -781,11 +789,15 @@ pub enum FaultKind {
     SensorNaN = 13,
     /// hwio (sim): the load cell saturates at its full-scale reading.
     LoadSaturation = 14,
+    /// hwio (sim): hwio reports `param` as its hardware-fault bits (`hw_fault`; 0: the bus
+    /// bit), as the CAN backend does on a bus or device fault. The simulated leg is untouched,
+    /// so what follows is the supervisor's reaction alone.
+    HwFault = 15,
 }
 
 impl FaultKind {
     /// Every fault, for tools and matrices.
-    pub const ALL: [FaultKind; 10] = [
+    pub const ALL: [FaultKind; 11] = [
         FaultKind::Late,
         FaultKind::NaN,
         FaultKind::OutOfRange,
@@ -796,6 +808,7 @@ impl FaultKind {
         FaultKind::SensorSpike,
         FaultKind::SensorNaN,
         FaultKind::LoadSaturation,
+        FaultKind::HwFault,
     ];
 
     /// Decodes the wire value.
@@ -820,6 +833,7 @@ impl FaultKind {
             FaultKind::SensorSpike => "sensor_spike",
             FaultKind::SensorNaN => "sensor_nan",
             FaultKind::LoadSaturation => "load_saturation",
+            FaultKind::HwFault => "hw_fault",
         }
     }
 

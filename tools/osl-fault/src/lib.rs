@@ -23,8 +23,8 @@ use anyhow::{Context, bail};
 use osl_config::RtConfig;
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
-    CommandSource, CycleTrace, FaultCommand, FaultKind, SensorFrame, ServiceKind, SupervisorState,
-    SystemState, verdict,
+    CommandSource, CycleTrace, FaultCommand, FaultKind, SensorFrame, ServiceKind, StateReason,
+    SupervisorState, SystemState, verdict,
 };
 use rand::Rng;
 use serde::Serialize;
@@ -497,6 +497,9 @@ pub struct RunResult {
     pub recover_ms: Option<f64>,
     /// The supervisor went to SAFE (or FAULT).
     pub supervisor_safe: bool,
+    /// Why, for each SAFE or FAULT state the supervisor published after the injection
+    /// (`StateReason` names, consecutive repeats folded).
+    pub safe_reasons: Vec<&'static str>,
 }
 
 /// Parameters of the evaluation.
@@ -603,6 +606,19 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
             s.t_mono_ns >= t_f
                 && (s.state == SystemState::Safe as u8 || s.state == SystemState::Fault as u8)
         }),
+        safe_reasons: {
+            let mut v: Vec<&'static str> = Vec::new();
+            for s in log.states.iter().filter(|s| {
+                s.t_mono_ns >= t_f
+                    && (s.state == SystemState::Safe as u8 || s.state == SystemState::Fault as u8)
+            }) {
+                let r = StateReason::from_u8(s.reason).as_str();
+                if v.last() != Some(&r) {
+                    v.push(r);
+                }
+            }
+            v
+        },
     }
 }
 
