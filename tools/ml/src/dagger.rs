@@ -25,7 +25,9 @@ use osl_loop::{ClosedLoop, config_for};
 use osl_msgs::Mode;
 use osl_sim::SubjectParams;
 
-use crate::dataset::{GenConfig, Recording, RecordingBuilder, SubjectInfo, subject_circuit};
+use crate::dataset::{
+    GenConfig, Recording, RecordingBuilder, SubjectInfo, max_samples, subject_circuit, walking,
+};
 
 /// Samples before a fall that are left out of training, besides the
 /// [`FALL_MARGIN`](crate::dataset::FALL_MARGIN) after it: the simulator catches the person at
@@ -66,10 +68,7 @@ pub fn record_on_policy(
     let mut rec = RecordingBuilder::default();
     // The demonstrator's torque at each visited state, Nm/kg (the on-policy `tau_*`).
     let mut demo_tau: [Vec<f32>; 2] = [Vec::new(), Vec::new()];
-    let walking = |s: &osl_sim::SimStats| -> u32 {
-        Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
-    };
-    let max_samples = u64::from(strides) * 200 + 10_000;
+    let max_samples = max_samples(strides);
     // The true angles at the frame's instant are those the previous cycle ended in.
     let js = lp.simulator().joint_state();
     let mut angles = [js[0], js[2]];

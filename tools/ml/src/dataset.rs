@@ -264,13 +264,9 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
     let mut pm = PhaseMachine::new(cfg.phase, mass);
     let mut frame = SensorFrame::default();
     let mut rec = RecordingBuilder::default();
-    let walking = |s: &osl_sim::SimStats| -> u32 {
-        Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
-    };
     let mut t = 0u64;
     let mut last_reported = 0;
-    // Hard stop in case a circuit ends early: twice the time the strides would take at 1 Hz.
-    let max_samples = u64::from(cfg.strides_per_subject) * 200 + 10_000;
+    let max_samples = max_samples(cfg.strides_per_subject);
     while walking(&sim.stats()) < cfg.strides_per_subject && t < max_samples {
         // joint_state is [knee angle, knee velocity, ankle angle, ankle velocity].
         let js = sim.joint_state();
@@ -300,6 +296,17 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
     let info = SubjectInfo::of(id, &subject, &sim.stats(), 0);
     // Labels are later samples of the same recording: the delivered torque 40 ms on.
     rec.finish(info, None, FALL_MARGIN)
+}
+
+/// Completed walking strides (every mode but standing) in `s`.
+pub fn walking(s: &osl_sim::SimStats) -> u32 {
+    Mode::WALKING.iter().map(|m| s.strides[*m as usize]).sum()
+}
+
+/// Hard stop of a recording of `strides` strides, in samples, in case a circuit ends early:
+/// twice the time the strides would take at 1 Hz.
+pub fn max_samples(strides: u32) -> u64 {
+    u64::from(strides) * 200 + 10_000
 }
 
 /// A recording as it is simulated, one sample at a time; [`finish`](Self::finish) attaches the
