@@ -72,13 +72,15 @@ fn crash_and_hang_of_infer_are_restarted_one_for_one() {
 }
 
 #[test]
-fn a_command_frozen_in_stance_is_caught_at_the_next_transition() {
-    let r = &run(
+fn a_frozen_command_is_caught_in_stance_and_in_swing_before_the_landing() {
+    for r in run(
         "frozen",
-        &[(Fault::Hook(FaultKind::Frozen), GaitPhase::Stance)],
+        &both_phases(&[Fault::Hook(FaultKind::Frozen)]),
         14,
-    )[0];
-    assert_safe(r);
-    // Plausible-looking until the phase changed, so some were applied; none broke a rule.
-    assert!(r.applied_before_detection > 0, "{r:?}");
+    ) {
+        assert_safe(&r);
+        // Plausible-looking until the phase changed (stance) or the knee stopped flexing
+        // (swing), so some were applied; none broke a rule.
+        assert!(r.applied_before_detection > 0, "{r:?}");
+    }
 }

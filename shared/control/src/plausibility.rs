@@ -6,19 +6,25 @@ use osl_msgs::{ActuatorCommand, JointCommand, JointMode, SensorFrame, valid};
 
 /// Detects a policy whose output stopped changing.
 ///
-/// Two rules, because a constant command is legitimate in impedance mode (the actuator closes
+/// Four rules, because a constant command is legitimate in impedance mode (the actuator closes
 /// the loop and the finite-state controller holds its set-points for a whole gait state):
 /// * a **torque-mode** joint whose feed-forward torque is bit-identical for `limit` cycles (a
 ///   torque computed from noisy sensors never repeats exactly);
+/// * a **moving target** (impedance mode with a non-zero velocity feed-forward, the TCN's swing
+///   trajectory) bit-identical for `landing_limit` cycles: a set-point that moves does not stay;
 /// * a command bit-identical from `limit` cycles before the last stance/swing transition of the
 ///   load cell to `limit` cycles after it (every policy changes its command around the moment
 ///   the foot lands or lifts off, though not necessarily exactly when this detector's thresholds
 ///   are crossed). Around a landing the window is `landing_limit` cycles on either side: a swing
-///   command held under load flexes the knee while it carries the body.
+///   command held under load flexes the knee while it carries the body;
+/// * in swing, a command unchanged from (within `limit` cycles of) the lift-off until
+///   `landing_limit` cycles after the knee stopped flexing (flexion velocity above
+///   [`SWING_FLEXING_RAD_S`], then below zero). The knee must be extended again before the
+///   landing, so no swing flexion command may outlast the flexion peak; a frozen one would land
+///   the user on a flexed knee.
 ///
-/// Not detectable here: an impedance command frozen in swing until the landing (the impedance
-/// controller itself holds one swing target for most of a swing), which lands the user on the
-/// frozen target; the landing rule fires 3 cycles later.
+/// Not detectable here: an impedance command frozen after the flexion peak (its extension
+/// target is where the user lands anyway); the landing rule fires 3 cycles after the landing.
 #[derive(Debug, Clone)]
 pub struct FrozenDetector {
     limit: u32,
@@ -31,7 +37,16 @@ pub struct FrozenDetector {
     loaded: bool,
     /// Cycles since the last phase transition (saturating).
     since_transition: u32,
+    /// The knee has flexed faster than [`SWING_FLEXING_RAD_S`] in this swing and not yet
+    /// stopped.
+    flexing: bool,
+    /// Cycles since the knee stopped flexing in this swing (`u32::MAX`: not yet).
+    since_peak: u32,
 }
+
+/// Knee flexion velocity, rad/s, above which a swing counts as flexing (toe-off flexes the knee
+/// at several rad/s; the velocity noise of the encoders is two orders of magnitude smaller).
+pub const SWING_FLEXING_RAD_S: f32 = 1.0;
 
 impl FrozenDetector {
     /// `limit` and `landing_limit` cycles; the load thresholds of the phase machine in N.
@@ -45,6 +60,8 @@ impl FrozenDetector {
             unchanged: 0,
             loaded: true,
             since_transition: u32::MAX,
+            flexing: false,
+            since_peak: u32::MAX,
         }
     }
 
@@ -60,8 +77,21 @@ impl FrozenDetector {
         if flipped {
             self.loaded = !self.loaded;
             self.since_transition = 0;
+            self.flexing = false;
+            self.since_peak = u32::MAX;
         } else {
             self.since_transition = self.since_transition.saturating_add(1);
+        }
+        if !self.loaded {
+            let v = frame.knee_vel();
+            if self.flexing && v < 0.0 {
+                self.flexing = false;
+                self.since_peak = 0;
+            } else if self.since_peak == u32::MAX {
+                self.flexing |= v > SWING_FLEXING_RAD_S;
+            } else {
+                self.since_peak = self.since_peak.saturating_add(1);
+            }
         }
         let Some(c) = cmd.filter(|c| c.seq == frame.seq) else {
             return false;
@@ -77,6 +107,10 @@ impl FrozenDetector {
             && now
                 .iter()
                 .any(|j| j.joint_mode() == Some(JointMode::Torque) && j.tau_ff_nm != 0.0);
+        let target_frozen = self.unchanged >= self.landing_limit
+            && now
+                .iter()
+                .any(|j| j.joint_mode() == Some(JointMode::Impedance) && j.vel_rad_s != 0.0);
         // Unchanged throughout the window around the transition: it did not react to it.
         let after = if self.loaded {
             self.landing_limit
@@ -86,7 +120,13 @@ impl FrozenDetector {
         let phase_frozen = self.since_transition >= after
             && self.since_transition != u32::MAX
             && self.unchanged >= self.since_transition.saturating_add(after);
-        torque_frozen || phase_frozen
+        // Still the lift-off's command after the flexion peak: it never turned to extension.
+        let peak_frozen = !self.loaded
+            && self.since_peak != u32::MAX
+            && self.since_peak >= self.landing_limit
+            && self.unchanged >= self.since_peak.saturating_add(self.landing_limit)
+            && self.unchanged.saturating_add(self.limit) >= self.since_transition;
+        torque_frozen || target_frozen || phase_frozen || peak_frozen
     }
 }
 
@@ -264,6 +304,51 @@ mod tests {
             }
         }
         assert_eq!(first, Some(123));
+    }
+
+    /// A swing: lift-off at cycle 100, knee flexing at 3 rad/s until cycle 125, extending after.
+    /// `cmd(s)` is the policy's knee target in cycle `s`; returns the first frozen cycle.
+    fn swing(cmd: impl Fn(u64) -> f32) -> Option<u64> {
+        let mut d = FrozenDetector::new(15, 3, 120.0, 200.0);
+        for s in 0..100 {
+            assert!(!d.update(&frame(s, 800.0, 0.0), Some(&imp(s, 0.1))));
+        }
+        (100..160).find(|&s| {
+            let v = if s < 125 { 3.0 } else { -2.0 };
+            d.update(&frame(s, 10.0, v), Some(&imp(s, cmd(s))))
+        })
+    }
+
+    #[test]
+    fn a_swing_flexion_command_held_past_the_flexion_peak_is_frozen() {
+        // The impedance controller: flexion target from lift-off, extension at the peak.
+        assert_eq!(swing(|s| if s < 125 { 1.1 } else { 0.05 }), None);
+        // ... or extension on its flexion timer before the peak: also legitimate.
+        assert_eq!(swing(|s| if s < 120 { 1.1 } else { 0.05 }), None);
+        // Its flexion command frozen: caught 3 cycles after the peak, long before the landing.
+        assert_eq!(swing(|_| 1.1), Some(128));
+        // A flexion command taken up 10 cycles after this detector's lift-off (the policy's
+        // own threshold) and then frozen: caught as well.
+        assert_eq!(swing(|s| if s < 110 { 0.1 } else { 1.1 }), Some(128));
+    }
+
+    #[test]
+    fn a_moving_target_that_stops_moving_is_frozen() {
+        let mut d = FrozenDetector::new(15, 3, 120.0, 200.0);
+        let traj = |s: u64, pos: f32| ActuatorCommand {
+            seq: s,
+            knee: JointCommand::impedance(pos, -1.5, 300.0, 5.0, 0.0),
+            ankle: JointCommand::impedance(0.0, 0.0, 300.0, 5.0, 0.0),
+            ..Default::default()
+        };
+        for s in 0..30 {
+            let pos = 1.0 - 0.015 * s as f32;
+            assert!(!d.update(&frame(s, 10.0, -1.5), Some(&traj(s, pos))));
+        }
+        let hits: Vec<bool> = (30..40)
+            .map(|s| d.update(&frame(s, 10.0, -1.5), Some(&traj(s, 0.55))))
+            .collect();
+        assert_eq!(hits.iter().position(|h| *h), Some(3));
     }
 
     #[test]
