@@ -126,6 +126,9 @@ pub struct Results {
     pub strides: BTreeMap<String, BTreeMap<String, usize>>,
     /// Falls per cohort and condition (conditions without a fall left out).
     pub falls_by_condition: BTreeMap<String, BTreeMap<String, u32>>,
+    /// Falls per cohort, participant and condition (participants and conditions without a fall
+    /// left out): whether a condition's falls are everyone's or one person's.
+    pub falls_by_participant: BTreeMap<String, BTreeMap<String, BTreeMap<String, u32>>>,
 }
 
 /// One observation for a model: outcome, predictor or group, subject.
@@ -306,6 +309,16 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
         }
         m
     };
+    let by_participant = |trials: &[Trial]| {
+        let mut m: BTreeMap<String, BTreeMap<String, u32>> = BTreeMap::new();
+        for t in trials.iter().filter(|t| t.run.stats.falls > 0) {
+            *m.entry(t.walker.name.to_string())
+                .or_default()
+                .entry(t.condition.name())
+                .or_insert(0) += t.run.stats.falls;
+        }
+        m
+    };
     Results {
         schema: "osl-paper/1",
         lw_speed_slope: slopes(training, deployed, Mode::LevelWalk, ankle, false, true),
@@ -321,6 +334,10 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
         falls_by_condition: BTreeMap::from([
             ("training".into(), by_condition(training)),
             ("deployed".into(), by_condition(deployed)),
+        ]),
+        falls_by_participant: BTreeMap::from([
+            ("training".into(), by_participant(training)),
+            ("deployed".into(), by_participant(deployed)),
         ]),
     }
 }
@@ -1490,15 +1507,36 @@ pub fn discussion(r: &Results) -> String {
                 .join(", ")
         })
     };
+    let who = |cohort: &str| {
+        r.falls_by_participant
+            .get(cohort)
+            .map_or(String::new(), |m| {
+                m.iter()
+                    .map(|(name, conds)| {
+                        let n: u32 = conds.values().sum();
+                        let c = conds
+                            .iter()
+                            .map(|(k, v)| format!("`{k}` {v}"))
+                            .collect::<Vec<_>>()
+                            .join(", ");
+                        format!("{name} {n} ({c})")
+                    })
+                    .collect::<Vec<_>>()
+                    .join("; ")
+            })
+    };
     s += &format!(
         "* **Falls.** The deployed TCN fell {dep_falls} times over the protocol (by condition, \
-         all participants: {}); the paper reports none. The demonstrator fell too ({}). Falls \
+         all participants: {}; by participant: {}); the paper reports none. The demonstrator \
+         fell too ({}; by participant: {}). Falls \
          are simulator events (knee flexion 25° past the user's expectation under load), and \
          strides with a fall are in no statistic, so a condition where nearly every stride \
          falls has no strides to fit: where a table above says *not fitted* for lack of \
          subjects, that is the reason.\n\n",
         list("deployed"),
-        list("training")
+        who("deployed"),
+        list("training"),
+        who("training")
     );
     s += "What this can and cannot show. The simulated user's gait (thigh motion, ground \
           reaction, the joint moments that hold the expected posture) is prescribed by templates \

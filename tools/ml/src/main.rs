@@ -273,7 +273,7 @@ struct Shipped {
 #[derive(Args, Clone)]
 struct DaggerArgs {
     /// On-policy rounds after the demonstration-only stance model (0: demonstrations only).
-    #[arg(long, default_value_t = 2)]
+    #[arg(long, default_value_t = 4)]
     dagger_rounds: u8,
     /// Walking strides per training subject and round.
     #[arg(long, default_value_t = 300)]
@@ -293,7 +293,16 @@ struct TrainedSet {
 struct Rounds {
     summaries: Vec<RoundSummary>,
     recordings: Vec<Recording>,
+    /// Each candidate stance model (0: demonstrations only, k: after round k) walked by the
+    /// validation subjects over the same circuits.
+    validation: Vec<RoundSummary>,
+    /// The candidate shipped: fewest validation falls, the later one on a tie.
+    selected: usize,
 }
+
+/// Round number of the validation walks (one circuit per validation subject, the same for every
+/// candidate so that their falls compare; never a training round's number).
+const VALIDATION_ROUND: u8 = 200;
 
 /// Exports `trained` and checks tract's streaming output against burn's on `val`.
 fn export_checked(role: Role, trained: Trained, val: &Recording) -> anyhow::Result<Shipped> {
@@ -377,46 +386,98 @@ fn train_shipped(
     let mut rounds = Rounds {
         summaries: Vec::new(),
         recordings: Vec::new(),
+        validation: Vec::new(),
+        selected: 0,
     };
-    for round in 1..=dagger.dagger_rounds {
+    // The closed loop is what the model is for, and the validation loss of a retrain says little
+    // about it (falls of successive rounds' models are not monotonic): every candidate walks the
+    // validation subjects, and the one that falls least is shipped.
+    let walk = |label: String,
+                ids: &[u8],
+                round: u8,
+                strides: u32,
+                stance: &Shipped|
+     -> anyhow::Result<(Vec<Recording>, RoundSummary)> {
         let t0 = Instant::now();
-        let bar = ProgressBar::new(tr_ids.len() as u64 * u64::from(dagger.dagger_strides));
+        let bar = ProgressBar::new(ids.len() as u64 * u64::from(strides));
         bar.set_style(
             ProgressStyle::with_template(&format!(
-                "on-policy round {round} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} strides"
+                "{label} [{{elapsed_precise}}] {{wide_bar}} {{pos}}/{{len}} strides"
             ))
             .unwrap_or_else(|_| ProgressStyle::default_bar()),
         );
-        let current = &stance;
         let plan = osl_ml::dagger::RoundPlan {
-            ids: &tr_ids,
+            ids,
             round,
-            strides: dagger.dagger_strides,
+            strides,
             threads: 2,
         };
-        let recs_k = osl_ml::dagger::record_round(
+        let recs = osl_ml::dagger::record_round(
             &rt,
             &demo_cfg,
             plan,
-            &|c| tcn_policy(c, current, &swing),
+            &|c| tcn_policy(c, stance, &swing),
             &|walked| bar.set_position(walked),
         )?;
         bar.finish();
-        let summary = RoundSummary::of(round, &recs_k, t0.elapsed().as_secs_f64());
+        let summary = RoundSummary::of(round, &recs, t0.elapsed().as_secs_f64());
         eprintln!(
-            "on-policy round {round}: strides {:?}, falls {:?} (LW RA RD SA SD) in {:.0} s",
+            "{label}: strides {:?}, falls {:?} (LW RA RD SA SD) in {:.0} s",
             summary.strides, summary.falls, summary.wall_s
         );
+        Ok((recs, summary))
+    };
+    let val_strides = 2 * dagger.dagger_strides;
+    let mut candidates = Vec::new();
+    for round in 1..=dagger.dagger_rounds {
+        let (_, v) = walk(
+            format!("validation of candidate {}", round - 1),
+            &val_ids,
+            VALIDATION_ROUND,
+            val_strides,
+            &stance,
+        )?;
+        rounds.validation.push(v);
+        let (recs_k, summary) = walk(
+            format!("on-policy round {round}"),
+            &tr_ids,
+            round,
+            dagger.dagger_strides,
+            &stance,
+        )?;
         rounds.summaries.push(summary);
         rounds.recordings.extend(recs_k);
         // Aggregated, as DAgger prescribes: every round so far plus the demonstrations.
         let mut all: Vec<&Recording> = tr.clone();
         all.extend(rounds.recordings.iter());
-        stance = export_checked(
+        let next = export_checked(
             Role::Stance,
             train(stance_spec, &all, &val, cfg, true)?,
             val[0],
         )?;
+        candidates.push(std::mem::replace(&mut stance, next));
+    }
+    if dagger.dagger_rounds > 0 {
+        let (_, v) = walk(
+            format!("validation of candidate {}", dagger.dagger_rounds),
+            &val_ids,
+            VALIDATION_ROUND,
+            val_strides,
+            &stance,
+        )?;
+        rounds.validation.push(v);
+        candidates.push(stance);
+        let falls = |k: usize| rounds.validation[k].falls.iter().sum::<u32>();
+        rounds.selected = (0..candidates.len())
+            .rev()
+            .min_by_key(|&k| falls(k))
+            .unwrap_or(0);
+        eprintln!(
+            "shipping stance candidate {} ({} validation falls)",
+            rounds.selected,
+            falls(rounds.selected)
+        );
+        stance = candidates.swap_remove(rounds.selected);
     }
     Ok(TrainedSet {
         shipped: vec![stance, swing],
@@ -483,9 +544,13 @@ fn main() -> anyhow::Result<()> {
                 let metrics = card_metrics(&rep, s.role);
                 let on_policy = match (s.role, rounds.summaries.len()) {
                     (Role::Stance, k) if k > 0 => format!(
-                        " plus {k} on-policy rounds of {} strides per training subject (TCN \
-                         in the loop, labels: the demonstrator's torque at the visited states)",
-                        dagger.dagger_strides
+                        " plus {} of {k} on-policy rounds of {} strides per training subject (TCN \
+                         in the loop, labels: the demonstrator's torque at the visited states; \
+                         of the {} candidates the one with the fewest falls on the validation \
+                         subjects)",
+                        rounds.selected,
+                        dagger.dagger_strides,
+                        k + 1
                     ),
                     _ => String::new(),
                 };
@@ -539,6 +604,8 @@ fn main() -> anyhow::Result<()> {
                     .collect(),
                 command: std::env::args().skip(1).collect::<Vec<_>>().join(" "),
                 rounds: &rounds.summaries,
+                validation: &rounds.validation,
+                selected: rounds.selected,
             });
             std::fs::write(out.join("REPORT.md"), md)?;
             eprintln!("all done in {:.0} s", t_all.elapsed().as_secs_f64());

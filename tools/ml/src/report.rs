@@ -250,6 +250,11 @@ pub struct ReportInputs<'a> {
     pub command: String,
     /// The stance model's on-policy rounds (empty: demonstrations only).
     pub rounds: &'a [crate::dagger::RoundSummary],
+    /// Each candidate stance model (0: demonstrations only, k: after round k) walked by the
+    /// validation subjects (empty without rounds).
+    pub validation: &'a [crate::dagger::RoundSummary],
+    /// The candidate shipped.
+    pub selected: usize,
 }
 
 /// `models/REPORT.md`.
@@ -334,8 +339,8 @@ pub fn markdown(i: &ReportInputs) -> String {
             i.rounds.len()
         );
         s.push_str("| round | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | samples | wall time |\n|---|---|---|---|---|\n");
+        let j = |v: &[u32; 5]| v.map(|x| x.to_string()).join(" / ");
         for r in i.rounds {
-            let j = |v: &[u32; 5]| v.map(|x| x.to_string()).join(" / ");
             let _ = writeln!(
                 s,
                 "| {} | {} | {} | {} | {:.1} min |",
@@ -344,6 +349,25 @@ pub fn markdown(i: &ReportInputs) -> String {
                 j(&r.falls),
                 r.samples,
                 r.wall_s / 60.0
+            );
+        }
+        let _ = writeln!(
+            s,
+            "\nEvery candidate stance model (0: demonstrations only, k: after round k) then walked \
+             the two validation subjects over the same circuits; the one with the fewest falls \
+             (the later one on a tie) is shipped: **candidate {}**. The validation loss of a \
+             retrain does not predict its falls, so the closed loop chooses.\n",
+            i.selected
+        );
+        s.push_str("| candidate | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | total falls |\n|---|---|---|---|\n");
+        for (k, v) in i.validation.iter().enumerate() {
+            let mark = if k == i.selected { " (shipped)" } else { "" };
+            let _ = writeln!(
+                s,
+                "| {k}{mark} | {} | {} | {} |",
+                j(&v.strides),
+                j(&v.falls),
+                v.falls.iter().sum::<u32>()
             );
         }
     }
