@@ -9,6 +9,8 @@
 pub mod as5048b;
 pub mod i2c;
 pub mod loadcell;
+pub mod mip;
+pub mod serial;
 pub mod strain_amp;
 
 /// Why a sensor produced no valid reading this time.
