@@ -834,10 +834,10 @@ pub struct RateError {
 
 /// The decimation giving `rate_hz` from `base_hz`, or why there is none.
 pub fn decimation(base_hz: u16, rate_hz: u16) -> Result<u16, RateError> {
-    if base_hz > 0 && rate_hz > 0 && rate_hz <= base_hz && base_hz % rate_hz == 0 {
+    if base_hz > 0 && rate_hz > 0 && rate_hz <= base_hz && base_hz.is_multiple_of(rate_hz) {
         return Ok(base_hz / rate_hz);
     }
-    let valid = |r: &u16| *r > 0 && base_hz % *r == 0;
+    let valid = |r: &u16| *r > 0 && base_hz.is_multiple_of(*r);
     Err(RateError {
         rate_hz,
         base_hz,
@@ -1059,10 +1059,11 @@ impl MipImu {
             let mut answer = None;
             // Stream packets still arriving before Set to Idle takes effect are skipped here.
             self.stream.parser.feed(&buf[..n], |p| {
-                if answer.is_none() && p.descriptor_set() == set {
-                    if let Some(code) = p.ack_for(field) {
-                        answer = Some((code, extract(&p)));
-                    }
+                if answer.is_none()
+                    && p.descriptor_set() == set
+                    && let Some(code) = p.ack_for(field)
+                {
+                    answer = Some((code, extract(&p)));
                 }
             });
             match answer {

@@ -1,7 +1,9 @@
-//! Property tests over the I²C payload decoders: arbitrary register bytes never panic, packing
-//! round-trips, and a decoded angle is always inside [-π, π).
+//! Property tests over the payload decoders: arbitrary register bytes never panic, packing
+//! round-trips, and a decoded angle is always inside [-π, π); arbitrary byte streams never panic
+//! the MIP parser, whatever it emits is a valid packet, and chunking does not change what it emits.
 
 use osl_sensors::as5048b;
+use osl_sensors::mip::{self, Packet, Parser};
 use osl_sensors::strain_amp::{self, Format};
 use proptest::prelude::*;
 
@@ -38,5 +40,91 @@ proptest! {
     fn amplifier_pack_round_trip(ch in any::<[u16; 6]>()) {
         let ch = ch.map(|c| c & 0xFFF);
         prop_assert_eq!(strain_amp::unpack(Format::Packed12, &strain_amp::pack(&ch)), Some(ch));
+    }
+
+    #[test]
+    fn mip_parser_never_panics_and_emits_only_valid_packets(
+        stream in proptest::collection::vec(any::<u8>(), 0..2000),
+        // Biasing towards sync bytes makes false headers (and so the rescan path) common.
+        syncs in proptest::collection::vec((any::<prop::sample::Index>(), any::<bool>()), 0..40),
+    ) {
+        let mut stream = stream;
+        if !stream.is_empty() {
+            for (i, two) in &syncs {
+                let at = i.index(stream.len());
+                stream[at] = mip::SYNC1;
+                if *two && at + 1 < stream.len() {
+                    stream[at + 1] = mip::SYNC2;
+                }
+            }
+        }
+        let mut p = Parser::new();
+        let mut emitted = 0u64;
+        let mut ok = true;
+        p.feed(&stream, |pk| {
+            emitted += 1;
+            let b = pk.bytes();
+            let n = b.len();
+            ok &= mip::checksum(&b[..n - 2]) == b[n - 2..]
+                && Packet::parse(b).is_ok()
+                && mip::fields_well_formed(pk.payload());
+            // Decoding whatever came out must not panic either.
+            let _ = mip::decode_sensor(&pk);
+        });
+        prop_assert!(ok, "an emitted packet failed its own checks");
+        prop_assert_eq!(emitted, p.stats.packets);
+        prop_assert!(p.pending() < mip::MAX_PACKET);
+    }
+
+    #[test]
+    fn mip_parser_chunking_does_not_matter(
+        stream in proptest::collection::vec(any::<u8>(), 0..1500),
+        cuts in proptest::collection::vec(any::<prop::sample::Index>(), 0..20),
+        accel in any::<[f32; 3]>(),
+        gyro in any::<[f32; 3]>(),
+    ) {
+        // Garbage, a real packet, more garbage, in one piece and in arbitrary pieces.
+        let mut s = stream.clone();
+        s.extend_from_slice(mip::sensor_packet(accel, gyro).bytes());
+        s.extend_from_slice(&stream);
+        let whole = {
+            let mut p = Parser::new();
+            let mut v = Vec::new();
+            p.feed(&s, |pk| v.push(pk.bytes().to_vec()));
+            (v, p.stats)
+        };
+        let mut at: Vec<usize> = cuts.iter().map(|i| i.index(s.len() + 1)).collect();
+        at.sort_unstable();
+        let mut p = Parser::new();
+        let mut v = Vec::new();
+        let mut prev = 0;
+        for c in at.into_iter().chain([s.len()]) {
+            p.feed(&s[prev..c], |pk| v.push(pk.bytes().to_vec()));
+            prev = c;
+        }
+        prop_assert_eq!(&v, &whole.0);
+        prop_assert_eq!(p.stats, whole.1);
+    }
+
+    #[test]
+    fn mip_packet_found_after_garbage_without_sync_bytes(
+        garbage in proptest::collection::vec(any::<u8>().prop_filter("no sync", |b| *b != mip::SYNC1), 0..600),
+        accel in any::<[f32; 3]>(),
+        gyro in any::<[f32; 3]>(),
+    ) {
+        let pkt = mip::sensor_packet(accel, gyro);
+        let mut s = garbage.clone();
+        s.extend_from_slice(pkt.bytes());
+        let mut p = Parser::new();
+        let mut v = Vec::new();
+        p.feed(&s, |pk| v.push(pk.bytes().to_vec()));
+        prop_assert_eq!(v, vec![pkt.bytes().to_vec()]);
+        prop_assert_eq!(p.stats.discarded_bytes, garbage.len() as u64);
+        let got = mip::decode_sensor(&Packet::parse(pkt.bytes()).expect("valid"))
+            .expect("sensor")
+            .expect("set 0x80");
+        // Bit-exact round trip, NaN payloads included.
+        prop_assert_eq!(got.accel_g.map(f32::to_bits), accel.map(f32::to_bits));
+        prop_assert_eq!(got.gyro_rad_s.map(f32::to_bits), gyro.map(f32::to_bits));
     }
 }
