@@ -1,6 +1,7 @@
 //! Sensors of the leg that Linux reaches directly: the AS5048B joint encoders ([`as5048b`]) and
 //! the SRI 6-axis load cell behind the Dephy strain amplifier ([`strain_amp`], [`loadcell`]), on
-//! Linux I²C through SMBus transfers ([`i2c`]).
+//! Linux I²C through SMBus transfers ([`i2c`]); and the LORD MicroStrain IMU ([`mip`]) on a raw
+//! Linux serial port ([`serial`]).
 //!
 //! Each driver splits into a pure codec (bytes → physical values, unit-tested from datasheet
 //! facts) and a device that owns its bus handle and tracks its own health: consecutive I/O
@@ -17,7 +18,7 @@ pub mod strain_amp;
 #[derive(Debug, Clone, Copy, PartialEq, Eq, thiserror::Error)]
 pub enum SensorError {
     /// The bus transfer failed (`errno`).
-    #[error("I2C transfer failed (OS error {0})")]
+    #[error("bus transfer failed (OS error {0})")]
     Io(i32),
     /// Too many consecutive transfer failures: the device is considered gone.
     #[error("not responding ({0} consecutive failed reads)")]
