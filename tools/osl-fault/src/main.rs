@@ -146,7 +146,11 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
                 .parent()
                 .map(|d| d.join("osl-supervisor"))
                 .context("locating osl-supervisor")?;
-            let command = std::env::args().collect::<Vec<_>>().join(" ");
+            // The program by name, not by where it was run from (the report is committed).
+            let command = std::iter::once("osl-fault".to_string())
+                .chain(std::env::args().skip(1))
+                .collect::<Vec<_>>()
+                .join(" ");
             let opts = osl_fault::MatrixOptions {
                 config,
                 supervisor,
