@@ -135,8 +135,9 @@ done
   echo 'mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev'
   echo 'mkdir -p /dev/shm; mount -t tmpfs tmp /tmp; mount -t tmpfs shm /dev/shm'
   echo 'for m in can can-raw can-dev vcan i2c-dev; do insmod /mods/$m.ko || echo "insmod $m failed"; done'
-  # Register files where the leg's I2C devices sit: encoders 0x40-0x42, strain amplifier 0x66.
-  echo 'insmod /mods/i2c-stub.ko chip_addr=0x40,0x41,0x42,0x66 || echo "insmod i2c-stub failed"'
+  # Register files where the leg's I2C devices sit: IMUs 0x28/0x29, encoders 0x40-0x42, strain
+  # amplifier 0x66.
+  echo 'insmod /mods/i2c-stub.ko chip_addr=0x28,0x29,0x40,0x41,0x42,0x66 || echo "insmod i2c-stub failed"'
   echo 'export PATH=/bin HOME=/tmp RUST_BACKTRACE=1'
   echo 'rc=0'
   for t in "${VM_TESTS[@]}"; do

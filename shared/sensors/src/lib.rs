@@ -1,12 +1,13 @@
-//! Sensors of the leg that Linux reaches directly: the AS5048B joint encoders ([`as5048b`]) and
-//! the SRI 6-axis load cell behind the Dephy strain amplifier ([`strain_amp`], [`loadcell`]), on
-//! Linux I²C through SMBus transfers ([`i2c`]).
+//! Sensors of the leg that Linux reaches directly: the AS5048B joint encoders ([`as5048b`]), the
+//! SRI 6-axis load cell behind the Dephy strain amplifier ([`strain_amp`], [`loadcell`]) and the
+//! BNO055 IMUs ([`bno055`]), on Linux I²C through SMBus transfers ([`i2c`]).
 //!
 //! Each driver splits into a pure codec (bytes → physical values, unit-tested from datasheet
 //! facts) and a device that owns its bus handle and tracks its own health: consecutive I/O
 //! failures, implausible readings, latched faults. Nothing allocates after construction.
 
 pub mod as5048b;
+pub mod bno055;
 pub mod i2c;
 pub mod loadcell;
 pub mod strain_amp;
