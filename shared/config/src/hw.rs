@@ -108,6 +108,47 @@ pub struct LoadcellHwCfg {
     pub allow_example_calibration: bool,
 }
 
+/// `[hw.imu.<segment>]`: a BNO055 (ACCGYRO mode) on I²C.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImuHwCfg {
+    /// Adapter (as for encoders).
+    pub bus: String,
+    /// 7-bit address: 0x28 (COM3 low) or 0x29 (COM3 high), the only two a BNO055 has.
+    pub address: u8,
+    /// Chip axes → segment axes (osl-msgs segment frame): `segment = mounting · chip`, rows are
+    /// the segment's x, y, z in chip axes. Must be a rotation, e.g. a signed permutation.
+    pub mounting: [[f64; 3]; 3],
+    /// The board has the 32.768 kHz crystal (SYS_TRIGGER CLK_SEL; the SDK uses it).
+    pub external_crystal: bool,
+}
+
+/// `[hw.imu]`: the three IMUs, each optional (a missing one keeps its validity bit clear).
+#[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ImusHwCfg {
+    /// Ankle-module (shank) IMU.
+    pub shank: Option<ImuHwCfg>,
+    /// Thigh-socket IMU (also the thigh tilt).
+    pub thigh: Option<ImuHwCfg>,
+    /// Foot-plate IMU.
+    pub foot: Option<ImuHwCfg>,
+}
+
+impl ImusHwCfg {
+    /// `(segment name, config)` in channel order: shank, thigh, foot.
+    pub fn all(&self) -> [(&'static str, Option<&ImuHwCfg>); 3] {
+        [
+            ("shank", self.shank.as_ref()),
+            ("thigh", self.thigh.as_ref()),
+            ("foot", self.foot.as_ref()),
+        ]
+    }
+}
+
+/// BNO055 addresses.
+pub const IMU_ADDRESSES: [u8; 2] = [0x28, 0x29];
+
 /// `[hw]`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -120,6 +161,9 @@ pub struct HwCfg {
     pub ankle: JointHwCfg,
     /// The load cell.
     pub loadcell: LoadcellHwCfg,
+    /// The IMUs (`[hw.imu.shank]`, `[hw.imu.thigh]`, `[hw.imu.foot]`), all optional.
+    #[serde(default)]
+    pub imu: ImusHwCfg,
     /// Consecutive failed I²C transfers before a device counts as not responding.
     pub i2c_fail_limit: u32,
 }
@@ -218,6 +262,35 @@ impl HwCfg {
             1.0,
             1000.0,
         )?;
+        let imus = self.imu.all();
+        for (i, (seg, imu)) in imus.iter().enumerate() {
+            let Some(m) = imu else { continue };
+            let k = |f: &str| format!("hw.imu.{seg}.{f}");
+            check_bus(c, &k("bus"), &m.bus)?;
+            if !IMU_ADDRESSES.contains(&m.address) {
+                return Err(c.fail(
+                    &k("address"),
+                    format!("{:#04x}", m.address),
+                    "0x28 (COM3 low) or 0x29 (COM3 high) (BNO055)",
+                ));
+            }
+            check_rotation(c, &k("mounting"), &m.mounting)?;
+            for (other, o) in &imus[..i] {
+                if let Some(o) = o
+                    && o.bus == m.bus
+                    && o.address == m.address
+                {
+                    return Err(c.fail(
+                        &k("address"),
+                        format!("{:#04x} on {}", m.address, m.bus),
+                        format!(
+                            "an address or bus different from hw.imu.{other} (two chips cannot \
+                             share one address on one bus)"
+                        ),
+                    ));
+                }
+            }
+        }
         c.range(
             "hw.i2c_fail_limit",
             f64::from(self.i2c_fail_limit),
@@ -225,6 +298,36 @@ impl HwCfg {
             100.0,
         )
     }
+}
+
+/// How far from orthonormal a mounting matrix may be (entries are typed by hand: 0, ±1, or
+/// cosines given to 4 digits).
+const ROTATION_TOL: f64 = 1e-3;
+
+fn check_rotation(c: &Checker<'_>, key: &str, m: &[[f64; 3]; 3]) -> Result<(), ConfigError> {
+    let allowed = "a rotation matrix (rows orthonormal within 1e-3, determinant +1), e.g. a signed \
+                   permutation such as [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]; a determinant of -1 is \
+                   a mirror image: one axis sign is wrong";
+    let fail = || c.fail(key, format!("{m:?}"), allowed);
+    if m.iter().flatten().any(|v| !v.is_finite()) {
+        return Err(fail());
+    }
+    for i in 0..3 {
+        for j in 0..3 {
+            let dot: f64 = (0..3).map(|k| m[i][k] * m[j][k]).sum();
+            let want = if i == j { 1.0 } else { 0.0 };
+            if (dot - want).abs() > ROTATION_TOL {
+                return Err(fail());
+            }
+        }
+    }
+    let det = m[0][0] * (m[1][1] * m[2][2] - m[1][2] * m[2][1])
+        - m[0][1] * (m[1][0] * m[2][2] - m[1][2] * m[2][0])
+        + m[0][2] * (m[1][0] * m[2][1] - m[1][1] * m[2][0]);
+    if (det - 1.0).abs() > ROTATION_TOL {
+        return Err(fail());
+    }
+    Ok(())
 }
 
 fn check_bus(c: &Checker<'_>, key: &str, bus: &str) -> Result<(), ConfigError> {

@@ -44,6 +44,90 @@ fn shipped_hardware_config_names_every_device() {
     assert!(cal.is_file(), "{} named and present", cal.display());
     let hwio = cfg.process("osl-hwio").expect("hwio");
     assert_eq!(hwio.args, ["--backend", "can"]);
+    // Three IMUs on two buses: only 0x28 and 0x29 exist.
+    let imus = hw.imu.all().map(|(seg, c)| {
+        let c = c.unwrap_or_else(|| panic!("{seg} IMU"));
+        (seg, c.bus.clone(), c.address)
+    });
+    assert_eq!(
+        imus,
+        [
+            ("shank", "/dev/i2c-1".to_string(), 0x28),
+            ("thigh", "/dev/i2c-2".to_string(), 0x28),
+            ("foot", "/dev/i2c-1".to_string(), 0x29),
+        ]
+    );
+}
+
+#[test]
+fn imu_tables_are_optional() {
+    let base = hw_toml();
+    let cut = base.find("[hw.imu.shank]").expect("imu tables");
+    let cfg = parse(&base[..cut]).expect("valid without IMUs");
+    let hw = cfg.hw.expect("[hw]");
+    assert!(hw.imu.all().iter().all(|(_, c)| c.is_none()));
+}
+
+#[test]
+fn imu_errors_name_the_key_and_allowed_values() {
+    let base = hw_toml();
+    let imu_at = base.find("[hw.imu.shank]").expect("imu tables");
+    let (head, imus) = base.split_at(imu_at);
+    let with = |from: &str, to: &str| {
+        assert!(imus.contains(from), "{from}");
+        format!("{head}{}", imus.replacen(from, to, 1))
+    };
+    let cases = [
+        (
+            "address = 0x28",
+            "address = 0x30",
+            "hw.imu.shank.address",
+            "0x29",
+        ),
+        (
+            "bus = \"/dev/i2c-1\"",
+            "bus = \"i2c-1\"",
+            "hw.imu.shank.bus",
+            "/dev/i2c-N",
+        ),
+        // Not orthonormal.
+        (
+            "mounting = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]",
+            "mounting = [[1, 0, 0], [0, 1, 0], [0, 1, 1]]",
+            "hw.imu.shank.mounting",
+            "rotation matrix",
+        ),
+        // A mirror image: one axis sign flipped.
+        (
+            "mounting = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]",
+            "mounting = [[1, 0, 0], [0, -1, 0], [0, 0, 1]]",
+            "hw.imu.shank.mounting",
+            "determinant +1",
+        ),
+        // The foot moved onto the shank's address on the same bus.
+        (
+            "address = 0x29",
+            "address = 0x28",
+            "hw.imu.foot.address",
+            "different from hw.imu.shank",
+        ),
+    ];
+    for (from, to, key, allowed) in cases {
+        let e = parse(&with(from, to)).expect_err(to);
+        assert!(e.contains(key) && e.contains(allowed), "{to}: {e}");
+        assert!(e.contains("osl-hw.toml"), "{e}");
+    }
+    // A signed permutation that is a rotation, and a rotation by 30° about y, are accepted.
+    let perm = "mounting = [[0, 0, 1], [0, 1, 0], [-1, 0, 0]]";
+    parse(&with("mounting = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]", perm)).expect("rotation");
+    let rot = "mounting = [[0.8660, 0, 0.5], [0, 1, 0], [-0.5, 0, 0.8660]]";
+    parse(&with("mounting = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]", rot)).expect("rotation");
+    let e = parse(&with(
+        "external_crystal = true",
+        "external_crystal = true\ntypo = 1",
+    ))
+    .expect_err("unknown key");
+    assert!(e.contains("typo"), "{e}");
 }
 
 #[test]
