@@ -27,6 +27,7 @@ use osl_msgs::{
 };
 use osl_rt::now_ns;
 use osl_sensors::as5048b::{self, diag};
+use osl_sensors::bno055::{self, reg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::strain_amp::{self, MID};
 use osl_system_tests::{Proc, bin, tempdir, unique_prefix};
@@ -65,7 +66,8 @@ fn config(dir: &Path, name: &str, extra: &[(&str, &str)]) -> PathBuf {
     p
 }
 
-/// Register files of the encoders (knee 0x41, ankle 0x42) and the amplifier (0x66), unloaded.
+/// Register files of the encoders (knee 0x41, ankle 0x42), the amplifier (0x66), unloaded, and
+/// the IMUs (0x28, 0x29).
 fn set_i2c_stub() {
     let path = adapter_by_name("SMBus stub driver").expect("i2c-stub loaded");
     let write = |addr: u8, reg: u8, bytes: &[u8]| {
@@ -89,6 +91,23 @@ fn set_i2c_stub() {
         strain_amp::REG_CH1_H,
         &strain_amp::pack(&[MID; 6]),
     );
+    // Shank and thigh IMUs at 0x28 (two buses in osl-hw.toml, the one stub here), foot at 0x29:
+    // what a powered BNO055 reports by itself, and a resting reading. The stub's registers never
+    // change, so after bno055::STUCK_READS cycles hwio rightly reports all three stuck.
+    for addr in [bno055::ADDR_LOW, bno055::ADDR_HIGH] {
+        write(addr, reg::CHIP_ID, &[bno055::CHIP_ID_VALUE]);
+        write(addr, reg::ST_RESULT, &[0x0F]);
+        write(
+            addr,
+            reg::SYS_STATUS,
+            &[bno055::SYS_STATUS_RUNNING_NO_FUSION, 0],
+        );
+        write(
+            addr,
+            reg::ACC_DATA_X_LSB,
+            &bno055::registers([0, 0, 981], [2, -1, 1]),
+        );
+    }
 }
 
 /// Everything on the wire, time-stamped, from an independent socket.
@@ -364,7 +383,7 @@ fn hwio_can_backend_end_to_end() {
     let want = valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::LOADCELL;
     assert_eq!(
         peer.last_valid, want,
-        "encoders and zeroed load cell valid, no IMUs"
+        "encoders and zeroed load cell valid; the IMUs' frozen stub registers are stuck"
     );
     assert_eq!(peer.hw_fault, 0, "no hardware fault while healthy");
     // Commands on the wire: after the first 300 ms of ACTIVE, most knee frames are exactly a

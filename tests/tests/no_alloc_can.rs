@@ -15,6 +15,7 @@ use osl_hwio::can_backend::CanBackend;
 use osl_msgs::{JointCommand, SensorFrame, SystemState};
 use osl_rt::rt_alloc::{RtAllocator, thread_counts};
 use osl_sensors::as5048b::{self, diag};
+use osl_sensors::bno055::{self, reg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::strain_amp::{self, MID};
 
@@ -54,6 +55,22 @@ fn can_backend_cycle_does_not_allocate() {
             strain_amp::ADDR,
             strain_amp::REG_CH1_H,
             strain_amp::pack(&[MID; 6]).to_vec(),
+        ),
+        // The IMUs: 0x28 (shank, thigh) and 0x29 (foot). Their stub registers never change, so
+        // after bno055::STUCK_READS cycles the cycle also runs the stuck-IMU error path.
+        (bno055::ADDR_LOW, reg::CHIP_ID, vec![bno055::CHIP_ID_VALUE]),
+        (bno055::ADDR_HIGH, reg::CHIP_ID, vec![bno055::CHIP_ID_VALUE]),
+        (bno055::ADDR_LOW, reg::ST_RESULT, vec![0x0F]),
+        (bno055::ADDR_HIGH, reg::ST_RESULT, vec![0x0F]),
+        (
+            bno055::ADDR_LOW,
+            reg::SYS_STATUS,
+            vec![bno055::SYS_STATUS_RUNNING_NO_FUSION, 0],
+        ),
+        (
+            bno055::ADDR_HIGH,
+            reg::SYS_STATUS,
+            vec![bno055::SYS_STATUS_RUNNING_NO_FUSION, 0],
         ),
     ] {
         let mut d = LinuxI2c::open(&stub, addr).expect("stub chip");

@@ -1,6 +1,6 @@
 //! `--backend can`: the real leg. CubeMars AK actuators on SocketCAN (servo or MIT mode), AS5048B
-//! joint encoders and the SRI load cell (Dephy strain amplifier) on Linux I²C, configured by `[hw]`
-//! (`rt-config/osl-hw.toml`).
+//! joint encoders, the SRI load cell (Dephy strain amplifier) and up to three BNO055 IMUs on Linux
+//! I²C, configured by `[hw]` (`rt-config/osl-hw.toml`).
 //!
 //! Each cycle `sense` drains the CAN receive queue (feedback, error frames), reads the I²C devices
 //! and fills the frame with per-device validity bits; `actuate` turns the gated joint commands into
@@ -16,7 +16,16 @@
 //!   silent return to policy control.
 //!
 //! An actuator reporting an error code, or whose feedback is stale, gets zero-torque commands.
-//! IMUs are not driven by this backend yet (their bits stay clear; see the README).
+//!
+//! The IMUs configured in `[hw.imu]` (shank, thigh, foot) are read every cycle in ACCGYRO mode
+//! (no fusion) into their channel blocks, rotated into the segment frames; a block's validity bit
+//! is set only on a valid fresh read (a failed, saturated, stuck or status-rejected read clears
+//! it, leaves the block at 0 and counts in `imu_errors`). An IMU that is not configured keeps its
+//! bit clear. IMU faults raise no `hw_fault` bit: the frame's validity bits say it, and the
+//! supervisor's hardware-fault reaction stays for the devices the joints depend on. The thigh
+//! tilt is the thigh accelerometer's gravity direction, `atan2(acc_x, acc_z)` in the thigh
+//! frame ([`bno055::sagittal_tilt_rad`]): exact at rest, off by the thigh's own acceleration in
+//! swing (no filtering, no gyroscope fusion); 0 when the thigh IMU's reading is invalid.
 
 use std::path::{Path, PathBuf};
 
@@ -28,6 +37,7 @@ use osl_config::hw::{ActuatorMode, HwCfg};
 use osl_msgs::{JointCommand, SensorFrame, SystemState, ch, hw_fault, valid};
 use osl_rt::now_ns;
 use osl_sensors::as5048b::{As5048b, EncoderCfg};
+use osl_sensors::bno055::{self, Bno055, ImuCfg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
 use osl_sensors::strain_amp::Format;
@@ -83,6 +93,8 @@ pub struct CanCounters {
     pub encoder_errors: u64,
     /// Failed or rejected load-cell reads.
     pub loadcell_errors: u64,
+    /// Failed or rejected IMU reads (the three IMUs together; per IMU in the report).
+    pub imu_errors: u64,
 }
 
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -107,6 +119,25 @@ struct Joint<I> {
     last_encoder_error: Option<SensorError>,
 }
 
+/// One configured IMU and where its reading goes in the frame.
+struct Imu<I> {
+    segment: &'static str,
+    /// First channel of its block (`ch::IMU_*`).
+    base: usize,
+    /// Its `valid::IMU_*` bit.
+    bit: u32,
+    dev: Bno055<I>,
+    errors: u64,
+    last_error: Option<SensorError>,
+}
+
+/// Channel block and validity bit per segment, in `[hw.imu]` order (shank, thigh, foot).
+const IMU_SLOTS: [(usize, u32, &str); 3] = [
+    (ch::IMU_SHANK, valid::IMU_SHANK, "shank_imu"),
+    (ch::IMU_THIGH, valid::IMU_THIGH, "thigh_imu"),
+    (ch::IMU_FOOT, valid::IMU_FOOT, "foot_imu"),
+];
+
 /// The CAN + I²C backend, generic over the bus and the I²C devices so that unit tests run it on
 /// the in-memory implementations.
 pub struct CanBackend<B, I> {
@@ -117,6 +148,8 @@ pub struct CanBackend<B, I> {
     loadcell: Loadcell<I>,
     loadcell_ok: bool,
     last_loadcell_error: Option<SensorError>,
+    /// Shank, thigh, foot; `None` when not configured.
+    imus: [Option<Imu<I>>; 3],
     link: Link,
     awaiting_rearm: bool,
     rearm_seen_inactive: bool,
@@ -192,21 +225,31 @@ impl CanBackend<SocketCanBus, LinuxI2c> {
         let lp = resolve_i2c_bus(&hw.loadcell.bus)
             .with_context(|| format!("load cell bus {:?}", hw.loadcell.bus))?;
         let amp = LinuxI2c::open(&lp, hw.loadcell.address)?;
+        let mut imus = [None, None, None];
+        for (slot, (seg, imu)) in imus.iter_mut().zip(hw.imu.all()) {
+            if let Some(c) = imu {
+                let p = resolve_i2c_bus(&c.bus)
+                    .with_context(|| format!("{seg} IMU bus {:?}", c.bus))?;
+                *slot = Some(LinuxI2c::open(&p, c.address)?);
+            }
+        }
         let cal = load_calibration(hw, config_path)?;
-        let mut b = CanBackend::with_devices(hw, bus, knee_enc, ankle_enc, amp, cal)?;
+        let mut b = CanBackend::with_devices(hw, bus, knee_enc, ankle_enc, amp, imus, cal)?;
         b.check_devices(hw)?;
         Ok(b)
     }
 }
 
 impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
-    /// The backend on given devices (`open` for the real ones).
+    /// The backend on given devices (`open` for the real ones). `imus` are the shank, thigh and
+    /// foot IMUs' devices, each present exactly when `[hw.imu.<segment>]` is.
     pub fn with_devices(
         hw: &HwCfg,
         bus: B,
         knee_encoder: Option<I>,
         ankle_encoder: Option<I>,
         amplifier: I,
+        imus: [Option<I>; 3],
         calibration: Calibration,
     ) -> anyhow::Result<Self> {
         let fail_limit = hw.i2c_fail_limit;
@@ -259,6 +302,31 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
         );
         // The leg must be unloaded while hwio starts: the zero is the mean of the first samples.
         loadcell.start_zeroing(hw.loadcell.zero_samples);
+        let mut imu_slots = [None, None, None];
+        for (i, (dev, (seg, c))) in imus.into_iter().zip(hw.imu.all()).enumerate() {
+            let (base, bit, name) = IMU_SLOTS[i];
+            imu_slots[i] = match (dev, c) {
+                (Some(dev), Some(c)) => Some(Imu {
+                    segment: seg,
+                    base,
+                    bit,
+                    dev: Bno055::new(
+                        dev,
+                        ImuCfg {
+                            name,
+                            mounting: c.mounting.map(|r| r.map(|v| v as f32)),
+                            external_crystal: c.external_crystal,
+                            fail_limit,
+                            stuck_reads: bno055::STUCK_READS,
+                        },
+                    ),
+                    errors: 0,
+                    last_error: None,
+                }),
+                (None, None) => None,
+                _ => bail!("{seg} IMU: device and [hw.imu.{seg}] must come together"),
+            };
+        }
         let ms = |v: f64| (v * 1e6) as u64;
         Ok(CanBackend {
             bus,
@@ -271,6 +339,7 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
             loadcell,
             loadcell_ok: false,
             last_loadcell_error: None,
+            imus: imu_slots,
             link: Link::Up,
             awaiting_rearm: false,
             rearm_seen_inactive: false,
@@ -283,7 +352,8 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
     }
 
     /// Start-up check: every actuator answers a power-on within `startup_timeout_ms`, every
-    /// encoder and the load cell deliver a valid reading.
+    /// encoder and the load cell deliver a valid reading, every configured IMU is identified,
+    /// configured (ACCGYRO mode) and delivers a valid reading.
     pub fn check_devices(&mut self, hw: &HwCfg) -> anyhow::Result<()> {
         self.probe();
         let deadline = now_ns() + (hw.can.startup_timeout_ms * 1e6) as u64;
@@ -330,6 +400,26 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
                 l.address
             )
         })?;
+        for (imu, (_, c)) in self.imus.iter_mut().zip(hw.imu.all()) {
+            let (Some(imu), Some(c)) = (imu, c) else {
+                continue;
+            };
+            let what = || {
+                format!(
+                    "{} IMU (BNO055 at {} address {:#04x})",
+                    imu.segment, c.bus, c.address
+                )
+            };
+            // Start-up only: the mode switches take up to 19 ms each.
+            let mut sleep =
+                |ms: u32| std::thread::sleep(std::time::Duration::from_millis(ms.into()));
+            imu.dev
+                .init(&mut sleep)
+                .map_err(|err| anyhow::anyhow!("{} did not start: {err}", what()))?;
+            imu.dev
+                .read(now_ns())
+                .map_err(|err| anyhow::anyhow!("{} did not answer: {err}", what()))?;
+        }
         Ok(())
     }
 
@@ -587,6 +677,25 @@ impl<B: CanBus, I: I2cDevice> Backend for CanBackend<B, I> {
             }
         }
         frame.thigh_tilt_rad = 0.0;
+        for imu in self.imus.iter_mut().flatten() {
+            match imu.dev.read(now) {
+                Ok(r) => {
+                    imu.last_error = None;
+                    let b = imu.base;
+                    frame.channels[b + ch::ACC_X..=b + ch::ACC_Z].copy_from_slice(&r.acc_m_s2);
+                    frame.channels[b + ch::GYRO_X..=b + ch::GYRO_Z].copy_from_slice(&r.gyro_rad_s);
+                    if imu.bit == valid::IMU_THIGH {
+                        frame.thigh_tilt_rad = bno055::sagittal_tilt_rad(r.acc_m_s2);
+                    }
+                    bits |= imu.bit;
+                }
+                Err(e) => {
+                    self.counters.imu_errors += 1;
+                    imu.errors += 1;
+                    imu.last_error = Some(e);
+                }
+            }
+        }
         frame.truth = Default::default();
         frame.valid = bits;
     }
@@ -653,6 +762,13 @@ impl<B: CanBus, I: I2cDevice> Backend for CanBackend<B, I> {
                 "last_torque_nm": j.fb.torque_nm,
             })).collect::<Vec<_>>(),
             "loadcell_zero": self.loadcell.zero(),
+            "imus": self.imus.iter().flatten().map(|m| serde_json::json!({
+                "segment": m.segment,
+                "errors": m.errors,
+                "failed_transfers": m.dev.failed_transfers(),
+                "clipped_samples": m.dev.clipped_samples,
+                "last_error": m.last_error.map(|e| e.to_string()),
+            })).collect::<Vec<_>>(),
         })
     }
 
