@@ -1,12 +1,14 @@
 //! Random-input fuzzing of the I²C payload decoders (AS5048B register block, strain amplifier in
-//! both firmware layouts, and the load-cell driver's read path on a register file that returns
-//! random bytes): N executions each, outcomes counted. Not coverage-guided.
+//! both firmware layouts, the load-cell driver's read path on a register file that returns
+//! random bytes, and the BNO055 driver's read path the same way): N executions each, outcomes
+//! counted. Not coverage-guided.
 //!
 //! `cargo run --release -p osl-sensors --example fuzz_payloads -- 10000000`
 
 use std::path::Path;
 
 use osl_sensors::as5048b;
+use osl_sensors::bno055::{self, Bno055, ImuCfg};
 use osl_sensors::i2c::MemI2c;
 use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
 use osl_sensors::strain_amp::{self, Format};
@@ -38,6 +40,23 @@ fn main() {
         },
     );
     lc.start_zeroing(1000);
+    let imu_regs = MemI2c::new();
+    let mut imu = Bno055::new(
+        imu_regs.clone(),
+        ImuCfg {
+            name: "fuzz_imu",
+            // A 30° rotation about y: the products are not trivial.
+            mounting: [
+                [0.866_025, 0.0, 0.5],
+                [0.0, 1.0, 0.0],
+                [-0.5, 0.0, 0.866_025],
+            ],
+            external_crystal: false,
+            fail_limit: 5,
+            stuck_reads: bno055::STUCK_READS,
+        },
+    );
+    let (mut imu_ok, mut imu_bad) = (0u64, 0u64);
     let (mut enc_ok, mut enc_bad, mut amp_ok, mut lc_ok, mut lc_bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let t0 = std::time::Instant::now();
@@ -67,6 +86,29 @@ fn main() {
             Err(SensorError::Saturated(_) | SensorError::BrokenWire(_)) => lc_bad += 1,
             Err(e) => panic!("unexpected {e}"),
         }
+        // Random data, and a status block that is random half of the time.
+        let mut d = [0u8; bno055::DATA_LEN];
+        rng.fill(&mut d);
+        imu_regs.set(bno055::reg::ACC_DATA_X_LSB, &d);
+        let mut st = bno055::RUNNING_STATUS;
+        if rng.random::<bool>() {
+            rng.fill(&mut st);
+        }
+        imu_regs.set(bno055::reg::SYS_STATUS, &st);
+        match imu.read(0) {
+            Ok(r) => {
+                assert!(
+                    r.acc_m_s2
+                        .iter()
+                        .chain(&r.gyro_rad_s)
+                        .all(|x| x.is_finite())
+                );
+                assert!(bno055::sagittal_tilt_rad(r.acc_m_s2).is_finite());
+                imu_ok += 1;
+            }
+            Err(SensorError::Saturated(_) | SensorError::Invalid(_)) => imu_bad += 1,
+            Err(e) => panic!("unexpected {e}"),
+        }
     }
     println!(
         "AS5048B block   {n} executions: {enc_ok} valid, {enc_bad} refused (OCF/COF), 0 panics"
@@ -77,6 +119,9 @@ fn main() {
     );
     println!(
         "load-cell read  {n} executions: {lc_ok} finite wrenches, {lc_bad} at a rail (counted), 0 panics"
+    );
+    println!(
+        "BNO055 read     {n} executions: {imu_ok} finite samples, {imu_bad} refused (status, rail, stuck), 0 panics"
     );
     println!("{:.1} s", t0.elapsed().as_secs_f64());
 }
