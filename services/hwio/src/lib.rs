@@ -27,7 +27,7 @@ pub enum BackendKind {
     Sim,
     /// Sensor frames of an MCAP recording (`--backend replay FILE`).
     Replay,
-    /// The real leg: AK actuators on SocketCAN, encoders and load cell on Linux I²C (`[hw]`).
+    /// The real leg: AK actuators on SocketCAN, encoders, load cell and IMUs on Linux I²C (`[hw]`).
     Can,
 }
 
