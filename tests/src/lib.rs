@@ -177,3 +177,31 @@ pub fn stack_pids(prefix: &str) -> Vec<i32> {
 pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().expect("tempdir")
 }
+
+/// The name of the kernel's i2c-stub adapter the VM tests run on.
+pub const I2C_STUB: &str = "name:SMBus stub driver";
+
+/// `rt-config/osl-hw.toml`'s I²C buses moved onto the VM's one i2c-stub adapter. A BNO055
+/// answers at two addresses only (0x28, 0x29), and on the real leg two of the three IMUs share
+/// 0x28 on different buses, so on the single stub the thigh IMU moves to 0x29 and the foot IMU
+/// (0x29 on the real leg) is left out.
+pub fn on_vm_i2c(hw_toml: &str) -> String {
+    let mut t = hw_toml.to_string();
+    for bus in ["/dev/i2c-1", "/dev/i2c-2", "/dev/i2c-3"] {
+        t = t.replace(&format!("\"{bus}\""), &format!("\"{I2C_STUB}\""));
+    }
+    let foot = t.find("[hw.imu.foot]").expect("osl-hw.toml has a foot IMU");
+    let end = t[foot + 1..]
+        .find("\n[")
+        .map_or(t.len(), |e| foot + 1 + e + 1);
+    t.replace_range(foot..end, "");
+    let thigh = t
+        .find("[hw.imu.thigh]")
+        .expect("osl-hw.toml has a thigh IMU");
+    let at = thigh
+        + t[thigh..]
+            .find("address = 0x28")
+            .expect("thigh IMU at 0x28");
+    t.replace_range(at..at + "address = 0x28".len(), "address = 0x29");
+    t
+}

@@ -30,7 +30,7 @@ use osl_sensors::as5048b::{self, diag};
 use osl_sensors::bno055::{self, reg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::strain_amp::{self, MID};
-use osl_system_tests::{Proc, bin, tempdir, unique_prefix};
+use osl_system_tests::{Proc, bin, on_vm_i2c, tempdir, unique_prefix};
 
 const IFACE: &str = "vcan0";
 /// The shipped hardware config, compiled in: the VM has the binaries, not the repository.
@@ -45,12 +45,8 @@ fn ip(args: &[&str]) {
 
 /// The shipped config on vcan0 and the i2c-stub adapter, with `extra` replacements.
 fn config(dir: &Path, name: &str, extra: &[(&str, &str)]) -> PathBuf {
-    let stub = "name:SMBus stub driver";
-    let mut t = HW_TOML
+    let mut t = on_vm_i2c(HW_TOML)
         .replace("interface = \"can0\"", &format!("interface = \"{IFACE}\""))
-        .replace("\"/dev/i2c-1\"", &format!("\"{stub}\""))
-        .replace("\"/dev/i2c-2\"", &format!("\"{stub}\""))
-        .replace("\"/dev/i2c-3\"", &format!("\"{stub}\""))
         .replace(
             "calibration_file = \"loadcell/M3564F-EXAMPLE.toml\"",
             "calibration_file = \"cal.toml\"\nallow_example_calibration = true",
@@ -91,9 +87,9 @@ fn set_i2c_stub() {
         strain_amp::REG_CH1_H,
         &strain_amp::pack(&[MID; 6]),
     );
-    // Shank and thigh IMUs at 0x28 (two buses in osl-hw.toml, the one stub here), foot at 0x29:
+    // Shank IMU at 0x28, thigh at 0x29 (no foot IMU on the one stub, see `on_vm_i2c`):
     // what a powered BNO055 reports by itself, and a resting reading. The stub's registers never
-    // change, so after bno055::STUCK_READS cycles hwio rightly reports all three stuck.
+    // change, so after bno055::STUCK_READS cycles hwio rightly reports both stuck.
     for addr in [bno055::ADDR_LOW, bno055::ADDR_HIGH] {
         write(addr, reg::CHIP_ID, &[bno055::CHIP_ID_VALUE]);
         write(addr, reg::ST_RESULT, &[0x0F]);

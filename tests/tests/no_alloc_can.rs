@@ -18,6 +18,7 @@ use osl_sensors::as5048b::{self, diag};
 use osl_sensors::bno055::{self, reg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::strain_amp::{self, MID};
+use osl_system_tests::on_vm_i2c;
 
 #[global_allocator]
 static A: RtAllocator = RtAllocator;
@@ -56,7 +57,7 @@ fn can_backend_cycle_does_not_allocate() {
             strain_amp::REG_CH1_H,
             strain_amp::pack(&[MID; 6]).to_vec(),
         ),
-        // The IMUs: 0x28 (shank, thigh) and 0x29 (foot). Their stub registers never change, so
+        // The IMUs: shank 0x28, thigh 0x29 (`on_vm_i2c`). Their stub registers never change, so
         // after bno055::STUCK_READS cycles the cycle also runs the stuck-IMU error path.
         (bno055::ADDR_LOW, reg::CHIP_ID, vec![bno055::CHIP_ID_VALUE]),
         (bno055::ADDR_HIGH, reg::CHIP_ID, vec![bno055::CHIP_ID_VALUE]),
@@ -85,11 +86,8 @@ fn can_backend_cycle_does_not_allocate() {
          [0,0,1,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]]\n",
     )
     .expect("calibration");
-    let text = HW_TOML
+    let text = on_vm_i2c(HW_TOML)
         .replace("interface = \"can0\"", &format!("interface = \"{IFACE}\""))
-        .replace("/dev/i2c-1", "name:SMBus stub driver")
-        .replace("/dev/i2c-2", "name:SMBus stub driver")
-        .replace("/dev/i2c-3", "name:SMBus stub driver")
         .replace(
             "\"loadcell/M3564F-EXAMPLE.toml\"",
             "\"cal.toml\"\nallow_example_calibration = true",
