@@ -1,7 +1,8 @@
 //! Random-input fuzzing of the I²C payload decoders (AS5048B register block, strain amplifier in
 //! both firmware layouts, the load-cell driver's read path on a register file that returns
-//! random bytes, and the BNO055 driver's read path the same way): N executions each, outcomes
-//! counted. Not coverage-guided.
+//! random bytes, and the BNO055 driver's read path the same way; the MicroStrain MIP stream parser
+//! and sensor-packet decoder on random bytes mixed with valid and corrupted packets): N executions
+//! each, outcomes counted. Not coverage-guided.
 //!
 //! `cargo run --release -p osl-sensors --example fuzz_payloads -- 10000000`
 
@@ -11,6 +12,7 @@ use osl_sensors::as5048b;
 use osl_sensors::bno055::{self, Bno055, ImuCfg};
 use osl_sensors::i2c::MemI2c;
 use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
+use osl_sensors::mip::{self, Parser};
 use osl_sensors::strain_amp::{self, Format};
 use osl_sensors::{SensorDevice, SensorError};
 use rand::{Rng, SeedableRng};
@@ -57,6 +59,8 @@ fn main() {
         },
     );
     let (mut imu_ok, mut imu_bad) = (0u64, 0u64);
+    let mut parser = Parser::new();
+    let (mut mip_samples, mut mip_refused, mut mip_injected) = (0u64, 0u64, 0u64);
     let (mut enc_ok, mut enc_bad, mut amp_ok, mut lc_ok, mut lc_bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let t0 = std::time::Instant::now();
@@ -109,6 +113,38 @@ fn main() {
             Err(SensorError::Saturated(_) | SensorError::Invalid(_)) => imu_bad += 1,
             Err(e) => panic!("unexpected {e}"),
         }
+        // A serial chunk: random bytes, sometimes a sensor packet (intact or with one byte
+        // flipped) at a random point, so that the parser's resync and rescan paths all run.
+        let mut chunk = [0u8; 128];
+        let len = rng.random_range(0..=64usize);
+        rng.fill(&mut chunk[..len]);
+        let mut used = len;
+        if rng.random_range(0..4u8) == 0 {
+            let f = |r: &mut rand_chacha::ChaCha8Rng| f32::from_bits(r.random::<u32>());
+            let pkt = mip::sensor_packet(
+                [f(&mut rng), f(&mut rng), f(&mut rng)],
+                [f(&mut rng), f(&mut rng), f(&mut rng)],
+            );
+            let b = pkt.bytes();
+            let at = rng.random_range(0..=len);
+            chunk.copy_within(at..len, at + b.len());
+            chunk[at..at + b.len()].copy_from_slice(b);
+            if rng.random::<bool>() {
+                let k = at + rng.random_range(0..b.len());
+                chunk[k] ^= 1 << rng.random_range(0..8u32);
+            }
+            used = len + b.len();
+            mip_injected += 1;
+        }
+        parser.feed(&chunk[..used], |p| {
+            let bytes = p.bytes();
+            let n = bytes.len();
+            assert_eq!(mip::checksum(&bytes[..n - 2]), [bytes[n - 2], bytes[n - 1]]);
+            match mip::decode_sensor(&p) {
+                Ok(Some(_)) => mip_samples += 1,
+                Ok(None) | Err(_) => mip_refused += 1,
+            }
+        });
     }
     println!(
         "AS5048B block   {n} executions: {enc_ok} valid, {enc_bad} refused (OCF/COF), 0 panics"
@@ -122,6 +158,13 @@ fn main() {
     );
     println!(
         "BNO055 read     {n} executions: {imu_ok} finite samples, {imu_bad} refused (status, rail, stuck), 0 panics"
+    );
+    let st = parser.stats;
+    println!(
+        "MIP stream      {n} chunks ({mip_injected} with a packet, half of them corrupted): \
+         {} packets ({mip_samples} sensor samples, {mip_refused} other or refused), {} bad \
+         checksums, {} malformed, {} bytes discarded, 0 panics",
+        st.packets, st.bad_checksums, st.malformed, st.discarded_bytes
     );
     println!("{:.1} s", t0.elapsed().as_secs_f64());
 }
