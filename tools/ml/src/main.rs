@@ -427,17 +427,14 @@ fn train_shipped(
         );
         Ok((recs, summary))
     };
-    let val_strides = 2 * dagger.dagger_strides;
+    let validate = |k: u8, candidate: &Shipped| {
+        let label = format!("validation of candidate {k}");
+        let strides = 2 * dagger.dagger_strides;
+        walk(label, &val_ids, VALIDATION_ROUND, strides, candidate).map(|(_, v)| v)
+    };
     let mut candidates = Vec::new();
     for round in 1..=dagger.dagger_rounds {
-        let (_, v) = walk(
-            format!("validation of candidate {}", round - 1),
-            &val_ids,
-            VALIDATION_ROUND,
-            val_strides,
-            &stance,
-        )?;
-        rounds.validation.push(v);
+        rounds.validation.push(validate(round - 1, &stance)?);
         let (recs_k, summary) = walk(
             format!("on-policy round {round}"),
             &tr_ids,
@@ -458,14 +455,9 @@ fn train_shipped(
         candidates.push(std::mem::replace(&mut stance, next));
     }
     if dagger.dagger_rounds > 0 {
-        let (_, v) = walk(
-            format!("validation of candidate {}", dagger.dagger_rounds),
-            &val_ids,
-            VALIDATION_ROUND,
-            val_strides,
-            &stance,
-        )?;
-        rounds.validation.push(v);
+        rounds
+            .validation
+            .push(validate(dagger.dagger_rounds, &stance)?);
         candidates.push(stance);
         let falls = |k: usize| rounds.validation[k].falls.iter().sum::<u32>();
         rounds.selected = (0..candidates.len())
