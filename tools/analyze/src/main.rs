@@ -142,6 +142,9 @@ fn main() -> anyhow::Result<()> {
             threads,
             no_realtime_check,
         } => {
+            if !no_realtime_check {
+                paper::supervisor_exe()?;
+            }
             let command = std::env::args()
                 .skip(1)
                 .fold("osl-analyze".to_string(), |a, b| a + " " + &b);

@@ -2,7 +2,7 @@
 //! gradients, the M_y ablation) and its report.
 
 use std::collections::BTreeMap;
-use std::path::Path;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use osl_config::{ModelsCfg, RtConfig};
@@ -340,6 +340,24 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
             ("deployed".into(), by_participant(deployed)),
         ]),
     }
+}
+
+/// The `osl-supervisor` beside this executable, which the real-time check runs; an error saying
+/// how to build it when it is not there (checked before the protocol starts, so that two minutes
+/// of simulation are not lost to it).
+pub fn supervisor_exe() -> anyhow::Result<PathBuf> {
+    let exe = std::env::current_exe()?;
+    let sup = exe
+        .parent()
+        .context("executable directory")?
+        .join("osl-supervisor");
+    anyhow::ensure!(
+        sup.exists(),
+        "{} not found: the real-time check runs the stack's own binaries. Build them with \
+         `cargo build --release --workspace --all-targets`, or pass --no-realtime-check",
+        sup.display()
+    );
+    Ok(sup)
 }
 
 /// The stance model of `cfg` for offline replays (full-window execution is not needed: the
@@ -1219,16 +1237,7 @@ pub fn realtime_run(
     std::fs::create_dir_all(work)?;
     let cfg_path = work.join("rt-check.toml");
     std::fs::write(&cfg_path, toml::to_string(&doc)?)?;
-    let exe = std::env::current_exe()?;
-    let sup = exe
-        .parent()
-        .context("executable directory")?
-        .join("osl-supervisor");
-    anyhow::ensure!(
-        sup.exists(),
-        "{} not found (build the workspace first)",
-        sup.display()
-    );
+    let sup = supervisor_exe()?;
     let summary = work.join("rt-check.json");
     let prefix = format!("paper{}", std::process::id());
     let status = std::process::Command::new(&sup)
