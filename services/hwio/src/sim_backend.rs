@@ -16,7 +16,9 @@ fn with_plant(cfg: &RtConfig, mut sc: SimConfig) -> SimConfig {
     sc
 }
 
-/// The simulator as an hwio backend.
+/// The simulator as an hwio backend. Cloning it forks the simulated world (user, leg, circuit,
+/// noise generator) at its current instant, for counterfactual rollouts.
+#[derive(Clone)]
 pub struct SimBackend {
     sim: Simulator,
 }

@@ -3,7 +3,8 @@
 //! - each model (stance 28→2, swing 29→60) stepped in streaming mode (tract-pulse, one sample
 //!   per tick) against rerunning the full 187-sample window, with the ratio;
 //! - the whole infer tick (both models and the control law, `osl_infer::tcn_policy`) as the
-//!   service runs it;
+//!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
+//!   between, as in the service;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!
 //! Criterion measures the mean of each (with its confidence interval); a second pass over the
@@ -30,6 +31,8 @@ static ALLOC: RtAllocator = RtAllocator;
 
 const TICKS: usize = 3000;
 const WARMUP: usize = 200;
+/// Ticks of the paced pass (one per 10 ms period, so 10 s).
+const PACED_TICKS: usize = 1000;
 
 fn config_path() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml")
@@ -153,6 +156,26 @@ fn main() {
         },
         n,
     ));
+    // The same tick as the service runs it: once per 10 ms period, sleeping in between. What the
+    // hot loop above hides (caches and branch predictors cooled by the sleep, an idle vCPU's wake
+    // through the hypervisor) shows up here; the ratio to the hot loop is the measure.
+    let mut policy =
+        osl_infer::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    let period = Duration::from_millis(10);
+    let t_start = Instant::now();
+    let mut paced_ns = Vec::with_capacity(PACED_TICKS);
+    for i in 0..WARMUP + PACED_TICKS {
+        let next = t_start + period * i as u32;
+        if let Some(d) = next.checked_duration_since(Instant::now()) {
+            std::thread::sleep(d);
+        }
+        let t = Instant::now();
+        black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
+        if i >= WARMUP {
+            paced_ns.push(t.elapsed().as_nanos() as f64);
+        }
+    }
+    let paced = percentiles(paced_ns);
     // Allocations per tick on a thread with the services' pool, as osl-infer's control thread.
     let (sys, pooled) = std::thread::scope(|s| {
         s.spawn(|| {
@@ -193,6 +216,14 @@ fn main() {
     println!(
         "infer tick (both models + law) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs",
         tick.0, tick.1, tick.2
+    );
+    println!(
+        "infer tick paced at 10 ms (sleep between) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   paced/hot p50 {:.1}x, p99 {:.1}x",
+        paced.0,
+        paced.1,
+        paced.2,
+        paced.0 / tick.0,
+        paced.1 / tick.1
     );
     println!("allocations per tick with the services' pool: system {sys:.2}, pool {pooled:.1}");
 }

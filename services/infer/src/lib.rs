@@ -47,6 +47,7 @@ pub trait ControlPolicy {
 }
 
 /// The impedance baseline as a [`ControlPolicy`].
+#[derive(Clone)]
 pub struct ImpedancePolicy(pub ImpedanceController);
 
 impl ControlPolicy for ImpedancePolicy {

@@ -292,6 +292,17 @@ impl ClosedLoop {
         self.backend.simulator()
     }
 
+    /// The simulated leg as the next [`step`](Self::step) will find it (clone it to fork the
+    /// world for a counterfactual rollout).
+    pub fn backend(&self) -> &SimBackend {
+        &self.backend
+    }
+
+    /// Sequence number of the next cycle (its frame's `seq`; its time stamp is `seq` periods).
+    pub fn next_seq(&self) -> u64 {
+        self.seq
+    }
+
     /// What the gate did so far.
     pub fn counts(&self) -> GateCounts {
         self.counts

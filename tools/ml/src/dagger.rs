@@ -12,21 +12,29 @@
 //! that torque [`STANCE_LEAD`](crate::dataset::STANCE_LEAD) samples later, exactly as in the
 //! demonstrations.
 //!
-//! Only the stance model learns from these recordings: the swing labels (future joint angles)
-//! are a trajectory of the running policy, not of the demonstrator, so they are kept in the
-//! columns for analysis but never trained on.
+//!
+//! The swing model's labels are future joint angles, a trajectory, which the states the TCN led
+//! to do not tell by themselves: the angles that followed are the running policy's own. So at
+//! every sample in the swing phase the simulated world is forked and the demonstrator drives the
+//! fork for the 300 ms horizon ([`demonstrator_rollout`]); the angles it reaches are the labels.
+//! Without them the swing network only ever learns from swings the demonstrator drove, never
+//! from the over-flexed swings its own commands produce, and it has no answer to them: on the
+//! demo circuit its knee reached 1.6 rad in stair-descent swings (the demonstrator's 0.8) and
+//! landed flexed.
 
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
 use osl_control::tcn_law::phase::PhaseMachine;
+use osl_hwio::Backend;
 use osl_hwio::sim_backend::SimBackend;
 use osl_infer::{ControlPolicy, ImpedancePolicy};
 use osl_loop::{ClosedLoop, config_for};
-use osl_msgs::Mode;
+use osl_msgs::{ActuatorCommand, Estimate, Mode, Phase, SWING_HORIZON, SensorFrame};
 use osl_sim::SubjectParams;
 
 use crate::dataset::{
-    GenConfig, Recording, RecordingBuilder, SubjectInfo, max_samples, subject_circuit, walking,
+    GenConfig, Recording, RecordingBuilder, SubjectInfo, SwingLabels, max_samples, subject_circuit,
+    walking,
 };
 
 /// Samples before a fall that are left out of training, besides the
@@ -40,6 +48,35 @@ pub const PRE_FALL_MARGIN: usize = 10;
 /// demonstration (round 0) and from every other round.
 pub fn round_seed(seed: u64, round: u8) -> u64 {
     seed ^ (u64::from(round) << 48) ^ 0x0DA6_6E70_0000_0000
+}
+
+/// The knee and ankle angles the leg reaches 1..[`SWING_HORIZON`] cycles from now when the
+/// demonstrator `demo` (in the internal state it has after the frames so far) drives a fork of
+/// `backend` from cycle `seq` on: the demonstrator's answer to the state, as a trajectory. The
+/// fork's commands go to the simulated actuators directly (they clamp the torque); the gate in
+/// front of them passes the demonstrator's commands unchanged but for the rare joint-limit guard.
+pub fn demonstrator_rollout(
+    backend: &SimBackend,
+    demo: &ImpedancePolicy,
+    seq: u64,
+    period_ns: u64,
+) -> SwingLabels {
+    let mut world = backend.clone();
+    let mut demo = demo.clone();
+    let mut frame = SensorFrame::default();
+    let mut cmd = ActuatorCommand::default();
+    let mut est = Estimate::default();
+    let period_s = period_ns as f32 * 1e-9;
+    let angles: [[f32; 2]; SWING_HORIZON] = std::array::from_fn(|k| {
+        let s = seq + k as u64;
+        world.sense(&mut frame);
+        world.stamp(&mut frame, s, s * period_ns);
+        demo.step(&frame, &mut cmd, &mut est);
+        world.actuate(&cmd.knee, &cmd.ankle, period_s);
+        let js = world.simulator().joint_state();
+        [js[0], js[2]]
+    });
+    [angles.map(|a| a[0]), angles.map(|a| a[1])]
 }
 
 /// Walks training subject `id` (the same person as in the demonstrations) over a new circuit of
@@ -63,6 +100,11 @@ pub fn record_on_policy(
     let mass = subject.mass_kg;
     let backend = SimBackend::for_subject(&cfg, subject, circuit);
     let shadow = ImpedancePolicy(ImpedanceController::new(demo.impedance.clone(), mass));
+    // A second copy of the shadow, stepped on the same frames (so in the same state), that the
+    // swing rollouts fork from.
+    let mut twin = shadow.clone();
+    let (mut twin_cmd, mut twin_est) = (ActuatorCommand::default(), Estimate::default());
+    let period_ns = cfg.period_ns();
     let mut lp = ClosedLoop::new(&cfg, backend, make_policy(&cfg)?, Some(Box::new(shadow)));
     let mut pm = PhaseMachine::new(demo.phase, mass);
     let mut rec = RecordingBuilder::default();
@@ -74,14 +116,20 @@ pub fn record_on_policy(
     let mut angles = [js[0], js[2]];
     let (mut falls, mut t, mut last_reported) = (0u32, 0u64, 0u32);
     while walking(&lp.simulator().stats()) < strides && t < max_samples {
+        let before = (lp.backend().clone(), twin.clone(), lp.next_seq());
         let tick = lp.step();
         let frame = lp.frame();
+        twin.step(frame, &mut twin_cmd, &mut twin_est);
         if tick.falls > falls {
             falls = tick.falls;
             rec.fall();
         }
-        let ph = pm.step(frame.axial_load_n, frame.t_mono_ns) as u8;
-        rec.push(frame, ph, angles, tick.tau_nm.map(|x| x / mass));
+        let phase = pm.step(frame.axial_load_n, frame.t_mono_ns);
+        rec.push(frame, phase as u8, angles, tick.tau_nm.map(|x| x / mass));
+        if phase == Phase::Swing {
+            let (world, demo_then, seq) = before;
+            rec.set_swing_labels(demonstrator_rollout(&world, &demo_then, seq, period_ns));
+        }
         for (d, x) in demo_tau.iter_mut().zip(tick.shadow.tau_at_state_nm) {
             d.push(x / mass);
         }
@@ -109,6 +157,8 @@ pub struct RoundSummary {
     pub strides: [u32; 5],
     /// Falls per mode (LW, RA, RD, SA, SD), all subjects.
     pub falls: [u32; 5],
+    /// Falls while standing, all subjects.
+    pub standing_falls: u32,
     /// Samples recorded.
     pub samples: usize,
     /// Wall time, s.
@@ -116,11 +166,18 @@ pub struct RoundSummary {
 }
 
 impl RoundSummary {
+    /// Every fall, walking and standing.
+    pub fn total_falls(&self) -> u32 {
+        self.falls.iter().sum::<u32>() + self.standing_falls
+    }
+
     /// Totals over `recs` (the recordings of one round).
     pub fn of(round: u8, recs: &[Recording], wall_s: f64) -> Self {
         let mut strides = [0u32; 5];
         let mut falls = [0u32; 5];
+        let mut standing_falls = 0;
         for r in recs {
+            standing_falls += r.info.falls_per_mode[Mode::Standing as usize];
             for (k, m) in Mode::WALKING.iter().enumerate() {
                 strides[k] += r.info.strides[*m as usize];
                 falls[k] += r.info.falls_per_mode[*m as usize];
@@ -131,6 +188,7 @@ impl RoundSummary {
             subjects: recs.len(),
             strides,
             falls,
+            standing_falls,
             samples: recs.iter().map(Recording::len).sum(),
             wall_s,
         }

@@ -319,7 +319,11 @@ pub struct RecordingBuilder {
     phase: Vec<u8>,
     cols: Vec<Vec<f32>>,
     fall_at: Vec<usize>,
+    swing_labels: Vec<(usize, SwingLabels)>,
 }
+
+/// One sample's swing labels: knee then ankle angle 1..[`SWING_HORIZON`] samples later, rad.
+pub type SwingLabels = [[f32; SWING_HORIZON]; 2];
 
 impl RecordingBuilder {
     /// Appends the sample of `frame`: `phase` from the load-cell phase machine, the true knee
@@ -346,6 +350,15 @@ impl RecordingBuilder {
         cols[col::TAU_ANKLE].push(tau[1]);
     }
 
+    /// Replaces the swing labels of the sample just pushed (instead of the true angles that
+    /// followed it: the on-policy rounds label with the demonstrator's counterfactual
+    /// trajectory, [`crate::dagger`]).
+    pub fn set_swing_labels(&mut self, labels: SwingLabels) {
+        if let Some(i) = self.mode.len().checked_sub(1) {
+            self.swing_labels.push((i, labels));
+        }
+    }
+
     /// A fall happened at the next sample to be pushed.
     pub fn fall(&mut self) {
         self.fall_at.push(self.mode.len());
@@ -363,7 +376,8 @@ impl RecordingBuilder {
 
     /// The recording: stance labels are `stance_torque` (knee, ankle, Nm/kg, one per sample;
     /// the delivered torque when `None`) [`STANCE_LEAD`] samples later, swing labels the true
-    /// angles 1..[`SWING_HORIZON`] samples later; `near_fall` marks `before` samples before each
+    /// angles 1..[`SWING_HORIZON`] samples later unless [`set_swing_labels`](Self::set_swing_labels)
+    /// replaced them; `near_fall` marks `before` samples before each
     /// fall and [`FALL_MARGIN`] after it; the last [`SWING_HORIZON`] samples, which lack labels,
     /// are cut.
     pub fn finish(
@@ -401,6 +415,13 @@ impl RecordingBuilder {
         }
         for c in cols.iter_mut() {
             c.truncate(n);
+        }
+        for (i, l) in self.swing_labels.iter().filter(|(i, _)| *i < n) {
+            for (j, joint) in l.iter().enumerate() {
+                for (k, v) in joint.iter().enumerate() {
+                    cols[col::Y_POS0 + j * SWING_HORIZON + k][*i] = *v;
+                }
+            }
         }
         self.mode.truncate(n);
         self.stance.truncate(n);

@@ -13,7 +13,7 @@ use osl_ml::dagger::RoundSummary;
 use osl_ml::dataset::{self, GenConfig, Recording};
 use osl_ml::eval::{EvalReport, FoldResult, run_fold};
 use osl_ml::export::{onnx_and_card, parity, write};
-use osl_ml::train::{RoleSpec, TrainConfig, Trained, train};
+use osl_ml::train::{Init, RoleSpec, TrainConfig, Trained, train, train_from};
 use osl_model::{ExecMode, Metric, Model, Provenance, Requirements, Role};
 use osl_msgs::Mode;
 
@@ -269,19 +269,34 @@ struct Shipped {
     card: osl_model::ModelCard,
 }
 
-/// On-policy rounds of the stance model (see `osl_ml::dagger`).
+/// On-policy rounds of both models (see `osl_ml::dagger`).
 #[derive(Args, Clone)]
 struct DaggerArgs {
-    /// On-policy rounds after the demonstration-only stance model (0: demonstrations only).
-    #[arg(long, default_value_t = 4)]
+    /// On-policy rounds after the demonstration-only models (0: demonstrations only).
+    #[arg(long, default_value_t = 3)]
     dagger_rounds: u8,
     /// Walking strides per training subject and round.
     #[arg(long, default_value_t = 300)]
     dagger_strides: u32,
+    /// Largest number of epochs of each round's fine-tuning.
+    #[arg(long, default_value_t = 4)]
+    finetune_epochs: usize,
+}
+
+impl DaggerArgs {
+    /// The training settings of round `round`'s fine-tuning: `base`'s, with at most
+    /// `--finetune-epochs` epochs and the round in the seed (new sequences every round).
+    fn finetune(&self, base: &TrainConfig, round: u8) -> TrainConfig {
+        TrainConfig {
+            max_epochs: self.finetune_epochs,
+            seed: base.seed ^ (u64::from(round) << 32),
+            ..base.clone()
+        }
+    }
 }
 
 /// What [`train_shipped`] produced: both models, the training and validation subject ids, and
-/// the stance model's on-policy rounds.
+/// the on-policy rounds.
 struct TrainedSet {
     shipped: Vec<Shipped>,
     tr_ids: Vec<u8>,
@@ -289,12 +304,12 @@ struct TrainedSet {
     rounds: Rounds,
 }
 
-/// The shipped stance model's on-policy rounds.
+/// The on-policy rounds and the candidates they produced.
 struct Rounds {
     summaries: Vec<RoundSummary>,
     recordings: Vec<Recording>,
-    /// Each candidate stance model (0: demonstrations only, k: after round k) walked by the
-    /// validation subjects over the same circuits.
+    /// Each candidate pair (0: demonstrations only, k: after round k) walked by the validation
+    /// subjects over the same circuits.
     validation: Vec<RoundSummary>,
     /// The candidate shipped: fewest validation falls, the later one on a tie.
     selected: usize,
@@ -311,7 +326,10 @@ fn export_checked(role: Role, trained: Trained, val: &Recording) -> anyhow::Resu
         "{role:?}: {} epochs (best {}), val loss {:.5} from {:.5}, {:.0} s",
         trained.epochs.len(),
         trained.best_epoch,
-        trained.epochs[trained.best_epoch - 1].val_loss,
+        trained
+            .best_epoch
+            .checked_sub(1)
+            .map_or(trained.initial_val_loss, |e| trained.epochs[e].val_loss),
         trained.initial_val_loss,
         trained.wall_s
     );
@@ -357,6 +375,32 @@ fn tcn_policy(
     )))
 }
 
+/// `next`, a fine-tuning run from `prev`, as one training history: the epochs, the best epoch
+/// and the wall time count from `prev`'s first epoch (what the report and the card state).
+fn continued(prev: &Trained, mut next: Trained) -> Trained {
+    let base = prev.epochs.len();
+    let mut epochs = prev.epochs.clone();
+    epochs.extend(next.epochs.drain(..).map(|mut e| {
+        e.epoch += base;
+        e
+    }));
+    next.best_epoch = if next.best_epoch == 0 {
+        prev.best_epoch
+    } else {
+        next.best_epoch + base
+    };
+    next.epochs = epochs;
+    next.initial_val_loss = prev.initial_val_loss;
+    next.wall_s += prev.wall_s;
+    next
+}
+
+/// One candidate of the shipped pair: the stance and swing models after the same round.
+struct Pair {
+    stance: Shipped,
+    swing: Shipped,
+}
+
 fn train_shipped(
     recs: &[Recording],
     cfg: &TrainConfig,
@@ -370,17 +414,19 @@ fn train_shipped(
     let tr: Vec<&Recording> = recs[..n - 2].iter().collect();
     let tr_ids = tr.iter().map(|r| r.info.id).collect::<Vec<_>>();
     let val_ids = val.iter().map(|r| r.info.id).collect::<Vec<_>>();
+    let swing_spec = RoleSpec { role: Role::Swing };
+    let stance_spec = RoleSpec { role: Role::Stance };
     let swing = export_checked(
         Role::Swing,
-        train(RoleSpec { role: Role::Swing }, &tr, &val, cfg, true)?,
+        train(swing_spec, &tr, &val, cfg, true)?,
         val[0],
     )?;
-    let stance_spec = RoleSpec { role: Role::Stance };
-    let mut stance = export_checked(
+    let stance = export_checked(
         Role::Stance,
         train(stance_spec, &tr, &val, cfg, true)?,
         val[0],
     )?;
+    let mut pair = Pair { stance, swing };
     let rt = osl_config::RtConfig::load(&data.config)?;
     let demo_cfg = gen_config(data, &rt);
     let mut rounds = Rounds {
@@ -389,14 +435,14 @@ fn train_shipped(
         validation: Vec::new(),
         selected: 0,
     };
-    // The closed loop is what the model is for, and the validation loss of a retrain says little
-    // about it (falls of successive rounds' models are not monotonic): every candidate walks the
-    // validation subjects, and the one that falls least is shipped.
+    // The closed loop is what the models are for, and the validation loss of a retrain says
+    // little about it (falls of successive rounds' models are not monotonic): every candidate
+    // walks the validation subjects, and the one that falls least is shipped.
     let walk = |label: String,
                 ids: &[u8],
                 round: u8,
                 strides: u32,
-                stance: &Shipped|
+                pair: &Pair|
      -> anyhow::Result<(Vec<Recording>, RoundSummary)> {
         let t0 = Instant::now();
         let bar = ProgressBar::new(ids.len() as u64 * u64::from(strides));
@@ -416,63 +462,77 @@ fn train_shipped(
             &rt,
             &demo_cfg,
             plan,
-            &|c| tcn_policy(c, stance, &swing),
+            &|c| tcn_policy(c, &pair.stance, &pair.swing),
             &|walked| bar.set_position(walked),
         )?;
         bar.finish();
         let summary = RoundSummary::of(round, &recs, t0.elapsed().as_secs_f64());
         eprintln!(
-            "{label}: strides {:?}, falls {:?} (LW RA RD SA SD) in {:.0} s",
-            summary.strides, summary.falls, summary.wall_s
+            "{label}: strides {:?}, falls {:?} (LW RA RD SA SD) and {} standing in {:.0} s",
+            summary.strides, summary.falls, summary.standing_falls, summary.wall_s
         );
         Ok((recs, summary))
     };
-    let validate = |k: u8, candidate: &Shipped| {
+    let validate = |k: u8, candidate: &Pair| {
         let label = format!("validation of candidate {k}");
         let strides = 2 * dagger.dagger_strides;
-        walk(label, &val_ids, VALIDATION_ROUND, strides, candidate).map(|(_, v)| v)
+        walk(label, &val_ids, VALIDATION_ROUND, strides, candidate)
     };
+    // The validation subjects' walks with the TCN in the loop, labelled like the rounds: the
+    // fine-tuning's early stopping judges on them too, not only on states the demonstrator
+    // visited (which the rounds' corrections move away from).
+    let mut val_walks: Vec<Recording> = Vec::new();
     let mut candidates = Vec::new();
     for round in 1..=dagger.dagger_rounds {
-        rounds.validation.push(validate(round - 1, &stance)?);
+        let (walks, summary) = validate(round - 1, &pair)?;
+        rounds.validation.push(summary);
+        val_walks.extend(walks);
         let (recs_k, summary) = walk(
             format!("on-policy round {round}"),
             &tr_ids,
             round,
             dagger.dagger_strides,
-            &stance,
+            &pair,
         )?;
         rounds.summaries.push(summary);
         rounds.recordings.extend(recs_k);
-        // Aggregated, as DAgger prescribes: every round so far plus the demonstrations.
+        // Aggregated, as DAgger prescribes: every round so far plus the demonstrations; each
+        // model continues from the previous round's (a fresh start would cost the full training
+        // again per round).
         let mut all: Vec<&Recording> = tr.clone();
         all.extend(rounds.recordings.iter());
-        let next = export_checked(
-            Role::Stance,
-            train(stance_spec, &all, &val, cfg, true)?,
-            val[0],
-        )?;
-        candidates.push(std::mem::replace(&mut stance, next));
+        let mut val_all: Vec<&Recording> = val.clone();
+        val_all.extend(val_walks.iter());
+        let ft = dagger.finetune(cfg, round);
+        let tune = |spec: RoleSpec, prev: &Shipped| -> anyhow::Result<Shipped> {
+            let t = train_from(spec, &all, &val_all, &ft, true, Init::From(&prev.trained))?;
+            export_checked(spec.role, continued(&prev.trained, t), val[0])
+        };
+        let next = Pair {
+            stance: tune(stance_spec, &pair.stance)?,
+            swing: tune(swing_spec, &pair.swing)?,
+        };
+        candidates.push(std::mem::replace(&mut pair, next));
     }
     if dagger.dagger_rounds > 0 {
         rounds
             .validation
-            .push(validate(dagger.dagger_rounds, &stance)?);
-        candidates.push(stance);
-        let falls = |k: usize| rounds.validation[k].falls.iter().sum::<u32>();
+            .push(validate(dagger.dagger_rounds, &pair)?.1);
+        candidates.push(pair);
+        let falls = |k: usize| rounds.validation[k].total_falls();
         rounds.selected = (0..candidates.len())
             .rev()
             .min_by_key(|&k| falls(k))
             .unwrap_or(0);
         eprintln!(
-            "shipping stance candidate {} ({} validation falls)",
+            "shipping candidate {} ({} validation falls)",
             rounds.selected,
             falls(rounds.selected)
         );
-        stance = candidates.swap_remove(rounds.selected);
+        pair = candidates.swap_remove(rounds.selected);
     }
     Ok(TrainedSet {
-        shipped: vec![stance, swing],
+        shipped: vec![pair.stance, pair.swing],
         tr_ids,
         val_ids,
         rounds,
@@ -534,17 +594,19 @@ fn main() -> anyhow::Result<()> {
                     Role::Swing => "swing",
                 };
                 let metrics = card_metrics(&rep, s.role);
-                let on_policy = match (s.role, rounds.summaries.len()) {
-                    (Role::Stance, k) if k > 0 => format!(
+                let on_policy = match rounds.summaries.len() {
+                    0 => String::new(),
+                    k => format!(
                         " plus {} of {k} on-policy rounds of {} strides per training subject (TCN \
-                         in the loop, labels: the demonstrator's torque at the visited states; \
-                         of the {} candidates the one with the fewest falls on the validation \
-                         subjects)",
+                         pair in the loop; labels: the demonstrator's torque at the visited \
+                         states and its trajectory from them; each round fine-tunes both models \
+                         for at most {} epochs; of the {} candidate pairs the one with the fewest \
+                         falls on the validation subjects)",
                         rounds.selected,
                         dagger.dagger_strides,
+                        dagger.finetune_epochs,
                         k + 1
                     ),
-                    _ => String::new(),
                 };
                 let prov = Provenance {
                     description: format!(
@@ -596,6 +658,7 @@ fn main() -> anyhow::Result<()> {
                     .collect(),
                 command: std::env::args().skip(1).collect::<Vec<_>>().join(" "),
                 rounds: &rounds.summaries,
+                finetune_epochs: dagger.finetune_epochs,
                 validation: &rounds.validation,
                 selected: rounds.selected,
             });

@@ -157,8 +157,15 @@ pub fn stance_bars_png(rep: &EvalReport, path: &Path) -> anyhow::Result<()> {
 }
 
 fn cell(rep: &EvalReport, method: &str, mode: &str, joint: &str) -> String {
+    // One held-out subject has no spread across subjects: print no sd rather than a false 0.
     rep.stance_cell(method, mode, joint)
-        .map_or("–".into(), |v| format!("{:.2} ± {:.2}", v.mean, v.sd))
+        .map_or("–".into(), |v| {
+            if rep.folds > 1 {
+                format!("{:.2} ± {:.2}", v.mean, v.sd)
+            } else {
+                format!("{:.2}", v.mean)
+            }
+        })
 }
 
 /// The stance table in the paper's layout (modes LW SA SD RA RD as columns).
@@ -248,10 +255,12 @@ pub struct ReportInputs<'a> {
     pub shipped: Vec<ShippedSummary>,
     /// The arguments `osl-ml` was run with.
     pub command: String,
-    /// The stance model's on-policy rounds (empty: demonstrations only).
+    /// The on-policy rounds (empty: demonstrations only).
     pub rounds: &'a [crate::dagger::RoundSummary],
-    /// Each candidate stance model (0: demonstrations only, k: after round k) walked by the
-    /// validation subjects (empty without rounds).
+    /// Largest number of epochs of each round's fine-tuning.
+    pub finetune_epochs: usize,
+    /// Each candidate pair (0: demonstrations only, k: after round k) walked by the validation
+    /// subjects (empty without rounds).
     pub validation: &'a [crate::dagger::RoundSummary],
     /// The candidate shipped.
     pub selected: usize,
@@ -329,45 +338,50 @@ pub fn markdown(i: &ReportInputs) -> String {
     if !i.rounds.is_empty() {
         let _ = writeln!(
             s,
-            "\nThe stance model then went through {} on-policy rounds (DAgger, `osl_ml::dagger`): \
-             the training subjects walked new circuits with the TCN policy and hwio's gate in \
-             the loop, every visited state was labelled with the demonstrator's torque there, \
-             and the stance model was retrained from scratch on the demonstrations plus all \
-             rounds so far. Falls in each round are those of the stance model of the previous \
-             round (round 1: the demonstration-only model); the swing model is trained on \
-             demonstrations only (its labels would be the running policy's own trajectory).\n",
-            i.rounds.len()
+            "\nBoth models then went through {} on-policy rounds (DAgger, `osl_ml::dagger`): \
+             the training subjects walked new circuits with the TCN pair and hwio's gate in the \
+             loop; every visited state was labelled with the demonstrator's torque there \
+             (stance) and, in swing, with the joint angles the demonstrator reaches over the \
+             next 300 ms when it takes over a fork of the simulated world at that state; and \
+             each model was fine-tuned from the previous round's on the demonstrations plus \
+             all rounds so far, for at most {} epochs (counted in the epochs above). Falls in \
+             each round are those of the previous round's pair (round 1: the \
+             demonstration-only models).\n",
+            i.rounds.len(),
+            i.finetune_epochs
         );
-        s.push_str("| round | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | samples | wall time |\n|---|---|---|---|---|\n");
+        s.push_str("| round | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | falls standing | samples | wall time |\n|---|---|---|---|---|---|\n");
         let j = |v: &[u32; 5]| v.map(|x| x.to_string()).join(" / ");
         for r in i.rounds {
             let _ = writeln!(
                 s,
-                "| {} | {} | {} | {} | {:.1} min |",
+                "| {} | {} | {} | {} | {} | {:.1} min |",
                 r.round,
                 j(&r.strides),
                 j(&r.falls),
+                r.standing_falls,
                 r.samples,
                 r.wall_s / 60.0
             );
         }
         let _ = writeln!(
             s,
-            "\nEvery candidate stance model (0: demonstrations only, k: after round k) then walked \
-             the two validation subjects over the same circuits; the one with the fewest falls \
-             (the later one on a tie) is shipped: **candidate {}**. The validation loss of a \
-             retrain does not predict its falls, so the closed loop chooses.\n",
+            "\nEvery candidate pair (0: demonstrations only, k: after round k) then walked the \
+             two validation subjects over the same circuits; the one with the fewest falls (the \
+             later one on a tie) is shipped: **candidate {}**. The validation loss of a model \
+             does not predict its falls, so the closed loop chooses.\n",
             i.selected
         );
-        s.push_str("| candidate | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | total falls |\n|---|---|---|---|\n");
+        s.push_str("| candidate | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | falls standing | total falls |\n|---|---|---|---|---|\n");
         for (k, v) in i.validation.iter().enumerate() {
             let mark = if k == i.selected { " (shipped)" } else { "" };
             let _ = writeln!(
                 s,
-                "| {k}{mark} | {} | {} | {} |",
+                "| {k}{mark} | {} | {} | {} | {} |",
                 j(&v.strides),
                 j(&v.falls),
-                v.falls.iter().sum::<u32>()
+                v.standing_falls,
+                v.total_falls()
             );
         }
     }
@@ -393,6 +407,24 @@ pub fn markdown(i: &ReportInputs) -> String {
         "## Offline evaluation ({} of 18 leave-one-subject-out folds: held-out subjects {:?})\n",
         rep.folds, rep.held_out
     );
+    if rep.folds < 18 {
+        // Each fold trains both networks from scratch, so the full evaluation costs 18 trainings.
+        let per_fold = i.eval_s / rep.folds.max(1) as f64;
+        let _ = writeln!(
+            s,
+            "Why not all 18: each fold trains both networks from scratch, {:.1} min per fold in \
+             this run, so all 18 (`osl-ml eval --folds 18`, the same code) would take about \
+             {:.1} h on this 2-core machine, beyond the budget of one regeneration.{}\n",
+            per_fold / 60.0,
+            18.0 * per_fold / 3600.0,
+            if rep.folds == 1 {
+                " With one held-out subject there is no spread across subjects, so the tables \
+                 give the mean only."
+            } else {
+                ""
+            }
+        );
+    }
     let _ = writeln!(
         s,
         "### Stance torque R² by mode (the paper's Table I layout), TCN\n"

@@ -208,7 +208,7 @@ impl TrainConfig {
             batch: 16,
             loss_steps: 300,
             steps_per_epoch: 60,
-            max_epochs: 20,
+            max_epochs: 14,
             patience: 3,
             lr: 1e-3,
             dropout: 0.2,
@@ -247,6 +247,20 @@ pub struct Trained {
     pub initial_val_loss: f64,
     /// Wall time, s.
     pub wall_s: f64,
+    /// The kept network before its head was mapped to physical units, with the label statistics
+    /// it was trained on: what a fine-tuning run ([`Init`]) continues from.
+    pub raw: (Tcn, OutNorm),
+}
+
+/// Where a training run starts: a fresh network, or a previous run's network with its input and
+/// label statistics (fine-tuning on more data, as the on-policy rounds do, keeps what the
+/// network has learned and its z-scoring, so that a few epochs suffice).
+#[derive(Clone, Copy)]
+pub enum Init<'a> {
+    /// A freshly initialised network; statistics fitted to the training data.
+    Fresh,
+    /// Continue from this run's kept network, with its statistics.
+    From(&'a Trained),
 }
 
 /// One sampled sequence: where it starts and which mode its loss counts.
@@ -363,7 +377,12 @@ fn batch(
             .unwrap_or(0);
         for k in 0..len {
             let t = ch.start + k;
-            let on = k >= warm && p.in_phase[t] && p.mode[t] == ch.mode;
+            // Standing samples bear loss in whichever sequence holds them: the mode mix is over
+            // the walking modes, but the leg must hold a standing user too (a network that
+            // never learned standing torques let the knee sink under a standing user).
+            let on = k >= warm
+                && p.in_phase[t]
+                && (p.mode[t] == ch.mode || p.mode[t] == Mode::Standing as u8);
             if on {
                 per_mode[m] += 1;
             }
@@ -386,7 +405,7 @@ fn loss(pred: Tensor<3>, y: Tensor<3>, w: Tensor<3>, count: f32, outputs: usize)
     (d.clone() * d).sum() / (count.max(1.0) * outputs as f32)
 }
 
-/// Trains `spec`'s network on `train`, early-stopping on `val` (different subjects).
+/// Trains a fresh network of `spec` on `train`, early-stopping on `val` (different subjects).
 pub fn train(
     spec: RoleSpec,
     train: &[&Recording],
@@ -394,18 +413,37 @@ pub fn train(
     cfg: &TrainConfig,
     show_progress: bool,
 ) -> anyhow::Result<Trained> {
+    train_from(spec, train, val, cfg, show_progress, Init::Fresh)
+}
+
+/// [`train`] starting from `init`; the result's first epoch is the first epoch of this run (the
+/// kept network is the initial one when no epoch improves on its validation loss).
+pub fn train_from(
+    spec: RoleSpec,
+    train: &[&Recording],
+    val: &[&Recording],
+    cfg: &TrainConfig,
+    show_progress: bool,
+    init: Init<'_>,
+) -> anyhow::Result<Trained> {
     ensure!(!train.is_empty(), "no training subjects");
     ensure!(!val.is_empty(), "no validation subjects");
     let t0 = Instant::now();
     let shape = spec.shape();
     let warm = shape.receptive_field() - 1;
-    let norm = Norm::fit(train, &spec.inputs());
+    let norm = match init {
+        Init::Fresh => Norm::fit(train, &spec.inputs()),
+        Init::From(t) => t.norm.clone(),
+    };
     let tr: Vec<Prepared> = train
         .iter()
         .map(|r| Prepared::new(r, spec, &norm))
         .collect();
     let va: Vec<Prepared> = val.iter().map(|r| Prepared::new(r, spec, &norm)).collect();
-    let out_norm = OutNorm::fit(&tr);
+    let out_norm = match init {
+        Init::Fresh => OutNorm::fit(&tr),
+        Init::From(t) => t.raw.1.clone(),
+    };
     let sampler = Sampler::new(&tr, cfg, warm)?;
     let vsampler = Sampler::new(&va, cfg, warm)?;
     let mut rng = ChaCha8Rng::seed_from_u64(cfg.seed);
@@ -416,7 +454,19 @@ pub fn train(
     let plain = Device::default();
     let device = plain.clone().autodiff();
     device.seed(cfg.seed);
-    let mut model = Tcn::new(shape, cfg.dropout, cfg.seed, &device);
+    let mut model = match init {
+        Init::Fresh => Tcn::new(shape, cfg.dropout, cfg.seed, &device),
+        Init::From(t) => {
+            ensure!(
+                t.raw.0.in_ch() == shape.in_ch && t.raw.0.out_ch() == shape.out_ch,
+                "fine-tuning a {}-in {}-out network as {:?}",
+                t.raw.0.in_ch(),
+                t.raw.0.out_ch(),
+                spec.role
+            );
+            t.raw.0.clone().train()
+        }
+    };
     let mut optim = AdamConfig::new().init();
     let outputs = shape.out_ch;
     let (vx, vy, vw, vcount, _) = batch(&va, &out_norm, &val_chunks, sampler.len, warm, &plain);
@@ -432,7 +482,11 @@ pub fn train(
         Ok(f64::from(values(l)?[0]))
     };
     let initial_val_loss = validate(&model)?;
-    let mut best = (f64::INFINITY, 0usize, model.valid());
+    // A fine-tuning run keeps its starting point unless an epoch beats it.
+    let mut best = match init {
+        Init::Fresh => (f64::INFINITY, 0usize, model.valid()),
+        Init::From(_) => (initial_val_loss, 0usize, model.valid()),
+    };
     let mut epochs = Vec::new();
     let bar = if show_progress {
         let b = ProgressBar::new((cfg.max_epochs * cfg.steps_per_epoch) as u64);
@@ -494,6 +548,7 @@ pub fn train(
         }
     }
     bar.finish();
+    let raw = (best.2.clone(), out_norm.clone());
     Ok(Trained {
         model: best.2.with_output_affine(&out_norm.std, &out_norm.mean)?,
         norm,
@@ -501,6 +556,7 @@ pub fn train(
         best_epoch: best.1,
         initial_val_loss,
         wall_s: t0.elapsed().as_secs_f64(),
+        raw,
     })
 }
 

@@ -88,3 +88,91 @@ fn with_the_tcn_driving_the_labels_are_the_demonstrators_answer() {
         "labels equal the TCN's own torque ({mean:.4} Nm/kg apart): not the demonstrator's"
     );
 }
+
+fn swing_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
+    (0..r.len()).filter(|&i| r.phase[i] == Phase::Swing as u8 && r.near_fall[i] == 0)
+}
+
+/// Largest |swing label − true angle that followed| over the horizon of sample `i`, rad.
+fn label_vs_followed(r: &Recording, i: usize, shift: usize) -> f32 {
+    let h = osl_msgs::SWING_HORIZON;
+    (1..=h)
+        .flat_map(|k| {
+            [
+                (r.cols[col::Y_POS0 + k - 1][i] - r.cols[col::KNEE_TRUE][i + k + shift]).abs(),
+                (r.cols[col::Y_POS0 + h + k - 1][i] - r.cols[col::ANKLE_TRUE][i + k + shift]).abs(),
+            ]
+        })
+        .fold(0.0, f32::max)
+}
+
+/// The swing labels are the demonstrator's trajectory from a fork of the world: with the
+/// demonstrator itself driving, the fork must replay what really followed (same noise, same
+/// commands), so the labels equal the true angles of the next 300 ms; a fork started one cycle
+/// late, or without the demonstrator's internal state, would not.
+#[test]
+fn with_the_demonstrator_driving_the_swing_rollouts_replay_what_followed() {
+    let (rt, demo) = setup();
+    let imp = rt.impedance.clone();
+    let make = move |c: &RtConfig| -> anyhow::Result<Box<dyn ControlPolicy>> {
+        Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
+            imp.clone(),
+            c.user.body_mass_kg as f32,
+        ))))
+    };
+    let r = record_on_policy(&rt, &demo, 3, 1, 30, &make, |_| {}).expect("record");
+    let h = osl_msgs::SWING_HORIZON;
+    let rows: Vec<usize> = swing_rows(&r).filter(|&i| i + h + 1 < r.len()).collect();
+    assert!(rows.len() > 1000, "{} swing samples", rows.len());
+    let exact = rows
+        .iter()
+        .filter(|&&i| label_vs_followed(&r, i, 0) < 1e-5)
+        .count();
+    let shifted: f64 = rows
+        .iter()
+        .map(|&i| f64::from(label_vs_followed(&r, i, 1)))
+        .sum::<f64>()
+        / rows.len() as f64;
+    eprintln!(
+        "{exact} of {} swing samples replayed exactly; one cycle off: mean worst {shifted:.4} rad",
+        rows.len()
+    );
+    // The gate's joint-limit guard, which the fork leaves out, may touch a few cycles.
+    assert!(
+        exact as f64 >= 0.99 * rows.len() as f64,
+        "only {exact} of {} rollouts replayed the demonstrator's own swing",
+        rows.len()
+    );
+    assert!(
+        shifted > 0.01,
+        "labels one cycle off differ by only {shifted} rad"
+    );
+}
+
+/// With the shipped TCN pair driving, the swing labels are the demonstrator's answer, not the
+/// TCN's own trajectory: they differ from the angles that followed, and are finite.
+#[test]
+fn with_the_tcn_driving_the_swing_labels_are_the_demonstrators_trajectory() {
+    let (rt, demo) = setup();
+    let cfg_path = osl_ml::shipped_config_path();
+    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
+    let r = record_on_policy(&rt, &demo, 3, 1, 20, &make, |_| {}).expect("record");
+    let h = osl_msgs::SWING_HORIZON;
+    let rows: Vec<usize> = swing_rows(&r).filter(|&i| i + h < r.len()).collect();
+    assert!(rows.len() > 500, "{} swing samples", rows.len());
+    for &i in &rows {
+        for c in col::Y_POS0..col::Y_POS0 + 2 * h {
+            assert!(r.cols[c][i].is_finite(), "label column {c} at {i}");
+        }
+    }
+    let mean = rows
+        .iter()
+        .map(|&i| f64::from(label_vs_followed(&r, i, 0)))
+        .sum::<f64>()
+        / rows.len() as f64;
+    eprintln!("mean worst |demonstrator trajectory - TCN's| {mean:.4} rad");
+    assert!(
+        mean > 0.01,
+        "swing labels are the TCN's own angles ({mean:.4} rad apart)"
+    );
+}

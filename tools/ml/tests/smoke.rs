@@ -3,7 +3,7 @@
 
 use osl_ml::dataset::{self, GenConfig};
 use osl_ml::export::{onnx_and_card, parity};
-use osl_ml::train::{RoleSpec, TrainConfig, train};
+use osl_ml::train::{Init, RoleSpec, TrainConfig, train, train_from};
 use osl_model::{Provenance, Role};
 
 #[test]
@@ -41,6 +41,18 @@ fn tiny_training_reduces_loss_and_exports_a_model_tract_streams_identically() {
             best < t.initial_val_loss,
             "{role:?}: validation loss {best} not below the initial {}",
             t.initial_val_loss
+        );
+        // Fine-tuning starts from exactly the kept network (its unscaled head and statistics):
+        // on the same validation data its initial loss is the first run's best.
+        let ft = train_from(spec, &tr, &val, &tc, false, Init::From(&t)).expect("fine-tune");
+        assert!(
+            (ft.initial_val_loss - best).abs() <= 1e-5 * best.max(1e-6),
+            "{role:?}: fine-tuning starts at {} instead of {best}",
+            ft.initial_val_loss
+        );
+        assert_eq!(
+            ft.norm, t.norm,
+            "{role:?}: fine-tuning refitted the input statistics"
         );
         let (bytes, card) =
             onnx_and_card(&t.model, &t.norm, role, Provenance::default()).expect("export loads");
