@@ -21,6 +21,27 @@ fn setup() -> (RtConfig, GenConfig) {
     (rt, demo)
 }
 
+/// Subject 3's on-policy round 1 of `strides` strides with the demonstrator itself driving.
+fn with_the_demonstrator_driving(strides: u32) -> Recording {
+    let (rt, demo) = setup();
+    let imp = rt.impedance.clone();
+    let make = move |c: &RtConfig| -> anyhow::Result<Box<dyn ControlPolicy>> {
+        Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
+            imp.clone(),
+            c.user.body_mass_kg as f32,
+        ))))
+    };
+    record_on_policy(&rt, &demo, 3, 1, strides, &make, |_| {}).expect("record")
+}
+
+/// The same with the shipped TCN pair driving.
+fn with_the_tcn_driving(strides: u32) -> Recording {
+    let (rt, demo) = setup();
+    let cfg_path = osl_ml::shipped_config_path();
+    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
+    record_on_policy(&rt, &demo, 3, 1, strides, &make, |_| {}).expect("record")
+}
+
 fn stance_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
     (0..r.len()).filter(|&i| r.phase[i] == Phase::Stance as u8 && r.near_fall[i] == 0)
 }
@@ -31,15 +52,7 @@ fn stance_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
 /// instead of Nm/kg would be far off.
 #[test]
 fn with_the_demonstrator_driving_labels_are_the_delivered_torque_40_ms_later() {
-    let (rt, demo) = setup();
-    let imp = rt.impedance.clone();
-    let make = move |c: &RtConfig| -> anyhow::Result<Box<dyn ControlPolicy>> {
-        Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
-            imp.clone(),
-            c.user.body_mass_kg as f32,
-        ))))
-    };
-    let r = record_on_policy(&rt, &demo, 3, 1, 30, &make, |_| {}).expect("record");
+    let r = with_the_demonstrator_driving(30);
     assert_eq!(r.info.on_policy_round, 1);
     assert_eq!(r.info.falls, 0);
     let (mut worst_aligned, mut sum_aligned, mut sum_shifted, mut n) = (0f32, 0f64, 0f64, 0usize);
@@ -68,10 +81,7 @@ fn with_the_demonstrator_driving_labels_are_the_delivered_torque_40_ms_later() {
 /// the demonstrator's answer to those states: the two differ, and both are finite.
 #[test]
 fn with_the_tcn_driving_the_labels_are_the_demonstrators_answer() {
-    let (rt, demo) = setup();
-    let cfg_path = osl_ml::shipped_config_path();
-    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
-    let r = record_on_policy(&rt, &demo, 3, 1, 20, &make, |_| {}).expect("record");
+    let r = with_the_tcn_driving(20);
     let mut diff = 0f64;
     let mut n = 0usize;
     for i in stance_rows(&r).filter(|&i| i + STANCE_LEAD < r.len()) {
@@ -112,15 +122,7 @@ fn label_vs_followed(r: &Recording, i: usize, shift: usize) -> f32 {
 /// late, or without the demonstrator's internal state, would not.
 #[test]
 fn with_the_demonstrator_driving_the_swing_rollouts_replay_what_followed() {
-    let (rt, demo) = setup();
-    let imp = rt.impedance.clone();
-    let make = move |c: &RtConfig| -> anyhow::Result<Box<dyn ControlPolicy>> {
-        Ok(Box::new(ImpedancePolicy(ImpedanceController::new(
-            imp.clone(),
-            c.user.body_mass_kg as f32,
-        ))))
-    };
-    let r = record_on_policy(&rt, &demo, 3, 1, 30, &make, |_| {}).expect("record");
+    let r = with_the_demonstrator_driving(30);
     let h = osl_msgs::SWING_HORIZON;
     let rows: Vec<usize> = swing_rows(&r).filter(|&i| i + h + 1 < r.len()).collect();
     assert!(rows.len() > 1000, "{} swing samples", rows.len());
@@ -153,10 +155,7 @@ fn with_the_demonstrator_driving_the_swing_rollouts_replay_what_followed() {
 /// TCN's own trajectory: they differ from the angles that followed, and are finite.
 #[test]
 fn with_the_tcn_driving_the_swing_labels_are_the_demonstrators_trajectory() {
-    let (rt, demo) = setup();
-    let cfg_path = osl_ml::shipped_config_path();
-    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
-    let r = record_on_policy(&rt, &demo, 3, 1, 20, &make, |_| {}).expect("record");
+    let r = with_the_tcn_driving(20);
     let h = osl_msgs::SWING_HORIZON;
     let rows: Vec<usize> = swing_rows(&r).filter(|&i| i + h < r.len()).collect();
     assert!(rows.len() > 500, "{} swing samples", rows.len());
