@@ -223,6 +223,10 @@ pub struct ProcessRtCfg {
     /// `mlockall` the process.
     #[serde(default)]
     pub lock_memory: bool,
+    /// Hold a PM QoS request keeping CPU wake-up latency at or below this many µs (0: idle by
+    /// polling); absent to leave the idle states alone.
+    #[serde(default)]
+    pub cpu_latency_us: Option<u32>,
 }
 
 /// When the supervisor considers a started process ready.
@@ -670,6 +674,9 @@ impl RtConfig {
             }
             if let Some(prio) = pr.rt.fifo_priority {
                 c.range(&k("rt.fifo_priority"), f64::from(prio), 1.0, 98.0)?;
+            }
+            if let Some(us) = pr.rt.cpu_latency_us {
+                c.range(&k("rt.cpu_latency_us"), f64::from(us), 0.0, 10_000.0)?;
             }
             for dep in &pr.depends_on {
                 if !self.processes.iter().any(|o| &o.name == dep) {
@@ -1149,6 +1156,23 @@ kp = 1.0",
             .expect_err("refused")
             .to_string();
         assert!(msg.contains("start_order below"), "{msg}");
+    }
+
+    #[test]
+    fn cpu_latency_request_is_range_checked() {
+        let text = sim_toml().replacen("rt = {}", "rt = { cpu_latency_us = 0 }", 1);
+        let cfg = RtConfig::parse(&text, Path::new("sim.toml")).expect("0 µs: allowed");
+        assert_eq!(cfg.processes[0].rt.cpu_latency_us, Some(0));
+        let text = sim_toml().replacen("rt = {}", "rt = { cpu_latency_us = 20000 }", 1);
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("sim.toml")
+                && msg.contains("process[0].rt.cpu_latency_us")
+                && msg.contains("0 ..= 10000"),
+            "{msg}"
+        );
     }
 
     #[test]

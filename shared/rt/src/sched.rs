@@ -1,4 +1,5 @@
-//! Real-time scheduling setup: SCHED_FIFO, `mlockall`, CPU pinning, timer slack.
+//! Real-time scheduling setup: SCHED_FIFO, `mlockall`, CPU pinning, timer slack, and a PM QoS
+//! CPU wake-up latency request.
 //!
 //! Every step degrades gracefully: when the process lacks the privilege (no `CAP_SYS_NICE`,
 //! no `CAP_IPC_LOCK`, a CPU outside the allowed set) the step is skipped and reported, so the
@@ -13,6 +14,9 @@ pub struct RtRequest {
     pub lock_memory: bool,
     /// CPUs to pin the calling thread to; empty means no pinning.
     pub cpus: Vec<usize>,
+    /// Largest CPU wake-up latency to allow, µs (PM QoS, `/dev/cpu_dma_latency`), held for the
+    /// rest of the process; `None` leaves the idle states alone.
+    pub cpu_latency_us: Option<u32>,
 }
 
 /// What the kernel granted.
@@ -24,6 +28,8 @@ pub struct RtOutcome {
     pub memory_locked: bool,
     /// The thread is pinned to the requested CPUs.
     pub pinned: bool,
+    /// The PM QoS CPU latency request in effect, µs.
+    pub cpu_latency_us: Option<u32>,
     /// One line per step that was requested but not granted.
     pub refused: Vec<String>,
 }
@@ -95,6 +101,15 @@ pub fn apply(req: &RtRequest) -> RtOutcome {
         }
     }
 
+    if let Some(us) = req.cpu_latency_us {
+        match hold_cpu_latency(us) {
+            Ok(()) => out.cpu_latency_us = Some(us),
+            Err(e) => out
+                .refused
+                .push(format!("CPU latency request of {us} µs refused ({e})")),
+        }
+    }
+
     if let Some(p) = req.fifo_priority {
         let param = libc::sched_param {
             sched_priority: i32::from(p),
@@ -111,6 +126,33 @@ pub fn apply(req: &RtRequest) -> RtOutcome {
         }
     }
     out
+}
+
+/// Where the kernel takes PM QoS CPU latency requests.
+pub const CPU_DMA_LATENCY: &str = "/dev/cpu_dma_latency";
+
+/// Asks the kernel to keep every CPU's wake-up latency at or below `us` for as long as the
+/// process lives. Why: a thread that sleeps most of its 10 ms period wakes from a halted CPU
+/// (on a VM, a halted vCPU the host may deschedule), and the benchmark measured the paced infer
+/// tick 4.9x slower than back to back; at 0 µs the idle loop polls and that ratio fell to 2.2x.
+fn hold_cpu_latency(us: u32) -> std::io::Result<()> {
+    use std::io::Write;
+    let value = i32::try_from(us).map_err(|_| std::io::Error::other("above i32::MAX"))?;
+    let mut f = std::fs::OpenOptions::new()
+        .write(true)
+        .open(CPU_DMA_LATENCY)?;
+    f.write_all(&value.to_ne_bytes())?;
+    // The request lasts while the descriptor is open: keep it open until the process exits.
+    std::mem::forget(f);
+    Ok(())
+}
+
+/// The CPU latency limit in effect over all requests, µs (reads `/dev/cpu_dma_latency`).
+pub fn current_cpu_latency_us() -> std::io::Result<i32> {
+    use std::io::Read;
+    let mut b = [0u8; 4];
+    std::fs::File::open(CPU_DMA_LATENCY)?.read_exact(&mut b)?;
+    Ok(i32::from_ne_bytes(b))
 }
 
 /// The scheduling policy of the calling thread (`libc::SCHED_*`).
@@ -139,6 +181,19 @@ mod tests {
         assert!(!out.pinned);
         let w = out.warning().expect("a warning");
         assert!(w.contains("cpu 100000"), "{w}");
+    }
+
+    #[test]
+    fn cpu_latency_request_is_held_or_explained() {
+        let out = apply(&RtRequest {
+            cpu_latency_us: Some(0),
+            ..Default::default()
+        });
+        match out.cpu_latency_us {
+            // Held: the kernel's aggregate limit is now 0 (ours is the strictest possible).
+            Some(0) => assert_eq!(current_cpu_latency_us().expect("readable"), 0),
+            _ => assert!(out.warning().expect("warning").contains("CPU latency")),
+        }
     }
 
     #[test]

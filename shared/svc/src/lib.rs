@@ -81,6 +81,7 @@ pub fn apply_rt(cfg: &RtConfig, name: &str) {
         fifo_priority: p.rt.fifo_priority,
         lock_memory: p.rt.lock_memory,
         cpus: p.rt.cpus.clone(),
+        cpu_latency_us: p.rt.cpu_latency_us,
     };
     let out = osl_rt::sched::apply(&req);
     if let Some(w) = out.warning() {
@@ -90,6 +91,7 @@ pub fn apply_rt(cfg: &RtConfig, name: &str) {
             fifo = ?out.fifo_priority,
             mlock = out.memory_locked,
             pinned = out.pinned,
+            cpu_latency_us = ?out.cpu_latency_us,
             "real-time settings applied"
         );
     }
