@@ -169,8 +169,10 @@ fn second_stack_on_the_same_prefix_is_refused() {
         &bin("osl-supervisor"),
         &["--config", cfg, "--prefix", &prefix],
     );
+    // The whole first stack (supervisor, logger, hwio, infer) must be up before the snapshot: a
+    // process still starting would look like one the second supervisor started.
     let up = wait_for(Duration::from_secs(20), || {
-        (stack_pids(&prefix).len() >= 3).then_some(())
+        (stack_pids(&prefix).len() >= 4).then_some(())
     });
     assert!(up.is_some(), "first stack did not come up");
     let before = stack_pids(&prefix);
