@@ -52,17 +52,15 @@ pub fn round_seed(seed: u64, round: u8) -> u64 {
 
 /// The knee and ankle angles the leg reaches 1..[`SWING_HORIZON`] cycles from now when the
 /// demonstrator `demo` (in the internal state it has after the frames so far) drives a fork of
-/// `backend` from cycle `seq` on: the demonstrator's answer to the state, as a trajectory. The
+/// `world` (a fork the caller made) from cycle `seq` on: the demonstrator's answer to the state, as a trajectory. The
 /// fork's commands go to the simulated actuators directly (they clamp the torque); the gate in
 /// front of them passes the demonstrator's commands unchanged but for the rare joint-limit guard.
 pub fn demonstrator_rollout(
-    backend: &SimBackend,
-    demo: &ImpedancePolicy,
+    mut world: SimBackend,
+    mut demo: ImpedancePolicy,
     seq: u64,
     period_ns: u64,
 ) -> SwingLabels {
-    let mut world = backend.clone();
-    let mut demo = demo.clone();
     let mut frame = SensorFrame::default();
     let mut cmd = ActuatorCommand::default();
     let mut est = Estimate::default();
@@ -128,7 +126,7 @@ pub fn record_on_policy(
         rec.push(frame, phase as u8, angles, tick.tau_nm.map(|x| x / mass));
         if phase == Phase::Swing {
             let (world, demo_then, seq) = before;
-            rec.set_swing_labels(demonstrator_rollout(&world, &demo_then, seq, period_ns));
+            rec.set_swing_labels(demonstrator_rollout(world, demo_then, seq, period_ns));
         }
         for (d, x) in demo_tau.iter_mut().zip(tick.shadow.tau_at_state_nm) {
             d.push(x / mass);
