@@ -490,7 +490,15 @@ impl Stride {
                 Some(m) => Profile::lerp(&template(m, s, x), &target, 0.5),
                 None => target,
             };
-            Profile::lerp(&template(&self.gait, s, x), &target, smoothstep(w))
+            // A mixed stance must hand over to a swing that starts from the same mix: starting
+            // from the own gait alone made the thigh reference jump by up to 0.3 rad at toe-off
+            // of an intact-led stair entry (and the IMUs and load cell read the 1 kHz spike).
+            let own = template(&self.gait, s, x);
+            let from = match &self.mix_from {
+                Some(prev) => Profile::lerp(&template(prev, s, x), &own, 0.5),
+                None => own,
+            };
+            Profile::lerp(&from, &target, smoothstep(w))
         };
         out.fz *= self.load;
         out.fx *= self.load;
