@@ -50,6 +50,9 @@ pub fn config_with(dir: &Path, replacements: &[(&str, &str)]) -> PathBuf {
         assert!(text.contains(from), "sim.toml has no {from:?} to replace");
         text = text.replace(from, to);
     }
+    // The model paths are relative to the config file, which no longer sits in rt-config/.
+    let models = repo_root().join("models");
+    text = text.replace("\"../models/", &format!("\"{}/", models.display()));
     let p = dir.join("test.toml");
     std::fs::write(&p, text).expect("write config");
     p

@@ -152,7 +152,7 @@ fn timed_run_writes_the_summary() {
     let prefix = unique_prefix("timed");
     let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path());
     assert_eq!(j["schema"], "osl-run-summary/1");
-    assert_eq!(j["policy"], "impedance");
+    assert_eq!(j["policy"], "tcn", "the shipped default policy");
     assert_eq!(j["cycles"], 300);
     assert_eq!(j["duration_s"], 3.0);
     assert_eq!(j["falls"], 0);

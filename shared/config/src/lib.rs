@@ -400,6 +400,19 @@ impl ModelsCfg {
                 .join(p)
         }
     }
+
+    /// Every model path resolved against the directory of `config_file`, for a copy of the
+    /// config written somewhere else (a relative path would then point elsewhere).
+    pub fn anchor(&mut self, config_file: &Path) {
+        for p in [
+            &mut self.stance_onnx,
+            &mut self.stance_card,
+            &mut self.swing_onnx,
+            &mut self.swing_card,
+        ] {
+            *p = Self::resolve(config_file, p);
+        }
+    }
 }
 
 /// A whole deployment configuration.

@@ -57,3 +57,23 @@ fn demonstrator_walks_deterministically_with_the_tcn_in_shadow() {
         .is_none()
     );
 }
+
+/// The default policy of the shipped config, with the shipped models, on its demo circuit for
+/// 300 s: every mode walked, no fall, no command refused and no safe entry. (In real time the
+/// VM's stalls add deadline misses, which the safe law answers; see the README.)
+#[test]
+fn shipped_tcn_walks_the_demo_circuit_without_falls_or_safe_entries() {
+    let (cfg, path) = config();
+    assert_eq!(cfg.system.policy, Policy::Tcn, "the shipped default policy");
+    let r = offline::run(&cfg, &path, Policy::Tcn, None, 300.0, |_| {}).expect("runs");
+    let g = r.gate;
+    assert_eq!(g.cycles, 30_000);
+    assert_eq!(r.stats.falls, 0, "{:?}", r.stats);
+    assert_eq!(g.applied, g.cycles, "{g:?}");
+    assert_eq!(g.safe_entries, 0, "{g:?}");
+    let walked = &r.stats.strides[osl_msgs::Mode::LevelWalk as usize..];
+    assert!(
+        walked.iter().all(|&n| n >= 20),
+        "strides LW RA RD SA SD {walked:?}"
+    );
+}

@@ -150,6 +150,8 @@ impl GaitPhase {
 pub fn faults_config(config: &Path, dir: &Path) -> anyhow::Result<PathBuf> {
     let mut cfg = RtConfig::load(config)?;
     cfg.faults.enabled = true;
+    let abs = std::fs::canonicalize(config).unwrap_or_else(|_| config.to_path_buf());
+    cfg.models.anchor(&abs);
     let text = toml::to_string(&cfg).context("writing the fault-injection config")?;
     let p = dir.join("faults.toml");
     std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
