@@ -26,7 +26,7 @@ fn circuit(up: Lead, down: Lead, from_standing: bool) -> Circuit {
         Segment::level(0.6, s(3)),
         Segment::standing(2.0),
     ]);
-    Circuit::new(segs, false).unwrap()
+    Circuit::new(segs, false).expect("segments within the generator's ranges")
 }
 
 /// The largest one-step change of thigh, knee and ankle reference over `seconds`.
