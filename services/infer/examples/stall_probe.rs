@@ -53,12 +53,7 @@ fn main() -> anyhow::Result<()> {
     let mut policy = osl_infer::make_policy(&cfg, &path, Policy::Tcn)?;
     let mut req = cfg
         .process("osl-infer")
-        .map(|p| osl_rt::sched::RtRequest {
-            fifo_priority: p.rt.fifo_priority,
-            lock_memory: p.rt.lock_memory,
-            cpus: p.rt.cpus.clone(),
-            cpu_latency_us: p.rt.cpu_latency_us,
-        })
+        .map(|p| osl_svc::rt_request(&p.rt))
         .unwrap_or_default();
     if let Some(p) = arg("--fifo") {
         req.fifo_priority = Some(p.parse()?);

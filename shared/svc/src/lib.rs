@@ -66,6 +66,16 @@ pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
 /// catches and attributes to the class that ran dry.
 pub const RT_POOL_BLOCKS: [usize; osl_rt::rt_alloc::CLASSES] = [256, 256, 128, 64, 32];
 
+/// What a `[[process]]` entry's `rt` table asks the kernel for.
+pub fn rt_request(rt: &osl_config::ProcessRtCfg) -> osl_rt::sched::RtRequest {
+    osl_rt::sched::RtRequest {
+        fifo_priority: rt.fifo_priority,
+        lock_memory: rt.lock_memory,
+        cpus: rt.cpus.clone(),
+        cpu_latency_us: rt.cpu_latency_us,
+    }
+}
+
 /// Prepares the calling thread to run the 10 ms loop: reserves its small-block pool (see
 /// `osl_rt::rt_alloc`) and applies the real-time settings of the `[[process]]` entry `name`,
 /// logging one warning if something was refused.
@@ -77,13 +87,7 @@ pub fn apply_rt(cfg: &RtConfig, name: &str) {
         tracing::info!(process = name, "no [[process]] entry: normal scheduling");
         return;
     };
-    let req = osl_rt::sched::RtRequest {
-        fifo_priority: p.rt.fifo_priority,
-        lock_memory: p.rt.lock_memory,
-        cpus: p.rt.cpus.clone(),
-        cpu_latency_us: p.rt.cpu_latency_us,
-    };
-    let out = osl_rt::sched::apply(&req);
+    let out = osl_rt::sched::apply(&rt_request(&p.rt));
     if let Some(w) = out.warning() {
         tracing::warn!("{w}");
     } else {

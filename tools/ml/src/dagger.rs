@@ -53,8 +53,9 @@ pub fn round_seed(seed: u64, round: u8) -> u64 {
 /// The knee and ankle angles the leg reaches 1..[`SWING_HORIZON`] cycles from now when the
 /// demonstrator `demo` (in the internal state it has after the frames so far) drives `world`, a
 /// fork of the simulated leg the caller made, from cycle `seq` on: the demonstrator's answer to
-/// the state, as a trajectory. The fork's commands go to the simulated actuators directly (they clamp the torque); the gate in
-/// front of them passes the demonstrator's commands unchanged but for the rare joint-limit guard.
+/// the state, as a trajectory. The fork's commands go to the simulated actuators directly (they
+/// clamp the torque); the gate in front of them passes the demonstrator's commands unchanged but
+/// for the rare joint-limit guard.
 pub fn demonstrator_rollout(
     mut world: SimBackend,
     mut demo: ImpedancePolicy,
