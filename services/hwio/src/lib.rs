@@ -472,6 +472,7 @@ impl<B: Backend> Hwio<B> {
             ],
             axial_load_n: f.axial_load_n,
             knee_vel_rad_s: f.knee_vel(),
+            ankle_vel_rad_s: f.ankle_vel(),
             verdict: out.verdict.code(),
             source: out.source as u8,
             armed: u8::from(armed),

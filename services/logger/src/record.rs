@@ -528,6 +528,9 @@ pub struct TraceRec {
     pub axial_load_n: Num,
     /// Knee velocity of the frame, rad/s.
     pub knee_vel_rad_s: Num,
+    /// Ankle velocity of the frame, rad/s (absent in logs written before it existed: 0).
+    #[serde(default)]
+    pub ankle_vel_rad_s: Num,
     /// Gate verdict (`osl_msgs::verdict`).
     pub verdict: u8,
     /// `CommandSource` wire value of what was applied.
@@ -557,6 +560,7 @@ impl From<&CycleTrace> for TraceRec {
             tau_nm: [Num::from(t.tau_nm[0]), Num::from(t.tau_nm[1])],
             axial_load_n: Num::from(t.axial_load_n),
             knee_vel_rad_s: Num::from(t.knee_vel_rad_s),
+            ankle_vel_rad_s: Num::from(t.ankle_vel_rad_s),
             verdict: t.verdict,
             source: t.source,
             armed: t.armed,
@@ -579,6 +583,7 @@ impl From<&TraceRec> for CycleTrace {
             tau_nm: [r.tau_nm[0].f32(), r.tau_nm[1].f32()],
             axial_load_n: r.axial_load_n.f32(),
             knee_vel_rad_s: r.knee_vel_rad_s.f32(),
+            ankle_vel_rad_s: r.ankle_vel_rad_s.f32(),
             verdict: r.verdict,
             source: r.source,
             armed: r.armed,
@@ -885,6 +890,7 @@ mod tests {
             tau_nm: [0.1, -f32::MAX],
             axial_load_n: 1.0 / 3.0,
             knee_vel_rad_s: f32::MIN_POSITIVE / 7.0,
+            ankle_vel_rad_s: -2.5e-3,
             verdict: osl_msgs::verdict::BAD_SENSORS,
             source: 2,
             armed: 1,

@@ -511,7 +511,7 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
         let mut w = Watch {
             latch: MissLatch::new(&sup),
             budget: RestartBudget::new(&sup),
-            rearm: Rearm::new(&sup, cfg.user.body_mass_kg),
+            rearm: Rearm::from_config(&cfg),
             progress_timeout: Duration::from_secs_f64(sup.progress_timeout_ms / 1000.0),
             ready_timeout,
             cycles,

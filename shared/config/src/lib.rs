@@ -267,8 +267,11 @@ pub struct SupervisorCfg {
     pub restart_period_s: f64,
     /// Re-arm needs healthy processes and acceptable commands for this long, ms.
     pub rearm_hold_ms: f64,
-    /// Re-arm in swing: axial load below this fraction of body weight ...
+    /// Re-arm at a landing: the foot unloaded (axial load below this fraction of body weight),
+    /// then loaded past `phase.stance_entry_frac_bw` ...
     pub rearm_max_load_frac_bw: f64,
+    /// ... within this long after that crossing, ms ...
+    pub rearm_landing_window_ms: f64,
     /// ... or standing still: |knee velocity| and |ankle velocity| below this for the hold, rad/s.
     pub rearm_still_vel_rad_s: f64,
     /// How often the state is republished when nothing changes, ms (below hwio's
@@ -289,6 +292,7 @@ impl Default for SupervisorCfg {
             restart_period_s: 30.0,
             rearm_hold_ms: 200.0,
             rearm_max_load_frac_bw: 0.05,
+            rearm_landing_window_ms: 50.0,
             rearm_still_vel_rad_s: 0.2,
             state_period_ms: 50.0,
             stop_grace_ms: 3000.0,
@@ -806,6 +810,12 @@ impl RtConfig {
             s.rearm_max_load_frac_bw,
             0.0,
             0.5,
+        )?;
+        c.range(
+            "supervisor.rearm_landing_window_ms",
+            s.rearm_landing_window_ms,
+            10.0,
+            200.0,
         )?;
         c.range(
             "supervisor.rearm_still_vel_rad_s",

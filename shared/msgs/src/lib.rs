@@ -718,7 +718,7 @@ pub mod verdict {
 /// the leg got).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("osl::CycleTrace.v1")]
+#[type_name("osl::CycleTrace.v2")]
 pub struct CycleTrace {
     /// Seq of the cycle's frame.
     pub seq: u64,
@@ -734,6 +734,8 @@ pub struct CycleTrace {
     pub axial_load_n: f32,
     /// Knee velocity of the frame, rad/s.
     pub knee_vel_rad_s: f32,
+    /// Ankle velocity of the frame, rad/s (with the knee's: whether the leg stands still).
+    pub ankle_vel_rad_s: f32,
     /// Gate verdict, see [`verdict`].
     pub verdict: u8,
     /// [`CommandSource`] of what was applied.
@@ -896,7 +898,7 @@ const _: () = assert!(core::mem::size_of::<ActuatorCommand>() == 72);
 const _: () = assert!(core::mem::size_of::<Estimate>() == 268 + 4);
 const _: () = assert!(core::mem::size_of::<ServiceStatus>() == 64);
 const _: () = assert!(core::mem::size_of::<SupervisorState>() == 32);
-const _: () = assert!(core::mem::size_of::<CycleTrace>() == 56);
+const _: () = assert!(core::mem::size_of::<CycleTrace>() == 64);
 const _: () = assert!(core::mem::size_of::<FaultCommand>() == 32);
 
 #[cfg(test)]

@@ -1,10 +1,11 @@
 //! The closed loop in one process, faster than real time, built from the services' own parts:
 //! hwio's simulated backend, sensor check, frozen-command detector and command gate, and
 //! osl-infer's policy. What is left out is only the transport (iceoryx2) and the clock: every
-//! frame gets its command on time and the supervisor is taken as ACTIVE throughout, so a run here
-//! shows what the policy does, and the real-time multi-process run (`osl-supervisor`) shows what
-//! the deployment adds.
+//! frame gets its command on time and the supervisor is taken as ACTIVE unless the caller says
+//! otherwise ([`ClosedLoop::set_armed`], [`SafeEpisodes`]), so a run here shows what the policy
+//! does, and the real-time multi-process run (`osl-supervisor`) shows what the deployment adds.
 
+use std::ops::RangeInclusive;
 use std::path::Path;
 use std::time::Instant;
 
@@ -14,8 +15,11 @@ use osl_control::plausibility::{FrozenDetector, SensorCheck};
 use osl_hwio::Backend;
 use osl_hwio::sim_backend::SimBackend;
 use osl_infer::ControlPolicy;
-use osl_msgs::{ActuatorCommand, Estimate, Mode, SensorFrame};
+use osl_msgs::{ActuatorCommand, CycleTrace, Estimate, Mode, SensorFrame, verdict};
 use osl_sim::{SimStats, Simulator};
+use osl_supervisor::monitor::Rearm;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
 /// One control cycle as the evaluation needs it.
@@ -178,6 +182,7 @@ pub struct ClosedLoop {
     seq: u64,
     period_ns: u64,
     counts: GateCounts,
+    armed: bool,
 }
 
 impl ClosedLoop {
@@ -204,7 +209,21 @@ impl ClosedLoop {
             seq: 0,
             period_ns: cfg.period_ns(),
             counts: GateCounts::default(),
+            armed: true,
         }
+    }
+
+    /// Whether the gate may apply policy commands from the next cycle on: what a fresh ACTIVE
+    /// supervisor state means to hwio (false: STANDBY, SAFE or FAULT, so the safe law runs while
+    /// the policy keeps stepping on every frame, as osl-infer does). Armed from the start.
+    pub fn set_armed(&mut self, armed: bool) {
+        self.armed = armed;
+    }
+
+    /// Replaces the running policy by `policy` from the next cycle on (an inference process
+    /// restarted after a crash: its models start without history).
+    pub fn replace_policy(&mut self, policy: Box<dyn ControlPolicy>) {
+        self.policy = policy;
     }
 
     /// Runs one control cycle: sense, both policies, gate, actuate for one period.
@@ -225,7 +244,7 @@ impl ClosedLoop {
         let c = usable.then_some(&self.cmd);
         let checks = Checks {
             on_time: true,
-            armed: true,
+            armed: self.armed,
             frozen: self.frozen.update(frame, c),
             sensors_ok,
         };
@@ -355,4 +374,100 @@ pub fn run_on(
         wall_s: t0.elapsed().as_secs_f64(),
         frames,
     })
+}
+
+/// SAFE episodes forced on a [`ClosedLoop`], as the supervisor produces them: at random points
+/// the policy's commands go missing for a while (the supervisor latches SAFE on the first miss),
+/// the safe law drives the leg while the policy keeps stepping on every frame (as osl-infer
+/// does), and the system is re-armed when the supervisor's own [`Rearm`] rule, fed the traces
+/// hwio would publish, allows it. What the policy meets after a re-arm is a history it did not
+/// make: the test of whether it can take the leg back.
+pub struct SafeEpisodes {
+    rng: ChaCha8Rng,
+    gap: RangeInclusive<u64>,
+    len: RangeInclusive<u64>,
+    rearm: Rearm,
+    period_ns: u64,
+    next_start: u64,
+    misses_end: u64,
+    safe: bool,
+    /// Episodes started so far.
+    pub episodes: u32,
+    /// Re-arms so far.
+    pub rearms: u32,
+    /// Cycles spent SAFE.
+    pub safe_cycles: u64,
+    /// Sequence number of the last re-arm.
+    pub last_rearm: Option<u64>,
+}
+
+impl SafeEpisodes {
+    /// Episodes for the loop of `cfg` (its `[supervisor]` re-arm rule, `[phase]` stance entry
+    /// and `[user]` mass): the first starts after a gap drawn from `gap` (cycles), and each next
+    /// one a gap after the previous re-arm; each has a miss burst of a length drawn from `len`
+    /// (cycles). Deterministic in `seed`.
+    pub fn new(
+        cfg: &RtConfig,
+        seed: u64,
+        gap: RangeInclusive<u64>,
+        len: RangeInclusive<u64>,
+    ) -> Self {
+        let mut rng = ChaCha8Rng::seed_from_u64(seed);
+        let next_start = rng.random_range(gap.clone());
+        SafeEpisodes {
+            rng,
+            gap,
+            len,
+            rearm: Rearm::from_config(cfg),
+            period_ns: cfg.period_ns(),
+            next_start,
+            misses_end: 0,
+            safe: false,
+            episodes: 0,
+            rearms: 0,
+            safe_cycles: 0,
+            last_rearm: None,
+        }
+    }
+
+    /// True while the supervisor is SAFE.
+    pub fn is_safe(&self) -> bool {
+        self.safe
+    }
+
+    /// One cycle of `lp` under the episodes; the flag is true on the cycle the miss burst ended
+    /// (where a crashed inference process would be back: the caller may replace the policy).
+    pub fn step(&mut self, lp: &mut ClosedLoop) -> (Tick, bool) {
+        let seq = lp.next_seq();
+        if !self.safe && seq >= self.next_start {
+            self.safe = true;
+            self.misses_end = seq + self.rng.random_range(self.len.clone());
+            self.rearm.reset();
+            self.episodes += 1;
+        }
+        let burst_ended = self.safe && seq == self.misses_end;
+        lp.set_armed(!self.safe);
+        let tick = lp.step();
+        self.safe_cycles += u64::from(self.safe);
+        let f = lp.frame();
+        self.rearm.feed(&CycleTrace {
+            t_mono_ns: seq * self.period_ns,
+            verdict: if seq < self.misses_end {
+                verdict::MISSING
+            } else {
+                tick.verdict.code()
+            },
+            knee_vel_rad_s: f.knee_vel(),
+            ankle_vel_rad_s: f.ankle_vel(),
+            axial_load_n: f.axial_load_n,
+            ..Default::default()
+        });
+        if self.safe && seq >= self.misses_end && self.rearm.ready(true) {
+            self.safe = false;
+            self.rearms += 1;
+            self.last_rearm = Some(seq);
+            self.next_start = seq + self.rng.random_range(self.gap.clone());
+        }
+        (tick, burst_ended)
+    }
 }

@@ -22,13 +22,15 @@
 //! demo circuit its knee reached 1.6 rad in stair-descent swings (the demonstrator's 0.8) and
 //! landed flexed.
 
+use std::ops::RangeInclusive;
+
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
 use osl_control::tcn_law::phase::PhaseMachine;
 use osl_hwio::Backend;
 use osl_hwio::sim_backend::SimBackend;
 use osl_infer::{ControlPolicy, ImpedancePolicy};
-use osl_loop::{ClosedLoop, config_for};
+use osl_loop::{ClosedLoop, SafeEpisodes, config_for};
 use osl_msgs::{ActuatorCommand, Estimate, Mode, Phase, SWING_HORIZON, SensorFrame};
 use osl_sim::SubjectParams;
 
@@ -78,19 +80,46 @@ pub fn demonstrator_rollout(
     [angles.map(|a| a[0]), angles.map(|a| a[1])]
 }
 
-/// Walks training subject `id` (the same person as in the demonstrations) over a new circuit of
-/// `strides` walking strides with the policy `make_policy` builds for the subject's config
-/// driving the leg and the demonstrator in shadow; returns the recording with
-/// [`SubjectInfo::on_policy_round`] = `round`. `progress` gets the stride count as it grows.
+/// SAFE episodes forced on an on-policy walk ([`osl_loop::SafeEpisodes`]): the supervisor's
+/// latch and re-arm as deployed, so that the rounds also record the states the policy meets when
+/// it takes the leg back from the safe law, labelled like all others. Off for the shipped models
+/// (`osl-ml all --dagger-safe-gap-s`, default 0): since the supervisor re-arms at a landing, the
+/// shipped pair takes the leg back without a fall (`tools/loop/tests/resume.rs`). While it still
+/// re-armed in swing, a pair trained with episodes every 6 s fell after 17 of 306 re-arms on the
+/// demo circuit, the shipped pair after 31 of 308.
+#[derive(Debug, Clone)]
+pub struct EpisodePlan {
+    /// Cycles from a re-arm (or the start) to the next episode, drawn uniformly.
+    pub gap_cycles: RangeInclusive<u64>,
+    /// Length of an episode's miss burst, cycles, drawn uniformly.
+    pub len_cycles: RangeInclusive<u64>,
+}
+
+/// One on-policy walk: whom, which round, how far, and with which SAFE episodes.
+#[derive(Debug, Clone)]
+pub struct OnPolicyWalk {
+    /// Training subject (the same person as in the demonstrations).
+    pub id: u8,
+    /// Round number (1, 2, …; the validation walks have their own).
+    pub round: u8,
+    /// Walking strides.
+    pub strides: u32,
+    /// Forced SAFE episodes, if any.
+    pub episodes: Option<EpisodePlan>,
+}
+
+/// Walks `walk.id` over a new circuit of `walk.strides` walking strides with the policy
+/// `make_policy` builds for the subject's config driving the leg and the demonstrator in shadow;
+/// returns the recording with [`SubjectInfo::on_policy_round`] = `walk.round`. `progress` gets
+/// the stride count as it grows.
 pub fn record_on_policy(
     rt: &RtConfig,
     demo: &GenConfig,
-    id: u8,
-    round: u8,
-    strides: u32,
+    walk: &OnPolicyWalk,
     make_policy: &dyn Fn(&RtConfig) -> anyhow::Result<Box<dyn ControlPolicy>>,
     mut progress: impl FnMut(u32),
 ) -> anyhow::Result<Recording> {
+    let (id, round, strides) = (walk.id, walk.round, walk.strides);
     let subject = SubjectParams::sample(demo.seed, id);
     let seed = round_seed(demo.seed, round);
     let circuit = subject_circuit(seed, id, strides);
@@ -105,6 +134,14 @@ pub fn record_on_policy(
     let (mut twin_cmd, mut twin_est) = (ActuatorCommand::default(), Estimate::default());
     let period_ns = cfg.period_ns();
     let mut lp = ClosedLoop::new(&cfg, backend, make_policy(&cfg)?, Some(Box::new(shadow)));
+    let mut episodes = walk.episodes.as_ref().map(|p| {
+        SafeEpisodes::new(
+            &cfg,
+            seed ^ u64::from(id).wrapping_mul(0x5AFE),
+            p.gap_cycles.clone(),
+            p.len_cycles.clone(),
+        )
+    });
     let mut pm = PhaseMachine::new(demo.phase, mass);
     let mut rec = RecordingBuilder::default();
     // The demonstrator's torque at each visited state, Nm/kg (the on-policy `tau_*`).
@@ -116,7 +153,10 @@ pub fn record_on_policy(
     let (mut falls, mut t, mut last_reported) = (0u32, 0u64, 0u32);
     while walking(&lp.simulator().stats()) < strides && t < max_samples {
         let before = (lp.backend().clone(), twin.clone(), lp.next_seq());
-        let tick = lp.step();
+        let tick = match episodes.as_mut() {
+            Some(e) => e.step(&mut lp).0,
+            None => lp.step(),
+        };
         let frame = lp.frame();
         twin.step(frame, &mut twin_cmd, &mut twin_est);
         if tick.falls > falls {
@@ -195,7 +235,7 @@ impl RoundSummary {
 }
 
 /// Which subjects one on-policy round walks, and how.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct RoundPlan<'a> {
     /// Training subjects (ids of the demonstration dataset).
     pub ids: &'a [u8],
@@ -205,6 +245,8 @@ pub struct RoundPlan<'a> {
     pub strides: u32,
     /// Worker threads.
     pub threads: usize,
+    /// Forced SAFE episodes in every walk, if any.
+    pub episodes: Option<EpisodePlan>,
 }
 
 /// Runs [`record_on_policy`] for every subject of `plan` on its worker threads; the result is in
@@ -221,6 +263,7 @@ pub fn record_round(
         round,
         strides,
         threads,
+        ref episodes,
     } = plan;
     let next = std::sync::atomic::AtomicUsize::new(0);
     let walked = std::sync::atomic::AtomicU64::new(0);
@@ -233,7 +276,13 @@ pub fn record_round(
                     let k = next.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
                     let Some(&id) = ids.get(k) else { break };
                     let mut last = 0u32;
-                    let r = record_on_policy(rt, demo, id, round, strides, make_policy, |n| {
+                    let walk = OnPolicyWalk {
+                        id,
+                        round,
+                        strides,
+                        episodes: episodes.clone(),
+                    };
+                    let r = record_on_policy(rt, demo, &walk, make_policy, |n| {
                         let all = walked
                             .fetch_add(u64::from(n - last), std::sync::atomic::Ordering::Relaxed)
                             + u64::from(n - last);

@@ -281,9 +281,25 @@ struct DaggerArgs {
     /// Largest number of epochs of each round's fine-tuning.
     #[arg(long, default_value_t = 4)]
     finetune_epochs: usize,
+    /// Mean time between forced SAFE episodes in the on-policy and validation walks, s (drawn
+    /// from half to one and a half times it after each re-arm; 0: none, as for the shipped
+    /// models). Each episode is a miss burst of 20 ms to 1 s, then the safe law until the
+    /// supervisor's re-arm rule allows.
+    #[arg(long, default_value_t = 0.0)]
+    dagger_safe_gap_s: f64,
 }
 
 impl DaggerArgs {
+    /// The SAFE episodes of every on-policy and validation walk, for a control period of
+    /// `period_ms`.
+    fn episodes(&self, period_ms: f64) -> Option<osl_ml::dagger::EpisodePlan> {
+        let mean = (self.dagger_safe_gap_s * 1e3 / period_ms).round() as u64;
+        (mean > 0).then(|| osl_ml::dagger::EpisodePlan {
+            gap_cycles: (mean / 2).max(1)..=mean + mean / 2,
+            len_cycles: 2..=100,
+        })
+    }
+
     /// The training settings of round `round`'s fine-tuning: `base`'s, with at most
     /// `--finetune-epochs` epochs and the round in the seed (new sequences every round).
     fn finetune(&self, base: &TrainConfig, round: u8) -> TrainConfig {
@@ -457,6 +473,7 @@ fn train_shipped(
             round,
             strides,
             threads: 2,
+            episodes: dagger.episodes(rt.system.period_ms),
         };
         let recs = osl_ml::dagger::record_round(
             &rt,
@@ -600,11 +617,13 @@ fn main() -> anyhow::Result<()> {
                         " plus {} of {k} on-policy rounds of {} strides per training subject (TCN \
                          pair in the loop; labels: the demonstrator's torque at the visited \
                          states and its trajectory from them; each round fine-tunes both models \
-                         for at most {} epochs; of the {} candidate pairs the one with the fewest \
-                         falls on the validation subjects)",
+                         for at most {} epochs; SAFE episodes forced every {} s on average in \
+                         every walk; of the {} candidate pairs the one with the fewest falls on \
+                         the validation subjects)",
                         rounds.selected,
                         dagger.dagger_strides,
                         dagger.finetune_epochs,
+                        dagger.dagger_safe_gap_s,
                         k + 1
                     ),
                 };
@@ -659,6 +678,7 @@ fn main() -> anyhow::Result<()> {
                 command: std::env::args().skip(1).collect::<Vec<_>>().join(" "),
                 rounds: &rounds.summaries,
                 finetune_epochs: dagger.finetune_epochs,
+                safe_gap_s: dagger.dagger_safe_gap_s,
                 validation: &rounds.validation,
                 selected: rounds.selected,
             });

@@ -259,6 +259,9 @@ pub struct ReportInputs<'a> {
     pub rounds: &'a [crate::dagger::RoundSummary],
     /// Largest number of epochs of each round's fine-tuning.
     pub finetune_epochs: usize,
+    /// Mean time between the SAFE episodes forced on every on-policy and validation walk, s
+    /// (0: none).
+    pub safe_gap_s: f64,
     /// Each candidate pair (0: demonstrations only, k: after round k) walked by the validation
     /// subjects (empty without rounds).
     pub validation: &'a [crate::dagger::RoundSummary],
@@ -350,6 +353,18 @@ pub fn markdown(i: &ReportInputs) -> String {
             i.rounds.len(),
             i.finetune_epochs
         );
+        if i.safe_gap_s > 0.0 {
+            let _ = writeln!(
+                s,
+                "Every on-policy and validation walk had SAFE episodes forced on it \
+                 (`osl_loop::SafeEpisodes`), one {:.1}–{:.1} s after each re-arm: a miss burst of \
+                 20 ms to 1 s, the safe law on the leg, and the supervisor's re-arm rule deciding \
+                 when the TCN pair takes the leg back; so the rounds hold the states after a \
+                 re-arm too, and the validation falls include those after one.\n",
+                i.safe_gap_s * 0.5,
+                i.safe_gap_s * 1.5
+            );
+        }
         s.push_str("| round | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | falls standing | samples | wall time |\n|---|---|---|---|---|---|\n");
         let j = |v: &[u32; 5]| v.map(|x| x.to_string()).join(" / ");
         for r in i.rounds {

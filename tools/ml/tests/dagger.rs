@@ -5,7 +5,7 @@
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
 use osl_infer::{ControlPolicy, ImpedancePolicy};
-use osl_ml::dagger::record_on_policy;
+use osl_ml::dagger::{OnPolicyWalk, record_on_policy};
 use osl_ml::dataset::{GenConfig, Recording, STANCE_LEAD, col};
 use osl_msgs::Phase;
 
@@ -21,6 +21,16 @@ fn setup() -> (RtConfig, GenConfig) {
     (rt, demo)
 }
 
+/// Subject 3's round 1, without SAFE episodes (the labels are compared with what was delivered).
+fn walk(strides: u32) -> OnPolicyWalk {
+    OnPolicyWalk {
+        id: 3,
+        round: 1,
+        strides,
+        episodes: None,
+    }
+}
+
 /// Subject 3's on-policy round 1 of `strides` strides with the demonstrator itself driving.
 fn with_the_demonstrator_driving(strides: u32) -> Recording {
     let (rt, demo) = setup();
@@ -31,7 +41,7 @@ fn with_the_demonstrator_driving(strides: u32) -> Recording {
             c.user.body_mass_kg as f32,
         ))))
     };
-    record_on_policy(&rt, &demo, 3, 1, strides, &make, |_| {}).expect("record")
+    record_on_policy(&rt, &demo, &walk(strides), &make, |_| {}).expect("record")
 }
 
 /// The same with the shipped TCN pair driving.
@@ -39,7 +49,7 @@ fn with_the_tcn_driving(strides: u32) -> Recording {
     let (rt, demo) = setup();
     let cfg_path = osl_ml::shipped_config_path();
     let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
-    record_on_policy(&rt, &demo, 3, 1, strides, &make, |_| {}).expect("record")
+    record_on_policy(&rt, &demo, &walk(strides), &make, |_| {}).expect("record")
 }
 
 fn stance_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
