@@ -216,12 +216,13 @@ fn limits(l: &osl_config::JointLimitsCfg) -> JointLimits {
     }
 }
 
-/// Cycles a policy command may stay bit-identical after a stance/swing transition (or, in
-/// torque mode, at all) before it counts as frozen: longer than the impedance controller's
-/// dwell in a state after the load crosses its threshold.
+/// Cycles a policy command may stay bit-identical after a stance/swing transition before it
+/// counts as frozen: longer than the impedance controller's dwell in a state after the load
+/// crosses its threshold.
 pub const FROZEN_CYCLES: u32 = 15;
-/// Cycles a policy command may stay bit-identical after a landing: a swing command held under
-/// load flexes the knee while it carries the body, so the policy must react at once.
+/// Cycles a policy command may stay bit-identical after a landing (a swing command held under
+/// load flexes the knee while it carries the body, so the policy must react at once), and a
+/// torque-mode command at all.
 pub const FROZEN_LANDING_CYCLES: u32 = 3;
 
 /// The frozen-command detector configured from `cfg` (load thresholds of `[phase]`).

@@ -1,7 +1,7 @@
 //! The safe law must hold the user up on its own: the shipped `rt-config/sim.toml` is run
 //! in-process (simulator → impedance policy → gate → simulator) with the policy's commands
 //! withheld in patterns the supervisor produces (a fault of 300 ms or 1 s, then the safe law until
-//! the next swing, where re-arming is allowed), and with the safe law alone for the whole circuit
+//! the next landing, where re-arming is allowed), and with the safe law alone for the whole circuit
 //! (FAULT). None may cause a fall. The same patterns with damping only (no stance and swing
 //! springs) do cause falls in the simulator, which is why the springs are there.
 
@@ -20,8 +20,10 @@ fn falls(cfg: &RtConfig, every: u64, len: u64) -> u64 {
     let mut ctrl = ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32);
     let mut frame = SensorFrame::default();
     let dt = cfg.period_ns() as f32 * 1e-9;
-    let unloaded_n = (cfg.supervisor.rearm_max_load_frac_bw * cfg.user.body_mass_kg * 9.81) as f32;
-    let (mut fault_end, mut until_swing) = (0, false);
+    let bw = cfg.user.body_mass_kg * 9.81;
+    let unloaded_n = (cfg.supervisor.rearm_max_load_frac_bw * bw) as f32;
+    let landing_n = (cfg.phase.stance_entry_frac_bw * bw) as f32;
+    let (mut fault_end, mut until_landing, mut swung) = (0, false, false);
     for seq in 0..6000u64 {
         backend.sense(&mut frame);
         frame.seq = seq;
@@ -35,12 +37,17 @@ fn falls(cfg: &RtConfig, every: u64, len: u64) -> u64 {
         };
         if seq >= 300 && (seq - 300).is_multiple_of(every) {
             fault_end = seq + len;
-            until_swing = true;
+            until_landing = true;
+            swung = false;
         }
-        if seq >= fault_end && until_swing && frame.axial_load_n < unloaded_n {
-            until_swing = false;
+        if seq >= fault_end && until_landing {
+            if frame.axial_load_n < unloaded_n {
+                swung = true;
+            } else if swung && frame.axial_load_n >= landing_n {
+                until_landing = false;
+            }
         }
-        let withheld = seq < fault_end || until_swing;
+        let withheld = seq < fault_end || until_landing;
         let g = gate.decide(&frame, (!withheld).then_some(&cmd), true, true);
         backend.actuate(&g.knee, &g.ankle, dt);
     }

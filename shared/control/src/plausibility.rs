@@ -8,8 +8,10 @@ use osl_msgs::{ActuatorCommand, JointCommand, JointMode, SensorFrame, valid};
 ///
 /// Four rules, because a constant command is legitimate in impedance mode (the actuator closes
 /// the loop and the finite-state controller holds its set-points for a whole gait state):
-/// * a **torque-mode** joint whose feed-forward torque is bit-identical for `limit` cycles (a
-///   torque computed from noisy sensors never repeats exactly);
+/// * a **torque-mode** joint whose feed-forward torque is bit-identical for `landing_limit`
+///   cycles (a torque computed from noisy sensors never repeats exactly, so there is no reason
+///   to wait longer: with `limit` cycles, 150 ms of a frozen stance torque on a ramp ascent let
+///   the knee flex past recovery before the safe law came);
 /// * a **moving target** (impedance mode with a non-zero velocity feed-forward, the TCN's swing
 ///   trajectory) bit-identical for `landing_limit` cycles: a set-point that moves does not stay;
 /// * a command bit-identical from `limit` cycles before the last stance/swing transition of the
@@ -103,7 +105,7 @@ impl FrozenDetector {
             self.unchanged = 0;
         }
         self.prev = Some(now);
-        let torque_frozen = self.unchanged >= self.limit
+        let torque_frozen = self.unchanged >= self.landing_limit
             && now
                 .iter()
                 .any(|j| j.joint_mode() == Some(JointMode::Torque) && j.tau_ff_nm != 0.0);
@@ -353,7 +355,7 @@ mod tests {
 
     #[test]
     fn repeated_torque_is_frozen() {
-        let mut d = FrozenDetector::new(5, 5, 120.0, 200.0);
+        let mut d = FrozenDetector::new(15, 3, 120.0, 200.0);
         let t = |s: u64, tau: f32| ActuatorCommand {
             seq: s,
             knee: JointCommand::torque(tau),
@@ -366,7 +368,7 @@ mod tests {
         let hits: Vec<bool> = (20..30)
             .map(|s| d.update(&frame(s, 800.0, 0.1), Some(&t(s, 7.5))))
             .collect();
-        assert_eq!(hits.iter().position(|h| *h), Some(5));
+        assert_eq!(hits.iter().position(|h| *h), Some(3));
     }
 
     fn limits() -> SensorLimits {
