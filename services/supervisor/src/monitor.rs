@@ -234,7 +234,7 @@ impl RestartBudget {
 /// Never in swing, never mid-stance. Handing a swing to the TCN policy after the safe law drove
 /// the stance and the push-off (the knee held toward extension, no flexion at the toe-off) landed
 /// the swing flexed in 5–10 % of the re-arms on the demo circuit, with the models trained on
-/// such histories too; at the landing it took the leg back 276 times without a fall
+/// such histories too; at the landing it took the leg back 280 times without a fall
 /// (`tools/loop/tests/resume.rs`).
 #[derive(Debug, Clone)]
 pub struct Rearm {
