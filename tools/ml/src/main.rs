@@ -611,19 +611,23 @@ fn main() -> anyhow::Result<()> {
                     Role::Swing => "swing",
                 };
                 let metrics = card_metrics(&rep, s.role);
+                let episodes = match dagger.dagger_safe_gap_s {
+                    g if g > 0.0 => {
+                        format!("; SAFE episodes forced every {g} s on average in every walk")
+                    }
+                    _ => String::new(),
+                };
                 let on_policy = match rounds.summaries.len() {
                     0 => String::new(),
                     k => format!(
                         " plus {} of {k} on-policy rounds of {} strides per training subject (TCN \
                          pair in the loop; labels: the demonstrator's torque at the visited \
                          states and its trajectory from them; each round fine-tunes both models \
-                         for at most {} epochs; SAFE episodes forced every {} s on average in \
-                         every walk; of the {} candidate pairs the one with the fewest falls on \
-                         the validation subjects)",
+                         for at most {} epochs{episodes}; of the {} candidate pairs the one with \
+                         the fewest falls on the validation subjects)",
                         rounds.selected,
                         dagger.dagger_strides,
                         dagger.finetune_epochs,
-                        dagger.dagger_safe_gap_s,
                         k + 1
                     ),
                 };
