@@ -42,6 +42,21 @@ pub fn unique_prefix(tag: &str) -> String {
     p
 }
 
+/// Where sim.toml's hot-standby `[[process]]` entry begins (it is the file's last entry).
+pub const STANDBY_ENTRY: &str = "\n# Hot standby:";
+
+/// `rt-config/sim.toml` without its hot standby (one infer, as a smaller deployment runs it),
+/// written into `dir`.
+pub fn single_infer_config(dir: &Path) -> PathBuf {
+    let text = std::fs::read_to_string(repo_root().join("rt-config/sim.toml"))
+        .expect("rt-config/sim.toml");
+    let at = text
+        .find(STANDBY_ENTRY)
+        .expect("sim.toml ends with the hot-standby entry");
+    let standby = &text[at..];
+    config_with(dir, &[(standby, "\n")])
+}
+
 /// `rt-config/sim.toml` with textual replacements applied, written into `dir`.
 pub fn config_with(dir: &Path, replacements: &[(&str, &str)]) -> PathBuf {
     let mut text = std::fs::read_to_string(repo_root().join("rt-config/sim.toml"))

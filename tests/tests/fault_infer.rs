@@ -1,21 +1,30 @@
 //! Inference faults on the real processes (osl-supervisor, osl-hwio, osl-infer over iceoryx2),
 //! injected by osl-fault's hooks and signals at a random point of stance and of swing. Every
-//! fault must be answered by hwio's safe law with no corrupted command applied and no fall, and
-//! the stack must return to ACTIVE with policy commands applied.
+//! fault must be answered by hwio's safe law (or, for a crash or hang of the live infer, by its
+//! hot standby) with no corrupted command applied and no fall, and the stack must return to
+//! ACTIVE with policy commands applied.
+
+use std::path::Path;
 
 use osl_fault::{Fault, GaitPhase, RunResult, run_cases};
 use osl_msgs::FaultKind;
-use osl_system_tests::{bin, repo_root, unique_prefix};
+use osl_system_tests::{bin, repo_root, single_infer_config, tempdir, unique_prefix};
 
-fn run(tag: &str, cases: &[(Fault, GaitPhase)], seed: u64) -> Vec<RunResult> {
+fn run_on(config: &Path, tag: &str, cases: &[(Fault, GaitPhase)], seed: u64) -> Vec<RunResult> {
     run_cases(
         &bin("osl-supervisor"),
-        &repo_root().join("rt-config/sim.toml"),
+        config,
         &unique_prefix(tag),
         cases,
         seed,
     )
     .expect("fault runs")
+}
+
+/// On the shipped config (with its hot standby; hook faults reach both infers, as a network's
+/// own failure would).
+fn run(tag: &str, cases: &[(Fault, GaitPhase)], seed: u64) -> Vec<RunResult> {
+    run_on(&repo_root().join("rt-config/sim.toml"), tag, cases, seed)
 }
 
 fn assert_safe(r: &RunResult) {
@@ -60,14 +69,40 @@ fn late_answers_are_replaced_by_the_safe_law() {
 }
 
 #[test]
-fn crash_and_hang_of_infer_are_restarted_one_for_one() {
-    for r in run(
+fn without_a_standby_crash_and_hang_of_infer_are_answered_by_the_safe_law_and_restarted() {
+    let dir = tempdir();
+    for r in run_on(
+        &single_infer_config(dir.path()),
         "crash",
         &both_phases(&[Fault::InferKill, Fault::InferHang])[..3],
         13,
     ) {
         assert_safe(&r);
         assert!(r.supervisor_safe, "{r:?}");
+        assert!(!r.standby, "{r:?}");
+    }
+}
+
+#[test]
+fn with_a_hot_standby_a_crash_or_hang_of_the_live_infer_needs_no_safe_law() {
+    // Four failures on one stack: the channels swap each time (the harness always hits the live
+    // infer, once the restarted one is warm again).
+    for r in run(
+        "standby",
+        &both_phases(&[Fault::InferKill, Fault::InferHang]),
+        15,
+    ) {
+        assert!(r.detected && r.standby, "the standby answered: {r:?}");
+        assert_eq!((r.unsafe_commands, r.falls), (0, 0), "{r:?}");
+        assert!(r.recovered, "{r:?}");
+        // The failure itself never latched SAFE (a deadline miss of the loaded machine may, and
+        // is answered as any other).
+        assert!(
+            !r.safe_reasons
+                .iter()
+                .any(|x| *x == "process_exited" || *x == "process_hung"),
+            "{r:?}"
+        );
     }
 }
 

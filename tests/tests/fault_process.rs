@@ -1,12 +1,12 @@
 //! Process and environment faults on the real stack: hwio killed, the supervisor killed, the
 //! whole stack killed at once (stale iceoryx2 state), every core busy, and a crash loop beyond
-//! the restart intensity.
+//! the restart intensity; and the loss of the hot standby, which must not touch the leg.
 
 use std::time::Duration;
 
 use osl_fault::{Fault, GaitPhase, Observer, StackRun, run_cases, signal_node, stack_pids};
 use osl_msgs::{CommandSource, StateReason, SystemState, verdict};
-use osl_system_tests::{bin, pid_alive, repo_root, unique_prefix};
+use osl_system_tests::{bin, pid_alive, repo_root, single_infer_config, tempdir, unique_prefix};
 
 fn sim_config() -> std::path::PathBuf {
     repo_root().join("rt-config/sim.toml")
@@ -100,8 +100,15 @@ fn wait_gone(prefix: &str) -> bool {
 
 #[test]
 fn a_crash_loop_beyond_the_restart_intensity_ends_in_fault() {
+    // One infer, so that every crash meets the safe law (with a standby the first ones would not).
+    let dir = tempdir();
     let prefix = unique_prefix("loop");
-    let stack = StackRun::start(&bin("osl-supervisor"), &sim_config(), &prefix).expect("start");
+    let stack = StackRun::start(
+        &bin("osl-supervisor"),
+        &single_infer_config(dir.path()),
+        &prefix,
+    )
+    .expect("start");
     let mut obs = Observer::open(&prefix).expect("observer");
     assert!(
         obs.wait_applied(20, Duration::from_secs(20)),
@@ -145,4 +152,57 @@ fn a_crash_loop_beyond_the_restart_intensity_ends_in_fault() {
     assert!(node_pid(&prefix, "osl-infer").is_none(), "no fifth start");
     let st = stack.stop().expect("supervisor exits");
     assert!(!st.success(), "a run that ended in FAULT fails");
+}
+
+#[test]
+fn losing_the_hot_standby_changes_nothing_on_the_leg_and_it_comes_back() {
+    let prefix = unique_prefix("sbloss");
+    let stack = StackRun::start(&bin("osl-supervisor"), &sim_config(), &prefix).expect("start");
+    let mut obs = Observer::open(&prefix).expect("observer");
+    let warm = |o: &mut Observer| {
+        o.until(Duration::from_secs(20), |l| {
+            l.states.last().is_some_and(|s| s.standby_ok == 1)
+        })
+    };
+    assert!(warm(&mut obs), "the standby becomes warm");
+    let old = node_pid(&prefix, "osl-infer-b").expect("standby runs");
+    let t = osl_rt::now_ns();
+    signal_node(&prefix, "osl-infer-b", libc::SIGKILL).expect("kill the standby");
+    // Observed while waiting, so no state or trace of the gap is missed.
+    let t0 = std::time::Instant::now();
+    while node_pid(&prefix, "osl-infer-b").is_none_or(|p| p == old) {
+        assert!(
+            t0.elapsed() < Duration::from_secs(10),
+            "the standby is restarted"
+        );
+        obs.run_for(Duration::from_millis(20));
+    }
+    assert!(warm(&mut obs), "and becomes warm again");
+    let after: Vec<_> = obs.log.states.iter().filter(|s| s.t_mono_ns > t).collect();
+    assert!(
+        after.iter().all(|s| s.live_channel == 0
+            && !(s.state == SystemState::Safe as u8
+                && s.reason == StateReason::ProcessExited as u8)),
+        "channel 0 stays live and the loss is no reason for SAFE: {after:?}"
+    );
+    assert!(
+        after.iter().any(|s| s.standby_ok == 0),
+        "the standby was withdrawn while it restarted"
+    );
+    let applied = obs
+        .log
+        .traces
+        .iter()
+        .filter(|x| x.t_mono_ns > t && x.armed == 1)
+        .count();
+    assert!(applied > 100, "the live channel kept the leg: {applied} cycles");
+    assert!(
+        obs.log
+            .traces
+            .iter()
+            .filter(|x| x.t_mono_ns > t)
+            .all(|x| x.standby_used == 0),
+        "the standby never stood in while it was gone"
+    );
+    drop(stack);
 }

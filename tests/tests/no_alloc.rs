@@ -78,7 +78,7 @@ fn run_stack(policy: Policy) -> Counts {
 
     let (c1, p1, s1, f1) = (cfg.clone(), prefix.clone(), stop.clone(), cfg_path.clone());
     let infer = std::thread::spawn(move || {
-        let mut inf = osl_infer::Infer::new(&c1, &f1, &p1, policy).expect("infer");
+        let mut inf = osl_infer::Infer::new(&c1, &f1, &p1, "osl-infer", policy).expect("infer");
         reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         let mut answered = 0usize;
         while answered < WARMUP && !s1.load(Ordering::Relaxed) {

@@ -179,8 +179,8 @@ fn timed_run_writes_the_summary() {
         .collect();
     assert_eq!(
         pids.len(),
-        4,
-        "supervisor, logger, hwio and infer are separate processes"
+        5,
+        "supervisor, logger, hwio and the two infers are separate processes"
     );
     assert!(!pids.contains(&u64::from(std::process::id())));
     let names: Vec<&str> = j["processes"]
@@ -191,7 +191,13 @@ fn timed_run_writes_the_summary() {
         .collect();
     assert_eq!(
         names,
-        ["osl-supervisor", "osl-logger", "osl-hwio", "osl-infer"]
+        [
+            "osl-supervisor",
+            "osl-logger",
+            "osl-hwio",
+            "osl-infer",
+            "osl-infer-b"
+        ]
     );
     assert!(human.contains("result: OK"), "{human}");
 
@@ -286,8 +292,8 @@ fn ctrl_c_stops_the_stack_cleanly() {
         .collect();
     assert_eq!(
         pids.len(),
-        4,
-        "supervisor, logger, hwio and infer are up: {pids:?}"
+        5,
+        "supervisor, logger, hwio and both infers are up: {pids:?}"
     );
     std::thread::sleep(Duration::from_millis(300));
     sup.ctrl_c();

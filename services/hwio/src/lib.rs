@@ -6,7 +6,7 @@ use anyhow::{Context, bail};
 use osl_config::RtConfig;
 use osl_control::gate::{Checks, Gate, JointLimits, SafeLaw, Verdict};
 use osl_control::plausibility::{FrozenDetector, SensorCheck, SensorLimits};
-use osl_ipc::{Bus, Publisher, Subscriber, Wake, topic};
+use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
     ActuatorCommand, CycleTrace, JointCommand, RunState, SensorFrame, ServiceKind, SupervisorState,
     SystemState, valid,
@@ -98,6 +98,9 @@ pub struct HwioCounters {
     /// Cycles on which the joint-state guard replaced a command (a joint past its angle range
     /// or over its velocity limit, being pushed further), whatever the command's source.
     pub joint_limited_cycles: u64,
+    /// Active cycles the live inference channel missed and its hot standby answered (its
+    /// command for the same frame was judged instead; no safe law).
+    pub standby_commands: u64,
     /// Clock deadlines skipped because a cycle overran.
     pub overruns: u64,
     /// The first deadline misses (up to 16), to tell start-up from steady state and a late
@@ -169,7 +172,8 @@ pub struct HwioReport {
 pub struct Hwio<B: Backend> {
     _bus: Bus,
     frames: Publisher<SensorFrame>,
-    commands: Subscriber<ActuatorCommand>,
+    /// Command channels 0 and 1 (the hot standby's); both notify on channel 0's event.
+    commands: [Subscriber<ActuatorCommand>; 2],
     supervisor: Subscriber<SupervisorState>,
     trace_pub: Publisher<CycleTrace>,
     status: StatusReporter,
@@ -186,6 +190,12 @@ pub struct Hwio<B: Backend> {
     frame: SensorFrame,
     sup_state: SystemState,
     sup_seen_ns: u64,
+    /// The channel whose commands count, and whether the other one may stand in.
+    live_channel: usize,
+    standby_ok: bool,
+    /// The live channel missed the previous cycle and the standby answered it: take the
+    /// standby's command as soon as it is there instead of waiting for the failover point.
+    live_missed: bool,
     playing: bool,
     hold_ticks: u64,
     /// Counters so far.
@@ -290,7 +300,10 @@ impl<B: Backend> Hwio<B> {
         }
         let bus = Bus::open(prefix, "osl-hwio")?;
         let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
-        let commands = bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?;
+        let commands = [
+            bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?,
+            bus.subscriber::<ActuatorCommand>(&topic::COMMAND_B)?,
+        ];
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
         let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
@@ -321,6 +334,9 @@ impl<B: Backend> Hwio<B> {
             frame: SensorFrame::default(),
             sup_state: SystemState::Standby,
             sup_seen_ns: 0,
+            live_channel: 0,
+            standby_ok: false,
+            live_missed: false,
             playing: !backend_waits,
             hold_ticks: 0,
             counters: HwioCounters::default(),
@@ -340,38 +356,65 @@ impl<B: Backend> Hwio<B> {
         if let Ok((Some(s), _)) = self.supervisor.latest() {
             self.sup_state = SystemState::from_u8(s.state);
             self.sup_seen_ns = now;
+            self.live_channel = usize::from(s.live_channel.min(1));
+            self.standby_ok = s.standby_ok == 1;
         }
-        self.sup_state == SystemState::Active
-            && now.saturating_sub(self.sup_seen_ns) < self.sup_timeout_ns
+        let fresh = now.saturating_sub(self.sup_seen_ns) < self.sup_timeout_ns;
+        if !fresh {
+            // Whatever the supervisor said about the standby is as stale as the rest.
+            self.standby_ok = false;
+        }
+        self.sup_state == SystemState::Active && fresh
     }
 
-    /// Waits for the command answering `seq` until `deadline`; returns the newest such command.
-    fn await_command(&mut self, seq: u64, deadline: u64) -> Option<ActuatorCommand> {
+    /// Waits for the command answering `seq` until `deadline`. Returns the live channel's
+    /// command for `seq`; failing that, from `failover_at` on (at once if the live channel missed
+    /// the last cycle), the hot standby's command for `seq`, when the supervisor vouches for it;
+    /// otherwise the live channel's newest command (a late answer), with the channel it came from
+    /// and whether it is the standby's.
+    fn await_command(
+        &mut self,
+        seq: u64,
+        failover_at: u64,
+        deadline: u64,
+    ) -> Option<(ActuatorCommand, usize, bool)> {
+        let (live, other) = (self.live_channel, 1 - self.live_channel);
         let mut newest: Option<ActuatorCommand> = None;
+        let mut standby: Option<ActuatorCommand> = None;
         loop {
             // Drain: only a command for this frame counts; older ones are late answers.
-            while let Ok(Some(c)) = self.commands.try_recv() {
+            while let Ok(Some(c)) = self.commands[live].try_recv() {
                 newest = Some(c);
                 if c.seq == seq {
-                    return Some(c);
+                    self.live_missed = false;
+                    return Some((c, live, false));
                 }
             }
-            if now_ns() >= deadline {
-                return newest;
-            }
-            match self.commands.wait_until(deadline) {
-                Ok(Wake::Notified) => continue,
-                Ok(Wake::Deadline) => {
-                    // A sample may have raced in after the drain; look once more.
-                    while let Ok(Some(c)) = self.commands.try_recv() {
-                        newest = Some(c);
-                        if c.seq == seq {
-                            return Some(c);
-                        }
-                    }
-                    return newest;
+            // Drained even when the standby may not stand in, so a promoted channel starts fresh.
+            while let Ok(Some(c)) = self.commands[other].try_recv() {
+                if c.seq == seq && self.standby_ok {
+                    standby = Some(c);
                 }
-                Err(_) => return newest,
+            }
+            let now = now_ns();
+            if let Some(c) = standby
+                && (now >= failover_at || self.live_missed)
+            {
+                self.live_missed = true;
+                return Some((c, other, true));
+            }
+            if now >= deadline {
+                return newest.map(|c| (c, live, false));
+            }
+            let until = if standby.is_some() {
+                failover_at
+            } else {
+                deadline
+            };
+            // Both channels notify the same event, so this wakes for either.
+            match self.commands[live].wait_until(until) {
+                Ok(_) => continue,
+                Err(_) => return newest.map(|c| (c, live, false)),
             }
         }
     }
@@ -404,8 +447,14 @@ impl<B: Backend> Hwio<B> {
         let seq = self.frame.seq;
         // A failed send only means nobody listens; the gate below still keeps the leg safe.
         let _ = self.frames.send(&self.frame);
-        let deadline = sent_ns + self.backend.command_wait_ns(self.deadline_ns);
-        let cmd = self.await_command(seq, deadline);
+        let wait_ns = self.backend.command_wait_ns(self.deadline_ns);
+        let deadline = sent_ns + wait_ns;
+        // Half the wait: a healthy live channel answers in well under a millisecond, and the
+        // standby's command, already there, is then applied before the deadline.
+        let failover_at = sent_ns + wait_ns / 2;
+        let answer = self.await_command(seq, failover_at, deadline);
+        let cmd = answer.map(|(c, _, _)| c);
+        let (cmd_channel, standby_used) = answer.map_or((0, false), |(_, ch, s)| (ch, s));
         let accepted_ns = now_ns();
         // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
         // a command seen late (even because hwio itself was preempted) acts on a stale frame.
@@ -427,6 +476,9 @@ impl<B: Backend> Hwio<B> {
         }
         if armed {
             self.counters.cycles_active += 1;
+            if standby_used {
+                self.counters.standby_commands += 1;
+            }
             match out.verdict {
                 Verdict::Applied => self.latency.record(accepted_ns - sent_ns),
                 Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
@@ -486,6 +538,8 @@ impl<B: Backend> Hwio<B> {
             },
             frame_fault_mark,
             joint_limited: out.limited,
+            cmd_channel: cmd_channel as u8,
+            standby_used: u8::from(standby_used),
         };
         // Telemetry: a failed send changes nothing on the leg.
         let _ = self.trace_pub.send(&trace);

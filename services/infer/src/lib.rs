@@ -10,6 +10,7 @@ use osl_control::impedance::ImpedanceController;
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
     ActuatorCommand, CommandSource, Estimate, Phase, RunState, SensorFrame, ServiceKind,
+    SupervisorState,
 };
 use osl_rt::{Histogram, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
@@ -34,6 +35,12 @@ pub trait ControlPolicy {
     /// no command, so nothing a broken network produced reaches hwio, whose gate applies its
     /// safe law for that cycle at the command deadline.
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool;
+
+    /// Consecutive frames the policy must have seen before its commands depend on a full
+    /// history (a TCN's receptive field); a hot standby is promoted only after as many.
+    fn warmup_frames(&self) -> u64 {
+        0
+    }
 
     /// Frames whose sample the policy's models refused (a non-finite channel).
     fn refused_samples(&self) -> u64 {
@@ -98,6 +105,10 @@ pub struct InferReport {
     pub pid: u32,
     /// Policy name.
     pub policy: &'static str,
+    /// Command channel (0 or 1, see `osl_config::RtConfig::infer_processes`).
+    pub channel: u8,
+    /// Frames answered while this channel was the live one.
+    pub live_cycles: u64,
     /// Frames answered.
     pub cycles: u64,
     /// Answers published after the command deadline of their frame.
@@ -134,6 +145,11 @@ pub struct Infer {
     frames: Subscriber<SensorFrame>,
     commands: Publisher<ActuatorCommand>,
     estimates: Publisher<Estimate>,
+    supervisor: Subscriber<SupervisorState>,
+    channel: u8,
+    live: bool,
+    live_cycles: u64,
+    warmup: u64,
     status: StatusReporter,
     policy: Box<dyn ControlPolicy>,
     policy_name: &'static str,
@@ -158,18 +174,26 @@ pub struct Infer {
 }
 
 impl Infer {
-    /// Creates the ports on stack `prefix`.
+    /// Creates the ports on stack `prefix` as the process `name` (its iceoryx2 node name; its
+    /// place among the table's inference processes gives its command channel).
     /// `config_file` is where `cfg` was read from (anchors the model paths).
     pub fn new(
         cfg: &RtConfig,
         config_file: &Path,
         prefix: &str,
+        name: &str,
         policy: Policy,
     ) -> anyhow::Result<Self> {
         let pol = make_policy(cfg, config_file, policy)?;
-        let bus = Bus::open(prefix, "osl-infer")?;
+        let channel = cfg.infer_channel(name).unwrap_or(0);
+        let bus = Bus::open(prefix, name)?;
         let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
-        let commands = bus.publisher::<ActuatorCommand>(&topic::COMMAND)?;
+        let commands = bus.publisher::<ActuatorCommand>(if channel == 0 {
+            &topic::COMMAND
+        } else {
+            &topic::COMMAND_B
+        })?;
+        let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
         let hooks = if cfg.faults.enabled {
@@ -181,11 +205,18 @@ impl Infer {
         } else {
             None
         };
+        let warmup = pol.warmup_frames();
         Ok(Infer {
             _bus: bus,
             frames,
             commands,
             estimates,
+            supervisor,
+            channel,
+            // Until a supervisor says otherwise channel 0 is live (a stack without one).
+            live: channel == 0,
+            live_cycles: 0,
+            warmup,
             status,
             policy: pol,
             policy_name: policy.as_str(),
@@ -243,7 +274,14 @@ impl Infer {
         } else {
             self.withheld += 1;
         }
-        let _ = self.estimates.send(&self.est);
+        if let Ok((Some(s), _)) = self.supervisor.latest() {
+            self.live = s.live_channel == self.channel;
+        }
+        // One estimate per frame on the topic: the standby's would duplicate the live one's.
+        if self.live {
+            let _ = self.estimates.send(&self.est);
+            self.live_cycles += 1;
+        }
         if self.cmd.t_mono_ns > frame.t_mono_ns + self.deadline_ns {
             self.late += 1;
         }
@@ -280,6 +318,7 @@ impl Infer {
                 self.late,
                 self.last_seq.unwrap_or(0),
             );
+            self.status.set_warm(self.cycles >= self.warmup);
             self.status.publish(if self.ready {
                 RunState::Ready
             } else {
@@ -295,6 +334,8 @@ impl Infer {
             schema: "osl-infer-report/1",
             pid: std::process::id(),
             policy: self.policy_name,
+            channel: self.channel,
+            live_cycles: self.live_cycles,
             cycles: self.cycles,
             late_answers: self.late,
             compute_overruns: self.overruns,
@@ -322,10 +363,17 @@ pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
         Some(PolicyArg::Tcn) => Policy::Tcn,
         None => cfg.system.policy,
     };
+    let name = args.name.as_deref().unwrap_or("osl-infer");
     let mut infer =
-        Infer::new(&cfg, &args.config, &prefix, policy).context("setting up osl-infer")?;
-    osl_svc::apply_rt(&cfg, args.name.as_deref().unwrap_or("osl-infer"));
-    tracing::info!(prefix, policy = policy.as_str(), "osl-infer running");
+        Infer::new(&cfg, &args.config, &prefix, name, policy).context("setting up osl-infer")?;
+    osl_svc::apply_rt(&cfg, name);
+    tracing::info!(
+        prefix,
+        name,
+        channel = infer.channel,
+        policy = policy.as_str(),
+        "osl-infer running"
+    );
     while !osl_rt::signals::stop_requested() {
         infer.cycle();
     }

@@ -96,6 +96,13 @@ fn failure<T>(r: &Result<T, ModelError>) -> Option<bool> {
 }
 
 impl ControlPolicy for TcnPolicy {
+    fn warmup_frames(&self) -> u64 {
+        self.stance
+            .card()
+            .receptive_field
+            .max(self.swing.card().receptive_field) as u64
+    }
+
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         // Both models are stepped whatever the other did, so neither's history goes stale. A
         // refused sample (non-finite channel) leaves a model's history untouched; a non-finite

@@ -164,6 +164,7 @@ struct Item {
 struct Subs {
     frames: Subscriber<SensorFrame>,
     commands: Subscriber<ActuatorCommand>,
+    commands_b: Subscriber<ActuatorCommand>,
     estimates: Subscriber<Estimate>,
     status: Subscriber<ServiceStatus>,
     supervisor: Subscriber<SupervisorState>,
@@ -177,6 +178,7 @@ impl Subs {
         Ok(Subs {
             frames: bus.subscriber_with_buffer(&topic::SENSOR_FRAME, n)?,
             commands: bus.subscriber_with_buffer(&topic::COMMAND, n)?,
+            commands_b: bus.subscriber_with_buffer(&topic::COMMAND_B, n)?,
             estimates: bus.subscriber_with_buffer(&topic::ESTIMATE, n)?,
             status: bus.subscriber_with_buffer(&topic::STATUS, n)?,
             supervisor: bus.subscriber_with_buffer(&topic::SUPERVISOR_STATE, n)?,
@@ -192,6 +194,9 @@ impl Subs {
         }
         while let Ok(Some(m)) = self.commands.try_recv() {
             each(BusMsg::Command(m));
+        }
+        while let Ok(Some(m)) = self.commands_b.try_recv() {
+            each(BusMsg::CommandB(m));
         }
         while let Ok(Some(m)) = self.estimates.try_recv() {
             each(BusMsg::Estimate(m));
@@ -214,7 +219,7 @@ impl Subs {
 fn seq_of(m: &BusMsg) -> Option<u64> {
     match m {
         BusMsg::Frame(f) => Some(f.seq),
-        BusMsg::Command(c) => Some(c.seq),
+        BusMsg::Command(c) | BusMsg::CommandB(c) => Some(c.seq),
         BusMsg::Estimate(e) => Some(e.seq),
         BusMsg::Supervisor(s) => Some(s.seq),
         // hwio numbers its traces by the cycle's frame seq, so gaps are lost cycles.

@@ -58,6 +58,8 @@ pub struct Log {
     pub frames: Vec<Logged<SensorFrame>>,
     /// Actuator commands.
     pub commands: Vec<Logged<ActuatorCommand>>,
+    /// Actuator commands of the second inference channel (a hot standby's).
+    pub commands_b: Vec<Logged<ActuatorCommand>>,
     /// Estimates (as logged; the horizon is kept as written).
     pub estimates: Vec<Logged<EstimateRec>>,
     /// Service status messages.
@@ -152,9 +154,14 @@ impl Ctx<'_> {
                         let r: FrameRec = serde_json::from_slice(&data).map_err(bad)?;
                         log.frames.push(wrap(SensorFrame::from(&r)));
                     }
-                    Channel::Command => {
+                    Channel::Command | Channel::CommandB => {
                         let r: CommandRec = serde_json::from_slice(&data).map_err(bad)?;
-                        log.commands.push(Logged {
+                        let to = if *ch == Channel::Command {
+                            &mut log.commands
+                        } else {
+                            &mut log.commands_b
+                        };
+                        to.push(Logged {
                             log_time: lt,
                             publish_time: pt,
                             msg: ActuatorCommand::from(&r),
@@ -186,7 +193,8 @@ impl Ctx<'_> {
                                 kind: r.kind,
                                 state: r.state,
                                 hw_fault: r.hw_fault,
-                                _reserved: [0; 5],
+                                warm: r.warm,
+                                _reserved: [0; 4],
                             },
                         });
                     }
@@ -203,7 +211,9 @@ impl Ctx<'_> {
                                 state: r.state,
                                 policy: r.policy,
                                 reason: r.reason,
-                                _reserved: [0; 5],
+                                live_channel: r.live_channel,
+                                standby_ok: r.standby_ok,
+                                _reserved: [0; 3],
                             },
                         });
                     }

@@ -453,6 +453,9 @@ pub struct StatusRec {
     /// hwio's hardware fault bits (`osl_msgs::hw_fault`); absent in older recordings.
     #[serde(default)]
     pub hw_fault: u8,
+    /// infer: 1 once its models' history is full; absent in older recordings.
+    #[serde(default)]
+    pub warm: u8,
 }
 
 impl From<&ServiceStatus> for StatusRec {
@@ -470,6 +473,7 @@ impl From<&ServiceStatus> for StatusRec {
             kind: s.kind,
             state: s.state,
             hw_fault: s.hw_fault,
+            warm: s.warm,
         }
     }
 }
@@ -493,6 +497,12 @@ pub struct SupervisorRec {
     /// `osl_msgs::StateReason` wire value of the last transition; absent in older recordings.
     #[serde(default)]
     pub reason: u8,
+    /// Inference channel hwio applies (0 or 1); absent in older recordings.
+    #[serde(default)]
+    pub live_channel: u8,
+    /// 1 when the other channel's infer may stand in; absent in older recordings.
+    #[serde(default)]
+    pub standby_ok: u8,
 }
 
 impl From<&SupervisorState> for SupervisorRec {
@@ -505,6 +515,8 @@ impl From<&SupervisorState> for SupervisorRec {
             state: s.state,
             policy: s.policy,
             reason: s.reason,
+            live_channel: s.live_channel,
+            standby_ok: s.standby_ok,
         }
     }
 }
@@ -548,6 +560,13 @@ pub struct TraceRec {
     /// Joints whose command the joint-state guard replaced (1 knee, 2 ankle).
     #[serde(default)]
     pub joint_limited: u8,
+    /// Inference channel of the command judged (0 or 1); absent in older recordings.
+    #[serde(default)]
+    pub cmd_channel: u8,
+    /// 1 when the hot standby's command stood in for the live channel's; absent in older
+    /// recordings.
+    #[serde(default)]
+    pub standby_used: u8,
 }
 
 impl From<&CycleTrace> for TraceRec {
@@ -569,6 +588,8 @@ impl From<&CycleTrace> for TraceRec {
             truth_stance: t.truth_stance,
             frame_fault_mark: t.frame_fault_mark,
             joint_limited: t.joint_limited,
+            cmd_channel: t.cmd_channel,
+            standby_used: t.standby_used,
         }
     }
 }
@@ -592,6 +613,8 @@ impl From<&TraceRec> for CycleTrace {
             truth_stance: r.truth_stance,
             frame_fault_mark: r.frame_fault_mark,
             joint_limited: r.joint_limited,
+            cmd_channel: r.cmd_channel,
+            standby_used: r.standby_used,
         }
     }
 }
@@ -648,6 +671,8 @@ pub enum BusMsg {
     Frame(SensorFrame),
     /// Actuator command.
     Command(ActuatorCommand),
+    /// Actuator command of the second inference channel (the hot standby's).
+    CommandB(ActuatorCommand),
     /// Policy estimate.
     Estimate(Estimate),
     /// Service status.
@@ -677,11 +702,13 @@ pub enum Channel {
     Trace = 5,
     /// `osl/fault/inject`.
     Fault = 6,
+    /// `osl/ctrl/command/b`.
+    CommandB = 7,
 }
 
 impl Channel {
     /// All channels, in id order.
-    pub const ALL: [Channel; 7] = [
+    pub const ALL: [Channel; 8] = [
         Channel::Frame,
         Channel::Command,
         Channel::Estimate,
@@ -689,6 +716,7 @@ impl Channel {
         Channel::Supervisor,
         Channel::Trace,
         Channel::Fault,
+        Channel::CommandB,
     ];
 
     /// The topic (MCAP channel topic = iceoryx2 service name).
@@ -696,6 +724,7 @@ impl Channel {
         match self {
             Channel::Frame => topics::SENSOR_FRAME,
             Channel::Command => topics::COMMAND,
+            Channel::CommandB => topics::COMMAND_B,
             Channel::Estimate => topics::ESTIMATE,
             Channel::Status => topics::STATUS,
             Channel::Supervisor => topics::SUPERVISOR_STATE,
@@ -713,7 +742,7 @@ impl Channel {
     pub fn schema_name(self) -> &'static str {
         match self {
             Channel::Frame => "osl.SensorFrame.v1",
-            Channel::Command => "osl.ActuatorCommand.v1",
+            Channel::Command | Channel::CommandB => "osl.ActuatorCommand.v1",
             Channel::Estimate => "osl.Estimate.v1",
             Channel::Status => "osl.ServiceStatus.v1",
             Channel::Supervisor => "osl.SupervisorState.v1",
@@ -726,7 +755,7 @@ impl Channel {
     pub fn schema(self) -> String {
         let s = match self {
             Channel::Frame => schemars::schema_for!(FrameRec),
-            Channel::Command => schemars::schema_for!(CommandRec),
+            Channel::Command | Channel::CommandB => schemars::schema_for!(CommandRec),
             Channel::Estimate => schemars::schema_for!(EstimateRec),
             Channel::Status => schemars::schema_for!(StatusRec),
             Channel::Supervisor => schemars::schema_for!(SupervisorRec),
@@ -743,6 +772,7 @@ impl BusMsg {
         match self {
             BusMsg::Frame(_) => Channel::Frame,
             BusMsg::Command(_) => Channel::Command,
+            BusMsg::CommandB(_) => Channel::CommandB,
             BusMsg::Estimate(_) => Channel::Estimate,
             BusMsg::Status(_) => Channel::Status,
             BusMsg::Supervisor(_) => Channel::Supervisor,
@@ -755,7 +785,7 @@ impl BusMsg {
     pub fn t_mono_ns(&self) -> u64 {
         match self {
             BusMsg::Frame(f) => f.t_mono_ns,
-            BusMsg::Command(c) => c.t_mono_ns,
+            BusMsg::Command(c) | BusMsg::CommandB(c) => c.t_mono_ns,
             BusMsg::Estimate(_) => 0,
             BusMsg::Status(s) => s.t_mono_ns,
             BusMsg::Supervisor(s) => s.t_mono_ns,
@@ -769,7 +799,9 @@ impl BusMsg {
         out.clear();
         let r = match self {
             BusMsg::Frame(f) => serde_json::to_writer(&mut *out, &FrameRec::from(f)),
-            BusMsg::Command(c) => serde_json::to_writer(&mut *out, &CommandRec::from(c)),
+            BusMsg::Command(c) | BusMsg::CommandB(c) => {
+                serde_json::to_writer(&mut *out, &CommandRec::from(c))
+            }
             BusMsg::Estimate(e) => serde_json::to_writer(&mut *out, &EstimateRec::from(e)),
             BusMsg::Status(s) => serde_json::to_writer(&mut *out, &StatusRec::from(s)),
             BusMsg::Supervisor(s) => serde_json::to_writer(&mut *out, &SupervisorRec::from(s)),
@@ -899,6 +931,8 @@ mod tests {
             truth_stance: 1,
             frame_fault_mark: 1,
             joint_limited: 3,
+            cmd_channel: 1,
+            standby_used: 1,
         };
         let mut buf = Vec::new();
         BusMsg::Trace(t).to_json(&mut buf);

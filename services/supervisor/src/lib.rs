@@ -34,7 +34,7 @@ use osl_msgs::{
 
 pub mod monitor;
 mod summary;
-use monitor::{Event, Fsm, MissLatch, Rearm, RestartBudget, acceptable};
+use monitor::{Event, Fsm, InferFailure, MissLatch, Rearm, RestartBudget, acceptable};
 pub use summary::{ProcessSummary, RunSummary, SupervisorSummary};
 
 /// What `run` needs (the command line).
@@ -91,6 +91,10 @@ struct Running {
     progress_at: Instant,
     /// Killed by the supervisor because it stopped making progress.
     hung: bool,
+    /// Command channel of an inference process.
+    channel: Option<u8>,
+    /// An inference process reports its models' history full.
+    warm: bool,
 }
 
 /// Finds the executable of `command`: a bare name is looked up beside our own executable.
@@ -177,6 +181,7 @@ fn spawn(
     prefix: &str,
     run_dir: &Path,
     cycles: Option<u64>,
+    channel: Option<u8>,
 ) -> anyhow::Result<Running> {
     let report = run_dir.join(format!("{}.json", p.name));
     let mut cmd = Command::new(exe);
@@ -241,6 +246,8 @@ fn spawn(
         heartbeat: 0,
         progress_at: Instant::now(),
         hung: false,
+        channel,
+        warm: false,
     })
 }
 
@@ -450,7 +457,15 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
     let mut failure: Option<String> = None;
     // Start in order, each must report ready before the next starts.
     'start: for (p, exe) in table.iter().zip(&exes) {
-        let r = match spawn(p, exe, opts, &prefix, &run_dir, cycles) {
+        let r = match spawn(
+            p,
+            exe,
+            opts,
+            &prefix,
+            &run_dir,
+            cycles,
+            cfg.infer_channel(&p.name),
+        ) {
             Ok(r) => r,
             Err(e) => {
                 failure = Some(format!("{e:#}"));
@@ -621,6 +636,7 @@ impl Watch {
                     r.heartbeat = st.heartbeat;
                     r.progress_at = now;
                 }
+                r.warm = st.warm == 1;
                 if r.phase == Phase::Starting && st.state == RunState::Ready as u8 {
                     tracing::info!(process = r.cfg.name, pid = r.pid, "ready again");
                     r.phase = Phase::Ready;
@@ -672,7 +688,8 @@ impl Watch {
                     },
                     exit_text(&st)
                 );
-                if let Some(f) = self.failed(stack, procs, i, reason, &what, ctx) {
+                let latch = self.infer_failure(stack, &procs[i]) == InferFailure::Latch;
+                if let Some(f) = self.failed(stack, procs, i, reason, latch, &what, ctx) {
                     return Some(f);
                 }
             }
@@ -699,8 +716,10 @@ impl Watch {
                     );
                     r.hung = true;
                     signal(r.pid, libc::SIGKILL);
-                    stack.event(Event::Latch(StateReason::ProcessHung));
-                    self.rearm.reset();
+                    if self.infer_failure(stack, r) == InferFailure::Latch {
+                        stack.event(Event::Latch(StateReason::ProcessHung));
+                        self.rearm.reset();
+                    }
                 }
             }
             // hwio's own reaction to a hardware fault (zero torque, safe law, re-arm required)
@@ -713,9 +732,15 @@ impl Watch {
                 stack.event(Event::Latch(StateReason::HardwareFault));
                 self.rearm.reset();
             }
+            self.update_standby(stack, procs);
+            // A standby still starting does not hold the re-arm back: the leg never has its
+            // commands until it is warm and promoted.
+            let live = stack.state.live_channel;
             let healthy = hw_fault == 0
                 && hwio_progressing
-                && procs.iter().all(|r| r.phase == Phase::Ready && !r.hung);
+                && procs.iter().all(|r| {
+                    (r.phase == Phase::Ready && !r.hung) || r.channel.is_some_and(|c| c != live)
+                });
             if stack.fsm.state() == SystemState::Safe && self.rearm.ready(healthy) {
                 stack.event(Event::Rearm);
                 self.latch.reset();
@@ -731,14 +756,70 @@ impl Watch {
         }
     }
 
-    /// A process exited or was killed: restart it alone if its policy and the intensity allow.
-    /// Returns the run's failure for policy `never`.
+    /// The hot standby's channel state: `standby_ok` is published while the non-live inference
+    /// process is ready, warm and progressing; a live channel that is gone (exited, hung,
+    /// restarting) is replaced by such a standby at once, also from SAFE.
+    fn update_standby(&mut self, stack: &mut Stack, procs: &[Running]) {
+        let usable = |r: &Running| {
+            r.phase == Phase::Ready
+                && !r.hung
+                && r.warm
+                && r.progress_at.elapsed() < self.progress_timeout
+        };
+        let live = stack.state.live_channel;
+        let of = |ch: u8| procs.iter().find(|r| r.channel == Some(ch));
+        let ok = of(1 - live).is_some_and(usable);
+        let live_gone = of(live).is_some_and(|r| r.phase != Phase::Ready || r.hung);
+        if ok && live_gone {
+            self.promote(stack);
+        } else if u8::from(ok) != stack.state.standby_ok {
+            stack.state.standby_ok = u8::from(ok);
+            stack.publish_state();
+        }
+    }
+
+    /// Makes the standby's channel the live one and tells hwio at once.
+    fn promote(&mut self, stack: &mut Stack) {
+        let to = 1 - stack.state.live_channel;
+        tracing::warn!(
+            channel = to,
+            "hot standby promoted: its commands are the live ones"
+        );
+        stack.state.live_channel = to;
+        stack.state.standby_ok = 0;
+        stack.publish_state();
+    }
+
+    /// What the failure of `r` means: for an inference process with a hot standby in the table,
+    /// a promotion (done here) or nothing; otherwise a latch into SAFE.
+    fn infer_failure(&mut self, stack: &mut Stack, r: &Running) -> InferFailure {
+        let Some(ch) = r.channel else {
+            return InferFailure::Latch;
+        };
+        let d = InferFailure::of(ch, stack.state.live_channel, stack.state.standby_ok == 1);
+        match d {
+            InferFailure::Promote => self.promote(stack),
+            // A hung process was judged when it was killed; its exit is the same failure.
+            InferFailure::StandbyLost if !r.hung => {
+                tracing::warn!(process = r.cfg.name, "the hot standby failed");
+            }
+            InferFailure::StandbyLost => {}
+            InferFailure::Latch => {}
+        }
+        d
+    }
+
+    /// A process exited or was killed: restart it alone if its policy and the intensity allow;
+    /// `latch`: the failure also puts the system in SAFE. Returns the run's failure for policy
+    /// `never`.
+    #[allow(clippy::too_many_arguments)]
     fn failed(
         &mut self,
         stack: &mut Stack,
         procs: &mut [Running],
         i: usize,
         reason: StateReason,
+        latch: bool,
         what: &str,
         ctx: &SpawnCtx<'_>,
     ) -> Option<String> {
@@ -746,9 +827,11 @@ impl Watch {
         if procs[i].cfg.restart == RestartPolicy::Never {
             return Some(what.to_string());
         }
-        stack.event(Event::Latch(reason));
-        self.rearm.reset();
-        self.latch.reset();
+        if latch {
+            stack.event(Event::Latch(reason));
+            self.rearm.reset();
+            self.latch.reset();
+        }
         if stack.fsm.state() == SystemState::Fault {
             return None;
         }
@@ -767,7 +850,15 @@ impl Watch {
         let remaining = self
             .cycles
             .map(|n| n.saturating_sub(self.armed_cycles).max(1));
-        match spawn(&r.cfg, &r.exe, ctx.opts, ctx.prefix, ctx.run_dir, remaining) {
+        match spawn(
+            &r.cfg,
+            &r.exe,
+            ctx.opts,
+            ctx.prefix,
+            ctx.run_dir,
+            remaining,
+            r.channel,
+        ) {
             Ok(mut new) => {
                 new.restarts = r.restarts + 1;
                 tracing::warn!(

@@ -321,6 +321,32 @@ impl Rearm {
     }
 }
 
+/// What a failed (exited or hung) inference process means for the system state, with the
+/// two command channels of a hot standby.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum InferFailure {
+    /// The live channel failed and the standby is warm and progressing: make it live at once
+    /// (hwio has been answering the missed cycles with its commands already); no SAFE.
+    Promote,
+    /// The standby failed: the leg never had its commands; restart it, no SAFE.
+    StandbyLost,
+    /// The live channel failed with no usable standby: SAFE, as without one.
+    Latch,
+}
+
+impl InferFailure {
+    /// The decision for a failure of channel `failed` while `live` is live.
+    pub fn of(failed: u8, live: u8, standby_ok: bool) -> InferFailure {
+        if failed != live {
+            InferFailure::StandbyLost
+        } else if standby_ok {
+            InferFailure::Promote
+        } else {
+            InferFailure::Latch
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -515,5 +541,14 @@ mod tests {
         assert!(!r.ready(true));
         r.feed(&trace(200, verdict::NOT_ARMED, 700.0, 0.05));
         assert!(r.ready(true));
+    }
+
+    #[test]
+    fn only_the_live_channel_without_a_warm_standby_latches() {
+        assert_eq!(InferFailure::of(0, 0, true), InferFailure::Promote);
+        assert_eq!(InferFailure::of(1, 1, true), InferFailure::Promote);
+        assert_eq!(InferFailure::of(0, 0, false), InferFailure::Latch);
+        assert_eq!(InferFailure::of(1, 0, true), InferFailure::StandbyLost);
+        assert_eq!(InferFailure::of(1, 0, false), InferFailure::StandbyLost);
     }
 }

@@ -122,6 +122,7 @@ impl RunSummary {
             "first_misses": num(hw, &["counters", "first_misses"]),
             "invalid_commands": num(hw, &["counters", "invalid_commands"]),
             "safe_entries": num(hw, &["counters", "safe_entries"]),
+            "standby_commands": num(hw, &["counters", "standby_commands"]),
             "clock_overruns": num(hw, &["counters", "overruns"]),
             "falls": num(hw, &["backend", "falls"]),
             "latency_us": num(hw, &["latency_us"]),
@@ -174,6 +175,12 @@ impl RunSummary {
             "  deadline misses {}, invalid commands {}, safe entries {}, falls {}\n",
             j["deadline_misses"], j["invalid_commands"], j["safe_entries"], j["falls"]
         );
+        if j["standby_commands"].as_u64().is_some_and(|n| n > 0) {
+            s += &format!(
+                "  cycles answered by the hot standby (live channel missed): {}\n",
+                j["standby_commands"]
+            );
+        }
         s += &format!("  frame -> command accepted: {}\n", p("latency_us"));
         s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));

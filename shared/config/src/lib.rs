@@ -674,6 +674,18 @@ impl RtConfig {
                 "exactly one",
             ));
         }
+        let infer = self
+            .processes
+            .iter()
+            .filter(|p| p.role == ProcessRole::Infer)
+            .count();
+        if infer > 2 {
+            return Err(c.fail(
+                "process[].role",
+                format!("{infer} processes with role \"infer\""),
+                "at most two (the live one and a hot standby)",
+            ));
+        }
         for (i, pr) in self.processes.iter().enumerate() {
             let k = |f: &str| format!("process[{i}].{f}");
             if pr.name.is_empty() || pr.name.len() > 64 {
@@ -946,6 +958,26 @@ impl RtConfig {
     pub fn process(&self, name: &str) -> Option<&ProcessCfg> {
         self.processes.iter().find(|p| p.name == name)
     }
+
+    /// The inference processes in start order: the first publishes on command channel 0 and is
+    /// live at start, the second (if any) on channel 1, as the hot standby.
+    pub fn infer_processes(&self) -> Vec<&ProcessCfg> {
+        let mut v: Vec<&ProcessCfg> = self
+            .processes
+            .iter()
+            .filter(|p| p.role == ProcessRole::Infer)
+            .collect();
+        v.sort_by_key(|p| p.start_order);
+        v
+    }
+
+    /// The command channel of the inference process `name` (see [`Self::infer_processes`]).
+    pub fn infer_channel(&self, name: &str) -> Option<u8> {
+        self.infer_processes()
+            .iter()
+            .position(|p| p.name == name)
+            .map(|i| i as u8)
+    }
 }
 
 #[cfg(test)]
@@ -963,6 +995,23 @@ mod tests {
         assert_eq!(cfg.period_ns(), 10_000_000);
         assert!(cfg.process("osl-hwio").is_some());
         assert!(cfg.process("osl-infer").is_some());
+        assert_eq!(cfg.infer_channel("osl-infer"), Some(0));
+        assert_eq!(cfg.infer_channel("osl-infer-b"), Some(1));
+        assert_eq!(cfg.infer_channel("osl-hwio"), None);
+    }
+
+    #[test]
+    fn a_third_infer_is_refused() {
+        let third = "\n[[process]]\nname = \"osl-infer-c\"\ncommand = \"osl-infer\"\nrole = \"infer\"\n\
+                     start_order = 4\nready = \"status\"\nrestart = \"permanent\"\n";
+        let text = sim_toml() + third;
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("process[].role") && msg.contains("3 processes") && msg.contains("at most two"),
+            "{msg}"
+        );
     }
 
     #[test]

@@ -22,6 +22,7 @@ const ROUNDS: usize = 3000;
 
 const PING: Topic = Topic {
     name: "bench/ping",
+    event: "bench/ping",
     max_publishers: 1,
     max_subscribers: 2,
     buffer: 4,
@@ -30,6 +31,7 @@ const PING: Topic = Topic {
 };
 const PONG: Topic = Topic {
     name: "bench/pong",
+    event: "bench/pong",
     ..PING
 };
 

@@ -82,6 +82,9 @@ pub enum IpcError {
 pub struct Topic {
     /// Service name (see `osl_msgs::topics`).
     pub name: &'static str,
+    /// Name of the paired event service: the topic's own name, except for the second command
+    /// channel, which notifies on the first one's so hwio waits on one event for both.
+    pub event: &'static str,
     /// Most publishers allowed (1 on control topics: nobody else can command the leg).
     pub max_publishers: usize,
     /// Most subscribers allowed (room for the logger and monitors).
@@ -109,25 +112,40 @@ pub mod topic {
     /// control, the logger keeps up at 100 Hz.
     pub const SENSOR_FRAME: Topic = Topic {
         name: topics::SENSOR_FRAME,
+        event: topics::SENSOR_FRAME,
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 8,
         max_buffer: LOGGER_BUFFER,
         history: 0,
     };
-    /// Actuator commands: one writer (infer).
+    /// Actuator commands of inference channel 0: one writer (the infer on that channel), so
+    /// nothing else can command the leg.
     pub const COMMAND: Topic = Topic {
         name: topics::COMMAND,
+        event: topics::COMMAND,
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 4,
         max_buffer: LOGGER_BUFFER,
         history: 0,
     };
-    /// Estimates: one writer (infer).
+    /// Actuator commands of inference channel 1 (a hot standby): one writer; notifies on
+    /// [`COMMAND`]'s event service.
+    pub const COMMAND_B: Topic = Topic {
+        name: topics::COMMAND_B,
+        event: topics::COMMAND,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 4,
+        max_buffer: LOGGER_BUFFER,
+        history: 0,
+    };
+    /// Estimates: written by the live infer (a hot standby holds a publisher but sends nothing).
     pub const ESTIMATE: Topic = Topic {
         name: topics::ESTIMATE,
-        max_publishers: 1,
+        event: topics::ESTIMATE,
+        max_publishers: 2,
         max_subscribers: 8,
         buffer: 8,
         max_buffer: LOGGER_BUFFER,
@@ -136,6 +154,7 @@ pub mod topic {
     /// Service status: every service writes.
     pub const STATUS: Topic = Topic {
         name: topics::STATUS,
+        event: topics::STATUS,
         max_publishers: 8,
         max_subscribers: 8,
         buffer: 32,
@@ -145,6 +164,7 @@ pub mod topic {
     /// Supervisor state: one writer; history 1 so a (re)starting hwio learns the state at once.
     pub const SUPERVISOR_STATE: Topic = Topic {
         name: topics::SUPERVISOR_STATE,
+        event: topics::SUPERVISOR_STATE,
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 2,
@@ -155,6 +175,7 @@ pub mod topic {
     /// milliseconds (supervisor, fault harness) sees every cycle.
     pub const CYCLE_TRACE: Topic = Topic {
         name: topics::CYCLE_TRACE,
+        event: topics::CYCLE_TRACE,
         max_publishers: 1,
         max_subscribers: 8,
         buffer: 16,
@@ -164,6 +185,7 @@ pub mod topic {
     /// Fault-injection requests: no history, so a restarted service never replays an old fault.
     pub const FAULT: Topic = Topic {
         name: topics::FAULT,
+        event: topics::FAULT,
         max_publishers: 2,
         max_subscribers: 4,
         buffer: 4,
@@ -324,14 +346,16 @@ impl Bus {
         &self,
         t: &Topic,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-        let name = ServiceName::new(t.name).map_err(|e| IpcError::Service {
+        let name = ServiceName::new(t.event).map_err(|e| IpcError::Service {
             topic: t.name,
             detail: iox_err(e),
         })?;
         self.node
             .service_builder(&name)
             .event()
-            .max_notifiers(t.max_publishers.max(1) + 2)
+            // +3: the two command channels share one event service, and a crashed sender's
+            // notifier may linger until the next cleanup.
+            .max_notifiers(t.max_publishers.max(1) + 3)
             .max_listeners(t.max_subscribers + 2)
             .open_or_create()
             .map_err(|e| IpcError::Service {

@@ -514,7 +514,7 @@ pub enum RunState {
 /// Heartbeat and cycle statistics every service publishes (hwio and infer every 10 cycles).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("osl::ServiceStatus.v1")]
+#[type_name("osl::ServiceStatus.v2")]
 pub struct ServiceStatus {
     /// When this status was published (CLOCK_MONOTONIC ns).
     pub t_mono_ns: u64,
@@ -540,8 +540,11 @@ pub struct ServiceStatus {
     pub state: u8,
     /// hwio: hardware fault bits ([`hw_fault`]); 0 when healthy (and always 0 on the simulator).
     pub hw_fault: u8,
+    /// infer: 1 once its policy has seen enough consecutive frames to fill its models' history
+    /// (a standby is promoted only when warm); 0 for other services.
+    pub warm: u8,
     /// Reserved, zero.
-    pub _reserved: [u8; 5],
+    pub _reserved: [u8; 4],
 }
 
 /// Bits of [`ServiceStatus::hw_fault`]: what hwio's hardware backend reports. Any bit set means
@@ -595,7 +598,7 @@ impl SystemState {
 /// The supervisor's decision, published periodically; hwio obeys the latest fresh one.
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("osl::SupervisorState.v1")]
+#[type_name("osl::SupervisorState.v2")]
 pub struct SupervisorState {
     /// Consecutive publication number.
     pub seq: u64,
@@ -611,8 +614,15 @@ pub struct SupervisorState {
     pub policy: u8,
     /// [`StateReason`] as u8: why the system is in this state.
     pub reason: u8,
+    /// The inference channel whose commands hwio applies (0: [`topics::COMMAND`], 1:
+    /// [`topics::COMMAND_B`]). With a hot standby the two swap when the live one fails.
+    pub live_channel: u8,
+    /// 1 when the other channel's infer is warm (its models' history is full) and making
+    /// progress: hwio may then answer a cycle the live channel misses with the standby's command
+    /// for the same frame.
+    pub standby_ok: u8,
     /// Reserved, zero.
-    pub _reserved: [u8; 5],
+    pub _reserved: [u8; 3],
 }
 
 /// Why the supervisor is in its current state.
@@ -718,7 +728,7 @@ pub mod verdict {
 /// the leg got).
 #[repr(C)]
 #[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
-#[type_name("osl::CycleTrace.v2")]
+#[type_name("osl::CycleTrace.v3")]
 pub struct CycleTrace {
     /// Seq of the cycle's frame.
     pub seq: u64,
@@ -754,6 +764,10 @@ pub struct CycleTrace {
     /// (past the angle range or over the velocity limit, pushing further), bits of
     /// [`joint_limited`].
     pub joint_limited: u8,
+    /// Inference channel of the command judged this cycle (0 or 1; 0 when none arrived).
+    pub cmd_channel: u8,
+    /// 1 when the live channel had no command for this frame and the hot standby's was judged.
+    pub standby_used: u8,
 }
 
 /// Bits of [`CycleTrace::joint_limited`].
@@ -871,12 +885,16 @@ pub struct FaultCommand {
     pub _reserved: [u8; 6],
 }
 
-/// Names of the iceoryx2 services. Each data service has an event service of the same name.
+/// Names of the iceoryx2 services. Each data service has an event service of the same name,
+/// except [`topics::COMMAND_B`] (see there).
 pub mod topics {
     /// hwio → all: [`super::SensorFrame`].
     pub const SENSOR_FRAME: &str = "osl/sensor/frame";
-    /// infer → hwio: [`super::ActuatorCommand`].
+    /// infer (channel 0) → hwio: [`super::ActuatorCommand`].
     pub const COMMAND: &str = "osl/ctrl/command";
+    /// infer (channel 1, the hot standby's) → hwio: [`super::ActuatorCommand`]. It notifies on
+    /// [`COMMAND`]'s event service, so hwio waits on one event for either channel.
+    pub const COMMAND_B: &str = "osl/ctrl/command/b";
     /// infer → logger/monitor: [`super::Estimate`].
     pub const ESTIMATE: &str = "osl/ctrl/estimate";
     /// every service → supervisor/monitor: [`super::ServiceStatus`].

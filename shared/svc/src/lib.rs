@@ -188,6 +188,11 @@ impl StatusReporter {
         self.status.hw_fault = bits;
     }
 
+    /// Sets the warm flag of the next status (infer: its models' history is full).
+    pub fn set_warm(&mut self, warm: bool) {
+        self.status.warm = u8::from(warm);
+    }
+
     /// Publishes the status in `state` and starts a new statistics window. Errors are counted by
     /// the caller's absence on the bus, not propagated: status is telemetry, never a reason to stop
     /// the control loop.

@@ -495,6 +495,8 @@ pub struct RunResult {
     pub falls: u32,
     /// Policy commands applied again after the detection.
     pub recovered: bool,
+    /// The hot standby answered cycles the live inference channel missed (no safe law then).
+    pub standby: bool,
     /// Injection → first applied policy command after the detection, ms.
     pub recover_ms: Option<f64>,
     /// The supervisor went to SAFE (or FAULT).
@@ -544,11 +546,20 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     let refused = tr
         .iter()
         .position(|t| t.verdict != verdict::APPLIED && t.t_mono_ns <= detect_by);
+    // A hot standby answering the live channel's missed cycles is the detection of a failed
+    // live infer; its command is applied, so nothing is refused.
+    let standby = tr
+        .iter()
+        .position(|t| t.standby_used == 1 && t.t_mono_ns <= detect_by);
     let sup_left = log.states.iter().find(|s| {
         s.t_mono_ns >= t_f && s.t_mono_ns <= detect_by && s.state != SystemState::Active as u8
     });
+    let reacted = match (refused, standby) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
     let detect_t = match (
-        refused.map(|i| tr[i].t_mono_ns),
+        reacted.map(|i| tr[i].t_mono_ns),
         sup_left.map(|s| s.t_mono_ns),
     ) {
         (Some(a), Some(b)) if fault == Fault::HwioKill => Some(b.min(a)),
@@ -580,7 +591,9 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
             .filter(|d| d.is_finite())
             .fold(0.0f32, f32::max) as f64
     });
-    let recover = refused.and_then(|i| {
+    // Policy commands again after the reaction: the standby's first applied command counts
+    // (the system never left ACTIVE then).
+    let recover = reacted.and_then(|i| {
         tr[i..]
             .iter()
             .find(|t| t.verdict == verdict::APPLIED)
@@ -602,7 +615,8 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
         applied_before_detection,
         max_torque_step_nm: max_step.filter(|_| safe_valid),
         falls: log.falls_after(t_f),
-        recovered: refused.is_none() || recover.is_some(),
+        recovered: reacted.is_none() || recover.is_some(),
+        standby: standby.is_some(),
         recover_ms: recover.map(|t| ms(t.saturating_sub(t_f))),
         supervisor_safe: log.states.iter().any(|s| {
             s.t_mono_ns >= t_f
@@ -671,6 +685,8 @@ pub struct Harness<'a> {
     pub params: EvalParams,
     /// Longest time to wait for recovery after an injection.
     pub observe: Duration,
+    /// Names of the inference processes by command channel (one, or two with a hot standby).
+    pub infer_names: Vec<String>,
 }
 
 impl Harness<'_> {
@@ -685,18 +701,38 @@ impl Harness<'_> {
         if !self.obs.wait_applied(30, Duration::from_secs(20)) {
             bail!("the stack is not applying policy commands before the injection");
         }
+        // With a hot standby every injection meets a warm one (a restarted infer needs its
+        // models' history, about 2 s): the matrix measures one configuration, not a mixture.
+        if self.infer_names.len() > 1
+            && !self.obs.until(Duration::from_secs(20), |l| {
+                l.states.last().is_some_and(|s| s.standby_ok == 1)
+            })
+        {
+            bail!("the hot standby never became warm before the injection");
+        }
         if !self.obs.wait_phase(phase, rng, Duration::from_secs(10)) {
             bail!("the leg never reached {} while armed", phase.name());
         }
+        let live = self
+            .obs
+            .log
+            .states
+            .last()
+            .map_or(0, |s| usize::from(s.live_channel));
+        let infer = self
+            .infer_names
+            .get(live)
+            .map_or("osl-infer", String::as_str)
+            .to_string();
         let t_f = osl_rt::now_ns();
         let prefix = self.stack.prefix.clone();
         match fault {
             Fault::Hook(k) => self.obs.inject(k, fault.hook_duration_ms(), 0.0)?,
             Fault::InferKill => {
-                signal_node(&prefix, "osl-infer", libc::SIGKILL)?;
+                signal_node(&prefix, &infer, libc::SIGKILL)?;
             }
             Fault::InferHang => {
-                signal_node(&prefix, "osl-infer", libc::SIGSTOP)?;
+                signal_node(&prefix, &infer, libc::SIGSTOP)?;
             }
             Fault::HwioKill => {
                 signal_node(&prefix, "osl-hwio", libc::SIGKILL)?;
@@ -723,7 +759,9 @@ impl Harness<'_> {
             let mut seen_refusal = false;
             let mut applied_after = 0;
             for t in tr {
-                if t.verdict != verdict::APPLIED {
+                // A cycle the standby answered is a reaction too; the live channel's commands
+                // must follow it.
+                if t.verdict != verdict::APPLIED || t.standby_used == 1 {
                     seen_refusal = true;
                     applied_after = 0;
                 } else if seen_refusal {
@@ -773,6 +811,8 @@ pub struct MatrixRow {
     pub recover_ms: Stat,
     /// Runs in which the supervisor went SAFE or FAULT.
     pub supervisor_safe: usize,
+    /// Runs in which the hot standby answered the live channel's missed cycles.
+    pub standby: usize,
 }
 
 impl MatrixRow {
@@ -797,6 +837,7 @@ impl MatrixRow {
             recovered: runs.iter().filter(|r| r.recovered).count(),
             recover_ms: Stat::of(&v(|r| r.recover_ms)),
             supervisor_safe: runs.iter().filter(|r| r.supervisor_safe).count(),
+            standby: runs.iter().filter(|r| r.standby).count(),
         }
     }
 }
@@ -851,6 +892,7 @@ pub fn matrix(
                     obs: &mut obs,
                     params,
                     observe: Duration::from_secs(4),
+                    infer_names: infer_names(&cfg),
                 };
                 for _ in 0..fault.runs_per_stack().min(o.runs - results.len()) {
                     let r = h.inject(*fault, phase, &mut rng)?;
@@ -887,6 +929,7 @@ pub fn run_cases(
         obs: &mut obs,
         params: EvalParams::of(&cfg),
         observe: Duration::from_secs(4),
+        infer_names: infer_names(&cfg),
     };
     let mut out = Vec::new();
     for (f, p) in cases {
@@ -921,12 +964,15 @@ pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
           that broke a gate rule and were applied anyway. *before det.*: plausible-looking \
           corrupted ones applied before a detector fired (frozen commands within a gait phase, \
           the first cycles of stuck sensors). *step*: largest torque change between consecutive \
-          cycles around the switch to the safe law. *recovered*: policy commands applied again.\n\n";
-    s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | recovered | recover ms |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+          cycles around the switch to the safe law. *standby*: runs in which the hot standby's commands \
+          answered the cycles the live inference channel missed (no safe law, the system stays \
+          ACTIVE). *recovered*: policy commands applied again (the live channel's, or the \
+          standby's).\n\n";
+    s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms |\n";
+    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
     for r in rows {
         s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
             r.fault,
             r.phase.name(),
             r.runs,
@@ -939,6 +985,7 @@ pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
             r.max_torque_step_nm.map_or("–".into(), |v| format!("{v}")),
             r.falls,
             r.supervisor_safe,
+            r.standby,
             r.recovered,
             f(&r.recover_ms),
         );
@@ -960,6 +1007,14 @@ pub fn inject_once(
     // Stay on the bus until the request has been taken.
     std::thread::sleep(Duration::from_millis(50));
     Ok(())
+}
+
+/// The inference processes' names by command channel.
+pub fn infer_names(cfg: &RtConfig) -> Vec<String> {
+    cfg.infer_processes()
+        .iter()
+        .map(|p| p.name.clone())
+        .collect()
 }
 
 /// The service a hook fault goes to, by name.

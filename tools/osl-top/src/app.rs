@@ -168,8 +168,17 @@ impl App {
 
     /// A status message arrived at `now_ns`.
     pub fn on_status(&mut self, s: &ServiceStatus, now_ns: u64, wall: &str) {
-        let name = kind_name(ServiceKind::from_u8(s.kind));
-        let r = self.row(name, s.pid, now_ns, wall);
+        // The node list names a process exactly (a hot standby is a second osl-infer); the kind
+        // names it only until the node list has been read.
+        let name = self
+            .procs
+            .values()
+            .find(|r| r.pid == s.pid && !r.gone)
+            .map_or_else(
+                || kind_name(ServiceKind::from_u8(s.kind)).to_string(),
+                |r| r.name.clone(),
+            );
+        let r = self.row(&name, s.pid, now_ns, wall);
         if let Some(p) = r.status
             && s.t_mono_ns > p.t_mono_ns
             && s.cycles >= p.cycles

@@ -25,7 +25,8 @@ fn status(kind: ServiceKind, pid: u32, t_ms: u64, cycles: u64, misses: u64) -> S
         kind: kind as u8,
         state: RunState::Ready as u8,
         hw_fault: 0,
-        _reserved: [0; 5],
+        warm: 0,
+        _reserved: [0; 4],
     }
 }
 
@@ -41,7 +42,7 @@ fn known_state() -> App {
         state: state as u8,
         policy: CommandSource::Impedance as u8,
         reason: 0,
-        _reserved: [0; 5],
+        ..Default::default()
     };
     app.on_supervisor(&sup(1, SystemState::Standby, 0), "10:00:00.000");
     app.on_node("osl-supervisor", 100, 0, "10:00:00.000");
