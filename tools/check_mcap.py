@@ -35,7 +35,7 @@ def main():
         if summary.get(key) != 0:
             fail(f"{key} is {summary.get(key)}, expected 0")
 
-    frames, commands, traces, faults, schemas = [], [], [], [], {}
+    frames, commands, commands_b, traces, faults, schemas = [], [], [], [], [], {}
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
@@ -45,6 +45,8 @@ def main():
                 frames.append(doc)
             elif channel.topic == "osl/ctrl/command":
                 commands.append(doc)
+            elif channel.topic == "osl/ctrl/command/b":
+                commands_b.append(doc)
             elif channel.topic == "osl/hwio/trace":
                 traces.append(doc)
             elif channel.topic == "osl/fault/inject":
@@ -94,10 +96,12 @@ def main():
         "osl/sensor/frame": (frames, ["seq", "t_mono_ns", "channels", "thigh_tilt_rad",
                                       "axial_load_n", "valid", "truth"]),
         "osl/ctrl/command": (commands, ["seq", "t_mono_ns", "knee", "ankle", "source", "phase"]),
+        "osl/ctrl/command/b": (commands_b, ["seq", "t_mono_ns", "knee", "ankle", "source",
+                                            "phase"]),
         "osl/hwio/trace": (traces, ["seq", "frame_t_mono_ns", "t_mono_ns", "cmd_seq", "tau_nm",
                                     "axial_load_n", "knee_vel_rad_s", "verdict", "source",
                                     "armed", "entered_safe", "cmd_fault_mark", "truth_stance",
-                                    "frame_fault_mark"]),
+                                    "frame_fault_mark", "cmd_channel", "standby_used"]),
         "osl/fault/inject": (faults, ["seq", "t_mono_ns", "duration_ms", "param", "target",
                                       "fault"]),
     }

@@ -89,6 +89,63 @@ fn convert(args: &[&str]) -> std::process::Output {
         .expect("converter ends")
 }
 
+/// The premise of the hot standby: stepping the same models on the same frames, it computes
+/// what the live infer computes once both have seen a receptive field of frames (when it reports
+/// warm), so a promotion changes nothing on the leg. Measured on a 10 s run: the largest
+/// difference of any set-point falls from 13 (the first 50 frames) to 3e-6 at 200 frames and is
+/// exactly 0 from 250 frames on (the law's state fades rather than ends with the window).
+#[test]
+fn the_hot_standby_computes_the_live_commands_once_warm() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
+    let out = supervisor(&cfg, &unique_prefix("twin"), &logs, &["--duration", "6s"])
+        .wait_timeout(Duration::from_secs(60))
+        .expect("the timed run ends");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stdout)
+    );
+    let log = read_log(&mcap_files(&logs)[0], Completeness::Complete).expect("complete");
+    let first_b = log.commands_b.first().expect("standby commands").msg.seq;
+    let live: std::collections::BTreeMap<u64, osl_msgs::ActuatorCommand> =
+        log.commands.iter().map(|c| (c.msg.seq, c.msg)).collect();
+    let set_points = |c: &osl_msgs::ActuatorCommand| {
+        [c.knee, c.ankle].map(|j| [j.tau_ff_nm, j.pos_rad, j.vel_rad_s, j.kp, j.kd])
+    };
+    let (mut warm, mut identical) = (0, 0);
+    // 187: the shipped models' receptive field, the standby's warm-up.
+    for b in log
+        .commands_b
+        .iter()
+        .map(|c| c.msg)
+        .filter(|c| c.seq >= first_b + 187)
+    {
+        let Some(a) = live.get(&b.seq) else { continue };
+        assert_eq!(
+            (a.knee.mode, a.ankle.mode, a.source, a.phase),
+            (b.knee.mode, b.ankle.mode, b.source, b.phase),
+            "seq {}",
+            b.seq
+        );
+        let d = set_points(a)
+            .iter()
+            .flatten()
+            .zip(set_points(&b).iter().flatten())
+            .map(|(x, y)| (x - y).abs())
+            .fold(0.0f32, f32::max);
+        assert!(d < 1e-2, "seq {}: set-points differ by {d}", b.seq);
+        warm += 1;
+        if b.seq >= first_b + 300 {
+            assert_eq!((a.knee, a.ankle), (b.knee, b.ankle), "seq {}", b.seq);
+            identical += 1;
+        }
+    }
+    assert!(warm > 300 && identical > 200, "{warm} / {identical} compared");
+}
+
 #[test]
 fn a_timed_run_is_recorded_completely_in_one_file() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
@@ -139,6 +196,7 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
     for t in [
         "osl/sensor/frame",
         "osl/ctrl/command",
+        "osl/ctrl/command/b",
         "osl/ctrl/estimate",
         "osl/service/status",
         "osl/supervisor/state",
@@ -227,7 +285,7 @@ fn files_rotate_by_age_without_losing_a_frame() {
     for f in &files {
         let l = read_log(f, Completeness::Complete).expect("every rotated file is complete");
         assert!(!l.frames.is_empty(), "{} has frames", f.display());
-        assert_eq!(l.schemas.len(), 7, "each file carries its own schemas");
+        assert_eq!(l.schemas.len(), 8, "each file carries its own schemas");
         all.frames.extend(l.frames);
         all.commands.extend(l.commands);
         all.traces.extend(l.traces);

@@ -394,6 +394,7 @@ pub fn parse_log(path: &Path, bytes: &[u8], completeness: Completeness) -> Resul
 fn merge(log: &mut Log, s: Log) {
     log.frames.extend(s.frames);
     log.commands.extend(s.commands);
+    log.commands_b.extend(s.commands_b);
     log.estimates.extend(s.estimates);
     log.statuses.extend(s.statuses);
     log.supervisor.extend(s.supervisor);

@@ -744,9 +744,9 @@ impl Channel {
             Channel::Frame => "osl.SensorFrame.v1",
             Channel::Command | Channel::CommandB => "osl.ActuatorCommand.v1",
             Channel::Estimate => "osl.Estimate.v1",
-            Channel::Status => "osl.ServiceStatus.v1",
-            Channel::Supervisor => "osl.SupervisorState.v1",
-            Channel::Trace => "osl.CycleTrace.v1",
+            Channel::Status => "osl.ServiceStatus.v2",
+            Channel::Supervisor => "osl.SupervisorState.v2",
+            Channel::Trace => "osl.CycleTrace.v3",
             Channel::Fault => "osl.FaultCommand.v1",
         }
     }

@@ -9,6 +9,8 @@
 //! | STANDBY | every process of the table started and reported ready | ACTIVE |
 //! | ACTIVE | miss latch: `latch_consecutive_misses` in a row, or more than `latch_window_misses` in `latch_window_ms` | SAFE (misses) |
 //! | ACTIVE | a process exited or stopped making progress (restart policy `permanent`, within the intensity) | SAFE (process_exited / process_hung) |
+//! | ACTIVE, SAFE | the live inference process exited or hung while the hot standby is warm and progressing ([`InferFailure::Promote`]) | unchanged: the channels swap, the failed one restarts as the new standby |
+//! | ACTIVE, SAFE | the hot standby exited or hung ([`InferFailure::StandbyLost`]) | unchanged: it restarts |
 //! | ACTIVE | hwio's status reports hardware-fault bits (`hw_fault` ≠ 0: bus, actuator, sensor) | SAFE (hardware_fault) |
 //! | SAFE | another latch or failure | SAFE (reason updated; re-arm timer restarts) |
 //! | SAFE | every process ready and progressing, hwio reporting no hardware fault, every command acceptable for `rearm_hold_ms`, and the leg where the policy can take it: at a landing (foot unloaded, then loaded past the stance entry, within `rearm_landing_window_ms`) or standing still (knee and ankle still for the hold) | ACTIVE |

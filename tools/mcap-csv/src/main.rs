@@ -207,6 +207,14 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
             )?,
         ),
         (
+            "command_b",
+            table(
+                &log.commands_b,
+                |m| j(serde_json::to_value(CommandRec::from(m))),
+                None,
+            )?,
+        ),
+        (
             "estimate",
             table(&log.estimates, |m| j(serde_json::to_value(m)), None)?,
         ),

@@ -169,15 +169,19 @@ impl App {
     /// A status message arrived at `now_ns`.
     pub fn on_status(&mut self, s: &ServiceStatus, now_ns: u64, wall: &str) {
         // The node list names a process exactly (a hot standby is a second osl-infer); the kind
-        // names it only until the node list has been read.
-        let name = self
-            .procs
-            .values()
-            .find(|r| r.pid == s.pid && !r.gone)
-            .map_or_else(
-                || kind_name(ServiceKind::from_u8(s.kind)).to_string(),
-                |r| r.name.clone(),
-            );
+        // names it only while no other live process has that name. A status of a second process
+        // of the same kind (or of a restarted one) waits for the node list, instead of taking
+        // over the other's row.
+        let name = match self.procs.values().find(|r| r.pid == s.pid && !r.gone) {
+            Some(r) => r.name.clone(),
+            None => {
+                let k = kind_name(ServiceKind::from_u8(s.kind));
+                if self.procs.get(k).is_some_and(|r| !r.gone && r.pid != s.pid) {
+                    return;
+                }
+                k.to_string()
+            }
+        };
         let r = self.row(&name, s.pid, now_ns, wall);
         if let Some(p) = r.status
             && s.t_mono_ns > p.t_mono_ns

@@ -198,3 +198,28 @@ fn a_process_that_comes_back_is_shown_again() {
     );
     assert!(!screen.contains("GONE"), "{screen}");
 }
+
+#[test]
+fn a_hot_standby_gets_its_own_row_and_does_not_take_the_live_ones() {
+    let mut app = known_state();
+    // Its status may come before the node list names it: it must not replace pid 103's row.
+    app.on_status(
+        &status(ServiceKind::Infer, 120, 2_600, 30, 0),
+        2_600 * MS,
+        "10:00:02.600",
+    );
+    assert_eq!(app.procs["osl-infer"].pid, 103);
+    assert_eq!(app.procs["osl-infer"].restarts, 0);
+    app.on_node("osl-infer-b", 120, 2_700 * MS, "10:00:02.700");
+    app.on_status(
+        &status(ServiceKind::Infer, 120, 2_700, 40, 0),
+        2_700 * MS,
+        "10:00:02.700",
+    );
+    assert_eq!(app.procs["osl-infer-b"].pid, 120);
+    assert!(app.procs["osl-infer-b"].status.is_some());
+    assert_eq!(
+        (app.procs["osl-infer"].pid, app.procs["osl-infer"].restarts),
+        (103, 0)
+    );
+}
