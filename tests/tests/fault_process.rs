@@ -195,7 +195,10 @@ fn losing_the_hot_standby_changes_nothing_on_the_leg_and_it_comes_back() {
         .iter()
         .filter(|x| x.t_mono_ns > t && x.armed == 1)
         .count();
-    assert!(applied > 100, "the live channel kept the leg: {applied} cycles");
+    assert!(
+        applied > 100,
+        "the live channel kept the leg: {applied} cycles"
+    );
     assert!(
         obs.log
             .traces

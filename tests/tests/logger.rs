@@ -143,7 +143,10 @@ fn the_hot_standby_computes_the_live_commands_once_warm() {
             identical += 1;
         }
     }
-    assert!(warm > 300 && identical > 200, "{warm} / {identical} compared");
+    assert!(
+        warm > 300 && identical > 200,
+        "{warm} / {identical} compared"
+    );
 }
 
 #[test]

@@ -1009,7 +1009,9 @@ mod tests {
             .expect_err("refused")
             .to_string();
         assert!(
-            msg.contains("process[].role") && msg.contains("3 processes") && msg.contains("at most two"),
+            msg.contains("process[].role")
+                && msg.contains("3 processes")
+                && msg.contains("at most two"),
             "{msg}"
         );
     }
