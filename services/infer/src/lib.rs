@@ -364,8 +364,16 @@ pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
         None => cfg.system.policy,
     };
     let name = args.name.as_deref().unwrap_or("osl-infer");
-    let mut infer =
-        Infer::new(&cfg, &args.config, &prefix, name, policy).context("setting up osl-infer")?;
+    // Loading and optimizing the models takes a few hundred ms of CPU; beside a running loop
+    // (a restarted or a second infer) that time must not be taken from it. With two cores, a
+    // restart at normal priority made the live infer miss a cycle in 5 of 80 fault runs.
+    let (infer, warning) = osl_rt::sched::at_background_priority(10, || {
+        Infer::new(&cfg, &args.config, &prefix, name, policy)
+    });
+    if let Some(w) = warning {
+        tracing::warn!("{w}");
+    }
+    let mut infer = infer.context("setting up osl-infer")?;
     osl_svc::apply_rt(&cfg, name);
     tracing::info!(
         prefix,

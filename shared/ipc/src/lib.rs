@@ -134,12 +134,7 @@ pub mod topic {
     /// [`COMMAND`]'s event service.
     pub const COMMAND_B: Topic = Topic {
         name: topics::COMMAND_B,
-        event: topics::COMMAND,
-        max_publishers: 1,
-        max_subscribers: 8,
-        buffer: 4,
-        max_buffer: LOGGER_BUFFER,
-        history: 0,
+        ..COMMAND
     };
     /// Estimates: written by the live infer (a hot standby holds a publisher but sends nothing).
     pub const ESTIMATE: Topic = Topic {

@@ -161,6 +161,47 @@ pub fn current_policy() -> i32 {
     unsafe { libc::sched_getscheduler(0) }
 }
 
+/// The calling thread's nice value.
+pub fn current_nice() -> i32 {
+    // SAFETY: getpriority has no memory effects; -1 is a valid value, so errno tells errors,
+    // and for our own thread it cannot fail.
+    unsafe { libc::getpriority(libc::PRIO_PROCESS, 0) }
+}
+
+/// Runs `f` (start-up work: loading and optimizing models) on the calling thread at nice
+/// `nice`, then returns to the thread's previous nice value, so a process starting beside a
+/// running control loop takes its CPU time only when the loop does not need it. Lowered only when
+/// the way back is allowed (root, or `RLIMIT_NICE` down to the old value): otherwise `f` runs at
+/// the current priority, since a process left at a worse priority would be slower once it runs
+/// a loop itself. Linux nice values are per thread. The text is a warning to log when the way
+/// back failed after all.
+pub fn at_background_priority<T>(nice: i32, f: impl FnOnce() -> T) -> (T, Option<String>) {
+    let before = current_nice();
+    let mut lim = libc::rlimit {
+        rlim_cur: 0,
+        rlim_max: 0,
+    };
+    // SAFETY: getrlimit writes into the struct we own; geteuid has no side effects.
+    let root = unsafe { libc::geteuid() } == 0;
+    let allowed = unsafe { libc::getrlimit(libc::RLIMIT_NICE, &mut lim) } == 0
+        && 20 - lim.rlim_cur.min(40) as i32 <= before;
+    if nice <= before || !(root || allowed) {
+        return (f(), None);
+    }
+    // SAFETY: setpriority on our own thread.
+    unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, nice) };
+    let out = f();
+    // SAFETY: as above; checked to be allowed.
+    let back = unsafe { libc::setpriority(libc::PRIO_PROCESS, 0, before) } == 0;
+    let warning = (!back).then(|| {
+        format!(
+            "could not return from nice {nice} to {before} after start-up: {}",
+            std::io::Error::last_os_error()
+        )
+    });
+    (out, warning)
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -212,5 +253,19 @@ mod tests {
             Some(10) => assert_eq!(out.1, libc::SCHED_FIFO),
             _ => assert!(out.0.warning().expect("warning").contains("SCHED_FIFO")),
         }
+    }
+
+    #[test]
+    fn background_priority_is_left_again() {
+        std::thread::spawn(|| {
+            let before = current_nice();
+            let (during, warning) = at_background_priority(before + 5, current_nice);
+            assert_eq!(warning, None);
+            // Lowered only where the way back is allowed (root here); back afterwards either way.
+            assert!(during == before + 5 || during == before, "{during}");
+            assert_eq!(current_nice(), before);
+        })
+        .join()
+        .expect("thread");
     }
 }

@@ -554,7 +554,11 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     let sup_left = log.states.iter().find(|s| {
         s.t_mono_ns >= t_f && s.t_mono_ns <= detect_by && s.state != SystemState::Active as u8
     });
-    let reacted = match (refused, standby) {
+    // A hook fault reaches both infers, each from the next frame it answers after the request:
+    // on that edge the standby may answer a cycle for a live channel that already withholds or
+    // delays its command. Its (sound) command is no detection of the corrupted one.
+    let standby_reaction = standby.filter(|_| !matches!(fault, Fault::Hook(_)));
+    let reacted = match (refused, standby_reaction) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
     };
@@ -1022,5 +1026,89 @@ pub fn target_name(kind: FaultKind) -> &'static str {
     match kind.target() {
         ServiceKind::Hwio => "osl-hwio",
         _ => "osl-infer",
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    /// Cycles every 10 ms from 0 to `n`, applied by the live channel unless `f` says otherwise.
+    fn traces(n: u64, f: impl Fn(u64, &mut CycleTrace)) -> Vec<CycleTrace> {
+        (0..n)
+            .map(|i| {
+                let mut t = CycleTrace {
+                    seq: i,
+                    frame_t_mono_ns: i * 10 * MS,
+                    t_mono_ns: i * 10 * MS + MS,
+                    cmd_seq: i,
+                    verdict: verdict::APPLIED,
+                    source: CommandSource::Tcn as u8,
+                    armed: 1,
+                    ..Default::default()
+                };
+                f(i, &mut t);
+                t
+            })
+            .collect()
+    }
+
+    fn params() -> EvalParams {
+        EvalParams {
+            deadline_ns: 6 * MS,
+            ramp_cycles: 5,
+        }
+    }
+
+    #[test]
+    fn a_crash_answered_by_the_standby_is_detected_and_never_left_active() {
+        let log = Log {
+            traces: traces(100, |i, t| {
+                if (50..53).contains(&i) {
+                    t.standby_used = 1;
+                    t.cmd_channel = 1;
+                }
+            }),
+            ..Default::default()
+        };
+        let r = evaluate(
+            &log,
+            495 * MS,
+            Fault::InferKill,
+            GaitPhase::Stance,
+            params(),
+        );
+        assert!(r.detected && r.standby && r.recovered, "{r:?}");
+        assert_eq!(r.detect_ms, Some(6.0));
+        assert_eq!(r.recover_ms, r.detect_ms, "policy commands never stopped");
+        assert_eq!((r.safe_ms, r.supervisor_safe), (None, false));
+    }
+
+    #[test]
+    fn a_standby_cycle_on_the_edge_of_a_hook_fault_is_no_detection() {
+        let log = Log {
+            traces: traces(100, |i, t| {
+                if i == 50 {
+                    t.standby_used = 1;
+                }
+                if i == 51 {
+                    t.verdict = verdict::MISSING;
+                    t.source = CommandSource::SafeLaw as u8;
+                    t.entered_safe = 1;
+                }
+            }),
+            ..Default::default()
+        };
+        let f = Fault::Hook(FaultKind::NaN);
+        let r = evaluate(&log, 495 * MS, f, GaitPhase::Swing, params());
+        assert!(r.detected && r.standby, "{r:?}");
+        assert_eq!(
+            r.detect_ms,
+            Some(16.0),
+            "the refusal, not the standby's cycle"
+        );
+        assert_eq!(r.safe_ms, Some(16.0));
     }
 }
