@@ -300,9 +300,10 @@ impl<B: Backend> Hwio<B> {
         }
         let bus = Bus::open(prefix, "osl-hwio")?;
         let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
+        let [a, b] = &topic::COMMANDS;
         let commands = [
-            bus.subscriber::<ActuatorCommand>(&topic::COMMAND)?,
-            bus.subscriber::<ActuatorCommand>(&topic::COMMAND_B)?,
+            bus.subscriber::<ActuatorCommand>(a)?,
+            bus.subscriber::<ActuatorCommand>(b)?,
         ];
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
         let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;

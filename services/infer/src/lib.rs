@@ -188,11 +188,8 @@ impl Infer {
         let channel = cfg.infer_channel(name).unwrap_or(0);
         let bus = Bus::open(prefix, name)?;
         let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
-        let commands = bus.publisher::<ActuatorCommand>(if channel == 0 {
-            &topic::COMMAND
-        } else {
-            &topic::COMMAND_B
-        })?;
+        let commands =
+            bus.publisher::<ActuatorCommand>(&topic::COMMANDS[usize::from(channel.min(1))])?;
         let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;

@@ -141,6 +141,18 @@ impl Stack {
         self.last_state_pub = Some(Instant::now());
     }
 
+    /// Makes the hot standby's channel the live one and tells hwio at once.
+    fn promote(&mut self) {
+        let to = 1 - self.state.live_channel;
+        tracing::warn!(
+            channel = to,
+            "hot standby promoted: its commands are the live ones"
+        );
+        self.state.live_channel = to;
+        self.state.standby_ok = 0;
+        self.publish_state();
+    }
+
     /// Applies `e`; a changed state is published at once (hwio acts on it in its next cycle).
     fn event(&mut self, e: Event) {
         let from = self.fsm.state();
@@ -688,7 +700,7 @@ impl Watch {
                     },
                     exit_text(&st)
                 );
-                let latch = self.infer_failure(stack, &procs[i]) == InferFailure::Latch;
+                let latch = Self::infer_failure(stack, &procs[i]) == InferFailure::Latch;
                 if let Some(f) = self.failed(stack, procs, i, reason, latch, &what, ctx) {
                     return Some(f);
                 }
@@ -716,7 +728,7 @@ impl Watch {
                     );
                     r.hung = true;
                     signal(r.pid, libc::SIGKILL);
-                    if self.infer_failure(stack, r) == InferFailure::Latch {
+                    if Self::infer_failure(stack, r) == InferFailure::Latch {
                         stack.event(Event::Latch(StateReason::ProcessHung));
                         self.rearm.reset();
                     }
@@ -771,34 +783,22 @@ impl Watch {
         let ok = of(1 - live).is_some_and(usable);
         let live_gone = of(live).is_some_and(|r| r.phase != Phase::Ready || r.hung);
         if ok && live_gone {
-            self.promote(stack);
+            stack.promote();
         } else if u8::from(ok) != stack.state.standby_ok {
             stack.state.standby_ok = u8::from(ok);
             stack.publish_state();
         }
     }
 
-    /// Makes the standby's channel the live one and tells hwio at once.
-    fn promote(&mut self, stack: &mut Stack) {
-        let to = 1 - stack.state.live_channel;
-        tracing::warn!(
-            channel = to,
-            "hot standby promoted: its commands are the live ones"
-        );
-        stack.state.live_channel = to;
-        stack.state.standby_ok = 0;
-        stack.publish_state();
-    }
-
     /// What the failure of `r` means: for an inference process with a hot standby in the table,
     /// a promotion (done here) or nothing; otherwise a latch into SAFE.
-    fn infer_failure(&mut self, stack: &mut Stack, r: &Running) -> InferFailure {
+    fn infer_failure(stack: &mut Stack, r: &Running) -> InferFailure {
         let Some(ch) = r.channel else {
             return InferFailure::Latch;
         };
         let d = InferFailure::of(ch, stack.state.live_channel, stack.state.standby_ok == 1);
         match d {
-            InferFailure::Promote => self.promote(stack),
+            InferFailure::Promote => stack.promote(),
             // A hung process was judged when it was killed; its exit is the same failure.
             InferFailure::StandbyLost if !r.hung => {
                 tracing::warn!(process = r.cfg.name, "the hot standby failed");

@@ -136,6 +136,8 @@ pub mod topic {
         name: topics::COMMAND_B,
         ..COMMAND
     };
+    /// The command topic of each inference channel, by channel number.
+    pub const COMMANDS: [Topic; 2] = [COMMAND, COMMAND_B];
     /// Estimates: written by the live infer (a hot standby holds a publisher but sends nothing).
     pub const ESTIMATE: Topic = Topic {
         name: topics::ESTIMATE,
