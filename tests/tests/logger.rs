@@ -7,7 +7,7 @@ use std::path::{Path, PathBuf};
 use std::sync::Mutex;
 use std::time::Duration;
 
-use osl_logger::reader::{Completeness, Log, read_log};
+use osl_record::reader::{Completeness, Log, read_log};
 use osl_system_tests::{Proc, bin, config_with, tempdir, unique_prefix, wait_for};
 use parquet::basic::Type as PhysicalType;
 use parquet::file::reader::{FileReader, SerializedFileReader};

@@ -97,7 +97,7 @@ fn run_stack(policy: Policy) -> Counts {
     });
     let (c2, p2) = (cfg.clone(), prefix.clone());
     let hwio = std::thread::spawn(move || {
-        let backend = osl_hwio::sim_backend::SimBackend::from_config(&c2);
+        let backend = osl_backends::SimBackend::from_config(&c2).expect("[sim]");
         let mut hw = osl_hwio::Hwio::new(&c2, &p2, backend).expect("hwio");
         reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
         hw.announce_ready();

@@ -6,8 +6,8 @@ use std::path::{Path, PathBuf};
 use std::sync::{Mutex, OnceLock};
 use std::time::Duration;
 
-use osl_logger::reader::{Completeness, Log, read_log};
 use osl_msgs::{ActuatorCommand, JointCommand};
+use osl_record::reader::{Completeness, Log, read_log};
 use osl_system_tests::{Proc, bin, config_with, unique_prefix};
 
 /// One stack of this file at a time (bit-identity needs infer to answer every frame).
@@ -227,4 +227,49 @@ fn truncated_or_damaged_recordings_are_refused_with_the_offset() {
 
     let missing = dir.path().join("missing.mcap");
     assert_refused(&missing, &["cannot read the file"]);
+}
+
+/// The leg's control cycle exists once (`osl_cycle::ControlCycle::step`): the same recorded
+/// frames through the process (`osl-hwio --backend replay`, osl-infer over iceoryx2) and
+/// through the in-process loop (`osl_loop::ClosedLoop` on the same replay backend, the policy
+/// called directly) give bit-identical applied torques and the same verdicts, cycle by cycle.
+#[test]
+fn the_process_and_the_in_process_loop_decide_alike_on_the_same_frames() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let (file, _) = recording();
+    let dir = tempfile::tempdir().expect("tempdir");
+    let (j, rep) = replay(file, true, dir.path());
+    assert_eq!(j["ok"], true, "{j}");
+    let process: Vec<(u64, u8, [u32; 2])> = rep
+        .traces
+        .iter()
+        .map(|t| (t.msg.seq, t.msg.verdict, t.msg.tau_nm.map(f32::to_bits)))
+        .collect();
+
+    let cfg_path = osl_system_tests::repo_root().join("rt-config/sim.toml");
+    let cfg = osl_config::RtConfig::load(&cfg_path).expect("config");
+    let backend = osl_backends::ReplayBackend::load(file, true, true).expect("recording");
+    let policy = osl_policy::make_policy(&cfg, &cfg_path, cfg.system.policy).expect("policy");
+    let mut lp = osl_loop::ClosedLoop::new(&cfg, backend, policy, None);
+    let mut in_process = Vec::new();
+    while !osl_cycle::Backend::finished(lp.backend()) {
+        let d = lp.decide();
+        let t = d.trace(lp.frame(), 0, 0, false);
+        in_process.push((t.seq, t.verdict, t.tau_nm.map(f32::to_bits)));
+    }
+
+    assert!(process.len() > 150, "{} cycles replayed", process.len());
+    assert_eq!(in_process.len(), process.len(), "one decision per frame");
+    let distinct: std::collections::BTreeSet<_> = process.iter().map(|p| p.2).collect();
+    assert!(
+        distinct.len() > 100,
+        "the torques change: {} distinct",
+        distinct.len()
+    );
+    for (p, l) in process.iter().zip(&in_process) {
+        assert_eq!(
+            p, l,
+            "(seq, verdict, torque bits): process vs in-process loop"
+        );
+    }
 }

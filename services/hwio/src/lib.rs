@@ -1,80 +1,38 @@
-//! The hwio cycle: the trusted core between the sensors/actuators and everything else.
+//! The hwio process: the transport around the leg's control cycle. Each period it wakes on the
+//! absolute clock and runs `osl_cycle::ControlCycle::step` with [`BusIo`] as its exchange
+//! (publish the frame, wait for the command of the live or standby channel, read the
+//! supervisor's state), then accounts, publishes the cycle trace and the status. The decision
+//! itself is osl-cycle's, the same function the in-process loop runs (docs/architecture.md §2).
 
 use std::path::Path;
 
 use anyhow::{Context, bail};
 use osl_config::RtConfig;
-use osl_control::gate::{Checks, Gate, JointLimits, SafeLaw, Verdict};
-use osl_control::plausibility::{FrozenDetector, SensorCheck, SensorLimits};
+use osl_control::gate::Verdict;
+use osl_cycle::{Answer, ControlCycle, CycleIo, Decision};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, JointCommand, RunState, SensorFrame, ServiceKind, SupervisorState,
-    SystemState, valid,
+    ActuatorCommand, CycleTrace, RunState, SensorFrame, ServiceKind, SupervisorState, SystemState,
 };
 use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
+pub use osl_cycle::Backend;
+
 pub mod can_backend;
+#[cfg(feature = "sim")]
 pub mod fault_hooks;
-pub mod replay_backend;
-pub mod sim_backend;
 
 /// Which sensors and actuators hwio talks to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
 pub enum BackendKind {
-    /// The in-process simulator (default).
+    /// The in-process simulator (default; needs the `sim` feature).
     Sim,
-    /// Sensor frames of an MCAP recording (`--backend replay FILE`).
+    /// Sensor frames of an MCAP recording (`--backend replay FILE`; needs the `replay` feature).
     Replay,
     /// The real leg: AK actuators on SocketCAN, encoders, load cell and IMUs on Linux I²C (`[hw]`).
     Can,
-}
-
-/// The sensor/actuator side of hwio. Implementations must not allocate in `sense` or `actuate`.
-pub trait Backend {
-    /// Fills every field of `frame` except `seq` and `t_mono_ns` with the current readings.
-    fn sense(&mut self, frame: &mut SensorFrame);
-    /// Applies the commands for the next `dt_s` seconds.
-    fn actuate(&mut self, knee: &JointCommand, ankle: &JointCommand, dt_s: f32);
-    /// Backend-specific part of the exit report.
-    fn report(&self) -> serde_json::Value;
-    /// Sets the frame's `seq` and `t_mono_ns` (hwio's cycle count and clock; a replay keeps the
-    /// recorded ones).
-    fn stamp(&mut self, frame: &mut SensorFrame, seq: u64, now_ns: u64) {
-        frame.seq = seq;
-        frame.t_mono_ns = now_ns;
-    }
-    /// Whether cycles follow the clock (a fast replay runs them back to back).
-    fn paced(&self) -> bool {
-        true
-    }
-    /// How long to wait for the command after publishing a frame, given the configured deadline.
-    fn command_wait_ns(&self, configured_ns: u64) -> u64 {
-        configured_ns
-    }
-    /// Whether to publish nothing until the supervisor arms the stack (replay: so the policy
-    /// sees the first frame first).
-    fn waits_for_arming(&self) -> bool {
-        false
-    }
-    /// Whether the backend has nothing more to deliver (end of a recording): the run ends.
-    fn finished(&self) -> bool {
-        false
-    }
-    /// Hardware fault bits (`osl_msgs::hw_fault`) for the status topic; 0 when healthy.
-    fn hw_fault(&self) -> u8 {
-        0
-    }
-    /// True while the backend holds policy commands off (after a bus fault, until the supervisor
-    /// re-arms); given the supervisor's latest state each cycle.
-    fn policy_blocked(&mut self, _supervisor: SystemState) -> bool {
-        false
-    }
-    /// True only for a simulated leg: fault hooks are refused on anything else.
-    fn is_simulated(&self) -> bool {
-        false
-    }
 }
 
 /// Counters of one hwio run (reported on exit).
@@ -168,26 +126,19 @@ pub struct HwioReport {
     pub backend: serde_json::Value,
 }
 
-/// hwio's ports, gate, clock and statistics.
-pub struct Hwio<B: Backend> {
-    _bus: Bus,
+/// The frame's way out and the command's way back: hwio's side of [`CycleIo`].
+pub struct BusIo {
     frames: Publisher<SensorFrame>,
     /// Command channels 0 and 1 (the hot standby's); both notify on channel 0's event.
     commands: [Subscriber<ActuatorCommand>; 2],
     supervisor: Subscriber<SupervisorState>,
-    trace_pub: Publisher<CycleTrace>,
-    status: StatusReporter,
-    backend: B,
-    gate: Gate,
-    frozen: FrozenDetector,
-    sensors: SensorCheck,
+    #[cfg(feature = "sim")]
     hooks: Option<fault_hooks::SensorHooks>,
-    clock: PeriodicClock,
-    period_s: f32,
-    deadline_ns: u64,
+    /// How long after publishing a frame its command may come (the backend's say on the deadline).
+    wait_ns: u64,
+    /// Fraction of the wait after which the standby's command stands in for a silent live channel.
+    failover_frac: f64,
     sup_timeout_ns: u64,
-    status_every: u64,
-    frame: SensorFrame,
     sup_state: SystemState,
     sup_seen_ns: u64,
     /// The channel whose commands count, and whether the other one may stand in.
@@ -196,162 +147,16 @@ pub struct Hwio<B: Backend> {
     /// The live channel missed the previous cycle and the standby answered it: take the
     /// standby's command as soon as it is there instead of waiting for the failover point.
     live_missed: bool,
-    playing: bool,
-    hold_ticks: u64,
-    /// Counters so far.
-    pub counters: HwioCounters,
-    latency: Histogram,
-    lateness: Histogram,
+    /// This cycle: when it started (the hooks' clock), when its frame went out, when hwio took
+    /// the command, and where the command came from.
+    t0: u64,
+    sent_ns: u64,
+    seen_ns: u64,
+    channel: usize,
+    standby_used: bool,
 }
 
-/// What one cycle did (for tests and the main loop).
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub struct CycleOutcome {
-    /// Seq of the frame published.
-    pub seq: u64,
-    /// Gate verdict.
-    pub verdict: Verdict,
-    /// The supervisor allowed policy commands.
-    pub armed: bool,
-}
-
-fn limits(l: &osl_config::JointLimitsCfg) -> JointLimits {
-    JointLimits {
-        torque_nm: l.torque_nm as f32,
-        velocity_rad_s: l.velocity_rad_s as f32,
-        angle_min_rad: l.angle_min_rad as f32,
-        angle_max_rad: l.angle_max_rad as f32,
-        kp_max: l.kp_max as f32,
-        kd_max: l.kd_max as f32,
-    }
-}
-
-/// Cycles a policy command may stay bit-identical after a stance/swing transition before it
-/// counts as frozen: longer than the impedance controller's dwell in a state after the load
-/// crosses its threshold.
-pub const FROZEN_CYCLES: u32 = 15;
-/// Cycles a policy command may stay bit-identical after a landing (a swing command held under
-/// load flexes the knee while it carries the body, so the policy must react at once), and a
-/// torque-mode command at all.
-pub const FROZEN_LANDING_CYCLES: u32 = 3;
-
-/// The frozen-command detector configured from `cfg` (load thresholds of `[phase]`).
-pub fn frozen_detector_from_config(cfg: &RtConfig) -> FrozenDetector {
-    let bw = (cfg.user.body_mass_kg * osl_sim::G) as f32;
-    FrozenDetector::new(
-        FROZEN_CYCLES,
-        FROZEN_LANDING_CYCLES,
-        cfg.phase.stance_entry_frac_bw as f32 * bw,
-        cfg.phase.swing_entry_frac_bw as f32 * bw,
-    )
-}
-
-/// The sensor plausibility limits for `cfg`: joint ranges of `[limits]` with a 0.2 rad margin;
-/// velocities and load-cell bounds wide enough for what the simulated leg really does under the
-/// impedance baseline (swing knee velocities up to 27 rad/s with 29 rad/s changes in one cycle at
-/// the end stops, inertial tension peaks of 16 body weights): these catch broken sensors, the
-/// gate's limits judge commands.
-pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
-    let bw = (cfg.user.body_mass_kg * osl_sim::G) as f32;
-    let r = |l: &osl_config::JointLimitsCfg| {
-        (l.angle_min_rad as f32 - 0.2, l.angle_max_rad as f32 + 0.2)
-    };
-    let (k, a) = (&cfg.limits.knee, &cfg.limits.ankle);
-    SensorCheck::new(SensorLimits {
-        angle_rad: [r(k), r(a)],
-        velocity_rad_s: 40.0,
-        velocity_step_rad_s: 35.0,
-        axial_load_n: (-25.0 * bw, 2.5 * bw),
-        axial_load_step_n: 0.8 * bw,
-        stuck_cycles: 5,
-    })
-}
-
-/// The gate configured from `cfg`.
-pub fn gate_from_config(cfg: &RtConfig) -> Gate {
-    let m = cfg.user.body_mass_kg as f32;
-    let s = &cfg.safe_law;
-    let safe = SafeLaw {
-        knee_flexion_damping: s.knee_flexion_damping_per_kg as f32 * m,
-        knee_extension_damping: s.knee_extension_damping_per_kg as f32 * m,
-        ankle_stiffness: s.ankle_stiffness_per_kg as f32 * m,
-        ankle_damping: s.ankle_damping_per_kg as f32 * m,
-        knee_stance_stiffness: s.knee_stance_stiffness_per_kg as f32 * m,
-        knee_swing_stiffness: s.knee_swing_stiffness_per_kg as f32 * m,
-        stance_load_n: (cfg.phase.stance_entry_frac_bw * cfg.user.body_mass_kg * osl_sim::G) as f32,
-    };
-    Gate::new(
-        limits(&cfg.limits.knee),
-        limits(&cfg.limits.ankle),
-        safe,
-        s.ramp_cycles,
-    )
-}
-
-impl<B: Backend> Hwio<B> {
-    /// Creates the ports on stack `prefix` and reports Starting. Refuses `[faults] enabled` on a
-    /// backend that is not simulated (the config loader refuses it too: two independent checks).
-    pub fn new(cfg: &RtConfig, prefix: &str, backend: B) -> anyhow::Result<Self> {
-        if cfg.faults.enabled && !backend.is_simulated() {
-            bail!(
-                "[faults] enabled = true with a hardware backend: fault hooks exist only for the \
-                 simulator"
-            );
-        }
-        let bus = Bus::open(prefix, "osl-hwio")?;
-        let frames = bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?;
-        let [a, b] = &topic::COMMANDS;
-        let commands = [
-            bus.subscriber::<ActuatorCommand>(a)?,
-            bus.subscriber::<ActuatorCommand>(b)?,
-        ];
-        let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
-        let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
-        let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
-        let backend_waits = backend.waits_for_arming();
-        let hooks = if cfg.faults.enabled {
-            tracing::warn!("fault-injection hooks enabled (simulator)");
-            Some(fault_hooks::SensorHooks::open(&bus)?)
-        } else {
-            None
-        };
-        Ok(Hwio {
-            _bus: bus,
-            frames,
-            commands,
-            supervisor,
-            trace_pub,
-            status,
-            backend,
-            gate: gate_from_config(cfg),
-            frozen: frozen_detector_from_config(cfg),
-            sensors: sensor_check_from_config(cfg),
-            hooks,
-            clock: PeriodicClock::new(cfg.period_ns()),
-            period_s: cfg.period_ns() as f32 * 1e-9,
-            deadline_ns: cfg.command_deadline_ns(),
-            sup_timeout_ns: (cfg.system.supervisor_state_timeout_ms * 1e6) as u64,
-            status_every: u64::from(cfg.system.status_every_cycles),
-            frame: SensorFrame::default(),
-            sup_state: SystemState::Standby,
-            sup_seen_ns: 0,
-            live_channel: 0,
-            standby_ok: false,
-            live_missed: false,
-            playing: !backend_waits,
-            hold_ticks: 0,
-            counters: HwioCounters::default(),
-            latency: Histogram::new(),
-            lateness: Histogram::new(),
-        })
-    }
-
-    /// Publishes a Ready status (ports exist; hwio needs no peer to run: without commands it
-    /// applies the safe law).
-    pub fn announce_ready(&mut self) {
-        self.status.publish(RunState::Ready);
-    }
-
+impl BusIo {
     /// True when the latest supervisor state is ACTIVE and fresh.
     fn armed(&mut self, now: u64) -> bool {
         if let Ok((Some(s), _)) = self.supervisor.latest() {
@@ -419,6 +224,148 @@ impl<B: Backend> Hwio<B> {
             }
         }
     }
+}
+
+impl CycleIo for BusIo {
+    #[cfg(feature = "sim")]
+    fn tamper(&mut self, frame: &mut SensorFrame) -> u8 {
+        let t0 = self.t0;
+        self.hooks
+            .as_mut()
+            .map_or(0, |h| u8::from(h.apply(frame, t0)))
+    }
+
+    fn stamp_ns(&mut self) -> u64 {
+        self.sent_ns = now_ns();
+        self.sent_ns
+    }
+
+    fn exchange(&mut self, frame: &SensorFrame) -> Answer {
+        // A failed send only means nobody listens; the gate still keeps the leg safe.
+        let _ = self.frames.send(frame);
+        let deadline = self.sent_ns + self.wait_ns;
+        // A healthy live channel answers in well under a millisecond; at the failover point the
+        // standby's command, already there, is still applied before the deadline.
+        let failover_at = self.sent_ns + (self.wait_ns as f64 * self.failover_frac) as u64;
+        let answer = self.await_command(frame.seq, failover_at, deadline);
+        (self.channel, self.standby_used) = answer.map_or((0, false), |(_, ch, s)| (ch, s));
+        self.seen_ns = now_ns();
+        // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
+        // a command seen late (even because hwio itself was preempted) acts on a stale frame.
+        let on_time = self.seen_ns <= deadline;
+        let armed = self.armed(self.seen_ns);
+        Answer {
+            cmd: answer.map(|(c, _, _)| c),
+            on_time,
+            armed,
+            supervisor: self.sup_state,
+        }
+    }
+}
+
+/// hwio's ports, control cycle, clock and statistics.
+pub struct Hwio<B: Backend> {
+    _bus: Bus,
+    io: BusIo,
+    trace_pub: Publisher<CycleTrace>,
+    status: StatusReporter,
+    backend: B,
+    cycle: ControlCycle,
+    clock: PeriodicClock,
+    status_every: u64,
+    frame: SensorFrame,
+    playing: bool,
+    hold_ticks: u64,
+    /// Counters so far.
+    pub counters: HwioCounters,
+    latency: Histogram,
+    lateness: Histogram,
+}
+
+/// What one cycle did (for tests and the main loop).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct CycleOutcome {
+    /// Seq of the frame published.
+    pub seq: u64,
+    /// Gate verdict.
+    pub verdict: Verdict,
+    /// The supervisor allowed policy commands.
+    pub armed: bool,
+}
+
+impl<B: Backend> Hwio<B> {
+    /// Creates the ports on stack `prefix` and reports Starting. Refuses `[faults] enabled` on a
+    /// backend that is not simulated (the config loader refuses it too: two independent checks),
+    /// and in a build without the fault hooks.
+    pub fn new(cfg: &RtConfig, prefix: &str, backend: B) -> anyhow::Result<Self> {
+        if cfg.faults.enabled && !backend.is_simulated() {
+            bail!(
+                "[faults] enabled = true with a hardware backend: fault hooks exist only for the \
+                 simulator"
+            );
+        }
+        let bus = Bus::open(prefix, "osl-hwio")?;
+        let [a, b] = &topic::COMMANDS;
+        #[cfg(feature = "sim")]
+        let hooks = if cfg.faults.enabled {
+            tracing::warn!("fault-injection hooks enabled (simulator)");
+            Some(fault_hooks::SensorHooks::open(&bus)?)
+        } else {
+            None
+        };
+        #[cfg(not(feature = "sim"))]
+        if cfg.faults.enabled {
+            bail!("[faults] enabled = true: this osl-hwio is built without the fault hooks");
+        }
+        let io = BusIo {
+            frames: bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?,
+            commands: [
+                bus.subscriber::<ActuatorCommand>(a)?,
+                bus.subscriber::<ActuatorCommand>(b)?,
+            ],
+            supervisor: bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?,
+            #[cfg(feature = "sim")]
+            hooks,
+            wait_ns: backend.command_wait_ns(cfg.command_deadline_ns()),
+            failover_frac: cfg.system.standby_failover_frac,
+            sup_timeout_ns: (cfg.system.supervisor_state_timeout_ms * 1e6) as u64,
+            sup_state: SystemState::Standby,
+            sup_seen_ns: 0,
+            live_channel: 0,
+            standby_ok: false,
+            live_missed: false,
+            t0: 0,
+            sent_ns: 0,
+            seen_ns: 0,
+            channel: 0,
+            standby_used: false,
+        };
+        let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
+        let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
+        let playing = !backend.waits_for_arming();
+        Ok(Hwio {
+            _bus: bus,
+            io,
+            trace_pub,
+            status,
+            backend,
+            cycle: ControlCycle::from_config(cfg),
+            clock: PeriodicClock::new(cfg.period_ns()),
+            status_every: u64::from(cfg.system.status_every_cycles),
+            frame: SensorFrame::default(),
+            playing,
+            hold_ticks: 0,
+            counters: HwioCounters::default(),
+            latency: Histogram::new(),
+            lateness: Histogram::new(),
+        })
+    }
+
+    /// Publishes a Ready status (ports exist; hwio needs no peer to run: without commands it
+    /// applies the safe law).
+    pub fn announce_ready(&mut self) {
+        self.status.publish(RunState::Ready);
+    }
 
     /// One full control cycle. Allocation-free after the first cycles.
     pub fn cycle(&mut self) -> CycleOutcome {
@@ -429,139 +376,90 @@ impl<B: Backend> Hwio<B> {
         }
         let t0 = now_ns();
         if !self.playing {
-            if self.armed(t0) {
+            if self.io.armed(t0) {
                 self.playing = true;
             } else {
                 return self.hold();
             }
         }
-        self.backend.sense(&mut self.frame);
-        let mut frame_fault_mark = 0;
-        if let Some(h) = self.hooks.as_mut() {
-            frame_fault_mark = u8::from(h.apply(&mut self.frame, t0));
-            self.counters.faults_injected = h.injected();
-        }
-        let sensors_ok = self.sensors.judge(&self.frame).is_ok();
-        let sent_ns = now_ns();
-        self.backend
-            .stamp(&mut self.frame, self.counters.cycles_total, sent_ns);
-        let seq = self.frame.seq;
-        // A failed send only means nobody listens; the gate below still keeps the leg safe.
-        let _ = self.frames.send(&self.frame);
-        let wait_ns = self.backend.command_wait_ns(self.deadline_ns);
-        let deadline = sent_ns + wait_ns;
-        // Half the wait: a healthy live channel answers in well under a millisecond, and the
-        // standby's command, already there, is then applied before the deadline.
-        let failover_at = sent_ns + wait_ns / 2;
-        let answer = self.await_command(seq, failover_at, deadline);
-        let cmd = answer.map(|(c, _, _)| c);
-        let (cmd_channel, standby_used) = answer.map_or((0, false), |(_, ch, s)| (ch, s));
-        let accepted_ns = now_ns();
-        // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
-        // a command seen late (even because hwio itself was preempted) acts on a stale frame.
-        let on_time = accepted_ns <= deadline;
-        let sup_armed = self.armed(accepted_ns);
-        // Asked every cycle (not only when armed): the backend must see the supervisor leave ACTIVE.
-        let blocked = self.backend.policy_blocked(self.sup_state);
-        let armed = sup_armed && !blocked;
-        let frozen = self.frozen.update(&self.frame, cmd.as_ref());
-        let checks = Checks {
-            on_time,
-            armed,
-            frozen,
-            sensors_ok,
-        };
-        let out = self.gate.decide_checked(&self.frame, cmd.as_ref(), checks);
-        if !sensors_ok {
-            self.counters.sensor_faults += 1;
-        }
-        if armed {
-            self.counters.cycles_active += 1;
-            if standby_used {
-                self.counters.standby_commands += 1;
-            }
-            match out.verdict {
-                Verdict::Applied => self.latency.record(accepted_ns - sent_ns),
-                Verdict::Missing | Verdict::WrongSeq | Verdict::Late => {
-                    self.counters.deadline_misses += 1;
-                    let us = |t: u64| t.saturating_sub(sent_ns) as f64 / 1e3;
-                    self.counters.first_misses.push(MissRecord {
-                        cycle: self.counters.cycles_active,
-                        kind: match out.verdict {
-                            Verdict::Missing => "missing",
-                            Verdict::WrongSeq => "wrong_seq",
-                            _ => "late",
-                        },
-                        sent_after_us: cmd.map_or(-1.0, |c| us(c.t_mono_ns)),
-                        seen_after_us: us(accepted_ns),
-                    });
-                }
-                Verdict::NotFinite
-                | Verdict::UnknownMode
-                | Verdict::OutOfRange
-                | Verdict::Frozen => self.counters.invalid_commands += 1,
-                Verdict::NotArmed | Verdict::BadSensors => {}
-            }
-            if out.entered_safe {
-                self.counters.safe_entries += 1;
-            }
-        }
-        if out.limited != 0 {
-            self.counters.joint_limited_cycles += 1;
-        }
-        self.backend.actuate(&out.knee, &out.ankle, self.period_s);
-        let f = &self.frame;
-        let trace = CycleTrace {
-            seq,
-            frame_t_mono_ns: sent_ns,
-            t_mono_ns: now_ns(),
-            cmd_seq: cmd.map_or(u64::MAX, |c| c.seq),
-            tau_nm: [
-                out.knee
-                    .torque_at(f.knee_pos(), f.knee_vel())
-                    .unwrap_or(0.0),
-                out.ankle
-                    .torque_at(f.ankle_pos(), f.ankle_vel())
-                    .unwrap_or(0.0),
-            ],
-            axial_load_n: f.axial_load_n,
-            knee_vel_rad_s: f.knee_vel(),
-            ankle_vel_rad_s: f.ankle_vel(),
-            verdict: out.verdict.code(),
-            source: out.source as u8,
-            armed: u8::from(armed),
-            entered_safe: u8::from(out.entered_safe),
-            cmd_fault_mark: cmd.map_or(0, |c| c.fault_mark),
-            truth_stance: if f.valid & valid::SIM_TRUTH != 0 {
-                f.truth.stance
-            } else {
-                0
-            },
-            frame_fault_mark,
-            joint_limited: out.limited,
-            cmd_channel: cmd_channel as u8,
-            standby_used: u8::from(standby_used),
-        };
+        self.io.t0 = t0;
+        let d = self
+            .cycle
+            .step(&mut self.backend, &mut self.frame, &mut self.io);
+        self.account(&d);
+        let trace = d.trace(
+            &self.frame,
+            now_ns(),
+            self.io.channel as u8,
+            self.io.standby_used,
+        );
         // Telemetry: a failed send changes nothing on the leg.
         let _ = self.trace_pub.send(&trace);
-        self.counters.cycles_total += 1;
         self.status.record_cycle_ns(now_ns() - t0);
         if self.counters.cycles_total.is_multiple_of(self.status_every) {
             self.status.set_counters(
                 self.counters.cycles_total,
                 self.counters.cycles_total,
                 self.counters.deadline_misses,
-                seq,
+                d.seq,
             );
-            let injected = self.hooks.as_ref().map_or(0, |h| h.hw_fault(now_ns()));
-            self.status.set_hw_fault(self.backend.hw_fault() | injected);
+            self.status
+                .set_hw_fault(self.backend.hw_fault() | self.injected_hw_fault());
             self.status.publish(RunState::Ready);
         }
         CycleOutcome {
-            seq,
-            verdict: out.verdict,
-            armed,
+            seq: d.seq,
+            verdict: d.out.verdict,
+            armed: d.armed,
         }
+    }
+
+    /// The counters after decision `d`: the cycle's own, plus what only the transport knows
+    /// (the standby's answers, the latency, the first misses' timing).
+    fn account(&mut self, d: &Decision) {
+        let c = self.cycle.counts();
+        let n = &mut self.counters;
+        n.cycles_total = c.cycles;
+        n.cycles_active = c.active;
+        n.deadline_misses = c.deadline_misses();
+        n.invalid_commands = c.invalid();
+        n.sensor_faults = c.bad_sensors;
+        n.safe_entries = c.safe_entries;
+        n.joint_limited_cycles = c.joint_limited;
+        #[cfg(feature = "sim")]
+        if let Some(h) = &self.io.hooks {
+            n.faults_injected = h.injected();
+        }
+        if !d.armed {
+            return;
+        }
+        n.standby_commands += u64::from(self.io.standby_used);
+        let seen = self.io.seen_ns;
+        if d.out.verdict == Verdict::Applied {
+            self.latency.record(seen - d.sent_ns);
+        }
+        if d.missed() {
+            let us = |t: u64| t.saturating_sub(d.sent_ns) as f64 / 1e3;
+            n.first_misses.push(MissRecord {
+                cycle: c.active,
+                kind: match d.out.verdict {
+                    Verdict::Missing => "missing",
+                    Verdict::WrongSeq => "wrong_seq",
+                    _ => "late",
+                },
+                sent_after_us: d.cmd.map_or(-1.0, |c| us(c.t_mono_ns)),
+                seen_after_us: us(seen),
+            });
+        }
+    }
+
+    /// Hardware-fault bits a fault hook is faking (0 without hooks).
+    fn injected_hw_fault(&self) -> u8 {
+        #[cfg(feature = "sim")]
+        if let Some(h) = &self.io.hooks {
+            return h.hw_fault(now_ns());
+        }
+        0
     }
 
     /// A cycle of a backend waiting to be armed: no frame, nothing to actuate, status kept alive.
@@ -621,21 +519,39 @@ pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> any
     osl_rt::signals::install_stop_handlers();
     let (cfg, prefix) = osl_svc::load(args)?;
     match backend.kind {
-        BackendKind::Sim => run_with(
-            args,
-            &cfg,
-            &prefix,
-            sim_backend::SimBackend::from_config(&cfg),
-            cycles,
-        ),
+        BackendKind::Sim => {
+            #[cfg(feature = "sim")]
+            return run_with(
+                args,
+                &cfg,
+                &prefix,
+                osl_backends::SimBackend::from_config(&cfg)?,
+                cycles,
+            );
+            #[cfg(not(feature = "sim"))]
+            bail!(
+                "--backend sim: this osl-hwio is built without the simulated leg (cargo feature \
+                 `sim`); a hardware build drives only the real leg (--backend can)"
+            );
+        }
         BackendKind::Replay => {
             let Some(file) = &backend.replay_file else {
-                anyhow::bail!(
-                    "--backend replay needs the recording: osl-hwio --backend replay FILE"
-                );
+                bail!("--backend replay needs the recording: osl-hwio --backend replay FILE");
             };
-            let b = replay_backend::ReplayBackend::load(file, backend.fast, backend.answered_only)?;
-            run_with(args, &cfg, &prefix, b, cycles)
+            #[cfg(feature = "replay")]
+            return run_with(
+                args,
+                &cfg,
+                &prefix,
+                osl_backends::ReplayBackend::load(file, backend.fast, backend.answered_only)?,
+                cycles,
+            );
+            #[cfg(not(feature = "replay"))]
+            bail!(
+                "--backend replay {}: this osl-hwio is built without the replay backend (cargo \
+                 feature `replay`)",
+                file.display()
+            );
         }
         BackendKind::Can => {
             let b = can_backend::CanBackend::open(&cfg, &args.config)

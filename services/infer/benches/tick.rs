@@ -2,7 +2,7 @@
 //!
 //! - each model (stance 28→2, swing 29→60) stepped in streaming mode (tract-pulse, one sample
 //!   per tick) against rerunning the full 187-sample window, with the ratio;
-//! - the whole infer tick (both models and the control law, `osl_infer::tcn_policy`) as the
+//! - the whole infer tick (both models and the control law, `osl_policy::tcn`) as the
 //!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
 //!   between, as in the service;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
@@ -40,7 +40,7 @@ fn config_path() -> PathBuf {
 
 /// Frames of the demo circuit under the impedance baseline.
 fn frames(cfg: &RtConfig) -> Vec<SensorFrame> {
-    let mut sim = Simulator::new(SimConfig::demo(cfg.sim.seed));
+    let mut sim = Simulator::new(SimConfig::demo(cfg.sim.as_ref().expect("[sim]").seed));
     let mut imp = ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32);
     let mut f = SensorFrame::default();
     (0..(WARMUP + TICKS) as u64)
@@ -139,7 +139,7 @@ fn main() {
     }
 
     let mut policy =
-        osl_infer::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
     let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
     let mut i = 0usize;
     c.bench_function("tick/tcn_policy", |b| {
@@ -149,7 +149,7 @@ fn main() {
         })
     });
     let mut policy =
-        osl_infer::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
     let tick = percentiles(timed(
         |i| {
             black_box(policy.step(&frames[i], &mut cmd, &mut est));
@@ -160,7 +160,7 @@ fn main() {
     // hot loop above hides (caches and branch predictors cooled by the sleep, an idle vCPU's wake
     // through the hypervisor) shows up here; the ratio to the hot loop is the measure.
     let mut policy =
-        osl_infer::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
     let period = Duration::from_millis(10);
     let t_start = Instant::now();
     let mut paced_ns = Vec::with_capacity(PACED_TICKS);
@@ -179,7 +179,7 @@ fn main() {
     // Allocations per tick on a thread with the services' pool, as osl-infer's control thread.
     let (sys, pooled) = std::thread::scope(|s| {
         s.spawn(|| {
-            let mut policy = osl_infer::make_policy(&cfg, &config_path(), Policy::Tcn)
+            let mut policy = osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn)
                 .expect("TCN policy loads");
             let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
             reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");

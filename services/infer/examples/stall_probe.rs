@@ -50,7 +50,7 @@ fn main() -> anyhow::Result<()> {
     let path = PathBuf::from(arg("--config").unwrap_or_else(|| "rt-config/sim.toml".into()));
     let seconds: f64 = arg("--seconds").map_or(Ok(120.0), |s| s.parse())?;
     let cfg = RtConfig::load(&path)?;
-    let mut policy = osl_infer::make_policy(&cfg, &path, Policy::Tcn)?;
+    let mut policy = osl_policy::make_policy(&cfg, &path, Policy::Tcn)?;
     let mut req = cfg
         .process("osl-infer")
         .map(|p| osl_svc::rt_request(&p.rt))
@@ -63,7 +63,7 @@ fn main() -> anyhow::Result<()> {
     println!("real-time settings: {req:?} -> {granted:?}");
 
     // Frames of the demo circuit under the impedance baseline, recorded before the timed part.
-    let mut sim = Simulator::new(SimConfig::demo(cfg.sim.seed));
+    let mut sim = Simulator::new(SimConfig::demo(cfg.sim.as_ref().expect("[sim]").seed));
     let mut imp = ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32);
     let dt = cfg.period_ns() as f32 * 1e-9;
     let frames: Vec<SensorFrame> = (0..6000u64)

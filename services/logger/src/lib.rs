@@ -25,8 +25,8 @@ use osl_msgs::{
 use osl_svc::{CommonArgs, StatusReporter};
 use serde::Serialize;
 
-pub mod reader;
-pub mod record;
+/// The record types and the reader live in `osl-record`, shared with the replay and the tools.
+pub use osl_record::{reader, record};
 pub mod writer;
 
 use record::{BusMsg, Channel};

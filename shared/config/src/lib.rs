@@ -89,6 +89,9 @@ pub struct SystemCfg {
     pub ready_timeout_ms: f64,
     /// How often services publish their status, in cycles.
     pub status_every_cycles: u32,
+    /// Fraction of the command deadline after which hwio takes the hot standby's command for a
+    /// frame the live inference channel has not answered (0.1 ..= 0.9).
+    pub standby_failover_frac: f64,
 }
 
 /// `[user]`: the person wearing the leg.
@@ -177,6 +180,38 @@ pub struct SafeLawCfg {
     pub knee_swing_stiffness_per_kg: f64,
 }
 
+/// `[sensor_check]`: what hwio takes for a broken sensor (the gate's `[limits]` judge
+/// commands, these judge the frame). Load bounds are in body weights of `[user]`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct SensorCheckCfg {
+    /// Margin beyond each joint's `[limits]` angle range before an angle reading is implausible, rad.
+    pub angle_margin_rad: f64,
+    /// Largest plausible joint velocity magnitude, rad/s.
+    pub velocity_rad_s: f64,
+    /// Largest plausible change of a joint velocity from one frame to the next, rad/s.
+    pub velocity_step_rad_s: f64,
+    /// Smallest plausible axial load (tension is negative), body weights.
+    pub axial_load_min_bw: f64,
+    /// Largest plausible axial load, body weights.
+    pub axial_load_max_bw: f64,
+    /// Largest plausible rise of the axial load into compression in one frame, body weights.
+    pub axial_load_step_bw: f64,
+    /// Frames with bit-identical channels after which a device counts as stuck.
+    pub stuck_cycles: u32,
+}
+
+/// `[frozen]`: the frozen-command detector (`osl_control::plausibility::FrozenDetector`).
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct FrozenCfg {
+    /// Cycles a command may stay bit-identical around a stance/swing transition.
+    pub cycles: u32,
+    /// Cycles a command may stay bit-identical after a landing, and a torque-mode or
+    /// moving-target command at all.
+    pub landing_cycles: u32,
+}
+
 /// `[sim]`: the simulator behind `osl-hwio --backend sim`.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -196,6 +231,7 @@ pub struct SimCfg {
     pub condition: Option<String>,
 }
 
+#[cfg(feature = "sim")]
 impl SimCfg {
     /// The protocol participant and condition, when both are set and valid (checked by
     /// [`RtConfig::validate`]).
@@ -433,8 +469,13 @@ pub struct RtConfig {
     pub limits: LimitsCfg,
     /// `[safe_law]`.
     pub safe_law: SafeLawCfg,
-    /// `[sim]`.
-    pub sim: SimCfg,
+    /// `[sim]`: needed only when hwio runs the simulated backend.
+    #[serde(default)]
+    pub sim: Option<SimCfg>,
+    /// `[sensor_check]`: hwio's plausibility limits on the sensor frame.
+    pub sensor_check: SensorCheckCfg,
+    /// `[frozen]`: when a command that stopped changing is refused.
+    pub frozen: FrozenCfg,
     /// `[impedance]`: the impedance controller's parameters.
     pub impedance: ImpedanceParams,
     /// `[tcn_law]`: the TCN controller's stance damping and swing gains.
@@ -454,6 +495,96 @@ pub struct RtConfig {
     /// `[hw]`: the real leg's devices (only for `osl-hwio --backend can`).
     #[serde(default)]
     pub hw: Option<hw::HwCfg>,
+}
+
+/// How deep `extends` may chain (a loop is refused long before).
+const MAX_EXTENDS: usize = 8;
+
+/// The tables of `file` and of every base it extends, base first, each without `extends`.
+fn layers(
+    text: &str,
+    file: &Path,
+    depth: usize,
+) -> Result<Vec<(PathBuf, toml::Table)>, ConfigError> {
+    let parse_err = |msg: String, key: &str| ConfigError::Parse {
+        file: file.to_path_buf(),
+        key: key.into(),
+        msg,
+    };
+    let mut table: toml::Table = text
+        .parse()
+        .map_err(|e: toml::de::Error| parse_err(e.to_string().trim().replace('\n', " "), "."))?;
+    let Some(base) = table.remove("extends") else {
+        return Ok(vec![(file.to_path_buf(), table)]);
+    };
+    let Some(base) = base.as_str() else {
+        return Err(parse_err(
+            "expected a file name (a string), e.g. extends = \"sim.toml\"".into(),
+            "extends",
+        ));
+    };
+    if depth >= MAX_EXTENDS {
+        return Err(ConfigError::Range {
+            file: file.to_path_buf(),
+            key: "extends".into(),
+            value: format!("{base:?}"),
+            allowed: format!("at most {MAX_EXTENDS} files in a chain of extends (is it a loop?)"),
+        });
+    }
+    let base_path = ModelsCfg::resolve(file, Path::new(base));
+    let base_text = std::fs::read_to_string(&base_path).map_err(|source| ConfigError::Read {
+        file: base_path.clone(),
+        source,
+    })?;
+    let mut all = layers(&base_text, &base_path, depth + 1)?;
+    all.push((file.to_path_buf(), table));
+    Ok(all)
+}
+
+/// Merges `over` into `base`: tables key by key, anything else replaced whole.
+fn merge(base: &mut toml::Table, over: toml::Table) {
+    for (k, v) in over {
+        match (base.get_mut(&k), v) {
+            (Some(toml::Value::Table(b)), toml::Value::Table(o)) => merge(b, o),
+            (_, v) => {
+                base.insert(k, v);
+            }
+        }
+    }
+}
+
+/// The file of `layers` (the last first) that sets `key` (a dotted path as the errors spell
+/// it, `process[2].name` included): the deepest table on the path that a layer has decides.
+fn origin(layers: &[(PathBuf, toml::Table)], key: &str) -> Option<PathBuf> {
+    let parts: Vec<&str> = key
+        .split('.')
+        .map(|p| p.split('[').next().unwrap_or(p))
+        .filter(|p| !p.is_empty())
+        .collect();
+    let depth_in = |t: &toml::Table| {
+        let mut t = t;
+        let mut d = 0;
+        for p in &parts {
+            match t.get(*p) {
+                Some(toml::Value::Table(next)) => {
+                    t = next;
+                    d += 1;
+                }
+                Some(_) => return d + 1,
+                None => return d,
+            }
+        }
+        d
+    };
+    let best = layers.iter().map(|(_, t)| depth_in(t)).max()?;
+    if best == 0 {
+        return None;
+    }
+    layers
+        .iter()
+        .rev()
+        .find(|(_, t)| depth_in(t) == best)
+        .map(|(f, _)| f.clone())
 }
 
 struct Checker<'a> {
@@ -485,7 +616,7 @@ impl Checker<'_> {
 }
 
 impl RtConfig {
-    /// Reads and validates `path`.
+    /// Reads and validates `path`, with the base files it `extends`.
     pub fn load(path: &Path) -> Result<RtConfig, ConfigError> {
         let text = std::fs::read_to_string(path).map_err(|source| ConfigError::Read {
             file: path.to_path_buf(),
@@ -494,22 +625,43 @@ impl RtConfig {
         Self::parse(&text, path)
     }
 
-    /// Parses and validates `text`; `file` is only used in error messages.
+    /// Parses and validates `text` as the contents of `file` (a relative `extends` is resolved
+    /// against `file`'s directory; `file` names the errors).
+    ///
+    /// A file may start with `extends = "base.toml"`: the base is loaded first (it may extend
+    /// another), then this file's tables are merged over it key by key; a value that is not a
+    /// table (a number, a string, an array such as `[[process]]`) replaces the base's whole.
+    /// Errors name the file that set the offending key.
     pub fn parse(text: &str, file: &Path) -> Result<RtConfig, ConfigError> {
-        let de = toml::Deserializer::parse(text).map_err(|e| ConfigError::Parse {
-            file: file.to_path_buf(),
-            key: ".".into(),
-            msg: e.to_string().trim().replace('\n', " "),
-        })?;
-        let cfg: RtConfig = serde_path_to_error::deserialize(de).map_err(|e| {
-            let key = e.path().to_string();
-            ConfigError::Parse {
-                file: file.to_path_buf(),
+        let layers = layers(text, file, 0)?;
+        let mut merged = toml::Table::new();
+        for (_, t) in &layers {
+            merge(&mut merged, t.clone());
+        }
+        let origin = |key: &str| origin(&layers, key).unwrap_or_else(|| file.to_path_buf());
+        let cfg: RtConfig =
+            serde_path_to_error::deserialize(toml::Value::Table(merged)).map_err(|e| {
+                let key = e.path().to_string();
+                ConfigError::Parse {
+                    file: origin(&key),
+                    key,
+                    msg: e.into_inner().message().trim().to_string(),
+                }
+            })?;
+        cfg.validate(file).map_err(|e| match e {
+            ConfigError::Range {
                 key,
-                msg: e.into_inner().message().trim().to_string(),
-            }
+                value,
+                allowed,
+                ..
+            } => ConfigError::Range {
+                file: origin(&key),
+                key,
+                value,
+                allowed,
+            },
+            other => other,
         })?;
-        cfg.validate(file)?;
         Ok(cfg)
     }
 
@@ -561,6 +713,12 @@ impl RtConfig {
             f64::from(s.status_every_cycles),
             1.0,
             1000.0,
+        )?;
+        c.range(
+            "system.standby_failover_frac",
+            s.standby_failover_frac,
+            0.1,
+            0.9,
         )?;
         c.range(
             "models.compute_deadline_ms",
@@ -656,6 +814,7 @@ impl RtConfig {
             allowed: e.allowed.clone(),
         })?;
         self.tcn_law.validate().map_err(to_range)?;
+        self.validate_checks(&c)?;
         if let Some(h) = &self.hw {
             h.validate(&c)?;
         }
@@ -853,8 +1012,86 @@ impl RtConfig {
         c.range("supervisor.stop_grace_ms", s.stop_grace_ms, 10.0, 60_000.0)
     }
 
+    fn validate_checks(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let s = &self.sensor_check;
+        c.range(
+            "sensor_check.angle_margin_rad",
+            s.angle_margin_rad,
+            0.0,
+            1.0,
+        )?;
+        c.range("sensor_check.velocity_rad_s", s.velocity_rad_s, 1.0, 200.0)?;
+        c.range(
+            "sensor_check.velocity_step_rad_s",
+            s.velocity_step_rad_s,
+            1.0,
+            200.0,
+        )?;
+        c.range(
+            "sensor_check.axial_load_min_bw",
+            s.axial_load_min_bw,
+            -100.0,
+            0.0,
+        )?;
+        c.range(
+            "sensor_check.axial_load_max_bw",
+            s.axial_load_max_bw,
+            0.5,
+            100.0,
+        )?;
+        c.range(
+            "sensor_check.axial_load_step_bw",
+            s.axial_load_step_bw,
+            0.05,
+            50.0,
+        )?;
+        c.range(
+            "sensor_check.stuck_cycles",
+            f64::from(s.stuck_cycles),
+            2.0,
+            1000.0,
+        )?;
+        let f = &self.frozen;
+        c.range("frozen.cycles", f64::from(f.cycles), 2.0, 500.0)?;
+        c.range(
+            "frozen.landing_cycles",
+            f64::from(f.landing_cycles),
+            1.0,
+            f64::from(f.cycles),
+        )
+        .map_err(|_| {
+            c.fail(
+                "frozen.landing_cycles",
+                f.landing_cycles,
+                format!("1 ..= {} (frozen.cycles)", f.cycles),
+            )
+        })
+    }
+
     fn validate_protocol(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        let sim = &self.sim;
+        let Some(sim) = &self.sim else {
+            if self.hardware_backend().is_none() {
+                return Err(c.fail(
+                    "sim",
+                    "(missing)",
+                    "a [sim] table when hwio runs the simulated backend (--backend sim, the \
+                     default)",
+                ));
+            }
+            return Ok(());
+        };
+        #[cfg(feature = "sim")]
+        return self.validate_participant(sim, c);
+        // Without the simulator linked, [sim] is data this build never uses.
+        #[cfg(not(feature = "sim"))]
+        {
+            let _ = sim;
+            Ok(())
+        }
+    }
+
+    #[cfg(feature = "sim")]
+    fn validate_participant(&self, sim: &SimCfg, c: &Checker<'_>) -> Result<(), ConfigError> {
         let cohort = osl_sim::protocol::cohort();
         let names: Vec<&str> = cohort.iter().map(|p| p.name).collect();
         let conditions: Vec<String> = osl_sim::protocol::conditions()
@@ -1100,6 +1337,7 @@ kp = 1.0",
         );
     }
 
+    #[cfg(feature = "sim")]
     #[test]
     fn protocol_participant_and_condition_are_checked_together() {
         let with = |extra: &str, mass: &str, height: &str| {
@@ -1119,7 +1357,11 @@ kp = 1.0",
             "1.65",
         );
         let cfg = RtConfig::parse(&ok, Path::new("sim.toml")).expect("valid");
-        let (p, c) = cfg.sim.protocol().expect("protocol set");
+        let (p, c) = cfg
+            .sim
+            .as_ref()
+            .and_then(SimCfg::protocol)
+            .expect("protocol set");
         assert_eq!(
             (p.name, c),
             ("TF01", osl_sim::protocol::Condition::Level(0.6))
@@ -1171,7 +1413,7 @@ kp = 1.0",
             "{msg}"
         );
         let plain = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
-        assert!(plain.sim.protocol().is_none());
+        assert!(plain.sim.as_ref().and_then(SimCfg::protocol).is_none());
     }
 
     #[test]

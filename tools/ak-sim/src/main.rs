@@ -38,7 +38,8 @@ fn main() -> anyhow::Result<()> {
     let hw = cfg.hw.as_ref().context("the config has no [hw] section")?;
     let iface = cli.interface.as_deref().unwrap_or(&hw.can.interface);
     let bus = SocketCanBus::open(iface)?;
-    let mut node = osl_ak_sim::LegNode::new(hw, bus, cfg.sim.seed);
+    let seed = cfg.sim.as_ref().map_or(0, |s| s.seed);
+    let mut node = osl_ak_sim::LegNode::new(hw, bus, seed);
     node.motors[0].fault_code = cli.knee_fault;
     for m in &mut node.motors {
         m.timeout_damping = cli.timeout_damping;

@@ -11,8 +11,8 @@
 
 use std::path::Path;
 
+use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
-use osl_hwio::sim_backend::SimBackend;
 use osl_msgs::{Mode, N_CHANNELS, ch};
 use osl_sim::SubjectParams;
 use osl_sim::protocol::{Condition, Participant};
@@ -191,7 +191,7 @@ pub fn walk(
     keep_frames: bool,
 ) -> anyhow::Result<Trial> {
     let c = config_for(cfg, &walker.subject);
-    let backend = SimBackend::for_subject(cfg, walker.subject, condition.circuit());
+    let backend = SimBackend::for_subject(cfg, walker.subject, condition.circuit())?;
     let opts = RunOptions {
         policy,
         shadow: None,

@@ -22,8 +22,9 @@ fn a_configured_protocol_condition_walks_the_in_process_trial() {
         protocol::walk(&cfg, &path, &walker, cond, Policy::Impedance, false).expect("walks");
     // What hwio's sim backend builds from `[sim] participant/condition`.
     let mut c = protocol::config_for(&cfg, &tf01.subject);
-    c.sim.participant = Some("TF01".into());
-    c.sim.condition = Some(cond.name());
+    let sim = c.sim.as_mut().expect("[sim]");
+    sim.participant = Some("TF01".into());
+    sim.condition = Some(cond.name());
     c.validate(&path).expect("a valid protocol config");
     let run = offline::run(
         &c,

@@ -1,23 +1,23 @@
-//! The closed loop in one process, faster than real time, built from the services' own parts:
-//! hwio's simulated backend, sensor check, frozen-command detector and command gate, and
-//! osl-infer's policy. What is left out is only the transport (iceoryx2) and the clock: every
-//! frame gets its command on time and the supervisor is taken as ACTIVE unless the caller says
-//! otherwise ([`ClosedLoop::set_armed`], [`SafeEpisodes`]), so a run here shows what the policy
-//! does, and the real-time multi-process run (`osl-supervisor`) shows what the deployment adds.
+//! The closed loop in one process, faster than real time: the leg's own control cycle
+//! (`osl_cycle::ControlCycle::step`, the function osl-hwio runs) on the simulated leg, with the
+//! policy (`osl-policy`) called in-process as its exchange. What is left out is only the
+//! transport (iceoryx2) and the clock: every frame gets its command on time and the supervisor
+//! is taken as ACTIVE unless the caller says otherwise ([`ClosedLoop::set_armed`],
+//! [`SafeEpisodes`]), so a run here shows what the policy does, and the real-time multi-process
+//! run (`osl-supervisor`) shows what the deployment adds.
 
 use std::ops::RangeInclusive;
 use std::path::Path;
 use std::time::Instant;
 
+use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
-use osl_control::gate::{Checks, Gate, Verdict};
-use osl_control::plausibility::{FrozenDetector, SensorCheck};
-use osl_hwio::Backend;
-use osl_hwio::sim_backend::SimBackend;
-use osl_infer::ControlPolicy;
-use osl_msgs::{ActuatorCommand, CycleTrace, Estimate, Mode, SensorFrame, verdict};
+use osl_control::gate::Verdict;
+use osl_cycle::rearm::Rearm;
+use osl_cycle::{Answer, Backend, ControlCycle, CycleCounts, CycleIo, Decision};
+use osl_msgs::{ActuatorCommand, Estimate, Mode, SensorFrame, SystemState, verdict};
+use osl_policy::ControlPolicy;
 use osl_sim::{SimStats, Simulator};
-use osl_supervisor::monitor::Rearm;
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
@@ -71,7 +71,7 @@ impl ShadowTick {
     };
 }
 
-/// What the gate did over a run.
+/// What the gate did over a run (armed cycles; see [`CycleCounts`]).
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
 pub struct GateCounts {
     /// Control cycles.
@@ -97,6 +97,24 @@ pub struct GateCounts {
     pub safe_entries: u64,
     /// Cycles on which the joint-state guard replaced a command.
     pub joint_limited: u64,
+}
+
+impl From<&CycleCounts> for GateCounts {
+    fn from(c: &CycleCounts) -> Self {
+        GateCounts {
+            cycles: c.cycles,
+            applied: c.applied,
+            withheld: c.missing,
+            invalid: c.invalid(),
+            not_finite: c.not_finite,
+            unknown_mode: c.unknown_mode,
+            out_of_range: c.out_of_range,
+            frozen: c.frozen,
+            bad_sensors: c.bad_sensors,
+            safe_entries: c.safe_entries,
+            joint_limited: c.joint_limited,
+        }
+    }
 }
 
 /// A finished in-process run.
@@ -137,7 +155,7 @@ pub fn run(
     run_on(
         cfg,
         config_file,
-        SimBackend::from_config(cfg),
+        SimBackend::from_config(cfg)?,
         opts,
         progress,
     )
@@ -165,51 +183,83 @@ pub struct RunOptions {
     pub keep_frames: bool,
 }
 
-/// The loop one cycle at a time: the simulated leg, hwio's sensor check, frozen-command detector
-/// and gate, the running policy and an optional shadow policy.
-pub struct ClosedLoop {
-    backend: SimBackend,
-    gate: Gate,
-    sensors: SensorCheck,
-    frozen: FrozenDetector,
+/// The policy side of the in-process cycle: the running policy answers every frame at once
+/// (the shadow, if any, is stepped on the same frame and its command discarded).
+struct InProcessIo {
     policy: Box<dyn ControlPolicy>,
     shadow: Option<Box<dyn ControlPolicy>>,
-    frame: SensorFrame,
     cmd: ActuatorCommand,
     est: Estimate,
     shadow_cmd: ActuatorCommand,
     shadow_est: Estimate,
-    seq: u64,
     period_ns: u64,
-    counts: GateCounts,
+    /// Cycles so far: the frame's time stamp is this many periods.
+    cycles: u64,
     armed: bool,
 }
 
-impl ClosedLoop {
-    /// The loop on `backend` with the gate and checks of `cfg` (whose `[user]` must be the
+impl CycleIo for InProcessIo {
+    fn stamp_ns(&mut self) -> u64 {
+        self.cycles * self.period_ns
+    }
+
+    fn exchange(&mut self, frame: &SensorFrame) -> Answer {
+        self.cycles += 1;
+        self.est.stance_tau_nm_per_kg = [f32::NAN; 2];
+        let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
+        if let Some(s) = self.shadow.as_mut() {
+            s.step(frame, &mut self.shadow_cmd, &mut self.shadow_est);
+        }
+        self.cmd.seq = frame.seq;
+        Answer {
+            cmd: usable.then_some(self.cmd),
+            on_time: true,
+            armed: self.armed,
+            supervisor: if self.armed {
+                SystemState::Active
+            } else {
+                SystemState::Safe
+            },
+        }
+    }
+}
+
+/// The loop one cycle at a time: the leg's control cycle on a backend (the simulated leg unless
+/// said otherwise: any [`Backend`], a recording's frames included), the running policy and an
+/// optional shadow policy.
+pub struct ClosedLoop<B: Backend = SimBackend> {
+    backend: B,
+    cycle: ControlCycle,
+    io: InProcessIo,
+    frame: SensorFrame,
+    last: Option<Decision>,
+}
+
+impl<B: Backend> ClosedLoop<B> {
+    /// The loop on `backend` with the control cycle of `cfg` (whose `[user]` must be the
     /// simulated person's), driven by `policy`, with `shadow` stepped on the same frames.
     pub fn new(
         cfg: &RtConfig,
-        backend: SimBackend,
+        backend: B,
         policy: Box<dyn ControlPolicy>,
         shadow: Option<Box<dyn ControlPolicy>>,
     ) -> Self {
         ClosedLoop {
             backend,
-            gate: osl_hwio::gate_from_config(cfg),
-            sensors: osl_hwio::sensor_check_from_config(cfg),
-            frozen: osl_hwio::frozen_detector_from_config(cfg),
-            policy,
-            shadow,
+            cycle: ControlCycle::from_config(cfg),
+            io: InProcessIo {
+                policy,
+                shadow,
+                cmd: ActuatorCommand::default(),
+                est: Estimate::default(),
+                shadow_cmd: ActuatorCommand::default(),
+                shadow_est: Estimate::default(),
+                period_ns: cfg.period_ns(),
+                cycles: 0,
+                armed: true,
+            },
             frame: SensorFrame::default(),
-            cmd: ActuatorCommand::default(),
-            est: Estimate::default(),
-            shadow_cmd: ActuatorCommand::default(),
-            shadow_est: Estimate::default(),
-            seq: 0,
-            period_ns: cfg.period_ns(),
-            counts: GateCounts::default(),
-            armed: true,
+            last: None,
         }
     }
 
@@ -217,59 +267,63 @@ impl ClosedLoop {
     /// supervisor state means to hwio (false: STANDBY, SAFE or FAULT, so the safe law runs while
     /// the policy keeps stepping on every frame, as osl-infer does). Armed from the start.
     pub fn set_armed(&mut self, armed: bool) {
-        self.armed = armed;
+        self.io.armed = armed;
     }
 
     /// Replaces the running policy by `policy` from the next cycle on (an inference process
     /// restarted after a crash: its models start without history).
     pub fn replace_policy(&mut self, policy: Box<dyn ControlPolicy>) {
-        self.policy = policy;
+        self.io.policy = policy;
     }
 
-    /// Runs one control cycle: sense, both policies, gate, actuate for one period.
+    /// Runs one control cycle (sense, both policies, gate, actuate for one period) and returns
+    /// its decision.
+    pub fn decide(&mut self) -> Decision {
+        let d = self
+            .cycle
+            .step(&mut self.backend, &mut self.frame, &mut self.io);
+        self.last = Some(d);
+        d
+    }
+
+    /// The decision of the last cycle (None before the first).
+    pub fn decision(&self) -> Option<&Decision> {
+        self.last.as_ref()
+    }
+
+    /// The sensor frame the last cycle answered.
+    pub fn frame(&self) -> &SensorFrame {
+        &self.frame
+    }
+
+    /// The backend as the next cycle will find it (clone a simulated one to fork the world for
+    /// a counterfactual rollout).
+    pub fn backend(&self) -> &B {
+        &self.backend
+    }
+
+    /// Sequence number of the next cycle (its frame's `seq`; its time stamp is `seq` periods).
+    pub fn next_seq(&self) -> u64 {
+        self.cycle.counts().cycles
+    }
+
+    /// What the gate did so far.
+    pub fn counts(&self) -> GateCounts {
+        self.cycle.counts().into()
+    }
+}
+
+impl ClosedLoop<SimBackend> {
+    /// Runs one control cycle on the simulated leg: [`decide`](Self::decide), then what the
+    /// evaluation reads of the simulator.
     pub fn step(&mut self) -> Tick {
-        let period_s = self.period_ns as f32 * 1e-9;
-        let seq = self.seq;
-        self.seq += 1;
-        let frame = &mut self.frame;
-        self.backend.sense(frame);
-        self.backend.stamp(frame, seq, seq * self.period_ns);
-        let sensors_ok = self.sensors.judge(frame).is_ok();
-        self.est.stance_tau_nm_per_kg = [f32::NAN; 2];
-        let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
-        if let Some(s) = self.shadow.as_mut() {
-            s.step(frame, &mut self.shadow_cmd, &mut self.shadow_est);
-        }
-        self.cmd.seq = seq;
-        let c = usable.then_some(&self.cmd);
-        let checks = Checks {
-            on_time: true,
-            armed: self.armed,
-            frozen: self.frozen.update(frame, c),
-            sensors_ok,
-        };
-        let out = self.gate.decide_checked(frame, c, checks);
-        self.backend.actuate(&out.knee, &out.ankle, period_s);
-        let g = &mut self.counts;
-        g.cycles += 1;
-        match out.verdict {
-            Verdict::Applied => g.applied += 1,
-            Verdict::Missing => g.withheld += 1,
-            Verdict::BadSensors => g.bad_sensors += 1,
-            Verdict::NotFinite => g.not_finite += 1,
-            Verdict::UnknownMode => g.unknown_mode += 1,
-            Verdict::OutOfRange => g.out_of_range += 1,
-            Verdict::Frozen => g.frozen += 1,
-            Verdict::WrongSeq | Verdict::Late | Verdict::NotArmed => {}
-        }
-        g.safe_entries += u64::from(out.entered_safe);
-        g.joint_limited += u64::from(out.limited != 0);
-        g.invalid = g.not_finite + g.unknown_mode + g.out_of_range + g.frozen;
+        let out = self.decide().out;
         let sim = self.backend.simulator();
         let js = sim.joint_state();
-        let shadow = match self.shadow {
+        let io = &self.io;
+        let shadow = match io.shadow {
             Some(_) => {
-                let h = &self.shadow_est.swing_horizon_rad;
+                let h = &io.shadow_est.swing_horizon_rad;
                 let lim = sim.config().torque_limit_nm;
                 let at = |c: &osl_msgs::JointCommand, q: f32, qd: f32, lim: f32| {
                     c.torque_at(q, qd)
@@ -277,12 +331,12 @@ impl ClosedLoop {
                         .map_or(0.0, |t| t.clamp(-lim.abs(), lim.abs()))
                 };
                 ShadowTick {
-                    stance_tau_nm_per_kg: self.shadow_est.stance_tau_nm_per_kg,
+                    stance_tau_nm_per_kg: io.shadow_est.stance_tau_nm_per_kg,
                     swing_10ms_rad: h[0],
                     swing_100ms_rad: h[9],
                     tau_at_state_nm: [
-                        at(&self.shadow_cmd.knee, js[0], js[1], lim[0]),
-                        at(&self.shadow_cmd.ankle, js[2], js[3], lim[1]),
+                        at(&io.shadow_cmd.knee, js[0], js[1], lim[0]),
+                        at(&io.shadow_cmd.ankle, js[2], js[3], lim[1]),
                     ],
                 }
             }
@@ -296,35 +350,14 @@ impl ClosedLoop {
             tau_nm: sim.applied_torque_nm(),
             verdict: out.verdict,
             shadow,
-            predicted_tau_nm_per_kg: self.est.stance_tau_nm_per_kg,
+            predicted_tau_nm_per_kg: io.est.stance_tau_nm_per_kg,
             falls: sim.stats().falls,
         }
-    }
-
-    /// The sensor frame the last [`step`](Self::step) answered.
-    pub fn frame(&self) -> &SensorFrame {
-        &self.frame
     }
 
     /// The simulator (truth, statistics).
     pub fn simulator(&self) -> &Simulator {
         self.backend.simulator()
-    }
-
-    /// The simulated leg as the next [`step`](Self::step) will find it (clone it to fork the
-    /// world for a counterfactual rollout).
-    pub fn backend(&self) -> &SimBackend {
-        &self.backend
-    }
-
-    /// Sequence number of the next cycle (its frame's `seq`; its time stamp is `seq` periods).
-    pub fn next_seq(&self) -> u64 {
-        self.seq
-    }
-
-    /// What the gate did so far.
-    pub fn counts(&self) -> GateCounts {
-        self.counts
     }
 }
 
@@ -343,9 +376,9 @@ pub fn run_on(
         seconds,
         keep_frames,
     } = opts;
-    let pol = osl_infer::make_policy(cfg, config_file, policy)?;
+    let pol = osl_policy::make_policy(cfg, config_file, policy)?;
     let shadow = shadow
-        .map(|p| osl_infer::make_policy(cfg, config_file, p))
+        .map(|p| osl_policy::make_policy(cfg, config_file, p))
         .transpose()?;
     let mut lp = ClosedLoop::new(cfg, backend, pol, shadow);
     let period_s = cfg.period_ns() as f64 * 1e-9;
@@ -449,19 +482,14 @@ impl SafeEpisodes {
         lp.set_armed(!self.safe);
         let tick = lp.step();
         self.safe_cycles += u64::from(self.safe);
-        let f = lp.frame();
-        self.rearm.feed(&CycleTrace {
-            t_mono_ns: seq * self.period_ns,
-            verdict: if seq < self.misses_end {
-                verdict::MISSING
-            } else {
-                tick.verdict.code()
-            },
-            knee_vel_rad_s: f.knee_vel(),
-            ankle_vel_rad_s: f.ankle_vel(),
-            axial_load_n: f.axial_load_n,
-            ..Default::default()
-        });
+        // The trace hwio would publish, with the commands the burst withholds reported missing.
+        if let Some(d) = lp.decision() {
+            let mut trace = d.trace(lp.frame(), seq * self.period_ns, 0, false);
+            if seq < self.misses_end {
+                trace.verdict = verdict::MISSING;
+            }
+            self.rearm.feed(&trace);
+        }
         if self.safe && seq >= self.misses_end && self.rearm.ready(true) {
             self.safe = false;
             self.rearms += 1;

@@ -6,8 +6,8 @@
 
 use std::path::{Path, PathBuf};
 
+use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
-use osl_hwio::sim_backend::SimBackend;
 use osl_loop::{ClosedLoop, SafeEpisodes};
 use osl_msgs::Mode;
 
@@ -30,8 +30,13 @@ struct Outcome {
 /// each burst (a crashed inference process back without history).
 fn run(cfg: &RtConfig, policy: Policy, seconds: f64, seed: u64, restart: bool) -> Outcome {
     let file = config_file();
-    let make = || osl_infer::make_policy(cfg, &file, policy).expect("policy");
-    let mut lp = ClosedLoop::new(cfg, SimBackend::from_config(cfg), make(), None);
+    let make = || osl_policy::make_policy(cfg, &file, policy).expect("policy");
+    let mut lp = ClosedLoop::new(
+        cfg,
+        SimBackend::from_config(cfg).expect("[sim]"),
+        make(),
+        None,
+    );
     let mut ep = SafeEpisodes::new(cfg, seed, 300..=700, 2..=100);
     let period_ms = cfg.period_ns() as f64 * 1e-6;
     let n = (seconds * 1e3 / period_ms) as u64;

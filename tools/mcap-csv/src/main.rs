@@ -18,9 +18,9 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Parser;
-use osl_logger::reader::{Completeness, Logged, read_log};
-use osl_logger::record::{CommandRec, FaultRec, FrameRec, StatusRec, SupervisorRec, TraceRec};
 use osl_msgs::{CycleTrace, FaultCommand};
+use osl_record::reader::{Completeness, Logged, read_log};
+use osl_record::record::{CommandRec, FaultRec, FrameRec, StatusRec, SupervisorRec, TraceRec};
 use serde_json::Value;
 
 mod parquet_out;

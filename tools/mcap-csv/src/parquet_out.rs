@@ -25,7 +25,7 @@ enum Kind {
     Text,
 }
 
-/// The recorder's spelling of a non-finite float (`osl_logger::record::Num`).
+/// The recorder's spelling of a non-finite float (`osl_record::record::Num`).
 fn non_finite(s: &str) -> Option<f64> {
     match s {
         "NaN" => Some(f64::NAN),

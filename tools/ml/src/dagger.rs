@@ -24,14 +24,14 @@
 
 use std::ops::RangeInclusive;
 
+use osl_backends::SimBackend;
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
 use osl_control::tcn_law::phase::PhaseMachine;
-use osl_hwio::Backend;
-use osl_hwio::sim_backend::SimBackend;
-use osl_infer::{ControlPolicy, ImpedancePolicy};
+use osl_cycle::Backend;
 use osl_loop::{ClosedLoop, SafeEpisodes, config_for};
 use osl_msgs::{ActuatorCommand, Estimate, Mode, Phase, SWING_HORIZON, SensorFrame};
+use osl_policy::{ControlPolicy, ImpedancePolicy};
 use osl_sim::SubjectParams;
 
 use crate::dataset::{
@@ -124,9 +124,11 @@ pub fn record_on_policy(
     let seed = round_seed(demo.seed, round);
     let circuit = subject_circuit(seed, id, strides);
     let mut cfg = config_for(rt, &subject);
-    cfg.sim.seed = seed ^ u64::from(id).wrapping_mul(0x9E37_79B9);
+    if let Some(sim) = cfg.sim.as_mut() {
+        sim.seed = seed ^ u64::from(id).wrapping_mul(0x9E37_79B9);
+    }
     let mass = subject.mass_kg;
-    let backend = SimBackend::for_subject(&cfg, subject, circuit);
+    let backend = SimBackend::for_subject(&cfg, subject, circuit)?;
     let shadow = ImpedancePolicy(ImpedanceController::new(demo.impedance.clone(), mass));
     // A second copy of the shadow, stepped on the same frames (so in the same state), that the
     // swing rollouts fork from.

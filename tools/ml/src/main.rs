@@ -375,7 +375,7 @@ fn tcn_policy(
     cfg: &osl_config::RtConfig,
     stance: &Shipped,
     swing: &Shipped,
-) -> anyhow::Result<Box<dyn osl_infer::ControlPolicy>> {
+) -> anyhow::Result<Box<dyn osl_policy::ControlPolicy>> {
     let load = |s: &Shipped| {
         Model::from_bytes(
             &s.bytes,
@@ -384,7 +384,7 @@ fn tcn_policy(
             ExecMode::Streaming,
         )
     };
-    Ok(Box::new(osl_infer::tcn_policy::TcnPolicy::from_models(
+    Ok(Box::new(osl_policy::TcnPolicy::from_models(
         cfg,
         load(stance)?,
         load(swing)?,

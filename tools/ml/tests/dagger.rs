@@ -4,10 +4,10 @@
 
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
-use osl_infer::{ControlPolicy, ImpedancePolicy};
 use osl_ml::dagger::{OnPolicyWalk, record_on_policy};
 use osl_ml::dataset::{GenConfig, Recording, STANCE_LEAD, col};
 use osl_msgs::Phase;
+use osl_policy::{ControlPolicy, ImpedancePolicy};
 
 fn setup() -> (RtConfig, GenConfig) {
     let rt = osl_ml::shipped_config();
@@ -48,7 +48,7 @@ fn with_the_demonstrator_driving(strides: u32) -> Recording {
 fn with_the_tcn_driving(strides: u32) -> Recording {
     let (rt, demo) = setup();
     let cfg_path = osl_ml::shipped_config_path();
-    let make = |c: &RtConfig| osl_infer::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
+    let make = |c: &RtConfig| osl_policy::make_policy(c, &cfg_path, osl_config::Policy::Tcn);
     record_on_policy(&rt, &demo, &walk(strides), &make, |_| {}).expect("record")
 }
 

@@ -1,14 +1,22 @@
-//! `--backend sim`: the simulated user and leg, stepped in real time by hwio's clock.
+//! `--backend sim`: the simulated user and leg, stepped in real time by hwio's clock or as fast
+//! as the in-process loop runs.
 
-use osl_config::RtConfig;
+use osl_config::{RtConfig, SimCfg};
 use osl_msgs::{JointCommand, Mode, SensorFrame};
 use osl_sim::{Circuit, SimConfig, Simulator, SubjectParams};
 
-use crate::Backend;
+use osl_cycle::Backend;
+
+/// `[sim]`, or why the simulated leg cannot run without it.
+fn sim_cfg(cfg: &RtConfig) -> anyhow::Result<&SimCfg> {
+    cfg.sim
+        .as_ref()
+        .ok_or_else(|| anyhow::anyhow!("the simulated leg needs a [sim] table in the config"))
+}
 
 /// `sc` with the configured sensor noise and actuator torque limits.
-fn with_plant(cfg: &RtConfig, mut sc: SimConfig) -> SimConfig {
-    sc.noise = cfg.sim.noise;
+fn with_plant(cfg: &RtConfig, sim: &SimCfg, mut sc: SimConfig) -> SimConfig {
+    sc.noise = sim.noise;
     sc.torque_limit_nm = [
         cfg.limits.knee.torque_nm as f32,
         cfg.limits.ankle.torque_nm as f32,
@@ -27,25 +35,32 @@ impl SimBackend {
     /// The demo circuit with the configured seed, user and actuator torque limits; or, when
     /// `[sim] participant` and `condition` are set, that protocol participant walking that
     /// condition once (the same simulator `osl-analyze paper` builds in-process).
-    pub fn from_config(cfg: &RtConfig) -> Self {
-        match cfg.sim.protocol() {
+    pub fn from_config(cfg: &RtConfig) -> anyhow::Result<Self> {
+        let sim = sim_cfg(cfg)?;
+        match sim.protocol() {
             Some((p, c)) => Self::for_subject(cfg, p.subject, c.circuit()),
             None => {
-                let mut sc = SimConfig::demo(cfg.sim.seed);
+                let mut sc = SimConfig::demo(sim.seed);
                 sc.subject.mass_kg = cfg.user.body_mass_kg as f32;
                 sc.subject.height_m = cfg.user.height_m as f32;
-                Self::new(with_plant(cfg, sc))
+                Ok(Self::new(with_plant(cfg, sim, sc)))
             }
         }
     }
 
     /// `subject` walking `circuit` with the configured seed, sensor noise and actuator torque
     /// limits.
-    pub fn for_subject(cfg: &RtConfig, subject: SubjectParams, circuit: Circuit) -> Self {
-        Self::new(with_plant(
+    pub fn for_subject(
+        cfg: &RtConfig,
+        subject: SubjectParams,
+        circuit: Circuit,
+    ) -> anyhow::Result<Self> {
+        let sim = sim_cfg(cfg)?;
+        Ok(Self::new(with_plant(
             cfg,
-            SimConfig::new(cfg.sim.seed, subject, circuit),
-        ))
+            sim,
+            SimConfig::new(sim.seed, subject, circuit),
+        )))
     }
 
     /// The simulator of `sc` as it is.

@@ -18,10 +18,10 @@
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use osl_logger::reader::{Completeness, read_log};
 use osl_msgs::{JointCommand, SensorFrame};
+use osl_record::reader::{Completeness, read_log};
 
-use crate::Backend;
+use osl_cycle::Backend;
 
 /// How long a `--fast` replay waits for the command answering a frame.
 pub const FAST_COMMAND_WAIT_NS: u64 = 1_000_000_000;

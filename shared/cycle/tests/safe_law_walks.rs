@@ -7,16 +7,16 @@
 
 use std::path::Path;
 
+use osl_backends::SimBackend;
 use osl_config::RtConfig;
 use osl_control::impedance::ImpedanceController;
-use osl_hwio::Backend;
-use osl_hwio::sim_backend::SimBackend;
+use osl_cycle::Backend;
 use osl_msgs::{ActuatorCommand, CommandSource, SensorFrame};
 
 /// Falls over 60 s with a fallback of `len` cycles every `every` cycles (after 3 s of walking).
 fn falls(cfg: &RtConfig, every: u64, len: u64) -> u64 {
-    let mut backend = SimBackend::from_config(cfg);
-    let mut gate = osl_hwio::gate_from_config(cfg);
+    let mut backend = SimBackend::from_config(cfg).expect("[sim]");
+    let mut gate = osl_cycle::gate_from_config(cfg);
     let mut ctrl = ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32);
     let mut frame = SensorFrame::default();
     let dt = cfg.period_ns() as f32 * 1e-9;
