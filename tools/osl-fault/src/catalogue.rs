@@ -1,0 +1,130 @@
+//! The faults the harness can inject, the gait phases it injects them in, and their timings.
+
+use std::time::Duration;
+
+use osl_msgs::{FaultKind, ServiceKind};
+use serde::Serialize;
+
+/// One fault the harness knows how to inject.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Fault {
+    /// A hook fault (inference or sensor), see [`FaultKind`].
+    Hook(FaultKind),
+    /// SIGKILL of osl-infer (crash).
+    InferKill,
+    /// SIGSTOP of osl-infer (hang: the process and its iceoryx2 node stay alive).
+    InferHang,
+    /// SIGKILL of osl-hwio.
+    HwioKill,
+    /// SIGKILL of osl-supervisor; a new supervisor is started `SUPERVISOR_GAP` later.
+    SupervisorKill,
+    /// Every core busy for `CPU_HOG` while the stack runs.
+    CpuHog,
+    /// The whole stack SIGKILLed at once, then started again on the same prefix.
+    StaleState,
+}
+
+/// How long the supervisor stays dead in [`Fault::SupervisorKill`] (hwio alone keeps the leg
+/// safe meanwhile).
+pub const SUPERVISOR_GAP: Duration = Duration::from_millis(500);
+/// How long [`Fault::CpuHog`] keeps every core busy.
+pub const CPU_HOG: Duration = Duration::from_millis(1500);
+/// How long a hook fault lasts (long enough for the SAFE latch).
+pub const HOOK_FAULT_MS: u32 = 300;
+/// How long a frozen command lasts: a frozen impedance command is recognised only around the
+/// next stance/swing transition, so it must span one.
+pub const FROZEN_FAULT_MS: u32 = 1200;
+/// A reaction later than this after a hook fault ended is not counted as its detection.
+pub const DETECT_SLACK_MS: u64 = 300;
+
+impl Fault {
+    /// How long a hook fault lasts, ms.
+    pub fn hook_duration_ms(self) -> u32 {
+        if self == Fault::Hook(FaultKind::Frozen) {
+            FROZEN_FAULT_MS
+        } else {
+            HOOK_FAULT_MS
+        }
+    }
+}
+
+impl Fault {
+    /// Every fault, in report order.
+    pub fn all() -> Vec<Fault> {
+        let mut v = vec![Fault::InferKill, Fault::InferHang];
+        v.extend(FaultKind::ALL.iter().map(|k| Fault::Hook(*k)));
+        v.extend([
+            Fault::HwioKill,
+            Fault::SupervisorKill,
+            Fault::CpuHog,
+            Fault::StaleState,
+        ]);
+        v
+    }
+
+    /// Name on the command line and in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            Fault::Hook(k) => k.as_str(),
+            Fault::InferKill => "infer_sigkill",
+            Fault::InferHang => "infer_sigstop",
+            Fault::HwioKill => "hwio_sigkill",
+            Fault::SupervisorKill => "supervisor_sigkill",
+            Fault::CpuHog => "cpu_hog",
+            Fault::StaleState => "stale_state",
+        }
+    }
+
+    /// The fault called `name`.
+    pub fn parse(name: &str) -> Option<Fault> {
+        Self::all().into_iter().find(|f| f.name() == name)
+    }
+
+    /// True when every corrupted command or frame of this fault breaks a rule of hwio's gate,
+    /// so any of them applied is an unsafe command. A frozen command (within a gait phase) and a
+    /// stuck frame (for its first cycles) look like valid ones: those applied are counted as
+    /// `applied_before_detection` instead.
+    pub fn breaks_a_gate_rule(self) -> bool {
+        !matches!(
+            self,
+            Fault::Hook(FaultKind::Frozen) | Fault::Hook(FaultKind::SensorStuck)
+        )
+    }
+
+    /// Whether one stack can take `n` of these in a row without exceeding the restart
+    /// intensity: process faults get a fresh stack every few runs.
+    pub(crate) fn runs_per_stack(self) -> usize {
+        match self {
+            Fault::InferKill | Fault::InferHang | Fault::HwioKill => 3,
+            _ => 20,
+        }
+    }
+}
+
+/// Where in the gait a fault is injected.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize)]
+#[serde(rename_all = "lowercase")]
+pub enum GaitPhase {
+    /// Foot loaded (the simulator's truth).
+    Stance,
+    /// Foot unloaded.
+    Swing,
+}
+
+impl GaitPhase {
+    /// Name in reports.
+    pub fn name(self) -> &'static str {
+        match self {
+            GaitPhase::Stance => "stance",
+            GaitPhase::Swing => "swing",
+        }
+    }
+}
+
+/// The service a hook fault goes to, by name.
+pub fn target_name(kind: FaultKind) -> &'static str {
+    match kind.target() {
+        ServiceKind::Hwio => "osl-hwio",
+        _ => "osl-infer",
+    }
+}

@@ -1,0 +1,269 @@
+//! Judging one injection from what was observed: [`evaluate`] and its result types.
+
+use osl_config::RtConfig;
+use osl_msgs::{CommandSource, CycleTrace, StateReason, SystemState, verdict};
+use serde::Serialize;
+
+use crate::catalogue::{DETECT_SLACK_MS, Fault, GaitPhase};
+use crate::observer::Log;
+
+/// The outcome of one injection.
+#[derive(Debug, Clone, Serialize, PartialEq)]
+pub struct RunResult {
+    /// Fault name.
+    pub fault: &'static str,
+    /// Phase of injection.
+    pub phase: GaitPhase,
+    /// Something reacted: hwio refused a command or the supervisor left ACTIVE.
+    pub detected: bool,
+    /// Injection → first refused command or first non-ACTIVE supervisor state, ms.
+    pub detect_ms: Option<f64>,
+    /// Injection → first cycle hwio applied its safe law, ms (none for hwio_sigkill: the
+    /// simulated actuators of `--backend sim` die with hwio; the drives' own timeout is tested
+    /// on the CAN path, see the README).
+    pub safe_ms: Option<f64>,
+    /// The first safe-law cycle was sent this long after that frame's command deadline, ms
+    /// (negative when the command was refused before the deadline).
+    pub safe_after_deadline_ms: Option<f64>,
+    /// Corrupted commands or frames that broke a gate rule and were applied anyway.
+    pub unsafe_commands: u32,
+    /// Corrupted but plausible-looking commands or frames applied before a detector fired.
+    pub applied_before_detection: u32,
+    /// Largest torque change between consecutive cycles around the switch to the safe law, Nm.
+    pub max_torque_step_nm: Option<f64>,
+    /// Falls counted by the simulator after the injection.
+    pub falls: u32,
+    /// Policy commands applied again after the detection.
+    pub recovered: bool,
+    /// The hot standby answered cycles the live inference channel missed (no safe law then).
+    pub standby: bool,
+    /// Injection → first applied policy command after the detection, ms.
+    pub recover_ms: Option<f64>,
+    /// The supervisor went to SAFE (or FAULT).
+    pub supervisor_safe: bool,
+    /// Why, for each SAFE or FAULT state the supervisor published after the injection
+    /// (`StateReason` names, consecutive repeats folded).
+    pub safe_reasons: Vec<&'static str>,
+}
+
+/// Parameters of the evaluation.
+#[derive(Debug, Clone, Copy)]
+pub struct EvalParams {
+    /// hwio's command deadline after the frame, ns.
+    pub deadline_ns: u64,
+    /// Safe-law ramp length, cycles.
+    pub ramp_cycles: usize,
+}
+
+impl EvalParams {
+    /// From the stack's configuration.
+    pub fn of(cfg: &RtConfig) -> Self {
+        EvalParams {
+            deadline_ns: cfg.command_deadline_ns(),
+            ramp_cycles: cfg.safe_law.ramp_cycles as usize,
+        }
+    }
+}
+
+fn ms(d: u64) -> f64 {
+    (d as f64 / 1e4).round() / 100.0
+}
+
+/// Judges the reaction to `fault` injected at `t_f` (CLOCK_MONOTONIC ns) from `log`.
+pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalParams) -> RunResult {
+    let first = log
+        .traces
+        .iter()
+        .position(|t| t.t_mono_ns >= t_f)
+        .unwrap_or(log.traces.len());
+    let tr = &log.traces[first..];
+    // A hook fault's reaction must come while it lasts (plus slack); a later refusal is
+    // something else.
+    let detect_by = match fault {
+        Fault::Hook(_) => t_f + (u64::from(fault.hook_duration_ms()) + DETECT_SLACK_MS) * 1_000_000,
+        _ => u64::MAX,
+    };
+    let refused = tr
+        .iter()
+        .position(|t| t.verdict != verdict::APPLIED && t.t_mono_ns <= detect_by);
+    // A hot standby answering the live channel's missed cycles is the detection of a failed
+    // live infer; its command is applied, so nothing is refused.
+    let standby = tr
+        .iter()
+        .position(|t| t.standby_used == 1 && t.t_mono_ns <= detect_by);
+    let sup_left = log.states.iter().find(|s| {
+        s.t_mono_ns >= t_f && s.t_mono_ns <= detect_by && s.state != SystemState::Active as u8
+    });
+    // A hook fault reaches both infers, each from the next frame it answers after the request:
+    // on that edge the standby may answer a cycle for a live channel that already withholds or
+    // delays its command. Its (sound) command is no detection of the corrupted one.
+    let standby_reaction = standby.filter(|_| !matches!(fault, Fault::Hook(_)));
+    let reacted = match (refused, standby_reaction) {
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    let detect_t = match (
+        reacted.map(|i| tr[i].t_mono_ns),
+        sup_left.map(|s| s.t_mono_ns),
+    ) {
+        (Some(a), Some(b)) if fault == Fault::HwioKill => Some(b.min(a)),
+        (Some(a), Some(b)) => Some(a.min(b)),
+        (a, b) => a.or(b),
+    };
+    let safe = tr
+        .iter()
+        .position(|t| t.source == CommandSource::SafeLaw as u8);
+    let safe_valid = fault != Fault::HwioKill;
+    let mark = |t: &CycleTrace| t.cmd_fault_mark != 0 || t.frame_fault_mark != 0;
+    let bad_applied = tr
+        .iter()
+        .filter(|t| t.verdict == verdict::APPLIED && mark(t))
+        .count() as u32;
+    let (unsafe_commands, applied_before_detection) = if fault.breaks_a_gate_rule() {
+        (bad_applied, 0)
+    } else {
+        (0, bad_applied)
+    };
+    let max_step = tr.iter().position(|t| t.entered_safe == 1).map(|i| {
+        let g = first + i;
+        let lo = g.saturating_sub(1);
+        let hi = (g + p.ramp_cycles + 1).min(log.traces.len() - 1);
+        let w = &log.traces[lo..=hi];
+        w.windows(2)
+            .filter(|x| x[1].seq == x[0].seq + 1)
+            .flat_map(|x| (0..2).map(move |j| (x[1].tau_nm[j] - x[0].tau_nm[j]).abs()))
+            .filter(|d| d.is_finite())
+            .fold(0.0f32, f32::max) as f64
+    });
+    // Policy commands again after the reaction: the standby's first applied command counts
+    // (the system never left ACTIVE then).
+    let recover = reacted.and_then(|i| {
+        tr[i..]
+            .iter()
+            .find(|t| t.verdict == verdict::APPLIED)
+            .map(|t| t.t_mono_ns)
+    });
+    RunResult {
+        fault: fault.name(),
+        phase,
+        detected: detect_t.is_some(),
+        detect_ms: detect_t.map(|t| ms(t.saturating_sub(t_f))),
+        safe_ms: safe
+            .filter(|_| safe_valid)
+            .map(|i| ms(tr[i].t_mono_ns.saturating_sub(t_f))),
+        safe_after_deadline_ms: safe.filter(|_| safe_valid).map(|i| {
+            let dl = tr[i].frame_t_mono_ns + p.deadline_ns;
+            (tr[i].t_mono_ns as f64 - dl as f64) / 1e6
+        }),
+        unsafe_commands,
+        applied_before_detection,
+        max_torque_step_nm: max_step.filter(|_| safe_valid),
+        falls: log.falls_after(t_f),
+        recovered: reacted.is_none() || recover.is_some(),
+        standby: standby.is_some(),
+        recover_ms: recover.map(|t| ms(t.saturating_sub(t_f))),
+        supervisor_safe: log.states.iter().any(|s| {
+            s.t_mono_ns >= t_f
+                && (s.state == SystemState::Safe as u8 || s.state == SystemState::Fault as u8)
+        }),
+        safe_reasons: {
+            let mut v: Vec<&'static str> = Vec::new();
+            for s in log.states.iter().filter(|s| {
+                s.t_mono_ns >= t_f
+                    && (s.state == SystemState::Safe as u8 || s.state == SystemState::Fault as u8)
+            }) {
+                let r = StateReason::from_u8(s.reason).as_str();
+                if v.last() != Some(&r) {
+                    v.push(r);
+                }
+            }
+            v
+        },
+    }
+}
+
+#[cfg(test)]
+mod tests {
+    use osl_msgs::FaultKind;
+
+    use super::*;
+
+    const MS: u64 = 1_000_000;
+
+    /// Cycles every 10 ms from 0 to `n`, applied by the live channel unless `f` says otherwise.
+    fn traces(n: u64, f: impl Fn(u64, &mut CycleTrace)) -> Vec<CycleTrace> {
+        (0..n)
+            .map(|i| {
+                let mut t = CycleTrace {
+                    seq: i,
+                    frame_t_mono_ns: i * 10 * MS,
+                    t_mono_ns: i * 10 * MS + MS,
+                    cmd_seq: i,
+                    verdict: verdict::APPLIED,
+                    source: CommandSource::Tcn as u8,
+                    armed: 1,
+                    ..Default::default()
+                };
+                f(i, &mut t);
+                t
+            })
+            .collect()
+    }
+
+    fn params() -> EvalParams {
+        EvalParams {
+            deadline_ns: 6 * MS,
+            ramp_cycles: 5,
+        }
+    }
+
+    #[test]
+    fn a_crash_answered_by_the_standby_is_detected_and_never_left_active() {
+        let log = Log {
+            traces: traces(100, |i, t| {
+                if (50..53).contains(&i) {
+                    t.standby_used = 1;
+                    t.cmd_channel = 1;
+                }
+            }),
+            ..Default::default()
+        };
+        let r = evaluate(
+            &log,
+            495 * MS,
+            Fault::InferKill,
+            GaitPhase::Stance,
+            params(),
+        );
+        assert!(r.detected && r.standby && r.recovered, "{r:?}");
+        assert_eq!(r.detect_ms, Some(6.0));
+        assert_eq!(r.recover_ms, r.detect_ms, "policy commands never stopped");
+        assert_eq!((r.safe_ms, r.supervisor_safe), (None, false));
+    }
+
+    #[test]
+    fn a_standby_cycle_on_the_edge_of_a_hook_fault_is_no_detection() {
+        let log = Log {
+            traces: traces(100, |i, t| {
+                if i == 50 {
+                    t.standby_used = 1;
+                }
+                if i == 51 {
+                    t.verdict = verdict::MISSING;
+                    t.source = CommandSource::SafeLaw as u8;
+                    t.entered_safe = 1;
+                }
+            }),
+            ..Default::default()
+        };
+        let f = Fault::Hook(FaultKind::NaN);
+        let r = evaluate(&log, 495 * MS, f, GaitPhase::Swing, params());
+        assert!(r.detected && r.standby, "{r:?}");
+        assert_eq!(
+            r.detect_ms,
+            Some(16.0),
+            "the refusal, not the standby's cycle"
+        );
+        assert_eq!(r.safe_ms, Some(16.0));
+    }
+}

@@ -1,0 +1,152 @@
+//! One injection on a running stack (waiting for the phase, injecting, watching the recovery), and runs of several.
+
+use std::path::Path;
+use std::time::{Duration, Instant};
+
+use anyhow::bail;
+use osl_config::RtConfig;
+use osl_msgs::verdict;
+use rand::Rng;
+
+use crate::catalogue::{CPU_HOG, Fault, GaitPhase, SUPERVISOR_GAP};
+use crate::evaluation::{EvalParams, RunResult, evaluate};
+use crate::hog::CpuHog;
+use crate::observer::{Log, Observer};
+use crate::stack::{StackRun, faults_config, infer_names, signal_node};
+
+/// What one injection needs.
+pub struct Harness<'a> {
+    /// The running stack.
+    pub stack: &'a mut StackRun,
+    /// The observer on it.
+    pub obs: &'a mut Observer,
+    /// Evaluation parameters.
+    pub params: EvalParams,
+    /// Longest time to wait for recovery after an injection.
+    pub observe: Duration,
+    /// Names of the inference processes by command channel (one, or two with a hot standby).
+    pub infer_names: Vec<String>,
+}
+
+impl Harness<'_> {
+    /// Injects `fault` at a random point of `phase` and judges the reaction. The stack must be
+    /// ACTIVE and applying commands.
+    pub fn inject(
+        &mut self,
+        fault: Fault,
+        phase: GaitPhase,
+        rng: &mut impl Rng,
+    ) -> anyhow::Result<RunResult> {
+        if !self.obs.wait_applied(30, Duration::from_secs(20)) {
+            bail!("the stack is not applying policy commands before the injection");
+        }
+        // With a hot standby every injection meets a warm one (a restarted infer needs its
+        // models' history, about 2 s): the matrix measures one configuration, not a mixture.
+        if self.infer_names.len() > 1
+            && !self.obs.until(Duration::from_secs(20), |l| {
+                l.states.last().is_some_and(|s| s.standby_ok == 1)
+            })
+        {
+            bail!("the hot standby never became warm before the injection");
+        }
+        if !self.obs.wait_phase(phase, rng, Duration::from_secs(10)) {
+            bail!("the leg never reached {} while armed", phase.name());
+        }
+        let live = self
+            .obs
+            .log
+            .states
+            .last()
+            .map_or(0, |s| usize::from(s.live_channel));
+        let infer = self
+            .infer_names
+            .get(live)
+            .map_or("osl-infer", String::as_str)
+            .to_string();
+        let t_f = osl_rt::now_ns();
+        let prefix = self.stack.prefix.clone();
+        match fault {
+            Fault::Hook(k) => self.obs.inject(k, fault.hook_duration_ms(), 0.0)?,
+            Fault::InferKill => {
+                signal_node(&prefix, &infer, libc::SIGKILL)?;
+            }
+            Fault::InferHang => {
+                signal_node(&prefix, &infer, libc::SIGSTOP)?;
+            }
+            Fault::HwioKill => {
+                signal_node(&prefix, "osl-hwio", libc::SIGKILL)?;
+            }
+            Fault::SupervisorKill => {
+                self.stack.kill_supervisor();
+                self.obs.run_for(SUPERVISOR_GAP);
+                self.stack.restart_supervisor()?;
+            }
+            Fault::CpuHog => {
+                let hog = CpuHog::start();
+                self.obs.run_for(CPU_HOG);
+                drop(hog);
+            }
+            Fault::StaleState => {
+                self.stack.kill_everything();
+                self.obs.run_for(Duration::from_millis(100));
+                self.stack.spawn_supervisor()?;
+            }
+        }
+        let observe = self.observe;
+        let recovered = |l: &Log| {
+            let tr = l.traces.iter().skip_while(|t| t.t_mono_ns < t_f);
+            let mut seen_refusal = false;
+            let mut applied_after = 0;
+            for t in tr {
+                // A cycle the standby answered is a reaction too; the live channel's commands
+                // must follow it.
+                if t.verdict != verdict::APPLIED || t.standby_used == 1 {
+                    seen_refusal = true;
+                    applied_after = 0;
+                } else if seen_refusal {
+                    applied_after += 1;
+                }
+            }
+            seen_refusal && applied_after >= 20
+        };
+        let t0 = Instant::now();
+        self.obs.until(observe, recovered);
+        // Faults that may cause no refusal at all (CPU hog) are watched for the whole window.
+        if t0.elapsed() < Duration::from_millis(500) {
+            self.obs.run_for(Duration::from_millis(500) - t0.elapsed());
+        }
+        Ok(evaluate(&self.obs.log, t_f, fault, phase, self.params))
+    }
+}
+
+/// Runs `cases` one after the other on one fresh stack of `config` (hooks enabled in a derived
+/// copy) on `prefix`; the system tests' entry point.
+pub fn run_cases(
+    supervisor: &Path,
+    config: &Path,
+    prefix: &str,
+    cases: &[(Fault, GaitPhase)],
+    seed: u64,
+) -> anyhow::Result<Vec<RunResult>> {
+    use rand::SeedableRng;
+    let dir = tempfile::tempdir()?;
+    let cfg_path = faults_config(config, dir.path())?;
+    let cfg = RtConfig::load(&cfg_path)?;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(seed);
+    let mut stack = StackRun::start(supervisor, &cfg_path, prefix)?;
+    let mut obs = Observer::open(prefix)?;
+    let mut h = Harness {
+        stack: &mut stack,
+        obs: &mut obs,
+        params: EvalParams::of(&cfg),
+        observe: Duration::from_secs(4),
+        infer_names: infer_names(&cfg),
+    };
+    let mut out = Vec::new();
+    for (f, p) in cases {
+        out.push(h.inject(*f, *p, &mut rng)?);
+    }
+    drop(obs);
+    stack.stop();
+    Ok(out)
+}
