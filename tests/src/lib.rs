@@ -196,6 +196,18 @@ pub fn tempdir() -> tempfile::TempDir {
     tempfile::tempdir().expect("tempdir")
 }
 
+/// `rt-config/sim.toml`, the base `osl-hw.toml` extends.
+pub const SIM_TOML: &str = include_str!("../../rt-config/sim.toml");
+
+/// Writes `text` (a config that extends `sim.toml`, e.g. a modified `osl-hw.toml`) to
+/// `dir/name` with the base beside it, so the copy loads as the shipped file does.
+pub fn write_extending_config(dir: &Path, name: &str, text: &str) -> PathBuf {
+    std::fs::write(dir.join("sim.toml"), SIM_TOML).expect("write sim.toml");
+    let p = dir.join(name);
+    std::fs::write(&p, text).expect("write config");
+    p
+}
+
 /// The name of the kernel's i2c-stub adapter the VM tests run on.
 pub const I2C_STUB: &str = "name:SMBus stub driver";
 

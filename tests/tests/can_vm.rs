@@ -57,9 +57,7 @@ fn config(dir: &Path, name: &str, extra: &[(&str, &str)]) -> PathBuf {
         t = t.replacen(a, b, 1);
     }
     std::fs::write(dir.join("cal.toml"), CAL).expect("write calibration");
-    let p = dir.join(name);
-    std::fs::write(&p, t).expect("write config");
-    p
+    osl_system_tests::write_extending_config(dir, name, &t)
 }
 
 /// Register files of the encoders (knee 0x41, ankle 0x42), the amplifier (0x66), unloaded, and

@@ -79,7 +79,7 @@ fn run_stack(policy: Policy) -> Counts {
     let (c1, p1, s1, f1) = (cfg.clone(), prefix.clone(), stop.clone(), cfg_path.clone());
     let infer = std::thread::spawn(move || {
         let mut inf = osl_infer::Infer::new(&c1, &f1, &p1, "osl-infer", policy).expect("infer");
-        reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
+        reserve_pool_for_this_thread(osl_svc::rt_pool_blocks(&c1)).expect("pool");
         let mut answered = 0usize;
         while answered < WARMUP && !s1.load(Ordering::Relaxed) {
             answered += usize::from(inf.cycle().is_some());
@@ -99,7 +99,7 @@ fn run_stack(policy: Policy) -> Counts {
     let hwio = std::thread::spawn(move || {
         let backend = osl_backends::SimBackend::from_config(&c2).expect("[sim]");
         let mut hw = osl_hwio::Hwio::new(&c2, &p2, backend).expect("hwio");
-        reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
+        reserve_pool_for_this_thread(osl_svc::rt_pool_blocks(&c2)).expect("pool");
         hw.announce_ready();
         for _ in 0..WARMUP + 50 {
             hw.cycle();

@@ -95,8 +95,7 @@ fn can_backend_cycle_does_not_allocate() {
         .replace("zero_samples = 100", "zero_samples = 5")
         .replace("recover_after_ms = 200.0", "recover_after_ms = 30.0")
         .replace("probe_every_ms = 100.0", "probe_every_ms = 20.0");
-    let path = dir.path().join("hw.toml");
-    std::fs::write(&path, &text).expect("config");
+    let path = osl_system_tests::write_extending_config(dir.path(), "hw.toml", &text);
     let cfg = RtConfig::load(&path).expect("valid");
     let hw = cfg.hw.clone().expect("[hw]");
 

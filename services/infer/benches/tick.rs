@@ -182,7 +182,7 @@ fn main() {
             let mut policy = osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn)
                 .expect("TCN policy loads");
             let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
-            reserve_pool_for_this_thread(osl_svc::RT_POOL_BLOCKS).expect("pool");
+            reserve_pool_for_this_thread(osl_svc::rt_pool_blocks(&cfg)).expect("pool");
             for f in &frames[..WARMUP] {
                 policy.step(f, &mut cmd, &mut est);
             }

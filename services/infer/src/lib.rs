@@ -114,6 +114,18 @@ impl Infer {
         policy: Policy,
     ) -> anyhow::Result<Self> {
         let pol = make_policy(cfg, config_file, policy)?;
+        Self::with_policy(cfg, prefix, name, pol, policy.as_str())
+    }
+
+    /// [`Infer::new`] with a policy of one's own (`examples/custom_policy.rs`), named
+    /// `policy_name` in the report and the run summary.
+    pub fn with_policy(
+        cfg: &RtConfig,
+        prefix: &str,
+        name: &str,
+        pol: Box<dyn ControlPolicy>,
+        policy_name: &'static str,
+    ) -> anyhow::Result<Self> {
         let channel = cfg.infer_channel(name).unwrap_or(0);
         let bus = Bus::open(prefix, name)?;
         let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
@@ -145,12 +157,12 @@ impl Infer {
             warmup,
             status,
             policy: pol,
-            policy_name: policy.as_str(),
+            policy_name,
             deadline_ns: cfg.command_deadline_ns(),
             compute_deadline_ns: (cfg.models.compute_deadline_ms * 1e6) as u64,
             overruns: 0,
             withheld: 0,
-            wait_ns: 2 * cfg.period_ns(),
+            wait_ns: (cfg.system.infer_idle_wake_ms * 1e6) as u64,
             status_every: u64::from(cfg.system.status_every_cycles),
             last_seq: None,
             cmd: ActuatorCommand::default(),
@@ -282,19 +294,31 @@ impl Infer {
 
 /// The whole process: set up, answer frames until SIGTERM, write the report.
 pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
+    run_policy(args, |cfg| {
+        let policy = match policy {
+            Some(PolicyArg::Impedance) => Policy::Impedance,
+            Some(PolicyArg::Tcn) => Policy::Tcn,
+            None => cfg.system.policy,
+        };
+        Ok((make_policy(cfg, &args.config, policy)?, policy.as_str()))
+    })
+}
+
+/// The whole process with the policy `make` builds: an inference process of the stack for any
+/// [`ControlPolicy`] (see `examples/custom_policy.rs`).
+pub fn run_policy(
+    args: &CommonArgs,
+    make: impl FnOnce(&RtConfig) -> anyhow::Result<(Box<dyn ControlPolicy>, &'static str)>,
+) -> anyhow::Result<()> {
     osl_rt::signals::install_stop_handlers();
     let (cfg, prefix) = osl_svc::load(args)?;
-    let policy = match policy {
-        Some(PolicyArg::Impedance) => Policy::Impedance,
-        Some(PolicyArg::Tcn) => Policy::Tcn,
-        None => cfg.system.policy,
-    };
     let name = args.name.as_deref().unwrap_or("osl-infer");
     // Loading and optimizing the models takes a few hundred ms of CPU; beside a running loop
     // (a restarted or a second infer) that time must not be taken from it. With two cores, a
     // restart at normal priority made the live infer miss a cycle in 5 of 80 fault runs.
     let (infer, warning) = osl_rt::sched::at_background_priority(10, || {
-        Infer::new(&cfg, &args.config, &prefix, name, policy)
+        let (pol, policy_name) = make(&cfg)?;
+        Infer::with_policy(&cfg, &prefix, name, pol, policy_name)
     });
     if let Some(w) = warning {
         tracing::warn!("{w}");
@@ -305,7 +329,7 @@ pub fn run(args: &CommonArgs, policy: Option<PolicyArg>) -> anyhow::Result<()> {
         prefix,
         name,
         channel = infer.channel,
-        policy = policy.as_str(),
+        policy = infer.policy_name,
         "osl-infer running"
     );
     while !osl_rt::signals::stop_requested() {

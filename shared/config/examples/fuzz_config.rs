@@ -17,6 +17,10 @@ fn main() {
     let base = include_str!("../../../rt-config/osl-hw.toml")
         .as_bytes()
         .to_vec();
+    // Named as a file beside sim.toml, so the copy's `extends` resolves as the shipped one's.
+    let dir = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config");
+    let named = dir.join("fuzz.toml");
+    let base_file = dir.join("sim.toml").display().to_string();
     let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0xC0F1_0006);
     let (mut ok, mut refused) = (0u64, 0u64);
     let t0 = std::time::Instant::now();
@@ -33,10 +37,17 @@ fn main() {
             }
         }
         let text = String::from_utf8_lossy(&t);
-        match RtConfig::parse(&text, Path::new("fuzz.toml")) {
+        match RtConfig::parse(&text, &named) {
             Ok(_) => ok += 1,
             Err(e) => {
-                assert!(e.to_string().starts_with("fuzz.toml"), "{e}");
+                let m = e.to_string();
+                // A mutated `extends` names a missing base, which is the error's file.
+                assert!(
+                    m.starts_with(&named.display().to_string())
+                        || m.starts_with(&base_file)
+                        || m.contains("cannot read"),
+                    "{m}"
+                );
                 refused += 1;
             }
         }

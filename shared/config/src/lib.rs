@@ -92,6 +92,13 @@ pub struct SystemCfg {
     /// Fraction of the command deadline after which hwio takes the hot standby's command for a
     /// frame the live inference channel has not answered (0.1 ..= 0.9).
     pub standby_failover_frac: f64,
+    /// How long osl-infer waits for a frame before it wakes anyway (to keep its status going
+    /// while no frames come), ms.
+    pub infer_idle_wake_ms: f64,
+    /// Blocks of each size class (64 B, 256 B, 1 KiB, 4 KiB, 16 KiB) in the allocation pool of
+    /// each process's 10 ms thread (`osl_rt::rt_alloc`); a class that runs dry falls back to the
+    /// system allocator, which the no-allocation test catches.
+    pub rt_pool_blocks: [u32; 5],
 }
 
 /// `[user]`: the person wearing the leg.
@@ -156,7 +163,7 @@ pub struct LimitsCfg {
     pub ankle: JointLimitsCfg,
 }
 
-/// `[safe_law]`: what hwio applies when no valid command arrives (DESIGN.md §4).
+/// `[safe_law]`: what hwio applies when no valid command arrives (docs/architecture.md §4.2).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct SafeLawCfg {
@@ -284,7 +291,7 @@ pub enum RestartPolicy {
     Permanent,
 }
 
-/// `[supervisor]`: watchdog, miss latch, restart intensity and re-arm rules (DESIGN.md §4).
+/// `[supervisor]`: watchdog, miss latch, restart intensity and re-arm rules (docs/architecture.md §4.6).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields, default)]
 pub struct SupervisorCfg {
@@ -720,6 +727,20 @@ impl RtConfig {
             0.1,
             0.9,
         )?;
+        c.range(
+            "system.infer_idle_wake_ms",
+            s.infer_idle_wake_ms,
+            s.period_ms,
+            1000.0,
+        )?;
+        for (i, n) in s.rt_pool_blocks.iter().enumerate() {
+            c.range(
+                &format!("system.rt_pool_blocks[{i}]"),
+                f64::from(*n),
+                0.0,
+                65_536.0,
+            )?;
+        }
         c.range(
             "models.compute_deadline_ms",
             self.models.compute_deadline_ms,

@@ -5,13 +5,17 @@ use std::path::Path;
 use osl_config::RtConfig;
 use osl_config::hw::ActuatorMode;
 
-fn hw_toml() -> String {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-hw.toml");
-    std::fs::read_to_string(p).expect("rt-config/osl-hw.toml")
+fn hw_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-hw.toml")
 }
 
+fn hw_toml() -> String {
+    std::fs::read_to_string(hw_path()).expect("rt-config/osl-hw.toml")
+}
+
+/// `text` as if it were `rt-config/osl-hw.toml` (its `extends = "sim.toml"` resolves there).
 fn parse(text: &str) -> Result<RtConfig, String> {
-    RtConfig::parse(text, Path::new("osl-hw.toml")).map_err(|e| e.to_string())
+    RtConfig::parse(text, &hw_path()).map_err(|e| e.to_string())
 }
 
 #[test]

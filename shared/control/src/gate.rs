@@ -9,7 +9,7 @@
 //! torque moves from the last applied torque to the safe law's over `ramp_cycles` cycles, so a
 //! dropped network never causes a torque step.
 //!
-//! The safe law (DESIGN.md §4): knee flexion damping, small extension damping (never zero torque
+//! The safe law (docs/architecture.md §4.2): knee flexion damping, small extension damping (never zero torque
 //! in stance, never a locked position) plus soft springs toward extension, stiffer while the foot
 //! is loaded (damping only slows a loaded flexed knee, it cannot hold it) and softer in swing (so
 //! the next landing is on an extended knee); ankle a soft spring-damper toward neutral. Every term

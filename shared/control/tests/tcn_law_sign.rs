@@ -1,5 +1,5 @@
-//! Closed-loop sign test of the stance damping term on the simulator (DESIGN.md §1: "test the
-//! damping term's sign against a buckling knee in the simulator").
+//! Closed-loop sign test of the stance damping term on the simulator: a wrong sign would push a
+//! buckling knee further (sign conventions: docs/architecture.md §3).
 //!
 //! The impedance controller walks the demo circuit; at each of several prosthetic heel strikes
 //! the simulator is cloned into two branches that differ only in the knee command for the next

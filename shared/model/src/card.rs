@@ -1,5 +1,5 @@
 //! The model card: a TOML file beside the `.onnx` that states everything the runtime must agree
-//! on with the graph (DESIGN.md §3).
+//! on with the graph (docs/architecture.md §5).
 //!
 //! ```toml
 //! role = "stance"

@@ -1,4 +1,4 @@
-//! The TCN model contract of osl-rt (DESIGN.md §3): an ONNX file plus a TOML card.
+//! The TCN model contract of osl-rt (docs/architecture.md §5): an ONNX file plus a TOML card.
 //!
 //! - [`weights`]: framework-free weights of a Bai et al. (2018) TCN ([`TcnWeights`]).
 //! - [`onnx`]: writes those weights as ONNX in the structure `torch.onnx.export` gives the

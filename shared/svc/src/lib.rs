@@ -57,14 +57,12 @@ pub fn load(args: &CommonArgs) -> anyhow::Result<(RtConfig, String)> {
     Ok((cfg, prefix))
 }
 
-/// Blocks per size class (64 B, 256 B, 1 KiB, 4 KiB, 16 KiB) in the pool of the 10 ms thread
-/// (about 1.1 MiB, touched at reservation and kept resident by `mlockall`).
-/// A cycle of hwio or the impedance policy holds at most a few 64-byte iceoryx2 loans at once; the
-/// larger classes are for tract's per-run tensors: with both shipped TCNs stepped per tick, the
-/// 16 KiB class needs more than 8 blocks (8 were measured to overflow by 8 per tick) and 32 leave
-/// headroom. Exhaustion falls back to the system allocator, which `tests/tests/no_alloc.rs`
-/// catches and attributes to the class that ran dry.
-pub const RT_POOL_BLOCKS: [usize; osl_rt::rt_alloc::CLASSES] = [256, 256, 128, 64, 32];
+/// Blocks per size class of the 10 ms thread's pool, as `system.rt_pool_blocks` sets them
+/// (touched at reservation and kept resident by `mlockall`). Exhaustion falls back to the system
+/// allocator, which `tests/tests/no_alloc.rs` catches and attributes to the class that ran dry.
+pub fn rt_pool_blocks(cfg: &RtConfig) -> [usize; osl_rt::rt_alloc::CLASSES] {
+    cfg.system.rt_pool_blocks.map(|n| n as usize)
+}
 
 /// What a `[[process]]` entry's `rt` table asks the kernel for.
 pub fn rt_request(rt: &osl_config::ProcessRtCfg) -> osl_rt::sched::RtRequest {
@@ -80,7 +78,7 @@ pub fn rt_request(rt: &osl_config::ProcessRtCfg) -> osl_rt::sched::RtRequest {
 /// `osl_rt::rt_alloc`) and applies the real-time settings of the `[[process]]` entry `name`,
 /// logging one warning if something was refused.
 pub fn apply_rt(cfg: &RtConfig, name: &str) {
-    if let Err(e) = osl_rt::rt_alloc::reserve_pool_for_this_thread(RT_POOL_BLOCKS) {
+    if let Err(e) = osl_rt::rt_alloc::reserve_pool_for_this_thread(rt_pool_blocks(cfg)) {
         tracing::warn!("no real-time allocation pool for the control thread: {e}");
     }
     let Some(p) = cfg.process(name) else {

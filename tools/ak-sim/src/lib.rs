@@ -2,7 +2,7 @@
 //! encodes what it answers; [`LegNode`] puts two of them on a bus in front of the simulated leg, so
 //! hwio's CAN backend can be exercised against "drives" whose joints move under its torques.
 //!
-//! Each drive models the firmware's command timeout (the last layer of DESIGN.md §4, independent
+//! Each drive models the firmware's command timeout (the last layer of docs/architecture.md §4.7, independent
 //! of Linux): once no command has arrived for the configured `drive_timeout_ms`, the drive stops
 //! executing the last one and damps the joint (`-B·θ̇`, capped), like moteus's default
 //! "zero velocity" timeout mode; a new command resumes normal operation. So a dead hwio ends in

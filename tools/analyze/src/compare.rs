@@ -213,8 +213,8 @@ pub fn markdown(c: &Comparison) -> String {
             n("SD"),
             p.falls,
             p.gate.applied,
-            p.gate.withheld,
-            p.gate.invalid,
+            p.gate.missing,
+            p.gate.invalid(),
             p.gate.safe_entries
         );
     }

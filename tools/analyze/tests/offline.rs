@@ -30,11 +30,11 @@ fn demonstrator_walks_deterministically_with_the_tcn_in_shadow() {
     assert_eq!(a.stats.falls, 0);
     let g = a.gate;
     assert_eq!(
-        g.applied + g.withheld + g.invalid + g.bad_sensors,
+        g.applied + g.missing + g.invalid() + g.bad_sensors,
         g.cycles,
         "every cycle has one verdict: {g:?}"
     );
-    assert_eq!(g.withheld + g.invalid, 0, "{g:?}");
+    assert_eq!(g.missing + g.invalid(), 0, "{g:?}");
     let st = strides::strides(&a.ticks, a.mass_kg);
     assert!(st.len() >= 15, "{} strides in 30 s", st.len());
     // The shadow's predictions are recorded and scored.

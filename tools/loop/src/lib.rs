@@ -71,51 +71,8 @@ impl ShadowTick {
     };
 }
 
-/// What the gate did over a run (armed cycles; see [`CycleCounts`]).
-#[derive(Debug, Clone, Copy, Default, Serialize, PartialEq, Eq)]
-pub struct GateCounts {
-    /// Control cycles.
-    pub cycles: u64,
-    /// Cycles that applied the policy's command.
-    pub applied: u64,
-    /// Cycles without a command (the policy withheld it: a refused sample or a non-finite
-    /// network output).
-    pub withheld: u64,
-    /// Commands refused for their content (the four counts below).
-    pub invalid: u64,
-    /// Of those: a NaN or infinite value.
-    pub not_finite: u64,
-    /// Of those: an unknown joint mode.
-    pub unknown_mode: u64,
-    /// Of those: a torque, gain or velocity beyond the joint limits.
-    pub out_of_range: u64,
-    /// Of those: a command that stopped changing while the gait phase did.
-    pub frozen: u64,
-    /// Cycles with implausible sensors.
-    pub bad_sensors: u64,
-    /// Switches from the policy to the safe law.
-    pub safe_entries: u64,
-    /// Cycles on which the joint-state guard replaced a command.
-    pub joint_limited: u64,
-}
-
-impl From<&CycleCounts> for GateCounts {
-    fn from(c: &CycleCounts) -> Self {
-        GateCounts {
-            cycles: c.cycles,
-            applied: c.applied,
-            withheld: c.missing,
-            invalid: c.invalid(),
-            not_finite: c.not_finite,
-            unknown_mode: c.unknown_mode,
-            out_of_range: c.out_of_range,
-            frozen: c.frozen,
-            bad_sensors: c.bad_sensors,
-            safe_entries: c.safe_entries,
-            joint_limited: c.joint_limited,
-        }
-    }
-}
+/// What the gate did over a run: the control cycle's own counts.
+pub type GateCounts = CycleCounts;
 
 /// A finished in-process run.
 pub struct OfflineRun {
@@ -309,7 +266,7 @@ impl<B: Backend> ClosedLoop<B> {
 
     /// What the gate did so far.
     pub fn counts(&self) -> GateCounts {
-        self.cycle.counts().into()
+        *self.cycle.counts()
     }
 }
 

@@ -24,7 +24,7 @@ use osl_sensors::loadcell::Calibration;
 use osl_sensors::strain_amp::{self, MID};
 
 fn hw(mode: ActuatorMode) -> HwCfg {
-    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-hw.toml");
+    let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../rt-config/osl-hw.toml");
     let mut h = RtConfig::load(&p).expect("osl-hw.toml").hw.expect("[hw]");
     h.can.mode = mode;
     h.can.recover_after_ms = 0.0;
