@@ -306,6 +306,7 @@ impl<B: Backend> Hwio<B> {
         }
         let bus = Bus::open(prefix, "osl-hwio")?;
         let [a, b] = &topic::COMMANDS;
+        let n = |b: u32| b as usize;
         #[cfg(feature = "sim")]
         let hooks = if cfg.faults.enabled {
             tracing::warn!("fault-injection hooks enabled (simulator)");
@@ -320,10 +321,13 @@ impl<B: Backend> Hwio<B> {
         let io = BusIo {
             frames: bus.publisher::<SensorFrame>(&topic::SENSOR_FRAME)?,
             commands: [
-                bus.subscriber::<ActuatorCommand>(a)?,
-                bus.subscriber::<ActuatorCommand>(b)?,
+                bus.subscriber_with_buffer::<ActuatorCommand>(a, n(cfg.ipc.command_buffer))?,
+                bus.subscriber_with_buffer::<ActuatorCommand>(b, n(cfg.ipc.command_buffer))?,
             ],
-            supervisor: bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?,
+            supervisor: bus.subscriber_with_buffer::<SupervisorState>(
+                &topic::SUPERVISOR_STATE,
+                n(cfg.ipc.state_buffer),
+            )?,
             #[cfg(feature = "sim")]
             hooks,
             wait_ns: backend.command_wait_ns(cfg.command_deadline_ns()),

@@ -128,10 +128,16 @@ impl Infer {
     ) -> anyhow::Result<Self> {
         let channel = cfg.infer_channel(name).unwrap_or(0);
         let bus = Bus::open(prefix, name)?;
-        let frames = bus.subscriber::<SensorFrame>(&topic::SENSOR_FRAME)?;
+        let frames = bus.subscriber_with_buffer::<SensorFrame>(
+            &topic::SENSOR_FRAME,
+            cfg.ipc.frame_buffer as usize,
+        )?;
         let commands =
             bus.publisher::<ActuatorCommand>(&topic::COMMANDS[usize::from(channel.min(1))])?;
-        let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
+        let supervisor = bus.subscriber_with_buffer::<SupervisorState>(
+            &topic::SUPERVISOR_STATE,
+            cfg.ipc.state_buffer as usize,
+        )?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
         let hooks = if cfg.faults.enabled {

@@ -436,8 +436,10 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
     }
     let bus = Bus::open(&prefix, "osl-supervisor")?;
     let state_pub = bus.publisher::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
-    let status_sub = bus.subscriber::<ServiceStatus>(&topic::STATUS)?;
-    let trace_sub = bus.subscriber::<CycleTrace>(&topic::CYCLE_TRACE)?;
+    let status_sub = bus
+        .subscriber_with_buffer::<ServiceStatus>(&topic::STATUS, cfg.ipc.status_buffer as usize)?;
+    let trace_sub = bus
+        .subscriber_with_buffer::<CycleTrace>(&topic::CYCLE_TRACE, cfg.ipc.trace_buffer as usize)?;
     let mut stack = Stack {
         bus,
         state_pub,

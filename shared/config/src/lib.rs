@@ -208,6 +208,28 @@ pub struct SensorCheckCfg {
     pub stuck_cycles: u32,
 }
 
+/// Largest subscriber buffer any topic allows (`osl_ipc::topic::LOGGER_BUFFER`, checked by a
+/// test of osl-svc, which sees both crates).
+pub const MAX_SUBSCRIBER_BUFFER: u32 = 256;
+
+/// `[ipc]`: how many unread samples the control path's subscribers keep. Only the newest sample
+/// matters to control; a deeper buffer rides out a reader that was descheduled (the supervisor
+/// reads every trace), a shallower one drops stale samples sooner.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct IpcCfg {
+    /// osl-infer's subscriber to the sensor frames.
+    pub frame_buffer: u32,
+    /// hwio's subscriber to each command channel.
+    pub command_buffer: u32,
+    /// hwio's and osl-infer's subscribers to the supervisor state.
+    pub state_buffer: u32,
+    /// The supervisor's subscriber to the services' status.
+    pub status_buffer: u32,
+    /// The supervisor's subscriber to hwio's cycle traces (it must see every cycle's verdict).
+    pub trace_buffer: u32,
+}
+
 /// `[frozen]`: the frozen-command detector (`osl_control::plausibility::FrozenDetector`).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -483,6 +505,8 @@ pub struct RtConfig {
     pub sensor_check: SensorCheckCfg,
     /// `[frozen]`: when a command that stopped changing is refused.
     pub frozen: FrozenCfg,
+    /// `[ipc]`: subscriber buffers of the control path.
+    pub ipc: IpcCfg,
     /// `[impedance]`: the impedance controller's parameters.
     pub impedance: ImpedanceParams,
     /// `[tcn_law]`: the TCN controller's stance damping and swing gains.
@@ -1072,6 +1096,16 @@ impl RtConfig {
             2.0,
             1000.0,
         )?;
+        let i = &self.ipc;
+        for (key, n) in [
+            ("ipc.frame_buffer", i.frame_buffer),
+            ("ipc.command_buffer", i.command_buffer),
+            ("ipc.state_buffer", i.state_buffer),
+            ("ipc.status_buffer", i.status_buffer),
+            ("ipc.trace_buffer", i.trace_buffer),
+        ] {
+            c.range(key, f64::from(n), 1.0, f64::from(MAX_SUBSCRIBER_BUFFER))?;
+        }
         let f = &self.frozen;
         c.range("frozen.cycles", f64::from(f.cycles), 2.0, 500.0)?;
         c.range(

@@ -206,3 +206,24 @@ impl StatusReporter {
         let _ = self.publisher.send(&self.status);
     }
 }
+
+#[cfg(test)]
+mod tests {
+    /// rt-config's range for `[ipc]` buffers is the one the topics allow.
+    #[test]
+    fn config_buffer_range_matches_the_topics() {
+        assert_eq!(
+            osl_config::MAX_SUBSCRIBER_BUFFER as usize,
+            osl_ipc::topic::LOGGER_BUFFER
+        );
+        for t in [
+            osl_ipc::topic::SENSOR_FRAME,
+            osl_ipc::topic::COMMAND,
+            osl_ipc::topic::STATUS,
+            osl_ipc::topic::SUPERVISOR_STATE,
+            osl_ipc::topic::CYCLE_TRACE,
+        ] {
+            assert_eq!(t.max_buffer, osl_ipc::topic::LOGGER_BUFFER, "{}", t.name);
+        }
+    }
+}

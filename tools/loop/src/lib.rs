@@ -20,7 +20,6 @@ use osl_policy::ControlPolicy;
 use osl_sim::{SimStats, Simulator};
 use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
-use serde::Serialize;
 
 /// One control cycle as the evaluation needs it.
 #[derive(Debug, Clone, Copy)]
