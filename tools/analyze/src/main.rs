@@ -127,8 +127,8 @@ fn main() -> anyhow::Result<()> {
             let doc = format!(
                 "# TCN policy vs impedance demonstrator\n\n`osl-analyze compare --config {} \
                  --seconds {seconds}`: both policies on the same simulated user and circuit, \
-                 in-process (hwio's gate, sensor checks and simulator, osl-infer's policies; no \
-                 transport, every command on time).\n\n{md}\n![mean stride profiles](profiles.png)\n",
+                 in-process (the leg's control cycle, osl-cycle, on the simulated leg, with the \
+                 policies of osl-policy called directly; no transport, every command on time).\n\n{md}\n![mean stride profiles](profiles.png)\n",
                 config.display()
             );
             let path = out.join("COMPARE.md");

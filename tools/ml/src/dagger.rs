@@ -1,5 +1,5 @@
 //! On-policy stance data (DAgger, Ross, Gordon & Bagnell 2011): the training subjects walk new
-//! circuits with the TCN policy in the loop (hwio's gate and checks included, as deployed), and
+//! circuits with the TCN policy in the loop (the leg's control cycle, gate and checks included, as deployed), and
 //! every visited state is labelled with what the demonstrator would have done there.
 //!
 //! Why: a network trained only on the demonstrator's own trajectories has never seen the states

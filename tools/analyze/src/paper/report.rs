@@ -143,8 +143,9 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
     );
     s += "## Protocol\n\n";
     s += "Shim et al.'s deployment protocol in the simulator (`osl_sim::protocol`), in-process \
-          (hwio's simulated backend, sensor check, frozen-command detector and command gate, \
-          osl-infer's TCN policy and law; no transport, every command on time):\n\n";
+          (the leg's control cycle, osl-cycle, on the simulated leg: sensor check, frozen-command \
+          detector and command gate; osl-policy's TCN policy and law; no transport, every command \
+          on time):\n\n";
     s += "* **Participants** (none in the training population): AB01–AB03 are able-bodied on a \
           bypass adapter, modelled as loading parameters past the ends of the training \
           population's ranges (12 % more prosthetic-side load than its heaviest loader, 3 % \
