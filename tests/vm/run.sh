@@ -126,9 +126,11 @@ copy_with_libs() { # $1 = binary, $2 = destination path inside the root
 for t in "${VM_TESTS[@]}"; do
   copy_with_libs "${t#*:}" "/t/deps/${t%%:*}"
 done
+# The binaries of the same build as the tests (CARGO_TARGET_DIR when a shared cache is used).
+BIN_DIR="${CARGO_TARGET_DIR:-target}/release"
 for b in osl-hwio osl-ak-sim; do
-  [ -x "target/release/$b" ] || fail "target/release/$b not built"
-  copy_with_libs "target/release/$b" "/t/$b"
+  [ -x "$BIN_DIR/$b" ] || fail "$BIN_DIR/$b not built"
+  copy_with_libs "$BIN_DIR/$b" "/t/$b"
 done
 {
   echo '#!/bin/sh'
