@@ -73,6 +73,62 @@ pub fn config_with(dir: &Path, replacements: &[(&str, &str)]) -> PathBuf {
     p
 }
 
+/// osl-supervisor on `config` and stack `prefix`, with `extra` arguments.
+pub fn supervisor(config: &Path, prefix: &str, extra: &[&str]) -> Proc {
+    let mut args = vec![
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--prefix",
+        prefix,
+    ];
+    args.extend_from_slice(extra);
+    Proc::start(&bin("osl-supervisor"), &args)
+}
+
+/// Runs a timed stack (`--duration`, plus `extra` arguments) to its end and requires success;
+/// returns the supervisor's stdout and the run summary, written to `dir/run.json`.
+pub fn timed_run(
+    cfg: &Path,
+    prefix: &str,
+    duration: &str,
+    dir: &Path,
+    extra: &[&str],
+) -> (String, serde_json::Value) {
+    let summary = dir.join("run.json");
+    let mut args = vec![
+        "--duration",
+        duration,
+        "--summary-json",
+        summary.to_str().expect("utf-8"),
+    ];
+    args.extend_from_slice(extra);
+    let out = supervisor(cfg, prefix, &args)
+        .wait_timeout(Duration::from_secs(90))
+        .expect("timed run ends by itself");
+    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
+    assert!(
+        out.status.success(),
+        "{stdout}\n{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let j = serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary written"))
+        .expect("json");
+    (stdout, j)
+}
+
+/// The MCAP files in `dir`, sorted (none when it does not exist).
+pub fn mcap_files(dir: &Path) -> Vec<PathBuf> {
+    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
+        .map(|rd| {
+            rd.filter_map(|e| e.ok().map(|e| e.path()))
+                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
+                .collect()
+        })
+        .unwrap_or_default();
+    v.sort();
+    v
+}
+
 /// A child process killed (SIGKILL) and reaped when dropped, so a failing test leaves nothing behind.
 pub struct Proc {
     child: Option<Child>,

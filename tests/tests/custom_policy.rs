@@ -1,9 +1,7 @@
 //! `services/infer/examples/custom_policy.rs` in the stack: a policy of one's own, run as the
 //! inference process of a `[[process]]` entry, drives the simulated leg through hwio's gate.
 
-use std::time::Duration;
-
-use osl_system_tests::{Proc, STANDBY_ENTRY, bin, bin_dir, config_with, repo_root, unique_prefix};
+use osl_system_tests::{STANDBY_ENTRY, bin_dir, config_with, repo_root, timed_run, unique_prefix};
 
 #[test]
 fn a_custom_policy_drives_the_leg_through_the_stack() {
@@ -26,32 +24,10 @@ fn a_custom_policy_drives_the_leg_through_the_stack() {
             ),
         ],
     );
-    let summary = dir.path().join("run.json");
-    let out = Proc::start(
-        &bin("osl-supervisor"),
-        &[
-            "--config",
-            cfg.to_str().expect("utf-8"),
-            "--prefix",
-            &unique_prefix("cus"),
-            "--log-dir",
-            dir.path().join("logs").to_str().expect("utf-8"),
-            "--duration",
-            "4s",
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(60))
-    .expect("the run ends");
-    let text = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{text}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    let log_dir = dir.path().join("logs");
+    let log_dir = log_dir.to_str().expect("utf-8");
+    let prefix = unique_prefix("cus");
+    let (_, j) = timed_run(&cfg, &prefix, "4s", dir.path(), &["--log-dir", log_dir]);
     assert_eq!(j["ok"], true, "{j}");
     assert_eq!(j["cycles"], 400, "{j}");
     assert_eq!(j["invalid_commands"], 0, "{j}");

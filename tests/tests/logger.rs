@@ -8,7 +8,9 @@ use std::sync::Mutex;
 use std::time::Duration;
 
 use osl_record::reader::{Completeness, Log, read_log};
-use osl_system_tests::{Proc, bin, config_with, tempdir, unique_prefix, wait_for};
+use osl_system_tests::{
+    Proc, bin, config_with, mcap_files, tempdir, timed_run, unique_prefix, wait_for,
+};
 use parquet::basic::Type as PhysicalType;
 use parquet::file::reader::{FileReader, SerializedFileReader};
 use parquet::record::RowAccessor;
@@ -20,29 +22,11 @@ static SERIAL: Mutex<()> = Mutex::new(());
 const LOGGER_ARGS: &str =
     r#"args = ["--rotate-mib", "512", "--rotate-after", "1h", "--chunk-interval", "1s"]"#;
 
+/// osl-supervisor recording into `log_dir`.
 fn supervisor(cfg: &Path, prefix: &str, log_dir: &Path, extra: &[&str]) -> Proc {
-    let mut args = vec![
-        "--config",
-        cfg.to_str().expect("utf-8"),
-        "--prefix",
-        prefix,
-        "--log-dir",
-        log_dir.to_str().expect("utf-8"),
-    ];
+    let mut args = vec!["--log-dir", log_dir.to_str().expect("utf-8")];
     args.extend_from_slice(extra);
-    Proc::start(&bin("osl-supervisor"), &args)
-}
-
-fn mcap_files(dir: &Path) -> Vec<PathBuf> {
-    let mut v: Vec<PathBuf> = std::fs::read_dir(dir)
-        .map(|rd| {
-            rd.filter_map(|e| e.ok().map(|e| e.path()))
-                .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-                .collect()
-        })
-        .unwrap_or_default();
-    v.sort();
-    v
+    osl_system_tests::supervisor(cfg, prefix, &args)
 }
 
 fn assert_consecutive(what: &str, seqs: &[u64]) {
@@ -154,30 +138,10 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempdir();
     let logs = dir.path().join("logs");
-    let summary = dir.path().join("run.json");
     let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
     let prefix = unique_prefix("log");
-    let out = supervisor(
-        &cfg,
-        &prefix,
-        &logs,
-        &[
-            "--duration",
-            "2s",
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(60))
-    .expect("the timed run ends");
-    let stdout = String::from_utf8_lossy(&out.stdout);
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    let log_dir = logs.to_str().expect("utf-8");
+    let (stdout, j) = timed_run(&cfg, &prefix, "2s", dir.path(), &["--log-dir", log_dir]);
 
     let files = mcap_files(&logs);
     assert_eq!(files.len(), 1, "one file: {files:?}");
@@ -263,25 +227,8 @@ fn files_rotate_by_age_without_losing_a_frame() {
         )],
     );
     let prefix = unique_prefix("rot");
-    let summary = dir.path().join("run.json");
-    let out = supervisor(
-        &cfg,
-        &prefix,
-        &logs,
-        &[
-            "--duration",
-            "2s",
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(60))
-    .expect("the timed run ends");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    let log_dir = logs.to_str().expect("utf-8");
+    let (_, j) = timed_run(&cfg, &prefix, "2s", dir.path(), &["--log-dir", log_dir]);
     let files = mcap_files(&logs);
     assert!(files.len() >= 3, "2 s at 700 ms per file: {files:?}");
     let mut all = Log::default();
@@ -295,8 +242,6 @@ fn files_rotate_by_age_without_losing_a_frame() {
     }
     assert_lossless(&all);
     assert_one_trace_per_cycle(&all);
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
     assert_every_command_logged(&all, &j);
     assert_eq!(j["frames_lost"], 0, "{j}");
     assert_eq!(j["traces_lost"], 0, "{j}");

@@ -15,12 +15,9 @@ static SERIAL: Mutex<()> = Mutex::new(());
 
 const HWIO_ARGS: &str = r#"args = ["--backend", "sim"]"#;
 
+/// The one recording in `dir`.
 fn mcap_in(dir: &Path) -> PathBuf {
-    let files: Vec<PathBuf> = std::fs::read_dir(dir)
-        .expect("log dir")
-        .filter_map(|e| e.ok().map(|e| e.path()))
-        .filter(|p| p.extension().is_some_and(|x| x == "mcap"))
-        .collect();
+    let files = osl_system_tests::mcap_files(dir);
     assert_eq!(
         files.len(),
         1,
@@ -32,32 +29,11 @@ fn mcap_in(dir: &Path) -> PathBuf {
 
 /// Runs the supervisor to its end with `cfg`, recording into `logs`; returns the summary.
 fn run_stack(cfg: &Path, logs: &Path, duration: &str) -> serde_json::Value {
-    let summary = logs.with_extension("json");
+    let dir = logs.with_extension("run");
+    std::fs::create_dir_all(&dir).expect("run dir");
+    let log_dir = logs.to_str().expect("utf-8");
     let prefix = unique_prefix("rpl");
-    let out = Proc::start(
-        &bin("osl-supervisor"),
-        &[
-            "--config",
-            cfg.to_str().expect("utf-8"),
-            "--prefix",
-            &prefix,
-            "--log-dir",
-            logs.to_str().expect("utf-8"),
-            "--duration",
-            duration,
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    )
-    .wait_timeout(Duration::from_secs(90))
-    .expect("the run ends");
-    assert!(
-        out.status.success(),
-        "{}\n{}",
-        String::from_utf8_lossy(&out.stdout),
-        String::from_utf8_lossy(&out.stderr)
-    );
-    serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json")
+    osl_system_tests::timed_run(cfg, &prefix, duration, &dir, &["--log-dir", log_dir]).1
 }
 
 /// A 2 s recording of the simulated stack, made once for this test binary.

@@ -5,54 +5,13 @@ use std::time::Duration;
 
 use osl_ipc::{Bus, topic};
 use osl_msgs::{ActuatorCommand, SensorFrame, SupervisorState, SystemState};
-use osl_system_tests::{Proc, bin, pid_alive, stack_pids, tempdir, unique_prefix, wait_for};
-
-fn supervisor(config: &std::path::Path, prefix: &str, extra: &[&str]) -> Proc {
-    let mut args = vec![
-        "--config",
-        config.to_str().expect("utf-8"),
-        "--prefix",
-        prefix,
-    ];
-    args.extend_from_slice(extra);
-    Proc::start(&bin("osl-supervisor"), &args)
-}
+use osl_system_tests::{
+    Proc, bin, pid_alive, stack_pids, supervisor, tempdir, timed_run, unique_prefix, wait_for,
+};
 
 /// The shipped simulation config.
 fn sim_config() -> std::path::PathBuf {
     osl_system_tests::repo_root().join("rt-config/sim.toml")
-}
-
-/// Runs a timed stack to its end; returns the supervisor's stdout and the parsed summary.
-fn timed_run(
-    cfg: &std::path::Path,
-    prefix: &str,
-    duration: &str,
-    dir: &std::path::Path,
-) -> (String, serde_json::Value) {
-    let summary = dir.join("run.json");
-    let sup = supervisor(
-        cfg,
-        prefix,
-        &[
-            "--duration",
-            duration,
-            "--summary-json",
-            summary.to_str().expect("utf-8"),
-        ],
-    );
-    let out = sup
-        .wait_timeout(Duration::from_secs(60))
-        .expect("timed run ends by itself");
-    let stdout = String::from_utf8_lossy(&out.stdout).to_string();
-    assert!(
-        out.status.success(),
-        "{stdout}\n{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j = serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary written"))
-        .expect("json");
-    (stdout, j)
 }
 
 /// Waits until the supervisor of `prefix` publishes ACTIVE.
@@ -150,7 +109,7 @@ fn timed_run_writes_the_summary() {
     let dir = tempdir();
     let cfg = sim_config();
     let prefix = unique_prefix("timed");
-    let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path());
+    let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path(), &[]);
     assert_eq!(j["schema"], "osl-run-summary/1");
     assert_eq!(j["policy"], "tcn", "the shipped default policy");
     assert_eq!(j["cycles"], 300);
@@ -202,7 +161,7 @@ fn timed_run_writes_the_summary() {
     assert!(human.contains("result: OK"), "{human}");
 
     // After a normal stop, the next run on the same prefix starts cleanly.
-    let (_, again) = timed_run(&cfg, &prefix, "1s", dir.path());
+    let (_, again) = timed_run(&cfg, &prefix, "1s", dir.path(), &[]);
     assert_eq!(again["cycles"], 100);
 }
 
@@ -253,7 +212,7 @@ fn kill_then_restart(victim: &str) {
     );
 
     // A fresh start on the same prefix must run normally.
-    let (_, j) = timed_run(&cfg, &prefix, "1s", dir.path());
+    let (_, j) = timed_run(&cfg, &prefix, "1s", dir.path(), &[]);
     assert_eq!(j["cycles"], 100);
 }
 

@@ -14,6 +14,7 @@ use osl_rt::{Histogram, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
 use serde::Serialize;
 
+#[cfg(feature = "faults")]
 pub mod fault_hooks;
 
 /// `--policy` values.
@@ -99,6 +100,7 @@ pub struct Infer {
     phases: PhaseCounts,
     ready: bool,
     last_status_ns: u64,
+    #[cfg(feature = "faults")]
     hooks: Option<fault_hooks::InferHooks>,
 }
 
@@ -140,6 +142,7 @@ impl Infer {
         )?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
+        #[cfg(feature = "faults")]
         let hooks = if cfg.faults.enabled {
             tracing::warn!("fault-injection hooks enabled (simulator)");
             Some(fault_hooks::InferHooks::open(
@@ -149,6 +152,12 @@ impl Infer {
         } else {
             None
         };
+        #[cfg(not(feature = "faults"))]
+        if cfg.faults.enabled {
+            anyhow::bail!(
+                "[faults] enabled = true: this osl-infer is built without the fault hooks"
+            );
+        }
         let warmup = pol.warmup_frames();
         Ok(Infer {
             _bus: bus,
@@ -180,6 +189,7 @@ impl Infer {
             phases: PhaseCounts::default(),
             ready: false,
             last_status_ns: 0,
+            #[cfg(feature = "faults")]
             hooks,
         })
     }
@@ -206,6 +216,7 @@ impl Infer {
         let t1 = now_ns();
         self.cmd.seq = frame.seq;
         self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
+        #[cfg(feature = "faults")]
         if let Some(h) = self.hooks.as_mut()
             && let fault_hooks::Effect::Delay(d) = h.apply(frame, &mut self.cmd, t1)
         {

@@ -253,6 +253,16 @@ fn iox_err(e: impl Debug) -> String {
     format!("{e:?}")
 }
 
+/// The error of creating a `what` port on `t`, from iceoryx2's.
+fn port_err<E: Debug>(what: &'static str, t: &Topic) -> impl FnOnce(E) -> IpcError {
+    let topic = t.name;
+    move |e| IpcError::Port {
+        what,
+        topic,
+        detail: iox_err(e),
+    }
+}
+
 impl Bus {
     /// Creates this process's node `node_name` on the stack `prefix`, after removing whatever
     /// crashed processes of the same stack left behind.
@@ -368,20 +378,12 @@ impl Bus {
     ) -> Result<Publisher<T>, IpcError> {
         let factory = self.pubsub::<T>(t)?;
         let publisher = retry_after_cleanup(&factory, || factory.publisher_builder().create())
-            .map_err(|e| IpcError::Port {
-                what: "publisher",
-                topic: t.name,
-                detail: iox_err(e),
-            })?;
+            .map_err(port_err("publisher", t))?;
         let event = self.event(t)?;
         let notifier = event
             .notifier_builder()
             .create()
-            .map_err(|e| IpcError::Port {
-                what: "notifier",
-                topic: t.name,
-                detail: iox_err(e),
-            })?;
+            .map_err(port_err("notifier", t))?;
         Ok(Publisher {
             topic: t.name,
             factory,
@@ -418,20 +420,12 @@ impl Bus {
         let subscriber = retry_after_cleanup(&factory, || {
             factory.subscriber_builder().buffer_size(buffer).create()
         })
-        .map_err(|e| IpcError::Port {
-            what: "subscriber",
-            topic: t.name,
-            detail: iox_err(e),
-        })?;
+        .map_err(port_err("subscriber", t))?;
         let event = self.event(t)?;
         let listener = event
             .listener_builder()
             .create()
-            .map_err(|e| IpcError::Port {
-                what: "listener",
-                topic: t.name,
-                detail: iox_err(e),
-            })?;
+            .map_err(port_err("listener", t))?;
         Ok(Subscriber {
             topic: t.name,
             factory,
