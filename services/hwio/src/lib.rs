@@ -35,7 +35,8 @@ pub enum BackendKind {
     Can,
 }
 
-/// Counters of one hwio run (reported on exit).
+/// Counters of one hwio run (reported on exit): the control cycle's counts under the report's
+/// names, and what only the transport knows.
 #[derive(Debug, Default, Clone, Serialize)]
 pub struct HwioCounters {
     /// Cycles executed since start.
@@ -235,7 +236,7 @@ impl CycleIo for BusIo {
             .map_or(0, |h| u8::from(h.apply(frame, t0)))
     }
 
-    fn stamp_ns(&mut self) -> u64 {
+    fn stamp_ns(&mut self, _seq: u64) -> u64 {
         self.sent_ns = now_ns();
         self.sent_ns
     }
@@ -276,8 +277,9 @@ pub struct Hwio<B: Backend> {
     frame: SensorFrame,
     playing: bool,
     hold_ticks: u64,
-    /// Counters so far.
-    pub counters: HwioCounters,
+    /// Armed cycles the hot standby answered.
+    standby_commands: u64,
+    first_misses: MissLog,
     latency: Histogram,
     lateness: Histogram,
 }
@@ -359,7 +361,8 @@ impl<B: Backend> Hwio<B> {
             frame: SensorFrame::default(),
             playing,
             hold_ticks: 0,
-            counters: HwioCounters::default(),
+            standby_commands: 0,
+            first_misses: MissLog::default(),
             latency: Histogram::new(),
             lateness: Histogram::new(),
         })
@@ -376,7 +379,6 @@ impl<B: Backend> Hwio<B> {
         if self.backend.paced() || !self.playing {
             let tick = self.clock.wait();
             self.lateness.record(tick.lateness_ns());
-            self.counters.overruns = self.clock.overruns();
         }
         let t0 = now_ns();
         if !self.playing {
@@ -400,13 +402,10 @@ impl<B: Backend> Hwio<B> {
         // Telemetry: a failed send changes nothing on the leg.
         let _ = self.trace_pub.send(&trace);
         self.status.record_cycle_ns(now_ns() - t0);
-        if self.counters.cycles_total.is_multiple_of(self.status_every) {
-            self.status.set_counters(
-                self.counters.cycles_total,
-                self.counters.cycles_total,
-                self.counters.deadline_misses,
-                d.seq,
-            );
+        let c = self.cycle.counts();
+        if c.cycles.is_multiple_of(self.status_every) {
+            self.status
+                .set_counters(c.cycles, c.cycles, c.deadline_misses(), d.seq);
             self.status
                 .set_hw_fault(self.backend.hw_fault() | self.injected_hw_fault());
             self.status.publish(RunState::Ready);
@@ -418,34 +417,21 @@ impl<B: Backend> Hwio<B> {
         }
     }
 
-    /// The counters after decision `d`: the cycle's own, plus what only the transport knows
-    /// (the standby's answers, the latency, the first misses' timing).
+    /// Accounts what only the transport knows of decision `d`: the standby's answers, the
+    /// latency, the first misses' timing (the cycle counts the rest itself).
     fn account(&mut self, d: &Decision) {
-        let c = self.cycle.counts();
-        let n = &mut self.counters;
-        n.cycles_total = c.cycles;
-        n.cycles_active = c.active;
-        n.deadline_misses = c.deadline_misses();
-        n.invalid_commands = c.invalid();
-        n.sensor_faults = c.bad_sensors;
-        n.safe_entries = c.safe_entries;
-        n.joint_limited_cycles = c.joint_limited;
-        #[cfg(feature = "sim")]
-        if let Some(h) = &self.io.hooks {
-            n.faults_injected = h.injected();
-        }
         if !d.armed {
             return;
         }
-        n.standby_commands += u64::from(self.io.standby_used);
+        self.standby_commands += u64::from(self.io.standby_used);
         let seen = self.io.seen_ns;
         if d.out.verdict == Verdict::Applied {
             self.latency.record(seen - d.sent_ns);
         }
         if d.missed() {
             let us = |t: u64| t.saturating_sub(d.sent_ns) as f64 / 1e3;
-            n.first_misses.push(MissRecord {
-                cycle: c.active,
+            self.first_misses.push(MissRecord {
+                cycle: self.cycle.counts().active,
                 kind: match d.out.verdict {
                     Verdict::Missing => "missing",
                     Verdict::WrongSeq => "wrong_seq",
@@ -454,6 +440,28 @@ impl<B: Backend> Hwio<B> {
                 sent_after_us: d.cmd.map_or(-1.0, |c| us(c.t_mono_ns)),
                 seen_after_us: us(seen),
             });
+        }
+    }
+
+    /// The counters so far.
+    pub fn counters(&self) -> HwioCounters {
+        let c = self.cycle.counts();
+        #[cfg(feature = "sim")]
+        let faults_injected = self.io.hooks.as_ref().map_or(0, |h| h.injected());
+        #[cfg(not(feature = "sim"))]
+        let faults_injected = 0;
+        HwioCounters {
+            cycles_total: c.cycles,
+            cycles_active: c.active,
+            deadline_misses: c.deadline_misses(),
+            invalid_commands: c.invalid(),
+            sensor_faults: c.bad_sensors,
+            faults_injected,
+            safe_entries: c.safe_entries,
+            joint_limited_cycles: c.joint_limited,
+            standby_commands: self.standby_commands,
+            overruns: self.clock.overruns(),
+            first_misses: self.first_misses,
         }
     }
 
@@ -490,7 +498,7 @@ impl<B: Backend> Hwio<B> {
         HwioReport {
             schema: "osl-hwio-report/1",
             pid: std::process::id(),
-            counters: self.counters.clone(),
+            counters: self.counters(),
             latency_us: Percentiles::of_ns(&self.latency),
             tick_lateness_us: Percentiles::of_ns(&self.lateness),
             completed,
@@ -584,7 +592,7 @@ fn run_with<B: Backend>(
             break;
         }
         if let Some(n) = cycles
-            && hwio.counters.cycles_active >= n
+            && hwio.cycle.counts().active >= n
         {
             completed = true;
             break;

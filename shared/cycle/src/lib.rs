@@ -87,9 +87,9 @@ pub trait CycleIo {
     fn tamper(&mut self, _frame: &mut SensorFrame) -> u8 {
         0
     }
-    /// The time stamp of the frame about to be published (CLOCK_MONOTONIC ns; in-process, the
-    /// simulated time).
-    fn stamp_ns(&mut self) -> u64;
+    /// The time stamp of frame `seq`, about to be published (CLOCK_MONOTONIC ns; in-process,
+    /// the simulated time).
+    fn stamp_ns(&mut self, seq: u64) -> u64;
     /// Publishes `frame` and returns what answers it.
     fn exchange(&mut self, frame: &SensorFrame) -> Answer;
 }
@@ -282,8 +282,9 @@ impl ControlCycle {
         backend.sense(frame);
         let frame_fault_mark = io.tamper(frame);
         let sensors_ok = self.sensors.judge(frame).is_ok();
-        let sent_ns = io.stamp_ns();
-        backend.stamp(frame, self.counts.cycles, sent_ns);
+        let seq = self.counts.cycles;
+        let sent_ns = io.stamp_ns(seq);
+        backend.stamp(frame, seq, sent_ns);
         let answer = io.exchange(frame);
         // Asked every cycle (not only when armed): the backend must see the supervisor leave ACTIVE.
         let blocked = backend.policy_blocked(answer.supervisor);

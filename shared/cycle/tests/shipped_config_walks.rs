@@ -16,16 +16,14 @@ use osl_msgs::{ActuatorCommand, CommandSource, SensorFrame, SystemState};
 struct Impedance {
     ctrl: ImpedanceController,
     period_ns: u64,
-    seq: u64,
 }
 
 impl CycleIo for Impedance {
-    fn stamp_ns(&mut self) -> u64 {
-        self.seq * self.period_ns
+    fn stamp_ns(&mut self, seq: u64) -> u64 {
+        seq * self.period_ns
     }
 
     fn exchange(&mut self, frame: &SensorFrame) -> Answer {
-        self.seq += 1;
         let out = self.ctrl.step(frame);
         Answer {
             cmd: Some(ActuatorCommand {
@@ -52,7 +50,6 @@ fn shipped_config_walks_the_circuit_without_falls() {
     let mut io = Impedance {
         ctrl: ImpedanceController::new(cfg.impedance.clone(), cfg.user.body_mass_kg as f32),
         period_ns: cfg.period_ns(),
-        seq: 0,
     };
     let mut frame = SensorFrame::default();
     let mut refused = Vec::new();

@@ -149,18 +149,15 @@ struct InProcessIo {
     shadow_cmd: ActuatorCommand,
     shadow_est: Estimate,
     period_ns: u64,
-    /// Cycles so far: the frame's time stamp is this many periods.
-    cycles: u64,
     armed: bool,
 }
 
 impl CycleIo for InProcessIo {
-    fn stamp_ns(&mut self) -> u64 {
-        self.cycles * self.period_ns
+    fn stamp_ns(&mut self, seq: u64) -> u64 {
+        seq * self.period_ns
     }
 
     fn exchange(&mut self, frame: &SensorFrame) -> Answer {
-        self.cycles += 1;
         self.est.stance_tau_nm_per_kg = [f32::NAN; 2];
         let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
         if let Some(s) = self.shadow.as_mut() {
@@ -211,7 +208,6 @@ impl<B: Backend> ClosedLoop<B> {
                 shadow_cmd: ActuatorCommand::default(),
                 shadow_est: Estimate::default(),
                 period_ns: cfg.period_ns(),
-                cycles: 0,
                 armed: true,
             },
             frame: SensorFrame::default(),
