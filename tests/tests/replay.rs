@@ -224,15 +224,7 @@ fn the_process_and_the_in_process_loop_decide_alike_on_the_same_frames() {
 
     let cfg_path = osl_system_tests::repo_root().join("rt-config/sim.toml");
     let cfg = osl_config::RtConfig::load(&cfg_path).expect("config");
-    let backend = osl_backends::ReplayBackend::load(file, true, true).expect("recording");
-    let policy = osl_policy::make_policy(&cfg, &cfg_path, cfg.system.policy).expect("policy");
-    let mut lp = osl_loop::ClosedLoop::new(&cfg, backend, policy, None);
-    let mut in_process = Vec::new();
-    while !osl_cycle::Backend::finished(lp.backend()) {
-        let d = lp.decide();
-        let t = d.trace(lp.frame(), 0, 0, false);
-        in_process.push((t.seq, t.verdict, t.tau_nm.map(f32::to_bits)));
-    }
+    let in_process = in_process_decisions(file, &cfg, &cfg_path);
 
     assert!(process.len() > 150, "{} cycles replayed", process.len());
     assert_eq!(in_process.len(), process.len(), "one decision per frame");
@@ -248,4 +240,32 @@ fn the_process_and_the_in_process_loop_decide_alike_on_the_same_frames() {
             "(seq, verdict, torque bits): process vs in-process loop"
         );
     }
+    // Negative control: the same comparison tells a cycle that decides differently apart (a
+    // knee stiffness limit below the swing law's gain: the gate refuses the swing commands).
+    let mut strict = cfg.clone();
+    strict.limits.knee.kp_max = 10.0;
+    let other = in_process_decisions(file, &strict, &cfg_path);
+    assert_eq!(other.len(), process.len());
+    assert!(
+        process.iter().zip(&other).any(|(p, l)| p != l),
+        "a different gate must give different decisions"
+    );
+}
+
+/// The in-process loop's (seq, verdict, torque bits) on the recording's frames, with `cfg`.
+fn in_process_decisions(
+    file: &Path,
+    cfg: &osl_config::RtConfig,
+    cfg_path: &Path,
+) -> Vec<(u64, u8, [u32; 2])> {
+    let backend = osl_backends::ReplayBackend::load(file, true, true).expect("recording");
+    let policy = osl_policy::make_policy(cfg, cfg_path, cfg.system.policy).expect("policy");
+    let mut lp = osl_loop::ClosedLoop::new(cfg, backend, policy, None);
+    let mut out = Vec::new();
+    while !osl_cycle::Backend::finished(lp.backend()) {
+        let d = lp.decide();
+        let t = d.trace(lp.frame(), 0, 0, false);
+        out.push((t.seq, t.verdict, t.tau_nm.map(f32::to_bits)));
+    }
+    out
 }

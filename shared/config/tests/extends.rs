@@ -99,3 +99,72 @@ fn the_shipped_hardware_config_keeps_only_what_differs() {
         .count();
     assert!(lines < 120, "osl-hw.toml has {lines} lines");
 }
+
+/// The keys that were code constants are range-checked like every other: a value out of range
+/// is refused, naming the file, the key and the allowed range.
+#[test]
+fn the_former_code_constants_are_range_checked() {
+    for (from, to, key) in [
+        (
+            "angle_margin_rad = 0.2",
+            "angle_margin_rad = 2.0",
+            "sensor_check.angle_margin_rad",
+        ),
+        (
+            "stuck_cycles = 5",
+            "stuck_cycles = 1",
+            "sensor_check.stuck_cycles",
+        ),
+        (
+            "axial_load_max_bw = 2.5",
+            "axial_load_max_bw = 0.1",
+            "sensor_check.axial_load_max_bw",
+        ),
+        (
+            "landing_cycles = 3",
+            "landing_cycles = 16",
+            "frozen.landing_cycles",
+        ),
+        (
+            "standby_failover_frac = 0.5",
+            "standby_failover_frac = 1.0",
+            "system.standby_failover_frac",
+        ),
+        (
+            "infer_idle_wake_ms = 20.0",
+            "infer_idle_wake_ms = 1.0",
+            "system.infer_idle_wake_ms",
+        ),
+        (
+            "rt_pool_blocks = [256, 256, 128, 64, 32]",
+            "rt_pool_blocks = [256, 256, 128, 64, 70000]",
+            "system.rt_pool_blocks[4]",
+        ),
+        (
+            "command_buffer = 4",
+            "command_buffer = 0",
+            "ipc.command_buffer",
+        ),
+        (
+            "trace_buffer = 16",
+            "trace_buffer = 257",
+            "ipc.trace_buffer",
+        ),
+    ] {
+        let text = sim_toml();
+        assert!(text.contains(from), "sim.toml has {from}");
+        let e = RtConfig::parse(&text.replace(from, to), Path::new("x/sim.toml"))
+            .expect_err(to)
+            .to_string();
+        assert!(
+            e.contains("x/sim.toml") && e.contains(key) && e.contains("allowed"),
+            "{to}: {e}"
+        );
+    }
+    // A missing table is named too.
+    let text = sim_toml().replace("[frozen]", "[frozen_detector]");
+    let e = RtConfig::parse(&text, Path::new("sim.toml"))
+        .expect_err("renamed table")
+        .to_string();
+    assert!(e.contains("frozen"), "{e}");
+}
