@@ -104,7 +104,60 @@ impl Backend for SimBackend {
             "kind": "sim",
             "sim_time_s": self.sim.time_s(),
             "falls": s.falls,
+            "buckles": s.buckles,
+            "trips": s.trips,
+            "missed_steps": s.missed_steps,
             "strides": strides,
+            "scorecard": scorecard_json(self.sim.scorecard()),
         })
     }
+}
+
+/// A finite figure as JSON (infinities and NaN, figures not judged, as null).
+fn finite(v: f64) -> serde_json::Value {
+    if v.is_finite() {
+        serde_json::json!((v * 1e4).round() / 1e4)
+    } else {
+        serde_json::Value::Null
+    }
+}
+
+/// The gait scorecard per walking mode, as the run summary and the reports carry it: strides,
+/// how many walk well, whether the mode passes, falls by kind, the smallest clearance and largest
+/// hip hike, and per figure the strides out of band, the mean and the worst stride (its excess
+/// over the band and its heel-strike time).
+pub fn scorecard_json(card: &osl_sim::Scorecard) -> serde_json::Value {
+    let mut modes = serde_json::Map::new();
+    for m in Mode::WALKING {
+        let ms = card.mode(m);
+        let mut figures = serde_json::Map::new();
+        for (i, f) in osl_sim::Figure::ALL.iter().enumerate() {
+            let (excess, t) = ms.worst[i];
+            figures.insert(
+                f.name().into(),
+                serde_json::json!({
+                    "out_of_band": ms.failures[i],
+                    "mean": ms.mean(*f).map_or(serde_json::Value::Null, finite),
+                    "worst_excess": finite(f64::from(excess)),
+                    "worst_t_s": if excess.is_finite() { finite(t) } else { serde_json::Value::Null },
+                }),
+            );
+        }
+        modes.insert(
+            m.abbrev().into(),
+            serde_json::json!({
+                "strides": ms.strides,
+                "walks_well": ms.walks_well,
+                "passes": card.passes(m),
+                "buckles": ms.buckles,
+                "trips": ms.trips,
+                "missed_steps": ms.missed_steps,
+                "clearance_judged": ms.clearance_judged,
+                "min_clearance_m": finite(f64::from(ms.min_clearance_m)),
+                "max_hike_m": finite(f64::from(ms.max_hike_m)),
+                "figures": figures,
+            }),
+        );
+    }
+    serde_json::Value::Object(modes)
 }

@@ -50,28 +50,46 @@
 //!   coupling); the foot hangs from the ankle (gravity + shank acceleration coupling).
 //! * **Falls**: while the axial load exceeds 30 % BW, knee flexion beyond the reference by more than
 //!   25°, or a collapse (flexion velocity 5 rad/s faster than the reference with >10° excess), is a
-//!   fall. The user then unloads the prosthesis (caught by the intact leg) and the leg is put back
-//!   on the reference at the next heel strike, so runs continue and the count is meaningful.
-//!   Strides with a fall do not count as completed.
+//!   **buckle**. In swing the foot travels over the walking surface (level, ramp plane, stair treads
+//!   and nosings) under a prescribed hip path; a foot that touches it beyond what the user's hip
+//!   hiking can avoid is a **trip**, and on stairs a foot that does not land on the next tread but
+//!   one is a **missed step** ([`judge`] has the model). A buckle is a fall, and so are trips and
+//!   missed steps when [`SimConfig::trips_fall`] is on (off until the demonstrator is calibrated
+//!   against the judge; they are scored either way): the user then unloads the prosthesis (caught
+//!   by the intact leg) and the leg is put back on the reference at the next heel strike, so runs
+//!   continue and the count is meaningful. Strides with a fall do not count as completed.
+//!
+//! Every walking stride is scored from truth ([`Scorecard`], [`StrideScore`]): falls, hip hiking,
+//! minimum clearance, RMS knee and ankle deviation from the expected trajectory in stance and
+//! swing, peak swing and stance knee flexion, push-off torque and work, against bands that the
+//! [`judge`] module justifies from the user model.
 //!
 //! Not modelled: kinematic closure of the stance chain (the foot is not constrained to the floor;
-//! knee and ankle angles are whatever the torques make them), foot-ground impacts, toe scuffing in
-//! swing, the intact leg, frontal-plane dynamics.
+//! knee and ankle angles are whatever the torques make them), foot-ground impacts, the intact leg's
+//! own dynamics (it enters as the inverted pendulum under the hip in swing), frontal-plane
+//! dynamics (the out-of-plane sensors read a sway process, see below), the surfaces of transition
+//! strides.
 //!
 //! # Sensors
 //! * Encoders: joint angle quantised to 2π/16384 (14-bit AS5048B-like) with ½-LSB dither noise;
 //!   velocity is the plant velocity plus white noise (σ 0.02 rad/s), like an actuator that
-//!   differentiates a high-rate motor encoder and filters it.
+//!   differentiates a high-rate motor encoder and filters it; both one frame late.
 //! * IMUs (shank/ankle module 35 % below the knee, thigh socket 60 % below the hip, foot plate):
-//!   specific force in the segment frame from rigid-body kinematics (hip-down chain in swing,
-//!   ankle-up chain in stance) including gravity, through a 40 Hz first-order anti-alias filter;
-//!   gyro y is exactly the segment pitch rate (`d/dt` of `θ_k - θ_thigh` for the shank, of
+//!   sagittal specific force in the segment frame from rigid-body kinematics (hip-down chain in
+//!   swing, ankle-up chain in stance) including gravity, through a 40 Hz first-order anti-alias
+//!   filter; gyro y is exactly the segment pitch rate (`d/dt` of `θ_k - θ_thigh` for the shank, of
 //!   `-θ_thigh` for the thigh, of `θ_k - θ_thigh - θ_a` for the foot, see the frame convention in
-//!   `osl-msgs`); out-of-plane axes carry a small stride-locked sway. White noise and a constant
-//!   per-run bias when `noise` is on.
+//!   `osl-msgs`). With [`SimConfig::clockless_sensors`] the out-of-plane axes (acc y, gyro x and
+//!   z) read the body's sway and the socket's heel-strike ring, processes of their own with
+//!   stride-to-stride variability, plus coloured noise, never the gait phase; without it (the
+//!   default until the shipped models are retrained) a small stride-locked sway of the phase.
 //! * Load cell (shank frame, 70 % of the shank above the ankle): ground reaction minus weight and
 //!   inertia of the distal mass, sagittal moment of the ground reaction about the load cell with
-//!   the centre of pressure placed where it produces the ankle's load moment (clamped to the foot).
+//!   the centre of pressure placed where it produces the ankle's load moment (clamped to the foot);
+//!   out of plane, the shear, moment and free moment that carry the sway.
+//! * Errors (bias random walk, scale, clipping, zero drift, crosstalk, latency, noise): the table in
+//!   the `sensors` module, each seeded and on with [`SimConfig::noise`] and the clockless model;
+//!   the legacy model has white noise and constant biases.
 //! * Thigh tilt: the thigh angle; `axial_load_n` = the load cell `Fz` reading.
 //!
 //! # Truth
@@ -86,11 +104,14 @@
 
 mod circuit;
 mod gait;
+pub mod judge;
 pub mod protocol;
+pub mod sensors;
 mod sim;
 mod subject;
 
 pub use circuit::{Circuit, CircuitError, Lead, Segment, SegmentLength};
+pub use judge::{Bands, Figure, ModeScore, Scorecard, StrideScore, figure_value};
 pub use sim::{ENCODER_LSB_RAD, Reference, SimConfig, SimStats, Simulator};
 pub use subject::{Segments, SubjectParams};
 

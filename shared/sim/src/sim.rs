@@ -8,6 +8,8 @@ use rand_distr::StandardNormal;
 use crate::G;
 use crate::circuit::Circuit;
 use crate::gait::{Profile, Scheduler, Stride};
+use crate::judge::{Bands, Scorecard, StrideAcc, StrideScore, SwingPlan};
+use crate::sensors::{SensorErrors, Sway};
 use crate::subject::{Segments, SubjectParams};
 
 /// Encoder resolution: 14-bit absolute encoder on the joint (AS5048B-like), rad per count.
@@ -40,6 +42,20 @@ pub struct SimConfig {
     pub fall_excess_flexion_deg: f32,
     /// Fall criterion applies only while the axial load exceeds this fraction of body weight.
     pub fall_min_load_bw: f32,
+    /// Stair tread depth (going), m; the rise is the circuit's step height.
+    pub stair_going_m: f32,
+    /// Accelerometer full-scale range, g; readings clip there (clockless sensors).
+    pub accel_range_g: f32,
+    /// The clockless sensor model (`sensors` module): out-of-plane axes from a sway process and
+    /// every sensor error a real leg has. Off by default until the shipped models are retrained on
+    /// it; off, the out-of-plane axes are functions of the gait phase with constant biases.
+    pub clockless_sensors: bool,
+    /// Trips and missed steps are falls (counted in `falls`, the leg caught and reset). Off by
+    /// default until the demonstrator and the stair geometry are calibrated against the judge:
+    /// they are then scored ([`SimStats::trips`], the scorecard) without ending the stride.
+    pub trips_fall: bool,
+    /// The gait judge's bands (see the `judge` module docs).
+    pub bands: Bands,
 }
 
 impl SimConfig {
@@ -58,6 +74,11 @@ impl SimConfig {
             joint_coulomb_nm: 1.0,
             fall_excess_flexion_deg: 25.0,
             fall_min_load_bw: 0.3,
+            stair_going_m: 0.30,
+            accel_range_g: 8.0,
+            clockless_sensors: false,
+            trips_fall: false,
+            bands: Bands::default(),
         }
     }
 
@@ -71,10 +92,17 @@ impl SimConfig {
 /// Run statistics.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct SimStats {
-    /// Falls (knee buckling under load) since the start.
+    /// Falls since the start: buckles, and trips and missed steps when
+    /// [`SimConfig::trips_fall`] is on.
     pub falls: u32,
     /// Falls per [`Mode`] (index `Mode as usize`).
     pub falls_per_mode: [u32; 7],
+    /// Knee buckles under load.
+    pub buckles: u32,
+    /// Trips: the swinging foot touched the surface or a nosing beyond what hip hiking avoids.
+    pub trips: u32,
+    /// Stair strides whose foot did not land on the next tread but one.
+    pub missed_steps: u32,
     /// Completed prosthetic-side strides per [`Mode`] (index `Mode as usize`); a stride with a fall
     /// is not counted, standing is never counted.
     pub strides: [u32; 7],
@@ -171,6 +199,28 @@ const FOOT_IMU: V2 = [0.05, -0.03];
 const LOADCELL_FRAC: f64 = 0.7;
 const DISTAL_MASS_FRAC: f64 = 0.6;
 
+/// Constant per-run biases of the legacy sensor model, drawn as it always drew them.
+fn legacy_biases(rng: &mut ChaCha8Rng, noise: bool) -> ([[f32; 6]; 3], [f32; 6]) {
+    let mut bias = |amp: f32| -> f32 {
+        if noise {
+            rng.random_range(-amp..=amp)
+        } else {
+            0.0
+        }
+    };
+    let mut imu = [[0.0f32; 6]; 3];
+    for b in &mut imu {
+        for (i, v) in b.iter_mut().enumerate() {
+            *v = bias(if i < 3 { 0.08 } else { 0.005 });
+        }
+    }
+    let mut lc = [0.0f32; 6];
+    for (i, v) in lc.iter_mut().enumerate() {
+        *v = bias(if i < 3 { 3.0 } else { 0.3 });
+    }
+    (imu, lc)
+}
+
 /// A simulated user on a simulated leg. See the crate docs for the model.
 #[derive(Debug, Clone)]
 pub struct Simulator {
@@ -201,10 +251,19 @@ pub struct Simulator {
     imu_acc: [V2; 3],
     /// Pitch rates: shank, thigh, foot.
     imu_gyro: [f64; 3],
-    imu_bias: [[f32; 6]; 3],
-    lc_bias: [f32; 6],
+    sensors: SensorErrors,
+    sway: Sway,
+    /// Constant IMU and load-cell biases of the legacy sensor model.
+    legacy_bias: ([[f32; 6]; 3], [f32; 6]),
     noise_rng: ChaCha8Rng,
     stats: SimStats,
+    /// The current swing's surface and hip path, for steady strides.
+    plan: Option<SwingPlan>,
+    acc: StrideAcc,
+    score: Scorecard,
+    last_score: Option<StrideScore>,
+    /// Heel x of the last judged swing sample, stride frame, m.
+    last_heel_x: f64,
 }
 
 impl Simulator {
@@ -219,23 +278,18 @@ impl Simulator {
         let stride = sched.next_stride(&cfg.circuit, &subj, Mode::Standing);
         let reference = stride.eval(&subj, 0.0);
         let mut noise_rng = ChaCha8Rng::seed_from_u64(cfg.seed ^ 0x5E50_4A5E_0000_0004);
-        let mut bias = |amp: f32| -> f32 {
-            if cfg.noise {
-                noise_rng.random_range(-amp..=amp)
-            } else {
-                0.0
-            }
+        let (sensors, legacy_bias) = if cfg.clockless_sensors {
+            (
+                SensorErrors::draw(&mut noise_rng, cfg.noise),
+                ([[0.0; 6]; 3], [0.0; 6]),
+            )
+        } else {
+            (
+                SensorErrors::draw(&mut noise_rng, false),
+                legacy_biases(&mut noise_rng, cfg.noise),
+            )
         };
-        let mut imu_bias = [[0.0f32; 6]; 3];
-        for b in &mut imu_bias {
-            for (i, v) in b.iter_mut().enumerate() {
-                *v = bias(if i < 3 { 0.08 } else { 0.005 });
-            }
-        }
-        let mut lc_bias = [0.0f32; 6];
-        for (i, v) in lc_bias.iter_mut().enumerate() {
-            *v = bias(if i < 3 { 3.0 } else { 0.3 });
-        }
+        let sway = Sway::new(cfg.seed);
         let substep_hz = f64::from(cfg.substep_hz).clamp(100.0, 20_000.0);
         let mut s = Simulator {
             seg,
@@ -268,13 +322,20 @@ impl Simulator {
             tau: [0.0; 2],
             imu_acc: [[0.0, G]; 3],
             imu_gyro: [0.0; 3],
-            imu_bias,
-            lc_bias,
+            sensors,
+            sway,
+            legacy_bias,
             noise_rng,
             stats: SimStats::default(),
+            plan: None,
+            acc: StrideAcc::default(),
+            score: Scorecard::new(cfg.bands),
+            last_score: None,
+            last_heel_x: 0.0,
             cfg,
         };
         s.update_loads();
+        s.begin_stride();
         s
     }
 
@@ -296,6 +357,17 @@ impl Simulator {
     /// Run statistics.
     pub fn stats(&self) -> SimStats {
         self.stats
+    }
+
+    /// The gait scorecard of every walking stride so far.
+    pub fn scorecard(&self) -> &Scorecard {
+        &self.score
+    }
+
+    /// The score of the last finished walking stride; [`Scorecard`] counts them
+    /// (`ModeScore::strides`), so a caller polling after every step sees each one once.
+    pub fn last_stride_score(&self) -> Option<&StrideScore> {
+        self.last_score.as_ref()
     }
 
     /// Mode reported as truth: the current stride's mode from heel strike to toe-off, and during
@@ -485,9 +557,116 @@ impl Simulator {
             self.check_fall(&r, fz);
         } else {
             self.stats.swing_time_s += h;
+            self.judge_swing(&r, p);
+        }
+        if !self.caught {
+            let m = self.mass;
+            self.acc.sample(
+                self.contact,
+                h,
+                [self.knee.q, r.knee],
+                [self.ankle.q, r.ankle],
+                [-ta / m, -r.tau_ankle],
+                [ta * self.ankle.qd / m, r.tau_ankle * self.ref_vel[2]],
+            );
         }
         self.stats.sim_time_s = self.t;
         self.update_imus(hip_acc, h);
+    }
+
+    /// Plans the judge's view of the stride that just began.
+    fn begin_stride(&mut self) {
+        let st = self.stride;
+        let walking = st.is_walking();
+        let steady = walking
+            && st.gait.mode == st.next.mode
+            && st.gait == st.next
+            && st.mix_from.is_none()
+            && st.next_mix_from.is_none();
+        let subj = self.cfg.subject;
+        self.plan = if steady {
+            let posture = |p: f64| {
+                let r = st.eval(&subj, p);
+                [r.thigh, r.knee, r.ankle]
+            };
+            let g = st.gait;
+            let stride_m = g.truth_speed(st.period) * st.period * g.grade_deg.to_radians().cos();
+            SwingPlan::new(
+                &self.seg,
+                g.mode,
+                posture(st.stance),
+                posture(1.0 - 1e-9),
+                stride_m,
+                g.grade_deg,
+                g.step_m,
+                f64::from(self.cfg.stair_going_m),
+            )
+        } else {
+            None
+        };
+        self.sway.heel_strike(self.t);
+        self.acc = StrideAcc::start(self.t, walking.then_some(st.gait.mode), self.plan.is_some());
+    }
+
+    /// The foot over the surface in swing: clearance, the user's hip hiking, trips.
+    fn judge_swing(&mut self, r: &Profile, p: f64) {
+        let Some(plan) = self.plan else { return };
+        if self.caught || self.fell_this_stride || self.acc.tripped {
+            return;
+        }
+        let w = (p - self.stride.stance) / (1.0 - self.stride.stance);
+        if w < 0.1 {
+            return;
+        }
+        let hip = plan.hip(w.min(1.0));
+        let b = self.cfg.bands;
+        let sole = crate::judge::sole(&self.seg, hip, r.thigh, self.knee.q, self.ankle.q);
+        let expected = crate::judge::sole(&self.seg, hip, r.thigh, r.knee, r.ankle);
+        let (c_ref, _) = plan.clearance(&expected);
+        let (c_raw, z) = plan.clearance(&sole);
+        let landing = |z: f64| (z - plan.landing_z).abs() < 1e-9;
+        // The user's normal pelvis motion keeps the expected swing clear of the surface.
+        let lift = if w < 0.85 {
+            (f64::from(b.expected_clearance_m) - c_ref).max(0.0)
+        } else {
+            0.0
+        };
+        let c = c_raw + lift;
+        self.last_heel_x = sole.heel[0];
+        if w < 0.85 {
+            self.acc.ref_min_clear = self.acc.ref_min_clear.min(c_ref);
+        }
+        if w >= 0.85
+            && (landing(z)
+                || z < plan.landing_z + 1e-9
+                || self.stride.gait.mode == Mode::StairDescent)
+        {
+            // Terminal swing onto the landing surface (or, down stairs, across its nosing): an
+            // early foot-flat, not a trip.
+            return;
+        }
+        let max_hike = f64::from(b.max_hike_m);
+        if w < 0.85 {
+            self.acc.min_clear = self.acc.min_clear.min(c);
+        }
+        let need = (f64::from(b.wanted_clearance_m) - c).clamp(0.0, max_hike);
+        self.acc.hike = self.acc.hike.max(need);
+        if c + max_hike < 0.0 {
+            self.acc.tripped = true;
+            self.stats.trips += 1;
+            if self.cfg.trips_fall {
+                self.fall();
+            }
+        }
+    }
+
+    /// Counts a fall of the current stride; the user catches themselves on the intact leg (or a
+    /// rail) and unloads the prosthesis until the next heel strike.
+    fn fall(&mut self) {
+        self.stats.falls += 1;
+        self.stats.falls_per_mode[self.stride.gait.mode as usize] += 1;
+        self.fell_this_stride = true;
+        self.caught = true;
     }
 
     fn check_fall(&mut self, r: &Profile, fz: f64) {
@@ -498,15 +677,28 @@ impl Simulator {
         let limit = f64::from(self.cfg.fall_excess_flexion_deg).to_radians();
         let collapsing = self.knee.qd - self.ref_vel[1] > 5.0 && excess > 0.4 * limit;
         if excess > limit || collapsing {
-            self.stats.falls += 1;
-            self.stats.falls_per_mode[self.stride.gait.mode as usize] += 1;
-            self.fell_this_stride = true;
-            // The user catches themselves on the intact leg (or a rail) and unloads the prosthesis.
-            self.caught = true;
+            self.acc.buckled = true;
+            self.stats.buckles += 1;
+            self.fall();
         }
     }
 
     fn finish_stride(&mut self) {
+        if let Some((lo, hi)) = self.plan.and_then(|p| p.landing_x)
+            && !self.fell_this_stride
+            && !self.acc.tripped
+            && !(lo..=hi).contains(&self.last_heel_x)
+        {
+            self.acc.missed_step = true;
+            self.stats.missed_steps += 1;
+            if self.cfg.trips_fall {
+                self.fall();
+            }
+        }
+        if let Some(score) = self.acc.finish() {
+            self.score.add(&score);
+            self.last_score = Some(score);
+        }
         if self.stride.is_walking() && !self.fell_this_stride {
             self.stats.strides[self.stride.gait.mode as usize] += 1;
         }
@@ -530,6 +722,7 @@ impl Simulator {
             self.caught = false;
         }
         self.fell_this_stride = false;
+        self.begin_stride();
     }
 
     /// Hip acceleration: forward speed oscillation and vertical bob at twice the stride frequency.
@@ -623,6 +816,114 @@ impl Simulator {
 
     /// Fills every field of `frame` except `seq` and `t_mono_ns`.
     pub fn sense(&mut self, frame: &mut SensorFrame) {
+        if !self.cfg.clockless_sensors {
+            self.sense_legacy(frame);
+            self.finish_frame(frame);
+            return;
+        }
+        let noise = self.cfg.noise;
+        self.sensors.advance(&mut self.noise_rng, self.t);
+        let rng = &mut self.noise_rng;
+        let mut n = |sd: f64| -> f64 {
+            if noise {
+                let z: f64 = rng.sample(StandardNormal);
+                sd * z
+            } else {
+                0.0
+            }
+        };
+        let c = &mut frame.channels;
+        let enc = |q: f64, dither: f64| ((q + dither) / ENCODER_LSB_RAD).round() * ENCODER_LSB_RAD;
+        let now = [
+            enc(self.knee.q, n(0.5 * ENCODER_LSB_RAD)),
+            self.knee.qd + n(0.02),
+            enc(self.ankle.q, n(0.5 * ENCODER_LSB_RAD)),
+            self.ankle.qd + n(0.02),
+        ];
+        let js = self.sensors.latched_encoders(now);
+        c[ch::KNEE_POS] = js[0] as f32;
+        c[ch::KNEE_VEL] = js[1] as f32;
+        c[ch::ANKLE_POS] = js[2] as f32;
+        c[ch::ANKLE_VEL] = js[3] as f32;
+
+        let walking = self.stride.is_walking();
+        let sw = self.sway.read(self.t, 1.0 / self.stride.period, walking);
+        let clip = f64::from(self.cfg.accel_range_g.abs()) * G;
+        let se = &self.sensors;
+        // Shank, thigh, foot: how much of the body's sway and the socket's ring each one sees.
+        let reach = [1.0, 0.6, 1.2];
+        for (i, base) in [ch::IMU_SHANK, ch::IMU_THIGH, ch::IMU_FOOT]
+            .into_iter()
+            .enumerate()
+        {
+            let k = reach[i];
+            let ring = sw.transient * k;
+            let vals = [
+                self.imu_acc[i][0] + n(0.04),
+                k * sw.acc_ml + 1.5 * ring + 0.25 * se.coloured(3 * i) + n(0.04),
+                self.imu_acc[i][1] + n(0.04),
+                k * sw.roll_rate + 0.3 * ring + 0.04 * se.coloured(3 * i + 1) + n(0.004),
+                self.imu_gyro[i] + n(0.004),
+                k * sw.yaw_rate + 0.2 * ring + 0.04 * se.coloured(3 * i + 2) + n(0.004),
+            ];
+            for (j, v) in vals.into_iter().enumerate() {
+                let mut r = v * se.imu_scale[i][j] + se.imu_bias[i][j];
+                if j < 3 && noise {
+                    r = r.clamp(-clip, clip);
+                }
+                c[base + j] = r as f32;
+            }
+        }
+
+        // Load cell: ground reaction minus the weight and inertia of what hangs below it, in the
+        // shank frame; moment of the ground reaction about the load cell.
+        let psi = self.knee.q - self.reference.thigh;
+        let sg = self.seg;
+        let m_dist = DISTAL_MASS_FRAC * (sg.shank_mass_kg + sg.foot_mass_kg);
+        let f_grf = to_segment(self.grf, psi);
+        let f_dist = self.imu_acc[0];
+        let fx = f_grf[0] - m_dist * f_dist[0];
+        let fz = f_grf[1] - m_dist * f_dist[1];
+        let my = if self.contact {
+            let h_a = sg.ankle_height_m;
+            let x_cop = ((self.ankle_load_moment - h_a * self.grf[0]) / self.grf[1])
+                .clamp(-0.3 * sg.foot_len_m, 0.8 * sg.foot_len_m);
+            let lc = scale([psi.sin(), psi.cos()], LOADCELL_FRAC * sg.shank_len_m);
+            let r = [x_cop - lc[0], -h_a - lc[1]];
+            r[1] * self.grf[0] - r[0] * self.grf[1]
+        } else {
+            0.0
+        };
+        // Out of plane: the shear that carries the body's sway, its moment about the cell (lever
+        // from the sole to the cell plus the stride's mediolateral centre of pressure), and the
+        // foot's free moment.
+        let load = self.grf[1].max(0.0);
+        let fy = -load * sw.acc_ml / G;
+        let lever = LOADCELL_FRAC * sg.shank_len_m + sg.ankle_height_m;
+        // The mediolateral centre of pressure wanders about the stride's mean (8 mm, τ 40 ms).
+        let mx = fy * lever + load * (sw.cop_ml + 0.008 * se.coloured(10));
+        let mz = 0.002 * load * sw.free;
+        let lc_true = [
+            fx,
+            fy + (2.0 + 0.03 * load) * se.coloured(9),
+            fz,
+            mx,
+            my,
+            mz + (0.2 + 0.003 * load) * se.coloured(11),
+        ];
+        for (j, row) in se.lc_matrix.iter().enumerate() {
+            let v: f64 = row.iter().zip(lc_true).map(|(a, b)| a * b).sum();
+            let white = if j < 3 { n(3.0) } else { n(0.3) };
+            c[ch::LOADCELL + j] = (v + white + se.lc_bias[j]) as f32;
+        }
+        let tilt_noise = n(0.003);
+        frame.thigh_tilt_rad = (self.reference.thigh + tilt_noise) as f32;
+        self.finish_frame(frame);
+    }
+
+    /// The sensor model before the clockless one: out-of-plane axes as functions of the gait
+    /// phase, constant biases, no latency (kept for models trained on it).
+    fn sense_legacy(&mut self, frame: &mut SensorFrame) {
         let noise = self.cfg.noise;
         let rng = &mut self.noise_rng;
         let mut n = |sd: f64| -> f64 {
@@ -647,7 +948,7 @@ impl Simulator {
             .into_iter()
             .enumerate()
         {
-            let bias = self.imu_bias[i];
+            let bias = self.legacy_bias.0[i];
             let off = i as f64;
             let vals = [
                 self.imu_acc[i][0] + n(0.04),
@@ -691,9 +992,14 @@ impl Simulator {
             0.02 * load_sway + n(0.3),
         ];
         for (j, v) in lc.into_iter().enumerate() {
-            c[ch::LOADCELL + j] = v as f32 + self.lc_bias[j];
+            c[ch::LOADCELL + j] = v as f32 + self.legacy_bias.1[j];
         }
         frame.thigh_tilt_rad = (self.reference.thigh + n(0.003)) as f32;
+    }
+
+    /// The fields every sensor model fills alike: load, validity, truth.
+    fn finish_frame(&mut self, frame: &mut SensorFrame) {
+        let c = &frame.channels;
         frame.axial_load_n = c[ch::LC_FZ];
         frame.valid = valid::ALL_DEVICES | valid::SIM_TRUTH;
         frame._reserved = 0;

@@ -1,0 +1,211 @@
+//! The gait judge must fail legs a person could not walk on, where a person would fail, each run
+//! on the demo circuit through the leg's own control cycle: a locked knee (more hip hiking than
+//! normal gait in level walking, a trip on every steady stair-ascent stride), a limp knee
+//! (buckles), the safe law alone, an ankle without push-off, and the shipped TCN with its commands
+//! 100 ms late.
+
+use std::collections::VecDeque;
+use std::path::{Path, PathBuf};
+
+use osl_backends::SimBackend;
+use osl_config::{Policy, RtConfig};
+use osl_control::impedance::{JointImpedance, ModeParams};
+use osl_loop::ClosedLoop;
+use osl_msgs::{ActuatorCommand, Estimate, JointCommand, Mode, SensorFrame};
+use osl_policy::ControlPolicy;
+use osl_sim::{Figure, Scorecard};
+
+fn config_file() -> PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml")
+}
+
+fn shipped() -> RtConfig {
+    RtConfig::load(&config_file()).expect("config")
+}
+
+const SECONDS: f64 = 240.0;
+
+/// Runs `policy` (armed unless `safe_only`) on the demo circuit and returns the scorecard.
+fn walk(cfg: &RtConfig, policy: Box<dyn ControlPolicy>, safe_only: bool) -> Scorecard {
+    let mut lp = ClosedLoop::new(
+        cfg,
+        SimBackend::from_config(cfg).expect("[sim]"),
+        policy,
+        None,
+    );
+    lp.set_armed(!safe_only);
+    let n = (SECONDS / (cfg.period_ns() as f64 * 1e-9)) as u64;
+    for _ in 0..n {
+        lp.decide();
+    }
+    let card = *lp.backend().simulator().scorecard();
+    println!("{}", describe(&card));
+    card
+}
+
+fn describe(card: &Scorecard) -> String {
+    let mut s = String::new();
+    for m in Mode::WALKING {
+        let ms = card.mode(m);
+        s += &format!(
+            "{}: strides {} well {} buckles {} trips {} missed {} min_clear {:.3} hike {:.3} fails",
+            m.abbrev(),
+            ms.strides,
+            ms.walks_well,
+            ms.buckles,
+            ms.trips,
+            ms.missed_steps,
+            ms.min_clearance_m,
+            ms.max_hike_m
+        );
+        for (i, f) in Figure::ALL.iter().enumerate() {
+            if ms.failures[i] > 0 {
+                s += &format!(" {}={}", f.name(), ms.failures[i]);
+            }
+        }
+        s += "\n";
+    }
+    s
+}
+
+fn impedance(cfg: &RtConfig) -> Box<dyn ControlPolicy> {
+    osl_policy::make_policy(cfg, &config_file(), Policy::Impedance).expect("impedance")
+}
+
+/// Every mode's impedance table edited by `f`.
+fn with_tables(mut cfg: RtConfig, f: impl Fn(&mut ModeParams)) -> RtConfig {
+    let p = &mut cfg.impedance;
+    for m in [
+        &mut p.standing,
+        &mut p.level_walk,
+        &mut p.ramp_ascent,
+        &mut p.ramp_descent,
+        &mut p.stair_ascent,
+        &mut p.stair_descent,
+    ] {
+        f(m);
+    }
+    cfg
+}
+
+/// A policy whose knee command is replaced: zero torque (a limp knee).
+struct LimpKnee(Box<dyn ControlPolicy>);
+
+impl ControlPolicy for LimpKnee {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
+        let ok = self.0.step(frame, cmd, est);
+        cmd.knee = JointCommand::torque(0.0);
+        ok
+    }
+}
+
+/// A policy whose commands reach the leg `n` cycles late.
+struct Delayed {
+    inner: Box<dyn ControlPolicy>,
+    queue: VecDeque<(ActuatorCommand, bool)>,
+    n: usize,
+}
+
+impl ControlPolicy for Delayed {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
+        let mut fresh = *cmd;
+        let ok = self.inner.step(frame, &mut fresh, est);
+        self.queue.push_back((fresh, ok));
+        if self.queue.len() > self.n {
+            let (old, ok) = self.queue.pop_front().expect("queued");
+            *cmd = old;
+            ok
+        } else {
+            false
+        }
+    }
+}
+
+fn fails_in(card: &Scorecard, m: Mode) -> bool {
+    let ms = card.mode(m);
+    !card.passes(m) && ms.strides > 0
+}
+
+#[test]
+fn a_locked_knee_trips_on_level_ground_and_cannot_climb_stairs() {
+    let locked = JointImpedance {
+        k: 6.0,
+        b: 0.1,
+        theta_eq_deg: 3.0,
+    };
+    let cfg = with_tables(shipped(), |m| {
+        for s in [
+            &mut m.early_stance,
+            &mut m.late_stance,
+            &mut m.swing_flexion,
+            &mut m.swing_extension,
+        ] {
+            s.knee = locked;
+        }
+    });
+    let card = walk(&cfg, impedance(&cfg), false);
+    let lw = card.mode(Mode::LevelWalk);
+    assert!(
+        lw.trips > 0 || lw.max_hike_m > card.bands.ok_hike_m,
+        "{}",
+        describe(&card)
+    );
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+    // Every steady stair-ascent stride (the ones judged for clearance) trips.
+    let sa = card.mode(Mode::StairAscent);
+    assert!(
+        sa.clearance_judged > 0 && sa.trips >= sa.clearance_judged,
+        "{}",
+        describe(&card)
+    );
+}
+
+#[test]
+fn a_limp_knee_buckles() {
+    let cfg = shipped();
+    let card = walk(&cfg, Box::new(LimpKnee(impedance(&cfg))), false);
+    let buckles: u32 = Mode::WALKING.iter().map(|&m| card.mode(m).buckles).sum();
+    assert!(buckles > 10, "{}", describe(&card));
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+}
+
+#[test]
+fn the_safe_law_alone_fails_the_scorecard() {
+    let cfg = shipped();
+    let card = walk(&cfg, impedance(&cfg), true);
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+}
+
+#[test]
+fn an_ankle_without_push_off_fails_the_push_off_band() {
+    let cfg = with_tables(shipped(), |m| {
+        m.late_stance.ankle = m.early_stance.ankle;
+        m.late_stance.ankle.theta_eq_deg = m.late_stance.ankle.theta_eq_deg.max(5.0);
+        m.late_stance.ankle.k = 1.0;
+    });
+    let card = walk(&cfg, impedance(&cfg), false);
+    let lw = card.mode(Mode::LevelWalk);
+    let i = Figure::ALL
+        .iter()
+        .position(|&f| f == Figure::PushTorque)
+        .expect("figure");
+    assert!(lw.failures[i] > lw.strides / 2, "{}", describe(&card));
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+}
+
+#[test]
+fn the_tcn_with_commands_100_ms_late_fails_the_scorecard() {
+    let cfg = shipped();
+    let tcn = osl_policy::make_policy(&cfg, &config_file(), Policy::Tcn).expect("tcn");
+    let late = Delayed {
+        inner: tcn,
+        queue: VecDeque::with_capacity(11),
+        n: 10,
+    };
+    let card = walk(&cfg, Box::new(late), false);
+    let failed: Vec<_> = Mode::WALKING
+        .into_iter()
+        .filter(|&m| fails_in(&card, m))
+        .collect();
+    assert!(!failed.is_empty(), "{}", describe(&card));
+}
