@@ -20,6 +20,8 @@ fn out_of_plane() -> Vec<usize> {
 }
 
 /// R² of the best `a0 + Σ_{k=1,2} a_k cos(2πkφ) + b_k sin(2πkφ)` through `(φ, y)`.
+// Gauss-Jordan elimination reads clearest with row and column indices.
+#[allow(clippy::needless_range_loop)]
 fn harmonic_r2(phase: &[f32], y: &[f32]) -> f64 {
     let basis = |p: f64| {
         let w = std::f64::consts::TAU * p;
