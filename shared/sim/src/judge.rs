@@ -348,7 +348,7 @@ impl ModeScore {
 
     /// Mean over the scored strides of a figure's stride value (the one [`figure_value`] gives).
     pub fn mean(&self, f: Figure) -> Option<f64> {
-        let i = index(f);
+        let i = f as usize;
         (self.counted[i] > 0).then(|| self.sums[i] / f64::from(self.counted[i]))
     }
 
@@ -416,10 +416,6 @@ pub fn figure_value(s: &StrideScore, f: Figure) -> Option<f32> {
             got / want
         }
     })
-}
-
-fn index(f: Figure) -> usize {
-    Figure::ALL.iter().position(|&g| g == f).unwrap_or(0)
 }
 
 /// The scorecard of a run: one [`ModeScore`] per [`Mode`] (index `Mode as usize`).

@@ -578,11 +578,8 @@ impl Simulator {
     fn begin_stride(&mut self) {
         let st = self.stride;
         let walking = st.is_walking();
-        let steady = walking
-            && st.gait.mode == st.next.mode
-            && st.gait == st.next
-            && st.mix_from.is_none()
-            && st.next_mix_from.is_none();
+        let steady =
+            walking && st.gait == st.next && st.mix_from.is_none() && st.next_mix_from.is_none();
         let subj = self.cfg.subject;
         self.plan = if steady {
             let posture = |p: f64| {
@@ -624,7 +621,6 @@ impl Simulator {
         let expected = crate::judge::sole(&self.seg, hip, r.thigh, r.knee, r.ankle);
         let (c_ref, _) = plan.clearance(&expected);
         let (c_raw, z) = plan.clearance(&sole);
-        let landing = |z: f64| (z - plan.landing_z).abs() < 1e-9;
         // The user's normal pelvis motion keeps the expected swing clear of the surface.
         let lift = if w < 0.85 {
             (f64::from(b.expected_clearance_m) - c_ref).max(0.0)
@@ -636,11 +632,7 @@ impl Simulator {
         if w < 0.85 {
             self.acc.ref_min_clear = self.acc.ref_min_clear.min(c_ref);
         }
-        if w >= 0.85
-            && (landing(z)
-                || z < plan.landing_z + 1e-9
-                || self.stride.gait.mode == Mode::StairDescent)
-        {
+        if w >= 0.85 && (z < plan.landing_z + 1e-9 || self.stride.gait.mode == Mode::StairDescent) {
             // Terminal swing onto the landing surface (or, down stairs, across its nosing): an
             // early foot-flat, not a trip.
             return;
@@ -822,6 +814,7 @@ impl Simulator {
             return;
         }
         let noise = self.cfg.noise;
+        let [fx, fz, my] = self.sagittal_load();
         self.sensors.advance(&mut self.noise_rng, self.t);
         let rng = &mut self.noise_rng;
         let mut n = |sd: f64| -> f64 {
@@ -875,31 +868,12 @@ impl Simulator {
             }
         }
 
-        // Load cell: ground reaction minus the weight and inertia of what hangs below it, in the
-        // shank frame; moment of the ground reaction about the load cell.
-        let psi = self.knee.q - self.reference.thigh;
-        let sg = self.seg;
-        let m_dist = DISTAL_MASS_FRAC * (sg.shank_mass_kg + sg.foot_mass_kg);
-        let f_grf = to_segment(self.grf, psi);
-        let f_dist = self.imu_acc[0];
-        let fx = f_grf[0] - m_dist * f_dist[0];
-        let fz = f_grf[1] - m_dist * f_dist[1];
-        let my = if self.contact {
-            let h_a = sg.ankle_height_m;
-            let x_cop = ((self.ankle_load_moment - h_a * self.grf[0]) / self.grf[1])
-                .clamp(-0.3 * sg.foot_len_m, 0.8 * sg.foot_len_m);
-            let lc = scale([psi.sin(), psi.cos()], LOADCELL_FRAC * sg.shank_len_m);
-            let r = [x_cop - lc[0], -h_a - lc[1]];
-            r[1] * self.grf[0] - r[0] * self.grf[1]
-        } else {
-            0.0
-        };
         // Out of plane: the shear that carries the body's sway, its moment about the cell (lever
         // from the sole to the cell plus the stride's mediolateral centre of pressure), and the
         // foot's free moment.
         let load = self.grf[1].max(0.0);
         let fy = -load * sw.acc_ml / G;
-        let lever = LOADCELL_FRAC * sg.shank_len_m + sg.ankle_height_m;
+        let lever = LOADCELL_FRAC * self.seg.shank_len_m + self.seg.ankle_height_m;
         // The mediolateral centre of pressure wanders about the stride's mean (8 mm, τ 40 ms).
         let mx = fy * lever + load * (sw.cop_ml + 0.008 * se.coloured(10));
         let mz = 0.002 * load * sw.free;
@@ -924,6 +898,7 @@ impl Simulator {
     /// The sensor model before the clockless one: out-of-plane axes as functions of the gait
     /// phase, constant biases, no latency (kept for models trained on it).
     fn sense_legacy(&mut self, frame: &mut SensorFrame) {
+        let [fx, fz, my] = self.sagittal_load();
         let noise = self.cfg.noise;
         let rng = &mut self.noise_rng;
         let mut n = |sd: f64| -> f64 {
@@ -963,25 +938,6 @@ impl Simulator {
             }
         }
 
-        // Load cell: ground reaction minus the weight and inertia of what hangs below it, in the
-        // shank frame; moment of the ground reaction about the load cell.
-        let psi = self.knee.q - self.reference.thigh;
-        let sg = self.seg;
-        let m_dist = DISTAL_MASS_FRAC * (sg.shank_mass_kg + sg.foot_mass_kg);
-        let f_grf = to_segment(self.grf, psi);
-        let f_dist = self.imu_acc[0];
-        let fx = f_grf[0] - m_dist * f_dist[0];
-        let fz = f_grf[1] - m_dist * f_dist[1];
-        let my = if self.contact {
-            let h_a = sg.ankle_height_m;
-            let x_cop = ((self.ankle_load_moment - h_a * self.grf[0]) / self.grf[1])
-                .clamp(-0.3 * sg.foot_len_m, 0.8 * sg.foot_len_m);
-            let lc = scale([psi.sin(), psi.cos()], LOADCELL_FRAC * sg.shank_len_m);
-            let r = [x_cop - lc[0], -h_a - lc[1]];
-            r[1] * self.grf[0] - r[0] * self.grf[1]
-        } else {
-            0.0
-        };
         let load_sway = 0.02 * self.grf[1] * (ph + 0.3).sin();
         let lc = [
             fx + n(3.0),
@@ -995,6 +951,31 @@ impl Simulator {
             c[ch::LOADCELL + j] = v as f32 + self.legacy_bias.1[j];
         }
         frame.thigh_tilt_rad = (self.reference.thigh + n(0.003)) as f32;
+    }
+
+    /// Load cell, sagittal plane: ground reaction minus the weight and inertia of what hangs below
+    /// it, in the shank frame (Fx, Fz), and the moment of the ground reaction about the cell (My).
+    fn sagittal_load(&self) -> [f64; 3] {
+        let psi = self.knee.q - self.reference.thigh;
+        let sg = self.seg;
+        let m_dist = DISTAL_MASS_FRAC * (sg.shank_mass_kg + sg.foot_mass_kg);
+        let f_grf = to_segment(self.grf, psi);
+        let f_dist = self.imu_acc[0];
+        let my = if self.contact {
+            let h_a = sg.ankle_height_m;
+            let x_cop = ((self.ankle_load_moment - h_a * self.grf[0]) / self.grf[1])
+                .clamp(-0.3 * sg.foot_len_m, 0.8 * sg.foot_len_m);
+            let lc = scale([psi.sin(), psi.cos()], LOADCELL_FRAC * sg.shank_len_m);
+            let r = [x_cop - lc[0], -h_a - lc[1]];
+            r[1] * self.grf[0] - r[0] * self.grf[1]
+        } else {
+            0.0
+        };
+        [
+            f_grf[0] - m_dist * f_dist[0],
+            f_grf[1] - m_dist * f_dist[1],
+            my,
+        ]
     }
 
     /// The fields every sensor model fills alike: load, validity, truth.
