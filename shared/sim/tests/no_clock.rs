@@ -77,10 +77,11 @@ fn median(mut v: Vec<f64>) -> f64 {
     v[v.len() / 2]
 }
 
-#[test]
-fn no_out_of_plane_channel_is_a_cleaner_clock_than_the_knee() {
+/// Median per-stride R² of the knee angle and of every out-of-plane channel, over 240 s of the
+/// demo circuit with the sensor model chosen by `clockless`; prints them.
+fn medians(clockless: bool) -> (f64, Vec<(&'static str, f64)>) {
     let mut cfg = SimConfig::demo(7);
-    cfg.clockless_sensors = true;
+    cfg.clockless_sensors = clockless;
     let mass = cfg.subject.mass_kg;
     let mut sim = Simulator::new(cfg);
     let mut f = SensorFrame::default();
@@ -128,19 +129,41 @@ fn no_out_of_plane_channel_is_a_cleaner_clock_than_the_knee() {
     };
     let knee = r2(ch::KNEE_POS);
     println!("knee angle median R² {knee:.3}");
-    let mut bad = Vec::new();
-    for c in out_of_plane() {
-        let v = r2(c);
-        println!("{:>14} median R² {v:.3}", CHANNEL_NAMES[c]);
-        if !(v < knee && v < 0.8) {
-            bad.push((CHANNEL_NAMES[c], v));
-        }
-    }
+    let channels = out_of_plane()
+        .into_iter()
+        .map(|c| {
+            let v = r2(c);
+            println!("{:>14} median R² {v:.3}", CHANNEL_NAMES[c]);
+            (CHANNEL_NAMES[c], v)
+        })
+        .collect();
+    (knee, channels)
+}
+
+#[test]
+fn no_out_of_plane_channel_is_a_cleaner_clock_than_the_knee() {
+    let (knee, channels) = medians(true);
+    let bad: Vec<_> = channels
+        .into_iter()
+        .filter(|&(_, v)| !(v < knee && v < 0.8))
+        .collect();
     assert!(knee > 0.8, "the knee angle is the leg's clock: {knee}");
     assert!(
         bad.is_empty(),
         "cleaner clocks than the knee ({knee:.3}): {bad:?}"
     );
+}
+
+/// Negative control on the simulator itself: the legacy sensor model, whose out-of-plane axes are
+/// functions of the gait phase, must fail the check above.
+#[test]
+fn the_legacy_sensor_model_leaks_the_phase() {
+    let (knee, channels) = medians(false);
+    let leaks = channels
+        .iter()
+        .filter(|&&(_, v)| !(v < knee && v < 0.8))
+        .count();
+    assert!(leaks >= 6, "knee {knee:.3}: {channels:?}");
 }
 
 /// The fit must be able to fail a channel: the old sensor model's out-of-plane axes (a fixed
