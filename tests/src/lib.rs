@@ -42,6 +42,17 @@ pub fn unique_prefix(tag: &str) -> String {
     p
 }
 
+/// Holds the caller to one real-time stack at a time within a test binary. The fault tests judge
+/// timing-dependent reactions (a re-arm must meet a landing within
+/// `supervisor.rearm_landing_window_ms`); five stacks at once on a 2-core machine starve the
+/// supervisor past every landing, which is the test's load, not the leg's (a leg runs one stack).
+pub fn one_stack_at_a_time() -> std::sync::MutexGuard<'static, ()> {
+    static LOCK: std::sync::Mutex<()> = std::sync::Mutex::new(());
+    // A failed test poisons the lock; the next one still runs alone.
+    LOCK.lock()
+        .unwrap_or_else(std::sync::PoisonError::into_inner)
+}
+
 /// Where sim.toml's hot-standby `[[process]]` entry begins (it is the file's last entry).
 pub const STANDBY_ENTRY: &str = "\n# Hot standby:";
 

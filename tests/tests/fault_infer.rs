@@ -44,6 +44,7 @@ fn both_phases(faults: &[Fault]) -> Vec<(Fault, GaitPhase)> {
 
 #[test]
 fn corrupted_commands_are_refused_in_stance_and_swing() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let faults = [
         Fault::Hook(FaultKind::NaN),
         Fault::Hook(FaultKind::OutOfRange),
@@ -58,6 +59,7 @@ fn corrupted_commands_are_refused_in_stance_and_swing() {
 
 #[test]
 fn late_answers_are_replaced_by_the_safe_law() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     for r in run("late", &both_phases(&[Fault::Hook(FaultKind::Late)]), 12) {
         assert_safe(&r);
         // hwio waited for the late answer until the deadline, then applied the safe law (how
@@ -70,6 +72,7 @@ fn late_answers_are_replaced_by_the_safe_law() {
 
 #[test]
 fn without_a_standby_crash_and_hang_of_infer_are_answered_by_the_safe_law_and_restarted() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let dir = tempdir();
     for r in run_on(
         &single_infer_config(dir.path()),
@@ -85,6 +88,7 @@ fn without_a_standby_crash_and_hang_of_infer_are_answered_by_the_safe_law_and_re
 
 #[test]
 fn with_a_hot_standby_a_crash_or_hang_of_the_live_infer_needs_no_safe_law() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     // Four failures on one stack: the channels swap each time (the harness always hits the live
     // infer, once the restarted one is warm again).
     for r in run(
@@ -108,6 +112,7 @@ fn with_a_hot_standby_a_crash_or_hang_of_the_live_infer_needs_no_safe_law() {
 
 #[test]
 fn a_frozen_command_is_caught_in_stance_and_in_swing_before_the_landing() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     for r in run(
         "frozen",
         &both_phases(&[Fault::Hook(FaultKind::Frozen)]),

@@ -22,6 +22,7 @@ fn node_pid(prefix: &str, name: &str) -> Option<i32> {
 
 #[test]
 fn hwio_crash_cpu_hog_and_stale_state() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let cases = [
         (Fault::HwioKill, GaitPhase::Stance),
         (Fault::CpuHog, GaitPhase::Swing),
@@ -52,6 +53,7 @@ fn hwio_crash_cpu_hog_and_stale_state() {
 
 #[test]
 fn without_a_supervisor_hwio_keeps_the_leg_in_its_safe_law_and_is_replaced_later() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let prefix = unique_prefix("supk");
     let mut stack = StackRun::start(&bin("osl-supervisor"), &sim_config(), &prefix).expect("start");
     let mut obs = Observer::open(&prefix).expect("observer");
@@ -100,6 +102,7 @@ fn wait_gone(prefix: &str) -> bool {
 
 #[test]
 fn a_crash_loop_beyond_the_restart_intensity_ends_in_fault() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     // One infer, so that every crash meets the safe law (with a standby the first ones would not).
     let dir = tempdir();
     let prefix = unique_prefix("loop");
@@ -156,6 +159,7 @@ fn a_crash_loop_beyond_the_restart_intensity_ends_in_fault() {
 
 #[test]
 fn losing_the_hot_standby_changes_nothing_on_the_leg_and_it_comes_back() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let prefix = unique_prefix("sbloss");
     let stack = StackRun::start(&bin("osl-supervisor"), &sim_config(), &prefix).expect("start");
     let mut obs = Observer::open(&prefix).expect("observer");

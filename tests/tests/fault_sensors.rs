@@ -40,6 +40,7 @@ fn check(tag: &str, kinds: &[FaultKind], seed: u64) {
 
 #[test]
 fn dropout_nan_and_saturation_are_refused() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     check(
         "sens",
         &[
@@ -53,6 +54,7 @@ fn dropout_nan_and_saturation_are_refused() {
 
 #[test]
 fn stuck_and_spiking_sensors_are_refused() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     check(
         "sens2",
         &[FaultKind::SensorStuck, FaultKind::SensorSpike],
@@ -62,6 +64,7 @@ fn stuck_and_spiking_sensors_are_refused() {
 
 #[test]
 fn a_reported_hardware_fault_latches_safe_until_it_clears() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
     let cases = [
         (Fault::Hook(FaultKind::HwFault), GaitPhase::Stance),
         (Fault::Hook(FaultKind::HwFault), GaitPhase::Swing),
