@@ -404,8 +404,10 @@ mod tests {
         }
     }
 
-    fn gate() -> Gate {
-        let safe = SafeLaw {
+    /// The safe law of the tests: damping that resists flexion ten times more than extension,
+    /// a sprung ankle, no knee stiffness (the gate's tests and the law's own test use the same).
+    fn safe_law() -> SafeLaw {
+        SafeLaw {
             knee_flexion_damping: 20.0,
             knee_extension_damping: 2.0,
             ankle_stiffness: 100.0,
@@ -413,8 +415,11 @@ mod tests {
             knee_stance_stiffness: 0.0,
             knee_swing_stiffness: 0.0,
             stance_load_n: 100.0,
-        };
-        Gate::new(limits(), limits(), safe, 4)
+        }
+    }
+
+    fn gate() -> Gate {
+        Gate::new(limits(), limits(), safe_law(), 4)
     }
 
     fn frame(seq: u64, knee_vel: f32) -> SensorFrame {
@@ -653,15 +658,7 @@ mod tests {
 
     #[test]
     fn safe_knee_damping_resists_flexion_more_than_extension() {
-        let s = SafeLaw {
-            knee_flexion_damping: 20.0,
-            knee_extension_damping: 2.0,
-            ankle_stiffness: 100.0,
-            ankle_damping: 5.0,
-            knee_stance_stiffness: 0.0,
-            knee_swing_stiffness: 0.0,
-            stance_load_n: 100.0,
-        };
+        let s = safe_law();
         let (k, a) = s.commands(&frame(0, 1.0));
         assert_eq!(k.torque_at(0.3, 1.0), Some(-20.0));
         let (k2, _) = s.commands(&frame(0, -1.0));

@@ -253,6 +253,16 @@ fn iox_err(e: impl Debug) -> String {
     format!("{e:?}")
 }
 
+/// The error of naming or opening one of `t`'s services, from iceoryx2's (the same for the
+/// publish-subscribe service and the event service paired with it).
+fn service_err<E: Debug>(t: &Topic) -> impl FnOnce(E) -> IpcError {
+    let topic = t.name;
+    move |e| IpcError::Service {
+        topic,
+        detail: iox_err(e),
+    }
+}
+
 /// The error of creating a `what` port on `t`, from iceoryx2's.
 fn port_err<E: Debug>(what: &'static str, t: &Topic) -> impl FnOnce(E) -> IpcError {
     let topic = t.name;
@@ -330,10 +340,7 @@ impl Bus {
         &self,
         t: &Topic,
     ) -> Result<PubSubFactory<ipc::Service, T, ()>, IpcError> {
-        let name = ServiceName::new(t.name).map_err(|e| IpcError::Service {
-            topic: t.name,
-            detail: iox_err(e),
-        })?;
+        let name = ServiceName::new(t.name).map_err(service_err(t))?;
         self.node
             .service_builder(&name)
             .publish_subscribe::<T>()
@@ -343,20 +350,14 @@ impl Bus {
             .history_size(t.history)
             .enable_safe_overflow(true)
             .open_or_create()
-            .map_err(|e| IpcError::Service {
-                topic: t.name,
-                detail: iox_err(e),
-            })
+            .map_err(service_err(t))
     }
 
     fn event(
         &self,
         t: &Topic,
     ) -> Result<iceoryx2::service::port_factory::event::PortFactory<ipc::Service>, IpcError> {
-        let name = ServiceName::new(t.event).map_err(|e| IpcError::Service {
-            topic: t.name,
-            detail: iox_err(e),
-        })?;
+        let name = ServiceName::new(t.event).map_err(service_err(t))?;
         self.node
             .service_builder(&name)
             .event()
@@ -365,10 +366,21 @@ impl Bus {
             .max_notifiers(t.max_publishers.max(1) + 3)
             .max_listeners(t.max_subscribers + 2)
             .open_or_create()
-            .map_err(|e| IpcError::Service {
-                topic: t.name,
-                detail: iox_err(e),
-            })
+            .map_err(service_err(t))
+    }
+
+    /// The `what` port (notifier or listener) that `create` makes on `t`'s event service: every
+    /// data port is paired with one, opened and reported the same way on either end.
+    fn event_port<P, E: Debug>(
+        &self,
+        t: &Topic,
+        what: &'static str,
+        create: impl FnOnce(
+            &iceoryx2::service::port_factory::event::PortFactory<ipc::Service>,
+        ) -> Result<P, E>,
+    ) -> Result<P, IpcError> {
+        let event = self.event(t)?;
+        create(&event).map_err(port_err(what, t))
     }
 
     /// A publisher on `t`, with its notifier.
@@ -379,11 +391,7 @@ impl Bus {
         let factory = self.pubsub::<T>(t)?;
         let publisher = retry_after_cleanup(&factory, || factory.publisher_builder().create())
             .map_err(port_err("publisher", t))?;
-        let event = self.event(t)?;
-        let notifier = event
-            .notifier_builder()
-            .create()
-            .map_err(port_err("notifier", t))?;
+        let notifier = self.event_port(t, "notifier", |e| e.notifier_builder().create())?;
         Ok(Publisher {
             topic: t.name,
             factory,
@@ -421,11 +429,7 @@ impl Bus {
             factory.subscriber_builder().buffer_size(buffer).create()
         })
         .map_err(port_err("subscriber", t))?;
-        let event = self.event(t)?;
-        let listener = event
-            .listener_builder()
-            .create()
-            .map_err(port_err("listener", t))?;
+        let listener = self.event_port(t, "listener", |e| e.listener_builder().create())?;
         Ok(Subscriber {
             topic: t.name,
             factory,

@@ -409,25 +409,15 @@ mod tests {
     use std::path::{Path, PathBuf};
 
     use super::*;
-    use crate::{PAPER_FILTERS, PAPER_KERNEL, PAPER_LEVELS, Role, tcn_onnx_bytes};
+    use crate::tests::weights;
+    use crate::{Role, tcn_onnx_bytes};
 
     fn shipped(name: &str) -> PathBuf {
         Path::new(env!("CARGO_MANIFEST_DIR")).join(format!("../../models/{name}"))
     }
 
-    fn paper(role: Role, seed: u64) -> TcnWeights {
-        TcnWeights::random(
-            seed,
-            role.channels().len(),
-            role.output_count(),
-            PAPER_FILTERS,
-            PAPER_KERNEL,
-            PAPER_LEVELS,
-        )
-    }
-
     fn proto_bytes(edit: impl FnOnce(&mut pb::GraphProto)) -> Vec<u8> {
-        let mut p = tcn_model_proto(&paper(Role::Stance, 3)).expect("valid");
+        let mut p = tcn_model_proto(&weights(Role::Stance, 3)).expect("valid");
         edit(p.graph.as_mut().expect("graph"));
         p.encode_to_vec()
     }
@@ -442,8 +432,8 @@ mod tests {
     #[test]
     fn round_trips_random_weights_exactly() {
         let cases = [
-            paper(Role::Stance, 1),
-            paper(Role::Swing, 2),
+            weights(Role::Stance, 1),
+            weights(Role::Swing, 2),
             // Odd kernel, in_ch == filters (no downsample anywhere), a 1×1 chomp-free conv.
             TcnWeights::random(3, 8, 3, 8, 3, 2),
             TcnWeights::random(4, 5, 1, 6, 1, 3),
@@ -457,7 +447,7 @@ mod tests {
 
     #[test]
     fn reads_raw_data_initializers_as_pytorch_writes_them() {
-        let w = paper(Role::Stance, 5);
+        let w = weights(Role::Stance, 5);
         let mut p = tcn_model_proto(&w).expect("valid");
         for t in &mut p.graph.as_mut().expect("graph").initializer {
             if t.data_type == DataType::Float as i32 {
@@ -488,7 +478,7 @@ mod tests {
 
     #[test]
     fn truncated_or_foreign_bytes_are_errors_not_panics() {
-        let bytes = tcn_onnx_bytes(&paper(Role::Stance, 1)).expect("valid");
+        let bytes = tcn_onnx_bytes(&weights(Role::Stance, 1)).expect("valid");
         let step = (bytes.len() / 200).max(1);
         // Every cut near both ends (the opset follows the graph, so a cut just after the graph
         // still decodes), and a spread of cuts in between.

@@ -14,7 +14,9 @@ use tract_onnx::prelude::{
 
 use crate::*;
 
-fn weights(role: Role, seed: u64) -> TcnWeights {
+/// Random weights of the paper's architecture for `role`; the ONNX reader's tests build their
+/// models from the same ones.
+pub(crate) fn weights(role: Role, seed: u64) -> TcnWeights {
     TcnWeights::random(
         seed,
         role.channels().len(),

@@ -3,6 +3,7 @@
 use std::path::Path;
 
 use anyhow::Context;
+use plotters::coord::types::RangedCoordf64;
 use plotters::prelude::*;
 
 /// How a series is drawn.
@@ -166,6 +167,36 @@ fn category_label(labels: &[String], x: f64) -> String {
     }
 }
 
+/// A chart of categories against values on `area`: the categories sit on the integers
+/// `0..labels.len()` (named by `labels`, no vertical mesh), the values span `y`. Bar and mean
+/// charts share it so their category axes are drawn the same way; `label_areas` is the room of
+/// the (x, y) axis labels in pixels.
+fn category_chart<'a, 'b>(
+    area: &'a DrawingArea<BitMapBackend<'b>, plotters::coord::Shift>,
+    title: &str,
+    label_areas: (u32, u32),
+    labels: &[String],
+    y_desc: &str,
+    y: std::ops::Range<f64>,
+) -> anyhow::Result<ChartContext<'a, BitMapBackend<'b>, Cartesian2d<RangedCoordf64, RangedCoordf64>>>
+{
+    let n = labels.len().max(1);
+    let mut chart = ChartBuilder::on(area)
+        .caption(title, ("sans-serif", 18))
+        .margin(10)
+        .x_label_area_size(label_areas.0)
+        .y_label_area_size(label_areas.1)
+        .build_cartesian_2d(-0.5f64..n as f64 - 0.5, y)?;
+    chart
+        .configure_mesh()
+        .disable_x_mesh()
+        .x_labels(n)
+        .x_label_formatter(&|x| category_label(labels, *x))
+        .y_desc(y_desc)
+        .draw()?;
+    Ok(chart)
+}
+
 /// A bar chart of signed values with their labels (`bars` in display order).
 pub fn bars_png(
     path: &Path,
@@ -178,21 +209,15 @@ pub fn bars_png(
     let lo = bars.iter().map(|b| b.1).fold(0.0, f64::min);
     let hi = bars.iter().map(|b| b.1).fold(0.0, f64::max);
     let pad = ((hi - lo) * 0.1).max(1e-3);
-    let n = bars.len().max(1);
     let labels: Vec<String> = bars.iter().map(|b| b.0.clone()).collect();
-    let mut chart = ChartBuilder::on(&root)
-        .caption(title, ("sans-serif", 18))
-        .margin(10)
-        .x_label_area_size(60)
-        .y_label_area_size(60)
-        .build_cartesian_2d(-0.5f64..n as f64 - 0.5, (lo - pad)..(hi + pad))?;
-    chart
-        .configure_mesh()
-        .disable_x_mesh()
-        .x_labels(n)
-        .x_label_formatter(&|x| category_label(&labels, *x))
-        .y_desc(y_desc)
-        .draw()?;
+    let mut chart = category_chart(
+        &root,
+        title,
+        (60, 60),
+        &labels,
+        y_desc,
+        (lo - pad)..(hi + pad),
+    )?;
     chart.draw_series(bars.iter().enumerate().map(|(i, (_, v))| {
         let c = if *v >= 0.0 { PALETTE[0] } else { PALETTE[3] };
         Rectangle::new([(i as f64 - 0.35, 0.0), (i as f64 + 0.35, *v)], c.filled())
@@ -230,21 +255,15 @@ pub fn means_png(
         .iter()
         .zip(panels)
     {
-        let n = groups.len().max(1);
         let labels: Vec<String> = groups.iter().map(|g| g.0.clone()).collect();
-        let mut chart = ChartBuilder::on(area)
-            .caption(title, ("sans-serif", 18))
-            .margin(10)
-            .x_label_area_size(35)
-            .y_label_area_size(55)
-            .build_cartesian_2d(-0.5f64..n as f64 - 0.5, (lo - pad)..(hi + pad))?;
-        chart
-            .configure_mesh()
-            .disable_x_mesh()
-            .x_labels(n)
-            .x_label_formatter(&|x| category_label(&labels, *x))
-            .y_desc(y_desc)
-            .draw()?;
+        let mut chart = category_chart(
+            area,
+            title,
+            (35, 55),
+            &labels,
+            y_desc,
+            (lo - pad)..(hi + pad),
+        )?;
         for (i, (_, m, l, h)) in groups.iter().enumerate() {
             let x = i as f64;
             let c = PALETTE[i % PALETTE.len()];

@@ -37,8 +37,9 @@ use osl_control::tcn_law::phase::{PhaseMachine, PhaseThresholds};
 use osl_msgs::{CHANNEL_NAMES, Mode, N_CHANNELS, SWING_HORIZON, SensorFrame, THIGH_TILT_NAME};
 use osl_sim::{Circuit, Lead, Segment, SegmentLength, SimConfig, Simulator, SubjectParams};
 use parquet::basic::Compression;
-use parquet::column::reader::ColumnReader;
+use parquet::column::reader::{ColumnReader, ColumnReaderImpl};
 use parquet::column::writer::ColumnWriter;
+use parquet::data_type::DataType;
 use parquet::file::metadata::KeyValue;
 use parquet::file::properties::WriterProperties;
 use parquet::file::reader::{FileReader, SerializedFileReader};
@@ -515,6 +516,23 @@ pub fn write_parquet(path: &Path, recs: &[Recording]) -> anyhow::Result<()> {
     Ok(())
 }
 
+/// Reads up to `n` values of one `REQUIRED` column chunk, stopping early when the chunk runs
+/// out; the caller checks the count. One loop for the INT32 and FLOAT columns alike, so both
+/// read the row group the same way.
+fn read_required_column<T: DataType>(
+    r: &mut ColumnReaderImpl<T>,
+    n: usize,
+) -> parquet::errors::Result<Vec<T::T>> {
+    let mut v = Vec::with_capacity(n);
+    while v.len() < n {
+        let (recs, _, _) = r.read_records(n - v.len(), None, None, &mut v)?;
+        if recs == 0 {
+            break;
+        }
+    }
+    Ok(v)
+}
+
 /// Reads a dataset written by [`write_parquet`], checking schema name, column names and types,
 /// row counts and that every float is finite. Errors name the file and what is wrong.
 pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
@@ -578,33 +596,17 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
                 .with_context(|| format!("{}: row group {g}, column `{name}`", ctx()))?;
             let got = match cr {
                 ColumnReader::Int32ColumnReader(mut r) if i < INT_COLUMNS.len() => {
-                    let mut v = Vec::with_capacity(n);
-                    while v.len() < n {
-                        let (recs, _, _) = r
-                            .read_records(n - v.len(), None, None, &mut v)
-                            .with_context(|| {
-                                format!("{}: subject {}, column `{name}`", ctx(), info.id)
-                            })?;
-                        if recs == 0 {
-                            break;
-                        }
-                    }
+                    let v = read_required_column(&mut r, n).with_context(|| {
+                        format!("{}: subject {}, column `{name}`", ctx(), info.id)
+                    })?;
                     let len = v.len();
                     ints.push(v);
                     len
                 }
                 ColumnReader::FloatColumnReader(mut r) if i >= INT_COLUMNS.len() => {
-                    let mut v = Vec::with_capacity(n);
-                    while v.len() < n {
-                        let (recs, _, _) = r
-                            .read_records(n - v.len(), None, None, &mut v)
-                            .with_context(|| {
-                                format!("{}: subject {}, column `{name}`", ctx(), info.id)
-                            })?;
-                        if recs == 0 {
-                            break;
-                        }
-                    }
+                    let v = read_required_column(&mut r, n).with_context(|| {
+                        format!("{}: subject {}, column `{name}`", ctx(), info.id)
+                    })?;
                     if let Some(k) = v.iter().position(|x| !x.is_finite()) {
                         bail!(
                             "{}: subject {}, column `{name}`, row {k}: non-finite value {}",

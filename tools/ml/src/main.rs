@@ -37,34 +37,41 @@ enum Cmd {
     /// Leave-one-subject-out evaluation (writes eval.json and the plots).
     Eval {
         #[command(flatten)]
-        data: DataArgs,
-        #[command(flatten)]
-        train: TrainArgs,
-        /// Number of folds (held-out subjects 1..=N).
-        #[arg(long, default_value_t = 18)]
-        folds: u8,
-        /// Output directory.
-        #[arg(long, default_value = "models")]
-        out: PathBuf,
+        eval: EvalArgs,
     },
     /// Everything: dataset, both shipped models with cards, evaluation, report.
+    // `all` writes more into `--out` than `eval` does; its help says so.
+    #[command(
+        mut_arg("folds", |a| a.help("Folds of the evaluation (held-out subjects 1..=N)")),
+        mut_arg("out", |a| a.help(
+            "Output directory for models, cards, eval.json, plots and REPORT.md"
+        )),
+    )]
     All {
         #[command(flatten)]
-        data: DataArgs,
-        #[command(flatten)]
-        train: TrainArgs,
-        /// Folds of the evaluation (held-out subjects 1..=N).
-        #[arg(long, default_value_t = 18)]
-        folds: u8,
-        /// Output directory for models, cards, eval.json, plots and REPORT.md.
-        #[arg(long, default_value = "models")]
-        out: PathBuf,
+        eval: EvalArgs,
         /// Read the dataset file instead of generating it (it must come from the same arguments).
         #[arg(long)]
         reuse_data: bool,
         #[command(flatten)]
         dagger: DaggerArgs,
     },
+}
+
+/// What `eval` and `all` both evaluate from: the dataset, the training settings, the folds and
+/// where the results go (one declaration, so the two subcommands cannot drift apart).
+#[derive(Args, Clone)]
+struct EvalArgs {
+    #[command(flatten)]
+    data: DataArgs,
+    #[command(flatten)]
+    train: TrainArgs,
+    /// Number of folds (held-out subjects 1..=N).
+    #[arg(long, default_value_t = 18)]
+    folds: u8,
+    /// Output directory.
+    #[arg(long, default_value = "models")]
+    out: PathBuf,
 }
 
 #[derive(Args, Clone)]
@@ -562,20 +569,18 @@ fn main() -> anyhow::Result<()> {
         Cmd::Dataset { data } => {
             generate(&data)?;
         }
-        Cmd::Eval {
-            data,
-            train,
-            folds,
-            out,
-        } => {
-            let recs = dataset::read_parquet(&data.data)?;
-            evaluate(&recs, &train.config(), folds, &out)?;
+        Cmd::Eval { eval } => {
+            let recs = dataset::read_parquet(&eval.data.data)?;
+            evaluate(&recs, &eval.train.config(), eval.folds, &eval.out)?;
         }
         Cmd::All {
-            data,
-            train,
-            folds,
-            out,
+            eval:
+                EvalArgs {
+                    data,
+                    train,
+                    folds,
+                    out,
+                },
             reuse_data,
             dagger,
         } => {

@@ -17,6 +17,21 @@ const COLORS: [RGBColor; 5] = [
     RGBColor(255, 127, 14),
 ];
 
+/// Draws the series legend of one report panel at `pos`, on a translucent white box with a black
+/// border: one legend style for every report plot.
+fn draw_legend<'a, 'b: 'a, CT: CoordTranslate>(
+    chart: &mut ChartContext<'a, BitMapBackend<'b>, CT>,
+    pos: SeriesLabelPosition,
+) -> anyhow::Result<()> {
+    chart
+        .configure_series_labels()
+        .position(pos)
+        .background_style(WHITE.mix(0.8))
+        .border_style(BLACK)
+        .draw()?;
+    Ok(())
+}
+
 /// Swing R² against prediction horizon, one panel per joint, one colour per mode; the TCN
 /// solid, the no-history baseline dashed.
 pub fn swing_horizon_png(rep: &EvalReport, path: &Path) -> anyhow::Result<()> {
@@ -71,12 +86,7 @@ pub fn swing_horizon_png(rep: &EvalReport, path: &Path) -> anyhow::Result<()> {
                 c.stroke_width(1),
             ))?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerLeft)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, SeriesLabelPosition::LowerLeft)?;
     }
     root.present()
         .with_context(|| format!("writing {}", path.display()))?;
@@ -144,12 +154,7 @@ pub fn stance_bars_png(rep: &EvalReport, path: &Path) -> anyhow::Result<()> {
                 .legend(move |(x, y)| Rectangle::new([(x, y - 5), (x + 14, y + 5)], c.filled()));
             chart.draw_series(whiskers)?;
         }
-        chart
-            .configure_series_labels()
-            .position(SeriesLabelPosition::LowerRight)
-            .background_style(WHITE.mix(0.8))
-            .border_style(BLACK)
-            .draw()?;
+        draw_legend(&mut chart, SeriesLabelPosition::LowerRight)?;
     }
     root.present()
         .with_context(|| format!("writing {}", path.display()))?;

@@ -30,6 +30,21 @@ fn status(kind: ServiceKind, pid: u32, t_ms: u64, cycles: u64, misses: u64) -> S
     }
 }
 
+/// hwio (pid 102, with its one deadline miss) and infer (pid 103) report their status at `t_ms`
+/// after `cycles` = (hwio's, infer's) cycles, as they do at 2.0 s and again at 2.5 s.
+fn control_services_report(app: &mut App, t_ms: u64, cycles: (u64, u64), clock: &str) {
+    app.on_status(
+        &status(ServiceKind::Hwio, 102, t_ms, cycles.0, 1),
+        t_ms * MS,
+        clock,
+    );
+    app.on_status(
+        &status(ServiceKind::Infer, 103, t_ms, cycles.1, 0),
+        t_ms * MS,
+        clock,
+    );
+}
+
 /// Two seconds of a stack: hwio and infer at 100 Hz, a logger that dies, one deadline miss
 /// answered by a safe entry, and a sinusoidal knee.
 fn known_state() -> App {
@@ -85,28 +100,10 @@ fn known_state() -> App {
         app.on_estimate(&e);
         app.on_frame(&f);
     }
-    app.on_status(
-        &status(ServiceKind::Hwio, 102, 2_000, 200, 1),
-        2_000 * MS,
-        "10:00:02.000",
-    );
-    app.on_status(
-        &status(ServiceKind::Infer, 103, 2_000, 199, 0),
-        2_000 * MS,
-        "10:00:02.000",
-    );
+    control_services_report(&mut app, 2_000, (200, 199), "10:00:02.000");
     app.on_supervisor(&sup(3, SystemState::Active, 1), "10:00:02.010");
     app.on_node("osl-supervisor", 100, 2_500 * MS, "10:00:02.500");
-    app.on_status(
-        &status(ServiceKind::Hwio, 102, 2_500, 250, 1),
-        2_500 * MS,
-        "10:00:02.500",
-    );
-    app.on_status(
-        &status(ServiceKind::Infer, 103, 2_500, 249, 0),
-        2_500 * MS,
-        "10:00:02.500",
-    );
+    control_services_report(&mut app, 2_500, (250, 249), "10:00:02.500");
     app.on_usage(102, 1.5, 10_240);
     app.on_usage(103, 0.5, 8_192);
     // The logger has not been seen since t = 0.

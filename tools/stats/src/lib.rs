@@ -315,25 +315,16 @@ fn fit_one(df: &DataFrame, formula: &str, coef: &str) -> Result<Fit, String> {
     })
 }
 
+// The sleepstudy reader of the integration tests: only the crate itself can reach the intercept
+// row of the fitted table, so that test stays here and shares the reader.
+#[cfg(test)]
+#[path = "../tests/sleepstudy/mod.rs"]
+mod sleepstudy;
+
 #[cfg(test)]
 mod tests {
     use super::*;
-
-    /// The sleepstudy data from mixeff-rs's own copy (see the integration tests), parsed here
-    /// too because only the crate itself can reach the intercept row of the fitted table.
-    fn sleepstudy() -> (Vec<f64>, Vec<f64>, Vec<u32>) {
-        let path = mixeff_rs::datasets::datasets_root().join("sleepstudy/data.csv");
-        let text = std::fs::read_to_string(&path)
-            .unwrap_or_else(|e| panic!("mixeff-rs's sleepstudy data at {}: {e}", path.display()));
-        let (mut y, mut x, mut s) = (Vec::new(), Vec::new(), Vec::new());
-        for line in text.lines().skip(1) {
-            let f: Vec<&str> = line.split(',').map(|f| f.trim_matches('"')).collect();
-            y.push(f[0].parse().expect("Reaction"));
-            x.push(f[1].parse().expect("Days"));
-            s.push(f[2].parse().expect("Subject"));
-        }
-        (y, x, s)
-    }
+    use crate::sleepstudy::sleepstudy;
 
     /// lmerTest: `(Intercept)` 251.405, SE 6.825, df 17.000 (the slope is in the integration
     /// tests, through the public function).

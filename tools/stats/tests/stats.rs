@@ -6,24 +6,8 @@ use rand::SeedableRng;
 use rand_chacha::ChaCha8Rng;
 use rand_distr::{Distribution, Normal};
 
-/// lme4's `sleepstudy` (Belenky et al. 2003): reaction time in ms of 18 subjects over 10 days of
-/// sleep restriction, 180 rows `Reaction,Days,Subject`. Read from the copy the mixeff-rs crate
-/// ships with its sources rather than copied here: lme4's data is GPL-licensed, this repository
-/// is Apache-2.0.
-fn sleepstudy() -> (Vec<f64>, Vec<f64>, Vec<u32>) {
-    let path = mixeff_rs::datasets::datasets_root().join("sleepstudy/data.csv");
-    let text = std::fs::read_to_string(&path)
-        .unwrap_or_else(|e| panic!("mixeff-rs's sleepstudy data at {}: {e}", path.display()));
-    let (mut y, mut x, mut s) = (Vec::new(), Vec::new(), Vec::new());
-    for line in text.lines().skip(1) {
-        let f: Vec<&str> = line.split(',').map(|f| f.trim_matches('"')).collect();
-        y.push(f[0].parse().expect("Reaction"));
-        x.push(f[1].parse().expect("Days"));
-        s.push(f[2].parse().expect("Subject"));
-    }
-    assert_eq!(y.len(), 180);
-    (y, x, s)
-}
+mod sleepstudy;
+use sleepstudy::sleepstudy;
 
 /// `summary(lmer(Reaction ~ 1 + Days + (1 + Days | Subject), sleepstudy))` with lmerTest:
 /// Days 10.467, SE 1.546, df 17.000, t 6.771, p 3.26e-06.

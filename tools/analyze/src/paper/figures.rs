@@ -119,30 +119,51 @@ pub fn figures(
         points: pts,
     };
     let black = plotters::style::RGBColor(0, 0, 0);
+    // The figures of a stride metric over a condition axis share one layout: each subject's mean
+    // per condition as points, the deployed cohort's mean as a line and, with `reference`, the
+    // training cohort's mean as a grey line. `labels` are the title and the x and y axes.
+    let condition_png = |file: &str,
+                         labels: [&str; 3],
+                         mode: Mode,
+                         key: fn(&Condition) -> Option<f32>,
+                         y: fn(&StrideMetrics) -> f32,
+                         reference: Option<&[Trial]>|
+     -> anyhow::Result<()> {
+        let (subj, line) = by_condition(deployed, mode, key, y);
+        let mut s = subject_series(&subj);
+        s.push(mean_series("deployed mean", black, Style::Line, line));
+        if let Some(training) = reference {
+            let (_, train) = by_condition(training, mode, key, y);
+            s.push(mean_series("training mean", GREY, Style::Reference, train));
+        }
+        let [title, x_desc, y_desc] = labels;
+        crate::figures::xy_png(&out.join(file), title, x_desc, y_desc, &s)
+    };
     // (a) peak ankle torque vs speed.
-    let ankle = |s: &StrideMetrics| s.peak_ankle_nm_per_kg;
-    let (subj, line) = by_condition(deployed, Mode::LevelWalk, lw_speed, ankle);
-    let (_, train) = by_condition(training, Mode::LevelWalk, lw_speed, ankle);
-    let mut s = subject_series(&subj);
-    s.push(mean_series("deployed mean", black, Style::Line, line));
-    s.push(mean_series("training mean", GREY, Style::Reference, train));
-    crate::figures::xy_png(
-        &out.join("ankle_speed.png"),
-        "Peak stance ankle torque vs walking speed",
-        "speed (m/s)",
-        "peak plantarflexion torque (Nm/kg)",
-        &s,
+    condition_png(
+        "ankle_speed.png",
+        [
+            "Peak stance ankle torque vs walking speed",
+            "speed (m/s)",
+            "peak plantarflexion torque (Nm/kg)",
+        ],
+        Mode::LevelWalk,
+        lw_speed,
+        |s| s.peak_ankle_nm_per_kg,
+        Some(training),
     )?;
     // (c) peak M_y vs speed.
-    let (subj, line) = by_condition(deployed, Mode::LevelWalk, lw_speed, |s| s.peak_my_nm_per_kg);
-    let mut s = subject_series(&subj);
-    s.push(mean_series("deployed mean", black, Style::Line, line));
-    crate::figures::xy_png(
-        &out.join("my_speed.png"),
-        "Peak load-cell sagittal moment M_y vs speed",
-        "speed (m/s)",
-        "peak |M_y| (Nm/kg)",
-        &s,
+    condition_png(
+        "my_speed.png",
+        [
+            "Peak load-cell sagittal moment M_y vs speed",
+            "speed (m/s)",
+            "peak |M_y| (Nm/kg)",
+        ],
+        Mode::LevelWalk,
+        lw_speed,
+        |s| s.peak_my_nm_per_kg,
+        None,
     )?;
     // (d) real vs M_y-zeroed prediction.
     let by_speed = |f: fn(&AblationRow) -> f64| -> Vec<(f64, f64)> {
@@ -167,18 +188,17 @@ pub fn figures(
         ],
     )?;
     // Ramp ascent pre-flexion vs grade.
-    let pre = |s: &StrideMetrics| s.preflexion_deg;
-    let (subj, line) = by_condition(deployed, Mode::RampAscent, ra_grade, pre);
-    let (_, train) = by_condition(training, Mode::RampAscent, ra_grade, pre);
-    let mut s = subject_series(&subj);
-    s.push(mean_series("deployed mean", black, Style::Line, line));
-    s.push(mean_series("training mean", GREY, Style::Reference, train));
-    crate::figures::xy_png(
-        &out.join("ra_preflexion.png"),
-        "Ramp ascent: knee stance pre-flexion vs grade",
-        "grade (deg)",
-        "peak knee flexion, first 30 % of stance (deg)",
-        &s,
+    condition_png(
+        "ra_preflexion.png",
+        [
+            "Ramp ascent: knee stance pre-flexion vs grade",
+            "grade (deg)",
+            "peak knee flexion, first 30 % of stance (deg)",
+        ],
+        Mode::RampAscent,
+        ra_grade,
+        |s| s.preflexion_deg,
+        Some(training),
     )?;
     // LW (0.4 m/s) vs RD peak resistive knee torque.
     let knee = |s: &StrideMetrics| s.peak_knee_resist_nm_per_kg;
