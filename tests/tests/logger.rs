@@ -78,13 +78,14 @@ fn convert(args: &[&str]) -> std::process::Output {
 /// warm), so a promotion changes nothing on the leg. Measured on a 10 s run: the largest
 /// difference of any set-point falls from 13 (the first 50 frames) to 3e-6 at 200 frames and is
 /// exactly 0 from 250 frames on (the law's state fades rather than ends with the window).
+/// "The same frames" is checked: a frame one of them skipped restarts the comparison.
 #[test]
 fn the_hot_standby_computes_the_live_commands_once_warm() {
     let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
     let dir = tempdir();
     let logs = dir.path().join("logs");
     let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
-    let out = supervisor(&cfg, &unique_prefix("twin"), &logs, &["--duration", "6s"])
+    let out = supervisor(&cfg, &unique_prefix("twin"), &logs, &["--duration", "10s"])
         .wait_timeout(Duration::from_secs(60))
         .expect("the timed run ends");
     assert!(
@@ -94,39 +95,49 @@ fn the_hot_standby_computes_the_live_commands_once_warm() {
     );
     let log = read_log(&mcap_files(&logs)[0], Completeness::Complete).expect("complete");
     let first_b = log.commands_b.first().expect("standby commands").msg.seq;
-    let live: std::collections::BTreeMap<u64, osl_msgs::ActuatorCommand> =
-        log.commands.iter().map(|c| (c.msg.seq, c.msg)).collect();
+    let last_b = log.commands_b.last().expect("standby commands").msg.seq;
+    let by_seq = |v: &[osl_record::reader::Logged<osl_msgs::ActuatorCommand>]| {
+        v.iter()
+            .map(|c| (c.msg.seq, c.msg))
+            .collect::<std::collections::BTreeMap<u64, osl_msgs::ActuatorCommand>>()
+    };
+    let (live, standby) = (by_seq(&log.commands), by_seq(&log.commands_b));
     let set_points = |c: &osl_msgs::ActuatorCommand| {
         [c.knee, c.ankle].map(|j| [j.tau_ff_nm, j.pos_rad, j.vel_rad_s, j.kp, j.kd])
     };
-    let (mut warm, mut identical) = (0, 0);
-    // 187: the shipped models' receptive field, the standby's warm-up.
-    for b in log
-        .commands_b
-        .iter()
-        .map(|c| c.msg)
-        .filter(|c| c.seq >= first_b + 187)
-    {
-        let Some(a) = live.get(&b.seq) else { continue };
+    let (mut warm, mut identical, mut gaps) = (0, 0, 0);
+    // An infer woken late answers only the newest frame, so a frame either one skipped gives
+    // the two models different histories: the warm-up restarts there. 187: the shipped models'
+    // receptive field, the standby's warm-up.
+    let mut since = first_b;
+    for seq in first_b..=last_b {
+        let (Some(a), Some(b)) = (live.get(&seq), standby.get(&seq)) else {
+            since = seq + 1;
+            gaps += 1;
+            continue;
+        };
+        if seq < since + 187 {
+            continue;
+        }
         assert_eq!(
             (a.knee.mode, a.ankle.mode, a.source, a.phase),
             (b.knee.mode, b.ankle.mode, b.source, b.phase),
-            "seq {}",
-            b.seq
+            "seq {seq}"
         );
         let d = set_points(a)
             .iter()
             .flatten()
-            .zip(set_points(&b).iter().flatten())
+            .zip(set_points(b).iter().flatten())
             .map(|(x, y)| (x - y).abs())
             .fold(0.0f32, f32::max);
-        assert!(d < 1e-2, "seq {}: set-points differ by {d}", b.seq);
+        assert!(d < 1e-2, "seq {seq}: set-points differ by {d}");
         warm += 1;
-        if b.seq >= first_b + 300 {
-            assert_eq!((a.knee, a.ankle), (b.knee, b.ankle), "seq {}", b.seq);
+        if seq >= since + 300 {
+            assert_eq!((a.knee, a.ankle), (b.knee, b.ankle), "seq {seq}");
             identical += 1;
         }
     }
+    eprintln!("{warm} warm and {identical} identical commands compared; {gaps} frames one infer skipped");
     assert!(
         warm > 300 && identical > 200,
         "{warm} / {identical} compared"
