@@ -137,7 +137,9 @@ fn the_hot_standby_computes_the_live_commands_once_warm() {
             identical += 1;
         }
     }
-    eprintln!("{warm} warm and {identical} identical commands compared; {gaps} frames one infer skipped");
+    eprintln!(
+        "{warm} warm and {identical} identical commands compared; {gaps} frames one infer skipped"
+    );
     assert!(
         warm > 300 && identical > 200,
         "{warm} / {identical} compared"

@@ -457,6 +457,39 @@ impl Scorecard {
     }
 }
 
+/// One line per walking mode: strides, how many walk well, falls by kind, the smallest clearance
+/// and the most hiking, and how many strides fail each figure.
+impl std::fmt::Display for Scorecard {
+    fn fmt(&self, f: &mut std::fmt::Formatter<'_>) -> std::fmt::Result {
+        for m in Mode::WALKING {
+            let ms = self.mode(m);
+            write!(
+                f,
+                "{}: strides {} well {} passes {} buckles {} trips {} missed {} min_clear {:.3} hike {:.3}",
+                m.abbrev(),
+                ms.strides,
+                ms.walks_well,
+                self.passes(m),
+                ms.buckles,
+                ms.trips,
+                ms.missed_steps,
+                ms.min_clearance_m,
+                ms.max_hike_m
+            )?;
+            if ms.failures.iter().any(|&n| n > 0) {
+                write!(f, " fails")?;
+            }
+            for (i, fig) in Figure::ALL.iter().enumerate() {
+                if ms.failures[i] > 0 {
+                    write!(f, " {}={}", fig.name(), ms.failures[i])?;
+                }
+            }
+            writeln!(f)?;
+        }
+        Ok(())
+    }
+}
+
 /// Planar point (x anterior, z up), m.
 pub(crate) type P2 = [f64; 2];
 
@@ -532,11 +565,38 @@ impl Surface {
         }
     }
 
-    /// Clearance of the sole over the surface (min over heel, toe and nosings between them), and
-    /// the surface height where it is smallest.
+    /// Signed clearance of the point `p`: its height over the surface below it, or, inside the
+    /// surface, minus the shorter way out, straight up or horizontally to where the surface is
+    /// below it. A toe against a riser is as deep as it is into the riser, not as deep as the
+    /// tread above it is high: the user's hip, held back or raised by that much, frees it.
+    fn point_clearance(&self, p: P2) -> f64 {
+        let gap = p[1] - self.height(p[0]);
+        let Surface::Stairs { rise, going, nose0 } = *self else {
+            return gap;
+        };
+        if gap >= 0.0 || rise == 0.0 {
+            return gap;
+        }
+        // The nearest tread whose top is at or below the point, and the edge of it nearest the
+        // point: behind it up stairs, ahead of it down stairs.
+        let across = if rise > 0.0 {
+            let j = (p[1] / rise).floor();
+            (j >= 0.0).then(|| p[0] - (nose0 + j * going))
+        } else {
+            let j = (p[1] / rise).ceil().max(1.0);
+            Some(nose0 + (j - 1.0) * going - p[0])
+        };
+        match across {
+            Some(a) if a >= 0.0 => gap.max(-a),
+            _ => gap,
+        }
+    }
+
+    /// Clearance of the sole over the surface (min over heel, toe and nosings between them, each
+    /// signed as [`Surface::point_clearance`]), and the surface height where it is smallest.
     fn clearance(&self, s: &Sole) -> (f64, f64) {
-        let mut best = (s.heel[1] - self.height(s.heel[0]), self.height(s.heel[0]));
-        let toe = (s.toe[1] - self.height(s.toe[0]), self.height(s.toe[0]));
+        let mut best = (self.point_clearance(s.heel), self.height(s.heel[0]));
+        let toe = (self.point_clearance(s.toe), self.height(s.toe[0]));
         if toe.0 < best.0 {
             best = toe;
         }
@@ -557,10 +617,14 @@ impl Surface {
                     0.0
                 };
                 let z_sole = x0[1] + w * (x1[1] - x0[1]);
-                // The higher of the two treads meeting at this nosing is its corner.
+                // The higher of the two treads meeting at this nosing is its corner. Under it the
+                // sole is free by rising over the corner or by drawing its end on the higher
+                // tread back across the nosing, whichever is shorter.
                 let corner = (rise * f64::from(k)).max(rise * f64::from(k + 1));
-                if z_sole - corner < best.0 {
-                    best = (z_sole - corner, corner);
+                let across = if rise > 0.0 { x1[0] - xn } else { xn - x0[0] };
+                let c = (z_sole - corner).max(-across.max(0.0));
+                if c < best.0 {
+                    best = (c, corner);
                 }
             }
         }
@@ -600,9 +664,15 @@ impl SwingPlan {
         rise_m: f64,
         going_m: f64,
     ) -> Option<SwingPlan> {
-        // The same placement on every tread: the stance toe and the landing heel share the slack
-        // the going leaves beyond the foot (a foot longer than the tread overhangs the nosing).
-        let nose0 = (0.5 * (seg.foot_len_m + going_m)).min(going_m - 0.005);
+        // The same placement on every tread. Up stairs the stance toe and the landing heel share
+        // the slack the going leaves beyond the foot (a foot longer than the tread overhangs the
+        // nosing); down stairs the foot is placed forward, its toes 1 cm over the nosing, which
+        // lets the swinging heel pass the tread in between.
+        let nose0 = if mode == Mode::StairDescent {
+            seg.foot_len_m - 0.01
+        } else {
+            (0.5 * (seg.foot_len_m + going_m)).min(going_m - 0.005)
+        };
         let (surface, land_x) = match mode {
             Mode::LevelWalk => (Surface::Plane { slope: 0.0 }, stride_m),
             Mode::RampAscent => (
@@ -846,21 +916,53 @@ mod tests {
             going: 0.28,
             nose0: 0.28,
         };
-        // A flat sole 5 cm above tread 0 spanning the first nosing: the nosing is 12 cm above it.
+        // A flat sole 5 cm above tread 0 reaching 8 cm past the first nosing, which is 12 cm above
+        // it: 8 cm deep (drawn back).
         let sole = Sole {
             heel: [0.1, 0.05],
             toe: [0.36, 0.05],
         };
         let (c, z) = s.clearance(&sole);
         assert!(
-            (c + 0.12).abs() < 1e-12 && (z - 0.17).abs() < 1e-12,
+            (c + 0.08).abs() < 1e-12 && (z - 0.17).abs() < 1e-12,
             "{c} {z}"
         );
+        // A sole tilted up over the nosing, its toe 12 cm past it and above tread 1: the nosing
+        // is 3 cm into the sole (rising frees it).
+        let tilted = Sole {
+            heel: [0.1, 0.05],
+            toe: [0.40, 0.20],
+        };
+        assert!((s.clearance(&tilted).0 + 0.03).abs() < 1e-12);
         let above = Sole {
             heel: [0.1, 0.2],
             toe: [0.36, 0.2],
         };
         assert!((s.clearance(&above).0 - 0.03).abs() < 1e-12);
+        // A toe 1 cm into the first riser, 10 cm above tread 0: 1 cm deep, not 7 cm.
+        let scuff = Sole {
+            heel: [0.03, 0.10],
+            toe: [0.29, 0.10],
+        };
+        assert!((s.clearance(&scuff).0 + 0.01).abs() < 1e-12);
+        // Level with tread 0 the way out is up: a heel 2 cm into tread 0 is 2 cm deep.
+        let low = Sole {
+            heel: [0.0, -0.02],
+            toe: [0.2, 0.05],
+        };
+        assert!((s.clearance(&low).0 + 0.02).abs() < 1e-12);
+        // Down stairs a heel 1 cm into tread 0, 2 cm behind its nosing: 1 cm deep (up); a toe
+        // below tread 0's top and 1 cm behind its nosing is 1 cm deep (forward, over the edge).
+        let down = Surface::Stairs {
+            rise: -0.17,
+            going: 0.28,
+            nose0: 0.28,
+        };
+        let p = |x: f64, z: f64| down.point_clearance([x, z]);
+        assert!((p(0.26, -0.01) + 0.01).abs() < 1e-12);
+        assert!((p(0.27, -0.05) + 0.01).abs() < 1e-12);
+        // Past the nosing, above tread 1: the height over tread 1.
+        assert!((p(0.30, -0.05) - 0.12).abs() < 1e-12);
     }
 
     #[test]

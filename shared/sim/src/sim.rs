@@ -632,9 +632,11 @@ impl Simulator {
         if w < 0.85 {
             self.acc.ref_min_clear = self.acc.ref_min_clear.min(c_ref);
         }
-        if w >= 0.85 && (z < plan.landing_z + 1e-9 || self.stride.gait.mode == Mode::StairDescent) {
-            // Terminal swing onto the landing surface (or, down stairs, across its nosing): an
-            // early foot-flat, not a trip.
+        let stairs = matches!(plan.surface, crate::judge::Surface::Stairs { .. });
+        if w >= 0.85 && (z < plan.landing_z + 1e-9 || stairs) {
+            // Terminal swing onto the landing surface: an early foot-flat, not a trip. On stairs
+            // the foot is being placed (down across the landing nosing, up against the riser
+            // beyond the landing tread); where it lands is the missed-step check's.
             return;
         }
         let max_hike = f64::from(b.max_hike_m);

@@ -39,33 +39,8 @@ fn walk(cfg: &RtConfig, policy: Box<dyn ControlPolicy>, safe_only: bool) -> Scor
         lp.decide();
     }
     let card = *lp.backend().simulator().scorecard();
-    println!("{}", describe(&card));
+    println!("{card}");
     card
-}
-
-fn describe(card: &Scorecard) -> String {
-    let mut s = String::new();
-    for m in Mode::WALKING {
-        let ms = card.mode(m);
-        s += &format!(
-            "{}: strides {} well {} buckles {} trips {} missed {} min_clear {:.3} hike {:.3} fails",
-            m.abbrev(),
-            ms.strides,
-            ms.walks_well,
-            ms.buckles,
-            ms.trips,
-            ms.missed_steps,
-            ms.min_clearance_m,
-            ms.max_hike_m
-        );
-        for (i, f) in Figure::ALL.iter().enumerate() {
-            if ms.failures[i] > 0 {
-                s += &format!(" {}={}", f.name(), ms.failures[i]);
-            }
-        }
-        s += "\n";
-    }
-    s
 }
 
 fn impedance(cfg: &RtConfig) -> Box<dyn ControlPolicy> {
@@ -148,15 +123,15 @@ fn a_locked_knee_trips_on_level_ground_and_cannot_climb_stairs() {
     assert!(
         lw.trips > 0 || lw.max_hike_m > card.bands.ok_hike_m,
         "{}",
-        describe(&card)
+        card
     );
-    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", card);
     // Every steady stair-ascent stride (the ones judged for clearance) trips.
     let sa = card.mode(Mode::StairAscent);
     assert!(
         sa.clearance_judged > 0 && sa.trips >= sa.clearance_judged,
         "{}",
-        describe(&card)
+        card
     );
 }
 
@@ -165,15 +140,15 @@ fn a_limp_knee_buckles() {
     let cfg = shipped();
     let card = walk(&cfg, Box::new(LimpKnee(impedance(&cfg))), false);
     let buckles: u32 = Mode::WALKING.iter().map(|&m| card.mode(m).buckles).sum();
-    assert!(buckles > 10, "{}", describe(&card));
-    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+    assert!(buckles > 10, "{}", card);
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", card);
 }
 
 #[test]
 fn the_safe_law_alone_fails_the_scorecard() {
     let cfg = shipped();
     let card = walk(&cfg, impedance(&cfg), true);
-    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", card);
 }
 
 #[test]
@@ -189,8 +164,8 @@ fn an_ankle_without_push_off_fails_the_push_off_band() {
         .iter()
         .position(|&f| f == Figure::PushTorque)
         .expect("figure");
-    assert!(lw.failures[i] > lw.strides / 2, "{}", describe(&card));
-    assert!(fails_in(&card, Mode::LevelWalk), "{}", describe(&card));
+    assert!(lw.failures[i] > lw.strides / 2, "{}", card);
+    assert!(fails_in(&card, Mode::LevelWalk), "{}", card);
 }
 
 #[test]
@@ -207,5 +182,5 @@ fn the_tcn_with_commands_100_ms_late_fails_the_scorecard() {
         .into_iter()
         .filter(|&m| fails_in(&card, m))
         .collect();
-    assert!(!failed.is_empty(), "{}", describe(&card));
+    assert!(!failed.is_empty(), "{}", card);
 }
