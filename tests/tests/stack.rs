@@ -110,11 +110,21 @@ fn timed_run_writes_the_summary() {
     let cfg = sim_config();
     let prefix = unique_prefix("timed");
     let (human, j) = timed_run(&cfg, &prefix, "3s", dir.path(), &[]);
-    assert_eq!(j["schema"], "osl-run-summary/1");
+    assert_eq!(j["schema"], "osl-run-summary/2");
     assert_eq!(j["policy"], "tcn", "the shipped default policy");
     assert_eq!(j["cycles"], 300);
     assert_eq!(j["duration_s"], 3.0);
     assert_eq!(j["falls"], 0);
+    // The simulated user's scorecard of the walked strides, per walking mode.
+    for m in ["LW", "RA", "RD", "SA", "SD"] {
+        assert!(
+            j["scorecard"][m]["strides"].is_u64(),
+            "scorecard.{m}: {}",
+            j["scorecard"]
+        );
+    }
+    assert!(j["trips"].is_u64() && j["missed_steps"].is_u64(), "{j}");
+    assert!(human.contains("gait scorecard"), "{human}");
     for k in ["latency_us", "tick_lateness_us", "infer_tick_us"] {
         for q in ["p50", "p99", "max"] {
             assert!(

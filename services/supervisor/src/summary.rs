@@ -1,4 +1,4 @@
-//! The run summary (`osl-run-summary/1`), merged from the exit reports of the processes.
+//! The run summary (`osl-run-summary/2`), merged from the exit reports of the processes.
 
 use osl_config::{ProcessRole, RtConfig};
 use serde_json::{Value, json};
@@ -107,13 +107,13 @@ impl RunSummary {
         self
     }
 
-    /// The `osl-run-summary/1` JSON document.
+    /// The `osl-run-summary/2` JSON document.
     pub fn json(&self) -> Value {
         let hw = of_role(&self.processes, ProcessRole::Hwio);
         let inf = of_role(&self.processes, ProcessRole::Infer);
         let log = logger_report(&self.processes);
         json!({
-            "schema": "osl-run-summary/1",
+            "schema": "osl-run-summary/2",
             "policy": self.policy,
             "duration_s": self.duration_s,
             "period_s": self.period_s,
@@ -125,6 +125,10 @@ impl RunSummary {
             "standby_commands": num(hw, &["counters", "standby_commands"]),
             "clock_overruns": num(hw, &["counters", "overruns"]),
             "falls": num(hw, &["backend", "falls"]),
+            "buckles": num(hw, &["backend", "buckles"]),
+            "trips": num(hw, &["backend", "trips"]),
+            "missed_steps": num(hw, &["backend", "missed_steps"]),
+            "scorecard": num(hw, &["backend", "scorecard"]),
             "latency_us": num(hw, &["latency_us"]),
             "tick_lateness_us": num(hw, &["tick_lateness_us"]),
             "infer_tick_us": num(inf, &["infer_tick_us"]),
@@ -185,6 +189,31 @@ impl RunSummary {
         s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
         s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
+        if let Some(card) = j["scorecard"].as_object() {
+            // The simulated user's judgement (docs/judge.md): strides that walk well per mode.
+            let modes: Vec<String> = card
+                .iter()
+                .filter(|(_, m)| m["strides"].as_u64().is_some_and(|n| n > 0))
+                .map(|(k, m)| {
+                    let pass = if m["passes"].as_bool() == Some(true) {
+                        ""
+                    } else {
+                        " (fails)"
+                    };
+                    format!("{k} {}/{}{pass}", m["walks_well"], m["strides"])
+                })
+                .collect();
+            s += &format!(
+                "  gait scorecard, strides walking well: {}; trips {}, missed steps {}\n",
+                if modes.is_empty() {
+                    "none walked".to_string()
+                } else {
+                    modes.join(", ")
+                },
+                j["trips"],
+                j["missed_steps"]
+            );
+        }
         if !j["frames_logged"].is_null() {
             s += &format!(
                 "  frames logged {}, frames lost {}, files {}\n",

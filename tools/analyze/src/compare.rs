@@ -30,6 +30,8 @@ pub struct PolicyRow {
     pub falls_per_mode: serde_json::Map<String, serde_json::Value>,
     /// The gate's counts.
     pub gate: GateCounts,
+    /// The simulated user's gait scorecard per mode (`osl_backends::sim::scorecard_json`).
+    pub scorecard: serde_json::Value,
 }
 
 /// RMS difference of the TCN's mean profile to the demonstrator's, one mode.
@@ -150,6 +152,7 @@ fn row(r: &OfflineRun) -> PolicyRow {
         falls: r.stats.falls,
         falls_per_mode,
         gate: r.gate,
+        scorecard: osl_backends::sim::scorecard_json(&r.scorecard),
     }
 }
 
@@ -181,7 +184,7 @@ pub fn compare(demo: &OfflineRun, tcn: &OfflineRun) -> (Comparison, Vec<ModeMean
         .collect();
     (
         Comparison {
-            schema: "osl-compare/1",
+            schema: "osl-compare/2",
             policies: vec![row(demo), row(tcn)],
             profile_rms,
             shadow: shadow_scores(demo),
@@ -218,6 +221,7 @@ pub fn markdown(c: &Comparison) -> String {
             p.gate.safe_entries
         );
     }
+    scorecard_markdown(&mut s, c);
     let _ = writeln!(
         s,
         "\nMean stride profiles, TCN vs demonstrator (RMS over 0–100 % of the stride):\n"
@@ -262,6 +266,55 @@ pub fn markdown(c: &Comparison) -> String {
         );
     }
     s
+}
+
+/// The gait scorecard of each policy per mode: strides walking well, falls by kind, hiking, and
+/// the figure most often out of band with its worst stride's time.
+fn scorecard_markdown(s: &mut String, c: &Comparison) {
+    let _ = writeln!(
+        s,
+        "\nGait scorecard (the simulated user's judgement, docs/judge.md; a mode passes with no fall \
+         and at least 90 % of its strides walking well):\n"
+    );
+    let _ = writeln!(
+        s,
+        "| policy | mode | walking well | passes | buckles | trips | missed steps | max hike (cm) | most often out of band (worst stride at) |"
+    );
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    for p in &c.policies {
+        for m in Mode::WALKING {
+            let ms = &p.scorecard[m.abbrev()];
+            let n = |k: &str| ms[k].as_u64().unwrap_or(0);
+            let worst = ms["figures"]
+                .as_object()
+                .and_then(|f| {
+                    f.iter()
+                        .filter(|(_, v)| v["out_of_band"].as_u64().is_some_and(|n| n > 0))
+                        .max_by_key(|(_, v)| v["out_of_band"].as_u64())
+                })
+                .map_or("none".to_string(), |(k, v)| {
+                    format!("{k}: {} ({} s)", v["out_of_band"], v["worst_t_s"])
+                });
+            let _ = writeln!(
+                s,
+                "| {} | {} | {} / {} | {} | {} | {} | {} | {:.1} | {} |",
+                p.policy,
+                m.abbrev(),
+                n("walks_well"),
+                n("strides"),
+                if ms["passes"].as_bool() == Some(true) {
+                    "yes"
+                } else {
+                    "no"
+                },
+                n("buckles"),
+                n("trips"),
+                n("missed_steps"),
+                ms["max_hike_m"].as_f64().unwrap_or(0.0) * 100.0,
+                worst
+            );
+        }
+    }
 }
 
 /// Mean knee and ankle angle per mode, demonstrator (blue) and TCN (red), one row per mode.

@@ -41,6 +41,15 @@ fn demonstrator_walks_deterministically_with_the_tcn_in_shadow() {
     let sh = compare::shadow_scores(&a).expect("a shadow ran");
     assert!(sh.stance_ticks > 500 && sh.swing_ticks > 500, "{sh:?}");
     assert!(sh.stance_r2.iter().all(|v| v.is_finite()));
+    // The report carries the simulated user's scorecard per policy and mode.
+    let (c, _) = compare::compare(&a, &a);
+    let md = compare::markdown(&c);
+    for m in ["LW", "RA", "RD", "SA", "SD"] {
+        assert!(md.contains(&format!("| impedance | {m} |")), "{md}");
+    }
+    let lw = &c.policies[0].scorecard["LW"];
+    assert!(lw["strides"].as_u64().is_some_and(|n| n > 0), "{lw}");
+    assert!(lw["figures"]["hip_hike"]["out_of_band"].is_u64(), "{lw}");
     let b = run();
     assert_eq!(a.ticks.len(), b.ticks.len());
     assert!(

@@ -81,6 +81,8 @@ pub struct OfflineRun {
     pub ticks: Vec<Tick>,
     /// The simulator's statistics (strides, falls).
     pub stats: SimStats,
+    /// The simulated user's gait scorecard of the run (docs/judge.md).
+    pub scorecard: osl_sim::Scorecard,
     /// The gate's counts.
     pub gate: GateCounts,
     /// Body mass of the simulated user, kg.
@@ -354,6 +356,7 @@ pub fn run_on(
         policy,
         ticks,
         stats: sim.stats(),
+        scorecard: *sim.scorecard(),
         gate: lp.counts(),
         mass_kg: sim.subject().mass_kg,
         wall_s: t0.elapsed().as_secs_f64(),
