@@ -199,6 +199,24 @@ const FOOT_IMU: V2 = [0.05, -0.03];
 const LOADCELL_FRAC: f64 = 0.7;
 const DISTAL_MASS_FRAC: f64 = 0.6;
 
+/// Zero-mean Gaussian noise of a given standard deviation from `rng` (zero when `on` is false,
+/// without drawing), for both sensor models.
+fn gaussian(rng: &mut ChaCha8Rng, on: bool) -> impl FnMut(f64) -> f64 + '_ {
+    move |sd| {
+        if on {
+            let z: f64 = rng.sample(StandardNormal);
+            sd * z
+        } else {
+            0.0
+        }
+    }
+}
+
+/// An encoder's reading of `q`: `dither` added, then quantised to its least significant bit.
+fn encoder(q: f64, dither: f64) -> f64 {
+    ((q + dither) / ENCODER_LSB_RAD).round() * ENCODER_LSB_RAD
+}
+
 /// Constant per-run biases of the legacy sensor model, drawn as it always drew them.
 fn legacy_biases(rng: &mut ChaCha8Rng, noise: bool) -> ([[f32; 6]; 3], [f32; 6]) {
     let mut bias = |amp: f32| -> f32 {
@@ -819,16 +837,9 @@ impl Simulator {
         let [fx, fz, my] = self.sagittal_load();
         self.sensors.advance(&mut self.noise_rng, self.t);
         let rng = &mut self.noise_rng;
-        let mut n = |sd: f64| -> f64 {
-            if noise {
-                let z: f64 = rng.sample(StandardNormal);
-                sd * z
-            } else {
-                0.0
-            }
-        };
+        let mut n = gaussian(rng, noise);
         let c = &mut frame.channels;
-        let enc = |q: f64, dither: f64| ((q + dither) / ENCODER_LSB_RAD).round() * ENCODER_LSB_RAD;
+        let enc = encoder;
         let now = [
             enc(self.knee.q, n(0.5 * ENCODER_LSB_RAD)),
             self.knee.qd + n(0.02),
@@ -893,6 +904,8 @@ impl Simulator {
             c[ch::LOADCELL + j] = (v + white + se.lc_bias[j]) as f32;
         }
         let tilt_noise = n(0.003);
+        // The noise source borrows the generator; finishing the frame needs the simulator back.
+        drop(n);
         frame.thigh_tilt_rad = (self.reference.thigh + tilt_noise) as f32;
         self.finish_frame(frame);
     }
@@ -903,16 +916,9 @@ impl Simulator {
         let [fx, fz, my] = self.sagittal_load();
         let noise = self.cfg.noise;
         let rng = &mut self.noise_rng;
-        let mut n = |sd: f64| -> f64 {
-            if noise {
-                let z: f64 = rng.sample(StandardNormal);
-                sd * z
-            } else {
-                0.0
-            }
-        };
+        let mut n = gaussian(rng, noise);
         let c = &mut frame.channels;
-        let enc = |q: f64, dither: f64| ((q + dither) / ENCODER_LSB_RAD).round() * ENCODER_LSB_RAD;
+        let enc = encoder;
         c[ch::KNEE_POS] = enc(self.knee.q, n(0.5 * ENCODER_LSB_RAD)) as f32;
         c[ch::KNEE_VEL] = (self.knee.qd + n(0.02)) as f32;
         c[ch::ANKLE_POS] = enc(self.ankle.q, n(0.5 * ENCODER_LSB_RAD)) as f32;
