@@ -129,7 +129,15 @@ fn paced_replay_plays_every_recorded_frame() {
     let first = rec.commands[0].msg.seq;
     let n = rec.frames.iter().filter(|f| f.msg.seq >= first).count();
     assert_eq!(rep.frames.len(), n);
-    assert_eq!(j["cycles"].as_u64(), Some(n as u64));
+    assert_eq!(j["frames_logged"].as_u64(), Some(n as u64), "{j}");
+    // `cycles` counts ACTIVE cycles: a paced replay on a loaded host can miss deadlines and spend
+    // a stretch in SAFE (the recorded run may have, at other moments), still playing every frame.
+    let active = j["cycles"].as_u64().expect("cycles");
+    if j["supervisor"]["safe_entries"] == 0 {
+        assert_eq!(active, n as u64, "{j}");
+    } else {
+        assert!(active < n as u64, "{j}");
+    }
     let answered = j["phases"]["stance"].as_u64().expect("stance")
         + j["phases"]["swing"].as_u64().expect("swing");
     assert_eq!(
