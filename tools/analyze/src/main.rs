@@ -5,7 +5,7 @@ use std::path::PathBuf;
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
-use osl_analyze::{compare, offline, paper};
+use osl_analyze::{calibrate, compare, offline, paper};
 use osl_config::{Policy, RtConfig};
 
 #[derive(Parser)]
@@ -53,6 +53,36 @@ enum Cmd {
         /// this executable, and about 70 s).
         #[arg(long)]
         no_realtime_check: bool,
+    },
+    /// Tunes the impedance demonstrator's tables against the gait judge on several simulated
+    /// users; prints the scorecard before and after and writes the tuned tables as rt-config TOML.
+    Calibrate {
+        /// rt-config file whose tables are the starting point.
+        #[arg(long, default_value = "rt-config/sim.toml")]
+        config: PathBuf,
+        /// Modes to tune (LW, RA, RD, SA, SD), comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "LW,RA,RD,SA,SD")]
+        modes: Vec<String>,
+        /// Sim seeds of the other users walked besides the config's own (each seed a different
+        /// person and circuit), comma-separated.
+        #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5")]
+        others: Vec<u64>,
+        /// Simulated seconds per user and evaluation.
+        #[arg(long, default_value_t = 240.0)]
+        seconds: f64,
+        /// Rounds over every parameter.
+        #[arg(long, default_value_t = 3)]
+        rounds: usize,
+        /// Weight of the other users' figures against the first user's (their falls count in
+        /// full).
+        #[arg(long, default_value_t = 0.2)]
+        others_weight: f64,
+        /// Simulation threads.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Where the tuned `[impedance.<mode>]` tables are written.
+        #[arg(long, default_value = "calibrated.toml")]
+        out: PathBuf,
     },
 }
 
@@ -161,6 +191,75 @@ fn main() -> anyhow::Result<()> {
             )?;
             println!("{}", serde_json::to_string_pretty(&r)?);
             println!("report: {}", out.join("REPORT.md").display());
+        }
+        Cmd::Calibrate {
+            config,
+            modes,
+            others,
+            seconds,
+            rounds,
+            others_weight,
+            threads,
+            out,
+        } => {
+            let cfg = RtConfig::load(&config)?;
+            let modes = modes
+                .iter()
+                .map(|m| {
+                    calibrate::MODES
+                        .into_iter()
+                        .find(|x| x.abbrev() == m.trim())
+                        .ok_or_else(|| {
+                            anyhow::anyhow!("--modes: {m:?} is none of LW, RA, RD, SA, SD")
+                        })
+                })
+                .collect::<anyhow::Result<Vec<_>>>()?;
+            let own =
+                cfg.sim.as_ref().map(|s| s.seed).ok_or_else(|| {
+                    anyhow::anyhow!("{}: no [sim] table to walk", config.display())
+                })?;
+            let seeds: Vec<u64> = std::iter::once(own)
+                .chain(others.into_iter().filter(|&s| s != own))
+                .collect();
+            let o = calibrate::CalibrateOptions {
+                modes: modes.clone(),
+                seeds,
+                seconds,
+                rounds,
+                others_weight,
+                threads,
+            };
+            let mut bar = progress("calibrate");
+            let c = calibrate::calibrate(&cfg, &config, &o, &mut |d, n, _| {
+                bar(d as f64 / n.max(1) as f64)
+            })?;
+            let toml = calibrate::tables_toml(&c.params, &modes);
+            let head = format!(
+                "# osl-analyze calibrate --config {} --modes {} --others {} --seconds {seconds} --rounds {rounds} --others-weight {others_weight}\n\
+                 # cost {:.1} -> {:.1} over {} evaluations\n\n",
+                config.display(),
+                modes
+                    .iter()
+                    .map(|m| m.abbrev())
+                    .collect::<Vec<_>>()
+                    .join(","),
+                o.seeds[1..]
+                    .iter()
+                    .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(","),
+                c.cost_before,
+                c.cost_after,
+                c.evaluations
+            );
+            std::fs::write(&out, head + &toml)
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "before (the config's tables):\n{}",
+                calibrate::summary(&c.before)
+            );
+            println!("after:\n{}", calibrate::summary(&c.after));
+            println!("tuned tables: {}", out.display());
         }
     }
     Ok(())

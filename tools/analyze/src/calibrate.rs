@@ -1,0 +1,462 @@
+//! `osl-analyze calibrate`: tunes the impedance demonstrator's tables against the gait judge.
+//!
+//! The judge's scorecard counts strides that walk well, which is flat almost everywhere in the
+//! parameters; the calibration minimises a continuous cost instead: per stride, each figure's
+//! distance from the inside of its band ([`stride_cost`]), and per fall (buckle, trip, missed
+//! step) as much as fifty figures at their band's edge. It walks the demo circuit of the
+//! configured user and of other simulated users (sim seeds; each seed is a different person and
+//! circuit): the tables are tuned for the first user, as a clinician tunes a leg for its wearer,
+//! while a fall of any other user costs as much as the wearer's own, so that tables that walk one
+//! person well and make the next one fall are not chosen (the other users' figures count with a
+//! smaller weight). One parameter of one mode changes at a time (coordinate descent with shrinking
+//! steps), and a change is kept only when the total cost falls. Every candidate table passes
+//! [`ImpedanceParams::validate`] before it is walked.
+
+use std::path::Path;
+
+use osl_backends::SimBackend;
+use osl_config::{Policy, RtConfig};
+use osl_control::impedance::{ImpedanceParams, JointImpedance, ModeParams};
+use osl_loop::ClosedLoop;
+use osl_msgs::Mode;
+use osl_sim::{Bands, Figure, StrideScore};
+
+/// The walking modes a table exists for, in report order.
+pub const MODES: [Mode; 5] = [
+    Mode::LevelWalk,
+    Mode::RampAscent,
+    Mode::RampDescent,
+    Mode::StairAscent,
+    Mode::StairDescent,
+];
+
+/// Cost of a fall, in units of one figure at its band's edge.
+const FALL_COST: f64 = 50.0;
+/// A figure costs from this far inside its band (in units of its scale), so that the
+/// calibration keeps a margin rather than stopping on the band's edge.
+const MARGIN: f64 = 0.3;
+
+/// The unit a figure's excess is measured in: how far outside its band is as bad as another
+/// figure that far outside its own (1.5 cm of hiking, 3° of RMS or peak deviation, 10 % of the
+/// expected push-off).
+fn scale(f: Figure) -> f64 {
+    match f {
+        Figure::Fall => 1.0,
+        Figure::Hike => 0.015,
+        Figure::PushTorque | Figure::PushWork => 0.1,
+        _ => 3.0,
+    }
+}
+
+/// The quality cost of one stride that did not fall: 0 when every figure is well inside its
+/// band. Falls are counted apart ([`ModeCost::falls`]).
+pub fn stride_cost(s: &StrideScore, b: &Bands) -> f64 {
+    Figure::ALL
+        .iter()
+        .filter(|&&f| f != Figure::Fall)
+        .map(|&f| {
+            let e = f64::from(s.excess(f, b));
+            if e.is_finite() {
+                (e / scale(f) + MARGIN).max(0.0)
+            } else {
+                0.0
+            }
+        })
+        .sum()
+}
+
+/// One mode's result on the walked users.
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct ModeCost {
+    /// Sum of the quality costs of the strides that did not fall.
+    pub cost: f64,
+    /// Judged strides.
+    pub strides: u32,
+    /// Strides that walk well.
+    pub walks_well: u32,
+    /// Buckles, trips and missed steps.
+    pub falls: u32,
+}
+
+/// The result of one table on every user, per mode (index of [`MODES`]).
+#[derive(Debug, Clone, Copy, Default, PartialEq)]
+pub struct Evaluation {
+    /// Per mode.
+    pub modes: [ModeCost; 5],
+}
+
+impl Evaluation {
+    /// The cost over every mode: the quality costs plus [`FALL_COST`] per fall.
+    pub fn total(&self) -> f64 {
+        self.modes
+            .iter()
+            .map(|m| m.cost + FALL_COST * f64::from(m.falls))
+            .sum()
+    }
+
+    /// `self` with the other users' walks added, their quality costs weighted by `weight` (their
+    /// falls at full cost).
+    fn with_others(mut self, others: &[Evaluation], weight: f64) -> Evaluation {
+        for o in others {
+            for (a, b) in self.modes.iter_mut().zip(o.modes) {
+                a.cost += weight * b.cost;
+                a.falls += b.falls;
+            }
+        }
+        self
+    }
+}
+
+/// Walks `seconds` of the demo circuit of the user of `seed` with the impedance demonstrator of
+/// `cfg` and adds its strides to `into`.
+fn walk(cfg: &RtConfig, file: &Path, seed: u64, seconds: f64) -> anyhow::Result<Evaluation> {
+    let mut c = cfg.clone();
+    if let Some(sim) = c.sim.as_mut() {
+        sim.seed = seed;
+    }
+    let mut lp = ClosedLoop::new(
+        &c,
+        SimBackend::from_config(&c)?,
+        osl_policy::make_policy(&c, file, Policy::Impedance)?,
+        None,
+    );
+    lp.set_armed(true);
+    let mut ev = Evaluation::default();
+    let mut last = None;
+    let n = (seconds / (c.period_ns() as f64 * 1e-9)) as u64;
+    for _ in 0..n {
+        lp.decide();
+        let sim = lp.backend().simulator();
+        let Some(s) = sim.last_stride_score() else {
+            continue;
+        };
+        if last == Some(s.t_start_s) {
+            continue;
+        }
+        last = Some(s.t_start_s);
+        let Some(i) = MODES.iter().position(|&m| m == s.mode) else {
+            continue;
+        };
+        let b = sim.scorecard().bands;
+        let m = &mut ev.modes[i];
+        m.strides += 1;
+        m.walks_well += u32::from(s.walks_well(&b));
+        if s.buckled || s.tripped || s.missed_step {
+            m.falls += 1;
+        } else {
+            m.cost += stride_cost(s, &b);
+        }
+    }
+    Ok(ev)
+}
+
+/// Walks every seed (on up to `threads` threads); one evaluation per seed, in order.
+pub fn evaluate(
+    cfg: &RtConfig,
+    file: &Path,
+    seeds: &[u64],
+    seconds: f64,
+    threads: usize,
+) -> anyhow::Result<Vec<Evaluation>> {
+    let results: Vec<anyhow::Result<Evaluation>> = std::thread::scope(|s| {
+        let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
+        let handles: Vec<_> = seeds
+            .chunks(chunk)
+            .map(|part| {
+                s.spawn(move || {
+                    part.iter()
+                        .map(|&seed| walk(cfg, file, seed, seconds))
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("walker thread"))
+            .collect()
+    });
+    results.into_iter().collect()
+}
+
+/// The table of `mode` in `p`.
+pub fn table_mut(p: &mut ImpedanceParams, mode: Mode) -> &mut ModeParams {
+    match mode {
+        Mode::RampAscent => &mut p.ramp_ascent,
+        Mode::RampDescent => &mut p.ramp_descent,
+        Mode::StairAscent => &mut p.stair_ascent,
+        Mode::StairDescent => &mut p.stair_descent,
+        Mode::Standing => &mut p.standing,
+        Mode::LevelWalk | Mode::Unknown => &mut p.level_walk,
+    }
+}
+
+/// What one parameter of a table is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+enum Kind {
+    /// A stiffness or damping: changed by a factor.
+    Gain,
+    /// An angle: changed by degrees.
+    Angle,
+}
+
+/// Number of parameters of one mode's table.
+const PARAMS: usize = 25;
+
+/// Parameter `i` of a table: its name, kind and a mutable reference.
+fn param(m: &mut ModeParams, i: usize) -> (String, Kind, &mut f32) {
+    if i == PARAMS - 1 {
+        return (
+            "late_stance_ankle_deg".into(),
+            Kind::Angle,
+            &mut m.late_stance_ankle_deg,
+        );
+    }
+    let (state, sp) = match i / 6 {
+        0 => ("early_stance", &mut m.early_stance),
+        1 => ("late_stance", &mut m.late_stance),
+        2 => ("swing_flexion", &mut m.swing_flexion),
+        _ => ("swing_extension", &mut m.swing_extension),
+    };
+    let (joint, ji) = if i % 6 < 3 {
+        ("knee", &mut sp.knee)
+    } else {
+        ("ankle", &mut sp.ankle)
+    };
+    let (field, kind, v) = match i % 3 {
+        0 => ("k", Kind::Gain, &mut ji.k),
+        1 => ("b", Kind::Gain, &mut ji.b),
+        _ => ("theta_eq_deg", Kind::Angle, &mut ji.theta_eq_deg),
+    };
+    (format!("{state}.{joint}.{field}"), kind, v)
+}
+
+/// What `osl-analyze calibrate` does.
+#[derive(Debug, Clone)]
+pub struct CalibrateOptions {
+    /// Modes whose tables are tuned.
+    pub modes: Vec<Mode>,
+    /// Sim seeds of the users walked (each a person and a circuit).
+    pub seeds: Vec<u64>,
+    /// Simulated seconds per user and evaluation.
+    pub seconds: f64,
+    /// Rounds over every parameter; the steps shrink by a quarter each round.
+    pub rounds: usize,
+    /// Weight of the other users' quality costs against the first user's (their falls count
+    /// in full).
+    pub others_weight: f64,
+    /// Worker threads.
+    pub threads: usize,
+}
+
+/// The calibration's outcome.
+#[derive(Debug, Clone)]
+pub struct Calibration {
+    /// The tuned tables (the config's own for the modes not tuned).
+    pub params: ImpedanceParams,
+    /// The config's tables, one evaluation per user (`seeds` order).
+    pub before: Vec<Evaluation>,
+    /// The tuned tables on the same users.
+    pub after: Vec<Evaluation>,
+    /// The calibration cost of the config's tables.
+    pub cost_before: f64,
+    /// The calibration cost of the tuned tables.
+    pub cost_after: f64,
+    /// Evaluations walked.
+    pub evaluations: usize,
+}
+
+/// Tunes `cfg`'s impedance tables of `o.modes`; `progress(done, total, cost)` after each
+/// parameter.
+pub fn calibrate(
+    cfg: &RtConfig,
+    file: &Path,
+    o: &CalibrateOptions,
+    progress: &mut dyn FnMut(usize, usize, f64),
+) -> anyhow::Result<Calibration> {
+    anyhow::ensure!(!o.seeds.is_empty(), "calibrate: no user to walk");
+    let eval = |p: &ImpedanceParams| {
+        let mut c = cfg.clone();
+        c.impedance = p.clone();
+        evaluate(&c, file, &o.seeds, o.seconds, o.threads)
+    };
+    let cost = |e: &[Evaluation]| e[0].with_others(&e[1..], o.others_weight).total();
+    let mut best = cfg.impedance.clone();
+    let before = eval(&best)?;
+    let mut cur = before.clone();
+    let mut evaluations = 1;
+    let total = o.rounds * o.modes.len() * PARAMS;
+    let mut done = 0;
+    for round in 0..o.rounds {
+        let shrink = 0.75f32.powi(round as i32);
+        for &mode in &o.modes {
+            for i in 0..PARAMS {
+                for sign in [-1.0f32, 1.0] {
+                    let mut p = best.clone();
+                    let (_, kind, v) = param(table_mut(&mut p, mode), i);
+                    *v = match kind {
+                        Kind::Angle => *v + sign * 4.0 * shrink,
+                        Kind::Gain => {
+                            let f = 1.0 + 0.4 * shrink;
+                            if sign > 0.0 { *v * f } else { *v / f }
+                        }
+                    };
+                    if p.validate().is_err() {
+                        continue;
+                    }
+                    let e = eval(&p)?;
+                    evaluations += 1;
+                    if cost(&e) < cost(&cur) - 1e-6 {
+                        cur = e;
+                        best = p;
+                    }
+                }
+                done += 1;
+                progress(done, total, cost(&cur));
+            }
+        }
+    }
+    Ok(Calibration {
+        params: best,
+        cost_before: cost(&before),
+        cost_after: cost(&cur),
+        before,
+        after: cur,
+        evaluations,
+    })
+}
+
+/// The `[impedance.<mode>]` tables of `modes` in rt-config's own layout.
+pub fn tables_toml(p: &ImpedanceParams, modes: &[Mode]) -> String {
+    let mut p = p.clone();
+    let mut s = String::new();
+    for &mode in modes {
+        let name = match mode {
+            Mode::RampAscent => "ramp_ascent",
+            Mode::RampDescent => "ramp_descent",
+            Mode::StairAscent => "stair_ascent",
+            Mode::StairDescent => "stair_descent",
+            Mode::Standing => "standing",
+            Mode::LevelWalk | Mode::Unknown => "level_walk",
+        };
+        let m = table_mut(&mut p, mode);
+        s += &format!(
+            "[impedance.{name}]\nlate_stance_ankle_deg = {}\n",
+            round3(m.late_stance_ankle_deg)
+        );
+        for (state, sp) in [
+            ("early_stance", &m.early_stance),
+            ("late_stance", &m.late_stance),
+            ("swing_flexion", &m.swing_flexion),
+            ("swing_extension", &m.swing_extension),
+        ] {
+            for (joint, ji) in [("knee", &sp.knee), ("ankle", &sp.ankle)] {
+                s += &format!("{state}.{joint} = {}\n", inline(ji));
+            }
+        }
+        s += "\n";
+    }
+    s
+}
+
+fn round3(v: f32) -> f32 {
+    let m = 10f32.powi(3 - v.abs().max(1e-6).log10().ceil() as i32);
+    (v * m).round() / m
+}
+
+fn inline(j: &JointImpedance) -> String {
+    format!(
+        "{{ k = {}, b = {}, theta_eq_deg = {} }}",
+        round3(j.k),
+        round3(j.b),
+        round3(j.theta_eq_deg)
+    )
+}
+
+/// A line per mode: strides, strides walking well and falls of the first user and of the others.
+pub fn summary(e: &[Evaluation]) -> String {
+    let mut s =
+        String::from("mode  user: strides  walk well  falls   others: strides  walk well  falls\n");
+    for (i, m) in MODES.iter().enumerate() {
+        let u = e.first().map(|e| e.modes[i]).unwrap_or_default();
+        let o = e.iter().skip(1).fold(ModeCost::default(), |a, e| ModeCost {
+            cost: a.cost + e.modes[i].cost,
+            strides: a.strides + e.modes[i].strides,
+            walks_well: a.walks_well + e.modes[i].walks_well,
+            falls: a.falls + e.modes[i].falls,
+        });
+        s += &format!(
+            "{:<4}  {:>13}  {:>9}  {:>5}   {:>15}  {:>9}  {:>5}\n",
+            m.abbrev(),
+            u.strides,
+            u.walks_well,
+            u.falls,
+            o.strides,
+            o.walks_well,
+            o.falls
+        );
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn every_parameter_of_a_table_is_reached_once() {
+        let mut m = ImpedanceParams::default().level_walk;
+        let names: std::collections::BTreeSet<String> =
+            (0..PARAMS).map(|i| param(&mut m, i).0).collect();
+        assert_eq!(names.len(), PARAMS);
+        for i in 0..PARAMS {
+            *param(&mut m, i).2 = i as f32 + 0.5;
+        }
+        assert_eq!(m.swing_extension.ankle.theta_eq_deg, 23.5);
+        assert_eq!(m.early_stance.knee.k, 0.5);
+        assert_eq!(m.late_stance_ankle_deg, 24.5);
+    }
+
+    #[test]
+    fn a_stride_well_inside_every_band_costs_nothing_and_a_fall_costs_fifty() {
+        let b = Bands::default();
+        let good = StrideScore {
+            mode: Mode::LevelWalk,
+            ..StrideScore::default()
+        };
+        assert_eq!(stride_cost(&good, &b), 0.0, "{good:?}");
+        let fell = Evaluation {
+            modes: [ModeCost {
+                falls: 1,
+                ..ModeCost::default()
+            }; 5],
+        };
+        assert_eq!(fell.total(), 5.0 * FALL_COST);
+        let off = StrideScore {
+            knee_rms_swing_deg: b.knee_rms_swing_deg + 3.0,
+            ..good
+        };
+        let c = stride_cost(&off, &b);
+        assert!((c - (1.0 + MARGIN)).abs() < 1e-6, "{c}");
+    }
+
+    #[test]
+    fn tables_read_back_as_the_config_layout() {
+        let p = ImpedanceParams::default();
+        let text = tables_toml(&p, &[Mode::LevelWalk, Mode::StairAscent]);
+        let v: toml::Table = toml::from_str(&text).expect("toml");
+        let lw: ModeParams = v["impedance"]["level_walk"]
+            .clone()
+            .try_into()
+            .expect("level_walk");
+        let close = |a: f32, b: f32| (a - b).abs() <= 1e-3 * b.abs().max(1.0);
+        assert!(close(
+            lw.swing_flexion.knee.k,
+            p.level_walk.swing_flexion.knee.k
+        ));
+        assert!(close(
+            lw.late_stance.ankle.theta_eq_deg,
+            p.level_walk.late_stance.ankle.theta_eq_deg
+        ));
+        assert!(v["impedance"].get("stair_ascent").is_some());
+    }
+}

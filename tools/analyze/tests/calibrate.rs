@@ -1,0 +1,54 @@
+//! The calibration finds its way back from a detuned table, and its cost ranks a table that
+//! fails the judge above one that passes it.
+
+use std::path::PathBuf;
+
+use osl_analyze::calibrate::{self, CalibrateOptions};
+use osl_config::RtConfig;
+use osl_msgs::Mode;
+
+fn config() -> (RtConfig, PathBuf) {
+    let path = PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml");
+    (RtConfig::load(&path).expect("config"), path)
+}
+
+#[test]
+fn a_knee_that_barely_flexes_in_swing_costs_more_and_is_tuned_back() {
+    let (mut cfg, path) = config();
+    // Swing flexion pulled to 10°: the knee hardly bends, the toe passes low.
+    cfg.impedance.level_walk.swing_flexion.knee.theta_eq_deg = 10.0;
+    let o = CalibrateOptions {
+        modes: vec![Mode::LevelWalk],
+        seeds: vec![7],
+        seconds: 60.0,
+        rounds: 1,
+        others_weight: 0.2,
+        threads: 1,
+    };
+    let shipped = {
+        let (c, p) = config();
+        calibrate::evaluate(&c, &p, &o.seeds, o.seconds, 1).expect("walks")[0]
+    };
+    let mut calls = 0;
+    let c = calibrate::calibrate(&cfg, &path, &o, &mut |d, n, _| {
+        calls += 1;
+        assert!(d <= n);
+    })
+    .expect("calibrates");
+    println!("before:\n{}", calibrate::summary(&c.before));
+    println!("after:\n{}", calibrate::summary(&c.after));
+    assert!(
+        c.before[0].total() > shipped.total(),
+        "the detuned knee costs more than the shipped one"
+    );
+    assert!(c.cost_after < c.cost_before, "the cost falls");
+    assert_eq!(c.cost_after, c.after[0].total());
+    assert!(
+        c.params.level_walk.swing_flexion.knee.theta_eq_deg > 10.0,
+        "swing flexion is raised again"
+    );
+    assert!(c.params.validate().is_ok());
+    assert_eq!(calls, 25, "one progress call per parameter");
+    // Only the tuned mode changes.
+    assert_eq!(c.params.stair_ascent, cfg.impedance.stair_ascent);
+}
