@@ -22,13 +22,16 @@
 //!
 //! # Compensation and trips
 //!
-//! Where the foot would come closer to the surface than [`Bands::wanted_clearance_m`], the user
-//! raises the pelvis (hip hiking, vaulting on the intact foot) just enough, up to
-//! [`Bands::max_hike_m`]: an anticipating, generous user. Beyond that the foot touches the surface
-//! or a nosing: a **trip**. Contacts are looked for from 10 % of swing (the toe has left the
-//! ground) to the planned heel strike. In terminal swing (from 85 %) touching the landing surface
-//! is only an early foot-flat, and so is, on the way down stairs, landing across the nosing;
-//! touching a riser or nosing above the landing on the way up is a trip.
+//! The user's normal pelvis motion keeps the *expected* foot path (the reference knee and ankle
+//! under the same hip path) [`Bands::expected_clearance_m`] clear, and anticipates its lowest
+//! passages: the pelvis is up by the most the expected path falls short within 5 % of swing
+//! (`ANTICIPATION_W`). Where the foot would still come closer to the surface than
+//! [`Bands::wanted_clearance_m`], the user raises the pelvis further (hip hiking, vaulting on the
+//! intact foot) just enough, up to [`Bands::max_hike_m`]: an anticipating, generous user. Beyond
+//! that the foot touches the surface or a nosing: a **trip**. Contacts are looked for from 10 %
+//! of swing (the toe has left the ground) to 85 %; the rest of the swing is foot placement: a
+//! contact is an early foot-flat on level ground and ramps, and on stairs only the missed-step
+//! check below judges it.
 //! On stairs, a heel that is not over the landing tread at the planned heel strike is a **missed
 //! step**. With `SimConfig::trips_fall` both count as falls like a buckle: the user catches
 //! themselves, the leg is put back on the reference at the next heel strike, and the stride is not
@@ -565,67 +568,74 @@ impl Surface {
         }
     }
 
-    /// Signed clearance of the point `p`: its height over the surface below it, or, inside the
-    /// surface, minus the shorter way out, straight up or horizontally to where the surface is
-    /// below it. A toe against a riser is as deep as it is into the riser, not as deep as the
-    /// tread above it is high: the user's hip, held back or raised by that much, frees it.
-    fn point_clearance(&self, p: P2) -> f64 {
-        let gap = p[1] - self.height(p[0]);
-        let Surface::Stairs { rise, going, nose0 } = *self else {
-            return gap;
-        };
-        if gap >= 0.0 || rise == 0.0 {
-            return gap;
-        }
-        // The nearest tread whose top is at or below the point, and the edge of it nearest the
-        // point: behind it up stairs, ahead of it down stairs.
-        let across = if rise > 0.0 {
-            let j = (p[1] / rise).floor();
-            (j >= 0.0).then(|| p[0] - (nose0 + j * going))
-        } else {
-            let j = (p[1] / rise).ceil().max(1.0);
-            Some(nose0 + (j - 1.0) * going - p[0])
-        };
-        match across {
-            Some(a) if a >= 0.0 => gap.max(-a),
-            _ => gap,
-        }
-    }
-
-    /// Clearance of the sole over the surface (min over heel, toe and nosings between them, each
-    /// signed as [`Surface::point_clearance`]), and the surface height where it is smallest.
+    /// Clearance of the sole over the surface and the surface height where it is smallest.
+    ///
+    /// Over each tread (or the plane) the part of the sole above it is measured against the
+    /// tread's top: its lowest point's height over it, the corner of a nosing included where the
+    /// sole crosses one. A sole that reaches into a step is as deep as the shorter way out: up,
+    /// or horizontally until the part below the tread's top has left it: back behind the riser
+    /// up stairs, forward over the nosing down stairs. A toe 1 cm into a riser is 1 cm deep, not as
+    /// deep as the tread above it is high; and a sole is as deep the moment its toe has crossed a
+    /// nosing as the moment before, so that the measure has no jump at an edge.
     fn clearance(&self, s: &Sole) -> (f64, f64) {
-        let mut best = (self.point_clearance(s.heel), self.height(s.heel[0]));
-        let toe = (self.point_clearance(s.toe), self.height(s.toe[0]));
-        if toe.0 < best.0 {
-            best = toe;
-        }
-        if let Surface::Stairs { rise, going, nose0 } = *self {
-            let (x0, x1) = if s.heel[0] <= s.toe[0] {
-                (s.heel, s.toe)
+        let Surface::Stairs { rise, going, nose0 } = *self else {
+            let h = |p: P2| (p[1] - self.height(p[0]), self.height(p[0]));
+            let (a, b) = (h(s.heel), h(s.toe));
+            return if b.0 < a.0 { b } else { a };
+        };
+        let (p, q) = if s.heel[0] <= s.toe[0] {
+            (s.heel, s.toe)
+        } else {
+            (s.toe, s.heel)
+        };
+        let dx = q[0] - p[0];
+        let z_at = |x: f64| {
+            if dx < 1e-12 {
+                p[1].min(q[1])
             } else {
-                (s.toe, s.heel)
-            };
-            // The edges between the two ends: a step profile's corners at each nosing.
-            let first = self.tread(x0[0], going, nose0);
-            let last = self.tread(x1[0], going, nose0);
-            for k in first..last {
-                let xn = nose0 + f64::from(k) * going;
-                let w = if x1[0] > x0[0] {
-                    (xn - x0[0]) / (x1[0] - x0[0])
-                } else {
-                    0.0
+                p[1] + (x - p[0]) * (q[1] - p[1]) / dx
+            }
+        };
+        // Where the sole is at height `z` (between `lo` and `hi`; the sole is not level there).
+        let x_at = |z: f64, lo: f64, hi: f64| {
+            if dx < 1e-12 || (q[1] - p[1]).abs() < 1e-15 {
+                lo
+            } else {
+                (p[0] + (z - p[1]) * dx / (q[1] - p[1])).clamp(lo, hi)
+            }
+        };
+        let edge = |k: i32| nose0 + f64::from(k) * going;
+        let mut best = (f64::INFINITY, 0.0);
+        for k in self.tread(p[0], going, nose0)..=self.tread(q[0], going, nose0) {
+            let lo = if k == 0 { p[0] } else { p[0].max(edge(k - 1)) };
+            let hi = q[0].min(edge(k));
+            let top = rise * f64::from(k);
+            let (za, zb) = (z_at(lo), z_at(hi));
+            let low = za.min(zb);
+            let mut c = low - top;
+            if c < 0.0 {
+                // The stretch [u, v] of the sole below the top, and its ways out.
+                let (u, v) = match (za < top, zb < top) {
+                    (true, true) => (lo, hi),
+                    (true, false) => (lo, x_at(top, lo, hi)),
+                    _ => (x_at(top, lo, hi), hi),
                 };
-                let z_sole = x0[1] + w * (x1[1] - x0[1]);
-                // The higher of the two treads meeting at this nosing is its corner. Under it the
-                // sole is free by rising over the corner or by drawing its end on the higher
-                // tread back across the nosing, whichever is shorter.
-                let corner = (rise * f64::from(k)).max(rise * f64::from(k + 1));
-                let across = if rise > 0.0 { x1[0] - xn } else { xn - x0[0] };
-                let c = (z_sole - corner).max(-across.max(0.0));
-                if c < best.0 {
-                    best = (c, corner);
+                let mut way = -c;
+                if rise > 0.0 {
+                    // Back until that stretch is over a tread whose top is below it.
+                    let j = ((low / rise).floor() as i32).min(k - 1);
+                    if j >= 0 {
+                        way = way.min(v - edge(j));
+                    }
+                } else if rise < 0.0 {
+                    // Forward over the nosing until it is over a tread below it.
+                    let j = ((low / rise).ceil() as i32).max(k + 1);
+                    way = way.min(edge(j - 1) - u);
                 }
+                c = -way.max(0.0);
+            }
+            if c < best.0 {
+                best = (c, top);
             }
         }
         best
@@ -644,7 +654,20 @@ pub(crate) struct SwingPlan {
     /// Landing: surface height, and on stairs the heel's allowed x range.
     pub landing_z: f64,
     pub landing_x: Option<(f64, f64)>,
+    /// Clearance of the expected sole (the user's reference knee and ankle under this hip path)
+    /// at swing fractions `i / EXPECTED_SAMPLES`, m; filled by [`SwingPlan::expect`].
+    expected: [f64; EXPECTED_SAMPLES + 1],
 }
+
+/// Samples of the expected clearance over one swing.
+const EXPECTED_SAMPLES: usize = 100;
+
+/// Half-width of the swing fraction over which the user's pelvis anticipates the expected foot
+/// path's lowest passage: 5 % of swing (20-30 ms). Pelvic obliquity and the intact leg's heel rise
+/// change over tens of milliseconds, so the pelvis is up for the whole passage over a nosing, not
+/// for the one instant the expected foot is lowest; a foot a few millimetres behind the expected
+/// one then passes the same edge as freely.
+const ANTICIPATION_W: f64 = 0.05;
 
 /// The posture of a reference instant: thigh, knee, ankle (rad).
 pub(crate) type Posture = [f64; 3];
@@ -751,7 +774,31 @@ impl SwingPlan {
             intact,
             landing_z,
             landing_x,
+            expected: [f64::INFINITY; EXPECTED_SAMPLES + 1],
         })
+    }
+
+    /// Fills the expected clearance from the user's reference posture at each swing fraction.
+    pub(crate) fn expect(&mut self, seg: &Segments, posture: impl Fn(f64) -> Posture) {
+        for i in 0..=EXPECTED_SAMPLES {
+            let w = i as f64 / EXPECTED_SAMPLES as f64;
+            let [thigh, knee, ankle] = posture(w);
+            self.expected[i] = self
+                .clearance(&sole(seg, self.hip(w), thigh, knee, ankle))
+                .0;
+        }
+    }
+
+    /// How much the user's normal pelvis motion raises the hip at swing fraction `w` so that the
+    /// expected foot path stays `want` clear: the most the expected path falls short of `want`
+    /// within [`ANTICIPATION_W`] of `w`.
+    pub(crate) fn expected_lift(&self, w: f64, want: f64) -> f64 {
+        let n = EXPECTED_SAMPLES as f64;
+        let lo = ((w - ANTICIPATION_W).max(0.0) * n).floor() as usize;
+        let hi = (((w + ANTICIPATION_W).min(1.0) * n).ceil() as usize).min(EXPECTED_SAMPLES);
+        self.expected[lo..=hi]
+            .iter()
+            .fold(0.0f64, |a, &c| a.max(want - c))
     }
 
     /// The prescribed hip at swing fraction `w` in [0, 1].
@@ -958,11 +1005,30 @@ mod tests {
             going: 0.28,
             nose0: 0.28,
         };
-        let p = |x: f64, z: f64| down.point_clearance([x, z]);
+        let p = |x: f64, z: f64| {
+            down.clearance(&Sole {
+                heel: [x, z],
+                toe: [x, z],
+            })
+            .0
+        };
         assert!((p(0.26, -0.01) + 0.01).abs() < 1e-12);
         assert!((p(0.27, -0.05) + 0.01).abs() < 1e-12);
         // Past the nosing, above tread 1: the height over tread 1.
         assert!((p(0.30, -0.05) - 0.12).abs() < 1e-12);
+        // A sole sloping down from above tread 0 with its toe 3 cm below tread 0's top: as deep
+        // 1 mm before its toe crosses the nosing as 1 mm after (no jump at the edge), about the
+        // 3 cm the corner is into it.
+        let down_sole = |toe_x: f64| {
+            down.clearance(&Sole {
+                heel: [toe_x - 0.19, 0.17],
+                toe: [toe_x, -0.03],
+            })
+            .0
+        };
+        let (before, after) = (down_sole(0.279), down_sole(0.281));
+        assert!((before - after).abs() < 0.003, "{before} {after}");
+        assert!(before < -0.025 && before > -0.035, "{before}");
     }
 
     #[test]

@@ -616,6 +616,12 @@ impl Simulator {
                 g.step_m,
                 f64::from(self.cfg.stair_going_m),
             )
+            .map(|mut plan| {
+                plan.expect(&self.seg, |w| {
+                    posture((st.stance + w * (1.0 - st.stance)).min(1.0 - 1e-9))
+                });
+                plan
+            })
         } else {
             None
         };
@@ -638,10 +644,11 @@ impl Simulator {
         let sole = crate::judge::sole(&self.seg, hip, r.thigh, self.knee.q, self.ankle.q);
         let expected = crate::judge::sole(&self.seg, hip, r.thigh, r.knee, r.ankle);
         let (c_ref, _) = plan.clearance(&expected);
-        let (c_raw, z) = plan.clearance(&sole);
-        // The user's normal pelvis motion keeps the expected swing clear of the surface.
+        let (c_raw, _) = plan.clearance(&sole);
+        // The user's normal pelvis motion keeps the expected swing clear of the surface,
+        // anticipating its lowest passages.
         let lift = if w < 0.85 {
-            (f64::from(b.expected_clearance_m) - c_ref).max(0.0)
+            plan.expected_lift(w, f64::from(b.expected_clearance_m))
         } else {
             0.0
         };
@@ -650,11 +657,11 @@ impl Simulator {
         if w < 0.85 {
             self.acc.ref_min_clear = self.acc.ref_min_clear.min(c_ref);
         }
-        let stairs = matches!(plan.surface, crate::judge::Surface::Stairs { .. });
-        if w >= 0.85 && (z < plan.landing_z + 1e-9 || stairs) {
-            // Terminal swing onto the landing surface: an early foot-flat, not a trip. On stairs
-            // the foot is being placed (down across the landing nosing, up against the riser
-            // beyond the landing tread); where it lands is the missed-step check's.
+        if w >= 0.85 {
+            // Terminal swing onto the landing surface: an early foot-flat, not a trip (level
+            // ground and ramps are one plane, so up a ramp too). On stairs the foot is being
+            // placed (down across the landing nosing, up against the riser beyond the landing
+            // tread); where it lands is the missed-step check's.
             return;
         }
         let max_hike = f64::from(b.max_hike_m);

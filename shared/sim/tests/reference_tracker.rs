@@ -1,14 +1,24 @@
 //! The judge's positive control: a stiff tracker of the user's own reference (what a near-perfect
-//! leg does) must pass every walking mode of the demo circuit, or the judge fails legs a person
-//! would walk on. `cargo test --release -p osl-sim --test reference_tracker -- --nocapture`
+//! leg does) must pass every walking mode of the demo circuit, for the demo user and for five
+//! other simulated users (each sim seed is another person and circuit), or the judge fails legs a
+//! person would walk on. `cargo test --release -p osl-sim --test reference_tracker -- --nocapture`
 //! prints its scorecard and the clearance the expected trajectory itself has.
 
 use osl_msgs::{JointCommand, Mode, SensorFrame};
 use osl_sim::{SimConfig, Simulator};
 
+/// The users: the demo user of `rt-config/sim.toml` (seed 7) and five others.
+const SEEDS: [u64; 6] = [7, 1, 2, 3, 4, 5];
+
 #[test]
-fn a_stiff_tracker_of_the_reference_passes_every_mode() {
-    let cfg = SimConfig::demo(7);
+fn a_stiff_tracker_of_the_reference_passes_every_mode_for_every_user() {
+    for seed in SEEDS {
+        track(seed);
+    }
+}
+
+fn track(seed: u64) {
+    let cfg = SimConfig::demo(seed);
     let mass = cfg.subject.mass_kg;
     let mut sim = Simulator::new(cfg);
     let mut f = SensorFrame::default();
@@ -39,6 +49,7 @@ fn a_stiff_tracker_of_the_reference_passes_every_mode() {
         }
     }
     let card = sim.scorecard();
+    println!("user of seed {seed}:");
     print!("{card}");
     for m in Mode::WALKING {
         println!(
@@ -48,7 +59,11 @@ fn a_stiff_tracker_of_the_reference_passes_every_mode() {
         );
     }
     for m in Mode::WALKING {
-        assert!(card.mode(m).strides >= 10, "{} walked: {card}", m.abbrev());
-        assert!(card.passes(m), "{} fails: {card}", m.abbrev());
+        assert!(
+            card.mode(m).strides >= 10,
+            "seed {seed}: {} walked: {card}",
+            m.abbrev()
+        );
+        assert!(card.passes(m), "seed {seed}: {} fails: {card}", m.abbrev());
     }
 }
