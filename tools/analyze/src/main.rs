@@ -113,7 +113,7 @@ fn job_progress() -> impl Fn(&str, usize, usize) + Sync {
 fn progress(label: &'static str) -> impl FnMut(f64) {
     use std::io::IsTerminal;
     let tty = std::io::stderr().is_terminal();
-    let mut last = -1i64;
+    let mut last = i64::MIN;
     move |f: f64| {
         let pct = (f * 100.0).round() as i64;
         if tty {

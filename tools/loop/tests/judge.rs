@@ -153,10 +153,13 @@ fn the_safe_law_alone_fails_the_scorecard() {
 
 #[test]
 fn an_ankle_without_push_off_fails_the_push_off_band() {
+    // A soft ankle dorsiflexed at rest through all of stance: whichever stance state a table
+    // pushes off in, no spring is left to plantarflex the foot.
     let cfg = with_tables(shipped(), |m| {
-        m.late_stance.ankle = m.early_stance.ankle;
-        m.late_stance.ankle.theta_eq_deg = m.late_stance.ankle.theta_eq_deg.max(5.0);
-        m.late_stance.ankle.k = 1.0;
+        for a in [&mut m.early_stance.ankle, &mut m.late_stance.ankle] {
+            a.theta_eq_deg = a.theta_eq_deg.max(5.0);
+            a.k = a.k.min(1.0);
+        }
     });
     let card = walk(&cfg, impedance(&cfg), false);
     let lw = card.mode(Mode::LevelWalk);
