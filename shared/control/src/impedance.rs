@@ -207,13 +207,26 @@ impl ImpedanceParams {
     /// Mode names as they appear in key paths, with their parameters.
     fn modes(&self) -> [(&'static str, &ModeParams); 6] {
         [
-            ("standing", &self.standing),
-            ("level_walk", &self.level_walk),
-            ("ramp_ascent", &self.ramp_ascent),
-            ("ramp_descent", &self.ramp_descent),
-            ("stair_ascent", &self.stair_ascent),
-            ("stair_descent", &self.stair_descent),
+            Mode::Standing,
+            Mode::LevelWalk,
+            Mode::RampAscent,
+            Mode::RampDescent,
+            Mode::StairAscent,
+            Mode::StairDescent,
         ]
+        .map(|m| (Self::key(m), self.for_mode(m)))
+    }
+
+    /// The table name of `mode` in rt-config (`[impedance.<key>]`; unknown → level walking).
+    pub fn key(mode: Mode) -> &'static str {
+        match mode {
+            Mode::Standing => "standing",
+            Mode::Unknown | Mode::LevelWalk => "level_walk",
+            Mode::RampAscent => "ramp_ascent",
+            Mode::RampDescent => "ramp_descent",
+            Mode::StairAscent => "stair_ascent",
+            Mode::StairDescent => "stair_descent",
+        }
     }
 
     /// Checks every value against its physically sensible range; the error names the full key path.
@@ -269,6 +282,18 @@ impl ImpedanceParams {
             Mode::RampDescent => &self.ramp_descent,
             Mode::StairAscent => &self.stair_ascent,
             Mode::StairDescent => &self.stair_descent,
+        }
+    }
+
+    /// Parameters of `mode`, to edit (unknown → level walking).
+    pub fn for_mode_mut(&mut self, mode: Mode) -> &mut ModeParams {
+        match mode {
+            Mode::Standing => &mut self.standing,
+            Mode::Unknown | Mode::LevelWalk => &mut self.level_walk,
+            Mode::RampAscent => &mut self.ramp_ascent,
+            Mode::RampDescent => &mut self.ramp_descent,
+            Mode::StairAscent => &mut self.stair_ascent,
+            Mode::StairDescent => &mut self.stair_descent,
         }
     }
 }

@@ -7,8 +7,11 @@
 
 use std::time::Instant;
 
-use osl_msgs::{JointCommand, SensorFrame};
 use osl_sim::{SimConfig, Simulator};
+
+#[path = "../tests/common/tracker.rs"]
+mod tracker;
+use tracker::Tracker;
 
 const SIM_S: f64 = 600.0;
 const RUNS: usize = 5;
@@ -18,21 +21,10 @@ fn walk() -> (f64, String) {
     let cfg = SimConfig::demo(7);
     let mass = cfg.subject.mass_kg;
     let mut sim = Simulator::new(cfg);
-    let mut f = SensorFrame::default();
-    let dt = 0.01;
-    let mut prev: Option<(f32, f32)> = None;
+    let mut tracker = Tracker::default();
     let t0 = Instant::now();
     while sim.time_s() < SIM_S {
-        sim.sense(&mut f);
-        let r = sim.reference();
-        let ff = |t: f32| if f.truth.stance == 1 { t * mass } else { 0.0 };
-        let (kv, av) = prev.map_or((0.0, 0.0), |(k, a)| {
-            ((r.knee_rad - k) / dt, (r.ankle_rad - a) / dt)
-        });
-        prev = Some((r.knee_rad, r.ankle_rad));
-        let knee = JointCommand::impedance(r.knee_rad, kv, 600.0, 10.0, ff(r.knee_tau_nm_per_kg));
-        let ankle = JointCommand::impedance(r.ankle_rad, av, 600.0, 6.0, ff(r.ankle_tau_nm_per_kg));
-        sim.step(&knee, &ankle, dt);
+        tracker.step(&mut sim, mass);
     }
     (t0.elapsed().as_secs_f64(), sim.scorecard().to_string())
 }

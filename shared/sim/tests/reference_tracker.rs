@@ -4,7 +4,10 @@
 //! person would walk on. `cargo test --release -p osl-sim --test reference_tracker -- --nocapture`
 //! prints its scorecard and the clearance the expected trajectory itself has.
 
-use osl_msgs::{JointCommand, Mode, SensorFrame};
+mod common;
+
+use common::tracker::Tracker;
+use osl_msgs::Mode;
 use osl_sim::{SimConfig, Simulator};
 
 /// The users: the demo user of `rt-config/sim.toml` (seed 7) and five others.
@@ -21,24 +24,11 @@ fn track(seed: u64) {
     let cfg = SimConfig::demo(seed);
     let mass = cfg.subject.mass_kg;
     let mut sim = Simulator::new(cfg);
-    let mut f = SensorFrame::default();
+    let mut tracker = Tracker::default();
     let mut ref_clear = [f32::INFINITY; 7];
     let mut seen = 0u32;
-    let dt = 0.01;
-    let mut prev: Option<(f32, f32)> = None;
     while sim.time_s() < 240.0 {
-        sim.sense(&mut f);
-        let r = sim.reference();
-        let ff = |t: f32| if f.truth.stance == 1 { t * mass } else { 0.0 };
-        // The reference's velocity (backward difference): damping toward zero velocity would drag
-        // a fast swing behind the reference.
-        let (kv, av) = prev.map_or((0.0, 0.0), |(k, a)| {
-            ((r.knee_rad - k) / dt, (r.ankle_rad - a) / dt)
-        });
-        prev = Some((r.knee_rad, r.ankle_rad));
-        let knee = JointCommand::impedance(r.knee_rad, kv, 600.0, 10.0, ff(r.knee_tau_nm_per_kg));
-        let ankle = JointCommand::impedance(r.ankle_rad, av, 600.0, 6.0, ff(r.ankle_tau_nm_per_kg));
-        sim.step(&knee, &ankle, dt);
+        tracker.step(&mut sim, mass);
         let n: u32 = sim.scorecard().per_mode.iter().map(|m| m.strides).sum();
         if n != seen {
             seen = n;

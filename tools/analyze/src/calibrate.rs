@@ -178,18 +178,6 @@ pub fn evaluate(
     results.into_iter().collect()
 }
 
-/// The table of `mode` in `p`.
-pub fn table_mut(p: &mut ImpedanceParams, mode: Mode) -> &mut ModeParams {
-    match mode {
-        Mode::RampAscent => &mut p.ramp_ascent,
-        Mode::RampDescent => &mut p.ramp_descent,
-        Mode::StairAscent => &mut p.stair_ascent,
-        Mode::StairDescent => &mut p.stair_descent,
-        Mode::Standing => &mut p.standing,
-        Mode::LevelWalk | Mode::Unknown => &mut p.level_walk,
-    }
-}
-
 /// What one parameter of a table is.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 enum Kind {
@@ -292,7 +280,7 @@ pub fn calibrate(
             for i in 0..PARAMS {
                 for sign in [-1.0f32, 1.0] {
                     let mut p = best.clone();
-                    let (_, kind, v) = param(table_mut(&mut p, mode), i);
+                    let (_, kind, v) = param(p.for_mode_mut(mode), i);
                     *v = match kind {
                         Kind::Angle => *v + sign * 4.0 * shrink,
                         Kind::Gain => {
@@ -327,18 +315,10 @@ pub fn calibrate(
 
 /// The `[impedance.<mode>]` tables of `modes` in rt-config's own layout.
 pub fn tables_toml(p: &ImpedanceParams, modes: &[Mode]) -> String {
-    let mut p = p.clone();
     let mut s = String::new();
     for &mode in modes {
-        let name = match mode {
-            Mode::RampAscent => "ramp_ascent",
-            Mode::RampDescent => "ramp_descent",
-            Mode::StairAscent => "stair_ascent",
-            Mode::StairDescent => "stair_descent",
-            Mode::Standing => "standing",
-            Mode::LevelWalk | Mode::Unknown => "level_walk",
-        };
-        let m = table_mut(&mut p, mode);
+        let name = ImpedanceParams::key(mode);
+        let m = p.for_mode(mode);
         s += &format!(
             "[impedance.{name}]\nlate_stance_ankle_deg = {}\n",
             round3(m.late_stance_ankle_deg)

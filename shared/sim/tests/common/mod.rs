@@ -1,0 +1,3 @@
+//! Helpers shared by the integration tests (and the speed bench).
+
+pub mod tracker;
