@@ -190,7 +190,8 @@ impl RunSummary {
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
         s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
         if let Some(card) = j["scorecard"].as_object() {
-            // The simulated user's judgement (docs/judge.md): strides that walk well per mode.
+            // The simulated user's judgement (docs/judge.md): steady strides that walk well per
+            // mode (they decide whether it passes).
             let modes: Vec<String> = card
                 .iter()
                 .filter(|(_, m)| m["strides"].as_u64().is_some_and(|n| n > 0))
@@ -200,11 +201,11 @@ impl RunSummary {
                     } else {
                         " (fails)"
                     };
-                    format!("{k} {}/{}{pass}", m["walks_well"], m["strides"])
+                    format!("{k} {}/{}{pass}", m["steady_walks_well"], m["steady"])
                 })
                 .collect();
             s += &format!(
-                "  gait scorecard, strides walking well: {}; trips {}, missed steps {}\n",
+                "  gait scorecard, steady strides walking well: {}; trips {}, missed steps {}\n",
                 if modes.is_empty() {
                     "none walked".to_string()
                 } else {

@@ -123,7 +123,8 @@ fn finite(v: f64) -> serde_json::Value {
 }
 
 /// The gait scorecard per walking mode, as the run summary and the reports carry it: strides,
-/// how many walk well, whether the mode passes, falls by kind, the smallest clearance and largest
+/// how many walk well, the steady strides and how many of those walk well (they decide the mode),
+/// whether the mode passes, falls by kind, the smallest clearance and largest
 /// hip hike, and per figure the strides out of band, the mean and the worst stride (its excess
 /// over the band and its heel-strike time).
 pub fn scorecard_json(card: &osl_sim::Scorecard) -> serde_json::Value {
@@ -148,6 +149,8 @@ pub fn scorecard_json(card: &osl_sim::Scorecard) -> serde_json::Value {
             serde_json::json!({
                 "strides": ms.strides,
                 "walks_well": ms.walks_well,
+                "steady": ms.steady,
+                "steady_walks_well": ms.steady_walks_well,
                 "passes": card.passes(m),
                 "buckles": ms.buckles,
                 "trips": ms.trips,

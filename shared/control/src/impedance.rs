@@ -112,14 +112,16 @@ const fn s(knee: JointImpedance, ankle: JointImpedance) -> StateParams {
 }
 
 impl Default for ImpedanceParams {
-    /// Values tuned on the osl-sim demo circuit (see this crate's closed-loop test).
+    /// The walking modes' tables are tuned with `osl-analyze calibrate` against the gait judge
+    /// for the simulated user of `rt-config/sim.toml` (docs/judge.md): the one person a clinician
+    /// tuned this leg for. Other simulated people walk worse on them.
     fn default() -> Self {
         let level_walk = ModeParams {
-            early_stance: s(j(4.0, 0.08, 5.0), j(4.0, 0.03, 0.0)),
-            late_stance: s(j(4.0, 0.08, 5.0), j(5.0, 0.03, -2.0)),
-            swing_flexion: s(j(0.7, 0.05, 50.0), j(0.6, 0.01, -5.0)),
-            swing_extension: s(j(0.35, 0.05, 3.0), j(0.6, 0.01, 0.0)),
-            late_stance_ankle_deg: 4.0,
+            early_stance: s(j(3.39, 0.0361, -3.0), j(6.4, 0.000879, 0.0)),
+            late_stance: s(j(0.728, 0.000672, 7.0), j(6.13, 0.0228, 2.0)),
+            swing_flexion: s(j(0.672, 0.0256, 46.7), j(2.47, 0.00966, 3.01)),
+            swing_extension: s(j(0.58, 0.123, 8.05), j(0.795, 0.00967, 0.75)),
+            late_stance_ankle_deg: 9.31,
         };
         ImpedanceParams {
             thresholds: Thresholds {
@@ -137,32 +139,32 @@ impl Default for ImpedanceParams {
             },
             level_walk,
             ramp_ascent: ModeParams {
-                early_stance: s(j(4.0, 0.08, 20.0), j(4.0, 0.03, 5.0)),
-                late_stance: s(j(4.0, 0.08, 5.0), j(5.0, 0.03, 0.0)),
-                swing_flexion: s(j(0.7, 0.05, 52.0), j(0.6, 0.01, 0.0)),
-                swing_extension: s(j(0.5, 0.05, 40.0), j(0.6, 0.01, 8.0)),
-                late_stance_ankle_deg: 12.0,
+                early_stance: s(j(5.06, 0.719, 25.4), j(3.7, 0.134, 6.44)),
+                late_stance: s(j(3.89, 0.225, 7.33), j(4.45, 0.011, 3.69)),
+                swing_flexion: s(j(2.66, 0.106, 56.6), j(0.855, 0.0162, 0.74)),
+                swing_extension: s(j(0.585, 0.0736, 50.0), j(0.656, 0.00499, 7.6)),
+                late_stance_ankle_deg: 9.08,
             },
             ramp_descent: ModeParams {
-                early_stance: s(j(4.0, 0.15, 20.0), j(4.0, 0.03, -3.0)),
-                late_stance: s(j(4.0, 0.15, 35.0), j(5.0, 0.03, -3.0)),
-                swing_flexion: s(j(0.7, 0.05, 55.0), j(0.6, 0.01, -5.0)),
-                swing_extension: s(j(0.35, 0.05, 5.0), j(0.6, 0.01, -2.0)),
+                early_stance: s(j(2.97, 0.122, 19.0), j(2.46, 0.107, -3.0)),
+                late_stance: s(j(8.74, 0.335, 39.0), j(3.15, 0.0546, -0.75)),
+                swing_flexion: s(j(2.11, 0.109, 61.6), j(1.03, 0.0224, 3.0)),
+                swing_extension: s(j(0.35, 0.07, 16.8), j(0.274, 0.00578, -1.0)),
                 late_stance_ankle_deg: 2.0,
             },
             stair_ascent: ModeParams {
-                early_stance: s(j(1.8, 0.1, 28.0), j(4.0, 0.03, 8.0)),
-                late_stance: s(j(3.0, 0.1, 8.0), j(5.0, 0.03, 0.0)),
-                swing_flexion: s(j(0.9, 0.05, 75.0), j(0.6, 0.01, 5.0)),
-                swing_extension: s(j(0.6, 0.05, 65.0), j(0.6, 0.01, 8.0)),
+                early_stance: s(j(3.53, 0.675, 28.0), j(7.42, 0.0588, 8.0)),
+                late_stance: s(j(2.4, 0.0977, 3.7), j(4.82, 0.395, -4.44)),
+                swing_flexion: s(j(2.35, 0.312, 109.0), j(0.868, 0.0484, 2.75)),
+                swing_extension: s(j(1.68, 0.195, 59.8), j(0.225, 0.0357, 8.0)),
                 late_stance_ankle_deg: 12.0,
             },
             stair_descent: ModeParams {
-                early_stance: s(j(4.0, 0.3, 12.0), j(5.0, 0.05, -10.0)),
-                late_stance: s(j(4.0, 0.3, 22.0), j(5.0, 0.05, 0.0)),
-                swing_flexion: s(j(0.9, 0.05, 75.0), j(0.6, 0.01, -10.0)),
-                swing_extension: s(j(0.5, 0.05, 15.0), j(0.6, 0.01, -15.0)),
-                late_stance_ankle_deg: 6.0,
+                early_stance: s(j(2.44, 0.238, 12.0), j(2.74, 0.196, -10.0)),
+                late_stance: s(j(0.502, 0.533, 54.5), j(6.98, 0.325, 5.95)),
+                swing_flexion: s(j(0.0366, 0.0224, 109.0), j(0.373, 0.0498, -3.5)),
+                swing_extension: s(j(0.281, 0.0621, 25.0), j(0.214, 0.0444, -13.0)),
+                late_stance_ankle_deg: 5.02,
             },
         }
     }
@@ -518,7 +520,9 @@ mod tests {
 
     #[test]
     fn walks_through_the_four_states() {
-        let mut c = ImpedanceController::new(ImpedanceParams::default(), MASS);
+        let p = ImpedanceParams::default();
+        let trigger = p.level_walk.late_stance_ankle_deg;
+        let mut c = ImpedanceController::new(p, MASS);
         let lw = Mode::LevelWalk;
         let mut t = 0;
         let mut step = |c: &mut ImpedanceController, load, knee, vel, ankle| {
@@ -533,14 +537,14 @@ mod tests {
         );
         // Dorsiflexion beyond the level-walking trigger after the dwell: late stance.
         for _ in 0..10 {
-            step(&mut c, 1.0, 5.0, 0.0, 2.0);
+            step(&mut c, 1.0, 5.0, 0.0, trigger - 2.0);
         }
         assert_eq!(
             c.state(),
             Some(State::EarlyStance),
             "ankle below trigger stays early"
         );
-        let o = step(&mut c, 1.0, 5.0, 0.0, 6.0);
+        let o = step(&mut c, 1.0, 5.0, 0.0, trigger + 2.0);
         assert_eq!(o.state, State::LateStance as u8);
         // Unloading below 25 % BW: swing flexion (after dwell).
         for _ in 0..6 {

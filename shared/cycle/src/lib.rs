@@ -317,6 +317,11 @@ impl ControlCycle {
     }
 }
 
+/// The knee's and the ankle's `[limits]` of `cfg`, as the gate applies them.
+pub fn joint_limits(cfg: &RtConfig) -> [JointLimits; 2] {
+    [limits(&cfg.limits.knee), limits(&cfg.limits.ankle)]
+}
+
 fn limits(l: &JointLimitsCfg) -> JointLimits {
     JointLimits {
         torque_nm: l.torque_nm as f32,

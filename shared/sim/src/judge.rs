@@ -103,9 +103,11 @@ pub struct Bands {
     /// 0.5: a passive foot returns about a third; judged where the expected work exceeds
     /// 0.02 J/kg.
     pub push_work_frac: f32,
-    /// A mode passes when it has no fall and at least this share of its strides walks well.
-    /// 0.9: the transition strides into and out of a mode (one or two in ten on the demo circuit)
-    /// blend two gaits the user's expectation does not describe exactly.
+    /// A mode passes when it has no fall and at least this share of its steady strides walks well.
+    /// 0.9: one steady stride in ten may leave a band by the user's own stride-to-stride
+    /// variability (sway, speed changes within a segment). Transition strides (into and out of a
+    /// mode) blend two gaits the user's expectation does not describe exactly: they are scored and
+    /// reported, and a fall in them fails the mode, but their bands do not decide it.
     pub pass_share: f32,
 }
 
@@ -204,6 +206,9 @@ pub struct StrideScore {
     pub tripped: bool,
     /// Stairs: the heel was not over the landing tread at the planned heel strike.
     pub missed_step: bool,
+    /// A steady stride: one gait from heel strike to heel strike, neither entering nor leaving
+    /// its mode nor blending from the previous gait.
+    pub steady: bool,
     /// Clearance was judged (a steady stride of one surface; see the module docs).
     pub clearance_judged: bool,
     /// Smallest clearance of the sole over the surface from 10 to 85 % of swing without hiking, m
@@ -239,6 +244,7 @@ impl Default for StrideScore {
             buckled: false,
             tripped: false,
             missed_step: false,
+            steady: false,
             clearance_judged: false,
             min_clearance_m: f32::INFINITY,
             ref_min_clearance_m: f32::INFINITY,
@@ -317,6 +323,10 @@ pub struct ModeScore {
     pub strides: u32,
     /// Strides that walk well.
     pub walks_well: u32,
+    /// Steady strides ([`StrideScore::steady`]): the ones that decide whether the mode passes.
+    pub steady: u32,
+    /// Steady strides that walk well.
+    pub steady_walks_well: u32,
     /// Strides whose knee buckled.
     pub buckles: u32,
     /// Strides with a trip.
@@ -349,6 +359,15 @@ impl ModeScore {
         }
     }
 
+    /// Share of steady strides that walk well (0 with none).
+    pub fn share_steady_walking_well(&self) -> f64 {
+        if self.steady == 0 {
+            0.0
+        } else {
+            f64::from(self.steady_walks_well) / f64::from(self.steady)
+        }
+    }
+
     /// Mean over the scored strides of a figure's stride value (the one [`figure_value`] gives).
     pub fn mean(&self, f: Figure) -> Option<f64> {
         let i = f as usize;
@@ -362,6 +381,8 @@ impl ModeScore {
         }
         self.strides += 1;
         self.walks_well += u32::from(s.walks_well(b));
+        self.steady += u32::from(s.steady);
+        self.steady_walks_well += u32::from(s.steady && s.walks_well(b));
         self.buckles += u32::from(s.buckled);
         self.trips += u32::from(s.tripped);
         self.missed_steps += u32::from(s.missed_step);
@@ -450,13 +471,13 @@ impl Scorecard {
         &self.per_mode[m as usize]
     }
 
-    /// Whether `m` passes: it was walked, without a fall, and at least [`Bands::pass_share`] of
-    /// its strides walk well.
+    /// Whether `m` passes: it was walked in steady strides, without a fall in any stride, and at
+    /// least [`Bands::pass_share`] of its steady strides walk well.
     pub fn passes(&self, m: Mode) -> bool {
         let s = self.mode(m);
-        s.strides > 0
+        s.steady > 0
             && s.buckles + s.trips + s.missed_steps == 0
-            && s.share_walking_well() >= f64::from(self.bands.pass_share)
+            && s.share_steady_walking_well() >= f64::from(self.bands.pass_share)
     }
 }
 
@@ -468,10 +489,12 @@ impl std::fmt::Display for Scorecard {
             let ms = self.mode(m);
             write!(
                 f,
-                "{}: strides {} well {} passes {} buckles {} trips {} missed {} min_clear {:.3} hike {:.3}",
+                "{}: strides {} well {} steady {} well {} passes {} buckles {} trips {} missed {} min_clear {:.3} hike {:.3}",
                 m.abbrev(),
                 ms.strides,
                 ms.walks_well,
+                ms.steady,
+                ms.steady_walks_well,
                 self.passes(m),
                 ms.buckles,
                 ms.trips,
@@ -831,6 +854,7 @@ pub(crate) struct StrideAcc {
     pub buckled: bool,
     pub tripped: bool,
     pub missed_step: bool,
+    pub steady: bool,
     pub judged: bool,
     pub min_clear: f64,
     pub ref_min_clear: f64,
@@ -846,10 +870,11 @@ pub(crate) struct StrideAcc {
 }
 
 impl StrideAcc {
-    pub(crate) fn start(t: f64, mode: Option<Mode>, judged: bool) -> Self {
+    pub(crate) fn start(t: f64, mode: Option<Mode>, steady: bool, judged: bool) -> Self {
         StrideAcc {
             t_start: t,
             mode,
+            steady,
             judged,
             min_clear: f64::INFINITY,
             ref_min_clear: f64::INFINITY,
@@ -915,6 +940,7 @@ impl StrideAcc {
             buckled: self.buckled,
             tripped: self.tripped,
             missed_step: self.missed_step,
+            steady: self.steady,
             clearance_judged: self.judged,
             min_clearance_m: if self.judged {
                 self.min_clear as f32
@@ -1064,5 +1090,57 @@ mod tests {
         let m = card.mode(Mode::LevelWalk);
         assert_eq!((m.strides, m.walks_well, m.trips), (2, 1, 1));
         assert_eq!(m.failures[0], 1);
+        assert!(!card.passes(Mode::LevelWalk), "a fall fails the mode");
+    }
+
+    #[test]
+    fn steady_strides_decide_a_mode_and_a_fall_in_a_transition_still_fails_it() {
+        let b = Bands::default();
+        let ok = StrideScore {
+            mode: Mode::StairAscent,
+            steady: true,
+            peak_swing_knee_deg: [90.0, 90.0],
+            peak_stance_knee_deg: [60.0, 60.0],
+            ..Default::default()
+        };
+        let off_transition = StrideScore {
+            steady: false,
+            knee_rms_swing_deg: 30.0,
+            ..ok
+        };
+        let mut card = Scorecard::new(b);
+        for _ in 0..9 {
+            card.add(&ok);
+        }
+        for _ in 0..6 {
+            card.add(&off_transition);
+        }
+        let m = card.mode(Mode::StairAscent);
+        assert_eq!((m.strides, m.walks_well), (15, 9));
+        assert_eq!((m.steady, m.steady_walks_well), (9, 9));
+        assert!(card.passes(Mode::StairAscent), "{card}");
+        // One steady stride out of band in ten is the user's variability; two are not.
+        let off_steady = StrideScore {
+            knee_rms_swing_deg: 30.0,
+            ..ok
+        };
+        card.add(&off_steady);
+        assert!(card.passes(Mode::StairAscent), "9 of 10 steady walk well");
+        card.add(&off_steady);
+        assert!(!card.passes(Mode::StairAscent), "9 of 11 steady walk well");
+        // Only transition strides: nothing decides the mode, so it does not pass.
+        let mut only = Scorecard::new(b);
+        only.add(&off_transition);
+        assert!(!only.passes(Mode::StairAscent));
+        // A trip in a transition stride fails the mode.
+        let mut card = Scorecard::new(b);
+        for _ in 0..20 {
+            card.add(&ok);
+        }
+        card.add(&StrideScore {
+            tripped: true,
+            ..off_transition
+        });
+        assert!(!card.passes(Mode::StairAscent));
     }
 }

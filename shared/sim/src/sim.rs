@@ -626,7 +626,12 @@ impl Simulator {
             None
         };
         self.sway.heel_strike(self.t);
-        self.acc = StrideAcc::start(self.t, walking.then_some(st.gait.mode), self.plan.is_some());
+        self.acc = StrideAcc::start(
+            self.t,
+            walking.then_some(st.gait.mode),
+            steady,
+            self.plan.is_some(),
+        );
     }
 
     /// The foot over the surface in swing: clearance, the user's hip hiking, trips.

@@ -30,6 +30,9 @@ pub const MODES: [Mode; 5] = [
     Mode::StairDescent,
 ];
 
+/// Weight of a transition stride's quality cost against a steady stride's: the scorecard's pass
+/// share counts steady strides only, but a leg that walks transitions badly is still worse.
+const TRANSITION_WEIGHT: f64 = 0.3;
 /// Cost of a fall, in units of one figure at its band's edge.
 const FALL_COST: f64 = 50.0;
 /// A figure costs from this far inside its band (in units of its scale), so that the
@@ -68,11 +71,12 @@ pub fn stride_cost(s: &StrideScore, b: &Bands) -> f64 {
 /// One mode's result on the walked users.
 #[derive(Debug, Clone, Copy, Default, PartialEq)]
 pub struct ModeCost {
-    /// Sum of the quality costs of the strides that did not fall.
+    /// Sum of the quality costs of the strides that did not fall (transition strides weighted by
+    /// `TRANSITION_WEIGHT`).
     pub cost: f64,
-    /// Judged strides.
+    /// Steady strides (the ones the scorecard's pass share counts).
     pub strides: u32,
-    /// Strides that walk well.
+    /// Steady strides that walk well.
     pub walks_well: u32,
     /// Buckles, trips and missed steps.
     pub falls: u32,
@@ -139,12 +143,15 @@ fn walk(cfg: &RtConfig, file: &Path, seed: u64, seconds: f64) -> anyhow::Result<
         };
         let b = sim.scorecard().bands;
         let m = &mut ev.modes[i];
-        m.strides += 1;
-        m.walks_well += u32::from(s.walks_well(&b));
+        if s.steady {
+            m.strides += 1;
+            m.walks_well += u32::from(s.walks_well(&b));
+        }
         if s.buckled || s.tripped || s.missed_step {
             m.falls += 1;
         } else {
-            m.cost += stride_cost(s, &b);
+            let w = if s.steady { 1.0 } else { TRANSITION_WEIGHT };
+            m.cost += w * stride_cost(s, &b);
         }
     }
     Ok(ev)
@@ -352,10 +359,11 @@ fn inline(j: &JointImpedance) -> String {
     )
 }
 
-/// A line per mode: strides, strides walking well and falls of the first user and of the others.
+/// A line per mode: steady strides, how many walk well, and falls (in any stride) of the first
+/// user and of the others.
 pub fn summary(e: &[Evaluation]) -> String {
     let mut s =
-        String::from("mode  user: strides  walk well  falls   others: strides  walk well  falls\n");
+        String::from("mode  user: steady  walk well  falls   others: steady  walk well  falls\n");
     for (i, m) in MODES.iter().enumerate() {
         let u = e.first().map(|e| e.modes[i]).unwrap_or_default();
         let o = e.iter().skip(1).fold(ModeCost::default(), |a, e| ModeCost {
@@ -365,7 +373,7 @@ pub fn summary(e: &[Evaluation]) -> String {
             falls: a.falls + e.modes[i].falls,
         });
         s += &format!(
-            "{:<4}  {:>13}  {:>9}  {:>5}   {:>15}  {:>9}  {:>5}\n",
+            "{:<4}  {:>12}  {:>9}  {:>5}   {:>14}  {:>9}  {:>5}\n",
             m.abbrev(),
             u.strides,
             u.walks_well,

@@ -268,19 +268,21 @@ pub fn markdown(c: &Comparison) -> String {
     s
 }
 
-/// The gait scorecard of each policy per mode: strides walking well, falls by kind, hiking, and
+/// The gait scorecard of each policy per mode: steady and all strides walking well, falls by kind,
+/// hiking, and
 /// the figure most often out of band with its worst stride's time.
 fn scorecard_markdown(s: &mut String, c: &Comparison) {
     let _ = writeln!(
         s,
         "\nGait scorecard (the simulated user's judgement, docs/judge.md; a mode passes with no fall \
-         and at least 90 % of its strides walking well):\n"
+         in any stride and at least 90 % of its steady strides walking well; transition strides \
+         into and out of a mode are scored in the all-strides column but do not decide):\n"
     );
     let _ = writeln!(
         s,
-        "| policy | mode | walking well | passes | buckles | trips | missed steps | max hike (cm) | most often out of band (worst stride at) |"
+        "| policy | mode | steady strides walking well | all strides walking well | passes | buckles | trips | missed steps | max hike (cm) | most often out of band (worst stride at) |"
     );
-    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|");
+    let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
     for p in &c.policies {
         for m in Mode::WALKING {
             let ms = &p.scorecard[m.abbrev()];
@@ -297,9 +299,11 @@ fn scorecard_markdown(s: &mut String, c: &Comparison) {
                 });
             let _ = writeln!(
                 s,
-                "| {} | {} | {} / {} | {} | {} | {} | {} | {:.1} | {} |",
+                "| {} | {} | {} / {} | {} / {} | {} | {} | {} | {} | {:.1} | {} |",
                 p.policy,
                 m.abbrev(),
+                n("steady_walks_well"),
+                n("steady"),
                 n("walks_well"),
                 n("strides"),
                 if ms["passes"].as_bool() == Some(true) {

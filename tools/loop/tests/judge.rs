@@ -2,7 +2,7 @@
 //! on the demo circuit through the leg's own control cycle: a locked knee (more hip hiking than
 //! normal gait in level walking, a trip on every steady stair-ascent stride), a limp knee
 //! (buckles), the safe law alone, an ankle without push-off, and the shipped TCN with its commands
-//! 100 ms late.
+//! 100 ms late. Beside them the positive control: the shipped demonstrator passes in every mode.
 
 use std::collections::VecDeque;
 use std::path::{Path, PathBuf};
@@ -27,6 +27,16 @@ const SECONDS: f64 = 240.0;
 
 /// Runs `policy` (armed unless `safe_only`) on the demo circuit and returns the scorecard.
 fn walk(cfg: &RtConfig, policy: Box<dyn ControlPolicy>, safe_only: bool) -> Scorecard {
+    walk_for(cfg, policy, safe_only, SECONDS)
+}
+
+/// [`walk`] for `seconds` of simulated time.
+fn walk_for(
+    cfg: &RtConfig,
+    policy: Box<dyn ControlPolicy>,
+    safe_only: bool,
+    seconds: f64,
+) -> Scorecard {
     let mut lp = ClosedLoop::new(
         cfg,
         SimBackend::from_config(cfg).expect("[sim]"),
@@ -34,7 +44,7 @@ fn walk(cfg: &RtConfig, policy: Box<dyn ControlPolicy>, safe_only: bool) -> Scor
         None,
     );
     lp.set_armed(!safe_only);
-    let n = (SECONDS / (cfg.period_ns() as f64 * 1e-9)) as u64;
+    let n = (seconds / (cfg.period_ns() as f64 * 1e-9)) as u64;
     for _ in 0..n {
         lp.decide();
     }
@@ -186,4 +196,16 @@ fn the_tcn_with_commands_100_ms_late_fails_the_scorecard() {
         .filter(|&m| fails_in(&card, m))
         .collect();
     assert!(!failed.is_empty(), "{}", card);
+}
+
+/// The positive control of the controls above: the shipped demonstrator, whose tables are tuned
+/// for the configured user (`osl-analyze calibrate`), passes in every walking mode (no fall in any
+/// stride, at least 90 % of the steady strides inside every band) over a longer walk than theirs.
+#[test]
+fn the_shipped_demonstrator_passes_in_every_mode() {
+    let cfg = shipped();
+    let card = walk_for(&cfg, impedance(&cfg), false, 600.0);
+    for m in Mode::WALKING {
+        assert!(card.passes(m), "{} fails: {card}", m.abbrev());
+    }
 }

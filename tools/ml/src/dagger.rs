@@ -26,11 +26,12 @@ use std::ops::RangeInclusive;
 
 use osl_backends::SimBackend;
 use osl_config::RtConfig;
+use osl_control::gate::JointLimits;
 use osl_control::impedance::ImpedanceController;
 use osl_control::tcn_law::phase::PhaseMachine;
 use osl_cycle::Backend;
 use osl_loop::{ClosedLoop, SafeEpisodes, config_for};
-use osl_msgs::{ActuatorCommand, Estimate, Mode, Phase, SWING_HORIZON, SensorFrame};
+use osl_msgs::{ActuatorCommand, Estimate, JointCommand, Mode, Phase, SWING_HORIZON, SensorFrame};
 use osl_policy::{ControlPolicy, ImpedancePolicy};
 use osl_sim::SubjectParams;
 
@@ -55,14 +56,15 @@ pub fn round_seed(seed: u64, round: u8) -> u64 {
 /// The knee and ankle angles the leg reaches 1..[`SWING_HORIZON`] cycles from now when the
 /// demonstrator `demo` (in the internal state it has after the frames so far) drives `world`, a
 /// fork of the simulated leg the caller made, from cycle `seq` on: the demonstrator's answer to
-/// the state, as a trajectory. The fork's commands go to the simulated actuators directly (they
-/// clamp the torque); the gate in front of them passes the demonstrator's commands unchanged but
-/// for the rare joint-limit guard.
+/// the state, as a trajectory. The fork's commands pass what the gate does to an accepted command
+/// (clamped into `limits`, knee and ankle, then the joint-state guard at the frame's joint state)
+/// and go to the simulated actuators, which clamp the torque.
 pub fn demonstrator_rollout(
     mut world: SimBackend,
     mut demo: ImpedancePolicy,
     seq: u64,
     period_ns: u64,
+    limits: &[JointLimits; 2],
 ) -> SwingLabels {
     let mut frame = SensorFrame::default();
     let mut cmd = ActuatorCommand::default();
@@ -73,7 +75,13 @@ pub fn demonstrator_rollout(
         world.sense(&mut frame);
         world.stamp(&mut frame, s, s * period_ns);
         demo.step(&frame, &mut cmd, &mut est);
-        world.actuate(&cmd.knee, &cmd.ankle, period_s);
+        let gated = |l: &JointLimits, c: &JointCommand, th: f32, thd: f32| {
+            let c = l.clamp(c);
+            l.guard(&c, th, thd).unwrap_or(c)
+        };
+        let knee = gated(&limits[0], &cmd.knee, frame.knee_pos(), frame.knee_vel());
+        let ankle = gated(&limits[1], &cmd.ankle, frame.ankle_pos(), frame.ankle_vel());
+        world.actuate(&knee, &ankle, period_s);
         let js = world.simulator().joint_state();
         [js[0], js[2]]
     });
@@ -135,6 +143,7 @@ pub fn record_on_policy(
     let mut twin = shadow.clone();
     let (mut twin_cmd, mut twin_est) = (ActuatorCommand::default(), Estimate::default());
     let period_ns = cfg.period_ns();
+    let limits = osl_cycle::joint_limits(&cfg);
     let mut lp = ClosedLoop::new(&cfg, backend, make_policy(&cfg)?, Some(Box::new(shadow)));
     let mut episodes = walk.episodes.as_ref().map(|p| {
         SafeEpisodes::new(
@@ -169,7 +178,9 @@ pub fn record_on_policy(
         rec.push(frame, phase as u8, angles, tick.tau_nm.map(|x| x / mass));
         if phase == Phase::Swing {
             let (world, demo_then, seq) = before;
-            rec.set_swing_labels(demonstrator_rollout(world, demo_then, seq, period_ns));
+            rec.set_swing_labels(demonstrator_rollout(
+                world, demo_then, seq, period_ns, &limits,
+            ));
         }
         for (d, x) in demo_tau.iter_mut().zip(tick.shadow.tau_at_state_nm) {
             d.push(x / mass);
@@ -182,7 +193,8 @@ pub fn record_on_policy(
             progress(w);
         }
     }
-    let info = SubjectInfo::of(id, &subject, &lp.simulator().stats(), round);
+    let sim = lp.simulator();
+    let info = SubjectInfo::of(id, &subject, &sim.stats(), sim.scorecard(), round);
     Ok(rec.finish(info, Some(demo_tau), PRE_FALL_MARGIN))
 }
 
@@ -200,6 +212,10 @@ pub struct RoundSummary {
     pub falls: [u32; 5],
     /// Falls while standing, all subjects.
     pub standing_falls: u32,
+    /// Steady strides the gait judge scored per mode (LW, RA, RD, SA, SD), all subjects.
+    pub steady: [u32; 5],
+    /// Of those, the strides that walk well.
+    pub steady_walks_well: [u32; 5],
     /// Samples recorded.
     pub samples: usize,
     /// Wall time, s.
@@ -212,16 +228,39 @@ impl RoundSummary {
         self.falls.iter().sum::<u32>() + self.standing_falls
     }
 
+    /// Share of the steady strides, over every mode, that walk well (0 with none).
+    pub fn share_walking_well(&self) -> f64 {
+        let n: u32 = self.steady.iter().sum();
+        if n == 0 {
+            0.0
+        } else {
+            f64::from(self.steady_walks_well.iter().sum::<u32>()) / f64::from(n)
+        }
+    }
+
+    /// Orders candidates by the gait judge: fewer falls (buckles, trips, missed steps) first,
+    /// then a larger share of steady strides walking well.
+    pub fn better_than(&self, other: &RoundSummary) -> bool {
+        match self.total_falls().cmp(&other.total_falls()) {
+            std::cmp::Ordering::Less => true,
+            std::cmp::Ordering::Greater => false,
+            std::cmp::Ordering::Equal => self.share_walking_well() > other.share_walking_well(),
+        }
+    }
+
     /// Totals over `recs` (the recordings of one round).
     pub fn of(round: u8, recs: &[Recording], wall_s: f64) -> Self {
         let mut strides = [0u32; 5];
         let mut falls = [0u32; 5];
         let mut standing_falls = 0;
+        let (mut steady, mut steady_walks_well) = ([0u32; 5], [0u32; 5]);
         for r in recs {
             standing_falls += r.info.falls_per_mode[Mode::Standing as usize];
             for (k, m) in Mode::WALKING.iter().enumerate() {
                 strides[k] += r.info.strides[*m as usize];
                 falls[k] += r.info.falls_per_mode[*m as usize];
+                steady[k] += r.info.steady[*m as usize];
+                steady_walks_well[k] += r.info.steady_walks_well[*m as usize];
             }
         }
         RoundSummary {
@@ -230,6 +269,8 @@ impl RoundSummary {
             strides,
             falls,
             standing_falls,
+            steady,
+            steady_walks_well,
             samples: recs.iter().map(Recording::len).sum(),
             wall_s,
         }

@@ -147,6 +147,13 @@ pub struct SubjectInfo {
     /// Falls per mode (index = `osl_msgs::Mode` wire value).
     #[serde(default)]
     pub falls_per_mode: [u32; 7],
+    /// Steady strides the gait judge scored per mode (index = `osl_msgs::Mode` wire value; see
+    /// `osl_sim::StrideScore::steady`).
+    #[serde(default)]
+    pub steady: [u32; 7],
+    /// Of those, the strides that walk well (inside every band of the judge).
+    #[serde(default)]
+    pub steady_walks_well: [u32; 7],
     /// 0 for a demonstration (the impedance controller drove the leg); `k` ≥ 1 for the `k`-th
     /// round of on-policy data (the TCN policy drove, the labels are the demonstrator's torque at
     /// the visited states, see [`crate::dagger`]); only stance trains on those.
@@ -294,7 +301,7 @@ pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) ->
             progress(w);
         }
     }
-    let info = SubjectInfo::of(id, &subject, &sim.stats(), 0);
+    let info = SubjectInfo::of(id, &subject, &sim.stats(), sim.scorecard(), 0);
     // Labels are later samples of the same recording: the delivered torque 40 ms on.
     rec.finish(info, None, FALL_MARGIN)
 }
@@ -439,10 +446,18 @@ impl RecordingBuilder {
 }
 
 impl SubjectInfo {
-    /// The record of `subject` (id `id`) after a simulation that ended with `stats`; `round` 0
-    /// for a demonstration.
-    pub fn of(id: u8, subject: &SubjectParams, stats: &osl_sim::SimStats, round: u8) -> Self {
+    /// The record of `subject` (id `id`) after a simulation that ended with `stats` and the
+    /// judge's `card`; `round` 0 for a demonstration.
+    pub fn of(
+        id: u8,
+        subject: &SubjectParams,
+        stats: &osl_sim::SimStats,
+        card: &osl_sim::Scorecard,
+        round: u8,
+    ) -> Self {
         SubjectInfo {
+            steady: card.per_mode.map(|m| m.steady),
+            steady_walks_well: card.per_mode.map(|m| m.steady_walks_well),
             id,
             mass_kg: subject.mass_kg,
             height_m: subject.height_m,

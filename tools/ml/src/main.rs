@@ -334,7 +334,8 @@ struct Rounds {
     /// Each candidate pair (0: demonstrations only, k: after round k) walked by the validation
     /// subjects over the same circuits.
     validation: Vec<RoundSummary>,
-    /// The candidate shipped: fewest validation falls, the later one on a tie.
+    /// The candidate shipped: fewest validation falls, then the most steady strides walking
+    /// well, the later one on a tie.
     selected: usize,
 }
 
@@ -460,7 +461,7 @@ fn train_shipped(
     };
     // The closed loop is what the models are for, and the validation loss of a retrain says
     // little about it (falls of successive rounds' models are not monotonic): every candidate
-    // walks the validation subjects, and the one that falls least is shipped.
+    // walks the validation subjects, and the one the gait judge prefers is shipped.
     let walk = |label: String,
                 ids: &[u8],
                 round: u8,
@@ -543,15 +544,22 @@ fn train_shipped(
             .validation
             .push(validate(dagger.dagger_rounds, &pair)?.1);
         candidates.push(pair);
-        let falls = |k: usize| rounds.validation[k].total_falls();
+        // The judge decides: fewest falls, then most steady strides walking well; the later
+        // candidate on a full tie.
+        let v = &rounds.validation;
         rounds.selected = (0..candidates.len())
             .rev()
-            .min_by_key(|&k| falls(k))
+            .fold(None, |best: Option<usize>, k| match best {
+                Some(b) if !v[k].better_than(&v[b]) => Some(b),
+                _ => Some(k),
+            })
             .unwrap_or(0);
+        let chosen = &v[rounds.selected];
         eprintln!(
-            "shipping candidate {} ({} validation falls)",
+            "shipping candidate {} ({} validation falls, {:.0} % of steady strides walking well)",
             rounds.selected,
-            falls(rounds.selected)
+            chosen.total_falls(),
+            100.0 * chosen.share_walking_well()
         );
         pair = candidates.swap_remove(rounds.selected);
     }
@@ -628,8 +636,9 @@ fn main() -> anyhow::Result<()> {
                         " plus {} of {k} on-policy rounds of {} strides per training subject (TCN \
                          pair in the loop; labels: the demonstrator's torque at the visited \
                          states and its trajectory from them; each round fine-tunes both models \
-                         for at most {} epochs{episodes}; of the {} candidate pairs the one with \
-                         the fewest falls on the validation subjects)",
+                         for at most {} epochs{episodes}; of the {} candidate pairs the one the gait \
+                         judge prefers on the validation subjects: fewest falls, then most steady \
+                         strides walking well)",
                         rounds.selected,
                         dagger.dagger_strides,
                         dagger.finetune_epochs,

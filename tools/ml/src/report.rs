@@ -387,21 +387,27 @@ pub fn markdown(i: &ReportInputs) -> String {
         let _ = writeln!(
             s,
             "\nEvery candidate pair (0: demonstrations only, k: after round k) then walked the \
-             two validation subjects over the same circuits; the one with the fewest falls (the \
-             later one on a tie) is shipped: **candidate {}**. The validation loss of a model \
-             does not predict its falls, so the closed loop chooses.\n",
+             two validation subjects over the same circuits; the gait judge chooses (docs/judge.md): \
+             the fewest falls (buckles, trips, missed steps), then the largest share of steady \
+             strides walking well, the later one on a full tie. Shipped: **candidate {}**. The \
+             validation loss of a model does not predict how it walks, so the closed loop \
+             chooses.\n",
             i.selected
         );
-        s.push_str("| candidate | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | falls standing | total falls |\n|---|---|---|---|---|\n");
+        s.push_str("| candidate | strides LW / RA / RD / SA / SD | falls LW / RA / RD / SA / SD | falls standing | total falls | steady strides walking well LW / RA / RD / SA / SD |\n|---|---|---|---|---|---|\n");
         for (k, v) in i.validation.iter().enumerate() {
             let mark = if k == i.selected { " (shipped)" } else { "" };
             let _ = writeln!(
                 s,
-                "| {k}{mark} | {} | {} | {} | {} |",
+                "| {k}{mark} | {} | {} | {} | {} | {} |",
                 j(&v.strides),
                 j(&v.falls),
                 v.standing_falls,
-                v.total_falls()
+                v.total_falls(),
+                (0..5)
+                    .map(|m| format!("{}/{}", v.steady_walks_well[m], v.steady[m]))
+                    .collect::<Vec<_>>()
+                    .join(" / ")
             );
         }
     }

@@ -584,6 +584,8 @@ mod tests {
                 strides: [0; 7],
                 falls: 0,
                 falls_per_mode: [0; 7],
+                steady: [0; 7],
+                steady_walks_well: [0; 7],
                 on_policy_round: 0,
             },
             mode: vec![2; 4],

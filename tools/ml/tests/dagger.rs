@@ -149,7 +149,8 @@ fn with_the_demonstrator_driving_the_swing_rollouts_replay_what_followed() {
         "{exact} of {} swing samples replayed exactly; one cycle off: mean worst {shifted:.4} rad",
         rows.len()
     );
-    // The gate's joint-limit guard, which the fork leaves out, may touch a few cycles.
+    // The fork applies the gate's clamp and joint-state guard too; the gate's other checks
+    // (frozen commands, sensor plausibility) may still act on a few cycles of the real walk.
     assert!(
         exact as f64 >= 0.99 * rows.len() as f64,
         "only {exact} of {} rollouts replayed the demonstrator's own swing",
