@@ -16,7 +16,7 @@ fn sim_cfg(cfg: &RtConfig) -> anyhow::Result<&SimCfg> {
 
 /// `sc` with the configured sensor noise and actuator torque limits.
 fn with_plant(cfg: &RtConfig, sim: &SimCfg, mut sc: SimConfig) -> SimConfig {
-    sc.noise = sim.noise;
+    sim.apply(&mut sc);
     sc.torque_limit_nm = [
         cfg.limits.knee.torque_nm as f32,
         cfg.limits.ankle.torque_nm as f32,

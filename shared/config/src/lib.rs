@@ -258,10 +258,38 @@ pub struct SimCfg {
     /// walked once instead of the repeating demo circuit; needs `participant`.
     #[serde(default)]
     pub condition: Option<String>,
+    /// The sensor model (docs/judge.md): `legacy` (the default until the shipped models are
+    /// retrained; out-of-plane axes are functions of the gait phase) or `clockless` (out-of-plane
+    /// axes from a sway process, and every sensor error a real leg has).
+    #[serde(default)]
+    pub sensors: SensorModel,
+    /// Trips and missed steps count as falls (the user catches themselves, the leg is reset)
+    /// instead of only being scored. Default false until the shipped models are retrained.
+    #[serde(default)]
+    pub trips_fall: bool,
+}
+
+/// `[sim] sensors`: which sensor model the simulator runs.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum SensorModel {
+    /// Out-of-plane axes as functions of the gait phase, white noise, constant biases.
+    #[default]
+    Legacy,
+    /// Out-of-plane axes from a sway process; bias walk, scale, clipping, drift, crosstalk,
+    /// encoder latency (`osl_sim::sensors`).
+    Clockless,
 }
 
 #[cfg(feature = "sim")]
 impl SimCfg {
+    /// Sets this table's noise, sensor model and trip rule on `sc`.
+    pub fn apply(&self, sc: &mut osl_sim::SimConfig) {
+        sc.noise = self.noise;
+        sc.clockless_sensors = self.sensors == SensorModel::Clockless;
+        sc.trips_fall = self.trips_fall;
+    }
+
     /// The protocol participant and condition, when both are set and valid (checked by
     /// [`RtConfig::validate`]).
     pub fn protocol(
@@ -1388,6 +1416,32 @@ kp = 1.0",
             .to_string();
         assert!(
             msg.contains("system.command_deadline_ms") && msg.contains("90 %"),
+            "{msg}"
+        );
+    }
+
+    #[cfg(feature = "sim")]
+    #[test]
+    fn sensor_model_and_trip_rule_reach_the_simulator_and_a_bad_model_is_named() {
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        let sim = cfg.sim.expect("[sim]");
+        assert_eq!((sim.sensors, sim.trips_fall), (SensorModel::Legacy, false));
+        let text = sim_toml()
+            .replace("sensors = \"legacy\"", "sensors = \"clockless\"")
+            .replace("trips_fall = false", "trips_fall = true");
+        let sim = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect("valid")
+            .sim
+            .expect("[sim]");
+        let mut sc = osl_sim::SimConfig::demo(1);
+        sim.apply(&mut sc);
+        assert!(sc.clockless_sensors && sc.trips_fall && sc.noise);
+        let bad = sim_toml().replace("sensors = \"legacy\"", "sensors = \"ideal\"");
+        let msg = RtConfig::parse(&bad, Path::new("sim.toml"))
+            .expect_err("refused")
+            .to_string();
+        assert!(
+            msg.contains("sim.toml") && msg.contains("sensors") && msg.contains("clockless"),
             "{msg}"
         );
     }

@@ -117,10 +117,10 @@ impl Default for ImpedanceParams {
     /// tuned this leg for. Other simulated people walk worse on them.
     fn default() -> Self {
         let level_walk = ModeParams {
-            early_stance: s(j(3.39, 0.0361, -3.0), j(6.4, 0.000879, 0.0)),
-            late_stance: s(j(0.728, 0.000672, 7.0), j(6.13, 0.0228, 2.0)),
-            swing_flexion: s(j(0.672, 0.0256, 46.7), j(2.47, 0.00966, 3.01)),
-            swing_extension: s(j(0.58, 0.123, 8.05), j(0.795, 0.00967, 0.75)),
+            early_stance: s(j(2.61, 0.0389, -3.0), j(6.4, 0.000483, 0.0)),
+            late_stance: s(j(0.52, 0.000369, 7.0), j(6.13, 0.0228, 2.0)),
+            swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
+            swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
             late_stance_ankle_deg: 9.31,
         };
         ImpedanceParams {

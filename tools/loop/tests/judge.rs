@@ -172,13 +172,17 @@ fn an_ankle_without_push_off_fails_the_push_off_band() {
         }
     });
     let card = walk(&cfg, impedance(&cfg), false);
-    let lw = card.mode(Mode::LevelWalk);
     let i = Figure::ALL
         .iter()
         .position(|&f| f == Figure::PushTorque)
         .expect("figure");
-    assert!(lw.failures[i] > lw.strides / 2, "{}", card);
+    // On level ground the soft ankle also lets the knee buckle in many strides (a fall, whatever
+    // the push-off); up a ramp, where it does not, the push-off band fails nearly every stride.
+    let (lw, ra) = (card.mode(Mode::LevelWalk), card.mode(Mode::RampAscent));
+    assert!(ra.failures[i] > ra.strides / 2, "{}", card);
+    assert!(lw.failures[i] + lw.buckles > lw.strides / 2, "{}", card);
     assert!(fails_in(&card, Mode::LevelWalk), "{}", card);
+    assert!(fails_in(&card, Mode::RampAscent), "{}", card);
 }
 
 #[test]
@@ -201,11 +205,20 @@ fn the_tcn_with_commands_100_ms_late_fails_the_scorecard() {
 /// The positive control of the controls above: the shipped demonstrator, whose tables are tuned
 /// for the configured user (`osl-analyze calibrate`), passes in every walking mode (no fall in any
 /// stride, at least 90 % of the steady strides inside every band) over a longer walk than theirs.
+/// With either sensor model (the legacy one of the shipped config, and the clockless one with
+/// trips counted as falls, which the retrained models will run on).
 #[test]
 fn the_shipped_demonstrator_passes_in_every_mode() {
-    let cfg = shipped();
-    let card = walk_for(&cfg, impedance(&cfg), false, 600.0);
-    for m in Mode::WALKING {
-        assert!(card.passes(m), "{} fails: {card}", m.abbrev());
+    let legacy = shipped();
+    let mut clockless = shipped();
+    let sim = clockless.sim.as_mut().expect("[sim]");
+    sim.sensors = osl_config::SensorModel::Clockless;
+    sim.trips_fall = true;
+    for cfg in [legacy, clockless] {
+        let card = walk_for(&cfg, impedance(&cfg), false, 600.0);
+        for m in Mode::WALKING {
+            let sensors = cfg.sim.as_ref().map(|s| s.sensors);
+            assert!(card.passes(m), "{sensors:?}: {} fails: {card}", m.abbrev());
+        }
     }
 }

@@ -12,6 +12,7 @@ fn main() {
         strides_per_subject: strides,
         impedance: cfg.impedance.clone(),
         phase: cfg.phase.thresholds(),
+        sim: cfg.sim.clone(),
     };
     for id in 1..=18 {
         let r = record_subject(&g, id, |_| {});

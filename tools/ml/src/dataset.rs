@@ -203,6 +203,9 @@ pub struct GenConfig {
     pub impedance: ImpedanceParams,
     /// The TCN law's phase thresholds, for the `phase` column.
     pub phase: PhaseThresholds,
+    /// rt-config's `[sim]`, for its noise, sensor model and trip rule (its seed is not used:
+    /// `seed` above is); `None`: the simulator's defaults.
+    pub sim: Option<osl_config::SimCfg>,
 }
 
 /// A subject's walking circuit: level walking at varied speeds between ramps and stairs, so
@@ -262,11 +265,15 @@ pub fn subject_circuit(seed: u64, id: u8, strides: u32) -> Circuit {
 pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) -> Recording {
     let subject = SubjectParams::sample(cfg.seed, id);
     let circuit = subject_circuit(cfg.seed, id, cfg.strides_per_subject);
-    let mut sim = Simulator::new(SimConfig::new(
+    let mut sc = SimConfig::new(
         cfg.seed ^ u64::from(id).wrapping_mul(0x9E37_79B9),
         subject,
         circuit,
-    ));
+    );
+    if let Some(s) = &cfg.sim {
+        s.apply(&mut sc);
+    }
+    let mut sim = Simulator::new(sc);
     let mass = subject.mass_kg;
     let mut ctl = ImpedanceController::new(cfg.impedance.clone(), mass);
     let mut pm = PhaseMachine::new(cfg.phase, mass);
@@ -687,6 +694,7 @@ mod tests {
             strides_per_subject: strides,
             impedance: ImpedanceParams::default(),
             phase: crate::shipped_config().phase.thresholds(),
+            sim: crate::shipped_config().sim,
         }
     }
 

@@ -133,6 +133,7 @@ fn gen_config(a: &DataArgs, cfg: &osl_config::RtConfig) -> GenConfig {
         strides_per_subject: a.strides,
         impedance: cfg.impedance.clone(),
         phase: cfg.phase.thresholds(),
+        sim: cfg.sim.clone(),
     }
 }
 

@@ -17,6 +17,7 @@ fn setup() -> (RtConfig, GenConfig) {
         strides_per_subject: 30,
         impedance: rt.impedance.clone(),
         phase: rt.phase.thresholds(),
+        sim: rt.sim.clone(),
     };
     (rt, demo)
 }

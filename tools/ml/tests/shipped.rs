@@ -46,6 +46,7 @@ fn held_out() -> &'static Recording {
             strides_per_subject: 12,
             impedance: cfg.impedance.clone(),
             phase: cfg.phase.thresholds(),
+            sim: cfg.sim.clone(),
         };
         dataset::record_subject(&gen_cfg, 40, |_| {})
     })

@@ -15,6 +15,7 @@ fn tiny_training_reduces_loss_and_exports_a_model_tract_streams_identically() {
         strides_per_subject: 14,
         impedance: cfg.impedance.clone(),
         phase: cfg.phase.thresholds(),
+        sim: cfg.sim.clone(),
     };
     let recs: Vec<_> = (1..=3)
         .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}))
