@@ -59,6 +59,13 @@ impl JointLimits {
         (outward || overspeed).then(|| JointCommand::torque(0.0))
     }
 
+    /// What the gate applies of an accepted policy command `cmd` at joint state (`theta`,
+    /// `theta_dot`) with good sensors: [`JointLimits::clamp`], then [`JointLimits::guard`].
+    pub fn accept(&self, cmd: &JointCommand, theta: f32, theta_dot: f32) -> JointCommand {
+        let c = self.clamp(cmd);
+        self.guard(&c, theta, theta_dot).unwrap_or(c)
+    }
+
     /// `cmd` with every set-point and gain clamped into the limits. Gains below zero become zero:
     /// a negative gain would make the joint unstable.
     pub fn clamp(&self, cmd: &JointCommand) -> JointCommand {

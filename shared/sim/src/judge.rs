@@ -350,15 +350,6 @@ pub struct ModeScore {
 }
 
 impl ModeScore {
-    /// Share of strides that walk well (0 with no strides).
-    pub fn share_walking_well(&self) -> f64 {
-        if self.strides == 0 {
-            0.0
-        } else {
-            f64::from(self.walks_well) / f64::from(self.strides)
-        }
-    }
-
     /// Share of steady strides that walk well (0 with none).
     pub fn share_steady_walking_well(&self) -> f64 {
         if self.steady == 0 {

@@ -31,7 +31,7 @@ use osl_control::impedance::ImpedanceController;
 use osl_control::tcn_law::phase::PhaseMachine;
 use osl_cycle::Backend;
 use osl_loop::{ClosedLoop, SafeEpisodes, config_for};
-use osl_msgs::{ActuatorCommand, Estimate, JointCommand, Mode, Phase, SWING_HORIZON, SensorFrame};
+use osl_msgs::{ActuatorCommand, Estimate, Mode, Phase, SWING_HORIZON, SensorFrame};
 use osl_policy::{ControlPolicy, ImpedancePolicy};
 use osl_sim::SubjectParams;
 
@@ -75,12 +75,9 @@ pub fn demonstrator_rollout(
         world.sense(&mut frame);
         world.stamp(&mut frame, s, s * period_ns);
         demo.step(&frame, &mut cmd, &mut est);
-        let gated = |l: &JointLimits, c: &JointCommand, th: f32, thd: f32| {
-            let c = l.clamp(c);
-            l.guard(&c, th, thd).unwrap_or(c)
-        };
-        let knee = gated(&limits[0], &cmd.knee, frame.knee_pos(), frame.knee_vel());
-        let ankle = gated(&limits[1], &cmd.ankle, frame.ankle_pos(), frame.ankle_vel());
+        let [kl, al] = limits;
+        let knee = kl.accept(&cmd.knee, frame.knee_pos(), frame.knee_vel());
+        let ankle = al.accept(&cmd.ankle, frame.ankle_pos(), frame.ankle_vel());
         world.actuate(&knee, &ankle, period_s);
         let js = world.simulator().joint_state();
         [js[0], js[2]]
@@ -241,11 +238,8 @@ impl RoundSummary {
     /// Orders candidates by the gait judge: fewer falls (buckles, trips, missed steps) first,
     /// then a larger share of steady strides walking well.
     pub fn better_than(&self, other: &RoundSummary) -> bool {
-        match self.total_falls().cmp(&other.total_falls()) {
-            std::cmp::Ordering::Less => true,
-            std::cmp::Ordering::Greater => false,
-            std::cmp::Ordering::Equal => self.share_walking_well() > other.share_walking_well(),
-        }
+        let (a, b) = (self.total_falls(), other.total_falls());
+        a < b || (a == b && self.share_walking_well() > other.share_walking_well())
     }
 
     /// Totals over `recs` (the recordings of one round).

@@ -550,10 +550,7 @@ fn train_shipped(
         let v = &rounds.validation;
         rounds.selected = (0..candidates.len())
             .rev()
-            .fold(None, |best: Option<usize>, k| match best {
-                Some(b) if !v[k].better_than(&v[b]) => Some(b),
-                _ => Some(k),
-            })
+            .reduce(|b, k| if v[k].better_than(&v[b]) { k } else { b })
             .unwrap_or(0);
         let chosen = &v[rounds.selected];
         eprintln!(
