@@ -338,3 +338,34 @@ pub fn record_round(
         .map(|r| r.unwrap_or_else(|| Err(anyhow::anyhow!("an on-policy worker died"))))
         .collect()
 }
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    fn summary(falls: u32, steady_walks_well: u32) -> RoundSummary {
+        RoundSummary {
+            round: 1,
+            subjects: 2,
+            strides: [10; 5],
+            falls: [falls, 0, 0, 0, 0],
+            standing_falls: 0,
+            steady: [10; 5],
+            steady_walks_well: [steady_walks_well, 10, 10, 10, 10],
+            samples: 0,
+            wall_s: 0.0,
+        }
+    }
+
+    #[test]
+    fn the_judge_prefers_fewer_falls_then_more_steady_strides_walking_well() {
+        // A candidate that walks better but falls more loses.
+        assert!(summary(0, 0).better_than(&summary(1, 10)));
+        assert!(!summary(1, 10).better_than(&summary(0, 0)));
+        // Equal falls: the larger share of steady strides walking well wins.
+        assert!(summary(2, 8).better_than(&summary(2, 5)));
+        assert!(!summary(2, 5).better_than(&summary(2, 8)));
+        // A full tie is not better (the selection then keeps the later candidate).
+        assert!(!summary(2, 5).better_than(&summary(2, 5)));
+    }
+}
