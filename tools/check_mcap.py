@@ -35,7 +35,8 @@ def main():
         if summary.get(key) != 0:
             fail(f"{key} is {summary.get(key)}, expected 0")
 
-    frames, commands, commands_b, traces, faults, schemas = [], [], [], [], [], {}
+    frames, commands, commands_b, traces, faults, judge = [], [], [], [], [], []
+    schemas = {}
     with open(files[0], "rb") as f:
         reader = make_reader(f)
         for schema, channel, message in reader.iter_messages():
@@ -51,6 +52,8 @@ def main():
                 traces.append(doc)
             elif channel.topic == "osl/fault/inject":
                 faults.append(doc)
+            elif channel.topic == "osl/sim/judge":
+                judge.append(doc)
         file_summary = reader.get_summary()
         stats = file_summary.statistics
         # Channels without messages (no fault injected) are only in the summary section.
@@ -104,6 +107,7 @@ def main():
                                     "frame_fault_mark", "cmd_channel", "standby_used"]),
         "osl/fault/inject": (faults, ["seq", "t_mono_ns", "duration_ms", "param", "target",
                                       "fault"]),
+        "osl/sim/judge": (judge, ["t_mono_ns", "sim_time_s", "modes"]),
     }
     for topic, (docs, fields) in want.items():
         if topic not in schemas:

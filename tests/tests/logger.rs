@@ -182,6 +182,7 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         "osl/supervisor/state",
         "osl/hwio/trace",
         "osl/fault/inject",
+        "osl/sim/judge",
     ] {
         let (name, enc, text) = log
             .schemas

@@ -92,6 +92,13 @@ fn osl_top_in_tmux_shows_the_stack_and_survives_a_restart() {
         s.contains("osl-logger") && s.contains("osl-supervisor"),
         "{s}"
     );
+    // The simulated leg's gait judge reaches the leg panel over its topic, and its first strides
+    // are scored (the demo circuit starts with level walking after 2 s of standing).
+    wait_screen(
+        &t,
+        "the simulator's judge is shown with a scored mode",
+        |s| s.contains("well/steady falls") && s.contains("  LW "),
+    );
 
     // Stop the stack: the monitor keeps running and shows the processes gone.
     sup.signal(libc::SIGTERM);

@@ -12,7 +12,8 @@ use osl_control::gate::Verdict;
 use osl_cycle::{Answer, ControlCycle, CycleIo, Decision};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, RunState, SensorFrame, ServiceKind, SupervisorState, SystemState,
+    ActuatorCommand, CycleTrace, JudgeCard, RunState, SensorFrame, ServiceKind, SupervisorState,
+    SystemState,
 };
 use osl_rt::{Histogram, PeriodicClock, now_ns};
 use osl_svc::{CommonArgs, Percentiles, StatusReporter};
@@ -269,6 +270,8 @@ pub struct Hwio<B: Backend> {
     _bus: Bus,
     io: BusIo,
     trace_pub: Publisher<CycleTrace>,
+    /// The simulator's gait judge (a simulated backend only).
+    judge_pub: Option<(Publisher<JudgeCard>, JudgeCard)>,
     status: StatusReporter,
     backend: B,
     cycle: ControlCycle,
@@ -347,12 +350,19 @@ impl<B: Backend> Hwio<B> {
             standby_used: false,
         };
         let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
+        let mut card = JudgeCard::default();
+        let judge_pub = if backend.judge(&mut card) {
+            Some((bus.publisher::<JudgeCard>(&topic::JUDGE)?, card))
+        } else {
+            None
+        };
         let status = StatusReporter::open(&bus, ServiceKind::Hwio)?;
         let playing = !backend.waits_for_arming();
         Ok(Hwio {
             _bus: bus,
             io,
             trace_pub,
+            judge_pub,
             status,
             backend,
             cycle: ControlCycle::from_config(cfg),
@@ -409,6 +419,12 @@ impl<B: Backend> Hwio<B> {
             self.status
                 .set_hw_fault(self.backend.hw_fault() | self.injected_hw_fault());
             self.status.publish(RunState::Ready);
+            if let Some((p, card)) = self.judge_pub.as_mut()
+                && self.backend.judge(card)
+            {
+                card.t_mono_ns = now_ns();
+                let _ = p.send(card);
+            }
         }
         CycleOutcome {
             seq: d.seq,

@@ -19,8 +19,8 @@ use std::time::Duration;
 use anyhow::Context;
 use osl_ipc::{Bus, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, Estimate, FaultCommand, RunState, SensorFrame, ServiceKind,
-    ServiceStatus, SupervisorState,
+    ActuatorCommand, CycleTrace, Estimate, FaultCommand, JudgeCard, RunState, SensorFrame,
+    ServiceKind, ServiceStatus, SupervisorState,
 };
 use osl_svc::{CommonArgs, StatusReporter};
 use serde::Serialize;
@@ -170,6 +170,7 @@ struct Subs {
     supervisor: Subscriber<SupervisorState>,
     traces: Subscriber<CycleTrace>,
     faults: Subscriber<FaultCommand>,
+    judge: Subscriber<JudgeCard>,
 }
 
 impl Subs {
@@ -184,6 +185,7 @@ impl Subs {
             supervisor: bus.subscriber_with_buffer(&topic::SUPERVISOR_STATE, n)?,
             traces: bus.subscriber_with_buffer(&topic::CYCLE_TRACE, n)?,
             faults: bus.subscriber_with_buffer(&topic::FAULT, n)?,
+            judge: bus.subscriber_with_buffer(&topic::JUDGE, n)?,
         })
     }
 
@@ -213,6 +215,9 @@ impl Subs {
         while let Ok(Some(m)) = self.faults.try_recv() {
             each(BusMsg::Fault(m));
         }
+        while let Ok(Some(m)) = self.judge.try_recv() {
+            each(BusMsg::Judge(m));
+        }
     }
 }
 
@@ -227,7 +232,8 @@ fn seq_of(m: &BusMsg) -> Option<u64> {
         // A fault request's seq counts per injector (every `osl-fault inject` process starts at
         // 1, and two injectors may interleave), so it has no topic-wide continuity to check; a
         // lost request still shows as a queue drop or a failed write.
-        BusMsg::Status(_) | BusMsg::Fault(_) => None,
+        // The judge's card has no seq: it is a snapshot, the next one supersedes it.
+        BusMsg::Status(_) | BusMsg::Fault(_) | BusMsg::Judge(_) => None,
     }
 }
 

@@ -2,7 +2,7 @@
 //! as the in-process loop runs.
 
 use osl_config::{RtConfig, SimCfg};
-use osl_msgs::{JointCommand, Mode, SensorFrame};
+use osl_msgs::{JointCommand, JudgeCard, Mode, ModeJudge, SensorFrame};
 use osl_sim::{Circuit, SimConfig, Simulator, SubjectParams};
 
 use osl_cycle::Backend;
@@ -110,6 +110,29 @@ impl Backend for SimBackend {
             "strides": strides,
             "scorecard": scorecard_json(self.sim.scorecard()),
         })
+    }
+
+    fn judge(&self, card: &mut JudgeCard) -> bool {
+        let sc = self.sim.scorecard();
+        card.sim_time_s = self.sim.time_s();
+        for (out, m) in card.modes.iter_mut().zip(Mode::WALKING) {
+            let s = sc.mode(m);
+            let top = (0..s.failures.len())
+                .filter(|&i| s.failures[i] > 0)
+                .max_by_key(|&i| s.failures[i]);
+            *out = ModeJudge {
+                strides: s.strides,
+                steady: s.steady,
+                steady_walks_well: s.steady_walks_well,
+                buckles: s.buckles,
+                trips: s.trips,
+                missed_steps: s.missed_steps,
+                top_failure: top.map_or(0, |i| i as u8 + 1),
+                passes: u8::from(sc.passes(m)),
+                _reserved: [0; 2],
+            };
+        }
+        true
     }
 }
 

@@ -10,7 +10,9 @@
 use osl_config::{JointLimitsCfg, RtConfig};
 use osl_control::gate::{Checks, Gate, GateOutput, JointLimits, SafeLaw, Verdict};
 use osl_control::plausibility::{FrozenDetector, SensorCheck, SensorLimits};
-use osl_msgs::{ActuatorCommand, CycleTrace, JointCommand, SensorFrame, SystemState, valid};
+use osl_msgs::{
+    ActuatorCommand, CycleTrace, JointCommand, JudgeCard, SensorFrame, SystemState, valid,
+};
 use serde::Serialize;
 
 pub mod rearm;
@@ -61,6 +63,11 @@ pub trait Backend {
     }
     /// True only for a simulated leg: fault hooks are refused on anything else.
     fn is_simulated(&self) -> bool {
+        false
+    }
+    /// Fills `card` with the simulator's gait judge so far and returns true; false (and `card`
+    /// untouched) for a backend without one. Must not allocate.
+    fn judge(&self, _card: &mut JudgeCard) -> bool {
         false
     }
 }

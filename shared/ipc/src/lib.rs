@@ -179,6 +179,17 @@ pub mod topic {
         max_buffer: LOGGER_BUFFER,
         history: 0,
     };
+    /// The simulator's gait judge: one writer (hwio on the simulated backend); history 1 so a
+    /// monitor attaching late shows the scorecard at once.
+    pub const JUDGE: Topic = Topic {
+        name: topics::JUDGE,
+        event: topics::JUDGE,
+        max_publishers: 1,
+        max_subscribers: 8,
+        buffer: 2,
+        max_buffer: LOGGER_BUFFER,
+        history: 1,
+    };
     /// Fault-injection requests: no history, so a restarted service never replays an old fault.
     pub const FAULT: Topic = Topic {
         name: topics::FAULT,

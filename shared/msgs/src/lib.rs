@@ -778,6 +778,63 @@ pub mod joint_limited {
     pub const ANKLE: u8 = 2;
 }
 
+/// One walking mode's gait scorecard so far, in a [`JudgeCard`].
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::ModeJudge.v1")]
+pub struct ModeJudge {
+    /// Strides scored (steady and transition).
+    pub strides: u32,
+    /// Steady strides (one gait from heel strike to heel strike): the ones a mode's pass counts.
+    pub steady: u32,
+    /// Steady strides with every figure inside its band.
+    pub steady_walks_well: u32,
+    /// Stance buckles, in any stride.
+    pub buckles: u32,
+    /// Trips (toe on the surface or a nosing in swing), in any stride.
+    pub trips: u32,
+    /// Missed steps (the foot did not reach the next tread), in any stride.
+    pub missed_steps: u32,
+    /// Index in [`JUDGE_FIGURE_NAMES`] of the figure that failed most often, plus one; 0 when
+    /// none failed.
+    pub top_failure: u8,
+    /// 1 when the mode passes the scorecard (no fall in any stride, at least 90 % of its steady
+    /// strides walking well).
+    pub passes: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 2],
+}
+
+/// Names of the judge's figures, indexed by [`ModeJudge::top_failure`] minus one (the order of
+/// `osl_sim::Figure::ALL`, which a test of osl-sim checks).
+pub const JUDGE_FIGURE_NAMES: [&str; 10] = [
+    "fall",
+    "hip_hike",
+    "knee_rms_stance",
+    "knee_rms_swing",
+    "ankle_rms_stance",
+    "ankle_rms_swing",
+    "peak_swing_knee",
+    "peak_stance_knee",
+    "push_torque",
+    "push_work",
+];
+
+/// The simulator's gait judge since the simulation started (simulated backend only), published
+/// by hwio with its status heartbeat (`system.status_every_cycles`), so a monitor shows how the
+/// simulated person is walking.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::JudgeCard.v1")]
+pub struct JudgeCard {
+    /// When it was published (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// Simulated time, s.
+    pub sim_time_s: f64,
+    /// Per walking mode, in [`Mode::WALKING`] order.
+    pub modes: [ModeJudge; 5],
+}
+
 /// Faults the injection hooks know (`FaultCommand::fault`).
 #[repr(u8)]
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -905,6 +962,8 @@ pub mod topics {
     pub const CYCLE_TRACE: &str = "osl/hwio/trace";
     /// osl-fault → services with fault hooks: [`super::FaultCommand`].
     pub const FAULT: &str = "osl/fault/inject";
+    /// hwio (simulated backend) → monitors: [`super::JudgeCard`].
+    pub const JUDGE: &str = "osl/sim/judge";
 }
 
 // Layout is part of the contract: a change here must bump the type_name versions above.
@@ -918,6 +977,8 @@ const _: () = assert!(core::mem::size_of::<ServiceStatus>() == 64);
 const _: () = assert!(core::mem::size_of::<SupervisorState>() == 32);
 const _: () = assert!(core::mem::size_of::<CycleTrace>() == 64);
 const _: () = assert!(core::mem::size_of::<FaultCommand>() == 32);
+const _: () = assert!(core::mem::size_of::<ModeJudge>() == 28);
+const _: () = assert!(core::mem::size_of::<JudgeCard>() == 160);
 
 #[cfg(test)]
 mod tests {

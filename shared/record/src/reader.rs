@@ -10,11 +10,12 @@ use std::path::{Path, PathBuf};
 use mcap::read::{ChunkReader, parse_record};
 use mcap::records::Record;
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, FaultCommand, SensorFrame, ServiceStatus, SupervisorState,
+    ActuatorCommand, CycleTrace, FaultCommand, JudgeCard, SensorFrame, ServiceStatus,
+    SupervisorState,
 };
 
 use crate::record::{
-    Channel, CommandRec, EstimateRec, FaultRec, FrameRec, MESSAGE_ENCODING, StatusRec,
+    Channel, CommandRec, EstimateRec, FaultRec, FrameRec, JudgeRec, MESSAGE_ENCODING, StatusRec,
     SupervisorRec, TraceRec,
 };
 
@@ -70,6 +71,8 @@ pub struct Log {
     pub traces: Vec<Logged<CycleTrace>>,
     /// Fault-injection requests.
     pub faults: Vec<Logged<FaultCommand>>,
+    /// The simulator's gait scorecards (simulated runs only).
+    pub judge: Vec<Logged<JudgeCard>>,
     /// Schema of each topic: (schema name, schema encoding, schema text).
     pub schemas: BTreeMap<String, (String, String, String)>,
     /// Messages per topic.
@@ -231,6 +234,14 @@ impl Ctx<'_> {
                             log_time: lt,
                             publish_time: pt,
                             msg: FaultCommand::from(&r),
+                        });
+                    }
+                    Channel::Judge => {
+                        let r: JudgeRec = serde_json::from_slice(&data).map_err(bad)?;
+                        log.judge.push(Logged {
+                            log_time: lt,
+                            publish_time: pt,
+                            msg: JudgeCard::from(&r),
                         });
                     }
                 }

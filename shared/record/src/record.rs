@@ -15,8 +15,9 @@
 //! canonical quiet NaN). A fault-injected NaN is thereby recorded as what it was.
 
 use osl_msgs::{
-    ActuatorCommand, CHANNEL_NAMES, CycleTrace, Estimate, FaultCommand, JointCommand, N_CHANNELS,
-    SWING_HORIZON, SensorFrame, ServiceStatus, SimTruth, SupervisorState, topics,
+    ActuatorCommand, CHANNEL_NAMES, CycleTrace, Estimate, FaultCommand, JointCommand, JudgeCard,
+    ModeJudge, N_CHANNELS, SWING_HORIZON, SensorFrame, ServiceStatus, SimTruth, SupervisorState,
+    topics,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -664,6 +665,79 @@ impl From<&FaultRec> for FaultCommand {
     }
 }
 
+/// One mode of `osl_msgs::JudgeCard` as logged.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct ModeJudgeRec {
+    /// Strides scored (steady and transition).
+    pub strides: u32,
+    /// Steady strides.
+    pub steady: u32,
+    /// Steady strides walking well.
+    pub steady_walks_well: u32,
+    /// Stance buckles.
+    pub buckles: u32,
+    /// Trips.
+    pub trips: u32,
+    /// Missed steps.
+    pub missed_steps: u32,
+    /// Index in `osl_msgs::JUDGE_FIGURE_NAMES` of the most failed figure, plus one (0: none).
+    pub top_failure: u8,
+    /// 1 when the mode passes the scorecard.
+    pub passes: u8,
+}
+
+/// `osl_msgs::JudgeCard` as logged: the simulator's gait scorecard so far.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct JudgeRec {
+    /// When hwio published it, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// Simulated time, s.
+    pub sim_time_s: f64,
+    /// Per walking mode (LW, RA, RD, SA, SD).
+    pub modes: [ModeJudgeRec; 5],
+}
+
+impl From<&JudgeCard> for JudgeRec {
+    fn from(j: &JudgeCard) -> Self {
+        JudgeRec {
+            t_mono_ns: j.t_mono_ns,
+            sim_time_s: j.sim_time_s,
+            modes: j.modes.map(|m| ModeJudgeRec {
+                strides: m.strides,
+                steady: m.steady,
+                steady_walks_well: m.steady_walks_well,
+                buckles: m.buckles,
+                trips: m.trips,
+                missed_steps: m.missed_steps,
+                top_failure: m.top_failure,
+                passes: m.passes,
+            }),
+        }
+    }
+}
+
+impl From<&JudgeRec> for JudgeCard {
+    fn from(r: &JudgeRec) -> Self {
+        JudgeCard {
+            t_mono_ns: r.t_mono_ns,
+            sim_time_s: r.sim_time_s,
+            modes: r.modes.map(|m| ModeJudge {
+                strides: m.strides,
+                steady: m.steady,
+                steady_walks_well: m.steady_walks_well,
+                buckles: m.buckles,
+                trips: m.trips,
+                missed_steps: m.missed_steps,
+                top_failure: m.top_failure,
+                passes: m.passes,
+                _reserved: [0; 2],
+            }),
+        }
+    }
+}
+
 /// One message as it leaves the bus: a plain copy, so the receiving thread only moves bytes.
 #[derive(Debug, Clone, Copy)]
 pub enum BusMsg {
@@ -683,6 +757,8 @@ pub enum BusMsg {
     Trace(CycleTrace),
     /// Fault-injection request.
     Fault(FaultCommand),
+    /// The simulator's gait scorecard.
+    Judge(JudgeCard),
 }
 
 /// Every logged channel: topic, schema name and the JSON Schema text.
@@ -704,11 +780,13 @@ pub enum Channel {
     Fault = 6,
     /// `osl/ctrl/command/b`.
     CommandB = 7,
+    /// `osl/sim/judge`.
+    Judge = 8,
 }
 
 impl Channel {
     /// All channels, in id order.
-    pub const ALL: [Channel; 8] = [
+    pub const ALL: [Channel; 9] = [
         Channel::Frame,
         Channel::Command,
         Channel::Estimate,
@@ -717,6 +795,7 @@ impl Channel {
         Channel::Trace,
         Channel::Fault,
         Channel::CommandB,
+        Channel::Judge,
     ];
 
     /// The topic (MCAP channel topic = iceoryx2 service name).
@@ -730,6 +809,7 @@ impl Channel {
             Channel::Supervisor => topics::SUPERVISOR_STATE,
             Channel::Trace => topics::CYCLE_TRACE,
             Channel::Fault => topics::FAULT,
+            Channel::Judge => topics::JUDGE,
         }
     }
 
@@ -748,6 +828,7 @@ impl Channel {
             Channel::Supervisor => "osl.SupervisorState.v2",
             Channel::Trace => "osl.CycleTrace.v3",
             Channel::Fault => "osl.FaultCommand.v1",
+            Channel::Judge => "osl.JudgeCard.v1",
         }
     }
 
@@ -761,6 +842,7 @@ impl Channel {
             Channel::Supervisor => schemars::schema_for!(SupervisorRec),
             Channel::Trace => schemars::schema_for!(TraceRec),
             Channel::Fault => schemars::schema_for!(FaultRec),
+            Channel::Judge => schemars::schema_for!(JudgeRec),
         };
         serde_json::to_string(&s).expect("a schema serializes")
     }
@@ -778,6 +860,7 @@ impl BusMsg {
             BusMsg::Supervisor(_) => Channel::Supervisor,
             BusMsg::Trace(_) => Channel::Trace,
             BusMsg::Fault(_) => Channel::Fault,
+            BusMsg::Judge(_) => Channel::Judge,
         }
     }
 
@@ -791,6 +874,7 @@ impl BusMsg {
             BusMsg::Supervisor(s) => s.t_mono_ns,
             BusMsg::Trace(t) => t.t_mono_ns,
             BusMsg::Fault(f) => f.t_mono_ns,
+            BusMsg::Judge(j) => j.t_mono_ns,
         }
     }
 
@@ -807,6 +891,7 @@ impl BusMsg {
             BusMsg::Supervisor(s) => serde_json::to_writer(&mut *out, &SupervisorRec::from(s)),
             BusMsg::Trace(t) => serde_json::to_writer(&mut *out, &TraceRec::from(t)),
             BusMsg::Fault(f) => serde_json::to_writer(&mut *out, &FaultRec::from(f)),
+            BusMsg::Judge(j) => serde_json::to_writer(&mut *out, &JudgeRec::from(j)),
         };
         // Writing plain structs of numbers into a Vec cannot fail.
         r.expect("JSON encoding of a bus message");
@@ -955,6 +1040,32 @@ mod tests {
         let back: FaultRec = serde_json::from_slice(&buf).expect("decode");
         assert_eq!(FaultCommand::from(&back), f);
         assert_eq!(BusMsg::Fault(f).channel(), Channel::Fault);
+    }
+
+    #[test]
+    fn judge_cards_roundtrip() {
+        let mut j = JudgeCard {
+            t_mono_ns: 9_000_000_123,
+            sim_time_s: 301.25,
+            ..Default::default()
+        };
+        j.modes[3] = ModeJudge {
+            strides: 21,
+            steady: 14,
+            steady_walks_well: 12,
+            buckles: 1,
+            trips: 2,
+            missed_steps: 3,
+            top_failure: 4,
+            passes: 0,
+            _reserved: [0; 2],
+        };
+        let mut buf = Vec::new();
+        BusMsg::Judge(j).to_json(&mut buf);
+        let back: JudgeRec = serde_json::from_slice(&buf).expect("decode");
+        assert_eq!(JudgeCard::from(&back), j);
+        assert_eq!(BusMsg::Judge(j).channel(), Channel::Judge);
+        assert_eq!(Channel::Judge.topic(), topics::JUDGE);
     }
 
     #[test]

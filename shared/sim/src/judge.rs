@@ -962,6 +962,12 @@ mod tests {
     use crate::subject::SubjectParams;
 
     #[test]
+    fn the_judge_card_names_the_figures_in_this_order() {
+        let names: Vec<&str> = Figure::ALL.iter().map(|f| f.name()).collect();
+        assert_eq!(names, osl_msgs::JUDGE_FIGURE_NAMES);
+    }
+
+    #[test]
     fn a_straight_leg_under_the_hip_reaches_the_floor() {
         let seg = SubjectParams::nominal(0, 80.0, 1.75).segments();
         let s = sole(&seg, [0.0, 0.0], 0.0, 0.0, 0.0);

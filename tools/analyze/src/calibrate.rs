@@ -4,8 +4,8 @@
 //! parameters; the calibration minimises a continuous cost instead: per stride, each figure's
 //! distance from the inside of its band ([`stride_cost`]), and per fall (buckle, trip, missed
 //! step) as much as fifty figures at their band's edge. It walks the demo circuit of the
-//! configured user and of other simulated users (sim seeds; each seed is a different person and
-//! circuit): the tables are tuned for the first user, as a clinician tunes a leg for its wearer,
+//! configured user and of other simulated users (sim seeds, each a different person and circuit,
+//! and the demonstration dataset's subjects on their own circuits, [`User`]): the tables are tuned for the first user, as a clinician tunes a leg for its wearer,
 //! while a fall of any other user costs as much as the wearer's own, so that tables that walk one
 //! person well and make the next one fall are not chosen (the other users' figures count with a
 //! smaller weight). One parameter of one mode changes at a time (coordinate descent with shrinking
@@ -111,25 +111,70 @@ impl Evaluation {
     }
 }
 
-/// Walks `seconds` of the demo circuit of the user of `seed` with the impedance demonstrator of
-/// `cfg` and adds its strides to `into`.
-fn walk(cfg: &RtConfig, file: &Path, seed: u64, seconds: f64) -> anyhow::Result<Evaluation> {
-    let mut c = cfg.clone();
-    if let Some(sim) = c.sim.as_mut() {
-        sim.seed = seed;
-    }
+/// A simulated person the tables are walked on.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum User {
+    /// The demo user and circuit of a sim seed (the configured user is the config's own seed).
+    Demo(u64),
+    /// Subject `id` of the demonstration dataset of `seed` (`osl-ml dataset --seed`) on its own
+    /// circuit ([`osl_ml::dataset::subject_circuit`]): the people the dataset is recorded from,
+    /// with its stair heights and grades.
+    Subject {
+        /// The dataset's seed.
+        seed: u64,
+        /// Subject id (1-based).
+        id: u8,
+    },
+}
+
+/// How much of a circuit a user walks per evaluation.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct Walk {
+    /// Simulated seconds of a demo circuit.
+    pub seconds: f64,
+    /// Walking strides of a dataset subject's circuit.
+    pub strides: u32,
+}
+
+/// Walks `user` with the impedance demonstrator of `cfg` for `len` of its circuit.
+fn walk(cfg: &RtConfig, file: &Path, user: User, len: Walk) -> anyhow::Result<Evaluation> {
+    let (c, backend, strides) = match user {
+        User::Demo(seed) => {
+            let mut c = cfg.clone();
+            if let Some(sim) = c.sim.as_mut() {
+                sim.seed = seed;
+            }
+            let b = SimBackend::from_config(&c)?;
+            (c, b, None)
+        }
+        User::Subject { seed, id } => {
+            let subject = osl_sim::SubjectParams::sample(seed, id);
+            let circuit = osl_ml::dataset::subject_circuit(seed, id, len.strides);
+            let c = osl_loop::config_for(cfg, &subject);
+            let b = SimBackend::for_subject(&c, subject, circuit)?;
+            (c, b, Some(len.strides))
+        }
+    };
     let mut lp = ClosedLoop::new(
         &c,
-        SimBackend::from_config(&c)?,
+        backend,
         osl_policy::make_policy(&c, file, Policy::Impedance)?,
         None,
     );
     lp.set_armed(true);
     let mut ev = Evaluation::default();
     let mut last = None;
-    let n = (seconds / (c.period_ns() as f64 * 1e-9)) as u64;
+    let n = match strides {
+        None => (len.seconds / (c.period_ns() as f64 * 1e-9)) as u64,
+        Some(s) => osl_ml::dataset::max_samples(s),
+    };
     for _ in 0..n {
         lp.decide();
+        if let Some(s) = strides
+            && osl_ml::dataset::walking(&lp.backend().simulator().stats()) >= s
+        {
+            break;
+        }
         let sim = lp.backend().simulator();
         let Some(s) = sim.last_stride_score() else {
             continue;
@@ -157,22 +202,22 @@ fn walk(cfg: &RtConfig, file: &Path, seed: u64, seconds: f64) -> anyhow::Result<
     Ok(ev)
 }
 
-/// Walks every seed (on up to `threads` threads); one evaluation per seed, in order.
+/// Walks every user (on up to `threads` threads); one evaluation per user, in order.
 pub fn evaluate(
     cfg: &RtConfig,
     file: &Path,
-    seeds: &[u64],
-    seconds: f64,
+    users: &[User],
+    len: Walk,
     threads: usize,
 ) -> anyhow::Result<Vec<Evaluation>> {
     let results: Vec<anyhow::Result<Evaluation>> = std::thread::scope(|s| {
-        let chunk = seeds.len().div_ceil(threads.max(1)).max(1);
-        let handles: Vec<_> = seeds
+        let chunk = users.len().div_ceil(threads.max(1)).max(1);
+        let handles: Vec<_> = users
             .chunks(chunk)
             .map(|part| {
                 s.spawn(move || {
                     part.iter()
-                        .map(|&seed| walk(cfg, file, seed, seconds))
+                        .map(|&user| walk(cfg, file, user, len))
                         .collect::<Vec<_>>()
                 })
             })
@@ -230,10 +275,10 @@ fn param(m: &mut ModeParams, i: usize) -> (String, Kind, &mut f32) {
 pub struct CalibrateOptions {
     /// Modes whose tables are tuned.
     pub modes: Vec<Mode>,
-    /// Sim seeds of the users walked (each a person and a circuit).
-    pub seeds: Vec<u64>,
-    /// Simulated seconds per user and evaluation.
-    pub seconds: f64,
+    /// The users walked; the tables are tuned for the first, the others' falls count in full.
+    pub users: Vec<User>,
+    /// How much each user walks per evaluation.
+    pub walk: Walk,
     /// Rounds over every parameter; the steps shrink by a quarter each round.
     pub rounds: usize,
     /// Weight of the other users' quality costs against the first user's (their falls count
@@ -248,7 +293,7 @@ pub struct CalibrateOptions {
 pub struct Calibration {
     /// The tuned tables (the config's own for the modes not tuned).
     pub params: ImpedanceParams,
-    /// The config's tables, one evaluation per user (`seeds` order).
+    /// The config's tables, one evaluation per user (`users` order).
     pub before: Vec<Evaluation>,
     /// The tuned tables on the same users.
     pub after: Vec<Evaluation>,
@@ -268,11 +313,11 @@ pub fn calibrate(
     o: &CalibrateOptions,
     progress: &mut dyn FnMut(usize, usize, f64),
 ) -> anyhow::Result<Calibration> {
-    anyhow::ensure!(!o.seeds.is_empty(), "calibrate: no user to walk");
+    anyhow::ensure!(!o.users.is_empty(), "calibrate: no user to walk");
     let eval = |p: &ImpedanceParams| {
         let mut c = cfg.clone();
         c.impedance = p.clone();
-        evaluate(&c, file, &o.seeds, o.seconds, o.threads)
+        evaluate(&c, file, &o.users, o.walk, o.threads)
     };
     let cost = |e: &[Evaluation]| e[0].with_others(&e[1..], o.others_weight).total();
     let mut best = cfg.impedance.clone();
@@ -318,6 +363,55 @@ pub fn calibrate(
         after: cur,
         evaluations,
     })
+}
+
+/// Tunes a table of its own for each dataset subject in `ids` (of dataset seed `seed`), as a
+/// clinician tunes the leg for each person: `o`'s modes, walk and rounds, with the subject as the
+/// only user (`o.users` is not used), on up to `threads` threads. `progress(done, total)` counts
+/// parameters over every subject. One calibration per subject, in `ids` order.
+pub fn calibrate_each(
+    cfg: &RtConfig,
+    file: &Path,
+    seed: u64,
+    ids: &[u8],
+    o: &CalibrateOptions,
+    threads: usize,
+    progress: &(dyn Fn(usize, usize) + Sync),
+) -> anyhow::Result<Vec<(u8, Calibration)>> {
+    anyhow::ensure!(!ids.is_empty(), "calibrate: no subject to tune for");
+    let per = o.rounds * o.modes.len() * PARAMS;
+    let total = per * ids.len();
+    let done = std::sync::atomic::AtomicUsize::new(0);
+    let chunk = ids.len().div_ceil(threads.max(1)).max(1);
+    let results: Vec<anyhow::Result<(u8, Calibration)>> = std::thread::scope(|s| {
+        let handles: Vec<_> = ids
+            .chunks(chunk)
+            .map(|part| {
+                let done = &done;
+                s.spawn(move || {
+                    part.iter()
+                        .map(|&id| {
+                            let one = CalibrateOptions {
+                                users: vec![User::Subject { seed, id }],
+                                threads: 1,
+                                ..o.clone()
+                            };
+                            let c = calibrate(cfg, file, &one, &mut |_, _, _| {
+                                let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+                                progress(d + 1, total);
+                            })?;
+                            Ok((id, c))
+                        })
+                        .collect::<Vec<_>>()
+                })
+            })
+            .collect();
+        handles
+            .into_iter()
+            .flat_map(|h| h.join().expect("calibration thread"))
+            .collect()
+    });
+    results.into_iter().collect()
 }
 
 /// The `[impedance.<mode>]` tables of `modes` in rt-config's own layout.

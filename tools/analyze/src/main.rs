@@ -1,7 +1,7 @@
 //! `osl-analyze`: evaluation of the policies on the closed loop (see the crate docs).
 
 use std::io::Write as _;
-use std::path::PathBuf;
+use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::{Parser, Subcommand};
@@ -67,7 +67,17 @@ enum Cmd {
         /// person and circuit), comma-separated.
         #[arg(long, value_delimiter = ',', default_value = "1,2,3,4,5")]
         others: Vec<u64>,
-        /// Simulated seconds per user and evaluation.
+        /// Subjects of the demonstration dataset walked too, on their own circuits (ids,
+        /// comma-separated; e.g. 1,2,3 of `osl-ml dataset`'s 18): their falls count in full.
+        #[arg(long, value_delimiter = ',')]
+        subjects: Vec<u8>,
+        /// The dataset's seed (`osl-ml dataset --seed`).
+        #[arg(long, default_value_t = 1)]
+        subject_seed: u64,
+        /// Walking strides per dataset subject and evaluation.
+        #[arg(long, default_value_t = 200)]
+        strides: u32,
+        /// Simulated seconds per demo user and evaluation.
         #[arg(long, default_value_t = 240.0)]
         seconds: f64,
         /// Rounds over every parameter.
@@ -83,7 +93,103 @@ enum Cmd {
         /// Where the tuned `[impedance.<mode>]` tables are written.
         #[arg(long, default_value = "calibrated.toml")]
         out: PathBuf,
+        /// Instead: tune a table of its own for each of `--subjects`, with that subject as the
+        /// only user, and write each to `<DIR>/subject-NN.toml` (an rt-config extending
+        /// `--config`; what `osl-ml --subject-tables` reads).
+        #[arg(long, value_name = "DIR")]
+        per_subject: Option<PathBuf>,
     },
+}
+
+/// `osl-analyze calibrate --per-subject`: each subject's own tables, written to `dir`.
+fn per_subject_tables(
+    cfg: &RtConfig,
+    config: &Path,
+    dir: &Path,
+    seed: u64,
+    ids: &[u8],
+    o: &calibrate::CalibrateOptions,
+) -> anyhow::Result<()> {
+    std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    let base = relative_to(dir, config)?;
+    let report = job_progress();
+    let results = calibrate::calibrate_each(cfg, config, seed, ids, o, o.threads, &|d, n| {
+        report("calibrate", d, n)
+    })?;
+    let modes: Vec<&str> = o.modes.iter().map(|m| m.abbrev()).collect();
+    let sim = cfg.sim.as_ref().map_or_else(
+        || "defaults".to_string(),
+        |s| {
+            format!(
+                "noise = {}, sensors = {:?}, trips_fall = {}",
+                s.noise, s.sensors, s.trips_fall
+            )
+        },
+    );
+    println!("subject  falls before -> after   steady walking well before -> after");
+    for (id, c) in &results {
+        let f = osl_ml::dataset::subject_tables_file(dir, *id);
+        let text = format!(
+            "# Subject {id}'s own demonstrator tables (dataset seed {seed}): osl-analyze \
+             calibrate --config {} --per-subject {} --subjects {id} --subject-seed {seed} \
+             --strides {} --modes {} --rounds {}\n# walked with [sim] {}\n# cost {:.1} -> {:.1} over {} \
+             evaluations\n\n\
+             extends = \"{}\"\n\n{}",
+            config.display(),
+            dir.display(),
+            o.walk.strides,
+            modes.join(","),
+            o.rounds,
+            sim,
+            c.cost_before,
+            c.cost_after,
+            c.evaluations,
+            base.display(),
+            calibrate::tables_toml(&c.params, &o.modes)
+        );
+        std::fs::write(&f, text).with_context(|| format!("writing {}", f.display()))?;
+        // What was written must load as the dataset will load it.
+        osl_ml::dataset::load_subject_tables(dir, &[*id])?;
+        let falls = |e: &[calibrate::Evaluation]| -> u32 {
+            e.iter().flat_map(|e| e.modes.iter()).map(|m| m.falls).sum()
+        };
+        let well = |e: &[calibrate::Evaluation]| -> (u32, u32) {
+            e.iter()
+                .flat_map(|e| e.modes.iter())
+                .fold((0, 0), |(w, n), m| (w + m.walks_well, n + m.strides))
+        };
+        let (wb, nb) = well(&c.before);
+        let (wa, na) = well(&c.after);
+        println!(
+            "{id:>7}  {:>12} -> {:<5}   {wb:>13}/{nb} -> {wa}/{na}",
+            falls(&c.before),
+            falls(&c.after)
+        );
+    }
+    println!("tables: {}", dir.display());
+    Ok(())
+}
+
+/// `file` as a path relative to directory `dir` (both must exist).
+fn relative_to(dir: &Path, file: &Path) -> anyhow::Result<PathBuf> {
+    let canon = |p: &Path| {
+        p.canonicalize()
+            .with_context(|| format!("resolving {}", p.display()))
+    };
+    let (d, f) = (canon(dir)?, canon(file)?);
+    let common = d
+        .components()
+        .zip(f.components())
+        .take_while(|(a, b)| a == b)
+        .count();
+    let mut r = PathBuf::new();
+    for _ in d.components().skip(common) {
+        r.push("..");
+    }
+    for c in f.components().skip(common) {
+        r.push(c);
+    }
+    Ok(r)
 }
 
 /// Progress of a multi-step job on stderr: a bar on a terminal, else a line per 10 %.
@@ -196,11 +302,15 @@ fn main() -> anyhow::Result<()> {
             config,
             modes,
             others,
+            subjects,
+            subject_seed,
+            strides,
             seconds,
             rounds,
             others_weight,
             threads,
             out,
+            per_subject,
         } => {
             let cfg = RtConfig::load(&config)?;
             let modes = modes
@@ -218,24 +328,36 @@ fn main() -> anyhow::Result<()> {
                 cfg.sim.as_ref().map(|s| s.seed).ok_or_else(|| {
                     anyhow::anyhow!("{}: no [sim] table to walk", config.display())
                 })?;
-            let seeds: Vec<u64> = std::iter::once(own)
-                .chain(others.into_iter().filter(|&s| s != own))
+            let users: Vec<calibrate::User> = std::iter::once(own)
+                .chain(others.iter().copied().filter(|&s| s != own))
+                .map(calibrate::User::Demo)
+                .chain(subjects.iter().map(|&id| calibrate::User::Subject {
+                    seed: subject_seed,
+                    id,
+                }))
                 .collect();
             let o = calibrate::CalibrateOptions {
                 modes: modes.clone(),
-                seeds,
-                seconds,
+                users,
+                walk: calibrate::Walk { seconds, strides },
                 rounds,
                 others_weight,
                 threads,
             };
+            if let Some(dir) = per_subject {
+                anyhow::ensure!(
+                    !subjects.is_empty(),
+                    "--per-subject needs the subjects to tune for (--subjects 1,2,...)"
+                );
+                return per_subject_tables(&cfg, &config, &dir, subject_seed, &subjects, &o);
+            }
             let mut bar = progress("calibrate");
             let c = calibrate::calibrate(&cfg, &config, &o, &mut |d, n, _| {
                 bar(d as f64 / n.max(1) as f64)
             })?;
             let toml = calibrate::tables_toml(&c.params, &modes);
             let head = format!(
-                "# osl-analyze calibrate --config {} --modes {} --others {} --seconds {seconds} --rounds {rounds} --others-weight {others_weight}\n\
+                "# osl-analyze calibrate --config {} --modes {} --others {} --subjects {} --subject-seed {subject_seed} --strides {strides} --seconds {seconds} --rounds {rounds} --others-weight {others_weight}\n\
                  # cost {:.1} -> {:.1} over {} evaluations\n\n",
                 config.display(),
                 modes
@@ -243,9 +365,14 @@ fn main() -> anyhow::Result<()> {
                     .map(|m| m.abbrev())
                     .collect::<Vec<_>>()
                     .join(","),
-                o.seeds[1..]
+                others
                     .iter()
                     .map(u64::to_string)
+                    .collect::<Vec<_>>()
+                    .join(","),
+                subjects
+                    .iter()
+                    .map(u8::to_string)
                     .collect::<Vec<_>>()
                     .join(","),
                 c.cost_before,

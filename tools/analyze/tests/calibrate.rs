@@ -19,15 +19,18 @@ fn a_knee_that_barely_flexes_in_swing_costs_more_and_is_tuned_back() {
     cfg.impedance.level_walk.swing_flexion.knee.theta_eq_deg = 10.0;
     let o = CalibrateOptions {
         modes: vec![Mode::LevelWalk],
-        seeds: vec![7],
-        seconds: 60.0,
+        users: vec![calibrate::User::Demo(7)],
+        walk: calibrate::Walk {
+            seconds: 60.0,
+            strides: 0,
+        },
         rounds: 1,
         others_weight: 0.2,
         threads: 1,
     };
     let shipped = {
         let (c, p) = config();
-        calibrate::evaluate(&c, &p, &o.seeds, o.seconds, 1).expect("walks")[0]
+        calibrate::evaluate(&c, &p, &o.users, o.walk, 1).expect("walks")[0]
     };
     let mut calls = 0;
     let c = calibrate::calibrate(&cfg, &path, &o, &mut |d, n, _| {
@@ -51,4 +54,46 @@ fn a_knee_that_barely_flexes_in_swing_costs_more_and_is_tuned_back() {
     assert_eq!(calls, 25, "one progress call per parameter");
     // Only the tuned mode changes.
     assert_eq!(c.params.stair_ascent, cfg.impedance.stair_ascent);
+}
+
+#[test]
+fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
+    let (cfg, path) = config();
+    let o = CalibrateOptions {
+        modes: vec![Mode::LevelWalk],
+        users: Vec::new(),
+        walk: calibrate::Walk {
+            seconds: 0.0,
+            strides: 24,
+        },
+        rounds: 1,
+        others_weight: 0.2,
+        threads: 2,
+    };
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let r = calibrate::calibrate_each(&cfg, &path, 1, &[5, 2], &o, 2, &|d, n| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        assert!(d <= n && n == 50, "{d}/{n}");
+    })
+    .expect("calibrates");
+    assert_eq!(
+        calls.into_inner(),
+        50,
+        "one progress call per parameter and subject"
+    );
+    assert_eq!(r.iter().map(|(id, _)| *id).collect::<Vec<_>>(), [5, 2]);
+    for (id, c) in &r {
+        println!("subject {id}:\n{}", calibrate::summary(&c.after));
+        // Each walked only itself: one evaluation per table, the subject's own.
+        assert_eq!(c.before.len(), 1);
+        assert!(
+            c.before[0].modes[0].strides > 0,
+            "subject {id} walked level"
+        );
+        assert!(c.cost_after <= c.cost_before);
+        assert!(c.params.validate().is_ok());
+        assert_eq!(c.params.stair_ascent, cfg.impedance.stair_ascent);
+    }
+    // Two people, two walks: their starting costs differ.
+    assert_ne!(r[0].1.cost_before, r[1].1.cost_before);
 }

@@ -10,12 +10,11 @@ fn main() {
         seed: 1,
         subjects: 18,
         strides_per_subject: strides,
-        impedance: cfg.impedance.clone(),
-        phase: cfg.phase.thresholds(),
-        sim: cfg.sim.clone(),
+        rt: cfg.clone(),
+        subject_tables: Default::default(),
     };
     for id in 1..=18 {
-        let r = record_subject(&g, id, |_| {});
+        let r = record_subject(&g, id, |_| {}).expect("records");
         println!(
             "subject {id:2} mass {:5.1} h {:.2} load {:.2} strides {:?} falls {} per mode {:?}",
             r.info.mass_kg,

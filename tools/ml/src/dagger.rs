@@ -134,7 +134,10 @@ pub fn record_on_policy(
     }
     let mass = subject.mass_kg;
     let backend = SimBackend::for_subject(&cfg, subject, circuit)?;
-    let shadow = ImpedancePolicy(ImpedanceController::new(demo.impedance.clone(), mass));
+    let shadow = ImpedancePolicy(ImpedanceController::new(
+        demo.demonstrator(id).clone(),
+        mass,
+    ));
     // A second copy of the shadow, stepped on the same frames (so in the same state), that the
     // swing rollouts fork from.
     let mut twin = shadow.clone();
@@ -150,7 +153,7 @@ pub fn record_on_policy(
             p.len_cycles.clone(),
         )
     });
-    let mut pm = PhaseMachine::new(demo.phase, mass);
+    let mut pm = PhaseMachine::new(demo.rt.phase.thresholds(), mass);
     let mut rec = RecordingBuilder::default();
     // The demonstrator's torque at each visited state, Nm/kg (the on-policy `tau_*`).
     let mut demo_tau: [Vec<f32>; 2] = [Vec::new(), Vec::new()];

@@ -27,15 +27,20 @@
 //! Key-value metadata: `osl.dataset` (schema name and version) and `osl.subjects` (JSON array of
 //! the subjects' parameters, stride counts per mode and falls).
 
+use std::collections::BTreeMap;
 use std::fs::File;
 use std::path::Path;
 use std::sync::Arc;
 
 use anyhow::{Context, bail, ensure};
+use osl_backends::SimBackend;
+use osl_config::RtConfig;
 use osl_control::impedance::{ImpedanceController, ImpedanceParams};
-use osl_control::tcn_law::phase::{PhaseMachine, PhaseThresholds};
+use osl_control::tcn_law::phase::PhaseMachine;
+use osl_loop::{ClosedLoop, config_for};
 use osl_msgs::{CHANNEL_NAMES, Mode, N_CHANNELS, SWING_HORIZON, SensorFrame, THIGH_TILT_NAME};
-use osl_sim::{Circuit, Lead, Segment, SegmentLength, SimConfig, Simulator, SubjectParams};
+use osl_policy::ImpedancePolicy;
+use osl_sim::{Circuit, Lead, Segment, SegmentLength, SubjectParams};
 use parquet::basic::Compression;
 use parquet::column::reader::{ColumnReader, ColumnReaderImpl};
 use parquet::column::writer::ColumnWriter;
@@ -199,13 +204,51 @@ pub struct GenConfig {
     pub subjects: u8,
     /// Walking strides to record per subject (all modes together).
     pub strides_per_subject: u32,
-    /// Impedance controller (the demonstrator).
-    pub impedance: ImpedanceParams,
-    /// The TCN law's phase thresholds, for the `phase` column.
-    pub phase: PhaseThresholds,
-    /// rt-config's `[sim]`, for its noise, sensor model and trip rule (its seed is not used:
-    /// `seed` above is); `None`: the simulator's defaults.
-    pub sim: Option<osl_config::SimCfg>,
+    /// The deployment the subjects walk with: its control cycle (sensor checks, frozen-command
+    /// detector, gate), its impedance tables (the demonstrator), the TCN law's phase thresholds
+    /// (for the `phase` column) and `[sim]`'s noise, sensor model and trip rule (`[sim] seed` is
+    /// not used: `seed` above is).
+    pub rt: RtConfig,
+    /// Each subject's own demonstrator tables, by id (a clinician's tuning for that person,
+    /// [`load_subject_tables`]); a subject without an entry walks with `rt`'s tables.
+    pub subject_tables: BTreeMap<u8, ImpedanceParams>,
+}
+
+impl GenConfig {
+    /// The demonstrator's tables for subject `id`: its own, else the deployment's.
+    pub fn demonstrator(&self, id: u8) -> &ImpedanceParams {
+        self.subject_tables.get(&id).unwrap_or(&self.rt.impedance)
+    }
+}
+
+/// File of subject `id`'s demonstrator tables in a directory of them.
+pub fn subject_tables_file(dir: &Path, id: u8) -> std::path::PathBuf {
+    dir.join(format!("subject-{id:02}.toml"))
+}
+
+/// Reads subject `ids`' demonstrator tables from `dir` (`subject-NN.toml`, as
+/// `osl-analyze calibrate --per-subject` writes them): each is an rt-config that `extends` the
+/// deployment's and overrides its `[impedance.<mode>]` tables, loaded and range-checked like any
+/// rt-config; only its `[impedance]` is used. A missing or invalid file is an error naming it.
+pub fn load_subject_tables(
+    dir: &Path,
+    ids: &[u8],
+) -> anyhow::Result<BTreeMap<u8, ImpedanceParams>> {
+    ensure!(
+        dir.is_dir(),
+        "{}: no directory of per-subject demonstrator tables (write them with `osl-analyze \
+         calibrate --per-subject {}`)",
+        dir.display(),
+        dir.display()
+    );
+    ids.iter()
+        .map(|&id| {
+            let f = subject_tables_file(dir, id);
+            let c = RtConfig::load(&f)
+                .with_context(|| format!("subject {id}'s demonstrator tables ({})", f.display()))?;
+            Ok((id, c.impedance))
+        })
+        .collect()
 }
 
 /// A subject's walking circuit: level walking at varied speeds between ramps and stairs, so
@@ -261,56 +304,57 @@ pub fn subject_circuit(seed: u64, id: u8, strides: u32) -> Circuit {
     Circuit::new(segs, false).expect("generated segments are within the simulator's ranges")
 }
 
-/// Simulates and records one subject. `progress` is called with the stride count as it grows.
-pub fn record_subject(cfg: &GenConfig, id: u8, mut progress: impl FnMut(u32)) -> Recording {
+/// Simulates and records one subject walking with the impedance demonstrator through the
+/// deployment's control cycle ([`ClosedLoop`]: the leg's own checks and gate, as on a leg).
+/// `progress` is called with the stride count as it grows.
+pub fn record_subject(
+    cfg: &GenConfig,
+    id: u8,
+    mut progress: impl FnMut(u32),
+) -> anyhow::Result<Recording> {
     let subject = SubjectParams::sample(cfg.seed, id);
     let circuit = subject_circuit(cfg.seed, id, cfg.strides_per_subject);
-    let mut sc = SimConfig::new(
-        cfg.seed ^ u64::from(id).wrapping_mul(0x9E37_79B9),
-        subject,
-        circuit,
-    );
-    if let Some(s) = &cfg.sim {
-        s.apply(&mut sc);
+    let mut rt = config_for(&cfg.rt, &subject);
+    if let Some(sim) = rt.sim.as_mut() {
+        sim.seed = cfg.seed ^ u64::from(id).wrapping_mul(0x9E37_79B9);
     }
-    let mut sim = Simulator::new(sc);
     let mass = subject.mass_kg;
-    let mut ctl = ImpedanceController::new(cfg.impedance.clone(), mass);
-    let mut pm = PhaseMachine::new(cfg.phase, mass);
-    let mut frame = SensorFrame::default();
+    let demonstrator =
+        ImpedancePolicy(ImpedanceController::new(cfg.demonstrator(id).clone(), mass));
+    let mut lp = ClosedLoop::new(
+        &rt,
+        SimBackend::for_subject(&rt, subject, circuit)?,
+        Box::new(demonstrator),
+        None,
+    );
+    let mut pm = PhaseMachine::new(rt.phase.thresholds(), mass);
     let mut rec = RecordingBuilder::default();
-    let mut t = 0u64;
-    let mut last_reported = 0;
+    // The true angles at the frame's instant are those the previous cycle ended in.
+    let js = lp.simulator().joint_state();
+    let mut angles = [js[0], js[2]];
+    let (mut falls, mut t, mut last_reported) = (0u32, 0u64, 0u32);
     let max_samples = max_samples(cfg.strides_per_subject);
-    while walking(&sim.stats()) < cfg.strides_per_subject && t < max_samples {
-        // joint_state is [knee angle, knee velocity, ankle angle, ankle velocity].
-        let js = sim.joint_state();
-        sim.sense(&mut frame);
-        frame.seq = t;
-        frame.t_mono_ns = t * 10_000_000;
-        let out = ctl.step(&frame);
-        let ph = pm.step(frame.axial_load_n, frame.t_mono_ns);
-        sim.step(&out.knee, &out.ankle, DT_S);
-        let tau = sim.applied_torque_nm();
-        if sim.stats().falls > frame.truth.falls {
+    while walking(&lp.simulator().stats()) < cfg.strides_per_subject && t < max_samples {
+        let tick = lp.step();
+        if tick.falls > falls {
+            falls = tick.falls;
             rec.fall();
         }
-        rec.push(
-            &frame,
-            ph as u8,
-            [js[0], js[2]],
-            [tau[0] / mass, tau[1] / mass],
-        );
+        let frame = lp.frame();
+        let ph = pm.step(frame.axial_load_n, frame.t_mono_ns);
+        rec.push(frame, ph as u8, angles, tick.tau_nm.map(|x| x / mass));
+        angles = tick.angles_rad;
         t += 1;
-        let w = walking(&sim.stats());
+        let w = walking(&lp.simulator().stats());
         if w != last_reported {
             last_reported = w;
             progress(w);
         }
     }
+    let sim = lp.simulator();
     let info = SubjectInfo::of(id, &subject, &sim.stats(), sim.scorecard(), 0);
     // Labels are later samples of the same recording: the delivered torque 40 ms on.
-    rec.finish(info, None, FALL_MARGIN)
+    Ok(rec.finish(info, None, FALL_MARGIN))
 }
 
 /// Completed walking strides (every mode but standing) in `s`.
@@ -692,15 +736,14 @@ mod tests {
             seed: 7,
             subjects: 2,
             strides_per_subject: strides,
-            impedance: ImpedanceParams::default(),
-            phase: crate::shipped_config().phase.thresholds(),
-            sim: crate::shipped_config().sim,
+            rt: crate::shipped_config(),
+            subject_tables: BTreeMap::new(),
         }
     }
 
     #[test]
     fn labels_are_shifted_samples_of_the_same_recording() {
-        let rec = record_subject(&cfg(12), 3, |_| {});
+        let rec = record_subject(&cfg(12), 3, |_| {}).expect("records");
         assert!(rec.len() > 500, "{} samples", rec.len());
         assert_eq!(rec.info.falls, 0);
         for i in [0, 100, rec.len() - 1] {
@@ -742,11 +785,73 @@ mod tests {
     }
 
     #[test]
+    fn subject_tables_extend_the_deployment_and_bad_ones_are_refused_by_name() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let base = crate::shipped_config_path();
+        let base = base.canonicalize().expect("shipped config");
+        let write = |id: u8, body: &str| {
+            let text = format!("extends = {:?}\n\n{body}", base.display().to_string());
+            std::fs::write(subject_tables_file(dir.path(), id), text).expect("write");
+        };
+        let missing = load_subject_tables(&dir.path().join("nope"), &[1]).expect_err("no dir");
+        assert!(
+            format!("{missing:#}").contains("calibrate --per-subject"),
+            "{missing:#}"
+        );
+        write(
+            1,
+            "[impedance.stair_ascent.early_stance]\nknee = { k = 3.5, b = 0.1, theta_eq_deg = 30.0 }\n",
+        );
+        let t = load_subject_tables(dir.path(), &[1]).expect("loads");
+        let shipped = crate::shipped_config().impedance;
+        assert_eq!(t[&1].stair_ascent.early_stance.knee.k, 3.5);
+        // Only what the file names changes; the rest is the deployment's.
+        assert_eq!(
+            t[&1].stair_ascent.early_stance.ankle,
+            shipped.stair_ascent.early_stance.ankle
+        );
+        assert_eq!(t[&1].level_walk, shipped.level_walk);
+        let cfg = GenConfig {
+            seed: 1,
+            subjects: 2,
+            strides_per_subject: 10,
+            rt: crate::shipped_config(),
+            subject_tables: t,
+        };
+        assert_eq!(cfg.demonstrator(1).stair_ascent.early_stance.knee.k, 3.5);
+        assert_eq!(
+            cfg.demonstrator(2),
+            &shipped,
+            "a subject without a file walks the shipped tables"
+        );
+        // A subject whose file is missing, and one out of range: each error names the file.
+        let e = format!(
+            "{:#}",
+            load_subject_tables(dir.path(), &[1, 2]).expect_err("missing")
+        );
+        assert!(e.contains("subject-02.toml"), "{e}");
+        write(
+            3,
+            "[impedance.level_walk.swing_flexion]\nknee = { k = -1.0, b = 0.1, theta_eq_deg = 60.0 }\n",
+        );
+        let e = format!(
+            "{:#}",
+            load_subject_tables(dir.path(), &[3]).expect_err("range")
+        );
+        assert!(
+            e.contains("subject-03.toml") && e.contains("level_walk"),
+            "{e}"
+        );
+    }
+
+    #[test]
     fn parquet_round_trip_and_corruption_is_refused() {
         let dir = tempfile::tempdir().expect("tempdir");
         let path = dir.path().join("d.parquet");
         let c = cfg(4);
-        let recs: Vec<Recording> = (1..=2).map(|id| record_subject(&c, id, |_| {})).collect();
+        let recs: Vec<Recording> = (1..=2)
+            .map(|id| record_subject(&c, id, |_| {}).expect("records"))
+            .collect();
         write_parquet(&path, &recs).expect("write");
         let back = read_parquet(&path).expect("read");
         assert_eq!(back, recs);

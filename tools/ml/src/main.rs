@@ -91,6 +91,11 @@ struct DataArgs {
     /// Simulator config the demonstrator's gains and the phase thresholds come from.
     #[arg(long, default_value = "rt-config/sim.toml")]
     config: PathBuf,
+    /// Directory of each subject's own demonstrator tables (`subject-NN.toml`, written by
+    /// `osl-analyze calibrate --per-subject`); an empty value walks every subject with the
+    /// config's tables.
+    #[arg(long, default_value = "rt-config/subjects")]
+    subject_tables: PathBuf,
 }
 
 #[derive(Args, Clone)]
@@ -125,21 +130,27 @@ impl TrainArgs {
     }
 }
 
-/// The generator settings of `a` with the demonstrator and phase thresholds of `cfg`.
-fn gen_config(a: &DataArgs, cfg: &osl_config::RtConfig) -> GenConfig {
-    GenConfig {
+/// The generator settings of `a` with the control cycle, the demonstrator and the phase
+/// thresholds of `cfg`, and the subjects' own tables.
+fn gen_config(a: &DataArgs, cfg: &osl_config::RtConfig) -> anyhow::Result<GenConfig> {
+    let ids: Vec<u8> = (1..=a.subjects).collect();
+    let subject_tables = if a.subject_tables.as_os_str().is_empty() {
+        Default::default()
+    } else {
+        dataset::load_subject_tables(&a.subject_tables, &ids)?
+    };
+    Ok(GenConfig {
         seed: a.seed,
         subjects: a.subjects,
         strides_per_subject: a.strides,
-        impedance: cfg.impedance.clone(),
-        phase: cfg.phase.thresholds(),
-        sim: cfg.sim.clone(),
-    }
+        rt: cfg.clone(),
+        subject_tables,
+    })
 }
 
 fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
     let cfg = osl_config::RtConfig::load(&a.config)?;
-    let gen_cfg = gen_config(a, &cfg);
+    let gen_cfg = gen_config(a, &cfg)?;
     let t0 = Instant::now();
     let multi = MultiProgress::new();
     let total = ProgressBar::new(u64::from(a.subjects) * u64::from(a.strides));
@@ -180,10 +191,12 @@ fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
             })
             .collect();
         for h in handles {
-            recs.extend(
-                h.join()
-                    .map_err(|_| anyhow::anyhow!("a generator thread panicked"))?,
-            );
+            for r in h
+                .join()
+                .map_err(|_| anyhow::anyhow!("a generator thread panicked"))?
+            {
+                recs.push(r?);
+            }
         }
         Ok(())
     })?;
@@ -453,7 +466,7 @@ fn train_shipped(
     )?;
     let mut pair = Pair { stance, swing };
     let rt = osl_config::RtConfig::load(&data.config)?;
-    let demo_cfg = gen_config(data, &rt);
+    let demo_cfg = gen_config(data, &rt)?;
     let mut rounds = Rounds {
         summaries: Vec::new(),
         recordings: Vec::new(),

@@ -15,9 +15,8 @@ fn setup() -> (RtConfig, GenConfig) {
         seed: 1,
         subjects: 18,
         strides_per_subject: 30,
-        impedance: rt.impedance.clone(),
-        phase: rt.phase.thresholds(),
-        sim: rt.sim.clone(),
+        rt: rt.clone(),
+        subject_tables: Default::default(),
     };
     (rt, demo)
 }

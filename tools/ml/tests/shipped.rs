@@ -44,11 +44,10 @@ fn held_out() -> &'static Recording {
             seed: 99,
             subjects: 1,
             strides_per_subject: 12,
-            impedance: cfg.impedance.clone(),
-            phase: cfg.phase.thresholds(),
-            sim: cfg.sim.clone(),
+            rt: cfg.clone(),
+            subject_tables: Default::default(),
         };
-        dataset::record_subject(&gen_cfg, 40, |_| {})
+        dataset::record_subject(&gen_cfg, 40, |_| {}).expect("records")
     })
 }
 

@@ -13,12 +13,11 @@ fn tiny_training_reduces_loss_and_exports_a_model_tract_streams_identically() {
         seed: 11,
         subjects: 3,
         strides_per_subject: 14,
-        impedance: cfg.impedance.clone(),
-        phase: cfg.phase.thresholds(),
-        sim: cfg.sim.clone(),
+        rt: cfg.clone(),
+        subject_tables: Default::default(),
     };
     let recs: Vec<_> = (1..=3)
-        .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}))
+        .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}).expect("records"))
         .collect();
     let dir = tempfile::tempdir().expect("tempdir");
     let path = dir.path().join("demos.parquet");

@@ -4,7 +4,7 @@
 use std::collections::{BTreeMap, VecDeque};
 
 use osl_msgs::{
-    ActuatorCommand, CommandSource, Estimate, Mode, RunState, SensorFrame, ServiceKind,
+    ActuatorCommand, CommandSource, Estimate, JudgeCard, Mode, RunState, SensorFrame, ServiceKind,
     ServiceStatus, SupervisorState, SystemState,
 };
 
@@ -76,6 +76,8 @@ pub struct App {
     pub estimate: Option<Estimate>,
     /// Latest supervisor state.
     pub supervisor: Option<SupervisorState>,
+    /// Latest scorecard of the simulator's gait judge (simulated leg only).
+    pub judge: Option<JudgeCard>,
     /// Chart history.
     pub history: VecDeque<Sample>,
     /// Recent events (wall-clock label, text), newest last.
@@ -246,6 +248,11 @@ impl App {
             self.event(wall, format!("attached: stack is {st}"));
         }
         self.supervisor = Some(*s);
+    }
+
+    /// Takes the simulator's latest gait scorecard.
+    pub fn on_judge(&mut self, j: &JudgeCard) {
+        self.judge = Some(*j);
     }
 
     /// A sensor frame arrived.

@@ -6,7 +6,7 @@ use std::time::{Duration, Instant, SystemTime};
 use anyhow::Context;
 use clap::Parser;
 use osl_ipc::{Bus, topic};
-use osl_msgs::{ActuatorCommand, Estimate, SensorFrame, ServiceStatus, SupervisorState};
+use osl_msgs::{ActuatorCommand, Estimate, JudgeCard, SensorFrame, ServiceStatus, SupervisorState};
 use osl_top::app::App;
 use ratatui::crossterm::event::{self, Event, KeyCode, KeyEventKind};
 
@@ -50,6 +50,7 @@ fn main() -> anyhow::Result<()> {
     let estimates = bus.subscriber::<Estimate>(&topic::ESTIMATE)?;
     let status = bus.subscriber::<ServiceStatus>(&topic::STATUS)?;
     let supervisor = bus.subscriber::<SupervisorState>(&topic::SUPERVISOR_STATE)?;
+    let judge = bus.subscriber::<JudgeCard>(&topic::JUDGE)?;
     let me = std::process::id();
     // SAFETY: sysconf has no preconditions.
     let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as f64;
@@ -68,6 +69,7 @@ fn main() -> anyhow::Result<()> {
             estimates.update_connections();
             status.update_connections();
             supervisor.update_connections();
+            judge.update_connections();
             // Commands and estimates first, so each frame's chart sample pairs with the newest.
             while let Ok(Some(c)) = commands.try_recv() {
                 app.on_command(&c);
@@ -83,6 +85,9 @@ fn main() -> anyhow::Result<()> {
             }
             while let Ok(Some(s)) = supervisor.try_recv() {
                 app.on_supervisor(&s, &w);
+            }
+            while let Ok(Some(j)) = judge.try_recv() {
+                app.on_judge(&j);
             }
             if last_nodes.elapsed() >= Duration::from_millis(500) {
                 last_nodes = Instant::now();

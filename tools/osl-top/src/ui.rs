@@ -10,7 +10,7 @@ use ratatui::widgets::{
 };
 
 use crate::app::{App, source_name, state_name};
-use osl_msgs::{CommandSource, Phase, RunState, SystemState};
+use osl_msgs::{CommandSource, Mode, Phase, RunState, SystemState};
 
 fn opt<T: std::fmt::Display>(v: Option<T>) -> String {
     v.map(|v| v.to_string()).unwrap_or_else(|| "-".into())
@@ -178,6 +178,24 @@ fn draw_leg(f: &mut Frame, area: Rect, app: &App) {
             "torque knee {:6.1} ankle {:6.1} Nm",
             e.tau_cmd_nm[0], e.tau_cmd_nm[1]
         ));
+    }
+    if let Some(j) = app.judge {
+        // The simulator's gait judge: steady strides walking well, falls of any kind, and
+        // whether the mode passes (docs/judge.md).
+        lines.push(format!("judge {:5.0}s well/steady falls", j.sim_time_s));
+        for (m, s) in Mode::WALKING.iter().zip(j.modes) {
+            if s.strides == 0 {
+                continue;
+            }
+            lines.push(format!(
+                "  {:<3} {:>5}/{:<5} {:>5} {}",
+                m.abbrev(),
+                s.steady_walks_well,
+                s.steady,
+                s.buckles + s.trips + s.missed_steps,
+                if s.passes == 1 { "pass" } else { "FAIL" }
+            ));
+        }
     }
     let text: Vec<Line> = lines.into_iter().map(Line::from).collect();
     f.render_widget(

@@ -220,3 +220,45 @@ fn a_hot_standby_gets_its_own_row_and_does_not_take_the_live_ones() {
         (103, 0)
     );
 }
+
+#[test]
+fn the_simulators_gait_judge_is_shown_in_the_leg_panel() {
+    let mut app = known_state();
+    let screen = render(&app, 120, 42);
+    assert!(
+        !screen.contains("judge"),
+        "no card yet, no judge lines:\n{screen}"
+    );
+    let mut card = osl_msgs::JudgeCard {
+        sim_time_s: 123.4,
+        ..Default::default()
+    };
+    card.modes[0] = osl_msgs::ModeJudge {
+        strides: 60,
+        steady: 48,
+        steady_walks_well: 46,
+        passes: 1,
+        ..Default::default()
+    };
+    // Stair ascent (index 3): two trips and a buckle fail it.
+    card.modes[3] = osl_msgs::ModeJudge {
+        strides: 20,
+        steady: 10,
+        steady_walks_well: 3,
+        buckles: 1,
+        trips: 2,
+        top_failure: 4,
+        ..Default::default()
+    };
+    app.on_judge(&card);
+    let screen = render(&app, 120, 42);
+    for s in [
+        "judge   123s well/steady falls",
+        "LW     46/48        0 pass",
+        "SA      3/10        3 FAIL",
+    ] {
+        assert!(screen.contains(s), "{s:?} not on screen:\n{screen}");
+    }
+    // Modes without a scored stride are left out.
+    assert!(!screen.contains(" RA "), "{screen}");
+}
