@@ -46,6 +46,10 @@ enum Cmd {
         /// (their cards' `data` field).
         #[arg(long, default_value_t = 1)]
         training_seed: u64,
+        /// The training subjects' own demonstrator tables (what `osl-ml --subject-tables`
+        /// recorded the dataset with); an empty value: the config's tables for everybody.
+        #[arg(long, default_value = "rt-config/subjects")]
+        subject_tables: PathBuf,
         /// Simulation threads.
         #[arg(long, default_value_t = 2)]
         threads: usize,
@@ -275,6 +279,7 @@ fn main() -> anyhow::Result<()> {
             config,
             out,
             training_seed,
+            subject_tables,
             threads,
             no_realtime_check,
         } => {
@@ -289,6 +294,7 @@ fn main() -> anyhow::Result<()> {
                     config_file: &config,
                     out: &out,
                     training_seed,
+                    subject_tables: &subject_tables,
                     threads,
                     realtime_check: !no_realtime_check,
                     command,

@@ -9,10 +9,11 @@
 //!   made the training data, on the protocol's conditions instead of the dataset's random circuits
 //!   (so both sides have the same speeds and grades).
 
+use std::collections::BTreeMap;
 use std::path::Path;
 
 use osl_backends::SimBackend;
-use osl_config::{Policy, RtConfig};
+use osl_config::{ImpedanceParams, Policy, RtConfig};
 use osl_msgs::{Mode, N_CHANNELS, ch};
 use osl_sim::SubjectParams;
 use osl_sim::protocol::{Condition, Participant};
@@ -126,7 +127,7 @@ pub fn stride_metrics(
 }
 
 /// Who walks a trial.
-#[derive(Debug, Clone, Copy)]
+#[derive(Debug, Clone)]
 pub struct Walker {
     /// Label (AB01…, or S01… for training subjects).
     pub name: &'static str,
@@ -136,6 +137,9 @@ pub struct Walker {
     pub atypical: bool,
     /// The simulated person.
     pub subject: SubjectParams,
+    /// The impedance demonstrator's tables for this person (a training subject's own, from
+    /// `osl-analyze calibrate --per-subject`); `None`: the config's.
+    pub demonstrator: Option<ImpedanceParams>,
 }
 
 impl From<(u32, &Participant)> for Walker {
@@ -145,6 +149,7 @@ impl From<(u32, &Participant)> for Walker {
             index,
             atypical: p.atypical,
             subject: p.subject,
+            demonstrator: None,
         }
     }
 }
@@ -154,14 +159,16 @@ const TRAINING_NAMES: [&str; 18] = [
     "S14", "S15", "S16", "S17", "S18",
 ];
 
-/// The demonstration subjects of dataset seed `seed` (ids 1..=18).
-pub fn training_walkers(seed: u64) -> Vec<Walker> {
+/// The demonstration subjects of dataset seed `seed` (ids 1..=18), each with its own
+/// demonstrator tables where `tables` has them (as the dataset recorded them).
+pub fn training_walkers(seed: u64, tables: &BTreeMap<u8, ImpedanceParams>) -> Vec<Walker> {
     (1..=18u8)
         .map(|id| Walker {
             name: TRAINING_NAMES[usize::from(id - 1)],
             index: u32::from(id),
             atypical: false,
             subject: SubjectParams::sample(seed, id),
+            demonstrator: tables.get(&id).cloned(),
         })
         .collect()
 }
@@ -190,7 +197,10 @@ pub fn walk(
     policy: Policy,
     keep_frames: bool,
 ) -> anyhow::Result<Trial> {
-    let c = config_for(cfg, &walker.subject);
+    let mut c = config_for(cfg, &walker.subject);
+    if let Some(t) = &walker.demonstrator {
+        c.impedance = t.clone();
+    }
     let backend = SimBackend::for_subject(cfg, walker.subject, condition.circuit())?;
     let opts = RunOptions {
         policy,
@@ -201,7 +211,7 @@ pub fn walk(
     let run = offline::run_on(&c, config_file, backend, opts, |_| {})?;
     let strides = stride_metrics(&run.ticks, &run.frames, walker.subject.mass_kg);
     Ok(Trial {
-        walker: *walker,
+        walker: walker.clone(),
         condition,
         run,
         strides,
@@ -225,7 +235,7 @@ pub fn walk_all(
 ) -> anyhow::Result<Vec<Trial>> {
     let jobs: Vec<(Walker, Condition)> = walkers
         .iter()
-        .flat_map(|w| conditions.iter().map(move |c| (*w, *c)))
+        .flat_map(|w| conditions.iter().map(move |c| (w.clone(), *c)))
         .collect();
     let total = jobs.len();
     let done = std::sync::atomic::AtomicUsize::new(0);

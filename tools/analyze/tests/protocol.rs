@@ -58,7 +58,7 @@ fn a_configured_protocol_condition_walks_the_in_process_trial() {
 #[test]
 fn demonstrated_ankle_push_off_rises_with_speed_and_ramp_ascent_pre_flexes_the_knee() {
     let (cfg, path) = config();
-    let w = protocol::training_walkers(1)[0];
+    let w = protocol::training_walkers(1, &Default::default())[0].clone();
     let walk = |c| protocol::walk(&cfg, &path, &w, c, Policy::Impedance, true).expect("walks");
     let mean = |t: &protocol::Trial, f: fn(&protocol::StrideMetrics) -> f32| {
         t.strides.iter().map(f).sum::<f32>() / t.strides.len() as f32

@@ -37,6 +37,9 @@ pub struct PaperOptions<'a> {
     pub out: &'a Path,
     /// Population seed of the training subjects (the shipped models' dataset seed).
     pub training_seed: u64,
+    /// The training subjects' own demonstrator tables (`osl-ml --subject-tables`); empty: the
+    /// config's tables for every subject.
+    pub subject_tables: &'a Path,
     /// Worker threads for the simulations.
     pub threads: usize,
     /// Also run one condition in real time through `osl-supervisor`.
@@ -53,6 +56,11 @@ pub fn run_paper(
     use crate::protocol::{Walker, training_walkers, walk_all};
     let t0 = std::time::Instant::now();
     let cfg = RtConfig::load(o.config_file)?;
+    let subject_tables = if o.subject_tables.as_os_str().is_empty() {
+        BTreeMap::new()
+    } else {
+        osl_ml::dataset::load_subject_tables(o.subject_tables, &(1..=18).collect::<Vec<u8>>())?
+    };
     std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let cohort = osl_sim::protocol::cohort();
     let walkers: Vec<Walker> = cohort
@@ -90,7 +98,7 @@ pub fn run_paper(
     let training = walk_all(
         &cfg,
         o.config_file,
-        &training_walkers(o.training_seed),
+        &training_walkers(o.training_seed, &subject_tables),
         &training_conditions,
         osl_config::Policy::Impedance,
         false,

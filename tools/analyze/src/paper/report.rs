@@ -157,8 +157,9 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
           level → ascent with the intact side leading → turn in place → descent with the \
           prosthetic side leading → level) and three of the reverse leading limbs.\n";
     s += "* **Training data**: the 18 demonstration subjects of the shipped models' dataset \
-          under the impedance demonstrator (the policy that made the dataset) walking the same \
-          conditions, stairs only with the training data's leading limbs.\n";
+          under the impedance demonstrator (the policy that made the dataset, with each \
+          subject's own tables where the dataset had them: `--subject-tables`) walking the \
+          same conditions, stairs only with the training data's leading limbs.\n";
     s += "* **Stride metrics** (completed strides without a fall; the first two strides of a \
           trial left out): peak stance plantarflexion torque the actuator applied; knee stance \
           pre-flexion = peak knee flexion in the first 30 % of stance; peak stance knee \
