@@ -210,21 +210,26 @@ pub fn evaluate(
     len: Walk,
     threads: usize,
 ) -> anyhow::Result<Vec<Evaluation>> {
-    let results: Vec<anyhow::Result<Evaluation>> = std::thread::scope(|s| {
-        let chunk = users.len().div_ceil(threads.max(1)).max(1);
-        let handles: Vec<_> = users
+    par_map(users, threads, |&user| walk(cfg, file, user, len))
+}
+
+/// `f` of every item, on up to `threads` scoped threads (contiguous chunks), in `items` order;
+/// the first error, if any.
+fn par_map<T: Sync, R: Send>(
+    items: &[T],
+    threads: usize,
+    f: impl Fn(&T) -> anyhow::Result<R> + Sync,
+) -> anyhow::Result<Vec<R>> {
+    let chunk = items.len().div_ceil(threads.max(1)).max(1);
+    let f = &f;
+    let results: Vec<anyhow::Result<R>> = std::thread::scope(|s| {
+        let handles: Vec<_> = items
             .chunks(chunk)
-            .map(|part| {
-                s.spawn(move || {
-                    part.iter()
-                        .map(|&user| walk(cfg, file, user, len))
-                        .collect::<Vec<_>>()
-                })
-            })
+            .map(|part| s.spawn(move || part.iter().map(f).collect::<Vec<_>>()))
             .collect();
         handles
             .into_iter()
-            .flat_map(|h| h.join().expect("walker thread"))
+            .flat_map(|h| h.join().expect("worker thread"))
             .collect()
     });
     results.into_iter().collect()
@@ -382,36 +387,18 @@ pub fn calibrate_each(
     let per = o.rounds * o.modes.len() * PARAMS;
     let total = per * ids.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
-    let chunk = ids.len().div_ceil(threads.max(1)).max(1);
-    let results: Vec<anyhow::Result<(u8, Calibration)>> = std::thread::scope(|s| {
-        let handles: Vec<_> = ids
-            .chunks(chunk)
-            .map(|part| {
-                let done = &done;
-                s.spawn(move || {
-                    part.iter()
-                        .map(|&id| {
-                            let one = CalibrateOptions {
-                                users: vec![User::Subject { seed, id }],
-                                threads: 1,
-                                ..o.clone()
-                            };
-                            let c = calibrate(cfg, file, &one, &mut |_, _, _| {
-                                let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
-                                progress(d + 1, total);
-                            })?;
-                            Ok((id, c))
-                        })
-                        .collect::<Vec<_>>()
-                })
-            })
-            .collect();
-        handles
-            .into_iter()
-            .flat_map(|h| h.join().expect("calibration thread"))
-            .collect()
-    });
-    results.into_iter().collect()
+    par_map(ids, threads, |&id| {
+        let one = CalibrateOptions {
+            users: vec![User::Subject { seed, id }],
+            threads: 1,
+            ..o.clone()
+        };
+        let c = calibrate(cfg, file, &one, &mut |_, _, _| {
+            let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+            progress(d + 1, total);
+        })?;
+        Ok((id, c))
+    })
 }
 
 /// The `[impedance.<mode>]` tables of `modes` in rt-config's own layout.
