@@ -125,8 +125,10 @@ fn per_subject_tables(
         || "defaults".to_string(),
         |s| {
             format!(
-                "noise = {}, sensors = {:?}, trips_fall = {}",
-                s.noise, s.sensors, s.trips_fall
+                "noise = {}, sensors = {}, trips_fall = {}",
+                s.noise,
+                format!("{:?}", s.sensors).to_lowercase(),
+                s.trips_fall
             )
         },
     );
