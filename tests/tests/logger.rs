@@ -249,7 +249,11 @@ fn files_rotate_by_age_without_losing_a_frame() {
     for f in &files {
         let l = read_log(f, Completeness::Complete).expect("every rotated file is complete");
         assert!(!l.frames.is_empty(), "{} has frames", f.display());
-        assert_eq!(l.schemas.len(), 8, "each file carries its own schemas");
+        assert_eq!(
+            l.schemas.len(),
+            osl_record::record::Channel::ALL.len(),
+            "each file carries its own schemas"
+        );
         all.frames.extend(l.frames);
         all.commands.extend(l.commands);
         all.traces.extend(l.traces);
