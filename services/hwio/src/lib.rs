@@ -270,8 +270,8 @@ pub struct Hwio<B: Backend> {
     _bus: Bus,
     io: BusIo,
     trace_pub: Publisher<CycleTrace>,
-    /// The simulator's gait judge (a simulated backend only).
-    judge_pub: Option<(Publisher<JudgeCard>, JudgeCard)>,
+    /// The simulator's gait judge (a backend with one only).
+    judge_pub: Option<Publisher<JudgeCard>>,
     status: StatusReporter,
     backend: B,
     cycle: ControlCycle,
@@ -350,9 +350,8 @@ impl<B: Backend> Hwio<B> {
             standby_used: false,
         };
         let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
-        let mut card = JudgeCard::default();
-        let judge_pub = if backend.judge(&mut card) {
-            Some((bus.publisher::<JudgeCard>(&topic::JUDGE)?, card))
+        let judge_pub = if backend.judge(&mut JudgeCard::default()) {
+            Some(bus.publisher::<JudgeCard>(&topic::JUDGE)?)
         } else {
             None
         };
@@ -419,11 +418,12 @@ impl<B: Backend> Hwio<B> {
             self.status
                 .set_hw_fault(self.backend.hw_fault() | self.injected_hw_fault());
             self.status.publish(RunState::Ready);
-            if let Some((p, card)) = self.judge_pub.as_mut()
-                && self.backend.judge(card)
+            let mut card = JudgeCard::default();
+            if let Some(p) = &self.judge_pub
+                && self.backend.judge(&mut card)
             {
                 card.t_mono_ns = now_ns();
-                let _ = p.send(card);
+                let _ = p.send(&card);
             }
         }
         CycleOutcome {

@@ -57,9 +57,6 @@ use serde::{Deserialize, Serialize};
 /// Schema name and version written into the file's metadata and checked on reading.
 pub const SCHEMA: &str = "osl-demos/1";
 
-/// Sample period of the recordings, s.
-pub const DT_S: f32 = 0.01;
-
 /// Stance label lead in samples (40 ms).
 pub const STANCE_LEAD: usize = 4;
 
@@ -230,10 +227,14 @@ pub fn subject_tables_file(dir: &Path, id: u8) -> std::path::PathBuf {
 /// `osl-analyze calibrate --per-subject` writes them): each is an rt-config that `extends` the
 /// deployment's and overrides its `[impedance.<mode>]` tables, loaded and range-checked like any
 /// rt-config; only its `[impedance]` is used. A missing or invalid file is an error naming it.
+/// An empty `dir` names none: every subject walks with the deployment's tables.
 pub fn load_subject_tables(
     dir: &Path,
     ids: &[u8],
 ) -> anyhow::Result<BTreeMap<u8, ImpedanceParams>> {
+    if dir.as_os_str().is_empty() {
+        return Ok(BTreeMap::new());
+    }
     ensure!(
         dir.is_dir(),
         "{}: no directory of per-subject demonstrator tables (write them with `osl-analyze \

@@ -134,11 +134,7 @@ impl TrainArgs {
 /// thresholds of `cfg`, and the subjects' own tables.
 fn gen_config(a: &DataArgs, cfg: &osl_config::RtConfig) -> anyhow::Result<GenConfig> {
     let ids: Vec<u8> = (1..=a.subjects).collect();
-    let subject_tables = if a.subject_tables.as_os_str().is_empty() {
-        Default::default()
-    } else {
-        dataset::load_subject_tables(&a.subject_tables, &ids)?
-    };
+    let subject_tables = dataset::load_subject_tables(&a.subject_tables, &ids)?;
     Ok(GenConfig {
         seed: a.seed,
         subjects: a.subjects,

@@ -56,11 +56,8 @@ pub fn run_paper(
     use crate::protocol::{Walker, training_walkers, walk_all};
     let t0 = std::time::Instant::now();
     let cfg = RtConfig::load(o.config_file)?;
-    let subject_tables = if o.subject_tables.as_os_str().is_empty() {
-        BTreeMap::new()
-    } else {
-        osl_ml::dataset::load_subject_tables(o.subject_tables, &(1..=18).collect::<Vec<u8>>())?
-    };
+    let subject_tables =
+        osl_ml::dataset::load_subject_tables(o.subject_tables, &(1..=18).collect::<Vec<u8>>())?;
     std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let cohort = osl_sim::protocol::cohort();
     let walkers: Vec<Walker> = cohort
