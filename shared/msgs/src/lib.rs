@@ -71,6 +71,22 @@ pub mod ch {
     pub const LC_FZ: usize = LOADCELL + 2;
     /// Load cell sagittal moment My (Nm).
     pub const LC_MY: usize = LOADCELL + 4;
+    /// The out-of-plane channels: acc y, gyro x and gyro z of the three IMUs, then Fy, Mx and Mz
+    /// of the load cell (the ones a sagittal gait does not drive; docs/judge.md).
+    pub const OUT_OF_PLANE: [usize; 12] = [
+        IMU_SHANK + ACC_Y,
+        IMU_SHANK + GYRO_X,
+        IMU_SHANK + GYRO_Z,
+        IMU_THIGH + ACC_Y,
+        IMU_THIGH + GYRO_X,
+        IMU_THIGH + GYRO_Z,
+        IMU_FOOT + ACC_Y,
+        IMU_FOOT + GYRO_X,
+        IMU_FOOT + GYRO_Z,
+        LOADCELL + 1,
+        LOADCELL + 3,
+        LOADCELL + 5,
+    ];
 }
 
 /// Names of the 28 channels, in order; model cards list exactly these.

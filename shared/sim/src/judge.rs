@@ -398,6 +398,38 @@ impl ModeScore {
     }
 }
 
+impl ModeScore {
+    /// Adds `o`'s strides (another run's, judged against the same bands): counts and sums add,
+    /// the extremes and each figure's worst stride are the more extreme of the two.
+    pub fn merge(&mut self, o: &ModeScore) {
+        if o.strides == 0 {
+            return;
+        }
+        if self.strides == 0 {
+            *self = *o;
+            return;
+        }
+        self.strides += o.strides;
+        self.walks_well += o.walks_well;
+        self.steady += o.steady;
+        self.steady_walks_well += o.steady_walks_well;
+        self.buckles += o.buckles;
+        self.trips += o.trips;
+        self.missed_steps += o.missed_steps;
+        self.clearance_judged += o.clearance_judged;
+        self.min_clearance_m = self.min_clearance_m.min(o.min_clearance_m);
+        self.max_hike_m = self.max_hike_m.max(o.max_hike_m);
+        for i in 0..Figure::ALL.len() {
+            self.failures[i] += o.failures[i];
+            self.sums[i] += o.sums[i];
+            self.counted[i] += o.counted[i];
+            if o.worst[i].0 > self.worst[i].0 {
+                self.worst[i] = o.worst[i];
+            }
+        }
+    }
+}
+
 /// The stride value a figure's mean is taken over: 0/1 for falls, the hike in m, RMS deviations in
 /// degrees, peak differences (got - expected) in degrees, push-off as the fraction of the expected.
 /// `None` where the figure is not judged for the stride.
@@ -455,6 +487,14 @@ impl Scorecard {
     pub fn add(&mut self, s: &StrideScore) {
         let b = self.bands;
         self.per_mode[s.mode as usize].add(s, &b);
+    }
+
+    /// Adds another run's strides, mode by mode ([`ModeScore::merge`]); the bands stay this
+    /// card's (both must have judged against the same).
+    pub fn merge(&mut self, o: &Scorecard) {
+        for (a, b) in self.per_mode.iter_mut().zip(&o.per_mode) {
+            a.merge(b);
+        }
     }
 
     /// The scorecard of `m`.
@@ -1088,6 +1128,53 @@ mod tests {
         assert_eq!((m.strides, m.walks_well, m.trips), (2, 1, 1));
         assert_eq!(m.failures[0], 1);
         assert!(!card.passes(Mode::LevelWalk), "a fall fails the mode");
+    }
+
+    #[test]
+    fn merging_two_runs_scorecards_equals_scoring_all_their_strides_in_one() {
+        let b = Bands::default();
+        let stride = |i: u32| StrideScore {
+            mode: [Mode::LevelWalk, Mode::StairAscent][i as usize % 2],
+            steady: !i.is_multiple_of(3),
+            tripped: i.is_multiple_of(7),
+            clearance_judged: i.is_multiple_of(2),
+            min_clearance_m: 0.01 + 0.001 * i as f32,
+            hike_m: 0.002 * (i % 5) as f32,
+            knee_rms_swing_deg: (i % 11) as f32 * 2.0,
+            push_torque_nm_per_kg: [1.0 - 0.04 * (i % 13) as f32, 1.0],
+            peak_swing_knee_deg: [60.0, 60.0],
+            peak_stance_knee_deg: [15.0, 15.0],
+            t_start_s: f64::from(i),
+            ..Default::default()
+        };
+        let (mut all, mut first, mut second) =
+            (Scorecard::new(b), Scorecard::new(b), Scorecard::new(b));
+        for i in 0..40 {
+            all.add(&stride(i));
+            if i < 17 { &mut first } else { &mut second }.add(&stride(i));
+        }
+        let mut merged = Scorecard::new(b);
+        merged.merge(&first);
+        merged.merge(&second);
+        for m in Mode::WALKING {
+            let (a, g) = (all.mode(m), merged.mode(m));
+            assert_eq!(a.strides, g.strides, "{m:?}");
+            assert_eq!(
+                (a.trips, a.steady, a.walks_well),
+                (g.trips, g.steady, g.walks_well)
+            );
+            assert_eq!((a.failures, a.counted), (g.failures, g.counted));
+            assert_eq!(a.worst, g.worst, "{m:?}");
+            assert_eq!(
+                (a.min_clearance_m, a.max_hike_m),
+                (g.min_clearance_m, g.max_hike_m)
+            );
+            for i in 0..10 {
+                assert!((a.sums[i] - g.sums[i]).abs() < 1e-9);
+            }
+            assert_eq!(all.passes(m), merged.passes(m));
+        }
+        assert!(all.mode(Mode::LevelWalk).strides > 0 && all.mode(Mode::LevelWalk).trips > 0);
     }
 
     #[test]

@@ -11,12 +11,7 @@ use osl_sim::{SimConfig, Simulator};
 
 /// The out-of-plane channels.
 fn out_of_plane() -> Vec<usize> {
-    let mut v = Vec::new();
-    for base in [ch::IMU_SHANK, ch::IMU_THIGH, ch::IMU_FOOT] {
-        v.extend([base + ch::ACC_Y, base + ch::GYRO_X, base + ch::GYRO_Z]);
-    }
-    v.extend([ch::LOADCELL + 1, ch::LOADCELL + 3, ch::LOADCELL + 5]);
-    v
+    ch::OUT_OF_PLANE.to_vec()
 }
 
 /// R² of the best `a0 + Σ_{k=1,2} a_k cos(2πkφ) + b_k sin(2πkφ)` through `(φ, y)`.

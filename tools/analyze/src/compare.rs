@@ -269,8 +269,7 @@ pub fn markdown(c: &Comparison) -> String {
 }
 
 /// The gait scorecard of each policy per mode: steady and all strides walking well, falls by kind,
-/// hiking, and
-/// the figure most often out of band with its worst stride's time.
+/// hiking, and the figure most often out of band with its worst stride's time.
 fn scorecard_markdown(s: &mut String, c: &Comparison) {
     let _ = writeln!(
         s,
@@ -278,14 +277,27 @@ fn scorecard_markdown(s: &mut String, c: &Comparison) {
          in any stride and at least 90 % of its steady strides walking well; transition strides \
          into and out of a mode are scored in the all-strides column but do not decide):\n"
     );
+    let rows: Vec<(&str, &serde_json::Value)> = c
+        .policies
+        .iter()
+        .map(|p| (p.policy.as_str(), &p.scorecard))
+        .collect();
+    scorecard_table(s, "policy", &rows);
+}
+
+/// One table row per (row label, walking mode) of scorecards in the shape of
+/// `osl_backends::sim::scorecard_json`. The last column names the figure most often out of band
+/// and its worst stride: the figure's `worst_stride` where the caller named it (the paper names
+/// participant and condition), else the stride's time.
+pub fn scorecard_table(s: &mut String, label: &str, rows: &[(&str, &serde_json::Value)]) {
     let _ = writeln!(
         s,
-        "| policy | mode | steady strides walking well | all strides walking well | passes | buckles | trips | missed steps | max hike (cm) | most often out of band (worst stride at) |"
+        "| {label} | mode | steady strides walking well | all strides walking well | passes | buckles | trips | missed steps | max hike (cm) | most often out of band (worst stride at) |"
     );
     let _ = writeln!(s, "|---|---|---|---|---|---|---|---|---|---|");
-    for p in &c.policies {
+    for (name, card) in rows {
         for m in Mode::WALKING {
-            let ms = &p.scorecard[m.abbrev()];
+            let ms = &card[m.abbrev()];
             let n = |k: &str| ms[k].as_u64().unwrap_or(0);
             let worst = ms["figures"]
                 .as_object()
@@ -295,12 +307,15 @@ fn scorecard_markdown(s: &mut String, c: &Comparison) {
                         .max_by_key(|(_, v)| v["out_of_band"].as_u64())
                 })
                 .map_or("none".to_string(), |(k, v)| {
-                    format!("{k}: {} ({} s)", v["out_of_band"], v["worst_t_s"])
+                    let at = v["worst_stride"]
+                        .as_str()
+                        .map_or_else(|| format!("{} s", v["worst_t_s"]), str::to_string);
+                    format!("{k}: {} ({at})", v["out_of_band"])
                 });
             let _ = writeln!(
                 s,
                 "| {} | {} | {} / {} | {} / {} | {} | {} | {} | {} | {:.1} | {} |",
-                p.policy,
+                name,
                 m.abbrev(),
                 n("steady_walks_well"),
                 n("steady"),

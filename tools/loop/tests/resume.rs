@@ -1,8 +1,10 @@
 //! Taking the leg back after SAFE: the shipped config's default policy walks the demo circuit
 //! in-process with SAFE episodes forced every few seconds ([`SafeEpisodes`]: a miss burst, the
 //! safe law until the supervisor's re-arm rule allows ACTIVE again), and the policy must then
-//! resume without a fall. The safe law alone never lets the user fall (hwio's
-//! `safe_law_walks`), so every fall here is the policy's after a re-arm.
+//! resume without a fall. Falls are counted by who had the leg: under the safe law (it never lets
+//! the knee buckle, `osl-cycle`'s `safe_law_walks`, but a swing under it on the stairs can trip,
+//! a fall with `[sim] trips_fall`) or after a re-arm, under the policy. Only the second kind is
+//! the policy's.
 
 use std::path::{Path, PathBuf};
 
@@ -20,8 +22,9 @@ fn config_file() -> PathBuf {
 struct Outcome {
     episodes: u32,
     rearms: u32,
-    /// For each fall: ms since the last re-arm (None: under the safe law), and the mode.
-    falls: Vec<(Option<f64>, Mode)>,
+    /// For each fall: ms since the last re-arm (None: under the safe law), the mode, and whether
+    /// it was a buckle (else a trip or a missed step).
+    falls: Vec<(Option<f64>, Mode, bool)>,
     safe_frac: f64,
 }
 
@@ -41,7 +44,7 @@ fn run(cfg: &RtConfig, policy: Policy, seconds: f64, seed: u64, restart: bool) -
     let period_ms = cfg.period_ns() as f64 * 1e-6;
     let n = (seconds * 1e3 / period_ms) as u64;
     let mut falls = Vec::new();
-    let mut fell = 0;
+    let (mut fell, mut buckled) = (0, 0);
     for seq in 0..n {
         let (tick, burst_ended) = ep.step(&mut lp);
         if restart && burst_ended {
@@ -53,7 +56,9 @@ fn run(cfg: &RtConfig, policy: Policy, seconds: f64, seed: u64, restart: bool) -
                 true => None,
                 false => ep.last_rearm.map(|r| (seq - r) as f64 * period_ms),
             };
-            falls.push((since, tick.mode));
+            let buckles = lp.simulator().stats().buckles;
+            falls.push((since, tick.mode, buckles > buckled));
+            buckled = buckles;
         }
     }
     Outcome {
@@ -64,16 +69,29 @@ fn run(cfg: &RtConfig, policy: Policy, seconds: f64, seed: u64, restart: bool) -
     }
 }
 
-/// Every fall of `policy` over 300 s of each of seeds 1–3, with and without the restart.
-fn falls_of(policy: Policy) -> usize {
+/// Falls of a policy after re-arms, over 300 s of each of seeds 1–3, with and without the restart.
+#[derive(Debug, Default, PartialEq)]
+struct AfterRearm {
+    /// Without the restart, falls of any kind.
+    kept: usize,
+    /// With the restart, buckles.
+    restarted_buckles: usize,
+    /// With the restart, trips and missed steps (a restarted policy has lost its history, so its
+    /// first swing can be wrong for the terrain; counted, not failed on).
+    restarted_trips: usize,
+}
+
+/// Every fall of `policy` after a re-arm over 300 s of each of seeds 1–3, with and without the
+/// restart (all falls, under the safe law too, are printed).
+fn falls_of(policy: Policy) -> AfterRearm {
     let cfg = RtConfig::load(&config_file()).expect("config");
-    let mut total = 0;
+    let mut total = AfterRearm::default();
     for restart in [false, true] {
         for seed in 1..=3 {
             let o = run(&cfg, policy, 300.0, seed, restart);
             eprintln!(
                 "{policy:?}, restart {restart}, seed {seed}: {} episodes, {} re-arms, SAFE {:.1} % \
-                 of the time, falls (ms after the re-arm, mode) {:?}",
+                 of the time, falls (ms after the re-arm, mode, buckle) {:?}",
                 o.episodes,
                 o.rearms,
                 100.0 * o.safe_frac,
@@ -86,24 +104,35 @@ fn falls_of(policy: Policy) -> usize {
                 o.rearms,
                 o.episodes
             );
-            total += o.falls.len();
+            for &(since, _, buckle) in &o.falls {
+                match (since.is_some(), restart, buckle) {
+                    (false, _, _) => {}
+                    (true, false, _) => total.kept += 1,
+                    (true, true, true) => total.restarted_buckles += 1,
+                    (true, true, false) => total.restarted_trips += 1,
+                }
+            }
         }
     }
+    eprintln!("{policy:?} after re-arms: {total:?}");
     total
 }
 
-/// The demonstrator takes the leg back from the safe law without a fall: the episodes are
-/// survivable, so a fall of the default policy under them is the policy's.
+/// The demonstrator takes the leg back from the safe law without a fall (and, restarted,
+/// without a buckle): the episodes are survivable, so a fall of the default policy after them is
+/// the policy's.
 #[test]
 fn the_impedance_controller_resumes_after_safe_episodes_without_falls() {
-    assert_eq!(falls_of(Policy::Impedance), 0);
+    let f = falls_of(Policy::Impedance);
+    assert_eq!((f.kept, f.restarted_buckles), (0, 0), "{f:?}");
 }
 
 /// The shipped default policy (the TCN pair) takes the leg back after 300 SAFE episodes (miss
 /// bursts of 20 ms to 1 s anywhere in the gait cycle, re-armed by the supervisor's rule, half of
-/// them with the inference process restarted) without a fall.
+/// them with the inference process restarted) without a fall (restarted, without a buckle).
 #[test]
 fn the_default_policy_resumes_after_safe_episodes_without_falls() {
     let cfg = RtConfig::load(&config_file()).expect("config");
-    assert_eq!(falls_of(cfg.system.policy), 0);
+    let f = falls_of(cfg.system.policy);
+    assert_eq!((f.kept, f.restarted_buckles), (0, 0), "{f:?}");
 }

@@ -744,7 +744,14 @@ mod tests {
 
     #[test]
     fn labels_are_shifted_samples_of_the_same_recording() {
-        let rec = record_subject(&cfg(12), 3, |_| {}).expect("records");
+        // The dataset's subject 3 with its own demonstrator tables: a walk without falls.
+        let dir = std::path::Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/subjects");
+        let cfg = GenConfig {
+            seed: 1,
+            subject_tables: load_subject_tables(&dir, &[3]).expect("subject tables"),
+            ..cfg(12)
+        };
+        let rec = record_subject(&cfg, 3, |_| {}).expect("records");
         assert!(rec.len() > 500, "{} samples", rec.len());
         assert_eq!(rec.info.falls, 0);
         for i in [0, 100, rec.len() - 1] {

@@ -197,6 +197,15 @@ pub fn attribution(
             })
             .collect(),
         my_share: mean_ig[ch::LC_MY] / rise,
+        out_of_plane_share: ch::OUT_OF_PLANE
+            .iter()
+            .map(|&c| mean_ig[c].abs())
+            .sum::<f64>()
+            / mean_ig.iter().map(|v| v.abs()).sum::<f64>(),
+        out_of_plane_in_top10: order[..10]
+            .iter()
+            .filter(|c| ch::OUT_OF_PLANE.contains(c))
+            .count(),
         burn_vs_tract_max_abs: max_diff,
         seconds_per_window: t0.elapsed().as_secs_f64() / windows.max(1) as f64,
     })

@@ -177,6 +177,18 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
                 .join(" | ")
         );
     }
+    s += "\n## Gait scorecard\n\n";
+    s += "The simulated user's judgement of every stride of every trial (docs/judge.md): the \
+          deployed participants under the TCN policy next to the training subjects under the \
+          demonstrator. A mode passes with no fall in any stride and at least 90 % of its steady \
+          strides walking well; transition strides are in the all-strides column but do not \
+          decide. Unlike the stride metrics above, every stride counts here (the first two of a \
+          trial too).\n\n";
+    let cards: Vec<(&str, &serde_json::Value)> = ["deployed", "training"]
+        .iter()
+        .filter_map(|c| r.scorecard.get(*c).map(|v| (*c, v)))
+        .collect();
+    crate::compare::scorecard_table(&mut s, "cohort", &cards);
     s += "\n## Level walking: peak ankle torque scales with speed\n\n";
     s += &side_table(
         "peak ankle torque ~ speed + (speed | subject)",
@@ -218,6 +230,13 @@ pub fn markdown(inp: &ReportInputs<'_>) -> String {
             for (i, c) in ig.top10.iter().enumerate() {
                 s += &format!("| {} | `{}` | {:.3} |\n", i + 1, c.channel, c.ig);
             }
+            s += &format!(
+                "\nThe out-of-plane channels (acc y, gyro x and z of the three IMUs; Fy, Mx, Mz \
+                 of the load cell; a sagittal gait does not drive them) carry **{:.0} %** of the \
+                 attribution (sum of mean |signed IG|), {} of them in the top ten.\n",
+                ig.out_of_plane_share * 100.0,
+                ig.out_of_plane_in_top10
+            );
             s += "\n![IG top 10](ig_top10.png)\n\n";
         }
         None => s += "Integrated gradients did not run.\n\n",

@@ -68,6 +68,12 @@ pub struct IgSummary {
     pub top10: Vec<ChannelShare>,
     /// M_y's mean signed IG as a share of the mean rise.
     pub my_share: f64,
+    /// The out-of-plane channels' (`osl_msgs::ch::OUT_OF_PLANE`) share of the attribution: the
+    /// sum of their mean |signed IG| over that of all channels. With the legacy sensors these
+    /// channels carried the simulator's gait phase (docs/judge.md).
+    pub out_of_plane_share: f64,
+    /// Out-of-plane channels among the ten largest.
+    pub out_of_plane_in_top10: usize,
     /// Largest |burn − tract| over the attributed windows' outputs (same weights check), Nm/kg.
     pub burn_vs_tract_max_abs: f64,
     /// Wall time per window, s.
@@ -110,6 +116,10 @@ pub struct Results {
     pub strides: BTreeMap<String, BTreeMap<String, usize>>,
     /// Falls per cohort and condition (conditions without a fall left out).
     pub falls_by_condition: BTreeMap<String, BTreeMap<String, u32>>,
+    /// The simulated user's gait scorecard per cohort (`training`, `deployed`), in the shape of
+    /// `osl_backends::sim::scorecard_json` over all the cohort's trials; each figure also names
+    /// its worst stride (`worst_stride`: participant, condition, heel-strike time).
+    pub scorecard: BTreeMap<String, serde_json::Value>,
     /// Falls per cohort, participant and condition (participants and conditions without a fall
     /// left out): whether a condition's falls are everyone's or one person's.
     pub falls_by_participant: BTreeMap<String, BTreeMap<String, BTreeMap<String, u32>>>,

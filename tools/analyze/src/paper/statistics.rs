@@ -163,6 +163,40 @@ fn contrasts(
     r
 }
 
+/// The gait scorecard of a cohort's trials (`Null` without trials), each figure's worst stride
+/// named by participant, condition and heel-strike time.
+pub fn cohort_scorecard(trials: &[Trial]) -> serde_json::Value {
+    let Some(first) = trials.first() else {
+        return serde_json::Value::Null;
+    };
+    let mut card = osl_sim::Scorecard::new(first.run.scorecard.bands);
+    let mut worst: [[(f32, String); 10]; 7] =
+        std::array::from_fn(|_| std::array::from_fn(|_| (f32::NEG_INFINITY, String::new())));
+    for t in trials {
+        card.merge(&t.run.scorecard);
+        for m in Mode::WALKING {
+            let ms = t.run.scorecard.mode(m);
+            for (w, &(e, at)) in worst[m as usize].iter_mut().zip(&ms.worst) {
+                if ms.strides > 0 && e > w.0 {
+                    *w = (
+                        e,
+                        format!("{} {} at {at:.1} s", t.walker.name, t.condition.name()),
+                    );
+                }
+            }
+        }
+    }
+    let mut v = osl_backends::sim::scorecard_json(&card);
+    for m in Mode::WALKING {
+        for (f, (_, at)) in osl_sim::Figure::ALL.iter().zip(&worst[m as usize]) {
+            if !at.is_empty() {
+                v[m.abbrev()]["figures"][f.name()]["worst_stride"] = at.clone().into();
+            }
+        }
+    }
+    v
+}
+
 /// Every model of the paper's statistical analysis.
 pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
     let ankle = |s: &StrideMetrics| s.peak_ankle_nm_per_kg;
@@ -215,6 +249,10 @@ pub fn statistics(training: &[Trial], deployed: &[Trial]) -> Results {
         falls_by_condition: BTreeMap::from([
             ("training".into(), by_condition(training)),
             ("deployed".into(), by_condition(deployed)),
+        ]),
+        scorecard: BTreeMap::from([
+            ("training".into(), cohort_scorecard(training)),
+            ("deployed".into(), cohort_scorecard(deployed)),
         ]),
         falls_by_participant: BTreeMap::from([
             ("training".into(), by_participant(training)),
