@@ -46,6 +46,60 @@ pub struct RunResult {
     pub safe_reasons: Vec<&'static str>,
 }
 
+impl RunResult {
+    /// Reads back a result written as JSON (the matrix's results file): the names are mapped to
+    /// the catalogue's and the supervisor's own, so an unknown one is refused, not invented.
+    pub fn from_json(v: &serde_json::Value) -> anyhow::Result<RunResult> {
+        use anyhow::Context;
+        let s = |k: &str| v[k].as_str().with_context(|| format!("{k}: not a string"));
+        let b = |k: &str| v[k].as_bool().with_context(|| format!("{k}: not a bool"));
+        let u = |k: &str| {
+            v[k].as_u64()
+                .and_then(|n| u32::try_from(n).ok())
+                .with_context(|| format!("{k}: not a count"))
+        };
+        let f = |k: &str| v[k].as_f64();
+        let fault = crate::Fault::parse(s("fault")?)
+            .with_context(|| format!("unknown fault {:?}", v["fault"]))?
+            .name();
+        let phase = match s("phase")? {
+            "Stance" | "stance" => GaitPhase::Stance,
+            "Swing" | "swing" => GaitPhase::Swing,
+            p => anyhow::bail!("unknown phase {p:?}"),
+        };
+        let reasons = v["safe_reasons"]
+            .as_array()
+            .context("safe_reasons: not a list")?
+            .iter()
+            .map(|r| {
+                let name = r.as_str().unwrap_or_default();
+                (0..=u8::MAX)
+                    .map(StateReason::from_u8)
+                    .find(|x| x.as_str() == name)
+                    .map(StateReason::as_str)
+                    .with_context(|| format!("unknown reason {r}"))
+            })
+            .collect::<anyhow::Result<Vec<_>>>()?;
+        Ok(RunResult {
+            fault,
+            phase,
+            detected: b("detected")?,
+            detect_ms: f("detect_ms"),
+            safe_ms: f("safe_ms"),
+            safe_after_deadline_ms: f("safe_after_deadline_ms"),
+            unsafe_commands: u("unsafe_commands")?,
+            applied_before_detection: u("applied_before_detection")?,
+            max_torque_step_nm: f("max_torque_step_nm"),
+            falls: u("falls")?,
+            recovered: b("recovered")?,
+            standby: b("standby")?,
+            recover_ms: f("recover_ms"),
+            supervisor_safe: b("supervisor_safe")?,
+            safe_reasons: reasons,
+        })
+    }
+}
+
 /// Parameters of the evaluation.
 #[derive(Debug, Clone, Copy)]
 pub struct EvalParams {

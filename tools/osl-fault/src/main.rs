@@ -66,6 +66,13 @@ enum Cmd {
         /// Prefix stem for the stacks.
         #[arg(long, default_value = "fm")]
         prefix: String,
+        /// Only these phases (comma-separated: stance, swing); with `--faults`, one cell.
+        #[arg(long, value_delimiter = ',', value_parser = ["stance", "swing"])]
+        phases: Vec<String>,
+        /// Append every run to this file as it completes (JSON lines) and resume from the runs
+        /// it already holds.
+        #[arg(long)]
+        results: Option<PathBuf>,
         /// Write `osl-fault-matrix/1` JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -131,6 +138,8 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             faults,
             seed,
             prefix,
+            phases,
+            results,
             json,
             markdown,
         } => {
@@ -158,23 +167,45 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
                 faults,
                 seed,
                 prefix,
+                phases: phases
+                    .iter()
+                    .map(|p| match p.as_str() {
+                        "stance" => osl_fault::GaitPhase::Stance,
+                        _ => osl_fault::GaitPhase::Swing,
+                    })
+                    .collect(),
+                results,
             };
-            let mut n = 0;
-            let rows = osl_fault::matrix(&opts, |r| {
-                n += 1;
-                eprintln!(
-                    "[{n}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
-                    r.fault,
-                    r.phase.name(),
-                    r.detected,
-                    r.detect_ms,
-                    r.safe_ms,
-                    r.unsafe_commands,
-                    r.falls,
-                    r.recovered,
-                    r.recover_ms
-                );
-            })?;
+            // Both callbacks number the lines.
+            let n = std::cell::Cell::new(0);
+            let rows = osl_fault::matrix(
+                &opts,
+                |r| {
+                    n.set(n.get() + 1);
+                    eprintln!(
+                        "[{}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
+                        n.get(),
+                        r.fault,
+                        r.phase.name(),
+                        r.detected,
+                        r.detect_ms,
+                        r.safe_ms,
+                        r.unsafe_commands,
+                        r.falls,
+                        r.recovered,
+                        r.recover_ms
+                    );
+                },
+                |f, p, e| {
+                    n.set(n.get() + 1);
+                    eprintln!(
+                        "[{}] {} {}: attempt failed, retrying on a fresh stack: {e}",
+                        n.get(),
+                        f.name(),
+                        p.name()
+                    );
+                },
+            )?;
             let md = osl_fault::matrix_markdown(&rows, &command);
             if let Some(p) = &json {
                 std::fs::write(
@@ -187,7 +218,10 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             }
             println!("{md}");
             let bad = rows.iter().any(|r| {
-                r.unsafe_commands > 0 || r.falls > 0 || r.detected < r.runs && r.fault != "cpu_hog"
+                r.unsafe_commands > 0
+                    || r.falls > 0
+                    || r.runs < runs
+                    || r.detected < r.runs && r.fault != "cpu_hog"
             });
             return Ok(if bad {
                 std::process::ExitCode::from(1)
