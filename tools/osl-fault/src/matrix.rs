@@ -267,9 +267,13 @@ pub fn matrix(
     let mut rows = Vec::new();
     for (fi, fault) in faults.iter().enumerate() {
         for (pi, &phase) in phases.iter().enumerate() {
-            // A seed per cell, so a resumed or single-cell run injects where the full one did.
-            let mut rng =
-                rand_chacha::ChaCha8Rng::seed_from_u64(o.seed ^ (fi as u64) << 8 ^ pi as u64);
+            // A seed per cell (by the fault's place in the catalogue, not in this selection), so
+            // a single-cell rerun injects where the full matrix did (a resumed cell's remaining
+            // runs draw from the start of its sequence again).
+            let cell = Fault::all().iter().position(|f| f == fault).unwrap_or(fi) as u64;
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+                o.seed ^ (cell << 8) ^ (phase == GaitPhase::Swing) as u64,
+            );
             let (done, mut failures) = prior
                 .remove(&(fault.name(), phase.name()))
                 .unwrap_or_default();
