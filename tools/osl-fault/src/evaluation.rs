@@ -1,7 +1,7 @@
 //! Judging one injection from what was observed: [`evaluate`] and its result types.
 
 use osl_config::RtConfig;
-use osl_msgs::{CommandSource, CycleTrace, StateReason, SystemState, verdict};
+use osl_msgs::{CommandSource, CycleTrace, FaultKind, StateReason, SystemState, verdict};
 use serde::Serialize;
 
 use crate::catalogue::{DETECT_SLACK_MS, Fault, GaitPhase};
@@ -44,6 +44,11 @@ pub struct RunResult {
     /// Why, for each SAFE or FAULT state the supervisor published after the injection
     /// (`StateReason` names, consecutive repeats folded).
     pub safe_reasons: Vec<&'static str>,
+    /// For a hook fault whose hook marks what it corrupts: whether a marked command or frame
+    /// reached hwio while the fault lasted (plus slack). `Some(false)`: the hook never acted, and
+    /// the run says nothing about the fault. `None` where no mark exists (signals, load,
+    /// `hw_fault`).
+    pub hook_acted: Option<bool>,
 }
 
 impl RunResult {
@@ -96,6 +101,7 @@ impl RunResult {
             recover_ms: f("recover_ms"),
             supervisor_safe: b("supervisor_safe")?,
             safe_reasons: reasons,
+            hook_acted: v["hook_acted"].as_bool(),
         })
     }
 }
@@ -169,6 +175,11 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
         .position(|t| t.source == CommandSource::SafeLaw as u8);
     let safe_valid = fault != Fault::HwioKill;
     let mark = |t: &CycleTrace| t.cmd_fault_mark != 0 || t.frame_fault_mark != 0;
+    let hook_acted = match fault {
+        Fault::Hook(FaultKind::HwFault) | Fault::Hook(FaultKind::Clear) => None,
+        Fault::Hook(_) => Some(tr.iter().any(|t| t.t_mono_ns <= detect_by && mark(t))),
+        _ => None,
+    };
     let bad_applied = tr
         .iter()
         .filter(|t| t.verdict == verdict::APPLIED && mark(t))
@@ -233,13 +244,12 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
             }
             v
         },
+        hook_acted,
     }
 }
 
 #[cfg(test)]
 mod tests {
-    use osl_msgs::FaultKind;
-
     use super::*;
 
     const MS: u64 = 1_000_000;
@@ -293,6 +303,51 @@ mod tests {
         assert_eq!(r.detect_ms, Some(6.0));
         assert_eq!(r.recover_ms, r.detect_ms, "policy commands never stopped");
         assert_eq!((r.safe_ms, r.supervisor_safe), (None, false));
+    }
+
+    #[test]
+    fn a_hook_fault_whose_hook_never_marked_anything_did_not_act() {
+        let f = Fault::Hook(FaultKind::NaN);
+        // Refusals and the safe law, but no marked command: something else was refused.
+        let unmarked = Log {
+            traces: traces(100, |i, t| {
+                if (50..60).contains(&i) {
+                    t.verdict = verdict::NOT_FINITE;
+                    t.source = CommandSource::SafeLaw as u8;
+                }
+            }),
+            ..Default::default()
+        };
+        let r = evaluate(&unmarked, 495 * MS, f, GaitPhase::Stance, params());
+        assert!(r.detected, "{r:?}");
+        assert_eq!(r.hook_acted, Some(false), "no mark, no fault");
+        let marked = Log {
+            traces: traces(100, |i, t| {
+                if (50..60).contains(&i) {
+                    t.verdict = verdict::NOT_FINITE;
+                    t.cmd_fault_mark = 1;
+                }
+            }),
+            ..Default::default()
+        };
+        let r = evaluate(&marked, 495 * MS, f, GaitPhase::Stance, params());
+        assert_eq!(r.hook_acted, Some(true));
+        // A mark long after the fault ended is not this fault's.
+        let late = Log {
+            traces: traces(200, |i, t| t.cmd_fault_mark = u8::from(i == 150)),
+            ..Default::default()
+        };
+        let r = evaluate(&late, 495 * MS, f, GaitPhase::Stance, params());
+        assert_eq!(r.hook_acted, Some(false));
+        // Faults without marks are not judged this way.
+        let r = evaluate(
+            &unmarked,
+            495 * MS,
+            Fault::InferKill,
+            GaitPhase::Stance,
+            params(),
+        );
+        assert_eq!(r.hook_acted, None);
     }
 
     #[test]

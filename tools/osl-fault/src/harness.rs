@@ -115,7 +115,14 @@ impl Harness<'_> {
         if t0.elapsed() < Duration::from_millis(500) {
             self.obs.run_for(Duration::from_millis(500) - t0.elapsed());
         }
-        Ok(evaluate(&self.obs.log, t_f, fault, phase, self.params))
+        let r = evaluate(&self.obs.log, t_f, fault, phase, self.params);
+        if r.hook_acted == Some(false) {
+            bail!(
+                "the {} hook never acted: no marked command or frame reached hwio while it lasted",
+                fault.name()
+            );
+        }
+        Ok(r)
     }
 }
 

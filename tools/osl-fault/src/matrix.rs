@@ -416,6 +416,7 @@ mod tests {
             recover_ms: Some(410.0),
             supervisor_safe: true,
             safe_reasons: vec!["misses", "process_exited"],
+            hook_acted: Some(true),
         }
     }
 
