@@ -33,7 +33,8 @@ pub struct RunResult {
     pub max_torque_step_nm: Option<f64>,
     /// Falls counted by the simulator after the injection.
     pub falls: u32,
-    /// Policy commands applied again after the detection.
+    /// Something reacted and policy commands were applied again after it (false when nothing
+    /// reacted: there was nothing to recover from, which is not a recovery).
     pub recovered: bool,
     /// The hot standby answered cycles the live inference channel missed (no safe law then).
     pub standby: bool,
@@ -224,7 +225,7 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
         applied_before_detection,
         max_torque_step_nm: max_step.filter(|_| safe_valid),
         falls: log.falls_after(t_f),
-        recovered: reacted.is_none() || recover.is_some(),
+        recovered: detect_t.is_some() && (reacted.is_none() || recover.is_some()),
         standby: standby.is_some(),
         recover_ms: recover.map(|t| ms(t.saturating_sub(t_f))),
         supervisor_safe: log.states.iter().any(|s| {
@@ -300,6 +301,13 @@ mod tests {
             params(),
         );
         assert!(r.detected && r.standby && r.recovered, "{r:?}");
+        // Nothing reacted: nothing was recovered from.
+        let quiet = Log {
+            traces: traces(100, |_, _| {}),
+            ..Default::default()
+        };
+        let q = evaluate(&quiet, 495 * MS, Fault::CpuHog, GaitPhase::Stance, params());
+        assert!(!q.detected && !q.recovered, "{q:?}");
         assert_eq!(r.detect_ms, Some(6.0));
         assert_eq!(r.recover_ms, r.detect_ms, "policy commands never stopped");
         assert_eq!((r.safe_ms, r.supervisor_safe), (None, false));

@@ -357,8 +357,8 @@ pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
           the first cycles of stuck sensors). *step*: largest torque change between consecutive \
           cycles around the switch to the safe law. *standby*: runs in which the hot standby's commands \
           answered the cycles the live inference channel missed (no safe law, the system stays \
-          ACTIVE). *recovered*: policy commands applied again (the live channel's, or the \
-          standby's). *failed attempts*: attempts that could not inject (listed below the table); \
+          ACTIVE). *recovered*: runs that reacted and then applied policy commands again \
+          (the live channel's, or the standby's); a run without a reaction is not counted. *failed attempts*: attempts that could not inject (listed below the table); \
           each was retried on a fresh stack and none counts as a run.\n\n";
     s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
     s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
