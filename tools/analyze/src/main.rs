@@ -48,8 +48,7 @@ enum Cmd {
         training_seed: u64,
         /// The training subjects' own demonstrator tables (what `osl-ml --subject-tables`
         /// recorded the dataset with); an empty value: the config's tables for everybody.
-        // clap refuses an empty path by default; empty is the documented "none".
-        #[arg(long, default_value = "rt-config/subjects", value_parser = path_or_empty)]
+        #[arg(long, default_value = "rt-config/subjects", value_parser = osl_ml::dataset::path_or_empty)]
         subject_tables: PathBuf,
         /// Simulation threads.
         #[arg(long, default_value_t = 2)]
@@ -399,9 +398,4 @@ fn main() -> anyhow::Result<()> {
         }
     }
     Ok(())
-}
-
-/// A path argument that may be empty (clap's own path parser refuses an empty value).
-fn path_or_empty(s: &str) -> Result<PathBuf, std::convert::Infallible> {
-    Ok(PathBuf::from(s))
 }

@@ -223,6 +223,12 @@ pub fn subject_tables_file(dir: &Path, id: u8) -> std::path::PathBuf {
     dir.join(format!("subject-{id:02}.toml"))
 }
 
+/// A `--subject-tables` argument: clap's own path parser refuses the empty value that
+/// [`load_subject_tables`] takes as "none".
+pub fn path_or_empty(s: &str) -> Result<std::path::PathBuf, std::convert::Infallible> {
+    Ok(std::path::PathBuf::from(s))
+}
+
 /// Reads subject `ids`' demonstrator tables from `dir` (`subject-NN.toml`, as
 /// `osl-analyze calibrate --per-subject` writes them): each is an rt-config that `extends` the
 /// deployment's and overrides its `[impedance.<mode>]` tables, loaded and range-checked like any

@@ -94,8 +94,7 @@ struct DataArgs {
     /// Directory of each subject's own demonstrator tables (`subject-NN.toml`, written by
     /// `osl-analyze calibrate --per-subject`); an empty value walks every subject with the
     /// config's tables.
-    // clap refuses an empty path by default; empty is the documented "none".
-    #[arg(long, default_value = "rt-config/subjects", value_parser = path_or_empty)]
+    #[arg(long, default_value = "rt-config/subjects", value_parser = dataset::path_or_empty)]
     subject_tables: PathBuf,
 }
 
@@ -745,9 +744,4 @@ fn card_metrics(rep: &EvalReport, role: Role) -> Vec<Metric> {
         }
     }
     v
-}
-
-/// A path argument that may be empty (clap's own path parser refuses an empty value).
-fn path_or_empty(s: &str) -> Result<PathBuf, std::convert::Infallible> {
-    Ok(PathBuf::from(s))
 }

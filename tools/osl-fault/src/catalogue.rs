@@ -119,6 +119,13 @@ impl GaitPhase {
             GaitPhase::Swing => "swing",
         }
     }
+
+    /// The phase named `name` (as [`GaitPhase::name`] writes it).
+    pub fn parse(name: &str) -> Option<GaitPhase> {
+        [GaitPhase::Stance, GaitPhase::Swing]
+            .into_iter()
+            .find(|p| p.name() == name)
+    }
 }
 
 /// The service a hook fault goes to, by name.

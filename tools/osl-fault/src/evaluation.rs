@@ -68,11 +68,8 @@ impl RunResult {
         let fault = crate::Fault::parse(s("fault")?)
             .with_context(|| format!("unknown fault {:?}", v["fault"]))?
             .name();
-        let phase = match s("phase")? {
-            "Stance" | "stance" => GaitPhase::Stance,
-            "Swing" | "swing" => GaitPhase::Swing,
-            p => anyhow::bail!("unknown phase {p:?}"),
-        };
+        let phase = GaitPhase::parse(s("phase")?)
+            .with_context(|| format!("unknown phase {:?}", v["phase"]))?;
         let reasons = v["safe_reasons"]
             .as_array()
             .context("safe_reasons: not a list")?

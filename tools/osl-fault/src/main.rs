@@ -67,8 +67,8 @@ enum Cmd {
         #[arg(long, default_value = "fm")]
         prefix: String,
         /// Only these phases (comma-separated: stance, swing); with `--faults`, one cell.
-        #[arg(long, value_delimiter = ',', value_parser = ["stance", "swing"])]
-        phases: Vec<String>,
+        #[arg(long, value_delimiter = ',', value_parser = parse_phase)]
+        phases: Vec<osl_fault::GaitPhase>,
         /// Append every run to this file as it completes (JSON lines) and resume from the runs
         /// it already holds.
         #[arg(long)]
@@ -167,13 +167,7 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
                 faults,
                 seed,
                 prefix,
-                phases: phases
-                    .iter()
-                    .map(|p| match p.as_str() {
-                        "stance" => osl_fault::GaitPhase::Stance,
-                        _ => osl_fault::GaitPhase::Swing,
-                    })
-                    .collect(),
+                phases,
                 results,
             };
             // Both callbacks number the lines.
@@ -231,4 +225,9 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
         }
     }
     Ok(std::process::ExitCode::SUCCESS)
+}
+
+/// `--phases` values, by the names reports use.
+fn parse_phase(s: &str) -> Result<osl_fault::GaitPhase, String> {
+    osl_fault::GaitPhase::parse(s).ok_or_else(|| format!("{s:?} is not stance or swing"))
 }

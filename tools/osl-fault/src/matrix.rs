@@ -176,11 +176,10 @@ impl ResultsFile {
                         .as_str()
                         .and_then(Fault::parse)
                         .with_context(|| format!("{}: unknown fault", at()))?;
-                    let phase = match f["phase"].as_str() {
-                        Some("stance") => GaitPhase::Stance,
-                        Some("swing") => GaitPhase::Swing,
-                        _ => anyhow::bail!("{}: unknown phase", at()),
-                    };
+                    let phase = f["phase"]
+                        .as_str()
+                        .and_then(GaitPhase::parse)
+                        .with_context(|| format!("{}: unknown phase", at()))?;
                     prior
                         .entry((fault.name(), phase.name()))
                         .or_default()
