@@ -258,15 +258,19 @@ pub struct SimCfg {
     /// walked once instead of the repeating demo circuit; needs `participant`.
     #[serde(default)]
     pub condition: Option<String>,
-    /// The sensor model (docs/judge.md): `legacy` (the default until the shipped models are
-    /// retrained; out-of-plane axes are functions of the gait phase) or `clockless` (out-of-plane
-    /// axes from a sway process, and every sensor error a real leg has).
+    /// The sensor model (docs/judge.md): `clockless` (the default: out-of-plane axes from a sway
+    /// process, and every sensor error a real leg has) or `legacy` (out-of-plane axes are
+    /// functions of the gait phase; what the models before the clockless retraining saw).
     #[serde(default)]
     pub sensors: SensorModel,
     /// Trips and missed steps count as falls (the user catches themselves, the leg is reset)
-    /// instead of only being scored. Default false until the shipped models are retrained.
-    #[serde(default)]
+    /// instead of only being scored. Default true.
+    #[serde(default = "default_true")]
     pub trips_fall: bool,
+}
+
+fn default_true() -> bool {
+    true
 }
 
 /// `[sim] sensors`: which sensor model the simulator runs.
@@ -274,10 +278,10 @@ pub struct SimCfg {
 #[serde(rename_all = "lowercase")]
 pub enum SensorModel {
     /// Out-of-plane axes as functions of the gait phase, white noise, constant biases.
-    #[default]
     Legacy,
     /// Out-of-plane axes from a sway process; bias walk, scale, clipping, drift, crosstalk,
     /// encoder latency (`osl_sim::sensors`).
+    #[default]
     Clockless,
 }
 
@@ -1425,18 +1429,33 @@ kp = 1.0",
     fn sensor_model_and_trip_rule_reach_the_simulator_and_a_bad_model_is_named() {
         let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
         let sim = cfg.sim.expect("[sim]");
-        assert_eq!((sim.sensors, sim.trips_fall), (SensorModel::Legacy, false));
+        assert_eq!(
+            (sim.sensors, sim.trips_fall),
+            (SensorModel::Clockless, true)
+        );
         let text = sim_toml()
-            .replace("sensors = \"legacy\"", "sensors = \"clockless\"")
-            .replace("trips_fall = false", "trips_fall = true");
+            .replace("sensors = \"clockless\"", "sensors = \"legacy\"")
+            .replace("trips_fall = true", "trips_fall = false");
         let sim = RtConfig::parse(&text, Path::new("sim.toml"))
             .expect("valid")
             .sim
             .expect("[sim]");
         let mut sc = osl_sim::SimConfig::demo(1);
         sim.apply(&mut sc);
-        assert!(sc.clockless_sensors && sc.trips_fall && sc.noise);
-        let bad = sim_toml().replace("sensors = \"legacy\"", "sensors = \"ideal\"");
+        assert!(!sc.clockless_sensors && !sc.trips_fall && sc.noise);
+        // Both keys left out: the defaults are the clockless sensors and trips as falls.
+        let text = sim_toml()
+            .replace("sensors = \"clockless\"", "")
+            .replace("trips_fall = true", "");
+        let sim = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect("valid")
+            .sim
+            .expect("[sim]");
+        assert_eq!(
+            (sim.sensors, sim.trips_fall),
+            (SensorModel::Clockless, true)
+        );
+        let bad = sim_toml().replace("sensors = \"clockless\"", "sensors = \"ideal\"");
         let msg = RtConfig::parse(&bad, Path::new("sim.toml"))
             .expect_err("refused")
             .to_string();

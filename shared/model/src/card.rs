@@ -9,7 +9,7 @@
 //! inputs = ["knee_pos", …]       # channel names in graph channel order
 //! norm_mean = [ … ]              # z-score: x_model = (x - norm_mean) / norm_std
 //! norm_std = [ … ]
-//! lead_ms = 40.0                 # stance: outputs are the values 40 ms ahead
+//! lead_ms = 10.0                 # stance: outputs are the values 10 ms ahead
 //! # horizon_steps = 30           # swing instead: outputs cover the next 30 samples
 //!
 //! [[outputs]]                    # in graph channel order

@@ -463,7 +463,7 @@ pub struct Estimate {
     pub mode: u8,
     /// Policy-specific sub-state (impedance FSM state index).
     pub substate: u8,
-    /// Stance model output: knee and ankle torque, Nm/kg, 40 ms ahead (0 when not computed).
+    /// Stance model output: knee and ankle torque, Nm/kg, the card's `lead_ms` ahead (0 when not computed).
     pub stance_tau_nm_per_kg: [f32; 2],
     /// Swing model output: knee and ankle position at 10..300 ms ahead, rad.
     pub swing_horizon_rad: [[f32; 2]; SWING_HORIZON],

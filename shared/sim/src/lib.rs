@@ -54,8 +54,8 @@
 //!   and nosings) under a prescribed hip path; a foot that touches it beyond what the user's hip
 //!   hiking can avoid is a **trip**, and on stairs a foot that does not land on the next tread but
 //!   one is a **missed step** ([`judge`] has the model). A buckle is a fall, and so are trips and
-//!   missed steps when [`SimConfig::trips_fall`] is on (off until the demonstrator is calibrated
-//!   against the judge; they are scored either way): the user then unloads the prosthesis (caught
+//!   missed steps when [`SimConfig::trips_fall`] is on (the default; off, they are only
+//!   scored): the user then unloads the prosthesis (caught
 //!   by the intact leg) and the leg is put back on the reference at the next heel strike, so runs
 //!   continue and the count is meaningful. Strides with a fall do not count as completed.
 //!
@@ -81,8 +81,8 @@
 //!   `-θ_thigh` for the thigh, of `θ_k - θ_thigh - θ_a` for the foot, see the frame convention in
 //!   `osl-msgs`). With [`SimConfig::clockless_sensors`] the out-of-plane axes (acc y, gyro x and
 //!   z) read the body's sway and the socket's heel-strike ring, processes of their own with
-//!   stride-to-stride variability, plus coloured noise, never the gait phase; without it (the
-//!   default until the shipped models are retrained) a small stride-locked sway of the phase.
+//!   stride-to-stride variability, plus coloured noise, never the gait phase (the default); without it (the
+//!   legacy model) a small stride-locked sway of the phase.
 //! * Load cell (shank frame, 70 % of the shank above the ankle): ground reaction minus weight and
 //!   inertia of the distal mass, sagittal moment of the ground reaction about the load cell with
 //!   the centre of pressure placed where it produces the ankle's load moment (clamped to the foot);

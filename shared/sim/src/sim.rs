@@ -47,12 +47,12 @@ pub struct SimConfig {
     /// Accelerometer full-scale range, g; readings clip there (clockless sensors).
     pub accel_range_g: f32,
     /// The clockless sensor model (`sensors` module): out-of-plane axes from a sway process and
-    /// every sensor error a real leg has. Off by default until the shipped models are retrained on
-    /// it; off, the out-of-plane axes are functions of the gait phase with constant biases.
+    /// every sensor error a real leg has (on by default). Off is the legacy model: the out-of-plane
+    /// axes are functions of the gait phase with constant biases, kept to reproduce earlier runs.
     pub clockless_sensors: bool,
-    /// Trips and missed steps are falls (counted in `falls`, the leg caught and reset). Off by
-    /// default until the demonstrator and the stair geometry are calibrated against the judge:
-    /// they are then scored ([`SimStats::trips`], the scorecard) without ending the stride.
+    /// Trips and missed steps are falls (counted in `falls`, the leg caught and reset; on by
+    /// default). Off, they are only scored ([`SimStats::trips`], the scorecard) and the stride
+    /// goes on.
     pub trips_fall: bool,
     /// The gait judge's bands (see the `judge` module docs).
     pub bands: Bands,
@@ -76,8 +76,8 @@ impl SimConfig {
             fall_min_load_bw: 0.3,
             stair_going_m: 0.30,
             accel_range_g: 8.0,
-            clockless_sensors: false,
-            trips_fall: false,
+            clockless_sensors: true,
+            trips_fall: true,
             bands: Bands::default(),
         }
     }

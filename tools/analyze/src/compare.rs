@@ -6,6 +6,7 @@ use std::fmt::Write as _;
 use std::path::Path;
 
 use anyhow::Context;
+use osl_ml::dataset::STANCE_LEAD;
 use osl_msgs::Mode;
 use plotters::prelude::*;
 use serde::Serialize;
@@ -52,12 +53,12 @@ pub struct ModeDiff {
 }
 
 /// The TCNs' predictions in shadow mode under the demonstrator, scored against what then
-/// happened in the loop: the same targets the training labels are made of (applied torque 40 ms
-/// later in stance, joint angles 10 and 100 ms later in swing), on a user and circuit the
+/// happened in the loop: the same targets the training labels are made of (applied torque
+/// [`STANCE_LEAD`] samples later in stance, joint angles 10 and 100 ms later in swing), on a user and circuit the
 /// dataset does not contain.
 #[derive(Debug, Clone, Copy, Serialize)]
 pub struct ShadowScores {
-    /// Stance ticks scored (truth stance now and 40 ms later).
+    /// Stance ticks scored (truth stance now and [`STANCE_LEAD`] samples later).
     pub stance_ticks: usize,
     /// Stance torque RMS error, knee and ankle, Nm/kg.
     pub stance_rms_nm_per_kg: [f32; 2],
@@ -70,9 +71,6 @@ pub struct ShadowScores {
     /// Swing +100 ms position RMS error, knee and ankle, rad.
     pub swing_100ms_rms_rad: [f32; 2],
 }
-
-/// Stance label lead: 40 ms at 100 Hz.
-const STANCE_LEAD: usize = 4;
 
 /// Scores the shadow predictions of `r` (None when the run had no shadow).
 pub fn shadow_scores(r: &OfflineRun) -> Option<ShadowScores> {
@@ -137,7 +135,8 @@ pub struct Comparison {
     pub shadow: Option<ShadowScores>,
 }
 
-fn row(r: &OfflineRun) -> PolicyRow {
+/// One policy's row of the comparison: strides, falls, gate verdicts and the scorecard.
+pub fn row(r: &OfflineRun) -> PolicyRow {
     let mut strides = serde_json::Map::new();
     let mut falls_per_mode = serde_json::Map::new();
     for m in Mode::WALKING {
@@ -249,8 +248,8 @@ pub fn markdown(c: &Comparison) -> String {
             s,
             "\nThe TCNs in shadow mode under the demonstrator (predictions against what happened \
              next in the loop):\n\n| | knee | ankle |\n|---|---|---|\n\
-             | stance torque +40 ms, RMS (Nm/kg), {} ticks | {:.3} | {:.3} |\n\
-             | stance torque +40 ms, R² | {:.2} | {:.2} |\n\
+             | stance torque +{lead} ms, RMS (Nm/kg), {} ticks | {:.3} | {:.3} |\n\
+             | stance torque +{lead} ms, R² | {:.2} | {:.2} |\n\
              | swing angle +10 ms, RMS (deg), {} ticks | {:.1} | {:.1} |\n\
              | swing angle +100 ms, RMS (deg) | {:.1} | {:.1} |",
             sh.stance_ticks,
@@ -263,6 +262,7 @@ pub fn markdown(c: &Comparison) -> String {
             sh.swing_10ms_rms_rad[1].to_degrees(),
             sh.swing_100ms_rms_rad[0].to_degrees(),
             sh.swing_100ms_rms_rad[1].to_degrees(),
+            lead = STANCE_LEAD * 10,
         );
     }
     s

@@ -48,7 +48,7 @@ pub struct Tick {
 /// What a policy run in shadow mode (stepped on every frame, its commands discarded) predicted.
 #[derive(Debug, Clone, Copy)]
 pub struct ShadowTick {
-    /// Stance torque 40 ms ahead, knee and ankle, Nm/kg.
+    /// Stance torque the card's lead ahead, knee and ankle, Nm/kg.
     pub stance_tau_nm_per_kg: [f32; 2],
     /// Swing position +10 ms, knee and ankle, rad.
     pub swing_10ms_rad: [f32; 2],

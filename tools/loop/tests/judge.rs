@@ -205,16 +205,16 @@ fn the_tcn_with_commands_100_ms_late_fails_the_scorecard() {
 /// The positive control of the controls above: the shipped demonstrator, whose tables are tuned
 /// for the configured user (`osl-analyze calibrate`), passes in every walking mode (no fall in any
 /// stride, at least 90 % of the steady strides inside every band) over a longer walk than theirs.
-/// With either sensor model (the legacy one of the shipped config, and the clockless one with
-/// trips counted as falls, which the retrained models will run on).
+/// With either sensor model (the clockless one of the shipped config, with trips counted as
+/// falls, and the legacy one the earlier models ran on).
 #[test]
 fn the_shipped_demonstrator_passes_in_every_mode() {
-    let legacy = shipped();
-    let mut clockless = shipped();
-    let sim = clockless.sim.as_mut().expect("[sim]");
-    sim.sensors = osl_config::SensorModel::Clockless;
-    sim.trips_fall = true;
-    for cfg in [legacy, clockless] {
+    let clockless = shipped();
+    let mut legacy = shipped();
+    let sim = legacy.sim.as_mut().expect("[sim]");
+    sim.sensors = osl_config::SensorModel::Legacy;
+    sim.trips_fall = false;
+    for cfg in [clockless, legacy] {
         let card = walk_for(&cfg, impedance(&cfg), false, 600.0);
         for m in Mode::WALKING {
             let sensors = cfg.sim.as_ref().map(|s| s.sensors);

@@ -13,7 +13,7 @@ use crate::dataset::{Recording, STANCE_LEAD};
 use crate::tcn::Tcn;
 use crate::train::{Norm, Prepared, RoleSpec, predict};
 
-/// The card's prediction for a role: 40 ms lead or the 30-step horizon.
+/// The card's prediction for a role: the stance lead or the 30-step horizon.
 pub fn prediction(role: Role) -> Prediction {
     match role {
         Role::Stance => Prediction::Lead {

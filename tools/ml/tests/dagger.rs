@@ -57,11 +57,11 @@ fn stance_rows(r: &Recording) -> impl Iterator<Item = usize> + '_ {
 }
 
 /// With the demonstrator itself driving, the on-policy label (its command evaluated at the state
-/// each cycle ended in, 40 ms later) must match the torque the actuators delivered 40 ms later
+/// each cycle ended in, `STANCE_LEAD` later) must match the torque the actuators delivered then
 /// to within the change of state inside one 10 ms cycle; a label shifted by one cycle or in Nm
 /// instead of Nm/kg would be far off.
 #[test]
-fn with_the_demonstrator_driving_labels_are_the_delivered_torque_40_ms_later() {
+fn with_the_demonstrator_driving_labels_are_the_delivered_torque_a_lead_later() {
     let r = with_the_demonstrator_driving(30);
     assert_eq!(r.info.on_policy_round, 1);
     assert_eq!(r.info.falls, 0);
@@ -79,7 +79,7 @@ fn with_the_demonstrator_driving_labels_are_the_delivered_torque_40_ms_later() {
     eprintln!("mean |label - delivered|: aligned {aligned:.5}, one cycle off {shifted:.5} Nm/kg");
     assert!(
         aligned < 0.5 * shifted,
-        "mean |label - delivered(t+40 ms)| {aligned:.4} Nm/kg vs one cycle later {shifted:.4}"
+        "mean |label - delivered(t+lead)| {aligned:.4} Nm/kg vs one cycle later {shifted:.4}"
     );
     assert!(
         aligned < 0.01,
