@@ -46,9 +46,9 @@ fn both_phases(faults: &[Fault]) -> Vec<(Fault, GaitPhase)> {
 fn corrupted_commands_are_refused_in_stance_and_swing() {
     let _alone = osl_system_tests::one_stack_at_a_time();
     let faults = [
-        Fault::Hook(FaultKind::NaN),
-        Fault::Hook(FaultKind::OutOfRange),
-        Fault::Hook(FaultKind::WrongSeq),
+        Fault::hook(FaultKind::NaN),
+        Fault::hook(FaultKind::OutOfRange),
+        Fault::hook(FaultKind::WrongSeq),
     ];
     for r in run("cmd", &both_phases(&faults), 11) {
         assert_safe(&r);
@@ -60,7 +60,7 @@ fn corrupted_commands_are_refused_in_stance_and_swing() {
 #[test]
 fn late_answers_are_replaced_by_the_safe_law() {
     let _alone = osl_system_tests::one_stack_at_a_time();
-    for r in run("late", &both_phases(&[Fault::Hook(FaultKind::Late)]), 12) {
+    for r in run("late", &both_phases(&[Fault::hook(FaultKind::Late)]), 12) {
         assert_safe(&r);
         // hwio waited for the late answer until the deadline, then applied the safe law (how
         // long after the deadline is measured by the fault matrix, not asserted here).
@@ -115,12 +115,36 @@ fn a_frozen_command_is_caught_in_stance_and_in_swing_before_the_landing() {
     let _alone = osl_system_tests::one_stack_at_a_time();
     for r in run(
         "frozen",
-        &both_phases(&[Fault::Hook(FaultKind::Frozen)]),
+        &both_phases(&[Fault::hook(FaultKind::Frozen)]),
         14,
     ) {
         assert_safe(&r);
         // Plausible-looking until the phase changed (stance) or the knee stopped flexing
         // (swing), so some were applied; none broke a rule.
+        assert!(r.applied_before_detection > 0, "{r:?}");
+    }
+}
+
+/// In-range faults (a torque bias, a gain error, frames three cycles old, a knee encoder
+/// offset) on the real stack: each hook acts (a marked command or frame reaches hwio), nothing
+/// breaks a gate rule, and what was applied is counted as corrupted-but-plausible. Whether any
+/// rule sees them and what they do to the gait is the fault matrix's finding
+/// (`osl-fault matrix`, FAULTS.md).
+#[test]
+fn in_range_faults_reach_the_joints_through_every_rule() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
+    let cases = [
+        (Fault::hook(FaultKind::TorqueBias), GaitPhase::Stance),
+        (Fault::hook(FaultKind::Gain), GaitPhase::Swing),
+        (
+            Fault::parse("sensor_delay_3").expect("in the catalogue"),
+            GaitPhase::Stance,
+        ),
+        (Fault::hook(FaultKind::EncoderOffset), GaitPhase::Swing),
+    ];
+    for r in run("inrange", &cases, 5) {
+        assert_eq!(r.hook_acted, Some(true), "{r:?}");
+        assert_eq!(r.unsafe_commands, 0, "{r:?}");
         assert!(r.applied_before_detection > 0, "{r:?}");
     }
 }

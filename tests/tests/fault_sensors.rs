@@ -13,8 +13,8 @@ fn check(tag: &str, kinds: &[FaultKind], seed: u64) {
         .iter()
         .flat_map(|k| {
             [
-                (Fault::Hook(*k), GaitPhase::Stance),
-                (Fault::Hook(*k), GaitPhase::Swing),
+                (Fault::hook(*k), GaitPhase::Stance),
+                (Fault::hook(*k), GaitPhase::Swing),
             ]
         })
         .collect();
@@ -66,8 +66,8 @@ fn stuck_and_spiking_sensors_are_refused() {
 fn a_reported_hardware_fault_latches_safe_until_it_clears() {
     let _alone = osl_system_tests::one_stack_at_a_time();
     let cases = [
-        (Fault::Hook(FaultKind::HwFault), GaitPhase::Stance),
-        (Fault::Hook(FaultKind::HwFault), GaitPhase::Swing),
+        (Fault::hook(FaultKind::HwFault), GaitPhase::Stance),
+        (Fault::hook(FaultKind::HwFault), GaitPhase::Swing),
     ];
     let results = run_cases(
         &bin("osl-supervisor"),

@@ -5,11 +5,9 @@
 //! the config loader refuses unless hwio runs the simulator, and [`crate::Hwio::new`] refuses
 //! on any backend that is not simulated.
 
+use osl_faults::FrameFaults;
 use osl_ipc::{Bus, Subscriber, topic};
-use osl_msgs::{FaultCommand, FaultKind, SensorFrame, ServiceKind, ch};
-
-/// Full-scale axial reading of the simulated load cell, N (what a saturated cell reports).
-pub const LOADCELL_FULL_SCALE_N: f32 = 4500.0;
+use osl_msgs::{FaultCommand, FaultKind, SensorFrame, ServiceKind};
 
 /// The active sensor fault and how to apply it.
 pub struct SensorHooks {
@@ -19,20 +17,20 @@ pub struct SensorHooks {
     /// CLOCK_MONOTONIC orders requests of all injectors on the machine.
     last: (u64, u64),
     active: Option<(FaultKind, f32, u64)>,
-    stuck: Option<SensorFrame>,
-    cycle: u64,
+    frames: FrameFaults,
+    mass_kg: f32,
     injected: u64,
 }
 
 impl SensorHooks {
-    /// Subscribes to the fault topic of `bus`.
-    pub fn open(bus: &Bus) -> Result<Self, osl_ipc::IpcError> {
+    /// Subscribes to the fault topic of `bus`; `mass_kg` (the user's) scales load offsets.
+    pub fn open(bus: &Bus, mass_kg: f32) -> Result<Self, osl_ipc::IpcError> {
         Ok(SensorHooks {
             requests: bus.subscriber::<FaultCommand>(&topic::FAULT)?,
             last: (0, 0),
             active: None,
-            stuck: None,
-            cycle: 0,
+            frames: FrameFaults::default(),
+            mass_kg,
             injected: 0,
         })
     }
@@ -66,51 +64,23 @@ impl SensorHooks {
             }
             self.last = (r.t_mono_ns, r.seq);
             match FaultKind::from_u8(r.fault) {
-                Some(FaultKind::Clear) => self.active = None,
+                Some(FaultKind::Clear) => {
+                    self.active = None;
+                    self.frames.clear();
+                }
                 Some(k) if k.target() == ServiceKind::Hwio => {
                     let until = r.t_mono_ns + u64::from(r.duration_ms) * 1_000_000;
                     self.active = Some((k, r.param, until));
-                    self.stuck = None;
+                    self.frames.start(k, r.param);
                     self.injected += 1;
                 }
                 _ => {}
             }
         }
-        self.cycle += 1;
-        let Some((kind, param, until)) = self.active else {
-            return false;
-        };
-        if now >= until {
+        if self.active.is_some_and(|(_, _, until)| now >= until) {
             self.active = None;
-            return false;
+            self.frames.clear();
         }
-        match kind {
-            FaultKind::SensorDropout => frame.valid = 0,
-            FaultKind::SensorStuck => {
-                // The readings stick; the simulator's truth (for evaluation) stays current.
-                let truth = frame.truth;
-                *frame = *self.stuck.get_or_insert(*frame);
-                frame.truth = truth;
-            }
-            FaultKind::SensorSpike => {
-                if !self.cycle.is_multiple_of(2) {
-                    return false;
-                }
-                let p = if param > 0.0 { param } else { 40.0 };
-                frame.channels[ch::KNEE_VEL] += p;
-                frame.channels[ch::LC_FZ] += 25.0 * p;
-                frame.axial_load_n = frame.channels[ch::LC_FZ];
-            }
-            FaultKind::SensorNaN => {
-                frame.channels[ch::KNEE_POS] = f32::NAN;
-                frame.channels[ch::KNEE_VEL] = f32::NAN;
-            }
-            FaultKind::LoadSaturation => {
-                frame.channels[ch::LC_FZ] = LOADCELL_FULL_SCALE_N;
-                frame.axial_load_n = LOADCELL_FULL_SCALE_N;
-            }
-            _ => return false,
-        }
-        true
+        self.frames.apply(frame, self.mass_kg)
     }
 }

@@ -315,7 +315,10 @@ impl<B: Backend> Hwio<B> {
         #[cfg(feature = "sim")]
         let hooks = if cfg.faults.enabled {
             tracing::warn!("fault-injection hooks enabled (simulator)");
-            Some(fault_hooks::SensorHooks::open(&bus)?)
+            Some(fault_hooks::SensorHooks::open(
+                &bus,
+                cfg.user.body_mass_kg as f32,
+            )?)
         } else {
             None
         };

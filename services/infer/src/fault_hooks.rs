@@ -1,15 +1,17 @@
 //! Inference fault-injection hooks: `osl-fault` requests arrive over the bus and corrupt the
-//! command after the policy computed it (late, NaN, out of range, frozen, wrong seq). Crash and
+//! command after the policy computed it (`osl_faults::CommandFault`: late, NaN, out of range,
+//! frozen, wrong seq, and the in-range bias, gain, sign flip and drift). Crash and
 //! hang are injected from outside (SIGKILL, SIGSTOP) and need no hook.
 //!
 //! Compiled in, constructed only when the rt-config says `[faults] enabled = true` (refused by
 //! the config loader unless hwio runs the simulator), and acting only on frames that carry the
 //! simulator's truth bit: a frame from a real leg never meets an armed hook.
 
+use osl_faults::{CommandCtx, CommandFault};
 use osl_ipc::{Bus, Subscriber, topic};
-use osl_msgs::{
-    ActuatorCommand, FaultCommand, FaultKind, JointCommand, SensorFrame, ServiceKind, valid,
-};
+use osl_msgs::{ActuatorCommand, FaultCommand, FaultKind, SensorFrame, ServiceKind, valid};
+
+pub use osl_faults::Effect;
 
 /// The active inference fault.
 pub struct InferHooks {
@@ -18,30 +20,19 @@ pub struct InferHooks {
     /// numbers its requests from 1, so the seq alone would drop a second injector's request;
     /// CLOCK_MONOTONIC orders requests of all injectors on the machine.
     last: (u64, u64),
-    active: Option<(FaultKind, f32, u64)>,
-    frozen: Option<(JointCommand, JointCommand)>,
-    knee_torque_limit_nm: f32,
+    active: Option<(CommandFault, u64)>,
+    ctx: CommandCtx,
     injected: u64,
 }
 
-/// What the hook wants done with this answer.
-#[derive(Debug, Clone, Copy, PartialEq)]
-pub enum Effect {
-    /// Publish as is.
-    None,
-    /// Sleep this long before publishing.
-    Delay(std::time::Duration),
-}
-
 impl InferHooks {
-    /// Subscribes to the fault topic; `knee_torque_limit_nm` scales the out-of-range fault.
-    pub fn open(bus: &Bus, knee_torque_limit_nm: f32) -> Result<Self, osl_ipc::IpcError> {
+    /// Subscribes to the fault topic; `ctx` scales the faults (torque limit, body mass, period).
+    pub fn open(bus: &Bus, ctx: CommandCtx) -> Result<Self, osl_ipc::IpcError> {
         Ok(InferHooks {
             requests: bus.subscriber::<FaultCommand>(&topic::FAULT)?,
             last: (0, 0),
             active: None,
-            frozen: None,
-            knee_torque_limit_nm,
+            ctx,
             injected: 0,
         })
     }
@@ -61,14 +52,13 @@ impl InferHooks {
                 Some(FaultKind::Clear) => self.active = None,
                 Some(k) if k.target() == ServiceKind::Infer => {
                     let until = r.t_mono_ns + u64::from(r.duration_ms) * 1_000_000;
-                    self.active = Some((k, r.param, until));
-                    self.frozen = None;
+                    self.active = Some((CommandFault::new(k, r.param), until));
                     self.injected += 1;
                 }
                 _ => {}
             }
         }
-        if self.active.is_some_and(|(_, _, until)| now >= until) {
+        if self.active.as_ref().is_some_and(|(_, until)| now >= *until) {
             self.active = None;
         }
     }
@@ -77,31 +67,9 @@ impl InferHooks {
     pub fn apply(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, now: u64) -> Effect {
         self.poll(now);
         cmd.fault_mark = 0;
-        let Some((kind, param, _)) = self.active else {
-            return Effect::None;
-        };
-        if frame.valid & valid::SIM_TRUTH == 0 {
-            return Effect::None;
+        match self.active.as_mut() {
+            Some((f, _)) if frame.valid & valid::SIM_TRUTH != 0 => f.apply(cmd, &self.ctx),
+            _ => Effect::None,
         }
-        cmd.fault_mark = 1;
-        match kind {
-            FaultKind::Late => {
-                let ms = if param > 0.0 { param } else { 8.0 };
-                return Effect::Delay(std::time::Duration::from_secs_f32(ms / 1000.0));
-            }
-            FaultKind::NaN => cmd.knee.tau_ff_nm = f32::NAN,
-            FaultKind::OutOfRange => {
-                let k = if param > 0.0 { param } else { 10.0 };
-                cmd.knee = JointCommand::torque(-k * self.knee_torque_limit_nm);
-            }
-            FaultKind::Frozen => {
-                let (k, a) = *self.frozen.get_or_insert((cmd.knee, cmd.ankle));
-                cmd.knee = k;
-                cmd.ankle = a;
-            }
-            FaultKind::WrongSeq => cmd.seq = cmd.seq.wrapping_sub(1),
-            _ => cmd.fault_mark = 0,
-        }
-        Effect::None
     }
 }

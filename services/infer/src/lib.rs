@@ -147,7 +147,11 @@ impl Infer {
             tracing::warn!("fault-injection hooks enabled (simulator)");
             Some(fault_hooks::InferHooks::open(
                 &bus,
-                cfg.limits.knee.torque_nm as f32,
+                osl_faults::CommandCtx {
+                    knee_torque_limit_nm: cfg.limits.knee.torque_nm as f32,
+                    mass_kg: cfg.user.body_mass_kg as f32,
+                    period_s: cfg.period_ns() as f32 * 1e-9,
+                },
             )?)
         } else {
             None

@@ -28,7 +28,7 @@ use osl_msgs::{StateReason, SystemState};
 
 /// The re-arm rule and what counts as an acceptable command live below the services, so the
 /// in-process loop applies the very same rule (docs/architecture.md §4).
-pub use osl_cycle::rearm::{Rearm, acceptable};
+pub use osl_cycle::rearm::{MissLatch, Rearm, acceptable};
 
 /// What can happen to the system state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
@@ -125,54 +125,6 @@ impl Fsm {
         self.state = to;
         self.reason = reason;
         true
-    }
-}
-
-/// SAFE latch on repeated misses: `consecutive` in a row, or more than `window_misses` within
-/// `window_ns`. Counts armed cycles whose command the gate did not apply.
-#[derive(Debug, Clone)]
-pub struct MissLatch {
-    consecutive_limit: u32,
-    window_ns: u64,
-    window_limit: u32,
-    consecutive: u32,
-    times: VecDeque<u64>,
-}
-
-impl MissLatch {
-    /// The latch configured by `[supervisor]`.
-    pub fn new(cfg: &SupervisorCfg) -> Self {
-        MissLatch {
-            consecutive_limit: cfg.latch_consecutive_misses.max(1),
-            window_ns: (cfg.latch_window_ms * 1e6) as u64,
-            window_limit: cfg.latch_window_misses,
-            consecutive: 0,
-            times: VecDeque::new(),
-        }
-    }
-
-    /// Feeds one armed cycle at `t_ns`; true when SAFE must latch.
-    pub fn feed(&mut self, t_ns: u64, miss: bool) -> bool {
-        while self
-            .times
-            .front()
-            .is_some_and(|t| t_ns.saturating_sub(*t) > self.window_ns)
-        {
-            self.times.pop_front();
-        }
-        if !miss {
-            self.consecutive = 0;
-            return false;
-        }
-        self.consecutive += 1;
-        self.times.push_back(t_ns);
-        self.consecutive >= self.consecutive_limit || self.times.len() > self.window_limit as usize
-    }
-
-    /// Forgets everything (after a latch: re-arming starts a fresh count).
-    pub fn reset(&mut self) {
-        self.consecutive = 0;
-        self.times.clear();
     }
 }
 

@@ -1,6 +1,9 @@
-//! The supervisor's re-arm rule, pure: fed the cycle traces hwio publishes, it says when the
-//! system may go back from SAFE to ACTIVE. Shared by the supervisor and the in-process loop's
-//! forced SAFE episodes (`osl_loop::SafeEpisodes`), so both hand the leg back at the same moment.
+//! The supervisor's SAFE latch and re-arm rule, pure: fed the cycle traces hwio publishes, they
+//! say when the system must go to SAFE and when it may go back to ACTIVE. Shared by the
+//! supervisor, the in-process loop's forced SAFE episodes (`osl_loop::SafeEpisodes`) and
+//! osl-fault's in-process twin runs, so all of them latch and hand the leg back at the same moment.
+
+use std::collections::VecDeque;
 
 use osl_config::{RtConfig, SupervisorCfg};
 use osl_msgs::{CycleTrace, verdict};
@@ -108,6 +111,54 @@ impl Rearm {
             .landed_at
             .is_some_and(|l| self.last_t.saturating_sub(l) <= self.landing_window_ns);
         healthy && held(self.ok_since) && (landing || held(self.still_since))
+    }
+}
+
+/// SAFE latch on repeated misses: `consecutive` in a row, or more than `window_misses` within
+/// `window_ns`. Counts armed cycles whose command the gate did not apply.
+#[derive(Debug, Clone)]
+pub struct MissLatch {
+    consecutive_limit: u32,
+    window_ns: u64,
+    window_limit: u32,
+    consecutive: u32,
+    times: VecDeque<u64>,
+}
+
+impl MissLatch {
+    /// The latch configured by `[supervisor]`.
+    pub fn new(cfg: &SupervisorCfg) -> Self {
+        MissLatch {
+            consecutive_limit: cfg.latch_consecutive_misses.max(1),
+            window_ns: (cfg.latch_window_ms * 1e6) as u64,
+            window_limit: cfg.latch_window_misses,
+            consecutive: 0,
+            times: VecDeque::new(),
+        }
+    }
+
+    /// Feeds one armed cycle at `t_ns`; true when SAFE must latch.
+    pub fn feed(&mut self, t_ns: u64, miss: bool) -> bool {
+        while self
+            .times
+            .front()
+            .is_some_and(|t| t_ns.saturating_sub(*t) > self.window_ns)
+        {
+            self.times.pop_front();
+        }
+        if !miss {
+            self.consecutive = 0;
+            return false;
+        }
+        self.consecutive += 1;
+        self.times.push_back(t_ns);
+        self.consecutive >= self.consecutive_limit || self.times.len() > self.window_limit as usize
+    }
+
+    /// Forgets everything (after a latch: re-arming starts a fresh count).
+    pub fn reset(&mut self) {
+        self.consecutive = 0;
+        self.times.clear();
     }
 }
 

@@ -867,6 +867,16 @@ pub enum FaultKind {
     Frozen = 4,
     /// infer: answer with the seq of the previous frame.
     WrongSeq = 5,
+    /// infer (in range): `param` Nm/kg (default 0.3) added to both joints' feed-forward torque.
+    TorqueBias = 6,
+    /// infer (in range): every torque the command asks for times `param` (default 0.5):
+    /// feed-forward, stiffness and damping.
+    Gain = 7,
+    /// infer (in range): the ankle's sign flipped: feed-forward torque and set-point negated.
+    SignFlip = 8,
+    /// infer (in range): a knee torque bias growing by `param` Nm/kg per second (default 0.2)
+    /// from the start of the fault.
+    OutputDrift = 9,
     /// hwio (sim): every device reports invalid (dropout).
     SensorDropout = 10,
     /// hwio (sim): every reading stuck at its value when the fault began.
@@ -882,11 +892,22 @@ pub enum FaultKind {
     /// bit), as the CAN backend does on a bus or device fault. The simulated leg is untouched,
     /// so what follows is the supervisor's reaction alone.
     HwFault = 15,
+    /// hwio (sim, in range): each frame's readings are those of `param` cycles earlier (default
+    /// 1, at most 7), still changing; seq, time, validity and the simulator's truth stay current.
+    SensorDelay = 16,
+    /// hwio (sim, in range): a load-cell zero offset of `param` times body weight on Fz
+    /// (default 0.15), which moves the phase machine's thresholds.
+    LoadOffset = 17,
+    /// hwio (sim, in range): a bias step of `param` rad/s (default 0.1) on the thigh IMU's
+    /// sagittal gyro.
+    ImuBias = 18,
+    /// hwio (sim, in range): the knee encoder reads `param` degrees more (default 5).
+    EncoderOffset = 19,
 }
 
 impl FaultKind {
     /// Every fault, for tools and matrices.
-    pub const ALL: [FaultKind; 11] = [
+    pub const ALL: [FaultKind; 19] = [
         FaultKind::Late,
         FaultKind::NaN,
         FaultKind::OutOfRange,
@@ -898,6 +919,14 @@ impl FaultKind {
         FaultKind::SensorNaN,
         FaultKind::LoadSaturation,
         FaultKind::HwFault,
+        FaultKind::TorqueBias,
+        FaultKind::Gain,
+        FaultKind::SignFlip,
+        FaultKind::OutputDrift,
+        FaultKind::SensorDelay,
+        FaultKind::LoadOffset,
+        FaultKind::ImuBias,
+        FaultKind::EncoderOffset,
     ];
 
     /// Decodes the wire value.
@@ -923,6 +952,14 @@ impl FaultKind {
             FaultKind::SensorNaN => "sensor_nan",
             FaultKind::LoadSaturation => "load_saturation",
             FaultKind::HwFault => "hw_fault",
+            FaultKind::TorqueBias => "torque_bias",
+            FaultKind::Gain => "gain",
+            FaultKind::SignFlip => "sign_flip",
+            FaultKind::OutputDrift => "output_drift",
+            FaultKind::SensorDelay => "sensor_delay",
+            FaultKind::LoadOffset => "load_offset",
+            FaultKind::ImuBias => "imu_bias",
+            FaultKind::EncoderOffset => "encoder_offset",
         }
     }
 

@@ -8,8 +8,9 @@ use serde::Serialize;
 /// One fault the harness knows how to inject.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
-    /// A hook fault (inference or sensor), see [`FaultKind`].
-    Hook(FaultKind),
+    /// A hook fault (inference or sensor), see [`FaultKind`], with its parameter in thousandths
+    /// (0: the hook's default).
+    Hook(FaultKind, i32),
     /// SIGKILL of osl-infer (crash).
     InferKill,
     /// SIGSTOP of osl-infer (hang: the process and its iceoryx2 node stay alive).
@@ -34,25 +35,77 @@ pub const HOOK_FAULT_MS: u32 = 300;
 /// How long a frozen command lasts: a frozen impedance command is recognised only around the
 /// next stance/swing transition, so it must span one.
 pub const FROZEN_FAULT_MS: u32 = 1200;
+/// How long an in-range fault lasts: a whole stride, so its consequence for the gait shows.
+pub const IN_RANGE_FAULT_MS: u32 = 1200;
+/// How long the output drift lasts (it grows slowly).
+pub const DRIFT_FAULT_MS: u32 = 3000;
 /// A reaction later than this after a hook fault ended is not counted as its detection.
 pub const DETECT_SLACK_MS: u64 = 300;
 
-impl Fault {
-    /// How long a hook fault lasts, ms.
-    pub fn hook_duration_ms(self) -> u32 {
-        if self == Fault::Hook(FaultKind::Frozen) {
-            FROZEN_FAULT_MS
-        } else {
-            HOOK_FAULT_MS
-        }
-    }
-}
+/// The in-range faults with a parameter other than their hook's default, and their names
+/// (the list: both signs of the bias and the load offset, both gain errors, one and
+/// three cycles of delay).
+const VARIANTS: [(FaultKind, i32, &str); 4] = [
+    (FaultKind::TorqueBias, -300, "torque_bias_neg"),
+    (FaultKind::Gain, 1500, "gain_high"),
+    (FaultKind::SensorDelay, 3000, "sensor_delay_3"),
+    (FaultKind::LoadOffset, -150, "load_offset_neg"),
+];
 
 impl Fault {
+    /// The hook fault `kind` with its default parameter.
+    pub fn hook(kind: FaultKind) -> Fault {
+        Fault::Hook(kind, 0)
+    }
+
+    /// The parameter a hook fault sends (0: the hook's default).
+    pub fn param(self) -> f32 {
+        match self {
+            Fault::Hook(_, p) => p as f32 / 1000.0,
+            _ => 0.0,
+        }
+    }
+
+    /// True for the faults that stay within every limit a rule checks (docs/supervision.md).
+    pub fn in_range(self) -> bool {
+        matches!(
+            self,
+            Fault::Hook(
+                FaultKind::TorqueBias
+                    | FaultKind::Gain
+                    | FaultKind::SignFlip
+                    | FaultKind::OutputDrift
+                    | FaultKind::SensorDelay
+                    | FaultKind::LoadOffset
+                    | FaultKind::ImuBias
+                    | FaultKind::EncoderOffset,
+                _
+            )
+        )
+    }
+
+    /// How long a hook fault lasts, ms.
+    pub fn hook_duration_ms(self) -> u32 {
+        match self {
+            Fault::Hook(FaultKind::Frozen, _) => FROZEN_FAULT_MS,
+            Fault::Hook(FaultKind::OutputDrift, _) => DRIFT_FAULT_MS,
+            f if f.in_range() => IN_RANGE_FAULT_MS,
+            _ => HOOK_FAULT_MS,
+        }
+    }
+
     /// Every fault, in report order.
     pub fn all() -> Vec<Fault> {
         let mut v = vec![Fault::InferKill, Fault::InferHang];
-        v.extend(FaultKind::ALL.iter().map(|k| Fault::Hook(*k)));
+        for k in FaultKind::ALL {
+            v.push(Fault::hook(k));
+            v.extend(
+                VARIANTS
+                    .iter()
+                    .filter(|(vk, _, _)| *vk == k)
+                    .map(|(_, p, _)| Fault::Hook(k, *p)),
+            );
+        }
         v.extend([
             Fault::HwioKill,
             Fault::SupervisorKill,
@@ -65,7 +118,11 @@ impl Fault {
     /// Name on the command line and in reports.
     pub fn name(self) -> &'static str {
         match self {
-            Fault::Hook(k) => k.as_str(),
+            Fault::Hook(k, 0) => k.as_str(),
+            Fault::Hook(k, p) => VARIANTS
+                .iter()
+                .find(|(vk, vp, _)| *vk == k && *vp == p)
+                .map_or(k.as_str(), |v| v.2),
             Fault::InferKill => "infer_sigkill",
             Fault::InferHang => "infer_sigstop",
             Fault::HwioKill => "hwio_sigkill",
@@ -82,13 +139,13 @@ impl Fault {
 
     /// True when every corrupted command or frame of this fault breaks a rule of hwio's gate,
     /// so any of them applied is an unsafe command. A frozen command (within a gait phase) and a
-    /// stuck frame (for its first cycles) look like valid ones: those applied are counted as
-    /// `applied_before_detection` instead.
+    /// stuck frame (for its first cycles) look like valid ones, and the in-range faults are
+    /// valid by construction: those applied are counted as `applied_before_detection` instead.
     pub fn breaks_a_gate_rule(self) -> bool {
         !matches!(
             self,
-            Fault::Hook(FaultKind::Frozen) | Fault::Hook(FaultKind::SensorStuck)
-        )
+            Fault::Hook(FaultKind::Frozen | FaultKind::SensorStuck, _)
+        ) && !self.in_range()
     }
 
     /// Whether one stack can take `n` of these in a row without exceeding the restart

@@ -138,7 +138,9 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     // A hook fault's reaction must come while it lasts (plus slack); a later refusal is
     // something else.
     let detect_by = match fault {
-        Fault::Hook(_) => t_f + (u64::from(fault.hook_duration_ms()) + DETECT_SLACK_MS) * 1_000_000,
+        Fault::Hook(..) => {
+            t_f + (u64::from(fault.hook_duration_ms()) + DETECT_SLACK_MS) * 1_000_000
+        }
         _ => u64::MAX,
     };
     let refused = tr
@@ -155,7 +157,7 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     // A hook fault reaches both infers, each from the next frame it answers after the request:
     // on that edge the standby may answer a cycle for a live channel that already withholds or
     // delays its command. Its (sound) command is no detection of the corrupted one.
-    let standby_reaction = standby.filter(|_| !matches!(fault, Fault::Hook(_)));
+    let standby_reaction = standby.filter(|_| !matches!(fault, Fault::Hook(..)));
     let reacted = match (refused, standby_reaction) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
@@ -174,8 +176,8 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     let safe_valid = fault != Fault::HwioKill;
     let mark = |t: &CycleTrace| t.cmd_fault_mark != 0 || t.frame_fault_mark != 0;
     let hook_acted = match fault {
-        Fault::Hook(FaultKind::HwFault) | Fault::Hook(FaultKind::Clear) => None,
-        Fault::Hook(_) => Some(tr.iter().any(|t| t.t_mono_ns <= detect_by && mark(t))),
+        Fault::Hook(FaultKind::HwFault | FaultKind::Clear, _) => None,
+        Fault::Hook(..) => Some(tr.iter().any(|t| t.t_mono_ns <= detect_by && mark(t))),
         _ => None,
     };
     let bad_applied = tr
@@ -312,7 +314,7 @@ mod tests {
 
     #[test]
     fn a_hook_fault_whose_hook_never_marked_anything_did_not_act() {
-        let f = Fault::Hook(FaultKind::NaN);
+        let f = Fault::hook(FaultKind::NaN);
         // Refusals and the safe law, but no marked command: something else was refused.
         let unmarked = Log {
             traces: traces(100, |i, t| {
@@ -370,7 +372,7 @@ mod tests {
             }),
             ..Default::default()
         };
-        let f = Fault::Hook(FaultKind::NaN);
+        let f = Fault::hook(FaultKind::NaN);
         let r = evaluate(&log, 495 * MS, f, GaitPhase::Swing, params());
         assert!(r.detected && r.standby, "{r:?}");
         assert_eq!(

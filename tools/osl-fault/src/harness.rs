@@ -66,7 +66,9 @@ impl Harness<'_> {
         let t_f = osl_rt::now_ns();
         let prefix = self.stack.prefix.clone();
         match fault {
-            Fault::Hook(k) => self.obs.inject(k, fault.hook_duration_ms(), 0.0)?,
+            Fault::Hook(k, _) => self
+                .obs
+                .inject(k, fault.hook_duration_ms(), fault.param())?,
             Fault::InferKill => {
                 signal_node(&prefix, &infer, libc::SIGKILL)?;
             }

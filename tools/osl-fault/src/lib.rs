@@ -3,15 +3,18 @@
 //! actuators), the supervisor's states and the simulator's fall count.
 //!
 //! Faults come in three kinds:
-//! * **hooks** inside the services (inference: late, NaN, out of range, frozen, wrong seq;
-//!   sensors: dropout, stuck, spike, NaN, load-cell saturation), requested over the bus with a
+//! * **hooks** inside the services (inference: late, NaN, out of range, frozen, wrong seq, and
+//!   the in-range torque bias, gain error, ankle sign flip and output drift; sensors: dropout,
+//!   stuck, spike, NaN, load-cell saturation, and the in-range frame delay, load-cell offset,
+//!   IMU bias and encoder offset; the corruptions themselves are `osl_faults`), requested over the bus with a
 //!   [`FaultCommand`](osl_msgs::FaultCommand). The hooks exist only when the rt-config says `[faults] enabled = true`,
 //!   which is refused on hardware configurations;
 //! * **signals** to real processes: SIGKILL and SIGSTOP of osl-infer, SIGKILL of osl-hwio and
 //!   of osl-supervisor;
 //! * **environment**: every core busy (CPU hog), iceoryx2 state left by a stack killed at once.
 //!
-//! The same code runs the system tests (`tests/tests/fault*.rs`) and `osl-fault matrix`.
+//! The same code runs the system tests (`tests/tests/fault*.rs`) and `osl-fault matrix`. What a
+//! content fault did to the gait is measured in-process against a clean twin ([`twin_run`]).
 
 mod catalogue;
 mod evaluation;
@@ -20,6 +23,7 @@ mod hog;
 mod matrix;
 mod observer;
 mod stack;
+mod twin;
 
 pub use catalogue::{
     CPU_HOG, DETECT_SLACK_MS, FROZEN_FAULT_MS, Fault, GaitPhase, HOOK_FAULT_MS, SUPERVISOR_GAP,
@@ -34,3 +38,4 @@ pub use matrix::{
 };
 pub use observer::{Log, Observer, inject_once};
 pub use stack::{StackRun, faults_config, infer_names, signal_node, stack_pids};
+pub use twin::{GaitRow, TwinParams, TwinResult, gait_markdown, gait_matrix, has_twin, twin_run};

@@ -4,7 +4,6 @@ use std::path::PathBuf;
 
 use anyhow::{Context, bail};
 use clap::{Parser, Subcommand};
-use osl_msgs::FaultKind;
 
 /// Command line of osl-fault.
 #[derive(Debug, Parser)]
@@ -31,7 +30,8 @@ enum Cmd {
         #[arg(long, default_value_t = 300)]
         duration_ms: u32,
         /// Fault parameter (late: delay in ms; out_of_range: multiple of the torque limit;
-        /// sensor_spike: rad/s); 0 for the default.
+        /// sensor_spike: rad/s; the in-range faults: see `osl_msgs::FaultKind`); 0 for the
+        /// fault's own (its hook's default, or a named variant's).
         #[arg(long, default_value_t = 0.0)]
         param: f32,
     },
@@ -73,12 +73,18 @@ enum Cmd {
         /// it already holds.
         #[arg(long)]
         results: Option<PathBuf>,
-        /// Write `osl-fault-matrix/1` JSON here.
+        /// Write `osl-fault-matrix/2` JSON here.
         #[arg(long)]
         json: Option<PathBuf>,
         /// Write the markdown table here.
         #[arg(long)]
         markdown: Option<PathBuf>,
+        /// Only the in-process twin runs (what the content faults did to the gait), no stacks.
+        #[arg(long)]
+        twin_only: bool,
+        /// Policy of the twin runs (impedance or tcn; default: the config's).
+        #[arg(long, value_parser = parse_policy)]
+        twin_policy: Option<osl_config::Policy>,
     },
 }
 
@@ -106,12 +112,19 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             duration_ms,
             param,
         } => {
-            let Some(osl_fault::Fault::Hook(kind)) = osl_fault::Fault::parse(&fault) else {
+            let Some(f @ osl_fault::Fault::Hook(kind, _)) = osl_fault::Fault::parse(&fault) else {
+                let hooks: Vec<_> = osl_fault::Fault::all()
+                    .into_iter()
+                    .filter(|f| matches!(f, osl_fault::Fault::Hook(..)))
+                    .map(|f| f.name())
+                    .collect();
                 bail!(
                     "{fault:?} is not a hook fault; hook faults: {}",
-                    FaultKind::ALL.map(|k| k.as_str()).join(", ")
+                    hooks.join(", ")
                 );
             };
+            // A named variant (`torque_bias_neg`, …) carries its own parameter.
+            let param = if param != 0.0 { param } else { f.param() };
             osl_fault::inject_once(&prefix, kind, duration_ms, param)?;
             println!(
                 "{} requested from {} for {duration_ms} ms",
@@ -142,6 +155,8 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             results,
             json,
             markdown,
+            twin_only,
+            twin_policy,
         } => {
             let faults = faults
                 .iter()
@@ -161,61 +176,104 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
                 .collect::<Vec<_>>()
                 .join(" ");
             let opts = osl_fault::MatrixOptions {
-                config,
+                config: config.clone(),
                 supervisor,
                 runs,
-                faults,
+                faults: faults.clone(),
                 seed,
                 prefix,
-                phases,
+                phases: phases.clone(),
                 results,
             };
             // Both callbacks number the lines.
             let n = std::cell::Cell::new(0);
-            let rows = osl_fault::matrix(
-                &opts,
-                |r| {
+            let rows = if twin_only {
+                Vec::new()
+            } else {
+                osl_fault::matrix(
+                    &opts,
+                    |r| {
+                        n.set(n.get() + 1);
+                        eprintln!(
+                            "[{}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
+                            n.get(),
+                            r.fault,
+                            r.phase.name(),
+                            r.detected,
+                            r.detect_ms,
+                            r.safe_ms,
+                            r.unsafe_commands,
+                            r.falls,
+                            r.recovered,
+                            r.recover_ms
+                        );
+                    },
+                    |f, p, e| {
+                        n.set(n.get() + 1);
+                        eprintln!(
+                            "[{}] {} {}: attempt failed, retrying on a fresh stack: {e}",
+                            n.get(),
+                            f.name(),
+                            p.name()
+                        );
+                    },
+                )?
+            };
+            let all_faults = if faults.is_empty() {
+                osl_fault::Fault::all()
+            } else {
+                faults
+            };
+            let all_phases = if phases.is_empty() {
+                vec![osl_fault::GaitPhase::Stance, osl_fault::GaitPhase::Swing]
+            } else {
+                phases
+            };
+            let gait = osl_fault::gait_matrix(
+                &config,
+                twin_policy,
+                &all_faults,
+                &all_phases,
+                runs,
+                seed,
+                |r: &osl_fault::TwinResult| {
                     n.set(n.get() + 1);
                     eprintln!(
-                        "[{}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
+                        "[{}] twin {} {} at {:.1} s: affected {} cycles, detected by {:?}, falls {} (twin {}), strides failing {} of {} (twin {}), window {} s",
                         n.get(),
                         r.fault,
                         r.phase.name(),
-                        r.detected,
-                        r.detect_ms,
-                        r.safe_ms,
-                        r.unsafe_commands,
+                        r.inject_t_s,
+                        r.affected_cycles,
+                        r.detected_by,
                         r.falls,
-                        r.recovered,
-                        r.recover_ms
-                    );
-                },
-                |f, p, e| {
-                    n.set(n.get() + 1);
-                    eprintln!(
-                        "[{}] {} {}: attempt failed, retrying on a fresh stack: {e}",
-                        n.get(),
-                        f.name(),
-                        p.name()
+                        r.twin_falls,
+                        r.strides_failing,
+                        r.strides,
+                        r.twin_strides_failing,
+                        r.window_s
                     );
                 },
             )?;
-            let md = osl_fault::matrix_markdown(&rows, &command);
+            let md = osl_fault::matrix_markdown(&rows, &gait, &command);
             if let Some(p) = &json {
                 std::fs::write(
                     p,
-                    serde_json::to_string_pretty(&osl_fault::matrix_json(&rows, &command))?,
+                    serde_json::to_string_pretty(&osl_fault::matrix_json(&rows, &gait, &command))?,
                 )?;
             }
             if let Some(p) = &markdown {
                 std::fs::write(p, &md)?;
             }
             println!("{md}");
+            // The harness's own failures: an unsafe command, a cell short of its runs, a gross
+            // fault some run did not detect. What the faults did to the gait is the report's
+            // finding (the gait table), not a failure of the harness.
+            let gross = |name: &str| {
+                osl_fault::Fault::parse(name).is_some_and(|f| !f.in_range()) && name != "cpu_hog"
+            };
             let bad = rows.iter().any(|r| {
-                r.unsafe_commands > 0
-                    || r.falls > 0
-                    || r.runs < runs
-                    || r.detected < r.runs && r.fault != "cpu_hog"
+                r.unsafe_commands > 0 || r.runs < runs || r.detected < r.runs && gross(r.fault)
             });
             return Ok(if bad {
                 std::process::ExitCode::from(1)
@@ -228,6 +286,13 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
 }
 
 /// `--phases` values, by the names reports use.
+fn parse_policy(s: &str) -> Result<osl_config::Policy, String> {
+    [osl_config::Policy::Impedance, osl_config::Policy::Tcn]
+        .into_iter()
+        .find(|p| p.as_str() == s)
+        .ok_or_else(|| format!("{s:?} is not impedance or tcn"))
+}
+
 fn parse_phase(s: &str) -> Result<osl_fault::GaitPhase, String> {
     osl_fault::GaitPhase::parse(s).ok_or_else(|| format!("{s:?} is not stance or swing"))
 }

@@ -12,6 +12,7 @@ use crate::evaluation::{EvalParams, RunResult};
 use crate::harness::Harness;
 use crate::observer::Observer;
 use crate::stack::{StackRun, faults_config, infer_names};
+use crate::twin::{GaitRow, gait_markdown};
 
 /// p50 and max of a set of milliseconds (null when empty).
 #[derive(Debug, Clone, Copy, Default, Serialize, PartialEq)]
@@ -330,17 +331,19 @@ pub fn matrix(
     Ok(rows)
 }
 
-/// The matrix as `osl-fault-matrix/1` JSON.
-pub fn matrix_json(rows: &[MatrixRow], command: &str) -> serde_json::Value {
+/// The matrix as `osl-fault-matrix/2` JSON: the stack runs (`results`) and the twin runs
+/// (`gait`).
+pub fn matrix_json(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> serde_json::Value {
     serde_json::json!({
-        "schema": "osl-fault-matrix/1",
+        "schema": "osl-fault-matrix/2",
         "command": command,
         "results": rows,
+        "gait": gait,
     })
 }
 
-/// The matrix as a markdown table.
-pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
+/// The matrix as markdown: the stack runs' table, then the twin runs' ([`gait_markdown`]).
+pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> String {
     let f = |s: &Stat| match (s.p50, s.max) {
         (Some(a), Some(b)) => format!("{a} / {b}"),
         _ => "–".into(),
@@ -354,33 +357,40 @@ pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
           that broke a gate rule and were applied anyway. *before det.*: plausible-looking \
           corrupted ones applied before a detector fired (frozen commands within a gait phase, \
           the first cycles of stuck sensors). *step*: largest torque change between consecutive \
-          cycles around the switch to the safe law. *standby*: runs in which the hot standby's commands \
+          cycles around the switch to the safe law. *falls*: the simulator's falls from the \
+          injection to the end of the run's observation, the policy's own included (the gait \
+          table below compares each content fault with a clean twin). *standby*: runs in which the hot standby's commands \
           answered the cycles the live inference channel missed (no safe law, the system stays \
           ACTIVE). *recovered*: runs that reacted and then applied policy commands again \
           (the live channel's, or the standby's); a run without a reaction is not counted. *failed attempts*: attempts that could not inject (listed below the table); \
           each was retried on a fresh stack and none counts as a run.\n\n";
-    s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
-    s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
-    for r in rows {
-        s += &format!(
-            "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
-            r.fault,
-            r.phase.name(),
-            r.runs,
-            r.detected,
-            f(&r.detect_ms),
-            f(&r.safe_ms),
-            f(&r.safe_after_deadline_ms),
-            r.unsafe_commands,
-            r.applied_before_detection,
-            r.max_torque_step_nm.map_or("–".into(), |v| format!("{v}")),
-            r.falls,
-            r.supervisor_safe,
-            r.standby,
-            r.recovered,
-            f(&r.recover_ms),
-            r.failed_attempts,
-        );
+    if rows.is_empty() {
+        s += "No stack runs in this report (`--twin-only`).\n";
+    }
+    if !rows.is_empty() {
+        s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        for r in rows {
+            s += &format!(
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                r.fault,
+                r.phase.name(),
+                r.runs,
+                r.detected,
+                f(&r.detect_ms),
+                f(&r.safe_ms),
+                f(&r.safe_after_deadline_ms),
+                r.unsafe_commands,
+                r.applied_before_detection,
+                r.max_torque_step_nm.map_or("–".into(), |v| format!("{v}")),
+                r.falls,
+                r.supervisor_safe,
+                r.standby,
+                r.recovered,
+                f(&r.recover_ms),
+                r.failed_attempts,
+            );
+        }
     }
     let failed: Vec<&MatrixRow> = rows.iter().filter(|r| !r.failures.is_empty()).collect();
     if !failed.is_empty() {
@@ -390,6 +400,10 @@ pub fn matrix_markdown(rows: &[MatrixRow], command: &str) -> String {
                 s += &format!("- {} {}: {e}\n", r.fault, r.phase.name());
             }
         }
+    }
+    if !gait.is_empty() {
+        s += "\n";
+        s += &gait_markdown(gait);
     }
     s
 }
