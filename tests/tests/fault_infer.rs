@@ -1,8 +1,11 @@
 //! Inference faults on the real processes (osl-supervisor, osl-hwio, osl-infer over iceoryx2),
 //! injected by osl-fault's hooks and signals at a random point of stance and of swing. Every
 //! fault must be answered by hwio's safe law (or, for a crash or hang of the live infer, by its
-//! hot standby) with no corrupted command applied and no fall, and the stack must return to
-//! ACTIVE with policy commands applied.
+//! hot standby) with no corrupted command applied, and the stack must return to ACTIVE with
+//! policy commands applied. Falls are not asserted here: a run is observed until two strides
+//! after the leg is back under the policy, and the shipped policy falls on its own; what a fault
+//! did to the gait is measured against a clean twin (`osl_fault::twin_run`, its tests, and
+//! `docs/results/fault-gait-*.md`).
 
 use std::path::Path;
 
@@ -31,7 +34,6 @@ fn assert_safe(r: &RunResult) {
     assert!(r.detected, "{r:?}");
     assert!(r.safe_ms.is_some(), "safe law applied: {r:?}");
     assert_eq!(r.unsafe_commands, 0, "{r:?}");
-    assert_eq!(r.falls, 0, "{r:?}");
     assert!(r.recovered, "{r:?}");
 }
 
@@ -97,7 +99,7 @@ fn with_a_hot_standby_a_crash_or_hang_of_the_live_infer_needs_no_safe_law() {
         15,
     ) {
         assert!(r.detected && r.standby, "the standby answered: {r:?}");
-        assert_eq!((r.unsafe_commands, r.falls), (0, 0), "{r:?}");
+        assert_eq!(r.unsafe_commands, 0, "{r:?}");
         assert!(r.recovered, "{r:?}");
         // The failure itself never latched SAFE (a deadline miss of the loaded machine may, and
         // is answered as any other).

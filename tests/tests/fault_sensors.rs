@@ -1,7 +1,7 @@
 //! Sensor faults of the simulated backend (dropout, stuck, spikes, NaN, load-cell saturation),
 //! injected in hwio by osl-fault over the bus on the real stack: hwio's plausibility checks must
-//! refuse the cycles they corrupt and run the safe law on the last good joint state, with no fall
-//! and a return to ACTIVE afterwards. A reported hardware fault (hwio's `hw_fault` bits, as the
+//! refuse the cycles they corrupt and run the safe law on the last good joint state, and return
+//! to ACTIVE afterwards (falls: see `fault_infer.rs`; the gait's side is the twin runs'). A reported hardware fault (hwio's `hw_fault` bits, as the
 //! CAN backend sets them) must latch the supervisor SAFE for that reason until it clears.
 
 use osl_fault::{Fault, GaitPhase, run_cases};
@@ -29,7 +29,6 @@ fn check(tag: &str, kinds: &[FaultKind], seed: u64) {
     for r in results {
         assert!(r.detected && r.safe_ms.is_some(), "{r:?}");
         assert_eq!(r.unsafe_commands, 0, "{r:?}");
-        assert_eq!(r.falls, 0, "{r:?}");
         assert!(r.recovered && r.supervisor_safe, "{r:?}");
         if r.fault == "sensor_stuck" {
             // A stuck frame looks real until it has repeated `stuck_cycles` times.
@@ -82,7 +81,7 @@ fn a_reported_hardware_fault_latches_safe_until_it_clears() {
         assert!(r.detected && r.supervisor_safe, "{r:?}");
         assert_eq!(r.safe_reasons.first(), Some(&"hardware_fault"), "{r:?}");
         assert!(r.safe_ms.is_some(), "the safe law ran while SAFE: {r:?}");
-        assert_eq!((r.unsafe_commands, r.falls), (0, 0), "{r:?}");
+        assert_eq!(r.unsafe_commands, 0, "{r:?}");
         assert!(r.recovered, "re-armed after the bits cleared: {r:?}");
     }
 }

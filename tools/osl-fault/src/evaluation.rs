@@ -127,6 +127,42 @@ fn ms(d: u64) -> f64 {
     (d as f64 / 1e4).round() / 100.0
 }
 
+/// Heel strikes (the simulator's stance truth rising) on applied cycles that close a run's
+/// observation in the matrix: the first starts a stride under the policy, two more complete two.
+pub const WINDOW_STRIKES: u32 = 3;
+
+/// Applied cycles that close a short observation (`strikes` 0: the system tests, which judge
+/// the reaction, not the gait).
+pub const SHORT_WINDOW_CYCLES: u32 = 20;
+
+/// Whether the observation of a run injected at `t_f` whose fault ended at `fault_end`
+/// (CLOCK_MONOTONIC ns) is over: `strikes` heel strikes (two strides with [`WINDOW_STRIKES`])
+/// under the policy after the fault ended and after the last cycle the policy did not drive (a
+/// refusal, SAFE, the safe law, the hot standby's answer). A fall in those strides, 600 ms after a re-arm for instance, is
+/// still the run's. With `strikes` 0, [`SHORT_WINDOW_CYCLES`] applied cycles instead.
+pub fn window_closed(log: &Log, t_f: u64, fault_end: u64, strikes: u32) -> bool {
+    let (mut seen, mut applied) = (0, 0);
+    let mut prev: Option<u8> = None;
+    for t in log.traces.iter().skip_while(|t| t.t_mono_ns < t_f) {
+        let stance = t.truth_stance;
+        // A cycle the hot standby answered is a reaction too: the live channel's commands
+        // (after a promotion, the new live channel's) must follow it.
+        if t.verdict != verdict::APPLIED || t.standby_used == 1 {
+            (seen, applied) = (0, 0);
+        } else if t.t_mono_ns >= fault_end {
+            applied += 1;
+            if prev == Some(0) && stance == 1 {
+                seen += 1;
+            }
+        }
+        prev = Some(stance);
+    }
+    match strikes {
+        0 => applied >= SHORT_WINDOW_CYCLES,
+        n => seen >= n,
+    }
+}
+
 /// Judges the reaction to `fault` injected at `t_f` (CLOCK_MONOTONIC ns) from `log`.
 pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalParams) -> RunResult {
     let first = log
@@ -381,5 +417,48 @@ mod tests {
             "the refusal, not the standby's cycle"
         );
         assert_eq!(r.safe_ms, Some(16.0));
+    }
+
+    /// The window stays open until two strides under the policy after the re-arm: a fall
+    /// 600 ms after the re-arm is counted for the run, and the window then closes.
+    #[test]
+    fn a_fall_600_ms_after_the_rearm_is_in_the_window() {
+        const STRIDE: u64 = 110; // cycles, 60 % stance
+        let stance = |i: u64| u8::from(i % STRIDE < 66);
+        // Injected at cycle 50, refused (then SAFE) until cycle 170, re-armed at 170.
+        let mut log = Log {
+            traces: Vec::new(),
+            states: Vec::new(),
+            falls: Vec::new(),
+        };
+        let mut closed_at = None;
+        for i in 0..600u64 {
+            let mut t = traces(i + 1, |_, _| {}).pop().expect("one trace");
+            t.truth_stance = stance(i);
+            if (50..170).contains(&i) {
+                t.verdict = verdict::NOT_ARMED;
+                t.source = CommandSource::SafeLaw as u8;
+            }
+            log.traces.push(t);
+            // The simulator's fall count, 600 ms after the re-arm.
+            log.falls.push((i * 10 * MS, u32::from(i >= 230)));
+            if closed_at.is_none() && window_closed(&log, 495 * MS, 800 * MS, WINDOW_STRIKES) {
+                closed_at = Some(i);
+            }
+        }
+        let closed = closed_at.expect("the window closes");
+        // Heel strikes at 220, 330, 440 after the re-arm at 170: closed on the third.
+        assert_eq!(closed, 440);
+        log.traces.truncate(closed as usize + 1);
+        log.falls.truncate(closed as usize + 1);
+        assert_eq!(
+            log.falls_after(495 * MS),
+            1,
+            "the fall 600 ms after the re-arm is the run's"
+        );
+        // A refusal restarts the count.
+        let mut again = log.clone();
+        again.traces[400].verdict = verdict::MISSING;
+        assert!(!window_closed(&again, 495 * MS, 800 * MS, WINDOW_STRIKES));
     }
 }

@@ -1,17 +1,16 @@
 //! One injection on a running stack (waiting for the phase, injecting, watching the recovery), and runs of several.
 
 use std::path::Path;
-use std::time::{Duration, Instant};
+use std::time::Duration;
 
 use anyhow::bail;
 use osl_config::RtConfig;
-use osl_msgs::verdict;
 use rand::Rng;
 
 use crate::catalogue::{CPU_HOG, Fault, GaitPhase, SUPERVISOR_GAP};
-use crate::evaluation::{EvalParams, RunResult, evaluate};
+use crate::evaluation::{EvalParams, RunResult, evaluate, window_closed};
 use crate::hog::CpuHog;
-use crate::observer::{Log, Observer};
+use crate::observer::Observer;
 use crate::stack::{StackRun, faults_config, infer_names, signal_node};
 
 /// What one injection needs.
@@ -22,10 +21,14 @@ pub struct Harness<'a> {
     pub obs: &'a mut Observer,
     /// Evaluation parameters.
     pub params: EvalParams,
-    /// Longest time to wait for recovery after an injection.
+    /// Longest observation after an injection (the window normally closes two strides after
+    /// the leg is back under the policy, [`window_closed`]).
     pub observe: Duration,
     /// Names of the inference processes by command channel (one, or two with a hot standby).
     pub infer_names: Vec<String>,
+    /// Heel strikes under the policy that close the observation ([`window_closed`]; 0: a
+    /// short one).
+    pub window_strikes: u32,
 }
 
 impl Harness<'_> {
@@ -95,25 +98,16 @@ impl Harness<'_> {
             }
         }
         let observe = self.observe;
-        let recovered = |l: &Log| {
-            let tr = l.traces.iter().skip_while(|t| t.t_mono_ns < t_f);
-            let mut seen_refusal = false;
-            let mut applied_after = 0;
-            for t in tr {
-                // A cycle the standby answered is a reaction too; the live channel's commands
-                // must follow it.
-                if t.verdict != verdict::APPLIED || t.standby_used == 1 {
-                    seen_refusal = true;
-                    applied_after = 0;
-                } else if seen_refusal {
-                    applied_after += 1;
-                }
-            }
-            seen_refusal && applied_after >= 20
+        // The fault is over when its hook's duration ends (signals and load: once injected).
+        let fault_end = match fault {
+            Fault::Hook(..) => t_f + u64::from(fault.hook_duration_ms()) * 1_000_000,
+            _ => osl_rt::now_ns(),
         };
-        let t0 = Instant::now();
-        self.obs.until(observe, recovered);
-        // Faults that may cause no refusal at all (CPU hog) are watched for the whole window.
+        let t0 = std::time::Instant::now();
+        self.obs.until(observe, |l| {
+            window_closed(l, t_f, fault_end, self.window_strikes)
+        });
+        // Faults that may cause no refusal at all (CPU hog) are watched for at least 500 ms.
         if t0.elapsed() < Duration::from_millis(500) {
             self.obs.run_for(Duration::from_millis(500) - t0.elapsed());
         }
@@ -129,7 +123,8 @@ impl Harness<'_> {
 }
 
 /// Runs `cases` one after the other on one fresh stack of `config` (hooks enabled in a derived
-/// copy) on `prefix`; the system tests' entry point.
+/// copy) on `prefix`, each observed a short while after the recovery; the system tests' entry
+/// point.
 pub fn run_cases(
     supervisor: &Path,
     config: &Path,
@@ -150,6 +145,7 @@ pub fn run_cases(
         params: EvalParams::of(&cfg),
         observe: Duration::from_secs(4),
         infer_names: infer_names(&cfg),
+        window_strikes: 0,
     };
     let mut out = Vec::new();
     for (f, p) in cases {

@@ -29,7 +29,9 @@ pub use catalogue::{
     CPU_HOG, DETECT_SLACK_MS, FROZEN_FAULT_MS, Fault, GaitPhase, HOOK_FAULT_MS, SUPERVISOR_GAP,
     target_name,
 };
-pub use evaluation::{EvalParams, RunResult, evaluate};
+pub use evaluation::{
+    EvalParams, RunResult, SHORT_WINDOW_CYCLES, WINDOW_STRIKES, evaluate, window_closed,
+};
 pub use harness::{Harness, run_cases};
 pub use hog::CpuHog;
 pub use matrix::{

@@ -290,8 +290,9 @@ pub fn matrix(
                         stack: &mut stack,
                         obs: &mut obs,
                         params,
-                        observe: Duration::from_secs(4),
+                        observe: Duration::from_secs(10),
                         infer_names: infer_names(&cfg),
+                        window_strikes: crate::evaluation::WINDOW_STRIKES,
                     };
                     let r = (0..fault.runs_per_stack().min(n)).try_for_each(|_| {
                         let r = h.inject(*fault, phase, &mut rng)?;
@@ -351,12 +352,15 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
     let mut s = String::new();
     s += "# Fault matrix\n\n";
     s += &format!("Made with `{command}`.\n\n");
-    s += "Times in ms from the injection (p50 / max over the runs). *safe after deadline*: when \
+    if rows.is_empty() {
+        s += "No stack runs in this report (`--twin-only`).\n";
+    } else {
+        s += "Times in ms from the injection (p50 / max over the runs). *safe after deadline*: when \
           the first safe-law cycle reached the actuators, relative to the command deadline of its \
           frame (negative: refused before the deadline). *unsafe*: corrupted commands or frames \
           that broke a gate rule and were applied anyway. *before det.*: plausible-looking \
           corrupted ones applied before a detector fired (frozen commands within a gait phase, \
-          the first cycles of stuck sensors). *step*: largest torque change between consecutive \
+          the first cycles of stuck sensors, the in-range faults). *step*: largest torque change between consecutive \
           cycles around the switch to the safe law. *falls*: the simulator's falls from the \
           injection to the end of the run's observation, the policy's own included (the gait \
           table below compares each content fault with a clean twin). *standby*: runs in which the hot standby's commands \
@@ -364,10 +368,6 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
           ACTIVE). *recovered*: runs that reacted and then applied policy commands again \
           (the live channel's, or the standby's); a run without a reaction is not counted. *failed attempts*: attempts that could not inject (listed below the table); \
           each was retried on a fresh stack and none counts as a run.\n\n";
-    if rows.is_empty() {
-        s += "No stack runs in this report (`--twin-only`).\n";
-    }
-    if !rows.is_empty() {
         s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
         s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows {
