@@ -1,12 +1,41 @@
 //! Prints the gait scorecard of a config's policy on the demo circuit, run through the leg's own
 //! control cycle: the tool for calibrating a policy against the judge (docs/judge.md).
-//! `cargo run --release -p osl-loop --example scorecard -- [config] [impedance|tcn|safe] [seconds]`
+//! `cargo run --release -p osl-loop --example scorecard -- [config] [impedance|tcn|safe|tcn-stance|tcn-swing] [seconds]`
+//!
+//! `tcn-stance` and `tcn-swing` split the TCN pair to tell which half fails: the TCN's command
+//! in the phase named and the demonstrator's in the other (both step on every frame, so each
+//! keeps its history; the phase is the TCN's own phase machine's).
 
 use std::path::PathBuf;
 
 use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
 use osl_loop::ClosedLoop;
+use osl_msgs::{ActuatorCommand, Estimate, Phase, SensorFrame};
+use osl_policy::ControlPolicy;
+
+/// The TCN pair in one phase, the demonstrator in the other.
+struct Split {
+    tcn: Box<dyn ControlPolicy>,
+    demo: Box<dyn ControlPolicy>,
+    tcn_in: Phase,
+    demo_cmd: ActuatorCommand,
+    demo_est: Estimate,
+}
+
+impl ControlPolicy for Split {
+    fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
+        let ok = self.tcn.step(frame, cmd, est);
+        let demo_ok = self
+            .demo
+            .step(frame, &mut self.demo_cmd, &mut self.demo_est);
+        if cmd.phase != self.tcn_in as u8 {
+            *cmd = self.demo_cmd;
+            return demo_ok;
+        }
+        ok
+    }
+}
 
 fn main() -> anyhow::Result<()> {
     let mut args = std::env::args().skip(1);
@@ -19,18 +48,27 @@ fn main() -> anyhow::Result<()> {
         None => 240.0,
     };
     let cfg = RtConfig::load(&path)?;
-    let (policy, armed) = match which.as_str() {
-        "impedance" => (Policy::Impedance, true),
-        "tcn" => (Policy::Tcn, true),
-        "safe" => (Policy::Impedance, false),
-        other => anyhow::bail!("policy: {other:?} is none of impedance, tcn, safe"),
+    let make = |p| osl_policy::make_policy(&cfg, &path, p);
+    let split = |tcn_in| -> anyhow::Result<Box<dyn ControlPolicy>> {
+        Ok(Box::new(Split {
+            tcn: make(Policy::Tcn)?,
+            demo: make(Policy::Impedance)?,
+            tcn_in,
+            demo_cmd: ActuatorCommand::default(),
+            demo_est: Estimate::default(),
+        }))
     };
-    let mut lp = ClosedLoop::new(
-        &cfg,
-        SimBackend::from_config(&cfg)?,
-        osl_policy::make_policy(&cfg, &path, policy)?,
-        None,
-    );
+    let (policy, armed) = match which.as_str() {
+        "impedance" => (make(Policy::Impedance)?, true),
+        "tcn" => (make(Policy::Tcn)?, true),
+        "safe" => (make(Policy::Impedance)?, false),
+        "tcn-stance" => (split(Phase::Stance)?, true),
+        "tcn-swing" => (split(Phase::Swing)?, true),
+        other => anyhow::bail!(
+            "policy: {other:?} is none of impedance, tcn, safe, tcn-stance, tcn-swing"
+        ),
+    };
+    let mut lp = ClosedLoop::new(&cfg, SimBackend::from_config(&cfg)?, policy, None);
     lp.set_armed(armed);
     let n = (seconds / (cfg.period_ns() as f64 * 1e-9)) as u64;
     for i in 0..n {
