@@ -668,7 +668,11 @@ fn main() -> anyhow::Result<()> {
                         s.parity.max_abs_diff
                     ),
                     seed: Some(cfg.seed),
-                    data: Some(format!("demos.parquet (osl-demos/1), seed {}", data.seed)),
+                    data: Some(format!(
+                        "demos.parquet ({}), seed {}",
+                        dataset::SCHEMA,
+                        data.seed
+                    )),
                     epochs: Some(s.trained.epochs.len() as u32),
                     folds: Some(u32::from(folds)),
                     metrics,
