@@ -66,11 +66,15 @@ fn without_a_supervisor_hwio_keeps_the_leg_in_its_safe_law_and_is_replaced_later
     stack.kill_supervisor();
     obs.run_for(Duration::from_millis(1000));
     assert!(pid_alive(hwio as u32), "hwio outlives the supervisor");
+    // The infers die with the supervisor (PDEATHSIG) within a few cycles; their last commands
+    // are then held for `hold_on_miss_cycles` before the safe law.
+    let cfg = osl_config::RtConfig::load(&sim_config()).expect("sim.toml");
+    let hold_ns = u64::from(cfg.safe_law.hold_on_miss_cycles) * cfg.period_ns();
     let after: Vec<_> = obs
         .log
         .traces
         .iter()
-        .filter(|t| t.t_mono_ns > t_kill + 50_000_000)
+        .filter(|t| t.t_mono_ns > t_kill + 50_000_000 + hold_ns)
         .collect();
     assert!(
         after.len() >= 80,
@@ -81,7 +85,15 @@ fn without_a_supervisor_hwio_keeps_the_leg_in_its_safe_law_and_is_replaced_later
         after
             .iter()
             .all(|t| t.verdict != verdict::APPLIED && t.source == CommandSource::SafeLaw as u8),
-        "only the safe law without a supervisor"
+        "only the safe law without a supervisor: {:?}",
+        after
+            .iter()
+            .find(|t| t.verdict == verdict::APPLIED || t.source != CommandSource::SafeLaw as u8)
+            .map(|t| (
+                t.t_mono_ns.saturating_sub(t_kill) / 1_000_000,
+                t.verdict,
+                t.source
+            ))
     );
     assert_eq!(obs.log.falls_after(t_kill), 0);
     // A new supervisor replaces the orphaned hwio and arms a fresh stack.

@@ -34,7 +34,7 @@ use osl_msgs::{
 
 pub mod monitor;
 mod summary;
-use monitor::{Event, Fsm, InferFailure, MissLatch, Rearm, RestartBudget, acceptable};
+use monitor::{Event, Fsm, InferFailure, MissLatch, Rearm, RestartBudget, latch_counts};
 pub use summary::{ProcessSummary, RunSummary, SupervisorSummary};
 
 /// What `run` needs (the command line).
@@ -663,7 +663,7 @@ impl Watch {
                 }
                 if t.armed == 1 {
                     self.armed_cycles += 1;
-                    if self.latch.feed(t.t_mono_ns, !acceptable(t.verdict)) {
+                    if self.latch.feed(t.t_mono_ns, latch_counts(&t)) {
                         stack.event(Event::Latch(StateReason::Misses));
                         self.latch.reset();
                         self.rearm.reset();

@@ -7,7 +7,7 @@
 //! | from | event | to |
 //! |---|---|---|
 //! | STANDBY | every process of the table started and reported ready | ACTIVE |
-//! | ACTIVE | miss latch: `latch_consecutive_misses` in a row, or more than `latch_window_misses` in `latch_window_ms` | SAFE (misses) |
+//! | ACTIVE | miss latch: `latch_consecutive_misses` refused or missing commands in a row, or more than `latch_window_misses` in `latch_window_ms` (missed cycles the gate held are not counted) | SAFE (misses) |
 //! | ACTIVE | a process exited or stopped making progress (restart policy `permanent`, within the intensity) | SAFE (process_exited / process_hung) |
 //! | ACTIVE, SAFE | the live inference process exited or hung while the hot standby is warm and progressing ([`InferFailure::Promote`]) | unchanged: the channels swap, the failed one restarts as the new standby |
 //! | ACTIVE, SAFE | the hot standby exited or hung ([`InferFailure::StandbyLost`]) | unchanged: it restarts |
@@ -28,7 +28,7 @@ use osl_msgs::{StateReason, SystemState};
 
 /// The re-arm rule and what counts as an acceptable command live below the services, so the
 /// in-process loop applies the very same rule (docs/architecture.md §4).
-pub use osl_cycle::rearm::{MissLatch, Rearm, acceptable};
+pub use osl_cycle::rearm::{MissLatch, Rearm, acceptable, latch_counts};
 
 /// What can happen to the system state.
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]

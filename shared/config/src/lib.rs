@@ -185,6 +185,12 @@ pub struct SafeLawCfg {
     /// only).
     #[serde(default)]
     pub knee_swing_stiffness_per_kg: f64,
+    /// After a missed deadline, how many consecutive cycles hwio keeps following the last
+    /// applied command before the safe law: the swing set-point advanced along its velocity, the
+    /// feed-forward torque fading to zero (0: the safe law at once). Held cycles are not counted
+    /// by the supervisor's miss latch (docs/supervision.md, "A missed cycle").
+    #[serde(default)]
+    pub hold_on_miss_cycles: u32,
 }
 
 /// `[sensor_check]`: what hwio takes for a broken sensor (the gate's `[limits]` judge
@@ -883,6 +889,12 @@ impl RtConfig {
             f64::from(sl.ramp_cycles),
             1.0,
             100.0,
+        )?;
+        c.range(
+            "safe_law.hold_on_miss_cycles",
+            f64::from(sl.hold_on_miss_cycles),
+            0.0,
+            10.0,
         )?;
         self.impedance.validate().map_err(|e| ConfigError::Range {
             file: file.to_path_buf(),

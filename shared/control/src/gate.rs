@@ -7,7 +7,9 @@
 //! armed; otherwise it applies the safe law, computed here from the current frame. Whatever is
 //! applied is first clamped to the joint limits. When the gate falls back to the safe law, the
 //! torque moves from the last applied torque to the safe law's over `ramp_cycles` cycles, so a
-//! dropped network never causes a torque step.
+//! dropped network never causes a torque step. With a hold ([`Gate::with_hold`]) a missed
+//! deadline right after an applied command first follows that command for a few cycles: a stalled
+//! machine is bridged instead of answered by the safe law (docs/supervision.md, "A missed cycle").
 //!
 //! The safe law (docs/architecture.md §4.2): knee flexion damping, small extension damping (never zero torque
 //! in stance, never a locked position) plus soft springs toward extension, stiffer while the foot
@@ -227,6 +229,34 @@ pub struct Gate {
     /// Joint state (angle, velocity of knee and ankle) and axial load of the last frame with
     /// good sensors.
     last_good: [f32; 5],
+    hold: Hold,
+}
+
+/// The bounded continuation after a missed deadline ([`Gate::with_hold`]).
+#[derive(Debug, Clone, Copy, Default)]
+struct Hold {
+    /// Longest run of consecutive missed cycles held; 0: none.
+    cycles: u32,
+    /// Control period, s (the set-point advances by its velocity times this per held cycle).
+    period_s: f32,
+    /// Missed cycles held since the last applied command.
+    held: u32,
+    /// The last applied commands, knee and ankle (limited, before the joint-state guard).
+    last: Option<(JointCommand, JointCommand)>,
+}
+
+impl Hold {
+    /// The `k`-th held cycle (1-based) of joint command `c`: an impedance set-point moved on
+    /// along its own velocity, the feed-forward torque faded linearly so that it would reach
+    /// zero one cycle after the hold; gains unchanged.
+    fn continue_cmd(&self, c: &JointCommand, k: u32) -> JointCommand {
+        let mut out = *c;
+        if c.joint_mode() == Some(JointMode::Impedance) {
+            out.pos_rad = c.pos_rad + c.vel_rad_s * self.period_s * k as f32;
+        }
+        out.tau_ff_nm = c.tau_ff_nm * (1.0 - k as f32 / (self.cycles + 1) as f32);
+        out
+    }
 }
 
 impl Gate {
@@ -270,7 +300,23 @@ impl Gate {
             ramp_offset: [0.0; 2],
             last_tau: [0.0; 2],
             last_good: [0.0; 5],
+            hold: Hold::default(),
         }
+    }
+
+    /// This gate with a bounded continuation: after a missed deadline (no command for the frame,
+    /// one for another frame, or a late one) while armed, with good sensors, and the previous
+    /// cycle under the policy, it keeps following the last applied command for at most `cycles`
+    /// consecutive cycles ([`CommandSource::Hold`]; the verdict stays the miss), then the safe
+    /// law ramps in from the held torque. A refused command, bad sensors or the supervisor
+    /// leaving ACTIVE go to the safe law at once. `period_s` is the control period.
+    pub fn with_hold(mut self, cycles: u32, period_s: f32) -> Self {
+        self.hold = Hold {
+            cycles,
+            period_s,
+            ..Hold::default()
+        };
+        self
     }
 
     /// True while the safe law is applied.
@@ -321,14 +367,42 @@ impl Gate {
         }
         let g = self.last_good;
         let (th, thd) = ([g[0], g[2]], [g[1], g[3]]);
-        let mut out = match (verdict, cmd) {
-            (Verdict::Applied, Some(c)) => {
+        // A deadline miss right after policy commands, within the hold: follow the last one.
+        let held = if matches!(
+            verdict,
+            Verdict::Missing | Verdict::WrongSeq | Verdict::Late
+        ) && checks.armed
+            && !self.in_safe
+            && self.hold.held < self.hold.cycles
+        {
+            self.hold.last
+        } else {
+            None
+        };
+        let mut out = match (verdict, cmd, held) {
+            (Verdict::Applied, Some(c), _) => {
                 self.in_safe = false;
                 self.ramp_left = 0;
+                let (knee, ankle) = (self.knee.clamp(&c.knee), self.ankle.clamp(&c.ankle));
+                let source = CommandSource::from_u8(c.source);
+                self.hold.held = 0;
+                self.hold.last = Some((knee, ankle));
                 GateOutput {
-                    knee: self.knee.clamp(&c.knee),
-                    ankle: self.ankle.clamp(&c.ankle),
-                    source: CommandSource::from_u8(c.source),
+                    knee,
+                    ankle,
+                    source,
+                    verdict,
+                    entered_safe: false,
+                    limited: 0,
+                }
+            }
+            (_, _, Some((knee, ankle))) => {
+                self.hold.held += 1;
+                let k = self.hold.held;
+                GateOutput {
+                    knee: self.knee.clamp(&self.hold.continue_cmd(&knee, k)),
+                    ankle: self.ankle.clamp(&self.hold.continue_cmd(&ankle, k)),
+                    source: CommandSource::Hold,
                     verdict,
                     entered_safe: false,
                     limited: 0,
@@ -513,6 +587,65 @@ mod tests {
         // In range and slow: untouched.
         let o = g.decide(&frame(4, 0.0), Some(&torque_cmd(4, 40.0)), true, true);
         assert_eq!((o.limited, o.knee.tau_ff_nm), (0, 40.0));
+    }
+
+    /// The hold by hand: after an applied swing set-point and a stance torque, up to `cycles`
+    /// missed deadlines follow them (set-point moved along its velocity, torque fading), then the
+    /// safe law ramps in from the held torque; a refused command or a disarm never holds.
+    #[test]
+    fn a_missed_cycle_is_held_within_the_bound_and_then_the_safe_law_takes_over() {
+        let mut g = gate().with_hold(2, 0.01);
+        let mut c = torque_cmd(1, 30.0);
+        c.ankle = JointCommand::impedance(0.1, 2.0, 50.0, 1.0, 0.0);
+        assert_eq!(
+            g.decide(&frame(1, 0.0), Some(&c), true, true).verdict,
+            Verdict::Applied
+        );
+        // First miss: held, 2/3 of the torque, the set-point 20 ms/s × 1 cycle on.
+        let o = g.decide(&frame(2, 0.0), None, true, true);
+        assert_eq!(
+            (o.verdict, o.source),
+            (Verdict::Missing, CommandSource::Hold)
+        );
+        assert!(!o.entered_safe && !g.in_safe());
+        assert!((o.knee.tau_ff_nm - 20.0).abs() < 1e-4, "{o:?}");
+        assert!((o.ankle.pos_rad - 0.12).abs() < 1e-6, "{o:?}");
+        assert_eq!((o.ankle.kp, o.ankle.kd), (50.0, 1.0));
+        // A late command for another frame is a miss like any other: second held cycle.
+        let o = g.decide(&frame(3, 0.0), Some(&torque_cmd(2, 30.0)), true, true);
+        assert_eq!(
+            (o.verdict, o.source),
+            (Verdict::WrongSeq, CommandSource::Hold)
+        );
+        assert!((o.knee.tau_ff_nm - 10.0).abs() < 1e-4);
+        assert!((o.ankle.pos_rad - 0.14).abs() < 1e-6);
+        // Third miss: past the bound, the safe law, ramping from the held 10 Nm (4 cycles).
+        let o = g.decide(&frame(4, 0.0), None, true, true);
+        assert_eq!(o.source, CommandSource::SafeLaw);
+        assert!(o.entered_safe);
+        assert!((o.knee.tau_ff_nm - 10.0 * 4.0 / 5.0).abs() < 1e-4, "{o:?}");
+        // Back under the policy, the count starts again.
+        g.decide(&frame(5, 0.0), Some(&torque_cmd(5, 30.0)), true, true);
+        let o = g.decide(&frame(6, 0.0), None, true, true);
+        assert_eq!(o.source, CommandSource::Hold);
+        // A refused command is no miss: the safe law at once.
+        g.decide(&frame(7, 0.0), Some(&torque_cmd(7, 30.0)), true, true);
+        let o = g.decide(&frame(8, 0.0), Some(&torque_cmd(8, f32::NAN)), true, true);
+        assert_eq!(
+            (o.verdict, o.source),
+            (Verdict::NotFinite, CommandSource::SafeLaw)
+        );
+        // Nor is a miss held when the supervisor does not allow policy commands.
+        g.decide(&frame(9, 0.0), Some(&torque_cmd(9, 30.0)), true, true);
+        let o = g.decide(&frame(10, 0.0), None, true, false);
+        assert_eq!(o.source, CommandSource::SafeLaw);
+        // Without a hold (the default gate) the first miss is the safe law.
+        let mut g = gate();
+        g.decide(&frame(1, 0.0), Some(&torque_cmd(1, 30.0)), true, true);
+        assert_eq!(
+            g.decide(&frame(2, 0.0), None, true, true).source,
+            CommandSource::SafeLaw
+        );
     }
 
     #[test]

@@ -376,7 +376,7 @@ pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
     })
 }
 
-/// The gate of `[limits]` and `[safe_law]` (gains per kg of `[user]`).
+/// The gate of `[limits]` and `[safe_law]` (gains per kg of `[user]`, the hold on a miss).
 pub fn gate_from_config(cfg: &RtConfig) -> Gate {
     let m = cfg.user.body_mass_kg as f32;
     let s = &cfg.safe_law;
@@ -395,4 +395,5 @@ pub fn gate_from_config(cfg: &RtConfig) -> Gate {
         safe,
         s.ramp_cycles,
     )
+    .with_hold(s.hold_on_miss_cycles, cfg.period_ns() as f32 * 1e-9)
 }

@@ -6,11 +6,19 @@
 use std::collections::VecDeque;
 
 use osl_config::{RtConfig, SupervisorCfg};
-use osl_msgs::{CycleTrace, verdict};
+use osl_msgs::{CommandSource, CycleTrace, verdict};
 
 /// True for a trace verdict the gate would apply (or did): the command itself was acceptable.
 pub fn acceptable(v: u8) -> bool {
     v == verdict::APPLIED || v == verdict::NOT_ARMED
+}
+
+/// Whether the miss latch counts this cycle: its command was not acceptable and the gate did not
+/// hold the last one either. A missed deadline within `[safe_law] hold_on_miss_cycles` is not
+/// counted: the leg followed a valid command; the latch counts from the first miss past the hold
+/// (so a dead inference latches `latch_consecutive_misses` cycles after the hold ran out).
+pub fn latch_counts(t: &CycleTrace) -> bool {
+    !acceptable(t.verdict) && t.source != CommandSource::Hold as u8
 }
 
 /// Re-arm rule: acceptable commands and healthy processes for the hold time, and the leg where
@@ -115,7 +123,8 @@ impl Rearm {
 }
 
 /// SAFE latch on repeated misses: `consecutive` in a row, or more than `window_misses` within
-/// `window_ns`. Counts armed cycles whose command the gate did not apply.
+/// `window_ns`. Counts armed cycles whose command the gate neither applied nor held
+/// ([`latch_counts`]).
 #[derive(Debug, Clone)]
 pub struct MissLatch {
     consecutive_limit: u32,

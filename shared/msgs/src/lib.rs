@@ -398,6 +398,9 @@ pub enum CommandSource {
     Tcn = 2,
     /// hwio's local safe law.
     SafeLaw = 3,
+    /// hwio's bounded continuation of the last applied command after a missed deadline
+    /// (`[safe_law] hold_on_miss_cycles`).
+    Hold = 4,
 }
 
 impl CommandSource {
@@ -407,6 +410,7 @@ impl CommandSource {
             1 => CommandSource::Impedance,
             2 => CommandSource::Tcn,
             3 => CommandSource::SafeLaw,
+            4 => CommandSource::Hold,
             _ => CommandSource::None,
         }
     }

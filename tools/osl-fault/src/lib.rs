@@ -14,13 +14,15 @@
 //! * **environment**: every core busy (CPU hog), iceoryx2 state left by a stack killed at once.
 //!
 //! The same code runs the system tests (`tests/tests/fault*.rs`) and `osl-fault matrix`. What a
-//! content fault did to the gait is measured in-process against a clean twin ([`twin_run`]).
+//! content fault did to the gait is measured in-process against a clean twin ([`twin_run`]),
+//! and so is what missed deadlines cost with and without a bounded hold ([`misses`]).
 
 mod catalogue;
 mod evaluation;
 mod harness;
 mod hog;
 mod matrix;
+pub mod misses;
 mod observer;
 mod stack;
 mod twin;

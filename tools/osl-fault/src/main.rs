@@ -86,6 +86,45 @@ enum Cmd {
         #[arg(long, value_parser = parse_policy)]
         twin_policy: Option<osl_config::Policy>,
     },
+    /// Compares, in-process, the safe law at once with bounded holds of the last command over
+    /// missed deadlines: injected stalls of 1-5 cycles and a recorded run's own misses.
+    Misses {
+        /// Deployment config (must use the simulator).
+        #[arg(long, default_value = "rt-config/sim.toml")]
+        config: PathBuf,
+        /// Policy of the twins (impedance or tcn; default: the config's).
+        #[arg(long, value_parser = parse_policy)]
+        policy: Option<osl_config::Policy>,
+        /// Holds to compare, cycles (comma-separated).
+        #[arg(long, value_delimiter = ',', default_values_t = [0u32, 1, 2, 3, 4, 5])]
+        holds: Vec<u32>,
+        /// Stall lengths to inject, cycles (comma-separated; 50 is an outage of half a second, as
+        /// a restart of osl-infer without a standby).
+        #[arg(long, value_delimiter = ',', default_values_t = [1u32, 2, 3, 4, 5, 50])]
+        stalls: Vec<u32>,
+        /// Runs per hold and pattern.
+        #[arg(long, default_value_t = 4)]
+        runs: usize,
+        /// Seconds walked per run.
+        #[arg(long, default_value_t = 120.0)]
+        seconds: f64,
+        /// Seed of the patterns.
+        #[arg(long, default_value_t = 1)]
+        seed: u64,
+        /// Fault-handling budget, ms: no hold is chosen that starts the safe law for a dead
+        /// inference later than this after its last answer.
+        #[arg(long, default_value_t = 50.0)]
+        budget_ms: f64,
+        /// A recorded run's MCAP log: its armed cycles' misses are one more pattern.
+        #[arg(long)]
+        measured: Option<PathBuf>,
+        /// Write the rows (and the measured pattern's stall lengths) as JSON here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+        /// Write the Markdown page here.
+        #[arg(long)]
+        markdown: Option<PathBuf>,
+    },
 }
 
 fn main() -> std::process::ExitCode {
@@ -145,6 +184,21 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             let pid = osl_fault::signal_node(&prefix, &process, sig)?;
             println!("SIG{} sent to {process} (pid {pid})", signal.to_uppercase());
         }
+        Cmd::Misses {
+            config,
+            policy,
+            holds,
+            stalls,
+            runs,
+            seconds,
+            seed,
+            budget_ms,
+            measured,
+            json,
+            markdown,
+        } => misses(
+            config, policy, holds, stalls, runs, seconds, seed, budget_ms, measured, json, markdown,
+        )?,
         Cmd::Matrix {
             config,
             runs,
@@ -286,6 +340,112 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
 }
 
 /// `--phases` values, by the names reports use.
+/// `osl-fault misses`.
+#[allow(clippy::too_many_arguments)]
+fn misses(
+    config: PathBuf,
+    policy: Option<osl_config::Policy>,
+    holds: Vec<u32>,
+    stalls: Vec<u32>,
+    runs: usize,
+    seconds: f64,
+    seed: u64,
+    budget_ms: f64,
+    measured: Option<PathBuf>,
+    json: Option<PathBuf>,
+    markdown: Option<PathBuf>,
+) -> anyhow::Result<()> {
+    use osl_fault::misses::{self as m, Pattern};
+    let cfg = osl_config::RtConfig::load(&config)?;
+    let p = m::MissParams {
+        policy: policy.unwrap_or(cfg.system.policy),
+        holds,
+        runs,
+        seconds,
+        warmup_s: 5.0,
+        seed,
+        budget_ms,
+        period_ms: cfg.system.period_ms,
+    };
+    anyhow::ensure!(
+        stalls.iter().all(|&k| k > 0),
+        "--stalls: a stall lasts at least one cycle"
+    );
+    let mut patterns: Vec<Pattern> = stalls.into_iter().map(Pattern::Stalls).collect();
+    let mut notes = Vec::new();
+    let mut measured_json = serde_json::Value::Null;
+    if let Some(log) = &measured {
+        let mask = m::measured_pattern(log)?;
+        let lengths = m::stall_lengths(&mask);
+        let n: u32 = lengths.iter().map(|(l, c)| l * c).sum();
+        let name = log.file_name().map_or_else(
+            || log.display().to_string(),
+            |f| f.to_string_lossy().into_owned(),
+        );
+        notes.push(format!(
+            "*measured*: the live channel's misses in a recorded run of the stack on this machine \
+             (`{name}`, recorded with `osl-supervisor --config rt-config/sim.toml --duration 120s \
+             --log-dir logs`; its hot standby may have answered them there): {n} missed of {} \
+             armed cycles; consecutive misses (length × count): {}. Another recording gives \
+             other rows: the stalls are the machine's.",
+            mask.len(),
+            lengths
+                .iter()
+                .map(|(l, c)| format!("{l} × {c}"))
+                .collect::<Vec<_>>()
+                .join(", ")
+        ));
+        measured_json = serde_json::json!({
+            "log": name, "cycles": mask.len(), "misses": n, "stall_lengths": lengths,
+        });
+        patterns.push(Pattern::Measured(mask));
+    }
+    let total = patterns.len() * p.holds.len() * p.runs;
+    let mut k = 0;
+    let rows = m::compare(&cfg, &config, &p, &patterns, |r| {
+        k += 1;
+        eprintln!(
+            "[{k}/{total}] {}, hold {}: misses {}, held {}, latches {}, falls {} ({}), failing {} ({}) of {}",
+            r.pattern,
+            r.hold,
+            r.n.misses,
+            r.n.held,
+            r.n.latches,
+            r.n.falls,
+            r.n.twin_falls,
+            r.n.strides_failing,
+            r.n.twin_strides_failing,
+            r.n.strides
+        );
+    })?;
+    let command = std::iter::once("osl-fault".to_string())
+        .chain(std::env::args().skip(1))
+        .collect::<Vec<_>>()
+        .join(" ");
+    let md = m::markdown(&rows, &p, &command, &notes);
+    print!("{md}");
+    if let Some(path) = markdown {
+        std::fs::write(&path, &md).with_context(|| format!("writing {}", path.display()))?;
+    }
+    if let Some(path) = json {
+        let v = serde_json::json!({
+            "schema": "osl-fault-misses/1",
+            "command": command,
+            "policy": p.policy.as_str(),
+            "runs": p.runs,
+            "seconds": p.seconds,
+            "warmup_s": p.warmup_s,
+            "measured": measured_json,
+            "budget_ms": p.budget_ms,
+            "supported_hold": m::choose(&rows, p.max_hold()),
+            "rows": rows,
+        });
+        std::fs::write(&path, serde_json::to_string_pretty(&v)? + "\n")
+            .with_context(|| format!("writing {}", path.display()))?;
+    }
+    Ok(())
+}
+
 fn parse_policy(s: &str) -> Result<osl_config::Policy, String> {
     [osl_config::Policy::Impedance, osl_config::Policy::Tcn]
         .into_iter()

@@ -24,7 +24,7 @@ use std::rc::Rc;
 use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
 use osl_cycle::Backend;
-use osl_cycle::rearm::{MissLatch, Rearm, acceptable};
+use osl_cycle::rearm::{MissLatch, Rearm, acceptable, latch_counts};
 use osl_faults::{CommandCtx, CommandFault, FrameFaults};
 use osl_loop::ClosedLoop;
 use osl_msgs::{
@@ -118,6 +118,8 @@ pub fn has_twin(fault: Fault) -> bool {
 struct Switch {
     cmd: Option<CommandFault>,
     frames: FrameFaults,
+    /// This cycle's command misses its deadline (the policy computes it, hwio never sees it).
+    miss: bool,
 }
 
 /// The simulated leg with osl-hwio's frame corruption between its sensors and the cycle.
@@ -156,10 +158,11 @@ struct FaultyPolicy {
 impl ControlPolicy for FaultyPolicy {
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         let ok = self.inner.step(frame, cmd, est);
-        if let Some(f) = self.sw.borrow_mut().cmd.as_mut() {
+        let mut sw = self.sw.borrow_mut();
+        if let Some(f) = sw.cmd.as_mut() {
             f.apply(cmd, &self.ctx);
         }
-        ok
+        ok && !sw.miss
     }
 
     fn warmup_frames(&self) -> u64 {
@@ -168,24 +171,24 @@ impl ControlPolicy for FaultyPolicy {
 }
 
 /// One twin: the loop, its switch and the supervisor's latch and re-arm rule.
-struct Twin {
+pub(crate) struct Twin {
     lp: ClosedLoop<FaultyLeg>,
     sw: Rc<RefCell<Switch>>,
     latch: MissLatch,
     rearm: Rearm,
-    safe: bool,
+    pub(crate) safe: bool,
     period_ns: u64,
 }
 
 /// One cycle of a twin as the evaluation sees it.
-struct Step {
-    trace: CycleTrace,
-    latched: bool,
-    rearmed: bool,
+pub(crate) struct Step {
+    pub(crate) trace: CycleTrace,
+    pub(crate) latched: bool,
+    pub(crate) rearmed: bool,
 }
 
 impl Twin {
-    fn new(cfg: &RtConfig, cfg_path: &Path, policy: Policy) -> anyhow::Result<Twin> {
+    pub(crate) fn new(cfg: &RtConfig, cfg_path: &Path, policy: Policy) -> anyhow::Result<Twin> {
         let sw = Rc::new(RefCell::new(Switch::default()));
         let mass_kg = cfg.user.body_mass_kg as f32;
         let policy = FaultyPolicy {
@@ -212,19 +215,19 @@ impl Twin {
         })
     }
 
-    fn sim(&self) -> &Simulator {
+    pub(crate) fn sim(&self) -> &Simulator {
         self.lp.backend().inner.simulator()
     }
 
     /// One cycle, with the supervisor's SAFE latch and re-arm fed the trace hwio would publish.
-    fn step(&mut self) -> Step {
+    pub(crate) fn step(&mut self) -> Step {
         let seq = self.lp.next_seq();
         self.lp.set_armed(!self.safe);
         let d = self.lp.decide();
         let t = seq * self.period_ns;
         let trace = d.trace(self.lp.frame(), t, 0, false);
         let mut latched = false;
-        if !self.safe && self.latch.feed(t, !acceptable(trace.verdict)) {
+        if !self.safe && self.latch.feed(t, latch_counts(&trace)) {
             self.safe = true;
             latched = true;
             self.latch.reset();
@@ -257,14 +260,19 @@ impl Twin {
         sw.cmd = None;
         sw.frames.clear();
     }
+
+    /// Whether the next cycle's command misses its deadline.
+    pub(crate) fn set_miss(&self, miss: bool) {
+        self.sw.borrow_mut().miss = miss;
+    }
 }
 
-fn completed(sc: &Scorecard) -> u32 {
+pub(crate) fn completed(sc: &Scorecard) -> u32 {
     sc.per_mode.iter().map(|m| m.strides).sum()
 }
 
 /// A stride that just completed (if any): whether it failed the judge, and when it started (s).
-fn stride_done(sim: &Simulator, seen: &mut u32, bands: &Bands) -> Option<(bool, f64)> {
+pub(crate) fn stride_done(sim: &Simulator, seen: &mut u32, bands: &Bands) -> Option<(bool, f64)> {
     let n = completed(sim.scorecard());
     if n == *seen {
         return None;

@@ -118,6 +118,7 @@ pub fn source_name(s: CommandSource) -> &'static str {
         CommandSource::Impedance => "impedance",
         CommandSource::Tcn => "tcn",
         CommandSource::SafeLaw => "safe law",
+        CommandSource::Hold => "hold",
     }
 }
 
