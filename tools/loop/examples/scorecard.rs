@@ -5,7 +5,11 @@
 //! `tcn-stance` and `tcn-swing` split the TCN pair to tell which half fails: the TCN's command
 //! in the phase named and the demonstrator's in the other (both step on every frame, so each
 //! keeps its history; the phase is the TCN's own phase machine's).
+//!
+//! After the scorecard it prints each mode's mean push-off per stride, got against expected: the
+//! figures behind the `push_work` and `push_torque` bands.
 
+use std::collections::BTreeMap;
 use std::path::PathBuf;
 
 use osl_backends::SimBackend;
@@ -71,8 +75,30 @@ fn main() -> anyhow::Result<()> {
     let mut lp = ClosedLoop::new(&cfg, SimBackend::from_config(&cfg)?, policy, None);
     lp.set_armed(armed);
     let n = (seconds / (cfg.period_ns() as f64 * 1e-9)) as u64;
+    // Push-off per mode, summed over the strides as they complete: strides, positive ankle work
+    // got and expected (J/kg), peak plantarflexion torque got and expected (Nm/kg).
+    let mut push: BTreeMap<String, [f64; 5]> = BTreeMap::new();
+    let mut seen = 0u32;
     for i in 0..n {
         lp.decide();
+        let sim = lp.backend().simulator();
+        let done: u32 = sim.scorecard().per_mode.iter().map(|m| m.strides).sum();
+        if done != seen {
+            seen = done;
+            if let Some(s) = sim.last_stride_score() {
+                let e = push.entry(format!("{:?}", s.mode)).or_default();
+                let v = [
+                    1.0,
+                    s.push_work_j_per_kg[0],
+                    s.push_work_j_per_kg[1],
+                    s.push_torque_nm_per_kg[0],
+                    s.push_torque_nm_per_kg[1],
+                ];
+                for (a, b) in e.iter_mut().zip(v) {
+                    *a += f64::from(b);
+                }
+            }
+        }
         if i % 6000 == 5999 {
             eprintln!(
                 "{:.0} of {seconds:.0} s",
@@ -81,5 +107,16 @@ fn main() -> anyhow::Result<()> {
         }
     }
     print!("{}", lp.backend().simulator().scorecard());
+    println!("push-off, mean per stride (got / expected):");
+    for (mode, e) in push {
+        let k = e[0];
+        println!(
+            "  {mode}: {k} strides, positive ankle work {:.3} / {:.3} J/kg, peak plantarflexion torque {:.3} / {:.3} Nm/kg",
+            e[1] / k,
+            e[2] / k,
+            e[3] / k,
+            e[4] / k
+        );
+    }
     Ok(())
 }
