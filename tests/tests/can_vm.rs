@@ -163,8 +163,11 @@ fn current_frame(can_id: u8, tau: f32) -> CanFrame {
     CanFrame::new_ext((1 << 8) | u32::from(can_id), &ma.to_be_bytes()).expect("fits")
 }
 
+/// The policy's knee torque for frame `seq`: 10.0–12.45 Nm, so that a command the gate holds
+/// after a miss (its torque faded to at most 4/5 with the hold of 4 that `osl-hw.toml` inherits)
+/// can never read as a policy frame.
 fn knee_tau(seq: u64) -> f32 {
-    2.0 + (seq % 50) as f32 * 0.1
+    10.0 + (seq % 50) as f32 * 0.05
 }
 
 /// The test's side of the stack: supervisor state, commands answering frames, observations.
@@ -247,7 +250,7 @@ fn policy_frames(cmds: &[(u64, CanFrame)]) -> (usize, usize, Vec<u64>) {
                 let servo::Command::Current(a) = c else {
                     continue;
                 };
-                let k = ((a * 0.115 * 41.5 - 2.0) / 0.1).round();
+                let k = ((a * 0.115 * 41.5 - 10.0) / 0.05).round();
                 if (0.0..50.0).contains(&k) && *f == current_frame(0x68, knee_tau(k as u64)) {
                     matched += 1;
                     ks.push(k as u64);
