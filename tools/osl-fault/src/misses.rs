@@ -23,7 +23,7 @@ use rand::{Rng, SeedableRng};
 use rand_chacha::ChaCha8Rng;
 use serde::Serialize;
 
-use crate::twin::{Twin, completed, stride_done};
+use crate::twin::{Twin, TwinParams, completed, stride_done};
 
 /// A miss pattern.
 #[derive(Debug, Clone, PartialEq)]
@@ -67,6 +67,11 @@ impl Pattern {
     }
 }
 
+/// A trace verdict of a command that missed its deadline (none, for another frame, late).
+fn deadline_missed(v: u8) -> bool {
+    matches!(v, verdict::MISSING | verdict::WRONG_SEQ | verdict::LATE)
+}
+
 /// The misses of a recorded run: from its first armed cycle, one flag per cycle, true where the
 /// armed cycle's live channel missed its deadline (missing, for another frame, late), whether or
 /// not a hot standby answered instead: the stalls themselves, for a stack without a standby.
@@ -79,14 +84,7 @@ pub fn measured_pattern(log: &Path) -> anyhow::Result<Vec<bool>> {
         .ok_or_else(|| anyhow::anyhow!("the log has no armed cycle"))?;
     Ok(log.traces[first..]
         .iter()
-        .map(|t| {
-            t.msg.armed == 1
-                && (t.msg.standby_used == 1
-                    || matches!(
-                        t.msg.verdict,
-                        verdict::MISSING | verdict::WRONG_SEQ | verdict::LATE
-                    ))
-        })
+        .map(|t| t.msg.armed == 1 && (t.msg.standby_used == 1 || deadline_missed(t.msg.verdict)))
         .collect())
 }
 
@@ -123,7 +121,8 @@ pub struct MissCounts {
     pub safe_cycles: u32,
     /// Times the supervisor's latch went to SAFE.
     pub latches: u32,
-    /// Cycles whose joint torque differs from the clean twin's by more than 1 Nm.
+    /// Cycles whose joint torque differs from the clean twin's by more than the twins'
+    /// tolerance ([`TwinParams::tol_nm`]).
     pub affected_cycles: u32,
     /// Falls.
     pub falls: u32,
@@ -245,6 +244,7 @@ pub fn miss_run(
         completed(a.sim().scorecard()),
         completed(b.sim().scorecard()),
     );
+    let tol_nm = TwinParams::default().tol_nm;
     let mut r = MissCounts::default();
     for &miss in &mask {
         // A stall or an outage happens whatever the supervisor's state; in SAFE it also holds
@@ -252,19 +252,12 @@ pub fn miss_run(
         a.set_miss(miss);
         let (sa, sb) = (a.step(), b.step());
         let t = &sa.trace;
-        if t.armed == 1
-            && matches!(
-                t.verdict,
-                verdict::MISSING | verdict::WRONG_SEQ | verdict::LATE
-            )
-        {
-            r.misses += 1;
-        }
+        r.misses += u32::from(t.armed == 1 && deadline_missed(t.verdict));
         r.held += u32::from(t.source == CommandSource::Hold as u8);
         r.safe_cycles += u32::from(t.source == CommandSource::SafeLaw as u8);
         r.latches += u32::from(sa.latched);
         let d = (0..2).map(|j| (t.tau_nm[j] - sb.trace.tau_nm[j]).abs());
-        if d.into_iter().any(|x| x.is_nan() || x > 1.0) {
+        if d.into_iter().any(|x| x.is_nan() || x > tol_nm) {
             r.affected_cycles += 1;
         }
         if let Some((failed, _)) = stride_done(a.sim(), &mut seen_a, &bands) {
