@@ -212,6 +212,19 @@ pub struct SensorCheckCfg {
     pub axial_load_step_bw: f64,
     /// Frames with bit-identical channels after which a device counts as stuck.
     pub stuck_cycles: u32,
+    /// Largest plausible magnitude of the median axial load while the foot is off the ground,
+    /// body weights; beyond it the load cell's zero counts as moved
+    /// (`osl_control::plausibility::LoadZeroCheck`; 0: not checked).
+    #[serde(default)]
+    pub load_zero_tol_bw: f64,
+    /// Unloaded phases in a row whose median is beyond `load_zero_tol_bw` before the zero counts
+    /// as moved.
+    #[serde(default = "default_load_zero_phases")]
+    pub load_zero_phases: u32,
+}
+
+fn default_load_zero_phases() -> u32 {
+    1
 }
 
 /// Largest subscriber buffer any topic allows (`osl_ipc::topic::LOGGER_BUFFER`, checked by a
@@ -1139,6 +1152,18 @@ impl RtConfig {
             f64::from(s.stuck_cycles),
             2.0,
             1000.0,
+        )?;
+        c.range(
+            "sensor_check.load_zero_tol_bw",
+            s.load_zero_tol_bw,
+            0.0,
+            1.0,
+        )?;
+        c.range(
+            "sensor_check.load_zero_phases",
+            f64::from(s.load_zero_phases),
+            1.0,
+            20.0,
         )?;
         let i = &self.ipc;
         for (key, n) in [

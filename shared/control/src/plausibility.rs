@@ -159,6 +159,23 @@ pub struct SensorLimits {
     /// A frame whose 28 channels are all bit-identical to the previous one for this many cycles
     /// is stuck (real sensors always carry some noise).
     pub stuck_cycles: u32,
+    /// The load cell's zero, judged while the foot is off the ground (`None`: not judged).
+    pub load_zero: Option<LoadZeroLimits>,
+}
+
+/// What [`LoadZeroCheck`] takes for a load cell whose zero moved.
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct LoadZeroLimits {
+    /// An unloaded phase begins when the axial load falls below this, N (the phase machine's
+    /// swing initiation).
+    pub unloaded_below_n: f32,
+    /// It ends when the load rises above this, N (past the phase machine's hysteresis band, so
+    /// a zero moved by less than the band still ends it at the landing).
+    pub loaded_above_n: f32,
+    /// Largest plausible magnitude of an unloaded phase's median load, N.
+    pub tol_n: f32,
+    /// Unloaded phases in a row whose median is off before the zero counts as moved.
+    pub phases: u32,
 }
 
 /// Why a frame was judged implausible.
@@ -174,6 +191,9 @@ pub enum SensorFault {
     Jump,
     /// Every channel identical for too long.
     Stuck,
+    /// The load cell reads a load while the foot is off the ground: its zero moved
+    /// ([`LoadZeroCheck`]).
+    ZeroOffset,
 }
 
 /// Judges each frame against [`SensorLimits`] and the previous good frame.
@@ -184,6 +204,7 @@ pub struct SensorCheck {
     /// one).
     prev: Option<(SensorFrame, bool)>,
     identical: u32,
+    zero: Option<LoadZeroCheck>,
 }
 
 /// Devices control cannot do without.
@@ -196,6 +217,7 @@ impl SensorCheck {
             limits,
             prev: None,
             identical: 0,
+            zero: limits.load_zero.map(LoadZeroCheck::new),
         }
     }
 
@@ -250,7 +272,112 @@ impl SensorCheck {
                 return Err(SensorFault::Stuck);
             }
         }
-        Ok(())
+        // Only plausible frames reach the zero check, so a spike or a dropout does not move a
+        // phase's median.
+        match self.zero.as_mut().map(|z| z.update(f.axial_load_n)) {
+            Some(true) => Err(SensorFault::ZeroOffset),
+            _ => Ok(()),
+        }
+    }
+}
+
+/// Samples of an unloaded phase a median is taken over (0.48 s at 100 Hz: a swing, or a slice
+/// of a longer one).
+pub const ZERO_WINDOW: usize = 48;
+
+/// Fewest samples of an unloaded phase that are judged (0.15 s; a toe tap is shorter).
+pub const ZERO_MIN_SAMPLES: usize = 15;
+
+/// Judges the load cell's zero while the foot is off the ground.
+///
+/// Off the ground the cell carries only what hangs below it (the foot and the distal shank,
+/// a few percent of body weight, with brief inertial peaks at the end stops), so the median
+/// reading of an unloaded phase is close to zero. A zero moved by a knock, drift or a bad
+/// re-zero shifts every reading: the median of each unloaded phase shows it at once, and the
+/// phase machine, whose thresholds are fractions of body weight, switches at the wrong
+/// loads. The median, not the mean or the minimum, so the end-stop peaks do not decide.
+///
+/// A phase is judged when it ends (after at least [`ZERO_MIN_SAMPLES`]) or every
+/// [`ZERO_WINDOW`] samples of a long one. Once [`LoadZeroLimits::phases`] phases in a row are
+/// off, every frame is refused until an unloaded phase reads near zero again. Not visible
+/// here: a zero that moved by more than the swing-initiation threshold (the foot never reads
+/// unloaded, so no phase is judged) and a moved zero while the user stands still.
+#[derive(Debug, Clone)]
+pub struct LoadZeroCheck {
+    limits: LoadZeroLimits,
+    unloaded: bool,
+    buf: [f32; ZERO_WINDOW],
+    n: usize,
+    off_in_row: u32,
+    moved: bool,
+    judged: u64,
+    last_median_n: f32,
+}
+
+impl LoadZeroCheck {
+    /// A check with `limits`; the first frame decides nothing (it starts loaded).
+    pub fn new(limits: LoadZeroLimits) -> Self {
+        LoadZeroCheck {
+            limits,
+            unloaded: false,
+            buf: [0.0; ZERO_WINDOW],
+            n: 0,
+            off_in_row: 0,
+            moved: false,
+            judged: 0,
+            last_median_n: 0.0,
+        }
+    }
+
+    /// Unloaded phases (or windows of one) judged so far.
+    pub fn judged(&self) -> u64 {
+        self.judged
+    }
+
+    /// The median load of the phase judged last, N (0 before the first).
+    pub fn last_median_n(&self) -> f32 {
+        self.last_median_n
+    }
+
+    /// Feeds one plausible frame's axial load, N; true while the zero counts as moved.
+    pub fn update(&mut self, load_n: f32) -> bool {
+        if self.unloaded {
+            if load_n > self.limits.loaded_above_n {
+                self.unloaded = false;
+                if self.n >= ZERO_MIN_SAMPLES {
+                    self.judge();
+                }
+                self.n = 0;
+            } else {
+                self.buf[self.n] = load_n;
+                self.n += 1;
+                if self.n == ZERO_WINDOW {
+                    self.judge();
+                    self.n = 0;
+                }
+            }
+        } else if load_n < self.limits.unloaded_below_n {
+            self.unloaded = true;
+            self.buf[0] = load_n;
+            self.n = 1;
+        }
+        self.moved
+    }
+
+    /// Median of `buf[..n]` against the tolerance.
+    fn judge(&mut self) {
+        let s = &mut self.buf[..self.n];
+        let mid = s.len() / 2;
+        let (_, m, _) = s.select_nth_unstable_by(mid, f32::total_cmp);
+        self.judged += 1;
+        self.last_median_n = *m;
+        if m.abs() > self.limits.tol_n {
+            self.off_in_row = self.off_in_row.saturating_add(1);
+            self.moved |= self.off_in_row >= self.limits.phases;
+        } else {
+            self.off_in_row = 0;
+            self.moved = false;
+        }
     }
 }
 
@@ -379,6 +506,7 @@ mod tests {
             axial_load_n: (-800.0, 2000.0),
             axial_load_step_n: 500.0,
             stuck_cycles: 3,
+            load_zero: None,
         }
     }
 
@@ -410,5 +538,113 @@ mod tests {
         assert_eq!(got[..3], [Ok(()), Ok(()), Ok(())]);
         assert_eq!(got[3..], [Err(SensorFault::Stuck), Err(SensorFault::Stuck)]);
         assert_eq!(c.judge(&frame(11, 100.0, 0.6)), Ok(()));
+    }
+
+    /// One stride's axial loads, N: 60 loaded samples (350 N, so even an offset landing is no jump for
+    /// `limits()`), then 40 off the ground reading the
+    /// hanging foot (-20 N) with noise and a two-sample end-stop peak, all shifted by `offset`.
+    fn stride(k: u64, loaded: f32, offset: f32) -> impl Iterator<Item = f32> {
+        (0..100u64).map(move |i| {
+            let noise = ((k * 100 + i) as f32 * 0.77).sin() * 8.0;
+            let load = match i {
+                0..60 => loaded,
+                78 | 79 => -5000.0,
+                _ => -20.0,
+            };
+            load + noise + offset
+        })
+    }
+
+    fn zero_check() -> LoadZeroCheck {
+        // An 80 kg user: swing below 25 % BW, loaded above 35 %, tolerance 8 %, two phases.
+        LoadZeroCheck::new(LoadZeroLimits {
+            unloaded_below_n: 196.0,
+            loaded_above_n: 275.0,
+            tol_n: 63.0,
+            phases: 2,
+        })
+    }
+
+    /// Strides at which the check first says the zero moved, per stride's offset.
+    fn first_moved(z: &mut LoadZeroCheck, offsets: &[f32]) -> Vec<bool> {
+        offsets
+            .iter()
+            .enumerate()
+            .map(|(k, &o)| stride(k as u64, 700.0, o).fold(false, |_, x| z.update(x)))
+            .collect()
+    }
+
+    #[test]
+    fn a_moved_load_cell_zero_is_seen_off_the_ground_and_a_clean_walk_is_left_alone() {
+        // Clean: 50 strides with end-stop peaks, never judged moved.
+        let mut z = zero_check();
+        assert!(first_moved(&mut z, &[0.0; 50]).iter().all(|m| !m));
+        // +15 % BW (118 N) and -15 % BW in strides 3-7. A phase is judged when the foot lands
+        // on the next stride, so the second off phase (stride 4's) latches at stride 5's landing,
+        // and the clean phase of stride 8 clears it at stride 9's.
+        for offset in [118.0, -118.0] {
+            let mut z = zero_check();
+            let mut offs = [0.0; 10];
+            offs[3..8].fill(offset);
+            let moved = first_moved(&mut z, &offs);
+            assert_eq!(
+                moved,
+                [
+                    false, false, false, false, false, true, true, true, true, false
+                ],
+                "offset {offset}"
+            );
+        }
+        // Half the tolerance is no fault.
+        let mut z = zero_check();
+        assert!(first_moved(&mut z, &[30.0; 20]).iter().all(|m| !m));
+        // A foot that stays unloaded (the user sits, the leg hangs) is judged every window.
+        let mut z = zero_check();
+        let hanging = |o: f32| std::iter::repeat_n(-20.0 + o, 3 * ZERO_WINDOW);
+        assert!(!hanging(0.0).fold(false, |_, x| z.update(x)));
+        assert!(hanging(118.0).fold(false, |_, x| z.update(x)));
+        // A phase cut short (fewer than ZERO_MIN_SAMPLES more samples) neither clears nor latches.
+        for x in std::iter::repeat_n(150.0, 5).chain(std::iter::repeat_n(700.0, 10)) {
+            assert!(z.update(x));
+        }
+    }
+
+    #[test]
+    fn the_sensor_check_refuses_frames_once_the_zero_moved() {
+        let mut c = SensorCheck::new(SensorLimits {
+            load_zero: Some(LoadZeroLimits {
+                unloaded_below_n: 196.0,
+                loaded_above_n: 275.0,
+                tol_n: 63.0,
+                phases: 1,
+            }),
+            ..limits()
+        });
+        let mut seq = 0;
+        let mut verdicts = Vec::new();
+        for (k, offset) in [0.0, 118.0, 0.0, 0.0].into_iter().enumerate() {
+            // 350 N of stance, so that even an offset landing is no jump for `limits()`.
+            for load in stride(k as u64, 350.0, offset).map(|x| x.max(-700.0)) {
+                // Vary the knee velocity a little so no jump is judged across the peaks.
+                verdicts.push(c.judge(&frame(seq, load, 0.5)));
+                seq += 1;
+            }
+        }
+        // The end-stop peaks, clipped into the plausible range, pass like the rest of the clean
+        // stride and of the offset stride until its swing is judged.
+        assert!(verdicts[..200].iter().all(|v| v.is_ok()), "{verdicts:?}");
+        // The offset stride's swing is judged when the foot lands on the third stride.
+        assert_eq!(verdicts[200], Err(SensorFault::ZeroOffset));
+        // The third stride's swing reads zero again: from the fourth's landing on, frames pass.
+        assert!(
+            verdicts[201..300]
+                .iter()
+                .all(|v| *v == Err(SensorFault::ZeroOffset))
+        );
+        assert!(
+            verdicts[300..].iter().all(|v| v.is_ok()),
+            "{:?}",
+            &verdicts[300..]
+        );
     }
 }

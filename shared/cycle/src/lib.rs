@@ -9,7 +9,7 @@
 
 use osl_config::{JointLimitsCfg, RtConfig};
 use osl_control::gate::{Checks, Gate, GateOutput, JointLimits, SafeLaw, Verdict};
-use osl_control::plausibility::{FrozenDetector, SensorCheck, SensorLimits};
+use osl_control::plausibility::{FrozenDetector, LoadZeroLimits, SensorCheck, SensorLimits};
 use osl_msgs::{
     ActuatorCommand, CycleTrace, JointCommand, JudgeCard, SensorFrame, SystemState, valid,
 };
@@ -357,7 +357,8 @@ pub fn frozen_detector_from_config(cfg: &RtConfig) -> FrozenDetector {
 }
 
 /// The sensor plausibility check of `[sensor_check]`: the joint ranges of `[limits]` widened by
-/// its margin, and its velocity and load-cell bounds (load bounds in body weights).
+/// its margin, and its velocity and load-cell bounds (load bounds in body weights), and the
+/// load cell's zero ([`load_zero_limits`]).
 pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
     let bw = body_weight_n(cfg);
     let s = &cfg.sensor_check;
@@ -373,6 +374,24 @@ pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
         ),
         axial_load_step_n: s.axial_load_step_bw as f32 * bw,
         stuck_cycles: s.stuck_cycles,
+        load_zero: load_zero_limits(cfg),
+    })
+}
+
+/// The load-cell zero check of `[sensor_check]` (`None` when `load_zero_tol_bw` is 0): unloaded
+/// below `[phase]`'s swing initiation until the load passes it by the hysteresis band.
+pub fn load_zero_limits(cfg: &RtConfig) -> Option<LoadZeroLimits> {
+    let s = &cfg.sensor_check;
+    let bw = body_weight_n(cfg);
+    let (stance, swing) = (
+        cfg.phase.stance_entry_frac_bw,
+        cfg.phase.swing_entry_frac_bw,
+    );
+    (s.load_zero_tol_bw > 0.0).then(|| LoadZeroLimits {
+        unloaded_below_n: swing as f32 * bw,
+        loaded_above_n: (swing + (swing - stance).max(0.0)) as f32 * bw,
+        tol_n: s.load_zero_tol_bw as f32 * bw,
+        phases: s.load_zero_phases,
     })
 }
 

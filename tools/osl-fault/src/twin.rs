@@ -681,4 +681,20 @@ mod tests {
         assert!(r.window_s * 1000.0 >= rearm + 600.0, "{r:?}");
         assert!(r.affected_cycles > 0 && r.refused_cycles > 0, "{r:?}");
     }
+
+    /// A load cell whose zero moved by ±15 % body weight is refused by the zero check
+    /// (`[sensor_check] load_zero_*`) once the foot has been off the ground; the clean run of
+    /// the same walk (`a_fault_that_changes_nothing_affects_no_cycle`) is refused nowhere.
+    #[test]
+    fn a_moved_load_cell_zero_is_detected() {
+        for fault in [
+            Fault::hook(FaultKind::LoadOffset),
+            Fault::Hook(FaultKind::LoadOffset, -150),
+        ] {
+            let r = run(fault, GaitPhase::Stance);
+            assert_eq!(r.detected_by, Some("bad_sensors"), "{r:?}");
+            // Within the fault's 1.2 s and the landing after it.
+            assert!(r.detect_ms.is_some_and(|ms| ms < 2000.0), "{r:?}");
+        }
+    }
 }
