@@ -1,6 +1,7 @@
 //! Inference fault-injection hooks: `osl-fault` requests arrive over the bus and corrupt the
 //! command after the policy computed it (`osl_faults::CommandFault`: late, NaN, out of range,
-//! frozen, wrong seq, and the in-range bias, gain, sign flip and drift). Crash and
+//! frozen, wrong seq, and the in-range bias, gain, sign flip and drift), or the swing horizon
+//! inside the policy before it steps (the in-range horizon shift). Crash and
 //! hang are injected from outside (SIGKILL, SIGSTOP) and need no hook.
 //!
 //! Compiled in, constructed only when the rt-config says `[faults] enabled = true` (refused by
@@ -60,6 +61,16 @@ impl InferHooks {
         }
         if self.active.as_ref().is_some_and(|(_, until)| now >= *until) {
             self.active = None;
+        }
+    }
+
+    /// The swing-horizon shift the policy is to apply to `frame` (steps; 0 without an active
+    /// [`FaultKind::HorizonShift`]): asked before the policy's step.
+    pub fn horizon_shift(&mut self, frame: &SensorFrame, now: u64) -> usize {
+        self.poll(now);
+        match self.active.as_ref() {
+            Some((f, _)) if frame.valid & valid::SIM_TRUTH != 0 => f.horizon_shift_steps(&self.ctx),
+            _ => 0,
         }
     }
 

@@ -215,6 +215,11 @@ impl Infer {
     }
 
     fn answer(&mut self, frame: &SensorFrame) {
+        #[cfg(feature = "faults")]
+        if let Some(h) = self.hooks.as_mut() {
+            self.policy
+                .set_horizon_shift(h.horizon_shift(frame, now_ns()));
+        }
         let t0 = now_ns();
         let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
         let t1 = now_ns();

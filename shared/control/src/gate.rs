@@ -195,6 +195,11 @@ pub struct Checks {
     pub frozen: bool,
     /// The frame's sensors passed hwio's plausibility checks.
     pub sensors_ok: bool,
+    /// The frame given to the gate describes the leg (always when `sensors_ok`; also when only
+    /// the load cell's zero moved, and the cycle corrected the gate's copy of the load by the
+    /// offset it measured): the safe law and the joint-state guard use its joint state and load,
+    /// though the policy's frame did not pass.
+    pub joints_ok: bool,
 }
 
 /// What to send to the actuators this cycle.
@@ -341,6 +346,7 @@ impl Gate {
             armed,
             frozen: false,
             sensors_ok: true,
+            joints_ok: true,
         };
         self.decide_checked(frame, cmd, checks)
     }
@@ -356,7 +362,7 @@ impl Gate {
         checks: Checks,
     ) -> GateOutput {
         let verdict = self.check(cmd, frame.seq, checks);
-        if checks.sensors_ok {
+        if checks.sensors_ok || checks.joints_ok {
             self.last_good = [
                 frame.knee_pos(),
                 frame.knee_vel(),
@@ -411,7 +417,9 @@ impl Gate {
             _ => {
                 // With bad sensors the load and velocity are unknown: take the supporting choice
                 // (flexion damping and the stance spring), the foot may have landed meanwhile.
-                let (mut knee, mut ankle) = if checks.sensors_ok {
+                // With only the policy's frame refused (a moved load-cell zero, the gate's load
+                // corrected), the frame's state picks both.
+                let (mut knee, mut ankle) = if checks.sensors_ok || checks.joints_ok {
                     self.safe.commands_at(thd[0], g[4])
                 } else {
                     self.safe.commands_at(f32::NAN, f32::NAN)
@@ -442,9 +450,9 @@ impl Gate {
                 }
             }
         };
-        // The frame's joint state is only known with good sensors; otherwise the actuator's own
-        // end stops and the safe law's damping are what is left.
-        if checks.sensors_ok {
+        // The frame's joint state is only known with good joint readings; otherwise the
+        // actuator's own end stops and the safe law's damping are what is left.
+        if checks.sensors_ok || checks.joints_ok {
             let bits = [
                 osl_msgs::joint_limited::KNEE,
                 osl_msgs::joint_limited::ANKLE,
@@ -772,12 +780,40 @@ mod tests {
             armed: true,
             frozen: false,
             sensors_ok: false,
+            joints_ok: false,
         };
         let o = g.decide_checked(&bad, Some(&torque_cmd(2, 0.0)), checks);
         assert_eq!(o.verdict, Verdict::BadSensors);
         assert!(o.knee.is_finite() && o.ankle.is_finite(), "{o:?}");
         // Flexion damping (the supporting one), evaluated by the actuator on its own encoder.
         assert_eq!(o.knee.kd, 20.0);
+    }
+
+    /// A frame refused for its load cell alone (a moved zero, the load corrected for the gate)
+    /// still describes the leg: the safe law picks the damping from its velocity and the spring
+    /// from its load (here off the ground: the swing spring); without it, the supporting choice.
+    #[test]
+    fn a_frame_refused_for_its_load_alone_runs_the_safe_law_on_its_joints() {
+        let safe = SafeLaw {
+            knee_stance_stiffness: 50.0,
+            knee_swing_stiffness: 10.0,
+            ..safe_law()
+        };
+        for (joints_ok, kd, kp) in [(true, 2.0, 10.0), (false, 20.0, 50.0)] {
+            let mut g = Gate::new(limits(), limits(), safe, 4);
+            g.decide(&frame(1, 1.0), Some(&torque_cmd(1, 0.0)), true, true);
+            // Extending at 1 rad/s, foot off the ground (load 0 < 100 N).
+            let checks = Checks {
+                on_time: true,
+                armed: true,
+                frozen: false,
+                sensors_ok: false,
+                joints_ok,
+            };
+            let o = g.decide_checked(&frame(2, -1.0), Some(&torque_cmd(2, 0.0)), checks);
+            assert_eq!(o.verdict, Verdict::BadSensors);
+            assert_eq!((o.knee.kd, o.knee.kp), (kd, kp), "joints_ok {joints_ok}");
+        }
     }
 
     #[test]
@@ -788,6 +824,7 @@ mod tests {
             armed: true,
             frozen: true,
             sensors_ok: true,
+            joints_ok: true,
         };
         let o = g.decide_checked(&frame(1, 0.0), Some(&torque_cmd(1, 5.0)), checks);
         assert_eq!(

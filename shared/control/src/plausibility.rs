@@ -196,6 +196,13 @@ pub enum SensorFault {
     ZeroOffset,
 }
 
+impl SensorFault {
+    /// Whether the frame's joint readings can still be trusted: only the load cell failed.
+    pub fn joints_trusted(self) -> bool {
+        self == SensorFault::ZeroOffset
+    }
+}
+
 /// Judges each frame against [`SensorLimits`] and the previous good frame.
 #[derive(Debug, Clone)]
 pub struct SensorCheck {
@@ -211,6 +218,15 @@ pub struct SensorCheck {
 const NEEDED: u32 = valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::LOADCELL;
 
 impl SensorCheck {
+    /// The load cell's offset the zero check measured while it counts the zero as moved (the
+    /// median load of the last unloaded phase judged, N); `None` otherwise.
+    pub fn load_offset_n(&self) -> Option<f32> {
+        self.zero
+            .as_ref()
+            .filter(|z| z.moved)
+            .map(|z| z.last_median_n)
+    }
+
     /// A checker with `limits`.
     pub fn new(limits: SensorLimits) -> Self {
         SensorCheck {

@@ -288,7 +288,15 @@ impl ControlCycle {
     ) -> Decision {
         backend.sense(frame);
         let frame_fault_mark = io.tamper(frame);
-        let sensors_ok = self.sensors.judge(frame).is_ok();
+        let judged = self.sensors.judge(frame);
+        let sensors_ok = judged.is_ok();
+        let joints_ok = judged.map_or_else(|f| f.joints_trusted(), |_| true);
+        // A moved load-cell zero: the policy's frame stays as read (and refused), the gate's
+        // safe law gets the load corrected by the measured offset, so it knows stance from swing.
+        let offset = self
+            .sensors
+            .load_offset_n()
+            .filter(|_| !sensors_ok && joints_ok);
         let seq = self.counts.cycles;
         let sent_ns = io.stamp_ns(seq);
         backend.stamp(frame, seq, sent_ns);
@@ -302,8 +310,16 @@ impl ControlCycle {
             armed,
             frozen: self.frozen.update(frame, cmd.as_ref()),
             sensors_ok,
+            joints_ok,
         };
-        let out = self.gate.decide_checked(frame, cmd.as_ref(), checks);
+        let out = match offset {
+            Some(o) => {
+                let mut corrected = *frame;
+                corrected.axial_load_n -= o;
+                self.gate.decide_checked(&corrected, cmd.as_ref(), checks)
+            }
+            None => self.gate.decide_checked(frame, cmd.as_ref(), checks),
+        };
         let d = Decision {
             seq: frame.seq,
             sent_ns,

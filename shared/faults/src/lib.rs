@@ -70,6 +70,19 @@ impl CommandFault {
         self.kind
     }
 
+    /// Steps (10 ms each) the policy's swing horizon is to be shifted by
+    /// ([`FaultKind::HorizonShift`]; 0 for every other fault). The hook sets it on the policy
+    /// before the step, since the shift acts between the model and the law.
+    pub fn horizon_shift_steps(&self, ctx: &CommandCtx) -> usize {
+        match self.kind {
+            FaultKind::HorizonShift => {
+                let ms = or_default(self.param, 100.0).clamp(0.0, 1e4);
+                (ms / (ctx.period_s * 1e3)).round() as usize
+            }
+            _ => 0,
+        }
+    }
+
     /// Corrupts `cmd` (already stamped with the frame's seq) for one cycle and marks it
     /// (`fault_mark = 1`) when the kind alters commands.
     pub fn apply(&mut self, cmd: &mut ActuatorCommand, ctx: &CommandCtx) -> Effect {
@@ -113,6 +126,9 @@ impl CommandFault {
             FaultKind::OutputDrift => {
                 cmd.knee.tau_ff_nm += or_default(p, 0.2) * ctx.mass_kg * elapsed_s;
             }
+            // Applied inside the policy ([`Self::horizon_shift_steps`]); marked here, on the
+            // commands it shaped.
+            FaultKind::HorizonShift => {}
             _ => cmd.fault_mark = 0,
         }
         Effect::None

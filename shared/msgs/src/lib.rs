@@ -907,11 +907,16 @@ pub enum FaultKind {
     ImuBias = 18,
     /// hwio (sim, in range): the knee encoder reads `param` degrees more (default 5).
     EncoderOffset = 19,
+    /// infer (in range): the swing model's 300 ms horizon shifted `param` ms earlier in time
+    /// (default 100, rounded to whole 10 ms steps): the law fits its cubic through what the
+    /// model predicts for `param` ms later, the last sample repeated at the end. Only the TCN
+    /// policy has a horizon; other policies ignore it.
+    HorizonShift = 20,
 }
 
 impl FaultKind {
     /// Every fault, for tools and matrices.
-    pub const ALL: [FaultKind; 19] = [
+    pub const ALL: [FaultKind; 20] = [
         FaultKind::Late,
         FaultKind::NaN,
         FaultKind::OutOfRange,
@@ -927,6 +932,7 @@ impl FaultKind {
         FaultKind::Gain,
         FaultKind::SignFlip,
         FaultKind::OutputDrift,
+        FaultKind::HorizonShift,
         FaultKind::SensorDelay,
         FaultKind::LoadOffset,
         FaultKind::ImuBias,
@@ -964,15 +970,15 @@ impl FaultKind {
             FaultKind::LoadOffset => "load_offset",
             FaultKind::ImuBias => "imu_bias",
             FaultKind::EncoderOffset => "encoder_offset",
+            FaultKind::HorizonShift => "horizon_shift",
         }
     }
 
     /// Which service's hook implements it.
     pub fn target(self) -> ServiceKind {
-        if self as u8 >= 10 {
-            ServiceKind::Hwio
-        } else {
-            ServiceKind::Infer
+        match self as u8 {
+            10..=19 => ServiceKind::Hwio,
+            _ => ServiceKind::Infer,
         }
     }
 }

@@ -37,6 +37,11 @@ pub trait ControlPolicy {
     fn nonfinite_outputs(&self) -> u64 {
         0
     }
+
+    /// Fault injection only (`osl_msgs::FaultKind::HorizonShift`, simulator): from the next
+    /// step on, shift the swing model's horizon `steps` samples earlier in time (0: none).
+    /// Policies without a horizon ignore it.
+    fn set_horizon_shift(&mut self, _steps: usize) {}
 }
 
 /// The impedance baseline as a [`ControlPolicy`].

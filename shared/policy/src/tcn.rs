@@ -21,6 +21,8 @@ pub struct TcnPolicy {
     law: TcnLaw,
     swing_in: [f32; N_CHANNELS + 1],
     horizon: [[f32; 2]; SWING_HORIZON],
+    /// Injected horizon shift, samples (fault injection; 0 otherwise).
+    shift: usize,
     refused: u64,
     nonfinite: u64,
     /// Torque and velocity set-point bounds per joint (knee, ankle) from `[limits]`.
@@ -71,6 +73,7 @@ impl TcnPolicy {
             ),
             swing_in: [0.0; N_CHANNELS + 1],
             horizon: [[0.0; 2]; SWING_HORIZON],
+            shift: 0,
             refused: 0,
             nonfinite: 0,
             bounds: [&cfg.limits.knee, &cfg.limits.ankle]
@@ -113,9 +116,11 @@ impl ControlPolicy for TcnPolicy {
         let tau = r.unwrap_or([f32::NAN; 2]);
         self.swing_in[..N_CHANNELS].copy_from_slice(&frame.channels);
         self.swing_in[N_CHANNELS] = frame.thigh_tilt_rad;
+        let shift = self.shift;
         let r = self.swing.step(&self.swing_in).map(|o| {
             for (k, h) in self.horizon.iter_mut().enumerate() {
-                *h = [o[2 * k], o[2 * k + 1]];
+                let i = (k + shift).min(SWING_HORIZON - 1);
+                *h = [o[2 * i], o[2 * i + 1]];
             }
         });
         let swing_fail = failure(&r);
@@ -167,6 +172,10 @@ impl ControlPolicy for TcnPolicy {
 
     fn nonfinite_outputs(&self) -> u64 {
         self.nonfinite
+    }
+
+    fn set_horizon_shift(&mut self, steps: usize) {
+        self.shift = steps.min(SWING_HORIZON - 1);
     }
 }
 
@@ -281,5 +290,30 @@ mod tests {
             assert_eq!(est.stance_tau_nm_per_kg, est_q.stance_tau_nm_per_kg);
         }
         assert_eq!((p.refused_samples(), p.nonfinite_outputs()), (1, 0));
+    }
+
+    /// The injected horizon shift moves the swing model's predictions earlier by whole steps,
+    /// the last one repeated, and 0 restores the model's horizon; the models' histories are
+    /// untouched throughout.
+    #[test]
+    fn an_injected_horizon_shift_moves_the_horizon_and_nothing_else() {
+        let (mut p, mut q) = (policy(false), policy(false));
+        let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
+        let (mut cmd_q, mut est_q) = (ActuatorCommand::default(), Estimate::default());
+        for seq in 0..40 {
+            p.set_horizon_shift(if (20..30).contains(&seq) { 10 } else { 0 });
+            assert!(p.step(&frame(seq), &mut cmd, &mut est));
+            assert!(q.step(&frame(seq), &mut cmd_q, &mut est_q));
+            let (h, hq) = (&est.swing_horizon_rad, &est_q.swing_horizon_rad);
+            if (20..30).contains(&seq) {
+                for k in 0..SWING_HORIZON {
+                    assert_eq!(h[k], hq[(k + 10).min(SWING_HORIZON - 1)], "seq {seq} k {k}");
+                }
+                assert_ne!(h, hq);
+            } else {
+                assert_eq!(h, hq, "seq {seq}");
+            }
+            assert_eq!(est.stance_tau_nm_per_kg, est_q.stance_tau_nm_per_kg);
+        }
     }
 }

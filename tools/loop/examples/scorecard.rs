@@ -6,7 +6,8 @@
 //! in the phase named and the demonstrator's in the other (both step on every frame, so each
 //! keeps its history; the phase is the TCN's own phase machine's).
 //!
-//! After the scorecard it prints each mode's mean push-off per stride, got against expected: the
+//! After the scorecard it prints what the gate did (applied, refused by which rule) and each
+//! mode's mean push-off per stride, got against expected: the
 //! figures behind the `push_work` and `push_torque` bands.
 
 use std::collections::BTreeMap;
@@ -107,6 +108,12 @@ fn main() -> anyhow::Result<()> {
         }
     }
     print!("{}", lp.backend().simulator().scorecard());
+    // What the leg's cycle did: a check that fires on a clean walk shows here.
+    let c = lp.counts();
+    println!(
+        "gate: {} cycles, {} applied, {} safe entries, refused: {} bad sensors, {} frozen, {} out of range, {} not finite",
+        c.cycles, c.applied, c.safe_entries, c.bad_sensors, c.frozen, c.out_of_range, c.not_finite
+    );
     println!("push-off, mean per stride (got / expected):");
     for (mode, e) in push {
         let k = e[0];

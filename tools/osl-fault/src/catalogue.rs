@@ -75,6 +75,7 @@ impl Fault {
                     | FaultKind::Gain
                     | FaultKind::SignFlip
                     | FaultKind::OutputDrift
+                    | FaultKind::HorizonShift
                     | FaultKind::SensorDelay
                     | FaultKind::LoadOffset
                     | FaultKind::ImuBias

@@ -157,6 +157,13 @@ struct FaultyPolicy {
 
 impl ControlPolicy for FaultyPolicy {
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
+        let shift = self
+            .sw
+            .borrow()
+            .cmd
+            .as_ref()
+            .map_or(0, |f| f.horizon_shift_steps(&self.ctx));
+        self.inner.set_horizon_shift(shift);
         let ok = self.inner.step(frame, cmd, est);
         let mut sw = self.sw.borrow_mut();
         if let Some(f) = sw.cmd.as_mut() {
@@ -696,5 +703,35 @@ mod tests {
             // Within the fault's 1.2 s and the landing after it.
             assert!(r.detect_ms.is_some_and(|ms| ms < 2000.0), "{r:?}");
         }
+    }
+
+    /// A swing horizon shifted 100 ms earlier reaches the joints under the TCN (the shipped
+    /// policy) and no rule sees it; the impedance policy has no horizon, so nothing changes.
+    #[test]
+    fn a_shifted_swing_horizon_reaches_the_joints_only_under_the_tcn() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml");
+        let cfg = RtConfig::load(&path).expect("config");
+        let fault = Fault::hook(FaultKind::HorizonShift);
+        let r = run(fault, GaitPhase::Swing);
+        assert_eq!(
+            cfg.system.policy,
+            Policy::Tcn,
+            "the test assumes the TCN ships"
+        );
+        assert!(r.affected_cycles > 0, "{r:?}");
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+        let p = TwinParams::default();
+        let r = twin_run(
+            &cfg,
+            &path,
+            Policy::Impedance,
+            fault,
+            GaitPhase::Swing,
+            6.0,
+            &mut rng,
+            p,
+        )
+        .expect("twin run");
+        assert_eq!((r.affected_cycles, r.refused_cycles), (0, 0), "{r:?}");
     }
 }
