@@ -21,7 +21,7 @@
 //! | `axial_load_n` | FLOAT | raw axial load (what the phase machine reads), N |
 //! | `knee_pos_true`, `ankle_pos_true` | FLOAT | noise-free joint angles at this sample, rad |
 //! | `tau_knee`, `tau_ankle` | FLOAT | torque the actuators delivered in answer to this sample, Nm/kg |
-//! | `y_knee_tau_lead`, `y_ankle_tau_lead` | FLOAT | stance labels: `tau_*` [`STANCE_LEAD`] samples later, Nm/kg |
+//! | `y_knee_tau_lead`, `y_ankle_tau_lead` | FLOAT | stance labels: `tau_*` [`STANCE_LEAD`] samples later (0: the same sample), Nm/kg |
 //! | `y_knee_pos_{010..300}ms`, `y_ankle_pos_{010..300}ms` | FLOAT | swing labels: true joint angle 1..30 samples later, rad |
 //!
 //! Key-value metadata: `osl.dataset` (schema name and version) and `osl.subjects` (JSON array of
@@ -55,13 +55,13 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 /// Schema name and version written into the file's metadata and checked on reading.
-pub const SCHEMA: &str = "osl-demos/2";
+pub const SCHEMA: &str = "osl-demos/3";
 
-/// Stance label lead in samples (10 ms): the simulated leg's own latency, one frame of encoder
-/// latency (docs/judge.md). The paper's 40 ms compensates its hardware's sensor and control
-/// latency; the simulated actuators apply a command at once, so a 40 ms lead would push off
-/// early and with too little positive ankle work.
-pub const STANCE_LEAD: usize = 1;
+/// Stance label lead in samples (10 ms): none. The demonstrator's command for a frame is
+/// applied in that frame's cycle, and so is the network's; a label taken later makes the network
+/// push off early (docs/judge.md). The paper's 40 ms compensates its hardware's sensor and
+/// control latency, which the simulated leg's demonstrations already contain.
+pub const STANCE_LEAD: usize = 0;
 
 /// Names of the integer columns, in file order.
 pub const INT_COLUMNS: [&str; 6] = ["subject", "t", "mode", "stance", "phase", "near_fall"];
