@@ -193,9 +193,9 @@ pub struct Checks {
     pub armed: bool,
     /// The command is frozen ([`crate::plausibility::FrozenDetector`]).
     pub frozen: bool,
-    /// The frame's sensors passed hwio's plausibility checks.
+    /// The frame's sensors passed hwio's plausibility checks (the policy's frame is trusted).
     pub sensors_ok: bool,
-    /// The frame given to the gate describes the leg (always when `sensors_ok`; also when only
+    /// The frame given to the gate describes the leg (implied by `sensors_ok`; also when only
     /// the load cell's zero moved, and the cycle corrected the gate's copy of the load by the
     /// offset it measured): the safe law and the joint-state guard use its joint state and load,
     /// though the policy's frame did not pass.
@@ -362,7 +362,9 @@ impl Gate {
         checks: Checks,
     ) -> GateOutput {
         let verdict = self.check(cmd, frame.seq, checks);
-        if checks.sensors_ok || checks.joints_ok {
+        // Good sensors include good joint readings.
+        let joints_ok = checks.sensors_ok || checks.joints_ok;
+        if joints_ok {
             self.last_good = [
                 frame.knee_pos(),
                 frame.knee_vel(),
@@ -419,7 +421,7 @@ impl Gate {
                 // (flexion damping and the stance spring), the foot may have landed meanwhile.
                 // With only the policy's frame refused (a moved load-cell zero, the gate's load
                 // corrected), the frame's state picks both.
-                let (mut knee, mut ankle) = if checks.sensors_ok || checks.joints_ok {
+                let (mut knee, mut ankle) = if joints_ok {
                     self.safe.commands_at(thd[0], g[4])
                 } else {
                     self.safe.commands_at(f32::NAN, f32::NAN)
@@ -452,7 +454,7 @@ impl Gate {
         };
         // The frame's joint state is only known with good joint readings; otherwise the
         // actuator's own end stops and the safe law's damping are what is left.
-        if checks.sensors_ok || checks.joints_ok {
+        if joints_ok {
             let bits = [
                 osl_msgs::joint_limited::KNEE,
                 osl_msgs::joint_limited::ANKLE,

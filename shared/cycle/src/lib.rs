@@ -399,13 +399,10 @@ pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
 pub fn load_zero_limits(cfg: &RtConfig) -> Option<LoadZeroLimits> {
     let s = &cfg.sensor_check;
     let bw = body_weight_n(cfg);
-    let (stance, swing) = (
-        cfg.phase.stance_entry_frac_bw,
-        cfg.phase.swing_entry_frac_bw,
-    );
+    let th = cfg.phase.thresholds();
     (s.load_zero_tol_bw > 0.0).then(|| LoadZeroLimits {
-        unloaded_below_n: swing as f32 * bw,
-        loaded_above_n: (swing + (swing - stance).max(0.0)) as f32 * bw,
+        unloaded_below_n: th.swing_entry_frac_bw * bw,
+        loaded_above_n: (th.swing_entry_frac_bw + th.band()) * bw,
         tol_n: s.load_zero_tol_bw as f32 * bw,
         phases: s.load_zero_phases,
     })

@@ -23,7 +23,20 @@ pub enum Fault {
     CpuHog,
     /// The whole stack SIGKILLed at once, then started again on the same prefix.
     StaleState,
+    /// The policy's networks replaced by another valid pair ([`SWAP_MODELS`]: the previous
+    /// release's, trained on an earlier simulator), warm on the same frames, from the injection
+    /// on: what reaches the joints when a failover or a restart picks up model files that were
+    /// swapped on disk. Judged in the twin only (`crate::has_twin`); the loader's refusal of the
+    /// other role's file or of an ONNX under another card is tested in `osl-model`.
+    ModelSwap,
 }
+
+/// The pair [`Fault::ModelSwap`] swaps in, relative to the config file's directory (the
+/// convention of `[models]`).
+pub const SWAP_MODELS: &str = "../tools/osl-fault/fixtures/previous-models";
+/// How long a [`Fault::ModelSwap`] is watched before the window may close: the swap is not
+/// undone, so the window covers this plus two strides under the swapped pair.
+pub const SWAP_FAULT_MS: u32 = 3000;
 
 /// How long the supervisor stays dead in [`Fault::SupervisorKill`] (hwio alone keeps the leg
 /// safe meanwhile).
@@ -81,7 +94,7 @@ impl Fault {
                     | FaultKind::ImuBias
                     | FaultKind::EncoderOffset,
                 _
-            )
+            ) | Fault::ModelSwap
         )
     }
 
@@ -90,6 +103,7 @@ impl Fault {
         match self {
             Fault::Hook(FaultKind::Frozen, _) => FROZEN_FAULT_MS,
             Fault::Hook(FaultKind::OutputDrift, _) => DRIFT_FAULT_MS,
+            Fault::ModelSwap => SWAP_FAULT_MS,
             f if f.in_range() => IN_RANGE_FAULT_MS,
             _ => HOOK_FAULT_MS,
         }
@@ -112,6 +126,7 @@ impl Fault {
             Fault::SupervisorKill,
             Fault::CpuHog,
             Fault::StaleState,
+            Fault::ModelSwap,
         ]);
         v
     }
@@ -130,6 +145,7 @@ impl Fault {
             Fault::SupervisorKill => "supervisor_sigkill",
             Fault::CpuHog => "cpu_hog",
             Fault::StaleState => "stale_state",
+            Fault::ModelSwap => "model_swap",
         }
     }
 
@@ -147,6 +163,11 @@ impl Fault {
             self,
             Fault::Hook(FaultKind::Frozen | FaultKind::SensorStuck, _)
         ) && !self.in_range()
+    }
+
+    /// Whether the real stack can take this fault (a model swap is judged in the twin only).
+    pub fn on_stack(self) -> bool {
+        self != Fault::ModelSwap
     }
 
     /// Whether one stack can take `n` of these in a row without exceeding the restart

@@ -40,6 +40,12 @@ impl Harness<'_> {
         phase: GaitPhase,
         rng: &mut impl Rng,
     ) -> anyhow::Result<RunResult> {
+        if !fault.on_stack() {
+            bail!(
+                "{} is judged in the twin only, not on a stack",
+                fault.name()
+            );
+        }
         if !self.obs.wait_applied(30, Duration::from_secs(20)) {
             bail!("the stack is not applying policy commands before the injection");
         }
@@ -91,6 +97,7 @@ impl Harness<'_> {
                 self.obs.run_for(CPU_HOG);
                 drop(hog);
             }
+            Fault::ModelSwap => unreachable!("refused above"),
             Fault::StaleState => {
                 self.stack.kill_everything();
                 self.obs.run_for(Duration::from_millis(100));

@@ -254,11 +254,14 @@ pub fn matrix(
     let cfg = RtConfig::load(&cfg_path)?;
     let params = EvalParams::of(&cfg);
     let (mut out, mut prior) = ResultsFile::open(o.results.as_deref())?;
-    let faults = if o.faults.is_empty() {
+    let faults: Vec<_> = if o.faults.is_empty() {
         Fault::all()
     } else {
         o.faults.clone()
-    };
+    }
+    .into_iter()
+    .filter(|f| f.on_stack())
+    .collect();
     let phases = if o.phases.is_empty() {
         vec![GaitPhase::Stance, GaitPhase::Swing]
     } else {

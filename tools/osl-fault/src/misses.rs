@@ -225,8 +225,8 @@ pub fn miss_run(
 ) -> anyhow::Result<MissRun> {
     let cfg = with_hold(cfg, hold);
     cfg.validate(cfg_path)?;
-    let mut a = Twin::new(&cfg, cfg_path, p.policy)?;
-    let mut b = Twin::new(&cfg, cfg_path, p.policy)?;
+    let mut a = Twin::new(&cfg, cfg_path, p.policy, None)?;
+    let mut b = Twin::new(&cfg, cfg_path, p.policy, None)?;
     let period_s = cfg.period_ns() as f64 * 1e-9;
     let warm = (p.warmup_s / period_s) as usize;
     let n = (p.seconds / period_s) as usize;

@@ -21,6 +21,7 @@ use std::collections::BTreeMap;
 use std::path::Path;
 use std::rc::Rc;
 
+use anyhow::Context;
 use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
 use osl_cycle::Backend;
@@ -36,7 +37,7 @@ use osl_sim::{Bands, Scorecard, Simulator};
 use rand::Rng;
 use serde::Serialize;
 
-use crate::catalogue::{Fault, GaitPhase};
+use crate::catalogue::{Fault, GaitPhase, SWAP_MODELS};
 use crate::matrix::Stat;
 
 /// Parameters of a twin run.
@@ -48,6 +49,8 @@ pub struct TwinParams {
     pub limit_s: f64,
     /// Completed strides under the policy after the fault that end the window.
     pub strides_after: u32,
+    /// The pair [`Fault::ModelSwap`] swaps in, relative to the config file's directory.
+    pub swap_models: &'static str,
 }
 
 impl Default for TwinParams {
@@ -58,6 +61,7 @@ impl Default for TwinParams {
             tol_nm: 1.0,
             limit_s: 10.0,
             strides_after: 2,
+            swap_models: SWAP_MODELS,
         }
     }
 }
@@ -106,11 +110,30 @@ pub struct TwinResult {
 /// Whether a hook fault has an in-process twin: it corrupts content (a command or a frame).
 /// Timing and sequence faults (late, wrong seq) are about the transport, and `hw_fault` about
 /// the supervisor's reaction to a report; the real stack alone judges those.
+/// A model swap is content too: another pair's commands.
 pub fn has_twin(fault: Fault) -> bool {
-    matches!(fault, Fault::Hook(k, _) if !matches!(
-        k,
-        FaultKind::Late | FaultKind::WrongSeq | FaultKind::HwFault | FaultKind::Clear
-    ))
+    fault == Fault::ModelSwap
+        || matches!(fault, Fault::Hook(k, _) if !matches!(
+            k,
+            FaultKind::Late | FaultKind::WrongSeq | FaultKind::HwFault | FaultKind::Clear
+        ))
+}
+
+/// The policy of `cfg` with the networks in `dir` (relative to the config file's directory)
+/// instead of `[models]`' (the rest of the config, the law's parameters included, unchanged).
+fn swapped_policy(
+    cfg: &RtConfig,
+    cfg_path: &Path,
+    dir: &str,
+) -> anyhow::Result<Box<dyn ControlPolicy>> {
+    let mut alt = cfg.clone();
+    let dir = Path::new(dir);
+    alt.models.stance_onnx = dir.join("stance.onnx");
+    alt.models.stance_card = dir.join("stance.card.toml");
+    alt.models.swing_onnx = dir.join("swing.onnx");
+    alt.models.swing_card = dir.join("swing.card.toml");
+    osl_policy::make_policy(&alt, cfg_path, Policy::Tcn)
+        .with_context(|| format!("loading the model_swap fault's pair from {}", dir.display()))
 }
 
 /// The switch between the driver and the wrappers of one twin.
@@ -120,6 +143,8 @@ struct Switch {
     frames: FrameFaults,
     /// This cycle's command misses its deadline (the policy computes it, hwio never sees it).
     miss: bool,
+    /// The swapped pair's commands go out instead of the policy's ([`Fault::ModelSwap`]).
+    swapped: bool,
 }
 
 /// The simulated leg with osl-hwio's frame corruption between its sensors and the cycle.
@@ -151,6 +176,8 @@ impl Backend for FaultyLeg {
 /// The policy with osl-infer's command corruption after it.
 struct FaultyPolicy {
     inner: Box<dyn ControlPolicy>,
+    /// Another pair stepped on the same frames, so that it is warm when it is swapped in.
+    alt: Option<Box<dyn ControlPolicy>>,
     sw: Rc<RefCell<Switch>>,
     ctx: CommandCtx,
 }
@@ -164,7 +191,14 @@ impl ControlPolicy for FaultyPolicy {
             .as_ref()
             .map_or(0, |f| f.horizon_shift_steps(&self.ctx));
         self.inner.set_horizon_shift(shift);
-        let ok = self.inner.step(frame, cmd, est);
+        let mut ok = self.inner.step(frame, cmd, est);
+        if let Some(alt) = self.alt.as_mut() {
+            let (mut c, mut e) = (*cmd, *est);
+            let alt_ok = alt.step(frame, &mut c, &mut e);
+            if self.sw.borrow().swapped {
+                (*cmd, *est, ok) = (c, e, alt_ok);
+            }
+        }
         let mut sw = self.sw.borrow_mut();
         if let Some(f) = sw.cmd.as_mut() {
             f.apply(cmd, &self.ctx);
@@ -195,11 +229,18 @@ pub(crate) struct Step {
 }
 
 impl Twin {
-    pub(crate) fn new(cfg: &RtConfig, cfg_path: &Path, policy: Policy) -> anyhow::Result<Twin> {
+    /// A twin under `policy`; with `alt`, another pair steps beside it, ready to be swapped in.
+    pub(crate) fn new(
+        cfg: &RtConfig,
+        cfg_path: &Path,
+        policy: Policy,
+        alt: Option<Box<dyn ControlPolicy>>,
+    ) -> anyhow::Result<Twin> {
         let sw = Rc::new(RefCell::new(Switch::default()));
         let mass_kg = cfg.user.body_mass_kg as f32;
         let policy = FaultyPolicy {
             inner: osl_policy::make_policy(cfg, cfg_path, policy)?,
+            alt,
             sw: sw.clone(),
             ctx: CommandCtx {
                 knee_torque_limit_nm: cfg.limits.knee.torque_nm as f32,
@@ -253,8 +294,11 @@ impl Twin {
     }
 
     fn start(&self, fault: Fault) {
-        let Fault::Hook(kind, _) = fault else { return };
         let mut sw = self.sw.borrow_mut();
+        if fault == Fault::ModelSwap {
+            sw.swapped = true;
+        }
+        let Fault::Hook(kind, _) = fault else { return };
         if kind.target() == ServiceKind::Hwio {
             sw.frames.start(kind, fault.param());
         } else {
@@ -262,6 +306,7 @@ impl Twin {
         }
     }
 
+    /// Ends a hook fault (a swapped pair stays: nothing undoes a file swap).
     fn stop(&self) {
         let mut sw = self.sw.borrow_mut();
         sw.cmd = None;
@@ -309,8 +354,18 @@ pub fn twin_run(
     p: TwinParams,
 ) -> anyhow::Result<TwinResult> {
     anyhow::ensure!(has_twin(fault), "{} has no in-process twin", fault.name());
-    let mut a = Twin::new(cfg, cfg_path, policy)?;
-    let mut b = Twin::new(cfg, cfg_path, policy)?;
+    let alt = if fault == Fault::ModelSwap {
+        anyhow::ensure!(
+            policy == Policy::Tcn,
+            "model_swap needs the tcn policy (the {} policy has no model files)",
+            policy.as_str()
+        );
+        Some(swapped_policy(cfg, cfg_path, p.swap_models)?)
+    } else {
+        None
+    };
+    let mut a = Twin::new(cfg, cfg_path, policy, alt)?;
+    let mut b = Twin::new(cfg, cfg_path, policy, None)?;
     let period_s = cfg.period_ns() as f64 * 1e-9;
     let warm = (warmup_s / period_s) as u64;
     let offset = inject_point(rng);
@@ -522,7 +577,9 @@ pub fn gait_matrix(
     let cfg = RtConfig::load(cfg_path)?;
     let policy = policy.unwrap_or(cfg.system.policy);
     let mut rows = Vec::new();
-    for fault in faults.iter().filter(|f| has_twin(**f)) {
+    // Under the impedance policy there are no model files to swap.
+    let swappable = |f: &Fault| *f != Fault::ModelSwap || policy == Policy::Tcn;
+    for fault in faults.iter().filter(|f| has_twin(**f) && swappable(f)) {
         for &phase in phases {
             let cell = Fault::all().iter().position(|f| f == fault).unwrap_or(0) as u64;
             let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
@@ -733,5 +790,43 @@ mod tests {
         )
         .expect("twin run");
         assert_eq!((r.affected_cycles, r.refused_cycles), (0, 0), "{r:?}");
+    }
+
+    /// A swap to the previous release's pair reaches the joints, and the impedance policy (no
+    /// model files) refuses it. Negative control: swapping in the shipped pair itself, warm on
+    /// the same frames, changes no cycle, so the swap's wiring adds nothing of its own.
+    #[test]
+    fn a_swapped_model_pair_reaches_the_joints_and_the_same_pair_changes_nothing() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml");
+        let cfg = RtConfig::load(&path).expect("config");
+        let swap = |dir: &'static str, policy: Policy| {
+            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(1);
+            let p = TwinParams {
+                swap_models: dir,
+                ..TwinParams::default()
+            };
+            twin_run(
+                &cfg,
+                &path,
+                policy,
+                Fault::ModelSwap,
+                GaitPhase::Stance,
+                6.0,
+                &mut rng,
+                p,
+            )
+        };
+        let same = swap("../models", Policy::Tcn).expect("twin run");
+        assert_eq!(
+            (same.affected_cycles, same.refused_cycles),
+            (0, 0),
+            "{same:?}"
+        );
+        assert_eq!(same.falls, same.twin_falls, "{same:?}");
+        let other = swap(SWAP_MODELS, Policy::Tcn).expect("twin run");
+        eprintln!("{other:?}");
+        assert!(other.affected_cycles > 0, "{other:?}");
+        let e = swap(SWAP_MODELS, Policy::Impedance).expect_err("no model files");
+        assert!(e.to_string().contains("needs the tcn policy"), "{e:#}");
     }
 }
