@@ -150,3 +150,26 @@ fn in_range_faults_reach_the_joints_through_every_rule() {
         assert!(r.applied_before_detection > 0, "{r:?}");
     }
 }
+
+/// A bias of the live channel alone: the hot standby, in step on the same frames, keeps the
+/// clean command, so hwio sees the channels disagree and applies neither (the safe law). The
+/// negative control is the same bias on both channels (a network's own error): they agree, and
+/// the rule stays silent.
+#[test]
+fn a_fault_of_the_live_channel_alone_is_seen_by_the_channels_disagreeing() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
+    let live = Fault::parse("torque_bias_live").expect("in the catalogue");
+    for r in run("live", &both_phases(&[live]), 14) {
+        assert_eq!(r.hook_acted, Some(true), "{r:?}");
+        assert_eq!(r.refused_by, Some("disagree"), "{r:?}");
+        // Compared a cycle late at most, so within a few cycles of the injection.
+        assert!(r.detect_ms.is_some_and(|ms| ms < 100.0), "{r:?}");
+        assert_eq!(r.unsafe_commands, 0, "{r:?}");
+        assert!(r.recovered, "{r:?}");
+    }
+    let both = Fault::hook(FaultKind::TorqueBias);
+    for r in run("both", &both_phases(&[both]), 14) {
+        assert_eq!(r.hook_acted, Some(true), "{r:?}");
+        assert_ne!(r.refused_by, Some("disagree"), "{r:?}");
+    }
+}

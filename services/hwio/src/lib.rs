@@ -9,6 +9,7 @@ use std::path::Path;
 use anyhow::{Context, bail};
 use osl_config::RtConfig;
 use osl_control::gate::Verdict;
+use osl_control::plausibility::{AgreementLimits, ChannelAgreement};
 use osl_cycle::{Answer, ControlCycle, CycleIo, Decision};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
@@ -47,7 +48,7 @@ pub struct HwioCounters {
     /// Active cycles without a fresh command by the deadline (missing, for another frame, or late).
     pub deadline_misses: u64,
     /// Active cycles whose command was refused for its content (not finite, unknown mode, beyond
-    /// the limits, frozen).
+    /// the limits, frozen, the live and standby channels disagreeing).
     pub invalid_commands: u64,
     /// Cycles whose sensor frame was implausible (safe law on the last good state).
     pub sensor_faults: u64,
@@ -149,6 +150,8 @@ pub struct BusIo {
     /// The live channel missed the previous cycle and the standby answered it: take the
     /// standby's command as soon as it is there instead of waiting for the failover point.
     live_missed: bool,
+    /// Agreement of the two channels' commands (None: `standby_agreement_tol_nm` is 0).
+    agreement: Option<ChannelAgreement>,
     /// This cycle: when it started (the hooks' clock), when its frame went out, when hwio took
     /// the command, and where the command came from.
     t0: u64,
@@ -159,6 +162,26 @@ pub struct BusIo {
 }
 
 impl BusIo {
+    /// Takes every command of channel `other`: each goes to the agreement check, and the one for
+    /// `seq` becomes `standby` when the supervisor vouches for that channel. Drained even when
+    /// it may not stand in, so a promoted channel starts fresh.
+    fn drain_standby(
+        &mut self,
+        other: usize,
+        seq: u64,
+        standby: &mut Option<ActuatorCommand>,
+        state: ([f32; 2], [f32; 2]),
+    ) {
+        while let Ok(Some(c)) = self.commands[other].try_recv() {
+            if let Some(a) = self.agreement.as_mut() {
+                a.command(other, &c, state.0, state.1);
+            }
+            if c.seq == seq && self.standby_ok {
+                *standby = Some(c);
+            }
+        }
+    }
+
     /// True when the latest supervisor state is ACTIVE and fresh.
     fn armed(&mut self, now: u64) -> bool {
         if let Ok((Some(s), _)) = self.supervisor.latest() {
@@ -182,28 +205,33 @@ impl BusIo {
     /// and whether it is the standby's.
     fn await_command(
         &mut self,
-        seq: u64,
+        frame: &SensorFrame,
         failover_at: u64,
         deadline: u64,
     ) -> Option<(ActuatorCommand, usize, bool)> {
+        let seq = frame.seq;
         let (live, other) = (self.live_channel, 1 - self.live_channel);
+        let state = (
+            [frame.knee_pos(), frame.ankle_pos()],
+            [frame.knee_vel(), frame.ankle_vel()],
+        );
         let mut newest: Option<ActuatorCommand> = None;
         let mut standby: Option<ActuatorCommand> = None;
         loop {
             // Drain: only a command for this frame counts; older ones are late answers.
             while let Ok(Some(c)) = self.commands[live].try_recv() {
                 newest = Some(c);
+                if let Some(a) = self.agreement.as_mut() {
+                    a.command(live, &c, state.0, state.1);
+                }
                 if c.seq == seq {
                     self.live_missed = false;
+                    // The standby's answers so far, for the agreement (and a fresh promotion).
+                    self.drain_standby(other, seq, &mut standby, state);
                     return Some((c, live, false));
                 }
             }
-            // Drained even when the standby may not stand in, so a promoted channel starts fresh.
-            while let Ok(Some(c)) = self.commands[other].try_recv() {
-                if c.seq == seq && self.standby_ok {
-                    standby = Some(c);
-                }
-            }
+            self.drain_standby(other, seq, &mut standby, state);
             let now = now_ns();
             if let Some(c) = standby
                 && (now >= failover_at || self.live_missed)
@@ -249,7 +277,12 @@ impl CycleIo for BusIo {
         // A healthy live channel answers in well under a millisecond; at the failover point the
         // standby's command, already there, is still applied before the deadline.
         let failover_at = self.sent_ns + (self.wait_ns as f64 * self.failover_frac) as u64;
-        let answer = self.await_command(frame.seq, failover_at, deadline);
+        if !self.standby_ok
+            && let Some(a) = self.agreement.as_mut()
+        {
+            a.standby_not_vouched();
+        }
+        let answer = self.await_command(frame, failover_at, deadline);
         (self.channel, self.standby_used) = answer.map_or((0, false), |(_, ch, s)| (ch, s));
         self.seen_ns = now_ns();
         // Judged by when hwio saw it, not by the sender's time stamp: the sender is untrusted, and
@@ -261,6 +294,10 @@ impl CycleIo for BusIo {
             on_time,
             armed,
             supervisor: self.sup_state,
+            disagree: self
+                .agreement
+                .as_ref()
+                .is_some_and(ChannelAgreement::disagree),
         }
     }
 }
@@ -346,6 +383,12 @@ impl<B: Backend> Hwio<B> {
             live_channel: 0,
             standby_ok: false,
             live_missed: false,
+            agreement: (cfg.system.standby_agreement_tol_nm > 0.0).then(|| {
+                ChannelAgreement::new(AgreementLimits {
+                    tol_nm: cfg.system.standby_agreement_tol_nm as f32,
+                    resync_cycles: cfg.system.standby_resync_cycles,
+                })
+            }),
             t0: 0,
             sent_ns: 0,
             seen_ns: 0,

@@ -21,20 +21,27 @@ pub struct InferHooks {
     /// numbers its requests from 1, so the seq alone would drop a second injector's request;
     /// CLOCK_MONOTONIC orders requests of all injectors on the machine.
     last: (u64, u64),
-    active: Option<(CommandFault, u64)>,
+    /// The fault, and the frames it acts on: published from its request's send time until
+    /// the request's duration is over. Judged by the frame's time stamp, not by when this
+    /// process answers it, so that the live and the standby infer corrupt the same frames.
+    active: Option<(CommandFault, u64, u64)>,
     ctx: CommandCtx,
     injected: u64,
+    /// This process's command channel: a request for the other channel only is not for it.
+    channel: u8,
 }
 
 impl InferHooks {
-    /// Subscribes to the fault topic; `ctx` scales the faults (torque limit, body mass, period).
-    pub fn open(bus: &Bus, ctx: CommandCtx) -> Result<Self, osl_ipc::IpcError> {
+    /// Subscribes to the fault topic for the infer on command `channel`; `ctx` scales the
+    /// faults (torque limit, body mass, period).
+    pub fn open(bus: &Bus, channel: u8, ctx: CommandCtx) -> Result<Self, osl_ipc::IpcError> {
         Ok(InferHooks {
             requests: bus.subscriber::<FaultCommand>(&topic::FAULT)?,
             last: (0, 0),
             active: None,
             ctx,
             injected: 0,
+            channel,
         })
     }
 
@@ -43,9 +50,11 @@ impl InferHooks {
         self.injected
     }
 
-    fn poll(&mut self, now: u64) {
+    fn poll(&mut self) {
         while let Ok(Some(r)) = self.requests.try_recv() {
-            if r.target != ServiceKind::Infer as u8 || (r.t_mono_ns, r.seq) <= self.last {
+            let for_me = r.channel == 0 || r.channel == self.channel + 1;
+            if r.target != ServiceKind::Infer as u8 || !for_me || (r.t_mono_ns, r.seq) <= self.last
+            {
                 continue;
             }
             self.last = (r.t_mono_ns, r.seq);
@@ -53,34 +62,44 @@ impl InferHooks {
                 Some(FaultKind::Clear) => self.active = None,
                 Some(k) if k.target() == ServiceKind::Infer => {
                     let until = r.t_mono_ns + u64::from(r.duration_ms) * 1_000_000;
-                    self.active = Some((CommandFault::new(k, r.param), until));
+                    self.active = Some((CommandFault::new(k, r.param), r.t_mono_ns, until));
                     self.injected += 1;
                 }
                 _ => {}
             }
         }
-        if self.active.as_ref().is_some_and(|(_, until)| now >= *until) {
+    }
+
+    /// The fault acting on `frame`, if any (new requests taken first; an expired one dropped).
+    fn acting(&mut self, frame: &SensorFrame) -> Option<&mut CommandFault> {
+        self.poll();
+        let t = frame.t_mono_ns;
+        if self
+            .active
+            .as_ref()
+            .is_some_and(|(_, _, until)| t >= *until)
+        {
             self.active = None;
+        }
+        match self.active.as_mut() {
+            Some((f, start, _)) if t >= *start && frame.valid & valid::SIM_TRUTH != 0 => Some(f),
+            _ => None,
         }
     }
 
     /// The swing-horizon shift the policy is to apply to `frame` (steps; 0 without an active
     /// [`FaultKind::HorizonShift`]): asked before the policy's step.
-    pub fn horizon_shift(&mut self, frame: &SensorFrame, now: u64) -> usize {
-        self.poll(now);
-        match self.active.as_ref() {
-            Some((f, _)) if frame.valid & valid::SIM_TRUTH != 0 => f.horizon_shift_steps(&self.ctx),
-            _ => 0,
-        }
+    pub fn horizon_shift(&mut self, frame: &SensorFrame) -> usize {
+        let ctx = self.ctx;
+        self.acting(frame)
+            .map_or(0, |f| f.horizon_shift_steps(&ctx))
     }
 
     /// Corrupts `cmd` (already stamped with the frame's seq) per the active fault.
-    pub fn apply(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, now: u64) -> Effect {
-        self.poll(now);
+    pub fn apply(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand) -> Effect {
         cmd.fault_mark = 0;
-        match self.active.as_mut() {
-            Some((f, _)) if frame.valid & valid::SIM_TRUTH != 0 => f.apply(cmd, &self.ctx),
-            _ => Effect::None,
-        }
+        let ctx = self.ctx;
+        self.acting(frame)
+            .map_or(Effect::None, |f| f.apply(cmd, &ctx))
     }
 }

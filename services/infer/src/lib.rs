@@ -147,6 +147,7 @@ impl Infer {
             tracing::warn!("fault-injection hooks enabled (simulator)");
             Some(fault_hooks::InferHooks::open(
                 &bus,
+                channel,
                 osl_faults::CommandCtx {
                     knee_torque_limit_nm: cfg.limits.knee.torque_nm as f32,
                     mass_kg: cfg.user.body_mass_kg as f32,
@@ -217,8 +218,7 @@ impl Infer {
     fn answer(&mut self, frame: &SensorFrame) {
         #[cfg(feature = "faults")]
         if let Some(h) = self.hooks.as_mut() {
-            self.policy
-                .set_horizon_shift(h.horizon_shift(frame, now_ns()));
+            self.policy.set_horizon_shift(h.horizon_shift(frame));
         }
         let t0 = now_ns();
         let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
@@ -227,7 +227,7 @@ impl Infer {
         self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
         #[cfg(feature = "faults")]
         if let Some(h) = self.hooks.as_mut()
-            && let fault_hooks::Effect::Delay(d) = h.apply(frame, &mut self.cmd, t1)
+            && let fault_hooks::Effect::Delay(d) = h.apply(frame, &mut self.cmd)
         {
             std::thread::sleep(d);
         }

@@ -92,6 +92,13 @@ pub struct SystemCfg {
     /// Fraction of the command deadline after which hwio takes the hot standby's command for a
     /// frame the live inference channel has not answered (0.1 ..= 0.9).
     pub standby_failover_frac: f64,
+    /// Torque difference, Nm, at either joint between the live and the hot standby's commands
+    /// for one frame beyond which the channels disagree and neither is applied (0: not
+    /// compared; 0 ..= 50). See `osl_control::plausibility::ChannelAgreement`.
+    pub standby_agreement_tol_nm: f64,
+    /// Compared frames after a channel starts or skips a frame during which the channels may
+    /// differ while their histories refill (1 ..= 10000).
+    pub standby_resync_cycles: u32,
     /// How long osl-infer waits for a frame before it wakes anyway (to keep its status going
     /// while no frames come), ms.
     pub infer_idle_wake_ms: f64,
@@ -801,6 +808,18 @@ impl RtConfig {
             s.standby_failover_frac,
             0.1,
             0.9,
+        )?;
+        c.range(
+            "system.standby_agreement_tol_nm",
+            s.standby_agreement_tol_nm,
+            0.0,
+            50.0,
+        )?;
+        c.range(
+            "system.standby_resync_cycles",
+            f64::from(s.standby_resync_cycles),
+            1.0,
+            10_000.0,
         )?;
         c.range(
             "system.infer_idle_wake_ms",

@@ -163,6 +163,10 @@ pub enum Verdict {
     Frozen,
     /// The frame's sensors are invalid; the safe law runs on the last good joint state.
     BadSensors,
+    /// The live and standby inference channels, in step on the same frames, asked for
+    /// different torques ([`crate::plausibility::ChannelAgreement`]): one of them is wrong and
+    /// which one is not known, so neither is applied.
+    Disagree,
 }
 
 impl Verdict {
@@ -180,6 +184,7 @@ impl Verdict {
             Verdict::OutOfRange => v::OUT_OF_RANGE,
             Verdict::Frozen => v::FROZEN,
             Verdict::BadSensors => v::BAD_SENSORS,
+            Verdict::Disagree => v::DISAGREE,
         }
     }
 }
@@ -193,6 +198,8 @@ pub struct Checks {
     pub armed: bool,
     /// The command is frozen ([`crate::plausibility::FrozenDetector`]).
     pub frozen: bool,
+    /// The inference channels disagree ([`crate::plausibility::ChannelAgreement`]).
+    pub disagree: bool,
     /// The frame's sensors passed hwio's plausibility checks (the policy's frame is trusted).
     pub sensors_ok: bool,
     /// The frame given to the gate describes the leg (implied by `sensors_ok`; also when only
@@ -284,6 +291,8 @@ impl Gate {
             Verdict::OutOfRange
         } else if k.frozen {
             Verdict::Frozen
+        } else if k.disagree {
+            Verdict::Disagree
         } else if !k.armed {
             Verdict::NotArmed
         } else {
@@ -345,6 +354,7 @@ impl Gate {
             on_time,
             armed,
             frozen: false,
+            disagree: false,
             sensors_ok: true,
             joints_ok: true,
         };
@@ -781,6 +791,7 @@ mod tests {
             on_time: true,
             armed: true,
             frozen: false,
+            disagree: false,
             sensors_ok: false,
             joints_ok: false,
         };
@@ -809,6 +820,7 @@ mod tests {
                 on_time: true,
                 armed: true,
                 frozen: false,
+                disagree: false,
                 sensors_ok: false,
                 joints_ok,
             };
@@ -825,6 +837,7 @@ mod tests {
             on_time: true,
             armed: true,
             frozen: true,
+            disagree: false,
             sensors_ok: true,
             joints_ok: true,
         };

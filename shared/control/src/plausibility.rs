@@ -1,6 +1,7 @@
 //! Plausibility checks hwio runs every cycle on what it cannot trust: the policy's output (a
-//! frozen command) and the sensor frame (dropouts, NaN, implausible values and jumps, a stuck
-//! device). Pure, allocation-free; their verdicts feed [`crate::gate::Checks`].
+//! frozen command, live and standby channels that disagree) and the sensor frame (dropouts,
+//! NaN, implausible values and jumps, a stuck device). Pure, allocation-free; their verdicts
+//! feed [`crate::gate::Checks`].
 
 use osl_msgs::{ActuatorCommand, JointCommand, JointMode, SensorFrame, valid};
 
@@ -397,6 +398,147 @@ impl LoadZeroCheck {
     }
 }
 
+/// Limits of [`ChannelAgreement`] (`[system] standby_agreement_*`).
+#[derive(Debug, Clone, Copy, PartialEq)]
+pub struct AgreementLimits {
+    /// Torque difference at either joint, at the frame's joint state, beyond which two
+    /// commands for one frame disagree, Nm.
+    pub tol_nm: f32,
+    /// Compared frames after a channel starts or skips a frame during which a disagreement is
+    /// taken for the histories refilling (at least the models' receptive field, and the law's
+    /// phase re-aligning), not a fault.
+    pub resync_cycles: u32,
+}
+
+/// Commands kept per channel to pair with the other channel's (a slower channel's answer to a
+/// frame comes up to a few cycles later).
+const PAIR_DEPTH: usize = 4;
+
+/// Agreement of the live and the hot-standby inference channels.
+///
+/// Both run the same models and law on the same frames, so once their histories hold the same
+/// frames their commands are the same (bit-identical on one machine: `tests/tests/logger.rs`
+/// compares the recorded channels; docs/supervision.md, "Agreement of the channels"). A command of one channel that differs
+/// from the other's for the same frame by more than [`AgreementLimits::tol_nm`] then means that
+/// one of them is wrong; which one cannot be told from two, so the gate applies neither
+/// ([`crate::gate::Verdict::Disagree`]) until they agree again.
+///
+/// After a channel starts, or skips a frame (its history lost one), the commands may differ
+/// until the histories are equal again: for [`AgreementLimits::resync_cycles`] compared frames a
+/// difference is not judged. A disagreement that outlasts them is. Without a standby the supervisor
+/// vouches for, nothing is judged.
+///
+/// A command is judged when both channels' answers to its frame are in: one that arrives before
+/// the other's is compared a cycle later, so the first command of a disagreement may have been
+/// applied (10 ms) before the refusals start.
+#[derive(Debug, Clone)]
+pub struct ChannelAgreement {
+    limits: AgreementLimits,
+    /// The newest commands of each channel, by seq (ring).
+    recent: [[Option<ActuatorCommand>; PAIR_DEPTH]; 2],
+    next: [usize; 2],
+    last_seq: [Option<u64>; 2],
+    /// Compared frames left before a difference is judged.
+    grace: u32,
+    /// The last compared frame disagreed (past the grace).
+    disagree: bool,
+    /// Seq of the last compared frame.
+    compared_seq: Option<u64>,
+    disagreements: u64,
+}
+
+impl ChannelAgreement {
+    /// A check with `limits`, in its grace (nothing compared yet).
+    pub fn new(limits: AgreementLimits) -> Self {
+        ChannelAgreement {
+            limits,
+            recent: [[None; PAIR_DEPTH]; 2],
+            next: [0; 2],
+            last_seq: [None; 2],
+            grace: limits.resync_cycles,
+            disagree: false,
+            compared_seq: None,
+            disagreements: 0,
+        }
+    }
+
+    /// Whether the channels disagree: the last frame both answered got different torques past
+    /// the grace.
+    pub fn disagree(&self) -> bool {
+        self.disagree
+    }
+
+    /// Compared frames judged as disagreeing so far.
+    pub fn disagreements(&self) -> u64 {
+        self.disagreements
+    }
+
+    /// The standby is not vouched for (not warm, not running, the supervisor's state stale):
+    /// nothing is judged, and once it is, the grace starts again.
+    pub fn standby_not_vouched(&mut self) {
+        self.grace = self.limits.resync_cycles;
+        self.disagree = false;
+    }
+
+    /// A command of channel `ch` (0 or 1) has arrived; `theta`/`theta_dot` are the newest
+    /// frame's knee and ankle angles and velocities, at which torques are compared.
+    pub fn command(
+        &mut self,
+        ch: usize,
+        cmd: &ActuatorCommand,
+        theta: [f32; 2],
+        theta_dot: [f32; 2],
+    ) {
+        let ch = ch.min(1);
+        match self.last_seq[ch] {
+            // An answer to an older frame (late): pairs, but says nothing about gaps.
+            Some(last) if cmd.seq <= last => {}
+            // A skipped frame, or the channel's first command: its history differs.
+            Some(last) if cmd.seq > last + 1 => self.grace = self.limits.resync_cycles,
+            None => self.grace = self.limits.resync_cycles,
+            _ => {}
+        }
+        self.last_seq[ch] = Some(self.last_seq[ch].map_or(cmd.seq, |l| l.max(cmd.seq)));
+        self.recent[ch][self.next[ch]] = Some(*cmd);
+        self.next[ch] = (self.next[ch] + 1) % PAIR_DEPTH;
+        let other = self.recent[1 - ch]
+            .iter()
+            .flatten()
+            .find(|c| c.seq == cmd.seq)
+            .copied();
+        let Some(other) = other else { return };
+        if self.compared_seq.is_some_and(|s| cmd.seq <= s) {
+            return;
+        }
+        self.compared_seq = Some(cmd.seq);
+        let differ = |a: &JointCommand, b: &JointCommand, th: f32, thd: f32| match (
+            a.torque_at(th, thd),
+            b.torque_at(th, thd),
+        ) {
+            // Equal non-finite torques agree (the gate refuses them as such); a NaN against a
+            // number differs.
+            (Some(x), Some(y)) => {
+                let (same, close) = (
+                    x.to_bits() == y.to_bits(),
+                    (x - y).abs() <= self.limits.tol_nm,
+                );
+                !(same || close)
+            }
+            (None, None) => false,
+            _ => true,
+        };
+        let d = differ(&cmd.knee, &other.knee, theta[0], theta_dot[0])
+            || differ(&cmd.ankle, &other.ankle, theta[1], theta_dot[1]);
+        if self.grace > 0 {
+            self.grace -= 1;
+            self.disagree = false;
+        } else {
+            self.disagree = d;
+            self.disagreements += u64::from(d);
+        }
+    }
+}
+
 #[cfg(test)]
 mod tests {
     use super::*;
@@ -662,5 +804,74 @@ mod tests {
             "{:?}",
             &verdicts[300..]
         );
+    }
+
+    fn torque(seq: u64, knee_nm: f32) -> ActuatorCommand {
+        ActuatorCommand {
+            seq,
+            knee: JointCommand::torque(knee_nm),
+            ankle: JointCommand::torque(-knee_nm),
+            ..Default::default()
+        }
+    }
+
+    /// Equal channels are left alone; once past the grace, one channel's 0.3 Nm/kg bias (24 Nm
+    /// on an 80 kg user) is a disagreement on every compared frame whichever channel answers
+    /// first, and the verdict clears when they agree again. During the grace after a start or a
+    /// skipped frame a difference is not judged, and one that outlasts it is.
+    #[test]
+    fn channels_that_stop_agreeing_are_seen_after_the_grace_and_not_before() {
+        let limits = AgreementLimits {
+            tol_nm: 1.0,
+            resync_cycles: 20,
+        };
+        let th = ([0.3, 0.0], [0.0, 0.0]);
+        let mut a = ChannelAgreement::new(limits);
+        let tau = |s: u64| 10.0 * (s as f32 * 0.1).sin();
+        let step = |a: &mut ChannelAgreement, s: u64, bias: f32, standby_first: bool| {
+            let (live, standby) = (torque(s, tau(s) + bias), torque(s, tau(s)));
+            if standby_first {
+                a.command(1, &standby, th.0, th.1);
+                a.command(0, &live, th.0, th.1);
+            } else {
+                a.command(0, &live, th.0, th.1);
+                a.command(1, &standby, th.0, th.1);
+            }
+            a.disagree()
+        };
+        // Start: a difference within the grace is not judged.
+        for s in 0..20 {
+            assert!(!step(&mut a, s, 24.0, s % 2 == 0), "grace, seq {s}");
+        }
+        for s in 20..100 {
+            assert!(!step(&mut a, s, 0.0, s % 3 == 0), "equal, seq {s}");
+        }
+        for s in 100..110 {
+            assert!(step(&mut a, s, 24.0, s % 2 == 0), "biased live, seq {s}");
+        }
+        assert_eq!(a.disagreements(), 10);
+        // Half the tolerance is agreement.
+        assert!(!step(&mut a, 110, 0.5, false));
+        // The standby's answer one cycle late still pairs with the live one's.
+        a.command(0, &torque(111, 30.0), th.0, th.1);
+        a.command(0, &torque(112, 30.0), th.0, th.1);
+        a.command(1, &torque(111, 6.0), th.0, th.1);
+        assert!(a.disagree(), "late pair compared");
+        a.command(1, &torque(112, 30.0), th.0, th.1);
+        assert!(!a.disagree());
+        // The standby skips a frame: its history differs for a while, not judged...
+        for s in 114..130 {
+            assert!(!step(&mut a, s, 24.0, false), "resync, seq {s}");
+        }
+        // ...unless the difference outlasts the grace.
+        let mut seen = false;
+        for s in 130..140 {
+            seen |= step(&mut a, s, 24.0, false);
+        }
+        assert!(seen, "a disagreement that outlasts the grace is judged");
+        // Without a vouched standby nothing is judged, and the grace starts again.
+        a.standby_not_vouched();
+        assert!(!a.disagree());
+        assert!(!step(&mut a, 140, 24.0, false));
     }
 }

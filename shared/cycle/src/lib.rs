@@ -84,6 +84,9 @@ pub struct Answer {
     pub armed: bool,
     /// The supervisor's latest state (the backend is told it: see [`Backend::policy_blocked`]).
     pub supervisor: SystemState,
+    /// The live and standby channels disagree
+    /// (`osl_control::plausibility::ChannelAgreement`; false with one channel).
+    pub disagree: bool,
 }
 
 /// How a frame reaches the policy and its command comes back: the transport of the stack, or a
@@ -205,6 +208,8 @@ pub struct CycleCounts {
     pub out_of_range: u64,
     /// Armed cycles whose command stopped changing while the gait phase did.
     pub frozen: u64,
+    /// Armed cycles whose live and standby commands disagreed.
+    pub disagree: u64,
     /// Cycles whose frame failed the sensor check (safe law on the last good state).
     pub bad_sensors: u64,
     /// Armed cycles on which the gate switched from the policy to the safe law.
@@ -236,6 +241,7 @@ impl CycleCounts {
             Verdict::UnknownMode => &mut self.unknown_mode,
             Verdict::OutOfRange => &mut self.out_of_range,
             Verdict::Frozen => &mut self.frozen,
+            Verdict::Disagree => &mut self.disagree,
             // Counted above (bad sensors) or impossible while armed.
             Verdict::BadSensors | Verdict::NotArmed => return,
         };
@@ -247,9 +253,10 @@ impl CycleCounts {
         self.missing + self.wrong_seq + self.late
     }
 
-    /// Armed cycles whose command was refused for its content.
+    /// Armed cycles whose command was refused for its content (a disagreement of the channels
+    /// included: one channel's content is wrong).
     pub fn invalid(&self) -> u64 {
-        self.not_finite + self.unknown_mode + self.out_of_range + self.frozen
+        self.not_finite + self.unknown_mode + self.out_of_range + self.frozen + self.disagree
     }
 }
 
@@ -309,6 +316,7 @@ impl ControlCycle {
             on_time: answer.on_time,
             armed,
             frozen: self.frozen.update(frame, cmd.as_ref()),
+            disagree: answer.disagree,
             sensors_ok,
             joints_ok,
         };

@@ -36,6 +36,7 @@ impl CycleIo for Impedance {
             on_time: true,
             armed: true,
             supervisor: SystemState::Active,
+            disagree: false,
         }
     }
 }

@@ -728,8 +728,10 @@ pub mod verdict {
     pub const FROZEN: u8 = 8;
     /// The frame's sensors were invalid; the safe law ran on the last good joint state.
     pub const BAD_SENSORS: u8 = 9;
+    /// The live and standby channels, in step on the same frames, commanded different torques.
+    pub const DISAGREE: u8 = 10;
     /// Lower-case names, indexed by the codes above.
-    pub const NAMES: [&str; 10] = [
+    pub const NAMES: [&str; 11] = [
         "applied",
         "missing",
         "wrong_seq",
@@ -740,6 +742,7 @@ pub mod verdict {
         "out_of_range",
         "frozen",
         "bad_sensors",
+        "disagree",
     ];
 }
 
@@ -1001,8 +1004,10 @@ pub struct FaultCommand {
     pub target: u8,
     /// [`FaultKind`] as u8.
     pub fault: u8,
+    /// Which inference channel takes an infer fault: 0 every one, `k + 1` channel `k` only.
+    pub channel: u8,
     /// Reserved, zero.
-    pub _reserved: [u8; 6],
+    pub _reserved: [u8; 5],
 }
 
 /// Names of the iceoryx2 services. Each data service has an event service of the same name,

@@ -636,6 +636,9 @@ pub struct FaultRec {
     pub target: u8,
     /// `FaultKind` wire value.
     pub fault: u8,
+    /// Inference channel: 0 every one, `k + 1` channel `k` only (absent in older recordings).
+    #[serde(default)]
+    pub channel: u8,
 }
 
 impl From<&FaultCommand> for FaultRec {
@@ -647,6 +650,7 @@ impl From<&FaultCommand> for FaultRec {
             param: Num::from(f.param),
             target: f.target,
             fault: f.fault,
+            channel: f.channel,
         }
     }
 }
@@ -660,7 +664,8 @@ impl From<&FaultRec> for FaultCommand {
             param: r.param.f32(),
             target: r.target,
             fault: r.fault,
-            _reserved: [0; 6],
+            channel: r.channel,
+            _reserved: [0; 5],
         }
     }
 }
@@ -1034,7 +1039,8 @@ mod tests {
             param: 0.1,
             target: osl_msgs::ServiceKind::Hwio as u8,
             fault: osl_msgs::FaultKind::SensorSpike as u8,
-            _reserved: [0; 6],
+            channel: 0,
+            _reserved: [0; 5],
         };
         BusMsg::Fault(f).to_json(&mut buf);
         let back: FaultRec = serde_json::from_slice(&buf).expect("decode");

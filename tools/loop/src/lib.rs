@@ -175,6 +175,8 @@ impl CycleIo for InProcessIo {
             } else {
                 SystemState::Safe
             },
+            // One channel in-process: nothing to compare it with.
+            disagree: false,
         }
     }
 }

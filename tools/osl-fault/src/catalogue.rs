@@ -9,8 +9,12 @@ use serde::Serialize;
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Fault {
     /// A hook fault (inference or sensor), see [`FaultKind`], with its parameter in thousandths
-    /// (0: the hook's default).
+    /// (0: the hook's default). An inference fault reaches every inference channel, as a
+    /// network's own failure would.
     Hook(FaultKind, i32),
+    /// An inference hook fault of the live channel only ([`LIVE_ONLY`]): the hot standby keeps
+    /// answering the same frames correctly, as with a fault of one process or its memory.
+    LiveOnly(FaultKind, i32),
     /// SIGKILL of osl-infer (crash).
     InferKill,
     /// SIGSTOP of osl-infer (hang: the process and its iceoryx2 node stay alive).
@@ -65,6 +69,13 @@ const VARIANTS: [(FaultKind, i32, &str); 4] = [
     (FaultKind::LoadOffset, -150, "load_offset_neg"),
 ];
 
+/// The faults of one inference channel, with their parameter and names: the in-range ones the
+/// channels' agreement is for.
+pub const LIVE_ONLY: [(FaultKind, i32, &str); 2] = [
+    (FaultKind::TorqueBias, 0, "torque_bias_live"),
+    (FaultKind::Gain, 1500, "gain_high_live"),
+];
+
 impl Fault {
     /// The hook fault `kind` with its default parameter.
     pub fn hook(kind: FaultKind) -> Fault {
@@ -74,7 +85,7 @@ impl Fault {
     /// The parameter a hook fault sends (0: the hook's default).
     pub fn param(self) -> f32 {
         match self {
-            Fault::Hook(_, p) => p as f32 / 1000.0,
+            Fault::Hook(_, p) | Fault::LiveOnly(_, p) => p as f32 / 1000.0,
             _ => 0.0,
         }
     }
@@ -94,7 +105,8 @@ impl Fault {
                     | FaultKind::ImuBias
                     | FaultKind::EncoderOffset,
                 _
-            ) | Fault::ModelSwap
+            ) | Fault::LiveOnly(..)
+                | Fault::ModelSwap
         )
     }
 
@@ -128,6 +140,7 @@ impl Fault {
             Fault::StaleState,
             Fault::ModelSwap,
         ]);
+        v.extend(LIVE_ONLY.iter().map(|(k, p, _)| Fault::LiveOnly(*k, *p)));
         v
     }
 
@@ -146,6 +159,10 @@ impl Fault {
             Fault::CpuHog => "cpu_hog",
             Fault::StaleState => "stale_state",
             Fault::ModelSwap => "model_swap",
+            Fault::LiveOnly(k, p) => LIVE_ONLY
+                .iter()
+                .find(|(vk, vp, _)| *vk == k && *vp == p)
+                .map_or(k.as_str(), |v| v.2),
         }
     }
 

@@ -18,6 +18,9 @@ pub struct RunResult {
     pub detected: bool,
     /// Injection → first refused command or first non-ACTIVE supervisor state, ms.
     pub detect_ms: Option<f64>,
+    /// The verdict of the first command refused after the injection
+    /// (`osl_msgs::verdict::NAMES`): the rule of hwio that saw the fault, if one did.
+    pub refused_by: Option<&'static str>,
     /// Injection → first cycle hwio applied its safe law, ms (none for hwio_sigkill: the
     /// simulated actuators of `--backend sim` die with hwio; the drives' own timeout is tested
     /// on the CAN path, see the README).
@@ -88,6 +91,17 @@ impl RunResult {
             phase,
             detected: b("detected")?,
             detect_ms: f("detect_ms"),
+            // Absent from results written before it existed.
+            refused_by: match v["refused_by"].as_str() {
+                None => None,
+                Some(n) => Some(
+                    verdict::NAMES
+                        .iter()
+                        .find(|x| **x == n)
+                        .copied()
+                        .with_context(|| format!("unknown verdict {n:?}"))?,
+                ),
+            },
             safe_ms: f("safe_ms"),
             safe_after_deadline_ms: f("safe_after_deadline_ms"),
             unsafe_commands: u("unsafe_commands")?,
@@ -111,6 +125,9 @@ pub struct EvalParams {
     pub deadline_ns: u64,
     /// Safe-law ramp length, cycles.
     pub ramp_cycles: usize,
+    /// Frames after a channel starts during which the channels' agreement is not judged
+    /// (`[system] standby_resync_cycles`).
+    pub resync_cycles: u64,
 }
 
 impl EvalParams {
@@ -119,6 +136,7 @@ impl EvalParams {
         EvalParams {
             deadline_ns: cfg.command_deadline_ns(),
             ramp_cycles: cfg.safe_law.ramp_cycles as usize,
+            resync_cycles: u64::from(cfg.system.standby_resync_cycles),
         }
     }
 }
@@ -174,7 +192,7 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     // A hook fault's reaction must come while it lasts (plus slack); a later refusal is
     // something else.
     let detect_by = match fault {
-        Fault::Hook(..) => {
+        Fault::Hook(..) | Fault::LiveOnly(..) => {
             t_f + (u64::from(fault.hook_duration_ms()) + DETECT_SLACK_MS) * 1_000_000
         }
         _ => u64::MAX,
@@ -193,7 +211,8 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     // A hook fault reaches both infers, each from the next frame it answers after the request:
     // on that edge the standby may answer a cycle for a live channel that already withholds or
     // delays its command. Its (sound) command is no detection of the corrupted one.
-    let standby_reaction = standby.filter(|_| !matches!(fault, Fault::Hook(..)));
+    let standby_reaction =
+        standby.filter(|_| !matches!(fault, Fault::Hook(..) | Fault::LiveOnly(..)));
     let reacted = match (refused, standby_reaction) {
         (Some(a), Some(b)) => Some(a.min(b)),
         (a, b) => a.or(b),
@@ -213,7 +232,9 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
     let mark = |t: &CycleTrace| t.cmd_fault_mark != 0 || t.frame_fault_mark != 0;
     let hook_acted = match fault {
         Fault::Hook(FaultKind::HwFault | FaultKind::Clear, _) => None,
-        Fault::Hook(..) => Some(tr.iter().any(|t| t.t_mono_ns <= detect_by && mark(t))),
+        Fault::Hook(..) | Fault::LiveOnly(..) => {
+            Some(tr.iter().any(|t| t.t_mono_ns <= detect_by && mark(t)))
+        }
         _ => None,
     };
     let bad_applied = tr
@@ -249,6 +270,7 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
         phase,
         detected: detect_t.is_some(),
         detect_ms: detect_t.map(|t| ms(t.saturating_sub(t_f))),
+        refused_by: refused.and_then(|i| verdict::NAMES.get(usize::from(tr[i].verdict)).copied()),
         safe_ms: safe
             .filter(|_| safe_valid)
             .map(|i| ms(tr[i].t_mono_ns.saturating_sub(t_f))),
@@ -314,6 +336,7 @@ mod tests {
         EvalParams {
             deadline_ns: 6 * MS,
             ramp_cycles: 5,
+            resync_cycles: 300,
         }
     }
 

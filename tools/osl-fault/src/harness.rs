@@ -58,6 +58,17 @@ impl Harness<'_> {
         {
             bail!("the hot standby never became warm before the injection");
         }
+        // A fault of one channel meets channels in step: past the agreement's grace after the
+        // standby's start (it starts within the first second; twice the grace is conservative).
+        if matches!(fault, Fault::LiveOnly(..))
+            && !self.obs.until(Duration::from_secs(30), |l| {
+                l.traces
+                    .last()
+                    .is_some_and(|t| t.seq >= 2 * self.params.resync_cycles)
+            })
+        {
+            bail!("the stack never ran past the channels' resync after its start");
+        }
         if !self.obs.wait_phase(phase, rng, Duration::from_secs(10)) {
             bail!("the leg never reached {} while armed", phase.name());
         }
@@ -78,6 +89,10 @@ impl Harness<'_> {
             Fault::Hook(k, _) => self
                 .obs
                 .inject(k, fault.hook_duration_ms(), fault.param())?,
+            Fault::LiveOnly(k, _) => {
+                self.obs
+                    .inject_on(k, fault.hook_duration_ms(), fault.param(), live as u8 + 1)?
+            }
             Fault::InferKill => {
                 signal_node(&prefix, &infer, libc::SIGKILL)?;
             }
@@ -107,7 +122,9 @@ impl Harness<'_> {
         let observe = self.observe;
         // The fault is over when its hook's duration ends (signals and load: once injected).
         let fault_end = match fault {
-            Fault::Hook(..) => t_f + u64::from(fault.hook_duration_ms()) * 1_000_000,
+            Fault::Hook(..) | Fault::LiveOnly(..) => {
+                t_f + u64::from(fault.hook_duration_ms()) * 1_000_000
+            }
             _ => osl_rt::now_ns(),
         };
         let t0 = std::time::Instant::now();

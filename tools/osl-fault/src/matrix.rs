@@ -50,6 +50,8 @@ pub struct MatrixRow {
     pub runs: usize,
     /// Runs in which the fault was detected.
     pub detected: usize,
+    /// Runs in which hwio refused a command, by the first refusal's verdict (the rule).
+    pub refused_by: BTreeMap<&'static str, usize>,
     /// Detection latency.
     pub detect_ms: Stat,
     /// Time to the safe law.
@@ -88,6 +90,13 @@ impl MatrixRow {
             phase,
             runs: runs.len(),
             detected: runs.iter().filter(|r| r.detected).count(),
+            refused_by: runs.iter().filter_map(|r| r.refused_by).fold(
+                BTreeMap::new(),
+                |mut m, n| {
+                    *m.entry(n).or_insert(0) += 1;
+                    m
+                },
+            ),
             detect_ms: Stat::of(&v(|r| r.detect_ms)),
             safe_ms: Stat::of(&v(|r| r.safe_ms)),
             safe_after_deadline_ms: Stat::of(&v(|r| r.safe_after_deadline_ms)),
@@ -363,7 +372,7 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
           frame (negative: refused before the deadline). *unsafe*: corrupted commands or frames \
           that broke a gate rule and were applied anyway. *before det.*: plausible-looking \
           corrupted ones applied before a detector fired (frozen commands within a gait phase, \
-          the first cycles of stuck sensors, the in-range faults). *step*: largest torque change between consecutive \
+          the first cycles of stuck sensors, the in-range faults). *refused by*: the verdict of the first command hwio refused           after the injection, by runs (the rule that saw it). *step*: largest torque change between consecutive \
           cycles around the switch to the safe law. *falls*: the simulator's falls from the \
           injection to the end of the run's observation, the policy's own included (the gait \
           table below compares each content fault with a clean twin). *standby*: runs in which the hot standby's commands \
@@ -371,15 +380,24 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
           ACTIVE). *recovered*: runs that reacted and then applied policy commands again \
           (the live channel's, or the standby's); a run without a reaction is not counted. *failed attempts*: attempts that could not inject (listed below the table); \
           each was retried on a fresh stack and none counts as a run.\n\n";
-        s += "| fault | phase | runs | detected | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
-        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
+        s += "| fault | phase | runs | detected | refused by | detect ms | safe law ms | safe after deadline ms | unsafe | before det. | step Nm | falls | supervisor SAFE | standby | recovered | recover ms | failed attempts |\n";
+        s += "|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|---|\n";
         for r in rows {
             s += &format!(
-                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
+                "| {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} | {} |\n",
                 r.fault,
                 r.phase.name(),
                 r.runs,
                 r.detected,
+                if r.refused_by.is_empty() {
+                    "–".to_string()
+                } else {
+                    r.refused_by
+                        .iter()
+                        .map(|(k, n)| format!("{k} {n}"))
+                        .collect::<Vec<_>>()
+                        .join(", ")
+                },
                 f(&r.detect_ms),
                 f(&r.safe_ms),
                 f(&r.safe_after_deadline_ms),
@@ -421,6 +439,7 @@ mod tests {
             phase,
             detected: true,
             detect_ms: Some(detect_ms),
+            refused_by: Some("frozen"),
             safe_ms: None,
             safe_after_deadline_ms: Some(-1.5),
             unsafe_commands: 0,

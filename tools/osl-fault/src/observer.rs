@@ -144,8 +144,21 @@ impl Observer {
         false
     }
 
-    /// Requests hook fault `kind` for `duration_ms` with `param` (0: the hook's default).
+    /// Requests hook fault `kind` for `duration_ms` with `param` (0: the hook's default), of
+    /// every inference channel for an infer fault.
     pub fn inject(&mut self, kind: FaultKind, duration_ms: u32, param: f32) -> anyhow::Result<()> {
+        self.inject_on(kind, duration_ms, param, 0)
+    }
+
+    /// [`Observer::inject`] for one inference channel only: `channel` 0 every one, `k + 1`
+    /// channel `k` (`osl_msgs::FaultCommand::channel`).
+    pub fn inject_on(
+        &mut self,
+        kind: FaultKind,
+        duration_ms: u32,
+        param: f32,
+        channel: u8,
+    ) -> anyhow::Result<()> {
         self.seq += 1;
         let cmd = FaultCommand {
             seq: self.seq,
@@ -154,7 +167,8 @@ impl Observer {
             param,
             target: kind.target() as u8,
             fault: kind as u8,
-            _reserved: [0; 6],
+            channel,
+            _reserved: [0; 5],
         };
         // Asked by name, not by counting receivers: the logger records fault requests too, so a
         // delivered request says nothing about whether the target's hooks exist.
