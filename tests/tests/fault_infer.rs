@@ -173,3 +173,16 @@ fn a_fault_of_the_live_channel_alone_is_seen_by_the_channels_disagreeing() {
         assert_ne!(r.refused_by, Some("disagree"), "{r:?}");
     }
 }
+
+/// Another valid model pair copied over the stack's model files, and the standby's infer
+/// restarted: it loads them, and once it is in step its commands differ from the live
+/// channel's, so hwio applies neither. The two never agree again: the leg stays under the safe
+/// law (no recovery is asserted).
+#[test]
+fn a_model_pair_swapped_under_a_restarted_standby_is_seen_by_the_channels_disagreeing() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
+    let r = run("swap", &[(Fault::ModelSwap, GaitPhase::Stance)], 15).remove(0);
+    eprintln!("{r:?}");
+    assert_eq!(r.refused_by, Some("disagree"), "{r:?}");
+    assert_eq!(r.unsafe_commands, 0, "{r:?}");
+}

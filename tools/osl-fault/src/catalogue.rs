@@ -28,10 +28,11 @@ pub enum Fault {
     /// The whole stack SIGKILLed at once, then started again on the same prefix.
     StaleState,
     /// The policy's networks replaced by another valid pair ([`SWAP_MODELS`]: the previous
-    /// release's, trained on an earlier simulator), warm on the same frames, from the injection
-    /// on: what reaches the joints when a failover or a restart picks up model files that were
-    /// swapped on disk. Judged in the twin only (`crate::has_twin`); the loader's refusal of the
-    /// other role's file or of an ONNX under another card is tested in `osl-model`.
+    /// release's, trained on an earlier simulator). On the stack the model files are replaced
+    /// on disk and an infer restarted (the standby, or the only one), which loads them; in the
+    /// twin the other pair, warm on the same frames, takes over at the injection. The loader's
+    /// refusal of the other role's file or of an ONNX under another card is tested in
+    /// `osl-model`.
     ModelSwap,
 }
 
@@ -182,16 +183,13 @@ impl Fault {
         ) && !self.in_range()
     }
 
-    /// Whether the real stack can take this fault (a model swap is judged in the twin only).
-    pub fn on_stack(self) -> bool {
-        self != Fault::ModelSwap
-    }
-
     /// Whether one stack can take `n` of these in a row without exceeding the restart
     /// intensity: process faults get a fresh stack every few runs.
     pub(crate) fn runs_per_stack(self) -> usize {
         match self {
             Fault::InferKill | Fault::InferHang | Fault::HwioKill => 3,
+            // The restarted infer keeps the swapped weights: a fresh stack for every run.
+            Fault::ModelSwap => 1,
             _ => 20,
         }
     }

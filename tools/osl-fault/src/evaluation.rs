@@ -18,8 +18,10 @@ pub struct RunResult {
     pub detected: bool,
     /// Injection → first refused command or first non-ACTIVE supervisor state, ms.
     pub detect_ms: Option<f64>,
-    /// The verdict of the first command refused after the injection
-    /// (`osl_msgs::verdict::NAMES`): the rule of hwio that saw the fault, if one did.
+    /// The rule of hwio that refused the most cycles after the injection (a verdict of
+    /// `osl_msgs::verdict::NAMES` other than `not_armed`, which follows the supervisor's SAFE;
+    /// ties: the earlier), if one refused any: a deadline missed while an infer restarts does
+    /// not hide the rule that saw the fault.
     pub refused_by: Option<&'static str>,
     /// Injection → first cycle hwio applied its safe law, ms (none for hwio_sigkill: the
     /// simulated actuators of `--backend sim` die with hwio; the drives' own timeout is tested
@@ -139,6 +141,23 @@ impl EvalParams {
             resync_cycles: u64::from(cfg.system.standby_resync_cycles),
         }
     }
+}
+
+/// [`RunResult::refused_by`] of the cycles `tr` up to `until`.
+fn refused_by(tr: &[CycleTrace], until: u64) -> Option<&'static str> {
+    let mut n = [0usize; verdict::NAMES.len()];
+    let mut first = [usize::MAX; verdict::NAMES.len()];
+    for (i, t) in tr.iter().enumerate().filter(|(_, t)| t.t_mono_ns <= until) {
+        let v = usize::from(t.verdict);
+        if v < n.len() && t.verdict != verdict::APPLIED && t.verdict != verdict::NOT_ARMED {
+            n[v] += 1;
+            first[v] = first[v].min(i);
+        }
+    }
+    (0..n.len())
+        .filter(|&v| n[v] > 0)
+        .max_by_key(|&v| (n[v], std::cmp::Reverse(first[v])))
+        .map(|v| verdict::NAMES[v])
 }
 
 fn ms(d: u64) -> f64 {
@@ -270,7 +289,7 @@ pub fn evaluate(log: &Log, t_f: u64, fault: Fault, phase: GaitPhase, p: EvalPara
         phase,
         detected: detect_t.is_some(),
         detect_ms: detect_t.map(|t| ms(t.saturating_sub(t_f))),
-        refused_by: refused.and_then(|i| verdict::NAMES.get(usize::from(tr[i].verdict)).copied()),
+        refused_by: refused_by(tr, detect_by),
         safe_ms: safe
             .filter(|_| safe_valid)
             .map(|i| ms(tr[i].t_mono_ns.saturating_sub(t_f))),
@@ -483,5 +502,29 @@ mod tests {
         let mut again = log.clone();
         again.traces[400].verdict = verdict::MISSING;
         assert!(!window_closed(&again, 495 * MS, 800 * MS, WINDOW_STRIKES));
+    }
+
+    /// The rule that refused the most cycles is the one reported: two late cycles while an
+    /// infer restarts do not hide 20 refused as `disagree`; `not_armed` (the supervisor's SAFE)
+    /// is no rule; nothing refused is `None`.
+    #[test]
+    fn refused_by_names_the_rule_that_refused_most() {
+        let tr = traces(100, |i, t| {
+            t.verdict = match i {
+                10 | 11 => verdict::LATE,
+                20..40 => verdict::DISAGREE,
+                40..90 => verdict::NOT_ARMED,
+                _ => verdict::APPLIED,
+            };
+        });
+        assert_eq!(refused_by(&tr, u64::MAX), Some("disagree"));
+        // Only the cycles up to the bound count.
+        assert_eq!(refused_by(&tr, 15 * 10 * MS), Some("late"));
+        let quiet = traces(100, |i, t| {
+            if i > 50 {
+                t.verdict = verdict::NOT_ARMED;
+            }
+        });
+        assert_eq!(refused_by(&quiet, u64::MAX), None);
     }
 }

@@ -11,7 +11,7 @@ use crate::catalogue::{CPU_HOG, Fault, GaitPhase, SUPERVISOR_GAP};
 use crate::evaluation::{EvalParams, RunResult, evaluate, window_closed};
 use crate::hog::CpuHog;
 use crate::observer::Observer;
-use crate::stack::{StackRun, faults_config, infer_names, signal_node};
+use crate::stack::{StackRun, SwapFiles, faults_config, infer_names, signal_node};
 
 /// What one injection needs.
 pub struct Harness<'a> {
@@ -29,7 +29,15 @@ pub struct Harness<'a> {
     /// Heel strikes under the policy that close the observation ([`window_closed`]; 0: a
     /// short one).
     pub window_strikes: u32,
+    /// The model files [`Fault::ModelSwap`] replaces.
+    pub swap: SwapFiles,
 }
+
+/// How long a restarted infer may take to load its models and answer again.
+const RESTART_LIMIT: Duration = Duration::from_secs(20);
+/// How long a [`Fault::ModelSwap`] is watched at least after the restarted infer answers: its
+/// history fills and, with a standby, the channels' resync passes before a rule can see it.
+const SWAP_OBSERVE: Duration = Duration::from_secs(8);
 
 impl Harness<'_> {
     /// Injects `fault` at a random point of `phase` and judges the reaction. The stack must be
@@ -40,12 +48,6 @@ impl Harness<'_> {
         phase: GaitPhase,
         rng: &mut impl Rng,
     ) -> anyhow::Result<RunResult> {
-        if !fault.on_stack() {
-            bail!(
-                "{} is judged in the twin only, not on a stack",
-                fault.name()
-            );
-        }
         if !self.obs.wait_applied(30, Duration::from_secs(20)) {
             bail!("the stack is not applying policy commands before the injection");
         }
@@ -112,7 +114,7 @@ impl Harness<'_> {
                 self.obs.run_for(CPU_HOG);
                 drop(hog);
             }
-            Fault::ModelSwap => unreachable!("refused above"),
+            Fault::ModelSwap => self.swap_models(live)?,
             Fault::StaleState => {
                 self.stack.kill_everything();
                 self.obs.run_for(Duration::from_millis(100));
@@ -131,9 +133,15 @@ impl Harness<'_> {
         self.obs.until(observe, |l| {
             window_closed(l, t_f, fault_end, self.window_strikes)
         });
-        // Faults that may cause no refusal at all (CPU hog) are watched for at least 500 ms.
-        if t0.elapsed() < Duration::from_millis(500) {
-            self.obs.run_for(Duration::from_millis(500) - t0.elapsed());
+        // Faults that may cause no refusal at all (CPU hog) are watched for at least 500 ms, a
+        // model swap until the restarted channel can be in step.
+        let least = if fault == Fault::ModelSwap {
+            SWAP_OBSERVE
+        } else {
+            Duration::from_millis(500)
+        };
+        if t0.elapsed() < least {
+            self.obs.run_for(least - t0.elapsed());
         }
         let r = evaluate(&self.obs.log, t_f, fault, phase, self.params);
         if r.hook_acted == Some(false) {
@@ -143,6 +151,41 @@ impl Harness<'_> {
             );
         }
         Ok(r)
+    }
+}
+
+impl Harness<'_> {
+    /// [`Fault::ModelSwap`]: the model files replaced, then the standby's infer (or, without
+    /// one, the live infer) killed, so that the supervisor's restart loads the swapped pair;
+    /// the originals are put back once it answers again (it keeps what it loaded).
+    fn swap_models(&mut self, live: usize) -> anyhow::Result<()> {
+        let standby = self.infer_names.len() > 1;
+        let victim = if standby { 1 - live.min(1) } else { live };
+        let name = self
+            .infer_names
+            .get(victim)
+            .cloned()
+            .unwrap_or_else(|| "osl-infer".into());
+        self.swap.swap()?;
+        let killed = signal_node(&self.stack.prefix, &name, libc::SIGKILL);
+        let back = killed.is_ok()
+            && if standby {
+                // The standby leaves `standby_ok`, then comes back warm.
+                let mut gone = false;
+                self.obs.until(RESTART_LIMIT, |l| {
+                    let ok = l.states.last().is_some_and(|s| s.standby_ok == 1);
+                    gone |= !ok;
+                    gone && ok
+                })
+            } else {
+                self.obs.wait_applied(30, RESTART_LIMIT)
+            };
+        self.swap.restore()?;
+        killed?;
+        if !back {
+            bail!("{name} did not answer again within {RESTART_LIMIT:?} after its restart");
+        }
+        Ok(())
     }
 }
 
@@ -170,6 +213,7 @@ pub fn run_cases(
         observe: Duration::from_secs(4),
         infer_names: infer_names(&cfg),
         window_strikes: 0,
+        swap: SwapFiles::of(config, &cfg),
     };
     let mut out = Vec::new();
     for (f, p) in cases {

@@ -11,7 +11,7 @@ use crate::catalogue::{Fault, GaitPhase};
 use crate::evaluation::{EvalParams, RunResult};
 use crate::harness::Harness;
 use crate::observer::Observer;
-use crate::stack::{StackRun, faults_config, infer_names};
+use crate::stack::{StackRun, SwapFiles, faults_config, infer_names};
 use crate::twin::{GaitRow, gait_markdown};
 
 /// p50 and max of a set of milliseconds (null when empty).
@@ -263,14 +263,11 @@ pub fn matrix(
     let cfg = RtConfig::load(&cfg_path)?;
     let params = EvalParams::of(&cfg);
     let (mut out, mut prior) = ResultsFile::open(o.results.as_deref())?;
-    let faults: Vec<_> = if o.faults.is_empty() {
+    let faults = if o.faults.is_empty() {
         Fault::all()
     } else {
         o.faults.clone()
-    }
-    .into_iter()
-    .filter(|f| f.on_stack())
-    .collect();
+    };
     let phases = if o.phases.is_empty() {
         vec![GaitPhase::Stance, GaitPhase::Swing]
     } else {
@@ -305,6 +302,7 @@ pub fn matrix(
                         observe: Duration::from_secs(10),
                         infer_names: infer_names(&cfg),
                         window_strikes: crate::evaluation::WINDOW_STRIKES,
+                        swap: SwapFiles::of(&o.config, &cfg),
                     };
                     let r = (0..fault.runs_per_stack().min(n)).try_for_each(|_| {
                         let r = h.inject(*fault, phase, &mut rng)?;
@@ -372,7 +370,8 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
           frame (negative: refused before the deadline). *unsafe*: corrupted commands or frames \
           that broke a gate rule and were applied anyway. *before det.*: plausible-looking \
           corrupted ones applied before a detector fired (frozen commands within a gait phase, \
-          the first cycles of stuck sensors, the in-range faults). *refused by*: the verdict of the first command hwio refused           after the injection, by runs (the rule that saw it). *step*: largest torque change between consecutive \
+          the first cycles of stuck sensors, the in-range faults). *refused by*: the rule of hwio that refused the most cycles \
+          after the injection (`not_armed` aside), by runs. *step*: largest torque change between consecutive \
           cycles around the switch to the safe law. *falls*: the simulator's falls from the \
           injection to the end of the run's observation, the policy's own included (the gait \
           table below compares each content fault with a clean twin). *standby*: runs in which the hot standby's commands \

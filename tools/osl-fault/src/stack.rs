@@ -14,6 +14,27 @@ pub fn faults_config(config: &Path, dir: &Path) -> anyhow::Result<PathBuf> {
     cfg.faults.enabled = true;
     let abs = std::fs::canonicalize(config).unwrap_or_else(|_| config.to_path_buf());
     cfg.models.anchor(&abs);
+    // The stack's own copy of the models, so that `model_swap` can replace them on disk.
+    let models = dir.join("models");
+    std::fs::create_dir_all(&models).with_context(|| format!("creating {}", models.display()))?;
+    for p in [
+        &mut cfg.models.stance_onnx,
+        &mut cfg.models.stance_card,
+        &mut cfg.models.swing_onnx,
+        &mut cfg.models.swing_card,
+    ] {
+        // A policy without networks may name no files that exist.
+        if !p.exists() {
+            continue;
+        }
+        let name = p
+            .file_name()
+            .context("a [models] path without a file name")?;
+        let to = models.join(name);
+        std::fs::copy(&*p, &to)
+            .with_context(|| format!("copying {} to {}", p.display(), to.display()))?;
+        *p = to;
+    }
     let text = toml::to_string(&cfg).context("writing the fault-injection config")?;
     let p = dir.join("faults.toml");
     std::fs::write(&p, text).with_context(|| format!("writing {}", p.display()))?;
@@ -138,6 +159,56 @@ pub fn signal_node(prefix: &str, name: &str, sig: libc::c_int) -> anyhow::Result
         bail!("signal {sig} to {name} (pid {}) failed", n.pid);
     }
     Ok(n.pid)
+}
+
+/// What [`crate::Fault::ModelSwap`] copies over what on a stack: the swapped-in pair
+/// ([`crate::catalogue::SWAP_MODELS`], beside the original config) and the stack's own copies
+/// of its models ([`faults_config`]).
+#[derive(Debug, Clone)]
+pub struct SwapFiles {
+    /// (from, to) for the stance ONNX and card, then the swing ONNX and card.
+    pub pairs: Vec<(PathBuf, PathBuf)>,
+}
+
+impl SwapFiles {
+    /// For the stack of `cfg` (a [`faults_config`] copy) made from the config file `config`.
+    pub fn of(config: &Path, cfg: &RtConfig) -> SwapFiles {
+        let from = config
+            .parent()
+            .unwrap_or(Path::new("."))
+            .join(crate::catalogue::SWAP_MODELS);
+        let m = &cfg.models;
+        let pairs = [
+            ("stance.onnx", &m.stance_onnx),
+            ("stance.card.toml", &m.stance_card),
+            ("swing.onnx", &m.swing_onnx),
+            ("swing.card.toml", &m.swing_card),
+        ]
+        .into_iter()
+        .map(|(name, to)| (from.join(name), to.clone()))
+        .collect();
+        SwapFiles { pairs }
+    }
+
+    /// Replaces the stack's model files, keeping each original beside it (`.orig`).
+    pub fn swap(&self) -> anyhow::Result<()> {
+        for (from, to) in &self.pairs {
+            let keep = to.with_extension("orig");
+            std::fs::copy(to, &keep).with_context(|| format!("keeping {}", to.display()))?;
+            std::fs::copy(from, to)
+                .with_context(|| format!("copying {} to {}", from.display(), to.display()))?;
+        }
+        Ok(())
+    }
+
+    /// Puts the originals back.
+    pub fn restore(&self) -> anyhow::Result<()> {
+        for (_, to) in &self.pairs {
+            let keep = to.with_extension("orig");
+            std::fs::rename(&keep, to).with_context(|| format!("restoring {}", to.display()))?;
+        }
+        Ok(())
+    }
 }
 
 /// The inference processes' names by command channel.
