@@ -353,6 +353,17 @@ pub fn matrix_json(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> serde
     })
 }
 
+/// Runs by rule, as a table cell: `rule n, rule n` (`–` for none).
+pub(crate) fn by_rule(m: &BTreeMap<&'static str, usize>) -> String {
+    if m.is_empty() {
+        return "–".into();
+    }
+    m.iter()
+        .map(|(k, n)| format!("{k} {n}"))
+        .collect::<Vec<_>>()
+        .join(", ")
+}
+
 /// The matrix as markdown: the stack runs' table, then the twin runs' ([`gait_markdown`]).
 pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> String {
     let f = |s: &Stat| match (s.p50, s.max) {
@@ -388,15 +399,7 @@ pub fn matrix_markdown(rows: &[MatrixRow], gait: &[GaitRow], command: &str) -> S
                 r.phase.name(),
                 r.runs,
                 r.detected,
-                if r.refused_by.is_empty() {
-                    "–".to_string()
-                } else {
-                    r.refused_by
-                        .iter()
-                        .map(|(k, n)| format!("{k} {n}"))
-                        .collect::<Vec<_>>()
-                        .join(", ")
-                },
+                by_rule(&r.refused_by),
                 f(&r.detect_ms),
                 f(&r.safe_ms),
                 f(&r.safe_after_deadline_ms),

@@ -38,7 +38,7 @@ use rand::Rng;
 use serde::Serialize;
 
 use crate::catalogue::{Fault, GaitPhase, SWAP_MODELS};
-use crate::matrix::Stat;
+use crate::matrix::{Stat, by_rule};
 
 /// Parameters of a twin run.
 #[derive(Debug, Clone, Copy)]
@@ -656,15 +656,7 @@ pub fn gait_markdown(rows: &[GaitRow]) -> String {
     s += "| fault | phase | runs | detected by | affected runs | affected cycles | falls (twin) | of them trips | strides failing (twin) | recovered | window s |\n";
     s += "|---|---|---|---|---|---|---|---|---|---|---|\n";
     for r in rows {
-        let by = if r.detected_by.is_empty() {
-            "–".to_string()
-        } else {
-            r.detected_by
-                .iter()
-                .map(|(k, n)| format!("{k} {n}"))
-                .collect::<Vec<_>>()
-                .join(", ")
-        };
+        let by = by_rule(&r.detected_by);
         s += &format!(
             "| {} | {} | {} | {} | {} | {} | {} ({}) | {} | {} of {} ({}) | {} | {} |\n",
             r.fault,
