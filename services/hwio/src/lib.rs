@@ -9,7 +9,7 @@ use std::path::Path;
 use anyhow::{Context, bail};
 use osl_config::RtConfig;
 use osl_control::gate::Verdict;
-use osl_control::plausibility::{AgreementLimits, ChannelAgreement};
+use osl_control::plausibility::ChannelAgreement;
 use osl_cycle::{Answer, ControlCycle, CycleIo, Decision};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
@@ -383,12 +383,7 @@ impl<B: Backend> Hwio<B> {
             live_channel: 0,
             standby_ok: false,
             live_missed: false,
-            agreement: (cfg.system.standby_agreement_tol_nm > 0.0).then(|| {
-                ChannelAgreement::new(AgreementLimits {
-                    tol_nm: cfg.system.standby_agreement_tol_nm as f32,
-                    resync_cycles: cfg.system.standby_resync_cycles,
-                })
-            }),
+            agreement: osl_cycle::agreement_limits(cfg).map(ChannelAgreement::new),
             t0: 0,
             sent_ns: 0,
             seen_ns: 0,

@@ -209,6 +209,18 @@ pub struct Checks {
     pub joints_ok: bool,
 }
 
+impl Checks {
+    /// Every check passed: on time, armed, nothing frozen or disagreeing, good sensors.
+    pub const PASSED: Checks = Checks {
+        on_time: true,
+        armed: true,
+        frozen: false,
+        disagree: false,
+        sensors_ok: true,
+        joints_ok: true,
+    };
+}
+
 /// What to send to the actuators this cycle.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct GateOutput {
@@ -353,10 +365,7 @@ impl Gate {
         let checks = Checks {
             on_time,
             armed,
-            frozen: false,
-            disagree: false,
-            sensors_ok: true,
-            joints_ok: true,
+            ..Checks::PASSED
         };
         self.decide_checked(frame, cmd, checks)
     }
@@ -788,12 +797,9 @@ mod tests {
         let mut bad = frame(2, f32::NAN);
         bad.channels[osl_msgs::ch::KNEE_POS] = f32::NAN;
         let checks = Checks {
-            on_time: true,
-            armed: true,
-            frozen: false,
-            disagree: false,
             sensors_ok: false,
             joints_ok: false,
+            ..Checks::PASSED
         };
         let o = g.decide_checked(&bad, Some(&torque_cmd(2, 0.0)), checks);
         assert_eq!(o.verdict, Verdict::BadSensors);
@@ -817,12 +823,9 @@ mod tests {
             g.decide(&frame(1, 1.0), Some(&torque_cmd(1, 0.0)), true, true);
             // Extending at 1 rad/s, foot off the ground (load 0 < 100 N).
             let checks = Checks {
-                on_time: true,
-                armed: true,
-                frozen: false,
-                disagree: false,
                 sensors_ok: false,
                 joints_ok,
+                ..Checks::PASSED
             };
             let o = g.decide_checked(&frame(2, -1.0), Some(&torque_cmd(2, 0.0)), checks);
             assert_eq!(o.verdict, Verdict::BadSensors);
@@ -834,12 +837,8 @@ mod tests {
     fn frozen_commands_are_refused() {
         let mut g = gate();
         let checks = Checks {
-            on_time: true,
-            armed: true,
             frozen: true,
-            disagree: false,
-            sensors_ok: true,
-            joints_ok: true,
+            ..Checks::PASSED
         };
         let o = g.decide_checked(&frame(1, 0.0), Some(&torque_cmd(1, 5.0)), checks);
         assert_eq!(

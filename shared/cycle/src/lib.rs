@@ -9,7 +9,9 @@
 
 use osl_config::{JointLimitsCfg, RtConfig};
 use osl_control::gate::{Checks, Gate, GateOutput, JointLimits, SafeLaw, Verdict};
-use osl_control::plausibility::{FrozenDetector, LoadZeroLimits, SensorCheck, SensorLimits};
+use osl_control::plausibility::{
+    AgreementLimits, FrozenDetector, LoadZeroLimits, SensorCheck, SensorLimits,
+};
 use osl_msgs::{
     ActuatorCommand, CycleTrace, JointCommand, JudgeCard, SensorFrame, SystemState, valid,
 };
@@ -399,6 +401,16 @@ pub fn sensor_check_from_config(cfg: &RtConfig) -> SensorCheck {
         axial_load_step_n: s.axial_load_step_bw as f32 * bw,
         stuck_cycles: s.stuck_cycles,
         load_zero: load_zero_limits(cfg),
+    })
+}
+
+/// The live and standby channels' agreement of `[system]` (`None` when
+/// `standby_agreement_tol_nm` is 0).
+pub fn agreement_limits(cfg: &RtConfig) -> Option<AgreementLimits> {
+    let s = &cfg.system;
+    (s.standby_agreement_tol_nm > 0.0).then_some(AgreementLimits {
+        tol_nm: s.standby_agreement_tol_nm as f32,
+        resync_cycles: s.standby_resync_cycles,
     })
 }
 

@@ -77,6 +77,14 @@ pub const LIVE_ONLY: [(FaultKind, i32, &str); 2] = [
     (FaultKind::Gain, 1500, "gain_high_live"),
 ];
 
+/// The name `table` gives `kind` with `param` (the kind's own name if it has none).
+fn named(table: &[(FaultKind, i32, &'static str)], kind: FaultKind, param: i32) -> &'static str {
+    table
+        .iter()
+        .find(|(k, p, _)| *k == kind && *p == param)
+        .map_or(kind.as_str(), |v| v.2)
+}
+
 impl Fault {
     /// The hook fault `kind` with its default parameter.
     pub fn hook(kind: FaultKind) -> Fault {
@@ -149,10 +157,7 @@ impl Fault {
     pub fn name(self) -> &'static str {
         match self {
             Fault::Hook(k, 0) => k.as_str(),
-            Fault::Hook(k, p) => VARIANTS
-                .iter()
-                .find(|(vk, vp, _)| *vk == k && *vp == p)
-                .map_or(k.as_str(), |v| v.2),
+            Fault::Hook(k, p) => named(&VARIANTS, k, p),
             Fault::InferKill => "infer_sigkill",
             Fault::InferHang => "infer_sigstop",
             Fault::HwioKill => "hwio_sigkill",
@@ -160,10 +165,7 @@ impl Fault {
             Fault::CpuHog => "cpu_hog",
             Fault::StaleState => "stale_state",
             Fault::ModelSwap => "model_swap",
-            Fault::LiveOnly(k, p) => LIVE_ONLY
-                .iter()
-                .find(|(vk, vp, _)| *vk == k && *vp == p)
-                .map_or(k.as_str(), |v| v.2),
+            Fault::LiveOnly(k, p) => named(&LIVE_ONLY, k, p),
         }
     }
 
