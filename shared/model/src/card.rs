@@ -12,6 +12,10 @@
 //! lead_ms = 10.0                 # stance: outputs are the values 10 ms ahead
 //! # horizon_steps = 30           # swing instead: outputs cover the next 30 samples
 //!
+//! [[external_data]]              # only for weights in files beside the .onnx (PyTorch's
+//! file = "stance.onnx.data"      # dynamo exporter): every file the graph reads, by the
+//! sha256 = "9c1e…"               # location the graph names, with its SHA-256
+//!
 //! [[outputs]]                    # in graph channel order
 //! name = "knee_torque"
 //! unit = "N*m/kg"
@@ -174,6 +178,17 @@ pub struct Provenance {
     pub metrics: Vec<Metric>,
 }
 
+/// A file of external tensor data the ONNX graph reads (ONNX `data_location = EXTERNAL`), as
+/// the card covers it.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DataFile {
+    /// The location the graph's tensors name: a file name relative to the `.onnx`'s directory.
+    pub file: String,
+    /// SHA-256 of the file, lowercase hex.
+    pub sha256: String,
+}
+
 /// The whole card. See the module docs for the TOML layout.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(try_from = "CardFile", into = "CardFile")]
@@ -182,6 +197,9 @@ pub struct ModelCard {
     pub role: Role,
     /// SHA-256 of the ONNX file, lowercase hex.
     pub onnx_sha256: String,
+    /// The external data files the graph reads, each with its hash; empty when the weights are
+    /// inside the `.onnx`.
+    pub external_data: Vec<DataFile>,
     /// Sample period the model was trained at, s.
     pub sample_period_s: f64,
     /// Receptive field of the network, samples (also the full-window length).
@@ -231,6 +249,7 @@ impl ModelCard {
         Self {
             role,
             onnx_sha256: sha256_hex(onnx),
+            external_data: Vec::new(),
             sample_period_s: osl_msgs::NOMINAL_PERIOD_NS as f64 * 1e-9,
             receptive_field,
             input: InputSpec {
@@ -242,6 +261,22 @@ impl ModelCard {
             prediction,
             provenance,
         }
+    }
+
+    /// Covers external data files as well: `files` are `(location, bytes)` pairs, the location
+    /// as the graph names it. Replaces any files the card covered before.
+    pub fn with_external_data<'a>(
+        mut self,
+        files: impl IntoIterator<Item = (&'a str, &'a [u8])>,
+    ) -> Self {
+        self.external_data = files
+            .into_iter()
+            .map(|(file, bytes)| DataFile {
+                file: file.into(),
+                sha256: sha256_hex(bytes),
+            })
+            .collect();
+        self
     }
 
     /// Parses a card from TOML text; unknown fields are refused.
@@ -289,6 +324,8 @@ struct CardFile {
     horizon_steps: Option<usize>,
     outputs: Vec<OutputSpec>,
     provenance: Provenance,
+    #[serde(default, skip_serializing_if = "Vec::is_empty")]
+    external_data: Vec<DataFile>,
 }
 
 impl TryFrom<CardFile> for ModelCard {
@@ -308,6 +345,7 @@ impl TryFrom<CardFile> for ModelCard {
         Ok(ModelCard {
             role: f.role,
             onnx_sha256: f.onnx_sha256,
+            external_data: f.external_data,
             sample_period_s: f.sample_period_s,
             receptive_field: f.receptive_field,
             input: InputSpec {
@@ -340,6 +378,7 @@ impl From<ModelCard> for CardFile {
             horizon_steps,
             outputs: c.outputs,
             provenance: c.provenance,
+            external_data: c.external_data,
         }
     }
 }

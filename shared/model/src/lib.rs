@@ -24,9 +24,12 @@ pub mod reference;
 pub mod weights;
 
 pub use card::{
-    CardError, InputSpec, Metric, ModelCard, OutputSpec, Prediction, Provenance, Role, sha256_hex,
+    CardError, DataFile, InputSpec, Metric, ModelCard, OutputSpec, Prediction, Provenance, Role,
+    sha256_hex,
 };
-pub use model::{ExecMode, Model, ModelError, Requirements, check_card};
+pub use model::{
+    ExecMode, Model, ModelError, OPSETS, Requirements, check_card, external_locations,
+};
 pub use onnx::{tcn_model_proto, tcn_onnx_bytes};
 pub use onnx_read::{OnnxReadError, read_tcn_weights};
 pub use weights::{BlockWeights, Conv1dWeights, TcnWeights, WeightsError};
@@ -40,3 +43,5 @@ pub const PAPER_LEVELS: usize = 5;
 
 #[cfg(test)]
 mod tests;
+#[cfg(test)]
+mod tests_export;

@@ -1,15 +1,27 @@
 //! Loading a model against its card and the caller's requirements, and running it.
 
-use std::path::Path;
+use std::collections::BTreeMap;
+use std::ops::RangeInclusive;
+use std::path::{Component, Path};
 use std::sync::Arc;
 
+use tract_onnx::data_resolver::ModelDataResolver;
 use tract_onnx::pb;
+use tract_onnx::pb::tensor_proto::DataLocation;
 use tract_onnx::pb::tensor_shape_proto::dimension;
 use tract_onnx::prelude::*;
 use tract_onnx::tract_core::dims;
 use tract_pulse::internal::{PulsedModel, PulsedModelExt};
 
 use crate::card::{CardError, ModelCard, Prediction, Role, sha256_hex};
+
+/// ONNX operator sets a model may import (the default domain). 17 is what PyTorch's TorchScript
+/// exporter and our own writer use, 18 the dynamo exporter's default; each is tested
+/// (`shared/model/src/tests.rs`). Others are refused rather than run untested on a leg.
+pub const OPSETS: RangeInclusive<i64> = 9..=20;
+
+/// Name given to the time axis when the graph does not declare its input's shape.
+const DEFAULT_TIME_AXIS: &str = "time";
 
 /// What the caller (the inference service) requires of a model, checked before the leg is
 /// armed.
@@ -67,6 +79,25 @@ pub enum ModelError {
         card: String,
         /// Hash of the bytes given.
         file: String,
+    },
+    /// An external data file of the card or the graph is missing from the other, has an
+    /// unusable name, or was not supplied.
+    #[error("external_data {file}: {reason}")]
+    ExternalData {
+        /// The file's location as the card or the graph names it.
+        file: String,
+        /// What is wrong.
+        reason: String,
+    },
+    /// An external data file's hash differs from the card's.
+    #[error("external_data {file}: card says sha256 {card}, file hashes to {found}")]
+    DataSha256 {
+        /// The file's location as the card names it.
+        file: String,
+        /// Hash in the card.
+        card: String,
+        /// Hash of the bytes given.
+        found: String,
     },
     /// A card field disagrees with what the caller requires.
     #[error("{field}: caller requires {expected}, card has {found}")]
@@ -148,6 +179,9 @@ impl ModelError {
     pub fn field(&self) -> Option<&'static str> {
         match self {
             ModelError::Sha256 { .. } => Some("onnx_sha256"),
+            ModelError::ExternalData { .. } | ModelError::DataSha256 { .. } => {
+                Some("external_data")
+            }
             ModelError::Requirement { field, .. }
             | ModelError::Statistic { field, .. }
             | ModelError::Graph { field, .. } => Some(field),
@@ -360,6 +394,174 @@ fn check_graph_io(proto: &pb::ModelProto, card: &ModelCard) -> Result<(), ModelE
     )
 }
 
+/// The external data locations the graph's tensors (initializers and tensor attributes such as
+/// `Constant` values) read, each once, sorted.
+pub fn external_locations(proto: &pb::ModelProto) -> Vec<String> {
+    fn location(t: &pb::TensorProto) -> Option<&str> {
+        (t.data_location == Some(DataLocation::External as i32)).then(|| {
+            t.external_data
+                .iter()
+                .find(|kv| kv.key == "location")
+                .map_or("", |kv| kv.value.as_str())
+        })
+    }
+    fn walk<'a>(g: &'a pb::GraphProto, out: &mut Vec<&'a str>) {
+        out.extend(g.initializer.iter().filter_map(location));
+        for a in g.node.iter().flat_map(|n| &n.attribute) {
+            out.extend(a.t.iter().chain(&a.tensors).filter_map(location));
+            for sub in a.g.iter().chain(&a.graphs) {
+                walk(sub, out);
+            }
+        }
+    }
+    let mut found = Vec::new();
+    if let Some(g) = &proto.graph {
+        walk(g, &mut found);
+    }
+    let mut found: Vec<String> = found.into_iter().map(String::from).collect();
+    found.sort();
+    found.dedup();
+    found
+}
+
+/// A location must be a plain relative file name below the model's directory, so a card can
+/// never make the runtime read elsewhere.
+fn check_location(file: &str) -> Result<(), ModelError> {
+    let p = Path::new(file);
+    if file.is_empty() || !p.components().all(|c| matches!(c, Component::Normal(_))) {
+        return Err(ModelError::ExternalData {
+            file: file.into(),
+            reason: "must be a relative path inside the model's directory (no `..`, no root)"
+                .into(),
+        });
+    }
+    Ok(())
+}
+
+/// Checks that the card covers exactly the files the graph reads and that every file given
+/// hashes to the card's value.
+fn check_external(
+    card: &ModelCard,
+    proto: &pb::ModelProto,
+    files: &BTreeMap<String, Vec<u8>>,
+) -> Result<(), ModelError> {
+    let read = external_locations(proto);
+    for file in &read {
+        check_location(file)?;
+        if !card.external_data.iter().any(|d| &d.file == file) {
+            return Err(ModelError::ExternalData {
+                file: file.clone(),
+                reason: "the graph reads it but the card's external_data does not cover it".into(),
+            });
+        }
+    }
+    for d in &card.external_data {
+        check_location(&d.file)?;
+        if !read.contains(&d.file) {
+            return Err(ModelError::ExternalData {
+                file: d.file.clone(),
+                reason: "the card covers it but the graph reads no tensor from it".into(),
+            });
+        }
+        let bytes = files.get(&d.file).ok_or_else(|| ModelError::ExternalData {
+            file: d.file.clone(),
+            reason: "not supplied with the model".into(),
+        })?;
+        let found = sha256_hex(bytes);
+        if !found.eq_ignore_ascii_case(d.sha256.trim()) {
+            return Err(ModelError::DataSha256 {
+                file: d.file.clone(),
+                card: d.sha256.clone(),
+                found,
+            });
+        }
+    }
+    Ok(())
+}
+
+/// Serves external tensor data from the files whose hashes were checked, so what runs is what
+/// was hashed (no second read from disk).
+struct VerifiedData(BTreeMap<String, Vec<u8>>);
+
+impl ModelDataResolver for VerifiedData {
+    fn read_bytes_from_path(
+        &self,
+        _buf: &mut Vec<u8>,
+        p: &Path,
+        _offset: usize,
+        _length: Option<usize>,
+    ) -> TractResult<()> {
+        Err(TractError::msg(format!(
+            "external data is read from the card's verified files only, not {p:?}"
+        )))
+    }
+
+    fn read_external(
+        &self,
+        buf: &mut Vec<u8>,
+        _model_dir: &str,
+        location: &str,
+        offset: usize,
+        length: Option<usize>,
+    ) -> TractResult<()> {
+        let data = self.0.get(location).ok_or_else(|| {
+            TractError::msg(format!("external data {location:?} is not a verified file"))
+        })?;
+        let end = match length {
+            Some(n) => offset.checked_add(n),
+            None => Some(data.len()),
+        };
+        let bytes = end.and_then(|end| data.get(offset..end)).ok_or_else(|| {
+            TractError::msg(format!(
+                "external data {location:?}: offset {offset} length {length:?} is past its {} bytes",
+                data.len()
+            ))
+        })?;
+        buf.extend_from_slice(bytes);
+        Ok(())
+    }
+}
+
+/// The opset of the default domain, refused outside [`OPSETS`].
+fn check_opset(proto: &pb::ModelProto) -> Result<(), ModelError> {
+    let opset = proto
+        .opset_import
+        .iter()
+        .find(|o| o.domain.is_empty() || o.domain == "ai.onnx")
+        .map(|o| o.version);
+    match opset {
+        Some(v) if OPSETS.contains(&v) => Ok(()),
+        found => Err(ModelError::Graph {
+            field: "opset_import",
+            expected: format!("an ONNX opset in {}..={}", OPSETS.start(), OPSETS.end()),
+            found: found.map_or("none".into(), |v| v.to_string()),
+        }),
+    }
+}
+
+/// The name of the graph's time axis: the input's third dimension as the graph declares it
+/// (PyTorch's exporters each name it their own way). A fixed length cannot stream and is
+/// refused; an undeclared one gets [`DEFAULT_TIME_AXIS`].
+fn time_axis(proto: &pb::ModelProto) -> Result<String, ModelError> {
+    let graph = proto.graph.as_ref();
+    let input = graph.and_then(|g| {
+        g.input
+            .iter()
+            .find(|i| !g.initializer.iter().any(|t| t.name == i.name))
+    });
+    let dims = describe_dims(input.and_then(tensor_shape));
+    match dims.get(2).cloned().flatten() {
+        Some(dimension::Value::DimParam(name)) if !name.is_empty() => Ok(name),
+        Some(dimension::Value::DimValue(n)) => Err(ModelError::Graph {
+            field: "graph.input.shape[2]",
+            expected: "a symbolic time axis (export with dynamic_axes or dynamic_shapes on it)"
+                .into(),
+            found: format!("a fixed length {n}"),
+        }),
+        _ => Ok(DEFAULT_TIME_AXIS.into()),
+    }
+}
+
 enum Exec {
     Window {
         /// Spawned once so a tick does not build a new state (value table) per run.
@@ -397,27 +599,51 @@ impl std::fmt::Debug for Model {
 }
 
 impl Model {
-    /// Reads the ONNX file and its card and loads them with [`Model::from_bytes`].
+    /// Reads the ONNX file, its card and the external data files the card names (beside the
+    /// `.onnx`), and loads them with [`Model::from_parts`].
     pub fn load(
         onnx_path: &Path,
         card_path: &Path,
         req: &Requirements,
         mode: ExecMode,
     ) -> Result<Self, ModelError> {
-        let bytes = std::fs::read(onnx_path).map_err(|source| ModelError::Io {
-            path: onnx_path.display().to_string(),
-            source,
-        })?;
+        let read = |path: &Path| {
+            std::fs::read(path).map_err(|source| ModelError::Io {
+                path: path.display().to_string(),
+                source,
+            })
+        };
+        let bytes = read(onnx_path)?;
         let card = ModelCard::read(card_path)?;
-        Self::from_bytes(&bytes, card, req, mode)
+        let dir = onnx_path.parent().unwrap_or(Path::new(""));
+        let mut files = BTreeMap::new();
+        for d in &card.external_data {
+            check_location(&d.file)?;
+            files.insert(d.file.clone(), read(&dir.join(&d.file))?);
+        }
+        Self::from_parts(&bytes, files, card, req, mode)
     }
 
-    /// Checks the ONNX bytes and the card against each other and against `req`, then
-    /// prepares the plan for `mode`. Refuses, before anything runs, any disagreement: hash,
-    /// role, channel names and count, statistics, receptive field, sample period, output
-    /// count, prediction kind, and declared or inferred graph input/output shapes.
+    /// [`Model::from_parts`] for a model whose weights are all inside the `.onnx`.
     pub fn from_bytes(
         onnx: &[u8],
+        card: ModelCard,
+        req: &Requirements,
+        mode: ExecMode,
+    ) -> Result<Self, ModelError> {
+        Self::from_parts(onnx, BTreeMap::new(), card, req, mode)
+    }
+
+    /// Checks the ONNX bytes, its external data `files` (location → bytes) and the card
+    /// against each other and against `req`, then prepares the plan for `mode`. Refuses, before
+    /// anything runs, any disagreement: hashes (of the `.onnx` and of every data file), the
+    /// files the card covers against those the graph reads, opset, role, channel names and
+    /// count, statistics, receptive field, sample period, output count, prediction kind,
+    /// declared or inferred graph input/output shapes, a fixed time axis, and a graph that does
+    /// not stream causally.
+    pub fn from_parts(
+        onnx: &[u8],
+        files: BTreeMap<String, Vec<u8>>,
         card: ModelCard,
         req: &Requirements,
         mode: ExecMode,
@@ -430,19 +656,37 @@ impl Model {
             });
         }
         check_card(&card, req)?;
-        let framework = tract_onnx::onnx();
+        let mut framework = tract_onnx::onnx();
         let proto = framework
             .proto_model_for_read(&mut &onnx[..])
             .map_err(tract_err("parsing ONNX"))?;
+        check_external(&card, &proto, &files)?;
+        check_opset(&proto)?;
         check_graph_io(&proto, &card)?;
-        let model = framework
-            .model_for_proto_model(&proto)
+        let time_name = time_axis(&proto)?;
+        // Shape annotations on intermediate values (the dynamo exporter puts one on every
+        // value, some as sympy expressions) are hints; what counts is what tract infers from
+        // the operators, checked below.
+        framework.ignore_value_info = true;
+        framework.provider = Arc::new(VerifiedData(files));
+        // The directory is never read (the resolver serves the verified bytes), but tract
+        // only resolves external data when one is given.
+        let parsed = framework
+            .parse(&proto, Some(""))
             .map_err(tract_err("loading ONNX"))?;
+        if !parsed.unresolved_inputs.is_empty() {
+            return Err(ModelError::Graph {
+                field: "graph.node.input",
+                expected: "every node input produced by a node, an initializer or the input".into(),
+                found: format!("unresolved {:?}", parsed.unresolved_inputs),
+            });
+        }
+        let model = parsed.model;
 
         let c = card.input.channels.len();
         let o = card.outputs.len();
         let sym_model = model.clone();
-        let time = sym_model.symbols.sym("time");
+        let time = sym_model.symbols.sym(&time_name);
         let typed = sym_model
             .with_input_fact(0, f32::fact(dims!(1, c, time)).into())
             .and_then(|m| m.into_typed())

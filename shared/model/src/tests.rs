@@ -47,7 +47,7 @@ fn stats(c: usize, seed: u64) -> (Vec<f32>, Vec<f32>) {
     )
 }
 
-fn card(role: Role, onnx: &[u8], rf: usize) -> ModelCard {
+pub(crate) fn card(role: Role, onnx: &[u8], rf: usize) -> ModelCard {
     let (mean, std) = stats(role.channels().len(), 7);
     ModelCard::for_role(
         role,
@@ -69,13 +69,13 @@ fn card(role: Role, onnx: &[u8], rf: usize) -> ModelCard {
     )
 }
 
-struct Fixture {
-    onnx: Vec<u8>,
-    card: ModelCard,
-    req: Requirements,
+pub(crate) struct Fixture {
+    pub(crate) onnx: Vec<u8>,
+    pub(crate) card: ModelCard,
+    pub(crate) req: Requirements,
 }
 
-fn fixture(role: Role) -> Fixture {
+pub(crate) fn fixture(role: Role) -> Fixture {
     let w = weights(role, 1);
     let onnx = tcn_onnx_bytes(&w).expect("valid weights");
     Fixture {
@@ -86,12 +86,12 @@ fn fixture(role: Role) -> Fixture {
 }
 
 impl Fixture {
-    fn load(&self, mode: ExecMode) -> Result<Model, ModelError> {
+    pub(crate) fn load(&self, mode: ExecMode) -> Result<Model, ModelError> {
         Model::from_bytes(&self.onnx, self.card.clone(), &self.req, mode)
     }
 
     /// Re-hashes after replacing the graph, so the refusal under test is not the hash one.
-    fn with_proto(mut self, proto: &pb::ModelProto) -> Self {
+    pub(crate) fn with_proto(mut self, proto: &pb::ModelProto) -> Self {
         self.onnx = proto.encode_to_vec();
         self.card.onnx_sha256 = sha256_hex(&self.onnx);
         self
@@ -99,7 +99,7 @@ impl Fixture {
 }
 
 #[track_caller]
-fn refused(result: Result<Model, ModelError>, field: &str) -> ModelError {
+pub(crate) fn refused(result: Result<Model, ModelError>, field: &str) -> ModelError {
     let err = result.expect_err("the model must be refused");
     assert_eq!(err.field(), Some(field), "wrong refusal: {err}");
     assert!(
@@ -110,7 +110,7 @@ fn refused(result: Result<Model, ModelError>, field: &str) -> ModelError {
 }
 
 /// Raw (un-normalised) random samples around the card's statistics, `[t][channel]`.
-fn raw_sequence(card: &ModelCard, len: usize, seed: u64) -> Vec<Vec<f32>> {
+pub(crate) fn raw_sequence(card: &ModelCard, len: usize, seed: u64) -> Vec<Vec<f32>> {
     let mut rng = ChaCha8Rng::seed_from_u64(seed);
     let n = Normal::new(0.0f32, 1.0).expect("valid normal");
     (0..len)
@@ -137,7 +137,7 @@ fn zscored(card: &ModelCard, raw: &[Vec<f32>]) -> Vec<Vec<f32>> {
         .collect()
 }
 
-fn run_all(model: &mut Model, raw: &[Vec<f32>]) -> Vec<Vec<f32>> {
+pub(crate) fn run_all(model: &mut Model, raw: &[Vec<f32>]) -> Vec<Vec<f32>> {
     raw.iter()
         .map(|x| model.step(x).expect("step runs").to_vec())
         .collect()
