@@ -28,7 +28,8 @@ pub use card::{
     sha256_hex,
 };
 pub use model::{
-    ExecMode, Model, ModelError, OPSETS, Requirements, check_card, external_locations,
+    ExecMode, Model, ModelError, OPSETS, Requirements, check_card, external_files,
+    external_locations,
 };
 pub use onnx::{tcn_model_proto, tcn_onnx_bytes};
 pub use onnx_read::{OnnxReadError, read_tcn_weights};

@@ -424,6 +424,15 @@ pub fn external_locations(proto: &pb::ModelProto) -> Vec<String> {
     found
 }
 
+/// The external data files an ONNX file's graph reads ([`external_locations`]), from its bytes:
+/// what a card for it must cover.
+pub fn external_files(onnx: &[u8]) -> Result<Vec<String>, ModelError> {
+    let proto = tract_onnx::onnx()
+        .proto_model_for_read(&mut &onnx[..])
+        .map_err(tract_err("parsing ONNX"))?;
+    Ok(external_locations(&proto))
+}
+
 /// A location must be a plain relative file name below the model's directory, so a card can
 /// never make the runtime read elsewhere.
 fn check_location(file: &str) -> Result<(), ModelError> {
@@ -782,6 +791,65 @@ impl Model {
     /// stream as zero *activations* in every layer; from then on they agree.
     pub fn is_warm(&self) -> bool {
         self.seen >= self.card.receptive_field as u64
+    }
+
+    /// How many of the latest samples the outputs depend on, measured on the streaming plan:
+    /// a run from rest (every channel at its mean) against runs whose first sample alone is
+    /// pushed three standard deviations away, with random signs per channel; the last step at
+    /// which any output differs, plus one. `None` when outputs still differ after `max` steps
+    /// (the graph does not forget, e.g. a recurrence). Leaves the model reset; allocates.
+    ///
+    /// Only the streaming plan can show a dependence longer than the card says (the window
+    /// is the card's length by construction), so the full-window plan is refused.
+    pub fn measured_receptive_field(&mut self, max: usize) -> Result<Option<usize>, ModelError> {
+        if self.mode != ExecMode::Streaming {
+            return Err(ModelError::Graph {
+                field: "receptive_field",
+                expected: "a streaming plan to measure it on".into(),
+                found: format!("{:?}", self.mode),
+            });
+        }
+        let mean = self.card.input.mean.clone();
+        let std = self.card.input.std.clone();
+        let mut run = |first: &[f32]| -> Result<Vec<Vec<f32>>, ModelError> {
+            self.reset()?;
+            let mut out = Vec::with_capacity(max);
+            out.push(self.step(first)?.to_vec());
+            for _ in 1..max {
+                out.push(self.step(&mean)?.to_vec());
+            }
+            Ok(out)
+        };
+        let rest = run(&mean)?;
+        let mut last = None;
+        // Several sign patterns, so that a path a ReLU closes for one is open for another.
+        let mut bits: u64 = 0x9e37_79b9_7f4a_7c15;
+        for _ in 0..8 {
+            let kick: Vec<f32> = mean
+                .iter()
+                .zip(&std)
+                .map(|(m, s)| {
+                    bits ^= bits << 13;
+                    bits ^= bits >> 7;
+                    bits ^= bits << 17;
+                    if bits & 1 == 0 {
+                        m + 3.0 * s
+                    } else {
+                        m - 3.0 * s
+                    }
+                })
+                .collect();
+            let kicked = run(&kick)?;
+            if let Some(t) = (0..max).rev().find(|&t| kicked[t] != rest[t]) {
+                last = last.max(Some(t));
+            }
+        }
+        self.reset()?;
+        Ok(match last {
+            Some(t) if t + 1 >= max => None,
+            Some(t) => Some(t + 1),
+            None => Some(0),
+        })
     }
 
     /// Forgets all history (e.g. on re-arming). Streaming mode spawns a new state, which

@@ -397,3 +397,29 @@ fn a_graph_that_looks_ahead_is_refused() {
     let f = fixture(Role::Stance).with_proto(&p);
     refused(f.load(ExecMode::Streaming), "graph (streaming delay)");
 }
+
+#[test]
+fn the_receptive_field_is_measured_on_the_graph() {
+    // The paper's structure: 1 + 2·(4 − 1)·(1 + 2 + 4 + 8 + 16) = 187.
+    let f = fixture(Role::Stance);
+    let mut m = f.load(ExecMode::Streaming).expect("loads");
+    assert_eq!(
+        m.measured_receptive_field(600).expect("measures"),
+        Some(187)
+    );
+    // Too short a horizon to see the graph forget: reported, not guessed.
+    assert_eq!(m.measured_receptive_field(100).expect("measures"), None);
+    // One level fewer: 1 + 2·3·15 = 91.
+    let w = TcnWeights::random(1, 28, 2, PAPER_FILTERS, PAPER_KERNEL, PAPER_LEVELS - 1);
+    let onnx = tcn_onnx_bytes(&w).expect("valid weights");
+    let card = crate::tests::card(Role::Stance, &onnx, 91);
+    let req = Requirements {
+        receptive_field: 91,
+        ..f.req.clone()
+    };
+    let mut m = Model::from_bytes(&onnx, card, &req, ExecMode::Streaming).expect("loads");
+    assert_eq!(m.measured_receptive_field(600).expect("measures"), Some(91));
+    // The window cannot show a longer dependence than its own length.
+    let mut w = f.load(ExecMode::FullWindow).expect("loads");
+    assert!(w.measured_receptive_field(600).is_err());
+}

@@ -127,6 +127,11 @@ fn check(name: &str, exporter: &str, data: Option<&str>) {
     let mut m = Model::load(&onnx_path, &card_path, &req, ExecMode::Streaming)
         .unwrap_or_else(|e| panic!("{name}.{exporter} from files: {e}"));
     assert!(worst_difference(&mut m, &r, 0) <= 1e-5);
+    // The receptive field `osl-model card` writes is measured, not taken from the exporter.
+    assert_eq!(
+        m.measured_receptive_field(4 * rf).expect("measures"),
+        Some(rf)
+    );
 }
 
 #[test]
