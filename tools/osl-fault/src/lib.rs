@@ -37,8 +37,8 @@ pub use evaluation::{
 pub use harness::{Harness, run_cases};
 pub use hog::CpuHog;
 pub use matrix::{
-    MAX_FAILED_IN_A_ROW, MatrixOptions, MatrixRow, ResultsFile, Stat, matrix, matrix_json,
-    matrix_markdown, run_cell,
+    MAX_FAILED_IN_A_ROW, MatrixOptions, MatrixRow, Progress, ResultsFile, Stat, matrix,
+    matrix_json, matrix_markdown, run_cell,
 };
 pub use observer::{Log, Observer, inject_once};
 pub use stack::{StackRun, faults_config, infer_names, signal_node, stack_pids};

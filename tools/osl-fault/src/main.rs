@@ -244,13 +244,22 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
             let rows = if twin_only {
                 Vec::new()
             } else {
+                let started = std::time::Instant::now();
                 osl_fault::matrix(
                     &opts,
-                    |r| {
+                    |r, at| {
                         n.set(n.get() + 1);
+                        // The estimate from this session's pace (resumed runs took no time).
+                        let ran = (at.done - at.resumed).max(1) as f64;
+                        let left = started.elapsed().as_secs_f64() / ran
+                            * at.total.saturating_sub(at.done) as f64;
                         eprintln!(
-                            "[{}] {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
+                            "[{}] {}/{} stack runs, about {}h{:02}m left: {} {}: detected {} in {:?} ms, safe law {:?} ms, unsafe {}, falls {}, recovered {} in {:?} ms",
                             n.get(),
+                            at.done,
+                            at.total,
+                            (left / 3600.0) as u64,
+                            (left / 60.0) as u64 % 60,
                             r.fault,
                             r.phase.name(),
                             r.detected,

@@ -250,11 +250,23 @@ pub struct MatrixOptions {
     pub results: Option<PathBuf>,
 }
 
-/// Runs the matrix; `progress` gets each run, `failed` each failed attempt. With a results file,
-/// runs already in it are kept and only the missing ones are run.
+/// Where the matrix is: runs done (those resumed from the results file included) of all it has
+/// to do, and how many of them were resumed.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct Progress {
+    /// Runs done so far.
+    pub done: usize,
+    /// Runs the matrix does in all.
+    pub total: usize,
+    /// Runs taken from the results file rather than run now.
+    pub resumed: usize,
+}
+
+/// Runs the matrix; `progress` gets each run with where the matrix is, `failed` each failed
+/// attempt. With a results file, runs already in it are kept and only the missing ones are run.
 pub fn matrix(
     o: &MatrixOptions,
-    mut progress: impl FnMut(&RunResult),
+    mut progress: impl FnMut(&RunResult, Progress),
     mut failed: impl FnMut(Fault, GaitPhase, &str),
 ) -> anyhow::Result<Vec<MatrixRow>> {
     use rand::SeedableRng;
@@ -272,6 +284,20 @@ pub fn matrix(
         vec![GaitPhase::Stance, GaitPhase::Swing]
     } else {
         o.phases.clone()
+    };
+    let resumed = faults
+        .iter()
+        .flat_map(|f| phases.iter().map(move |p| (f.name(), p.name())))
+        .map(|key| {
+            prior
+                .get(&key)
+                .map_or(0, |(done, _)| done.len().min(o.runs))
+        })
+        .sum();
+    let mut at = Progress {
+        done: resumed,
+        total: faults.len() * phases.len() * o.runs,
+        resumed,
     };
     let mut rows = Vec::new();
     for (fi, fault) in faults.iter().enumerate() {
@@ -306,7 +332,8 @@ pub fn matrix(
                     };
                     let r = (0..fault.runs_per_stack().min(n)).try_for_each(|_| {
                         let r = h.inject(*fault, phase, &mut rng)?;
-                        progress(&r);
+                        at.done += 1;
+                        progress(&r, at);
                         if let Err(e) = out.run(&r) {
                             io_error.get_or_insert(e);
                         }
