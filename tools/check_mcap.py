@@ -35,7 +35,7 @@ def main():
         if summary.get(key) != 0:
             fail(f"{key} is {summary.get(key)}, expected 0")
 
-    frames, commands, commands_b, traces, faults, judge = [], [], [], [], [], []
+    frames, commands, commands_b, traces, faults, judge, modes = [], [], [], [], [], [], []
     schemas = {}
     with open(files[0], "rb") as f:
         reader = make_reader(f)
@@ -54,6 +54,8 @@ def main():
                 faults.append(doc)
             elif channel.topic == "osl/sim/judge":
                 judge.append(doc)
+            elif channel.topic == "osl/operator/mode":
+                modes.append(doc)
         file_summary = reader.get_summary()
         stats = file_summary.statistics
         # Channels without messages (no fault injected) are only in the summary section.
@@ -108,6 +110,7 @@ def main():
         "osl/fault/inject": (faults, ["seq", "t_mono_ns", "duration_ms", "param", "target",
                                       "fault"]),
         "osl/sim/judge": (judge, ["t_mono_ns", "sim_time_s", "modes"]),
+        "osl/operator/mode": (modes, ["seq", "t_mono_ns", "mode"]),
     }
     for topic, (docs, fields) in want.items():
         if topic not in schemas:

@@ -183,6 +183,7 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         "osl/hwio/trace",
         "osl/fault/inject",
         "osl/sim/judge",
+        "osl/operator/mode",
     ] {
         let (name, enc, text) = log
             .schemas
@@ -191,8 +192,9 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         assert_eq!(enc, "jsonschema", "{t}");
         assert!(name.starts_with("osl."), "{t}: {name}");
         assert!(text.contains("\"properties\""), "{t}: {text}");
-        // Nobody injects faults in this run: that channel is declared but empty.
-        let want_messages = t != "osl/fault/inject";
+        // Nobody injects faults or chooses a mode in this run: those channels are declared but
+        // empty.
+        let want_messages = t != "osl/fault/inject" && t != "osl/operator/mode";
         assert_eq!(
             log.counts.get(t).copied().unwrap_or(0) > 0,
             want_messages,
@@ -201,6 +203,13 @@ fn a_timed_run_is_recorded_completely_in_one_file() {
         );
     }
     assert!(log.faults.is_empty());
+    assert!(log.operator_modes.is_empty());
+    // Every message counted is also decoded (the judge's cards once were counted, not kept).
+    assert_eq!(
+        log.judge.len() as u64,
+        log.counts["osl/sim/judge"],
+        "judge cards"
+    );
     // The traces are hwio's account of the run: it applied the policy's commands while ACTIVE.
     assert!(
         log.traces
@@ -610,4 +619,87 @@ fn a_killed_logger_leaves_a_file_readable_up_to_its_last_chunk() {
         csv.to_str().expect("utf-8"),
     ]);
     assert_eq!(out.status.code(), Some(2));
+}
+
+#[test]
+fn the_experimenters_mode_choices_reach_infer_and_the_recording() {
+    let _g = SERIAL.lock().unwrap_or_else(|e| e.into_inner());
+    let dir = tempdir();
+    let logs = dir.path().join("logs");
+    let cfg = config_with(dir.path(), &[]);
+    let prefix = unique_prefix("mode");
+    let sup = supervisor(&cfg, &prefix, &logs, &[]);
+    let mut obs = wait_for(Duration::from_secs(20), || {
+        osl_fault::Observer::open(&prefix).ok()
+    })
+    .expect("the stack's bus");
+    assert!(
+        obs.wait_applied(50, Duration::from_secs(30)),
+        "the stack applies policy commands"
+    );
+    drop(obs);
+    // As an experimenter would: one process per choice, each numbering its choice 1.
+    for word in ["SA", "none"] {
+        let out = Proc::start(&bin("osl-mode"), &["--prefix", &prefix, word])
+            .wait_timeout(Duration::from_secs(20))
+            .expect("osl-mode ends");
+        let stdout = String::from_utf8_lossy(&out.stdout);
+        assert!(
+            out.status.success(),
+            "{stdout}{}",
+            String::from_utf8_lossy(&out.stderr)
+        );
+        // Both inference channels and the logger listen.
+        for node in ["osl-infer", "osl-infer-b", "osl-logger"] {
+            assert!(stdout.contains(node), "{node} does not listen: {stdout}");
+        }
+    }
+    // A word that is no mode is refused before anything is sent.
+    let out = Proc::start(&bin("osl-mode"), &["--prefix", &prefix, "stairs"])
+        .wait_timeout(Duration::from_secs(20))
+        .expect("osl-mode ends");
+    assert!(!out.status.success());
+    sup.signal(libc::SIGTERM);
+    let out = sup
+        .wait_timeout(Duration::from_secs(30))
+        .expect("the stack stops");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+
+    let files = mcap_files(&logs);
+    let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
+    let modes: Vec<(u64, u8)> = log
+        .operator_modes
+        .iter()
+        .map(|m| (m.msg.seq, m.msg.mode))
+        .collect();
+    assert_eq!(
+        modes,
+        vec![
+            (1, osl_msgs::Mode::StairAscent as u8),
+            (1, osl_msgs::Mode::Unknown as u8)
+        ],
+        "{files:?}: {:?}",
+        log.counts
+    );
+    for m in &log.operator_modes {
+        assert_eq!(m.publish_time, m.msg.t_mono_ns);
+    }
+
+    // Nobody listens on a stack that is not running.
+    let out = Proc::start(
+        &bin("osl-mode"),
+        &["--prefix", &unique_prefix("none"), "LW"],
+    )
+    .wait_timeout(Duration::from_secs(20))
+    .expect("osl-mode ends");
+    assert!(!out.status.success());
+    assert!(
+        String::from_utf8_lossy(&out.stderr).contains("is the stack running?"),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
 }

@@ -7,7 +7,8 @@ use anyhow::Context;
 use osl_config::{Policy, RtConfig};
 use osl_ipc::{Bus, Publisher, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, Estimate, Phase, RunState, SensorFrame, ServiceKind, SupervisorState,
+    ActuatorCommand, Estimate, Mode, OperatorMode, Phase, RunState, SensorFrame, ServiceKind,
+    SupervisorState,
 };
 use osl_policy::{ControlPolicy, make_policy};
 use osl_rt::{Histogram, now_ns};
@@ -76,6 +77,9 @@ pub struct Infer {
     commands: Publisher<ActuatorCommand>,
     estimates: Publisher<Estimate>,
     supervisor: Subscriber<SupervisorState>,
+    /// The experimenter's mode choices (`osl-mode`), and the latest of them.
+    operator: Subscriber<OperatorMode>,
+    operator_mode: Mode,
     channel: u8,
     live: bool,
     live_cycles: u64,
@@ -141,6 +145,7 @@ impl Infer {
             cfg.ipc.state_buffer as usize,
         )?;
         let estimates = bus.publisher::<Estimate>(&topic::ESTIMATE)?;
+        let operator = bus.subscriber::<OperatorMode>(&topic::OPERATOR_MODE)?;
         let status = StatusReporter::open(&bus, ServiceKind::Infer)?;
         #[cfg(feature = "faults")]
         let hooks = if cfg.faults.enabled {
@@ -170,6 +175,8 @@ impl Infer {
             commands,
             estimates,
             supervisor,
+            operator,
+            operator_mode: Mode::Unknown,
             channel,
             // Until a supervisor says otherwise channel 0 is live (a stack without one).
             live: channel == 0,
@@ -220,6 +227,11 @@ impl Infer {
         if let Some(h) = self.hooks.as_mut() {
             self.policy.set_horizon_shift(h.horizon_shift(frame));
         }
+        // The latest choice stays in force until another arrives (latest keeps the last one).
+        if let Ok((Some(m), _)) = self.operator.latest() {
+            self.operator_mode = Mode::from_u8(m.mode);
+        }
+        self.policy.set_operator_mode(self.operator_mode);
         let t0 = now_ns();
         let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
         let t1 = now_ns();

@@ -19,8 +19,8 @@ use std::time::Duration;
 use anyhow::Context;
 use osl_ipc::{Bus, Subscriber, topic};
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, Estimate, FaultCommand, JudgeCard, RunState, SensorFrame,
-    ServiceKind, ServiceStatus, SupervisorState,
+    ActuatorCommand, CycleTrace, Estimate, FaultCommand, JudgeCard, OperatorMode, RunState,
+    SensorFrame, ServiceKind, ServiceStatus, SupervisorState,
 };
 use osl_svc::{CommonArgs, StatusReporter};
 use serde::Serialize;
@@ -171,6 +171,7 @@ struct Subs {
     traces: Subscriber<CycleTrace>,
     faults: Subscriber<FaultCommand>,
     judge: Subscriber<JudgeCard>,
+    operator: Subscriber<OperatorMode>,
 }
 
 impl Subs {
@@ -186,6 +187,7 @@ impl Subs {
             traces: bus.subscriber_with_buffer(&topic::CYCLE_TRACE, n)?,
             faults: bus.subscriber_with_buffer(&topic::FAULT, n)?,
             judge: bus.subscriber_with_buffer(&topic::JUDGE, n)?,
+            operator: bus.subscriber_with_buffer(&topic::OPERATOR_MODE, n)?,
         })
     }
 
@@ -218,6 +220,9 @@ impl Subs {
         while let Ok(Some(m)) = self.judge.try_recv() {
             each(BusMsg::Judge(m));
         }
+        while let Ok(Some(m)) = self.operator.try_recv() {
+            each(BusMsg::Operator(m));
+        }
     }
 }
 
@@ -232,8 +237,9 @@ fn seq_of(m: &BusMsg) -> Option<u64> {
         // A fault request's seq counts per injector (every `osl-fault inject` process starts at
         // 1, and two injectors may interleave), so it has no topic-wide continuity to check; a
         // lost request still shows as a queue drop or a failed write.
-        // The judge's card has no seq: it is a snapshot, the next one supersedes it.
-        BusMsg::Status(_) | BusMsg::Fault(_) | BusMsg::Judge(_) => None,
+        // The judge's card has no seq: it is a snapshot, the next one supersedes it. A mode
+        // choice counts per `osl-mode` process, as a fault request per injector.
+        BusMsg::Status(_) | BusMsg::Fault(_) | BusMsg::Judge(_) | BusMsg::Operator(_) => None,
     }
 }
 

@@ -14,10 +14,12 @@
 //! thresholds. Phase detection uses only the load cell and the encoders, never the simulator's
 //! truth.
 //!
-//! **The mode, however, comes from the simulator** ([`SensorFrame::true_mode`]): this stands in
-//! for the intent classifier and per-mode clinician tuning that a conventional powered prosthesis
-//! needs, which is exactly what the end-to-end controller removes. Standing has its own parameter
-//! set; an unknown mode (hardware, no truth) falls back to level walking.
+//! **The mode, however, comes from outside**: in simulation from the frame's truth
+//! ([`SensorFrame::true_mode`]), on a leg from the experimenter's choice (`osl-mode`,
+//! [`ImpedanceController::set_operator_mode`]). This stands in for the intent classifier and
+//! per-mode clinician tuning that a conventional powered prosthesis needs, which is exactly what
+//! the end-to-end controller removes. Standing has its own parameter set; with neither (a leg
+//! nobody has chosen a mode for) the controller uses level walking.
 //!
 //! Gains are stored per kg of body mass (Nm/rad/kg, Nm·s/rad/kg) and equilibria in degrees so
 //! that a tuning file reads like a clinician's table; the controller scales them at construction.
@@ -348,6 +350,7 @@ pub struct ImpedanceController {
     state: Option<State>,
     in_state_s: f32,
     last_t_ns: Option<u64>,
+    operator_mode: Mode,
 }
 
 impl ImpedanceController {
@@ -361,7 +364,14 @@ impl ImpedanceController {
             state: None,
             in_state_s: 0.0,
             last_t_ns: None,
+            operator_mode: Mode::Unknown,
         }
+    }
+
+    /// The experimenter's mode choice, used for frames without the simulator's truth
+    /// ([`Mode::Unknown`]: none, level walking).
+    pub fn set_operator_mode(&mut self, mode: Mode) {
+        self.operator_mode = mode;
     }
 
     /// Current FSM state (`None` before the first frame).
@@ -376,9 +386,10 @@ impl ImpedanceController {
             _ => NOMINAL_PERIOD_NS as f32 * 1e-9,
         };
         self.last_t_ns = Some(frame.t_mono_ns);
-        let mode = match frame.true_mode() {
-            Mode::Unknown => Mode::LevelWalk,
-            m => m,
+        // The simulator's truth where the frame has it, else the experimenter's choice.
+        let mode = match (frame.true_mode(), self.operator_mode) {
+            (Mode::Unknown, Mode::Unknown) => Mode::LevelWalk,
+            (Mode::Unknown, m) | (m, _) => m,
         };
         let th = self.params.thresholds;
         let mp = *self.params.for_mode(mode);
@@ -592,6 +603,27 @@ mod tests {
         // Standing uses its own set.
         let o = c.step(&frame(30, 0.5, 3.0, 0.0, 0.0, Mode::Standing));
         assert!((o.ankle.kp - p.standing.early_stance.ankle.k * MASS).abs() < 1e-3);
+    }
+
+    #[test]
+    fn on_a_leg_the_experimenters_mode_is_used_and_the_truth_wins_in_simulation() {
+        let p = ImpedanceParams::default();
+        let mut c = ImpedanceController::new(p.clone(), MASS);
+        c.set_operator_mode(Mode::StairAscent);
+        // A frame without truth (hardware): the operator's choice.
+        let mut f = frame(10, 0.9, 5.0, 0.0, 0.0, Mode::LevelWalk);
+        f.valid = osl_msgs::valid::ALL_DEVICES;
+        let o = c.step(&f);
+        assert_eq!(o.mode, Mode::StairAscent);
+        assert!((o.knee.kp - p.stair_ascent.early_stance.knee.k * MASS).abs() < 1e-3);
+        // A simulated frame: its truth, whatever the operator chose.
+        let o = c.step(&frame(20, 0.9, 5.0, 0.0, 0.0, Mode::RampDescent));
+        assert_eq!(o.mode, Mode::RampDescent);
+        // The choice withdrawn: level walking again.
+        c.set_operator_mode(Mode::Unknown);
+        let mut f = frame(30, 0.9, 5.0, 0.0, 0.0, Mode::LevelWalk);
+        f.valid = osl_msgs::valid::ALL_DEVICES;
+        assert_eq!(c.step(&f).mode, Mode::LevelWalk);
     }
 
     #[test]

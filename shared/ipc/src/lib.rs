@@ -200,6 +200,17 @@ pub mod topic {
         max_buffer: LOGGER_BUFFER,
         history: 0,
     };
+    /// The experimenter's mode choice: history 1, so an infer that (re)starts while `osl-mode`
+    /// holds its choice gets it at once.
+    pub const OPERATOR_MODE: Topic = Topic {
+        name: topics::OPERATOR_MODE,
+        event: topics::OPERATOR_MODE,
+        max_publishers: 2,
+        max_subscribers: 8,
+        buffer: 2,
+        max_buffer: LOGGER_BUFFER,
+        history: 1,
+    };
 }
 
 /// A node of this process on one stack.

@@ -1010,6 +1010,23 @@ pub struct FaultCommand {
     pub _reserved: [u8; 5],
 }
 
+/// The experimenter's choice of locomotion mode (`osl-mode`), for a controller that needs one
+/// on a leg: the impedance baseline, which has no intent recognition. In simulation the frame's
+/// truth stays the source; this is used where a frame carries none.
+#[repr(C)]
+#[derive(Debug, Clone, Copy, Default, PartialEq, ZeroCopySend)]
+#[type_name("osl::OperatorMode.v1")]
+pub struct OperatorMode {
+    /// Increasing per `osl-mode` process.
+    pub seq: u64,
+    /// When it was chosen (CLOCK_MONOTONIC ns).
+    pub t_mono_ns: u64,
+    /// [`Mode`] as u8.
+    pub mode: u8,
+    /// Reserved, zero.
+    pub _reserved: [u8; 7],
+}
+
 /// Names of the iceoryx2 services. Each data service has an event service of the same name,
 /// except [`topics::COMMAND_B`] (see there).
 pub mod topics {
@@ -1032,6 +1049,8 @@ pub mod topics {
     pub const FAULT: &str = "osl/fault/inject";
     /// hwio (simulated backend) → monitors: [`super::JudgeCard`].
     pub const JUDGE: &str = "osl/sim/judge";
+    /// osl-mode → infer/logger: [`super::OperatorMode`].
+    pub const OPERATOR_MODE: &str = "osl/operator/mode";
 }
 
 // Layout is part of the contract: a change here must bump the type_name versions above.
@@ -1045,6 +1064,7 @@ const _: () = assert!(core::mem::size_of::<ServiceStatus>() == 64);
 const _: () = assert!(core::mem::size_of::<SupervisorState>() == 32);
 const _: () = assert!(core::mem::size_of::<CycleTrace>() == 64);
 const _: () = assert!(core::mem::size_of::<FaultCommand>() == 32);
+const _: () = assert!(core::mem::size_of::<OperatorMode>() == 24);
 const _: () = assert!(core::mem::size_of::<ModeJudge>() == 28);
 const _: () = assert!(core::mem::size_of::<JudgeCard>() == 160);
 

@@ -7,7 +7,7 @@ use std::path::Path;
 
 use osl_config::{Policy, RtConfig};
 use osl_control::impedance::ImpedanceController;
-use osl_msgs::{ActuatorCommand, CommandSource, Estimate, SensorFrame};
+use osl_msgs::{ActuatorCommand, CommandSource, Estimate, Mode, SensorFrame};
 
 pub mod tcn;
 
@@ -42,6 +42,10 @@ pub trait ControlPolicy {
     /// step on, shift the swing model's horizon `steps` samples earlier in time (0: none).
     /// Policies without a horizon ignore it.
     fn set_horizon_shift(&mut self, _steps: usize) {}
+
+    /// The experimenter's latest mode choice (`osl-mode`; [`Mode::Unknown`] when none), given
+    /// before every step. Policies that need no mode (the TCN's point) ignore it.
+    fn set_operator_mode(&mut self, _mode: Mode) {}
 }
 
 /// The impedance baseline as a [`ControlPolicy`].
@@ -49,6 +53,10 @@ pub trait ControlPolicy {
 pub struct ImpedancePolicy(pub ImpedanceController);
 
 impl ControlPolicy for ImpedancePolicy {
+    fn set_operator_mode(&mut self, mode: Mode) {
+        self.0.set_operator_mode(mode);
+    }
+
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         let out = self.0.step(frame);
         cmd.knee = out.knee;

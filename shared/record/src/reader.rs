@@ -10,13 +10,13 @@ use std::path::{Path, PathBuf};
 use mcap::read::{ChunkReader, parse_record};
 use mcap::records::Record;
 use osl_msgs::{
-    ActuatorCommand, CycleTrace, FaultCommand, JudgeCard, SensorFrame, ServiceStatus,
+    ActuatorCommand, CycleTrace, FaultCommand, JudgeCard, OperatorMode, SensorFrame, ServiceStatus,
     SupervisorState,
 };
 
 use crate::record::{
-    Channel, CommandRec, EstimateRec, FaultRec, FrameRec, JudgeRec, MESSAGE_ENCODING, StatusRec,
-    SupervisorRec, TraceRec,
+    Channel, CommandRec, EstimateRec, FaultRec, FrameRec, JudgeRec, MESSAGE_ENCODING,
+    OperatorModeRec, StatusRec, SupervisorRec, TraceRec,
 };
 
 /// A log that cannot be read: the file, the byte offset of the record concerned, and what is wrong.
@@ -73,6 +73,8 @@ pub struct Log {
     pub faults: Vec<Logged<FaultCommand>>,
     /// The simulator's gait scorecards (simulated runs only).
     pub judge: Vec<Logged<JudgeCard>>,
+    /// The experimenter's mode choices (`osl-mode`), in file order.
+    pub operator_modes: Vec<Logged<OperatorMode>>,
     /// Schema of each topic: (schema name, schema encoding, schema text).
     pub schemas: BTreeMap<String, (String, String, String)>,
     /// Messages per topic.
@@ -244,6 +246,14 @@ impl Ctx<'_> {
                             msg: JudgeCard::from(&r),
                         });
                     }
+                    Channel::Operator => {
+                        let r: OperatorModeRec = serde_json::from_slice(&data).map_err(bad)?;
+                        log.operator_modes.push(Logged {
+                            log_time: lt,
+                            publish_time: pt,
+                            msg: OperatorMode::from(&r),
+                        });
+                    }
                 }
                 *log.counts.entry(topic.clone()).or_insert(0) += 1;
             }
@@ -403,16 +413,35 @@ pub fn parse_log(path: &Path, bytes: &[u8], completeness: Completeness) -> Resul
 }
 
 fn merge(log: &mut Log, s: Log) {
-    log.frames.extend(s.frames);
-    log.commands.extend(s.commands);
-    log.commands_b.extend(s.commands_b);
-    log.estimates.extend(s.estimates);
-    log.statuses.extend(s.statuses);
-    log.supervisor.extend(s.supervisor);
-    log.traces.extend(s.traces);
-    log.faults.extend(s.faults);
-    log.schemas.extend(s.schemas);
-    for (k, v) in s.counts {
+    // Destructured whole, so a field added to `Log` cannot be left out here (the judge's cards
+    // once were: they never reached a reader).
+    let Log {
+        frames,
+        commands,
+        commands_b,
+        estimates,
+        statuses,
+        supervisor,
+        traces,
+        faults,
+        judge,
+        operator_modes,
+        schemas,
+        counts,
+        damage: _,
+    } = s;
+    log.frames.extend(frames);
+    log.commands.extend(commands);
+    log.commands_b.extend(commands_b);
+    log.estimates.extend(estimates);
+    log.statuses.extend(statuses);
+    log.supervisor.extend(supervisor);
+    log.traces.extend(traces);
+    log.faults.extend(faults);
+    log.judge.extend(judge);
+    log.operator_modes.extend(operator_modes);
+    log.schemas.extend(schemas);
+    for (k, v) in counts {
         *log.counts.entry(k).or_insert(0) += v;
     }
 }

@@ -16,8 +16,8 @@
 
 use osl_msgs::{
     ActuatorCommand, CHANNEL_NAMES, CycleTrace, Estimate, FaultCommand, JointCommand, JudgeCard,
-    ModeJudge, N_CHANNELS, SWING_HORIZON, SensorFrame, ServiceStatus, SimTruth, SupervisorState,
-    topics,
+    ModeJudge, N_CHANNELS, OperatorMode, SWING_HORIZON, SensorFrame, ServiceStatus, SimTruth,
+    SupervisorState, topics,
 };
 use schemars::JsonSchema;
 use serde::{Deserialize, Serialize};
@@ -670,6 +670,39 @@ impl From<&FaultRec> for FaultCommand {
     }
 }
 
+/// `osl_msgs::OperatorMode` as logged: the experimenter's mode choice.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
+#[serde(deny_unknown_fields)]
+pub struct OperatorModeRec {
+    /// The `osl-mode` process's choice number (each process counts from 1).
+    pub seq: u64,
+    /// When it was chosen, CLOCK_MONOTONIC ns.
+    pub t_mono_ns: u64,
+    /// `Mode` wire value (1 standing, 2 LW, 3 RA, 4 RD, 5 SA, 6 SD).
+    pub mode: u8,
+}
+
+impl From<&OperatorMode> for OperatorModeRec {
+    fn from(m: &OperatorMode) -> Self {
+        OperatorModeRec {
+            seq: m.seq,
+            t_mono_ns: m.t_mono_ns,
+            mode: m.mode,
+        }
+    }
+}
+
+impl From<&OperatorModeRec> for OperatorMode {
+    fn from(r: &OperatorModeRec) -> Self {
+        OperatorMode {
+            seq: r.seq,
+            t_mono_ns: r.t_mono_ns,
+            mode: r.mode,
+            _reserved: [0; 7],
+        }
+    }
+}
+
 /// One mode of `osl_msgs::JudgeCard` as logged.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize, JsonSchema)]
 #[serde(deny_unknown_fields)]
@@ -764,6 +797,8 @@ pub enum BusMsg {
     Fault(FaultCommand),
     /// The simulator's gait scorecard.
     Judge(JudgeCard),
+    /// The experimenter's mode choice.
+    Operator(OperatorMode),
 }
 
 /// Every logged channel: topic, schema name and the JSON Schema text.
@@ -787,11 +822,13 @@ pub enum Channel {
     CommandB = 7,
     /// `osl/sim/judge`.
     Judge = 8,
+    /// `osl/operator/mode`.
+    Operator = 9,
 }
 
 impl Channel {
     /// All channels, in id order.
-    pub const ALL: [Channel; 9] = [
+    pub const ALL: [Channel; 10] = [
         Channel::Frame,
         Channel::Command,
         Channel::Estimate,
@@ -801,6 +838,7 @@ impl Channel {
         Channel::Fault,
         Channel::CommandB,
         Channel::Judge,
+        Channel::Operator,
     ];
 
     /// The topic (MCAP channel topic = iceoryx2 service name).
@@ -815,6 +853,7 @@ impl Channel {
             Channel::Trace => topics::CYCLE_TRACE,
             Channel::Fault => topics::FAULT,
             Channel::Judge => topics::JUDGE,
+            Channel::Operator => topics::OPERATOR_MODE,
         }
     }
 
@@ -834,6 +873,7 @@ impl Channel {
             Channel::Trace => "osl.CycleTrace.v3",
             Channel::Fault => "osl.FaultCommand.v1",
             Channel::Judge => "osl.JudgeCard.v1",
+            Channel::Operator => "osl.OperatorMode.v1",
         }
     }
 
@@ -848,6 +888,7 @@ impl Channel {
             Channel::Trace => schemars::schema_for!(TraceRec),
             Channel::Fault => schemars::schema_for!(FaultRec),
             Channel::Judge => schemars::schema_for!(JudgeRec),
+            Channel::Operator => schemars::schema_for!(OperatorModeRec),
         };
         serde_json::to_string(&s).expect("a schema serializes")
     }
@@ -866,6 +907,7 @@ impl BusMsg {
             BusMsg::Trace(_) => Channel::Trace,
             BusMsg::Fault(_) => Channel::Fault,
             BusMsg::Judge(_) => Channel::Judge,
+            BusMsg::Operator(_) => Channel::Operator,
         }
     }
 
@@ -880,6 +922,7 @@ impl BusMsg {
             BusMsg::Trace(t) => t.t_mono_ns,
             BusMsg::Fault(f) => f.t_mono_ns,
             BusMsg::Judge(j) => j.t_mono_ns,
+            BusMsg::Operator(m) => m.t_mono_ns,
         }
     }
 
@@ -897,6 +940,7 @@ impl BusMsg {
             BusMsg::Trace(t) => serde_json::to_writer(&mut *out, &TraceRec::from(t)),
             BusMsg::Fault(f) => serde_json::to_writer(&mut *out, &FaultRec::from(f)),
             BusMsg::Judge(j) => serde_json::to_writer(&mut *out, &JudgeRec::from(j)),
+            BusMsg::Operator(m) => serde_json::to_writer(&mut *out, &OperatorModeRec::from(m)),
         };
         // Writing plain structs of numbers into a Vec cannot fail.
         r.expect("JSON encoding of a bus message");
