@@ -186,3 +186,32 @@ fn a_model_pair_swapped_under_a_restarted_standby_is_seen_by_the_channels_disagr
     assert_eq!(r.refused_by, Some("disagree"), "{r:?}");
     assert_eq!(r.unsafe_commands, 0, "{r:?}");
 }
+
+/// The negative control of the swap: the very pair the stack runs, copied over its model files
+/// the same way and loaded by the restarted standby, must not make the channels disagree (once
+/// the standby is in step its commands are the live channel's, bit for bit).
+#[test]
+fn the_same_pair_swapped_under_a_restarted_standby_is_not_a_disagreement() {
+    let _alone = osl_system_tests::one_stack_at_a_time();
+    let dir = tempdir();
+    // The catalogue's swap source is relative to the config file: give it the shipped pair.
+    std::fs::create_dir_all(dir.path().join("rt-config")).expect("config dir");
+    let cfg = osl_system_tests::config_with(&dir.path().join("rt-config"), &[]);
+    let source = cfg
+        .parent()
+        .expect("config dir")
+        .join(osl_fault::SWAP_MODELS);
+    std::fs::create_dir_all(&source).expect("swap source");
+    for f in [
+        "stance.onnx",
+        "stance.card.toml",
+        "swing.onnx",
+        "swing.card.toml",
+    ] {
+        std::fs::copy(repo_root().join("models").join(f), source.join(f)).expect("copy model");
+    }
+    let r = run_on(&cfg, "same", &[(Fault::ModelSwap, GaitPhase::Stance)], 15).remove(0);
+    eprintln!("{r:?}");
+    assert_ne!(r.refused_by, Some("disagree"), "{r:?}");
+    assert_eq!(r.unsafe_commands, 0, "{r:?}");
+}

@@ -29,7 +29,7 @@ mod twin;
 
 pub use catalogue::{
     CPU_HOG, DETECT_SLACK_MS, FROZEN_FAULT_MS, Fault, GaitPhase, HOOK_FAULT_MS, SUPERVISOR_GAP,
-    target_name,
+    SWAP_MODELS, target_name,
 };
 pub use evaluation::{
     EvalParams, RunResult, SHORT_WINDOW_CYCLES, WINDOW_STRIKES, evaluate, window_closed,
