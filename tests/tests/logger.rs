@@ -688,6 +688,36 @@ fn the_experimenters_mode_choices_reach_infer_and_the_recording() {
     for m in &log.operator_modes {
         assert_eq!(m.publish_time, m.msg.t_mono_ns);
     }
+    // The converter gives them to analysis scripts, and the judge's cards beside them.
+    let csv = dir.path().join("csv");
+    let out = convert(&[
+        files[0].to_str().expect("utf-8"),
+        "--out",
+        csv.to_str().expect("utf-8"),
+    ]);
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    let text = std::fs::read_to_string(csv.join("operator_mode.csv")).expect("modes csv");
+    let mut lines = text.lines();
+    let header: Vec<&str> = lines.next().expect("header").split(',').collect();
+    let at = header
+        .iter()
+        .position(|c| *c == "mode")
+        .expect("a mode column");
+    let modes: Vec<String> = lines
+        .map(|l| l.split(',').nth(at).expect("cell").to_string())
+        .collect();
+    assert_eq!(modes, ["5", "0"], "{text}");
+    let cards = std::fs::read_to_string(csv.join("judge_card.csv")).expect("judge csv");
+    assert_eq!(
+        cards.lines().count(),
+        log.judge.len() + 1,
+        "one row per card"
+    );
+    assert!(!log.judge.is_empty());
 
     // Nobody listens on a stack that is not running.
     let out = Proc::start(

@@ -3,8 +3,9 @@
 //! `log_time_ns`, `publish_time_ns`, then every field of the message's JSON flattened with dots
 //! (`channels.knee_pos`, `knee.tau_ff_nm`, `swing_horizon_rad.3.0`), in the alphabetical order of
 //! the field paths. Topics: `sensor_frame`, `command`, `estimate`, `service_status`,
-//! `supervisor_state`, `cycle_trace` (hwio's per-cycle verdict and applied torque) and
-//! `fault_command` (injection requests).
+//! `supervisor_state`, `cycle_trace` (hwio's per-cycle verdict and applied torque),
+//! `fault_command` (injection requests), `judge_card` (the simulator's gait scorecard so far)
+//! and `operator_mode` (the experimenter's mode choices, `osl-mode`).
 //!
 //! Parquet columns are typed from the values of the whole topic: INT64 where every value is an
 //! integer, DOUBLE where every value is a number or one of the recorder's non-finite markers
@@ -18,9 +19,11 @@ use std::path::{Path, PathBuf};
 
 use anyhow::Context;
 use clap::Parser;
-use osl_msgs::{CycleTrace, FaultCommand};
+use osl_msgs::{CycleTrace, FaultCommand, JudgeCard, OperatorMode};
 use osl_record::reader::{Completeness, Logged, read_log};
-use osl_record::record::{CommandRec, FaultRec, FrameRec, StatusRec, SupervisorRec, TraceRec};
+use osl_record::record::{
+    CommandRec, FaultRec, FrameRec, JudgeRec, OperatorModeRec, StatusRec, SupervisorRec, TraceRec,
+};
 use serde_json::Value;
 
 mod parquet_out;
@@ -248,6 +251,22 @@ fn run(cli: &Cli) -> anyhow::Result<()> {
                 &log.faults,
                 |m| j(serde_json::to_value(FaultRec::from(m))),
                 Some(FaultCommand::default()),
+            )?,
+        ),
+        (
+            "judge_card",
+            table(
+                &log.judge,
+                |m| j(serde_json::to_value(JudgeRec::from(m))),
+                Some(JudgeCard::default()),
+            )?,
+        ),
+        (
+            "operator_mode",
+            table(
+                &log.operator_modes,
+                |m| j(serde_json::to_value(OperatorModeRec::from(m))),
+                Some(OperatorMode::default()),
             )?,
         ),
     ];
