@@ -34,6 +34,22 @@ enum Cmd {
         #[command(flatten)]
         data: DataArgs,
     },
+    /// Train both models on dataset files in the osl-demos Parquet schema (the simulator's, a
+    /// converted recording, a lab's own data) and write them with their cards. No on-policy
+    /// rounds: those need the simulator (`all`).
+    Train {
+        /// Dataset files; their subjects are pooled (every subject id in one file only).
+        #[arg(long, num_args = 1.., required = true)]
+        data: Vec<PathBuf>,
+        #[command(flatten)]
+        train: TrainArgs,
+        /// Subjects for early stopping (comma-separated; default: the two highest ids).
+        #[arg(long, value_delimiter = ',')]
+        val_subjects: Vec<u8>,
+        /// Output directory for `stance.onnx`, `swing.onnx` and their cards.
+        #[arg(long, default_value = "trained")]
+        out: PathBuf,
+    },
     /// Leave-one-subject-out evaluation (writes eval.json and the plots).
     Eval {
         #[command(flatten)]
@@ -109,6 +125,12 @@ struct TrainArgs {
     /// Sequences per batch.
     #[arg(long)]
     batch: Option<usize>,
+    /// Validation sequences.
+    #[arg(long)]
+    val_sequences: Option<usize>,
+    /// Loss-bearing steps per sequence.
+    #[arg(long)]
+    loss_steps: Option<usize>,
     /// Training seed.
     #[arg(long, default_value_t = 1)]
     train_seed: u64,
@@ -125,6 +147,12 @@ impl TrainArgs {
         }
         if let Some(v) = self.batch {
             c.batch = v;
+        }
+        if let Some(v) = self.val_sequences {
+            c.val_sequences = v;
+        }
+        if let Some(v) = self.loss_steps {
+            c.loss_steps = v;
         }
         c
     }
@@ -435,6 +463,82 @@ struct Pair {
     swing: Shipped,
 }
 
+/// `osl-ml train`: both models from the pooled subjects of `files`, early stopping on
+/// `val_subjects` (default: the two highest ids), exported with their cards into `out`.
+fn train_files(
+    files: &[PathBuf],
+    cfg: &TrainConfig,
+    val_subjects: &[u8],
+    out: &Path,
+) -> anyhow::Result<()> {
+    let mut recs: Vec<Recording> = Vec::new();
+    let mut from: Vec<(u8, &Path)> = Vec::new();
+    for f in files {
+        for r in dataset::read_parquet(f).with_context(|| format!("reading {}", f.display()))? {
+            if let Some((_, g)) = from.iter().find(|(id, _)| *id == r.info.id) {
+                anyhow::bail!(
+                    "subject {} is in {} and in {}: give each subject one id",
+                    r.info.id,
+                    g.display(),
+                    f.display()
+                );
+            }
+            from.push((r.info.id, f));
+            recs.push(r);
+        }
+    }
+    recs.sort_by_key(|r| r.info.id);
+    let ids: Vec<u8> = recs.iter().map(|r| r.info.id).collect();
+    let val_ids: Vec<u8> = if val_subjects.is_empty() {
+        ids.iter().rev().take(2).rev().copied().collect()
+    } else {
+        val_subjects.to_vec()
+    };
+    for v in &val_ids {
+        ensure!(
+            ids.contains(v),
+            "validation subject {v} is in none of the files (subjects {ids:?})"
+        );
+    }
+    let (val, tr): (Vec<&Recording>, Vec<&Recording>) =
+        recs.iter().partition(|r| val_ids.contains(&r.info.id));
+    ensure!(
+        !tr.is_empty() && !val.is_empty(),
+        "need training and validation subjects: subjects {ids:?}, validation {val_ids:?}"
+    );
+    let tr_ids: Vec<u8> = tr.iter().map(|r| r.info.id).collect();
+    let names: Vec<String> = files.iter().map(|f| f.display().to_string()).collect();
+    for role in [Role::Stance, Role::Swing] {
+        let s = export_checked(
+            role,
+            train(RoleSpec { role }, &tr, &val, cfg, true)?,
+            val[0],
+        )?;
+        let prov = Provenance {
+            description: format!(
+                "osl-ml train on {}: trained on subjects {tr_ids:?}, early stopping on {val_ids:?}; \
+                 best epoch {} of {}; streaming parity vs burn {:.1e}",
+                names.join(", "),
+                s.trained.best_epoch,
+                s.trained.epochs.len(),
+                s.parity.max_abs_diff
+            ),
+            seed: Some(cfg.seed),
+            data: Some(format!("{} ({})", names.join(", "), dataset::SCHEMA)),
+            epochs: Some(s.trained.epochs.len() as u32),
+            ..Default::default()
+        };
+        let (bytes, card) = onnx_and_card(&s.trained.model, &s.trained.norm, role, prov)?;
+        let name = match role {
+            Role::Stance => "stance",
+            Role::Swing => "swing",
+        };
+        let (onnx, card_path) = write(out, name, &bytes, &card)?;
+        println!("wrote {} and {}", onnx.display(), card_path.display());
+    }
+    Ok(())
+}
+
 fn train_shipped(
     recs: &[Recording],
     cfg: &TrainConfig,
@@ -584,6 +688,12 @@ fn main() -> anyhow::Result<()> {
         Cmd::Dataset { data } => {
             generate(&data)?;
         }
+        Cmd::Train {
+            data,
+            train: ta,
+            val_subjects,
+            out,
+        } => train_files(&data, &ta.config(), &val_subjects, &out)?,
         Cmd::Eval { eval } => {
             let recs = dataset::read_parquet(&eval.data.data)?;
             evaluate(&recs, &eval.train.config(), eval.folds, &eval.out)?;

@@ -200,3 +200,74 @@ fn card_from_a_training_set_is_what_training_writes_and_check_accepts_it() {
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("--force"), "{}", text(&o));
 }
+
+#[test]
+fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
+    let gen_cfg = GenConfig {
+        seed: 9,
+        subjects: 3,
+        strides_per_subject: 5,
+        rt: osl_ml::shipped_config(),
+        subject_tables: Default::default(),
+    };
+    let recs: Vec<_> = (1..=3)
+        .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}).expect("records"))
+        .collect();
+    let dir = tempfile::tempdir().expect("temp dir");
+    // Two files, as two sessions of a lab would be: subjects 1 and 2, and subject 3.
+    let (a, b) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
+    dataset::write_parquet(&a, &recs[..2]).expect("write a");
+    dataset::write_parquet(&b, &recs[2..]).expect("write b");
+    let out = dir.path().join("trained");
+    let train = |files: &[&Path]| {
+        let mut args: Vec<&Path> = vec![Path::new("train"), Path::new("--data")];
+        args.extend_from_slice(files);
+        for a in [
+            "--val-subjects",
+            "3",
+            "--max-epochs",
+            "1",
+            "--steps-per-epoch",
+            "2",
+            "--batch",
+            "2",
+            "--val-sequences",
+            "2",
+            "--loss-steps",
+            "40",
+            "--out",
+        ] {
+            args.push(Path::new(a));
+        }
+        args.push(&out);
+        Command::new(env!("CARGO_BIN_EXE_osl-ml"))
+            .args(&args)
+            .output()
+            .expect("osl-ml runs")
+    };
+    let o = train(&[&a, &b]);
+    assert!(o.status.success(), "{}", text(&o));
+    for role in ["stance", "swing"] {
+        let o = check(
+            &out.join(format!("{role}.onnx")),
+            &out.join(format!("{role}.card.toml")),
+        );
+        assert!(
+            o.status.success() && text(&o).contains("ACCEPTED"),
+            "{role}: {}",
+            text(&o)
+        );
+    }
+    let card = ModelCard::read(&out.join("stance.card.toml")).expect("card");
+    assert!(
+        card.provenance
+            .description
+            .contains("early stopping on [3]"),
+        "{}",
+        card.provenance.description
+    );
+    // A subject in two files is refused, naming both.
+    let o = train(&[&a, &a]);
+    assert!(!o.status.success());
+    assert!(text(&o).contains("subject 1 is in"), "{}", text(&o));
+}
