@@ -255,9 +255,14 @@ fn files_rotate_by_age_without_losing_a_frame() {
     let files = mcap_files(&logs);
     assert!(files.len() >= 3, "2 s at 700 ms per file: {files:?}");
     let mut all = Log::default();
-    for f in &files {
+    for (i, f) in files.iter().enumerate() {
         let l = read_log(f, Completeness::Complete).expect("every rotated file is complete");
-        assert!(!l.frames.is_empty(), "{} has frames", f.display());
+        // The last file may hold only the stop's tail (the services' Stopping status, the
+        // supervisor's last states) when the age ran out after hwio's last frame; a loaded host
+        // makes that likely. Every earlier file spans frames.
+        if i + 1 < files.len() {
+            assert!(!l.frames.is_empty(), "{} has frames", f.display());
+        }
         assert_eq!(
             l.schemas.len(),
             osl_record::record::Channel::ALL.len(),
