@@ -5,6 +5,7 @@ use std::ops::RangeInclusive;
 use std::path::{Component, Path};
 use std::sync::Arc;
 
+use rand::{Rng, SeedableRng};
 use tract_onnx::data_resolver::ModelDataResolver;
 use tract_onnx::pb;
 use tract_onnx::pb::tensor_proto::DataLocation;
@@ -823,16 +824,13 @@ impl Model {
         let rest = run(&mean)?;
         let mut last = None;
         // Several sign patterns, so that a path a ReLU closes for one is open for another.
-        let mut bits: u64 = 0x9e37_79b9_7f4a_7c15;
+        let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(0x9e37_79b9_7f4a_7c15);
         for _ in 0..8 {
             let kick: Vec<f32> = mean
                 .iter()
                 .zip(&std)
                 .map(|(m, s)| {
-                    bits ^= bits << 13;
-                    bits ^= bits >> 7;
-                    bits ^= bits << 17;
-                    if bits & 1 == 0 {
+                    if rng.random::<bool>() {
                         m + 3.0 * s
                     } else {
                         m - 3.0 * s

@@ -31,6 +31,18 @@ fn text(o: &Output) -> String {
     )
 }
 
+/// `osl-model card ONNX --role swing --stats-from PARQUET`, the card written beside the model.
+fn card_swing(onnx: &Path, parquet: &Path) -> Output {
+    osl_model(&[
+        Path::new("card"),
+        onnx,
+        Path::new("--role"),
+        Path::new("swing"),
+        Path::new("--stats-from"),
+        parquet,
+    ])
+}
+
 fn check(onnx: &Path, card: &Path) -> Output {
     let config = repo().join("rt-config/sim.toml");
     osl_model(&[
@@ -163,14 +175,7 @@ fn card_from_a_training_set_is_what_training_writes_and_check_accepts_it() {
     let onnx = dir.path().join("swing.onnx");
     std::fs::copy(repo().join("models/swing.onnx"), &onnx).expect("copy model");
     let card = dir.path().join("swing.card.toml");
-    let o = osl_model(&[
-        Path::new("card"),
-        &onnx,
-        Path::new("--role"),
-        Path::new("swing"),
-        Path::new("--stats-from"),
-        &parquet,
-    ]);
+    let o = card_swing(&onnx, &parquet);
     assert!(o.status.success(), "{}", text(&o));
     assert!(text(&o).contains("receptive field 187"), "{}", text(&o));
 
@@ -189,14 +194,7 @@ fn card_from_a_training_set_is_what_training_writes_and_check_accepts_it() {
     );
 
     // An existing card is not overwritten without --force.
-    let o = osl_model(&[
-        Path::new("card"),
-        &onnx,
-        Path::new("--role"),
-        Path::new("swing"),
-        Path::new("--stats-from"),
-        &parquet,
-    ]);
+    let o = card_swing(&onnx, &parquet);
     assert_eq!(o.status.code(), Some(2), "{}", text(&o));
     assert!(text(&o).contains("--force"), "{}", text(&o));
 }

@@ -30,6 +30,9 @@ use osl_rt::rt_alloc::{
     CLASS_SIZES, RtAllocator, reserve_pool_for_this_thread, thread_counts,
     thread_system_allocs_by_class,
 };
+use rand::distr::Uniform;
+use rand::{Rng, SeedableRng};
+use rand_chacha::ChaCha8Rng;
 
 // The services' allocator, so the check sees what a tick asks of infer's 10 ms thread pool.
 #[global_allocator]
@@ -208,20 +211,15 @@ fn inputs_of(frame: &SensorFrame, role: Role) -> Vec<f32> {
 
 /// Seeded samples around the card's statistics (mean ± std, uniform in z), `[t][channel]`.
 fn random_samples(card: &ModelCard, len: usize) -> Vec<Vec<f32>> {
-    let mut bits: u64 = 0x2545_f491_4f6c_dd1d;
-    let mut unit = move || {
-        bits ^= bits << 13;
-        bits ^= bits >> 7;
-        bits ^= bits << 17;
-        (bits >> 40) as f32 / (1u64 << 24) as f32 * 2.0 - 1.0
-    };
+    let mut rng = ChaCha8Rng::seed_from_u64(0x2545_f491_4f6c_dd1d);
+    let z = Uniform::new_inclusive(-1.7f32, 1.7).expect("a finite range");
     (0..len)
         .map(|_| {
             card.input
                 .mean
                 .iter()
                 .zip(&card.input.std)
-                .map(|(m, s)| m + 1.7 * s * unit())
+                .map(|(m, s)| m + s * rng.sample(z))
                 .collect()
         })
         .collect()
