@@ -188,6 +188,22 @@ impl Mode {
         }
     }
 
+    /// The mode an experimenter's word names, case-insensitive: LW, RA, RD, SA, SD (the paper's
+    /// abbreviations, or `level`, `ramp_ascent`, …), `stand`, or `none` ([`Mode::Unknown`]: the
+    /// choice withdrawn). `None` for any other word.
+    pub fn from_word(word: &str) -> Option<Mode> {
+        Some(match word.trim().to_ascii_lowercase().as_str() {
+            "lw" | "level" | "level_walk" => Mode::LevelWalk,
+            "ra" | "ramp_ascent" => Mode::RampAscent,
+            "rd" | "ramp_descent" => Mode::RampDescent,
+            "sa" | "stair_ascent" => Mode::StairAscent,
+            "sd" | "stair_descent" => Mode::StairDescent,
+            "st" | "stand" | "standing" => Mode::Standing,
+            "none" => Mode::Unknown,
+            _ => return None,
+        })
+    }
+
     /// The paper's abbreviation (LW, RA, RD, SA, SD), "ST" for standing, "??" for unknown.
     pub fn abbrev(self) -> &'static str {
         match self {

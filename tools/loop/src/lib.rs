@@ -152,11 +152,12 @@ struct InProcessIo {
     shadow_est: Estimate,
     period_ns: u64,
     armed: bool,
+    next_stamp_ns: Option<u64>,
 }
 
 impl CycleIo for InProcessIo {
     fn stamp_ns(&mut self, seq: u64) -> u64 {
-        seq * self.period_ns
+        self.next_stamp_ns.take().unwrap_or(seq * self.period_ns)
     }
 
     fn exchange(&mut self, frame: &SensorFrame) -> Answer {
@@ -213,6 +214,7 @@ impl<B: Backend> ClosedLoop<B> {
                 shadow_est: Estimate::default(),
                 period_ns: cfg.period_ns(),
                 armed: true,
+                next_stamp_ns: None,
             },
             frame: SensorFrame::default(),
             last: None,
@@ -224,6 +226,13 @@ impl<B: Backend> ClosedLoop<B> {
     /// the policy keeps stepping on every frame, as osl-infer does). Armed from the start.
     pub fn set_armed(&mut self, armed: bool) {
         self.io.armed = armed;
+    }
+
+    /// Stamps the next cycle's frame with `t_mono_ns` instead of `seq` periods: a recorded
+    /// session's clock, for the policies and phase machines that time their states by the
+    /// frames' stamps (a real-time run's stamps jitter around the 10 ms grid).
+    pub fn stamp_next(&mut self, t_mono_ns: u64) {
+        self.io.next_stamp_ns = Some(t_mono_ns);
     }
 
     /// Replaces the running policy by `policy` from the next cycle on (an inference process

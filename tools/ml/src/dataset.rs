@@ -3,29 +3,11 @@
 //!
 //! # Layout (`demos.parquet`)
 //!
-//! One Parquet file, one row group per subject, rows in time order (one row = one 10 ms
-//! sample). Every column is `REQUIRED` (no nulls); the last [`SWING_HORIZON`] samples of each
-//! recording are dropped so every row carries all of its labels.
-//!
-//! | column | type | meaning |
-//! |---|---|---|
-//! | `subject` | INT32 | subject id (1–18) |
-//! | `t` | INT32 | sample index in the subject's recording (10 ms steps, consecutive) |
-//! | `mode` | INT32 | `osl_msgs::Mode` (simulator truth; in swing the mode of the next stride) |
-//! | `stance` | INT32 | 1 while the prosthetic foot is on the ground (simulator truth) |
-//! | `phase` | INT32 | `osl_msgs::Phase` of the TCN law's load-cell phase machine (0 stance, 1 swing) |
-//! | `near_fall` | INT32 | 1 within ±1 s of a fall of the demonstrator (knee buckling the simulator counted); training and evaluation skip these samples |
-//! | `gait_phase`, `speed_mps`, `terrain` | FLOAT | simulator truth of the current stride |
-//! | 28 names of `osl_msgs::CHANNEL_NAMES` | FLOAT | the stance model's inputs, SI units, with sensor noise |
-//! | `thigh_tilt` | FLOAT | the swing model's 29th input, rad |
-//! | `axial_load_n` | FLOAT | raw axial load (what the phase machine reads), N |
-//! | `knee_pos_true`, `ankle_pos_true` | FLOAT | noise-free joint angles at this sample, rad |
-//! | `tau_knee`, `tau_ankle` | FLOAT | torque the actuators delivered in answer to this sample, Nm/kg |
-//! | `y_knee_tau_lead`, `y_ankle_tau_lead` | FLOAT | stance labels: `tau_*` [`STANCE_LEAD`] samples later (0: the same sample), Nm/kg |
-//! | `y_knee_pos_{010..300}ms`, `y_ankle_pos_{010..300}ms` | FLOAT | swing labels: true joint angle 1..30 samples later, rad |
-//!
-//! Key-value metadata: `osl.dataset` (schema name and version) and `osl.subjects` (JSON array of
-//! the subjects' parameters, stride counts per mode and falls).
+//! One Parquet file, one row group per subject (per trial for a converted recording,
+//! [`crate::from_mcap`]), rows in time order (one row = one 10 ms sample), every column
+//! `REQUIRED`; the last [`SWING_HORIZON`] samples of each recording are dropped so every row
+//! carries all of its labels. The columns, their units and the metadata are documented for users
+//! in `docs/dataset.md`; their order here is [`INT_COLUMNS`] then [`float_columns`] ([`col`]).
 
 use std::collections::BTreeMap;
 use std::fs::File;
@@ -164,6 +146,14 @@ pub struct SubjectInfo {
     /// the visited states, see [`crate::dagger`]); only stance trains on those.
     #[serde(default)]
     pub on_policy_round: u8,
+    /// Trial of a converted recording (1, 2, … per subject: one consecutive stretch of
+    /// demonstrations each, [`crate::from_mcap`]); 0 for the simulator's demonstrations.
+    #[serde(default)]
+    pub trial: u32,
+    /// `seq` of a converted trial's first row in its recording (rows follow one per cycle); 0
+    /// for the simulator's demonstrations.
+    #[serde(default)]
+    pub first_seq: u64,
 }
 
 /// One subject's recording, column-major.
@@ -529,6 +519,8 @@ impl SubjectInfo {
             falls: stats.falls,
             falls_per_mode: stats.falls_per_mode,
             on_policy_round: round,
+            trial: 0,
+            first_seq: 0,
         }
     }
 }

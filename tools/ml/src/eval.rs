@@ -32,22 +32,23 @@ pub fn r2(y: &[f64], yhat: &[f64]) -> Option<f64> {
 /// R² of one held-out subject for one role: `[mode][output]`.
 pub type Scores = Vec<Vec<Option<f64>>>;
 
-/// Scores `pred` (`[out][len]`) against `p`'s labels on this role's phase, t ≥ `warm`, by mode.
-pub fn score(pred: &[f32], p: &Prepared, warm: usize) -> Scores {
-    let o = p.y.len() / p.len;
+/// Scores the predictions of each part (`[out][len]` for its [`Prepared`], e.g. the trials of
+/// one subject) against that part's labels on this role's phase, t ≥ `warm` within each part,
+/// pooled by mode.
+pub fn score(parts: &[(Vec<f32>, &Prepared)], warm: usize) -> Scores {
+    let o = parts.first().map_or(0, |(_, p)| p.y.len() / p.len.max(1));
     Mode::WALKING
         .iter()
         .map(|m| {
-            let idx: Vec<usize> = (warm..p.len)
-                .filter(|&t| p.in_phase[t] && p.mode[t] == *m as u8)
-                .collect();
             (0..o)
                 .map(|j| {
-                    let y: Vec<f64> = idx.iter().map(|&t| f64::from(p.y[j * p.len + t])).collect();
-                    let yh: Vec<f64> = idx
-                        .iter()
-                        .map(|&t| f64::from(pred[j * p.len + t]))
-                        .collect();
+                    let (mut y, mut yh) = (Vec::new(), Vec::new());
+                    for (pred, p) in parts {
+                        for t in (warm..p.len).filter(|&t| p.in_phase[t] && p.mode[t] == *m as u8) {
+                            y.push(f64::from(p.y[j * p.len + t]));
+                            yh.push(f64::from(pred[j * p.len + t]));
+                        }
+                    }
                     r2(&y, &yh)
                 })
                 .collect()
@@ -195,12 +196,16 @@ pub fn run_fold(
     progress: bool,
 ) -> anyhow::Result<FoldResult> {
     let t0 = std::time::Instant::now();
-    let ids: Vec<u8> = recs.iter().map(|r| r.info.id).collect();
+    // A subject may have several row groups (the trials of a recording): ids once each.
+    let mut ids: Vec<u8> = recs.iter().map(|r| r.info.id).collect();
+    ids.sort_unstable();
+    ids.dedup();
     let val_ids = validation_for(&ids, held_out);
-    let test = recs
-        .iter()
-        .find(|r| r.info.id == held_out)
-        .context("held-out subject not in the dataset")?;
+    let test: Vec<&Recording> = recs.iter().filter(|r| r.info.id == held_out).collect();
+    anyhow::ensure!(
+        !test.is_empty(),
+        "held-out subject {held_out} not in the dataset"
+    );
     let val: Vec<&Recording> = recs
         .iter()
         .filter(|r| val_ids.contains(&r.info.id))
@@ -216,16 +221,21 @@ pub fn run_fold(
         let trained: Trained = train(spec, &tr, &val, cfg, progress)?;
         epochs.push(trained.epochs.len());
         let warm = spec.shape().receptive_field() - 1;
-        let p = Prepared::new(test, spec, &trained.norm);
-        let pred = predict(&trained.model, &p, &Device::default())?;
-        let tcn = score(&pred, &p, warm);
+        let test_prep: Vec<Prepared> = test
+            .iter()
+            .map(|r| Prepared::new(r, spec, &trained.norm))
+            .collect();
         let train_prep: Vec<Prepared> = tr
             .iter()
             .map(|r| Prepared::new(r, spec, &trained.norm))
             .collect();
         let ridge = Ridge::fit(&train_prep, cfg.mode_mix, 1.0)?;
-        let base = score(&ridge.predict(&p), &p, warm);
-        out.push((tcn, base));
+        let (mut tcn, mut base) = (Vec::new(), Vec::new());
+        for p in &test_prep {
+            tcn.push((predict(&trained.model, p, &Device::default())?, p));
+            base.push((ridge.predict(p), p));
+        }
+        out.push((score(&tcn, warm), score(&base, warm)));
     }
     let (swing_tcn, swing_base) = out.pop().context("swing result")?;
     let (stance_tcn, stance_base) = out.pop().context("stance result")?;
@@ -383,6 +393,30 @@ mod tests {
         for t in 0..len {
             assert!((yh[t] - y[t]).abs() < 1e-4, "t {t}: {} vs {}", yh[t], y[t]);
         }
+    }
+
+    #[test]
+    fn a_subjects_trials_are_scored_pooled_each_after_its_own_warm_up() {
+        let part = |y: Vec<f32>, mode: Mode| Prepared {
+            subject: 1,
+            len: y.len(),
+            x: vec![0.0; y.len()],
+            y,
+            mode: vec![mode as u8; 4],
+            in_phase: vec![true; 4],
+        };
+        let a = part(vec![9.0, 1.0, 2.0, 3.0], Mode::LevelWalk);
+        let b = part(vec![9.0, 4.0, 5.0, 6.0], Mode::LevelWalk);
+        let pred = |p: &Prepared, off: f32| p.y.iter().map(|v| v + off).collect::<Vec<f32>>();
+        // Warm-up 1 drops each part's first sample (the 9s); the rest pool into one R².
+        let s = score(&[(pred(&a, 0.5), &a), (pred(&b, -0.5), &b)], 1);
+        let y = [1.0, 2.0, 3.0, 4.0, 5.0, 6.0];
+        let yh = [1.5, 2.5, 3.5, 3.5, 4.5, 5.5];
+        assert_eq!(s[0][0], r2(&y, &yh));
+        // Scoring only the first part is another number: the second trial counts.
+        assert_ne!(score(&[(pred(&a, 0.5), &a)], 1)[0][0], s[0][0]);
+        // Modes without samples have no score.
+        assert_eq!(s[1][0], None);
     }
 
     #[test]

@@ -7,6 +7,7 @@ pub mod dagger;
 pub mod dataset;
 pub mod eval;
 pub mod export;
+pub mod from_mcap;
 pub mod ig;
 pub mod report;
 pub mod tcn;

@@ -29,10 +29,13 @@ struct Cli {
 
 #[derive(Subcommand)]
 enum Cmd {
-    /// Record the demonstration dataset from the simulator.
+    /// Record the demonstration dataset from the simulator, or build one from recordings
+    /// (`--from-mcap`).
     Dataset {
         #[command(flatten)]
         data: DataArgs,
+        #[command(flatten)]
+        from: FromMcapArgs,
     },
     /// Train both models on dataset files in the osl-demos Parquet schema (the simulator's, a
     /// converted recording, a lab's own data) and write them with their cards. No on-policy
@@ -112,6 +115,76 @@ struct DataArgs {
     /// config's tables.
     #[arg(long, default_value = "rt-config/subjects", value_parser = dataset::path_or_empty)]
     subject_tables: PathBuf,
+}
+
+/// `dataset --from-mcap`: recordings instead of the simulator (`osl_ml::from_mcap`).
+#[derive(Args, Clone)]
+struct FromMcapArgs {
+    /// Build the dataset from these recordings (MCAP files the stack wrote, in session order)
+    /// instead of the simulator.
+    #[arg(long, num_args = 1.., requires_all = ["subject", "mass", "out"])]
+    from_mcap: Vec<PathBuf>,
+    /// Subject id of the person in the recordings.
+    #[arg(long, requires = "from_mcap")]
+    subject: Option<u8>,
+    /// The person's body mass, kg.
+    #[arg(long, requires = "from_mcap")]
+    mass: Option<f32>,
+    /// The `mode` column: `auto` (the operator's choices if recorded, else the simulator's
+    /// truth), `truth`, `operator`, or a file of `t_s,mode` lines (seconds from the first frame).
+    #[arg(long, default_value = "auto")]
+    modes: String,
+    /// Dataset file to write.
+    #[arg(long, requires = "from_mcap")]
+    out: Option<PathBuf>,
+}
+
+/// `osl-ml dataset --from-mcap`: converts, writes the file, prints what was kept and left out
+/// (JSON on stdout, a line on stderr).
+fn from_recordings(a: &FromMcapArgs, config: &Path) -> anyhow::Result<()> {
+    use osl_ml::from_mcap::{ModeSource, Options, convert, read_mode_file};
+    let (Some(subject), Some(mass_kg), Some(out)) = (a.subject, a.mass, a.out.as_ref()) else {
+        anyhow::bail!("--from-mcap needs --subject, --mass and --out");
+    };
+    let modes = match a.modes.as_str() {
+        "auto" => ModeSource::Auto,
+        "truth" => ModeSource::Truth,
+        "operator" => ModeSource::Operator,
+        file => ModeSource::File(read_mode_file(Path::new(file))?),
+    };
+    let opts = Options {
+        subject,
+        mass_kg,
+        modes,
+        rt: osl_config::RtConfig::load(config)?,
+    };
+    let (recs, counts) = convert(&a.from_mcap, &opts)?;
+    ensure!(
+        !recs.is_empty(),
+        "no demonstrations in the recordings (an armed leg under the impedance controller): {}",
+        serde_json::to_string(&counts)?
+    );
+    if let Some(dir) = out.parent().filter(|d| !d.as_os_str().is_empty()) {
+        std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
+    }
+    dataset::write_parquet(out, &recs)?;
+    eprintln!(
+        "dataset: subject {subject}, {} trials, {} samples of {} frames ({} not armed, {} safe law, \
+         {} TCN, {} guarded, {} without trace, {} unlabelled; {} falls), written to {}",
+        counts.trials,
+        counts.samples,
+        counts.frames,
+        counts.not_armed,
+        counts.safe_law,
+        counts.not_demonstration,
+        counts.guarded,
+        counts.no_trace,
+        counts.unlabelled,
+        counts.falls,
+        out.display()
+    );
+    println!("{}", serde_json::to_string(&counts)?);
+    Ok(())
 }
 
 #[derive(Args, Clone)]
@@ -685,7 +758,10 @@ fn train_shipped(
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     match cli.cmd {
-        Cmd::Dataset { data } => {
+        Cmd::Dataset { data, from } if !from.from_mcap.is_empty() => {
+            from_recordings(&from, &data.config)?;
+        }
+        Cmd::Dataset { data, .. } => {
             generate(&data)?;
         }
         Cmd::Train {

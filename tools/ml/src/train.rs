@@ -587,6 +587,8 @@ mod tests {
                 steady: [0; 7],
                 steady_walks_well: [0; 7],
                 on_policy_round: 0,
+                trial: 0,
+                first_seq: 0,
             },
             mode: vec![2; 4],
             stance: vec![1; 4],

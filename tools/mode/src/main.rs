@@ -36,18 +36,15 @@ struct Cli {
     mode: String,
 }
 
-/// The mode a word names (case-insensitive).
+/// The mode a word names ([`Mode::from_word`]).
 fn parse(word: &str) -> anyhow::Result<Mode> {
-    Ok(match word.trim().to_ascii_lowercase().as_str() {
-        "lw" | "level" | "level_walk" => Mode::LevelWalk,
-        "ra" | "ramp_ascent" => Mode::RampAscent,
-        "rd" | "ramp_descent" => Mode::RampDescent,
-        "sa" | "stair_ascent" => Mode::StairAscent,
-        "sd" | "stair_descent" => Mode::StairDescent,
-        "st" | "stand" | "standing" => Mode::Standing,
-        "none" => Mode::Unknown,
-        other => bail!("unknown mode {other:?}: LW, RA, RD, SA, SD, stand or none"),
-    })
+    match Mode::from_word(word) {
+        Some(m) => Ok(m),
+        None => bail!(
+            "unknown mode {:?}: LW, RA, RD, SA, SD, stand or none",
+            word.trim().to_ascii_lowercase()
+        ),
+    }
 }
 
 struct Sender {
