@@ -37,7 +37,10 @@ use rand_chacha::ChaCha8Rng;
 use serde::{Deserialize, Serialize};
 
 /// Schema name and version written into the file's metadata and checked on reading.
-pub const SCHEMA: &str = "osl-demos/3";
+pub const SCHEMA: &str = "osl-demos/4";
+
+/// The previous schema, still read: the same without the `trial` column (its trials are 0).
+pub const SCHEMA_V3: &str = "osl-demos/3";
 
 /// Stance label lead in samples (10 ms): none. The demonstrator's command for a frame is
 /// applied in that frame's cycle, and so is the network's; a label taken later makes the network
@@ -46,7 +49,15 @@ pub const SCHEMA: &str = "osl-demos/3";
 pub const STANCE_LEAD: usize = 0;
 
 /// Names of the integer columns, in file order.
-pub const INT_COLUMNS: [&str; 6] = ["subject", "t", "mode", "stance", "phase", "near_fall"];
+pub const INT_COLUMNS: [&str; 7] = [
+    "subject",
+    "trial",
+    "t",
+    "mode",
+    "stance",
+    "phase",
+    "near_fall",
+];
 
 /// Samples on each side of a fall that `near_fall` marks (1 s).
 pub const FALL_MARGIN: usize = 100;
@@ -525,9 +536,10 @@ impl SubjectInfo {
     }
 }
 
-fn message_type() -> String {
+/// The Parquet schema; `v3` without the `trial` column.
+fn message_type(v3: bool) -> String {
     let mut s = String::from("message osl_demos {\n");
-    for c in INT_COLUMNS {
+    for c in INT_COLUMNS.iter().filter(|c| !(v3 && **c == "trial")) {
         s.push_str(&format!("  REQUIRED INT32 {c};\n"));
     }
     for c in float_columns() {
@@ -537,14 +549,23 @@ fn message_type() -> String {
     s
 }
 
-/// Writes the recordings as one Parquet file (one row group per subject).
+/// Writes the recordings as one Parquet file (one row group per recording: a subject, or a
+/// trial of a converted recording).
 pub fn write_parquet(path: &Path, recs: &[Recording]) -> anyhow::Result<()> {
-    let schema = Arc::new(parse_message_type(&message_type())?);
+    write_schema(path, recs, false)
+}
+
+/// [`write_parquet`] in the current schema, or in [`SCHEMA_V3`] (the reader's tests).
+fn write_schema(path: &Path, recs: &[Recording], v3: bool) -> anyhow::Result<()> {
+    let schema = Arc::new(parse_message_type(&message_type(v3))?);
     let infos: Vec<&SubjectInfo> = recs.iter().map(|r| &r.info).collect();
     let props = WriterProperties::builder()
         .set_compression(Compression::SNAPPY)
         .set_key_value_metadata(Some(vec![
-            KeyValue::new("osl.dataset".to_string(), SCHEMA.to_string()),
+            KeyValue::new(
+                "osl.dataset".to_string(),
+                if v3 { SCHEMA_V3 } else { SCHEMA }.to_string(),
+            ),
             KeyValue::new("osl.subjects".to_string(), serde_json::to_string(&infos)?),
         ]))
         .build();
@@ -555,14 +576,20 @@ pub fn write_parquet(path: &Path, recs: &[Recording]) -> anyhow::Result<()> {
     for rec in recs {
         let mut rg = w.next_row_group()?;
         let n = rec.len();
-        let ints: [Vec<i32>; 6] = [
+        let trial = i32::try_from(rec.info.trial).context("trial number past i32")?;
+        let mut ints: Vec<Vec<i32>> = vec![
             vec![i32::from(rec.info.id); n],
+            vec![trial; n],
             (0..n as i32).collect(),
             rec.mode.iter().map(|&v| i32::from(v)).collect(),
             rec.stance.iter().map(|&v| i32::from(v)).collect(),
             rec.phase.iter().map(|&v| i32::from(v)).collect(),
             rec.near_fall.iter().map(|&v| i32::from(v)).collect(),
         ];
+        if v3 {
+            ints.remove(1);
+        }
+        let n_ints = ints.len();
         let mut idx = 0usize;
         while let Some(mut cw) = rg.next_column()? {
             match cw.untyped() {
@@ -570,7 +597,7 @@ pub fn write_parquet(path: &Path, recs: &[Recording]) -> anyhow::Result<()> {
                     c.write_batch(&ints[idx], None, None)?;
                 }
                 ColumnWriter::FloatColumnWriter(c) => {
-                    c.write_batch(&rec.cols[idx - INT_COLUMNS.len()], None, None)?;
+                    c.write_batch(&rec.cols[idx - n_ints], None, None)?;
                 }
                 _ => bail!("unexpected column type in schema"),
             }
@@ -616,13 +643,19 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
     };
     let schema = get("osl.dataset").unwrap_or_default();
     ensure!(
-        schema == SCHEMA,
-        "{}: metadata `osl.dataset` is {schema:?}, expected {SCHEMA:?}",
+        schema == SCHEMA || schema == SCHEMA_V3,
+        "{}: metadata `osl.dataset` is {schema:?}, expected {SCHEMA:?} (or {SCHEMA_V3:?})",
         ctx()
     );
+    let v3 = schema == SCHEMA_V3;
     let infos: Vec<SubjectInfo> = serde_json::from_str(&get("osl.subjects").unwrap_or_default())
         .with_context(|| format!("{}: metadata `osl.subjects` is not valid", ctx()))?;
-    let names: Vec<String> = INT_COLUMNS
+    let int_columns: Vec<&str> = INT_COLUMNS
+        .iter()
+        .copied()
+        .filter(|c| !(v3 && *c == "trial"))
+        .collect();
+    let names: Vec<String> = int_columns
         .iter()
         .map(|s| s.to_string())
         .chain(float_columns())
@@ -663,7 +696,7 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
                 .get_column_reader(i)
                 .with_context(|| format!("{}: row group {g}, column `{name}`", ctx()))?;
             let got = match cr {
-                ColumnReader::Int32ColumnReader(mut r) if i < INT_COLUMNS.len() => {
+                ColumnReader::Int32ColumnReader(mut r) if i < int_columns.len() => {
                     let v = read_required_column(&mut r, n).with_context(|| {
                         format!("{}: subject {}, column `{name}`", ctx(), info.id)
                     })?;
@@ -671,7 +704,7 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
                     ints.push(v);
                     len
                 }
-                ColumnReader::FloatColumnReader(mut r) if i >= INT_COLUMNS.len() => {
+                ColumnReader::FloatColumnReader(mut r) if i >= int_columns.len() => {
                     let v = read_required_column(&mut r, n).with_context(|| {
                         format!("{}: subject {}, column `{name}`", ctx(), info.id)
                     })?;
@@ -696,14 +729,27 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
                 info.id
             );
         }
+        if v3 {
+            // The trials of an old file are 0, as its metadata says.
+            ints.insert(1, vec![0; n]);
+        }
+        let [subject, trial, t, mode, stance, phase, near_fall] = &ints[..] else {
+            bail!("{}: row group {g}: integer columns missing", ctx());
+        };
         ensure!(
-            ints[0].iter().all(|&s| s == i32::from(info.id)),
+            subject.iter().all(|&s| s == i32::from(info.id)),
             "{}: row group {g}: `subject` column does not match metadata id {}",
             ctx(),
             info.id
         );
         ensure!(
-            ints[1].iter().enumerate().all(|(k, &t)| t == k as i32),
+            trial.iter().all(|&s| i64::from(s) == i64::from(info.trial)),
+            "{}: row group {g}: `trial` column does not match metadata trial {}",
+            ctx(),
+            info.trial
+        );
+        ensure!(
+            t.iter().enumerate().all(|(k, &t)| t == k as i32),
             "{}: subject {}: `t` is not consecutive from 0",
             ctx(),
             info.id
@@ -718,10 +764,10 @@ pub fn read_parquet(path: &Path) -> anyhow::Result<Vec<Recording>> {
                 .collect()
         };
         recs.push(Recording {
-            mode: to_u8(&ints[2], "mode")?,
-            stance: to_u8(&ints[3], "stance")?,
-            phase: to_u8(&ints[4], "phase")?,
-            near_fall: to_u8(&ints[5], "near_fall")?,
+            mode: to_u8(mode, "mode")?,
+            stance: to_u8(stance, "stance")?,
+            phase: to_u8(phase, "phase")?,
+            near_fall: to_u8(near_fall, "near_fall")?,
             info,
             cols,
         });
@@ -864,6 +910,27 @@ mod tests {
         write_parquet(&path, &recs).expect("write");
         let back = read_parquet(&path).expect("read");
         assert_eq!(back, recs);
+
+        // A file of the previous schema (no `trial` column) still reads, its trials 0; a
+        // `trial` column that contradicts the metadata is refused.
+        let old = dir.path().join("v3.parquet");
+        write_schema(&old, &recs, true).expect("write v3");
+        assert_eq!(read_parquet(&old).expect("read v3"), recs);
+        let mut trials = recs.clone();
+        trials[1].info.trial = 3;
+        write_parquet(&path, &trials).expect("write");
+        assert_eq!(read_parquet(&path).expect("read")[1].info.trial, 3);
+        let text = std::fs::read(&path).expect("bytes");
+        let meta = br#""trial":3"#;
+        let at = text
+            .windows(meta.len())
+            .position(|w| w == meta)
+            .expect("the trial in the metadata");
+        let mut lie = text.clone();
+        lie[at + meta.len() - 1] = b'4';
+        std::fs::write(&path, &lie).expect("write");
+        let err = format!("{:#}", read_parquet(&path).expect_err("contradiction"));
+        assert!(err.contains("`trial` column does not match"), "{err}");
 
         // Truncate the footer away: the reader must say which file is bad.
         let bytes = std::fs::read(&path).expect("read bytes");

@@ -4,6 +4,8 @@
 //! the same world is stepped in-process; a short training on it writes models that
 //! `osl-model check` accepts.
 
+mod common;
+
 use std::collections::HashMap;
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
@@ -282,19 +284,9 @@ fn a_recorded_session_converts_to_the_simulators_samples_and_trains_a_checked_pa
         sim_file.to_str().expect("utf-8"),
         "--val-subjects",
         "2",
-        "--max-epochs",
-        "1",
-        "--steps-per-epoch",
-        "2",
-        "--batch",
-        "2",
-        "--val-sequences",
-        "2",
-        "--loss-steps",
-        "40",
-        "--out",
     ];
-    args.push(out.to_str().expect("utf-8"));
+    args.extend_from_slice(&common::SHORT_TRAINING);
+    args.extend(["--out", out.to_str().expect("utf-8")]);
     let o = run(Path::new(env!("CARGO_BIN_EXE_osl-ml")), &args);
     assert!(o.status.success(), "{}", text(&o));
     for role in ["stance", "swing"] {

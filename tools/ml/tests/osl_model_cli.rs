@@ -2,6 +2,8 @@
 //! its per-tick cost; every lie of a card is refused with exit 1 and the field named; a card
 //! written from a training set is the one training would write, and check accepts it.
 
+mod common;
+
 use std::path::{Path, PathBuf};
 use std::process::{Command, Output};
 
@@ -220,21 +222,11 @@ fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
     let train = |files: &[&Path]| {
         let mut args: Vec<&Path> = vec![Path::new("train"), Path::new("--data")];
         args.extend_from_slice(files);
-        for a in [
-            "--val-subjects",
-            "3",
-            "--max-epochs",
-            "1",
-            "--steps-per-epoch",
-            "2",
-            "--batch",
-            "2",
-            "--val-sequences",
-            "2",
-            "--loss-steps",
-            "40",
-            "--out",
-        ] {
+        for a in ["--val-subjects", "3"]
+            .iter()
+            .chain(&common::SHORT_TRAINING)
+            .chain(&["--out"])
+        {
             args.push(Path::new(a));
         }
         args.push(&out);
