@@ -297,14 +297,8 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         &logs,
         &["--summary-json", summary.to_str().expect("utf-8")],
     );
-    let mut obs = wait_for(Duration::from_secs(20), || {
-        osl_fault::Observer::open(&prefix).ok()
-    })
-    .expect("the stack's bus");
-    assert!(
-        obs.wait_applied(50, Duration::from_secs(30)),
-        "the stack applies policy commands"
-    );
+    let mut obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
+        .expect("the stack applies policy commands");
     // The command-line injector, as a person would use it: its own process and request seq.
     // Twice, from two processes that both number their request 1: hwio must act on both.
     let marked = |l: &osl_fault::Log| l.traces.iter().filter(|t| t.frame_fault_mark == 1).count();
@@ -634,14 +628,8 @@ fn the_experimenters_mode_choices_reach_infer_and_the_recording() {
     let cfg = config_with(dir.path(), &[]);
     let prefix = unique_prefix("mode");
     let sup = supervisor(&cfg, &prefix, &logs, &[]);
-    let mut obs = wait_for(Duration::from_secs(20), || {
-        osl_fault::Observer::open(&prefix).ok()
-    })
-    .expect("the stack's bus");
-    assert!(
-        obs.wait_applied(50, Duration::from_secs(30)),
-        "the stack applies policy commands"
-    );
+    let obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
+        .expect("the stack applies policy commands");
     drop(obs);
     // As an experimenter would: one process per choice, each numbering its choice 1.
     for word in ["SA", "none"] {

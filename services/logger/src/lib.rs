@@ -17,11 +17,8 @@ use std::path::PathBuf;
 use std::time::Duration;
 
 use anyhow::Context;
-use osl_ipc::{Bus, Subscriber, topic};
-use osl_msgs::{
-    ActuatorCommand, CycleTrace, Estimate, FaultCommand, JudgeCard, OperatorMode, RunState,
-    SensorFrame, ServiceKind, ServiceStatus, SupervisorState,
-};
+use osl_ipc::{Bus, topic};
+use osl_msgs::{RunState, ServiceKind};
 use osl_svc::{CommonArgs, StatusReporter};
 use serde::Serialize;
 
@@ -161,71 +158,6 @@ struct Item {
     wall_ns: u64,
 }
 
-struct Subs {
-    frames: Subscriber<SensorFrame>,
-    commands: Subscriber<ActuatorCommand>,
-    commands_b: Subscriber<ActuatorCommand>,
-    estimates: Subscriber<Estimate>,
-    status: Subscriber<ServiceStatus>,
-    supervisor: Subscriber<SupervisorState>,
-    traces: Subscriber<CycleTrace>,
-    faults: Subscriber<FaultCommand>,
-    judge: Subscriber<JudgeCard>,
-    operator: Subscriber<OperatorMode>,
-}
-
-impl Subs {
-    fn open(bus: &Bus) -> anyhow::Result<Subs> {
-        let n = topic::LOGGER_BUFFER;
-        Ok(Subs {
-            frames: bus.subscriber_with_buffer(&topic::SENSOR_FRAME, n)?,
-            commands: bus.subscriber_with_buffer(&topic::COMMAND, n)?,
-            commands_b: bus.subscriber_with_buffer(&topic::COMMAND_B, n)?,
-            estimates: bus.subscriber_with_buffer(&topic::ESTIMATE, n)?,
-            status: bus.subscriber_with_buffer(&topic::STATUS, n)?,
-            supervisor: bus.subscriber_with_buffer(&topic::SUPERVISOR_STATE, n)?,
-            traces: bus.subscriber_with_buffer(&topic::CYCLE_TRACE, n)?,
-            faults: bus.subscriber_with_buffer(&topic::FAULT, n)?,
-            judge: bus.subscriber_with_buffer(&topic::JUDGE, n)?,
-            operator: bus.subscriber_with_buffer(&topic::OPERATOR_MODE, n)?,
-        })
-    }
-
-    /// Takes every waiting message off the bus, oldest first per topic.
-    fn drain(&self, mut each: impl FnMut(BusMsg)) {
-        while let Ok(Some(m)) = self.frames.try_recv() {
-            each(BusMsg::Frame(m));
-        }
-        while let Ok(Some(m)) = self.commands.try_recv() {
-            each(BusMsg::Command(m));
-        }
-        while let Ok(Some(m)) = self.commands_b.try_recv() {
-            each(BusMsg::CommandB(m));
-        }
-        while let Ok(Some(m)) = self.estimates.try_recv() {
-            each(BusMsg::Estimate(m));
-        }
-        while let Ok(Some(m)) = self.status.try_recv() {
-            each(BusMsg::Status(m));
-        }
-        while let Ok(Some(m)) = self.supervisor.try_recv() {
-            each(BusMsg::Supervisor(m));
-        }
-        while let Ok(Some(m)) = self.traces.try_recv() {
-            each(BusMsg::Trace(m));
-        }
-        while let Ok(Some(m)) = self.faults.try_recv() {
-            each(BusMsg::Fault(m));
-        }
-        while let Ok(Some(m)) = self.judge.try_recv() {
-            each(BusMsg::Judge(m));
-        }
-        while let Ok(Some(m)) = self.operator.try_recv() {
-            each(BusMsg::Operator(m));
-        }
-    }
-}
-
 fn seq_of(m: &BusMsg) -> Option<u64> {
     match m {
         BusMsg::Frame(f) => Some(f.seq),
@@ -307,7 +239,7 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
     let writer = RotatingWriter::new(&args.log_dir, &prefix, rotation)?;
     let bus = Bus::open(&prefix, common.name.as_deref().unwrap_or("osl-logger"))
         .context("setting up the bus")?;
-    let subs = Subs::open(&bus).context("subscribing")?;
+    let subs = osl_record::bus::Topics::open(&bus, topic::LOGGER_BUFFER).context("subscribing")?;
     let mut status = StatusReporter::open(&bus, ServiceKind::Logger)?;
     let (tx, rx) = rtrb::RingBuffer::<Item>::new(args.queue);
     let writer_thread = std::thread::Builder::new()
@@ -325,7 +257,7 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
     tracing::info!(prefix, dir = %args.log_dir.display(), "osl-logger running");
     let mut last_status = osl_rt::now_ns();
     while !osl_rt::signals::stop_requested() {
-        let _ = subs.frames.wait_until(osl_rt::now_ns() + 10_000_000);
+        subs.wait_frame_until(osl_rt::now_ns() + 10_000_000);
         let t0 = osl_rt::now_ns();
         subs.drain(|m| rx_side.take(m));
         let now = osl_rt::now_ns();

@@ -509,6 +509,14 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
             {
                 r.exit = Some(st);
                 r.phase = Phase::Exited;
+                if !p.critical {
+                    tracing::warn!(
+                        process = p.name,
+                        "exited during start-up ({}); the stack goes on without it",
+                        exit_text(&st)
+                    );
+                    break;
+                }
                 failure = Some(format!(
                     "{} exited during start-up ({})",
                     p.name,
@@ -517,6 +525,15 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
                 break 'start;
             }
             if t0.elapsed() > ready_timeout {
+                if !p.critical {
+                    // The watch kills and restarts it if it never gets ready.
+                    tracing::warn!(
+                        process = p.name,
+                        "not ready within {} ms; starting the rest without waiting",
+                        cfg.system.ready_timeout_ms
+                    );
+                    break;
+                }
                 failure = Some(format!(
                     "{} did not report ready within {} ms",
                     p.name, cfg.system.ready_timeout_ms
@@ -540,6 +557,7 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
         let mut w = Watch {
             latch: MissLatch::new(&sup),
             budget: RestartBudget::new(&sup),
+            other_budget: RestartBudget::new(&sup),
             rearm: Rearm::from_config(&cfg),
             progress_timeout: Duration::from_secs_f64(sup.progress_timeout_ms / 1000.0),
             ready_timeout,
@@ -608,6 +626,9 @@ struct SpawnCtx<'a> {
 struct Watch {
     latch: MissLatch,
     budget: RestartBudget,
+    /// The restarts of the processes the leg does not depend on (`critical = false`): their
+    /// own, so a crash-looping one can never use up the stack's.
+    other_budget: RestartBudget,
     rearm: Rearm,
     progress_timeout: Duration,
     ready_timeout: Duration,
@@ -702,7 +723,8 @@ impl Watch {
                     },
                     exit_text(&st)
                 );
-                let latch = Self::infer_failure(stack, &procs[i]) == InferFailure::Latch;
+                let latch = procs[i].cfg.critical
+                    && Self::infer_failure(stack, &procs[i]) == InferFailure::Latch;
                 if let Some(f) = self.failed(stack, procs, i, reason, latch, &what, ctx) {
                     return Some(f);
                 }
@@ -730,7 +752,7 @@ impl Watch {
                     );
                     r.hung = true;
                     signal(r.pid, libc::SIGKILL);
-                    if Self::infer_failure(stack, r) == InferFailure::Latch {
+                    if r.cfg.critical && Self::infer_failure(stack, r) == InferFailure::Latch {
                         stack.event(Event::Latch(StateReason::ProcessHung));
                         self.rearm.reset();
                     }
@@ -753,7 +775,9 @@ impl Watch {
             let healthy = hw_fault == 0
                 && hwio_progressing
                 && procs.iter().all(|r| {
-                    (r.phase == Phase::Ready && !r.hung) || r.channel.is_some_and(|c| c != live)
+                    (r.phase == Phase::Ready && !r.hung)
+                        || r.channel.is_some_and(|c| c != live)
+                        || !r.cfg.critical
                 });
             if stack.fsm.state() == SystemState::Safe && self.rearm.ready(healthy) {
                 stack.event(Event::Rearm);
@@ -826,18 +850,28 @@ impl Watch {
         ctx: &SpawnCtx<'_>,
     ) -> Option<String> {
         tracing::error!("{what}");
+        let critical = procs[i].cfg.critical;
         if procs[i].cfg.restart == RestartPolicy::Never {
-            return Some(what.to_string());
+            // A process the leg does not depend on ends nothing by ending.
+            return critical.then(|| what.to_string());
         }
         if latch {
             stack.event(Event::Latch(reason));
             self.rearm.reset();
             self.latch.reset();
         }
-        if stack.fsm.state() == SystemState::Fault {
+        if !critical && !self.other_budget.allow(osl_rt::now_ns()) {
+            tracing::error!(
+                "{what}: restarted {} times in {} s; the stack goes on without it",
+                self.other_budget.intensity(),
+                self.other_budget.period_s()
+            );
             return None;
         }
-        if !self.budget.allow(osl_rt::now_ns()) {
+        if critical && stack.fsm.state() == SystemState::Fault {
+            return None;
+        }
+        if critical && !self.budget.allow(osl_rt::now_ns()) {
             let msg = format!(
                 "restart intensity exceeded ({} restarts in {} s): {what}; staying in the safe law (FAULT)",
                 self.budget.intensity(),
@@ -871,6 +905,13 @@ impl Watch {
                 );
                 stack.state.restarts += 1;
                 procs[i] = new;
+                None
+            }
+            Err(e) if !critical => {
+                tracing::error!(
+                    "restarting {}: {e:#}; the stack goes on without it",
+                    r.cfg.name
+                );
                 None
             }
             Err(e) => {

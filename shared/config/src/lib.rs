@@ -469,6 +469,16 @@ pub struct ProcessCfg {
     /// Real-time settings.
     #[serde(default)]
     pub rt: ProcessRtCfg,
+    /// Whether the leg depends on it (the default). `false` (role `other` only): its failure to
+    /// start, crash or hang never changes the system state; it is restarted on a restart budget
+    /// of its own, not waited for when re-arming, and given up on (the stack goes on without
+    /// it) when that budget runs out.
+    #[serde(default = "critical_default")]
+    pub critical: bool,
+}
+
+fn critical_default() -> bool {
+    true
 }
 
 /// How osl-infer runs the networks.
@@ -584,6 +594,36 @@ pub struct RtConfig {
     /// `[hw]`: the real leg's devices (only for `osl-hwio --backend can`).
     #[serde(default)]
     pub hw: Option<hw::HwCfg>,
+    /// `[bridge]`: the live view for a laptop (`osl-bridge`; defaults when absent).
+    #[serde(default)]
+    pub bridge: BridgeCfg,
+}
+
+/// `[bridge]`: what `osl-bridge` serves (Foxglove's WebSocket protocol, read-only) and to whom.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct BridgeCfg {
+    /// Address to listen on. Loopback unless the deployment decides otherwise.
+    pub address: String,
+    /// TCP port (0: any free port; the bridge reports the one it got).
+    pub port: u16,
+    /// Messages queued per client before the oldest are dropped: a slow client loses messages,
+    /// it never holds the bus back.
+    pub backlog: usize,
+    /// Largest rate per topic, Hz (topic name → rate); a topic not listed is served at the rate
+    /// it is published.
+    pub rate_hz: std::collections::BTreeMap<String, f64>,
+}
+
+impl Default for BridgeCfg {
+    fn default() -> Self {
+        BridgeCfg {
+            address: "127.0.0.1".into(),
+            port: 8765,
+            backlog: 1024,
+            rate_hz: std::collections::BTreeMap::new(),
+        }
+    }
 }
 
 /// How deep `extends` may chain (a loop is refused long before).
@@ -981,6 +1021,25 @@ impl RtConfig {
             if pr.command.is_empty() {
                 return Err(c.fail(&k("command"), "\"\"", "a program name or path"));
             }
+            if !pr.critical && pr.role != ProcessRole::Other {
+                return Err(c.fail(
+                    &k("critical"),
+                    "false",
+                    "true for hwio and infer (the leg depends on them); false only for role \"other\"",
+                ));
+            }
+            if !pr.critical
+                && self
+                    .processes
+                    .iter()
+                    .any(|o| o.depends_on.contains(&pr.name))
+            {
+                return Err(c.fail(
+                    &k("critical"),
+                    "false",
+                    "true: another process depends on it",
+                ));
+            }
             if let Some(prio) = pr.rt.fifo_priority {
                 c.range(&k("rt.fifo_priority"), f64::from(prio), 1.0, 98.0)?;
             }
@@ -1022,7 +1081,41 @@ impl RtConfig {
         }
         self.validate_supervisor(&c)?;
         self.validate_protocol(&c)?;
+        self.validate_bridge(&c)?;
         self.validate_faults(&c)
+    }
+
+    fn validate_bridge(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let b = &self.bridge;
+        let ip: std::net::IpAddr = b.address.parse().map_err(|_| {
+            c.fail(
+                "bridge.address",
+                &b.address,
+                "an IP address, e.g. 127.0.0.1",
+            )
+        })?;
+        if !ip.is_loopback() {
+            // Until clients can be made to present a token, the live view stays on the device.
+            return Err(c.fail(
+                "bridge.address",
+                &b.address,
+                "a loopback address (127.0.0.1 or ::1); reach it from a laptop through an SSH \
+                 tunnel (docs/tools.md)",
+            ));
+        }
+        c.range("bridge.backlog", b.backlog as f64, 16.0, 1_000_000.0)?;
+        for (topic, hz) in &b.rate_hz {
+            let key = format!("bridge.rate_hz.\"{topic}\"");
+            if !osl_msgs::topics::ALL.contains(&topic.as_str()) {
+                return Err(c.fail(
+                    &key,
+                    topic,
+                    format!("one of {}", osl_msgs::topics::ALL.join(", ")),
+                ));
+            }
+            c.range(&key, *hz, 0.1, 1000.0)?;
+        }
+        Ok(())
     }
 
     /// The dependency cycle through process `i`, if any (names, starting and ending at `i`).
@@ -1378,6 +1471,56 @@ mod tests {
         assert_eq!(cfg.infer_channel("osl-infer"), Some(0));
         assert_eq!(cfg.infer_channel("osl-infer-b"), Some(1));
         assert_eq!(cfg.infer_channel("osl-hwio"), None);
+    }
+
+    #[test]
+    fn the_bridge_stays_on_loopback_and_names_only_topics_it_has() {
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
+        assert_eq!(cfg.bridge.address, "127.0.0.1");
+        assert_eq!(cfg.bridge.rate_hz.get("osl/service/status"), Some(&10.0));
+        let refused = |from: &str, to: &str, key: &str, says: &str| {
+            let text = sim_toml();
+            assert!(text.contains(from), "{from}");
+            let msg = RtConfig::parse(&text.replacen(from, to, 1), Path::new("sim.toml"))
+                .expect_err("refused")
+                .to_string();
+            assert!(msg.contains(key) && msg.contains(says), "{msg}");
+        };
+        refused(
+            "address = \"127.0.0.1\"",
+            "address = \"0.0.0.0\"",
+            "bridge.address",
+            "loopback",
+        );
+        refused(
+            "address = \"127.0.0.1\"",
+            "address = \"localhost:80\"",
+            "bridge.address",
+            "an IP address",
+        );
+        refused(
+            "\"osl/sim/judge\" = 2",
+            "\"osl/sim/jugde\" = 2",
+            "bridge.rate_hz.\"osl/sim/jugde\"",
+            "osl/sim/judge",
+        );
+        refused(
+            "\"osl/sim/judge\" = 2",
+            "\"osl/sim/judge\" = 0",
+            "bridge.rate_hz.\"osl/sim/judge\"",
+            "0.1 ..= 1000",
+        );
+        refused("backlog = 1024", "backlog = 2", "bridge.backlog", "16 ..=");
+        // Only a process the leg does not depend on may be non-critical.
+        refused(
+            "role = \"hwio\"\n",
+            "role = \"hwio\"\ncritical = false\n",
+            "process[1].critical",
+            "true for hwio and infer",
+        );
+        // ::1 is loopback too.
+        let text = sim_toml().replacen("address = \"127.0.0.1\"", "address = \"::1\"", 1);
+        assert!(RtConfig::parse(&text, Path::new("sim.toml")).is_ok());
     }
 
     #[test]

@@ -358,6 +358,25 @@ impl Bus {
             .collect()
     }
 
+    /// The live nodes with a publisher on `t` (one entry per publisher): who can write a topic.
+    /// Not for the 10 ms path: it allocates.
+    pub fn publisher_nodes<T: Debug + ZeroCopySend + Copy>(
+        &self,
+        t: &Topic,
+    ) -> Result<Vec<NodeInfo>, IpcError> {
+        let f = self.pubsub::<T>(t)?;
+        let mut ids = Vec::new();
+        f.dynamic_config().list_publishers(|d| {
+            ids.push(d.node_id);
+            CallbackProgression::Continue
+        });
+        let alive = alive_nodes(&self.config);
+        Ok(ids
+            .iter()
+            .filter_map(|id| alive.iter().find(|(a, _)| a == id).map(|(_, n)| n.clone()))
+            .collect())
+    }
+
     fn pubsub<T: Debug + ZeroCopySend>(
         &self,
         t: &Topic,

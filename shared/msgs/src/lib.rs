@@ -520,6 +520,8 @@ pub enum ServiceKind {
     Supervisor = 3,
     /// osl-logger.
     Logger = 4,
+    /// osl-bridge.
+    Bridge = 5,
 }
 
 impl ServiceKind {
@@ -530,6 +532,7 @@ impl ServiceKind {
             2 => ServiceKind::Infer,
             3 => ServiceKind::Supervisor,
             4 => ServiceKind::Logger,
+            5 => ServiceKind::Bridge,
             _ => ServiceKind::Unknown,
         }
     }
@@ -1067,6 +1070,20 @@ pub mod topics {
     pub const JUDGE: &str = "osl/sim/judge";
     /// osl-mode → infer/logger: [`super::OperatorMode`].
     pub const OPERATOR_MODE: &str = "osl/operator/mode";
+
+    /// Every topic, in the recording's channel order.
+    pub const ALL: [&str; 10] = [
+        SENSOR_FRAME,
+        COMMAND,
+        ESTIMATE,
+        STATUS,
+        SUPERVISOR_STATE,
+        CYCLE_TRACE,
+        FAULT,
+        COMMAND_B,
+        JUDGE,
+        OPERATOR_MODE,
+    ];
 }
 
 // Layout is part of the contract: a change here must bump the type_name versions above.

@@ -3,5 +3,6 @@
 //! bit for bit ([`reader`]). Written by osl-logger; read by the replay backend, osl-mcap-csv and
 //! the tools.
 
+pub mod bus;
 pub mod reader;
 pub mod record;

@@ -101,6 +101,23 @@ impl Observer {
         false
     }
 
+    /// Attaches to stack `prefix` once its bus exists and waits until it applies policy commands
+    /// (50 cycles in a row), all within `timeout`: a started stack that is up and driving.
+    pub fn attach_when_applied(prefix: &str, timeout: Duration) -> anyhow::Result<Observer> {
+        let t0 = Instant::now();
+        let mut obs = loop {
+            match Observer::open(prefix) {
+                Ok(o) => break o,
+                Err(e) if t0.elapsed() > timeout => return Err(e),
+                Err(_) => std::thread::sleep(Duration::from_millis(100)),
+            }
+        };
+        if !obs.wait_applied(50, timeout.saturating_sub(t0.elapsed())) {
+            bail!("stack {prefix} did not apply policy commands within {timeout:?}");
+        }
+        Ok(obs)
+    }
+
     /// Waits until the last `cycles` traces were all applied policy commands.
     pub fn wait_applied(&mut self, cycles: usize, timeout: Duration) -> bool {
         self.until(timeout, |l| {

@@ -97,6 +97,7 @@ pub fn kind_name(k: ServiceKind) -> &'static str {
         ServiceKind::Infer => "osl-infer",
         ServiceKind::Supervisor => "osl-supervisor",
         ServiceKind::Logger => "osl-logger",
+        ServiceKind::Bridge => "osl-bridge",
         ServiceKind::Unknown => "unknown",
     }
 }
