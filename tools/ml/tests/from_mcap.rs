@@ -145,11 +145,24 @@ fn a_recorded_session_converts_to_the_simulators_samples_and_trains_a_checked_pa
     let cfg = impedance_config(dir.path());
     let rt = RtConfig::load(&cfg).expect("config");
     let mass = rt.user.body_mass_kg as f32;
-    let (file, log) = record(&cfg, dir.path());
-
-    let data = dir.path().join("rec.parquet");
-    let counts = convert(&file, mass, &cfg, &data, &["--modes", "truth"]);
-    eprintln!("converted: {counts}");
+    // A missed deadline (this VM's host steals the vCPU for milliseconds now and then) ends a
+    // trial, and the in-process world, which never misses, follows the recording only up to it.
+    // One more recording when the first trial is too short to compare; replaying the recorded
+    // misses in-process would make this unnecessary.
+    let mut attempt = 0;
+    let (file, log, counts, data) = loop {
+        attempt += 1;
+        let sub = dir.path().join(format!("take{attempt}"));
+        std::fs::create_dir_all(&sub).expect("dir");
+        let (file, log) = record(&cfg, &sub);
+        let data = sub.join("rec.parquet");
+        let counts = convert(&file, mass, &cfg, &data, &["--modes", "truth"]);
+        eprintln!("take {attempt}, converted: {counts}");
+        let first = dataset::read_parquet(&data).expect("reads back")[0].len();
+        if first >= 500 || attempt == 2 {
+            break (file, log, counts, data);
+        }
+    };
     let n = |k: &str| {
         counts[k]
             .as_u64()
