@@ -548,7 +548,11 @@ fn train_files(
     let mut from: Vec<(u8, &Path)> = Vec::new();
     for f in files {
         for r in dataset::read_parquet(f).with_context(|| format!("reading {}", f.display()))? {
-            if let Some((_, g)) = from.iter().find(|(id, _)| *id == r.info.id) {
+            // One file may hold several trials of a subject; a second file may not hold it.
+            if let Some((_, g)) = from
+                .iter()
+                .find(|(id, g)| *id == r.info.id && *g != f.as_path())
+            {
                 anyhow::bail!(
                     "subject {} is in {} and in {}: give each subject one id",
                     r.info.id,
