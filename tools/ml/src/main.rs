@@ -545,22 +545,20 @@ fn train_files(
     out: &Path,
 ) -> anyhow::Result<()> {
     let mut recs: Vec<Recording> = Vec::new();
-    let mut from: Vec<(u8, &Path)> = Vec::new();
-    for f in files {
+    // (subject, index of the file that holds it): by index, so a file named twice is refused too.
+    let mut from: Vec<(u8, usize)> = Vec::new();
+    for (i, f) in files.iter().enumerate() {
         for r in dataset::read_parquet(f).with_context(|| format!("reading {}", f.display()))? {
             // One file may hold several trials of a subject; a second file may not hold it.
-            if let Some((_, g)) = from
-                .iter()
-                .find(|(id, g)| *id == r.info.id && *g != f.as_path())
-            {
+            if let Some(&(_, g)) = from.iter().find(|(id, g)| *id == r.info.id && *g != i) {
                 anyhow::bail!(
                     "subject {} is in {} and in {}: give each subject one id",
                     r.info.id,
-                    g.display(),
+                    files[g].display(),
                     f.display()
                 );
             }
-            from.push((r.info.id, f));
+            from.push((r.info.id, i));
             recs.push(r);
         }
     }

@@ -210,14 +210,19 @@ fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
         rt: osl_ml::shipped_config(),
         subject_tables: Default::default(),
     };
-    let recs: Vec<_> = (1..=3)
+    let mut recs: Vec<_> = (1..=3)
         .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}).expect("records"))
         .collect();
+    // Subject 1 walked twice in the first session: a second trial of the same subject.
+    let mut again = recs[0].clone();
+    again.info.trial = 1;
+    recs.insert(1, again);
     let dir = tempfile::tempdir().expect("temp dir");
-    // Two files, as two sessions of a lab would be: subjects 1 and 2, and subject 3.
+    // Two files, as two sessions of a lab would be: subjects 1 (two trials) and 2, and subject 3.
     let (a, b) = (dir.path().join("a.parquet"), dir.path().join("b.parquet"));
-    dataset::write_parquet(&a, &recs[..2]).expect("write a");
-    dataset::write_parquet(&b, &recs[2..]).expect("write b");
+    dataset::write_parquet(&a, &recs[..3]).expect("write a");
+    dataset::write_parquet(&b, &recs[3..]).expect("write b");
+    assert_eq!(dataset::read_parquet(&a).expect("read a").len(), 3);
     let out = dir.path().join("trained");
     let train = |files: &[&Path]| {
         let mut args: Vec<&Path> = vec![Path::new("train"), Path::new("--data")];
@@ -256,8 +261,19 @@ fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
         "{}",
         card.provenance.description
     );
-    // A subject in two files is refused, naming both.
-    let o = train(&[&a, &a]);
-    assert!(!o.status.success());
-    assert!(text(&o).contains("subject 1 is in"), "{}", text(&o));
+    assert!(
+        card.provenance
+            .description
+            .contains("trained on subjects [1, 1, 2]"),
+        "{}",
+        card.provenance.description
+    );
+    // A subject in two files is refused, naming both; so is one file named twice.
+    let c = dir.path().join("c.parquet");
+    dataset::write_parquet(&c, &recs[3..]).expect("write c");
+    for files in [[b.as_path(), c.as_path()], [a.as_path(), a.as_path()]] {
+        let o = train(&files);
+        assert!(!o.status.success());
+        assert!(text(&o).contains(" is in "), "{}", text(&o));
+    }
 }
