@@ -153,6 +153,49 @@ struct InProcessIo {
     period_ns: u64,
     armed: bool,
     next_stamp_ns: Option<u64>,
+    /// How a recording says hwio saw the next cycle's answer (see [`ClosedLoop::replay_next`]).
+    next_seen: Option<Seen>,
+    /// The last few commands by frame seq (a recorded late answer judges an older one).
+    recent: [(u64, Option<ActuatorCommand>); RECENT],
+}
+
+/// Commands kept for [`Seen::OtherFrame`]; a command older than this is taken as missing.
+const RECENT: usize = 8;
+
+/// What hwio saw of one cycle's answer, as its trace recorded it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum Seen {
+    /// The command for the frame, before the deadline.
+    OnTime,
+    /// The command for the frame, after the deadline.
+    Late,
+    /// No command at all.
+    Missing,
+    /// The newest command seen answers an earlier frame, seen before the deadline or not.
+    OtherFrame {
+        /// That frame's seq.
+        seq: u64,
+        /// Seen after the deadline.
+        late: bool,
+    },
+}
+
+impl Seen {
+    /// From a recorded cycle trace's `verdict` and `cmd_seq`, for the frame `seq`.
+    pub fn from_trace(seq: u64, verdict_code: u8, cmd_seq: u64) -> Seen {
+        if cmd_seq == u64::MAX {
+            Seen::Missing
+        } else if cmd_seq != seq {
+            Seen::OtherFrame {
+                seq: cmd_seq,
+                late: verdict_code == verdict::LATE,
+            }
+        } else if verdict_code == verdict::LATE {
+            Seen::Late
+        } else {
+            Seen::OnTime
+        }
+    }
 }
 
 impl CycleIo for InProcessIo {
@@ -167,9 +210,20 @@ impl CycleIo for InProcessIo {
             s.step(frame, &mut self.shadow_cmd, &mut self.shadow_est);
         }
         self.cmd.seq = frame.seq;
+        let own = usable.then_some(self.cmd);
+        self.recent[(frame.seq as usize) % RECENT] = (frame.seq, own);
+        let (cmd, on_time) = match self.next_seen.take().unwrap_or(Seen::OnTime) {
+            Seen::OnTime => (own, true),
+            Seen::Late => (own, false),
+            Seen::Missing => (None, false),
+            Seen::OtherFrame { seq, late } => {
+                let (at, c) = self.recent[(seq as usize) % RECENT];
+                ((at == seq).then_some(c).flatten(), !late)
+            }
+        };
         Answer {
-            cmd: usable.then_some(self.cmd),
-            on_time: true,
+            cmd,
+            on_time,
             armed: self.armed,
             supervisor: if self.armed {
                 SystemState::Active
@@ -215,6 +269,8 @@ impl<B: Backend> ClosedLoop<B> {
                 period_ns: cfg.period_ns(),
                 armed: true,
                 next_stamp_ns: None,
+                next_seen: None,
+                recent: [(u64::MAX, None); RECENT],
             },
             frame: SensorFrame::default(),
             last: None,
@@ -233,6 +289,14 @@ impl<B: Backend> ClosedLoop<B> {
     /// frames' stamps (a real-time run's stamps jitter around the 10 ms grid).
     pub fn stamp_next(&mut self, t_mono_ns: u64) {
         self.io.next_stamp_ns = Some(t_mono_ns);
+    }
+
+    /// Answers the next cycle as hwio saw it in a recording (`Seen::from_trace`): a deadline
+    /// the real stack missed is missed here too, so the world follows the recording through
+    /// it. The policy steps on the frame either way, as osl-infer does. Otherwise every answer
+    /// is on time.
+    pub fn replay_next(&mut self, seen: Seen) {
+        self.io.next_seen = Some(seen);
     }
 
     /// Replaces the running policy by `policy` from the next cycle on (an inference process

@@ -108,14 +108,25 @@ fn convert(file: &Path, mass: f32, cfg: &Path, out: &Path, extra: &[&str]) -> se
 }
 
 /// The same world stepped in-process (`osl_loop::ClosedLoop`, the leg's control cycle, the
-/// impedance policy called directly), armed on the cycles the recording was armed on and on its
-/// clock: each cycle's frame, the torque its applied command produced at that frame, and its
-/// source.
+/// impedance policy called directly), armed on the cycles the recording was armed on, on its
+/// clock, and with its answers seen as hwio saw them (a deadline missed there is missed here):
+/// each cycle's frame, the torque its applied command produced at that frame, and its source.
 fn in_process(rt: &RtConfig, cfg: &Path, log: &Log) -> Vec<(SensorFrame, [f32; 2], CommandSource)> {
     let armed: HashMap<u64, bool> = log
         .traces
         .iter()
         .map(|t| (t.msg.seq, t.msg.armed == 1))
+        .collect();
+    let seen: HashMap<u64, osl_loop::Seen> = log
+        .traces
+        .iter()
+        .map(|t| {
+            let m = &t.msg;
+            (
+                m.seq,
+                osl_loop::Seen::from_trace(m.seq, m.verdict, m.cmd_seq),
+            )
+        })
         .collect();
     let stamps: HashMap<u64, u64> = log
         .frames
@@ -132,6 +143,9 @@ fn in_process(rt: &RtConfig, cfg: &Path, log: &Log) -> Vec<(SensorFrame, [f32; 2
             if let Some(&t) = stamps.get(&seq) {
                 lp.stamp_next(t);
             }
+            if let Some(&a) = seen.get(&seq) {
+                lp.replay_next(a);
+            }
             let d = lp.decide();
             let t = d.trace(lp.frame(), 0, 0, false);
             (*lp.frame(), t.tau_nm, d.out.source)
@@ -145,24 +159,10 @@ fn a_recorded_session_converts_to_the_simulators_samples_and_trains_a_checked_pa
     let cfg = impedance_config(dir.path());
     let rt = RtConfig::load(&cfg).expect("config");
     let mass = rt.user.body_mass_kg as f32;
-    // A missed deadline (this VM's host steals the vCPU for milliseconds now and then) ends a
-    // trial, and the in-process world, which never misses, follows the recording only up to it.
-    // One more recording when the first trial is too short to compare; replaying the recorded
-    // misses in-process would make this unnecessary.
-    let mut attempt = 0;
-    let (file, log, counts, data) = loop {
-        attempt += 1;
-        let sub = dir.path().join(format!("take{attempt}"));
-        std::fs::create_dir_all(&sub).expect("dir");
-        let (file, log) = record(&cfg, &sub);
-        let data = sub.join("rec.parquet");
-        let counts = convert(&file, mass, &cfg, &data, &["--modes", "truth"]);
-        eprintln!("take {attempt}, converted: {counts}");
-        let first = dataset::read_parquet(&data).expect("reads back")[0].len();
-        if first >= 500 || attempt == 2 {
-            break (file, log, counts, data);
-        }
-    };
+    let (file, log) = record(&cfg, dir.path());
+    let data = dir.path().join("rec.parquet");
+    let counts = convert(&file, mass, &cfg, &data, &["--modes", "truth"]);
+    eprintln!("converted: {counts}");
     let n = |k: &str| {
         counts[k]
             .as_u64()
@@ -188,38 +188,54 @@ fn a_recorded_session_converts_to_the_simulators_samples_and_trains_a_checked_pa
     let recs = dataset::read_parquet(&data).expect("the dataset reads back");
     assert_eq!(recs.len() as u64, n("trials"));
 
+    // The in-process world follows the whole recording, missed deadlines (this VM's host
+    // steals the vCPU for milliseconds now and then) included: every cycle applied what the
+    // recording applied.
     let world = in_process(&rt, &cfg, &log);
-    let trial = &recs[0];
-    let first = trial.info.first_seq as usize;
+    let sources = log
+        .traces
+        .iter()
+        .filter(|t| world[t.msg.seq as usize].2 as u8 != t.msg.source)
+        .count();
+    assert_eq!(sources, 0, "cycles applying another source than recorded");
     assert!(
-        trial.len() >= 500,
-        "the first trial holds {} samples (a missed deadline ends one): {counts}",
-        trial.len()
+        recs.iter().map(|r| r.len()).sum::<usize>() >= 1500,
+        "{counts}"
     );
-    for i in 0..trial.len() {
-        let (f, _, source) = &world[first + i];
-        assert_eq!(*source, CommandSource::Impedance, "seq {}", first + i);
-        let bits = |c: usize| trial.cols[c][i].to_bits();
-        for c in 0..N_CHANNELS {
-            assert_eq!(
-                bits(col::CH0 + c),
-                f.channels[c].to_bits(),
-                "row {i}, ch {c}"
-            );
+    for trial in &recs {
+        let first = trial.info.first_seq as usize;
+        for i in 0..trial.len() {
+            let (f, _, source) = &world[first + i];
+            assert_eq!(*source, CommandSource::Impedance, "seq {}", first + i);
+            let bits = |c: usize| trial.cols[c][i].to_bits();
+            for c in 0..N_CHANNELS {
+                assert_eq!(
+                    bits(col::CH0 + c),
+                    f.channels[c].to_bits(),
+                    "trial {}, row {i}, ch {c}",
+                    trial.info.trial
+                );
+            }
+            assert_eq!(bits(col::THIGH_TILT), f.thigh_tilt_rad.to_bits(), "row {i}");
+            assert_eq!(bits(col::AXIAL_LOAD), f.axial_load_n.to_bits(), "row {i}");
+            assert_eq!(trial.mode[i], f.truth.mode, "row {i}");
+            assert_eq!(trial.stance[i], f.truth.stance, "row {i}");
         }
-        assert_eq!(bits(col::THIGH_TILT), f.thigh_tilt_rad.to_bits(), "row {i}");
-        assert_eq!(bits(col::AXIAL_LOAD), f.axial_load_n.to_bits(), "row {i}");
-        assert_eq!(trial.mode[i], f.truth.mode, "row {i}");
-        assert_eq!(trial.stance[i], f.truth.stance, "row {i}");
     }
     // Labels: the torque at this cycle, the measured angles of the next 300 ms.
     let close = |a: f32, b: f32| (a - b).abs() <= 1e-6 * (1.0 + b.abs());
+    // (rows compared, rows whose labels differ from the world's `lead` cycles later)
     let label_errors = |lead: usize| {
-        (0..trial.len())
-            .filter(|&i| {
+        let mut n = (0, 0);
+        for trial in &recs {
+            let first = trial.info.first_seq as usize;
+            for i in 0..trial.len() {
                 let s = first + i;
+                if s + SWING_HORIZON + lead >= world.len() {
+                    continue;
+                }
                 let tau = world[s + lead].1.map(|x| x / mass);
-                !close(trial.cols[col::Y_KNEE_TAU][i], tau[0])
+                let wrong = !close(trial.cols[col::Y_KNEE_TAU][i], tau[0])
                     || !close(trial.cols[col::Y_ANKLE_TAU][i], tau[1])
                     || (1..=SWING_HORIZON).any(|k| {
                         let g = &world[s + k + lead].0;
@@ -228,21 +244,25 @@ fn a_recorded_session_converts_to_the_simulators_samples_and_trains_a_checked_pa
                                 trial.cols[col::Y_POS0 + SWING_HORIZON + k - 1][i],
                                 g.ankle_pos(),
                             )
-                    })
-            })
-            .count()
+                    });
+                n = (n.0 + 1, n.1 + usize::from(wrong));
+            }
+        }
+        n
     };
-    assert_eq!(label_errors(0), 0, "labels against the in-process world");
+    let (rows, wrong) = label_errors(0);
+    assert_eq!(wrong, 0, "labels against the in-process world, of {rows}");
     // Negative control: labels one cycle late are told apart on most rows.
+    let (rows, wrong) = label_errors(1);
     assert!(
-        label_errors(1) > trial.len() / 2,
-        "a one-cycle shift must show"
+        wrong > rows / 2,
+        "a one-cycle shift must show: {wrong} of {rows}"
     );
-    let walking: u32 = Mode::WALKING
+    let walking: u32 = recs
         .iter()
-        .map(|m| trial.info.strides[*m as usize])
+        .flat_map(|r| Mode::WALKING.iter().map(|m| r.info.strides[*m as usize]))
         .sum();
-    assert!(walking >= 5, "strides {:?}", trial.info.strides);
+    assert!(walking >= 5, "strides {walking}");
 
     // The experimenter's choices as the mode column: each row has the latest one made before
     // its frame.
