@@ -127,6 +127,21 @@ pub fn timed_run(
     (stdout, j)
 }
 
+/// Stops a supervisor started with `--summary-json summary` (SIGTERM), requires a clean exit and
+/// returns the summary it wrote.
+pub fn stop_and_summary(sup: Proc, summary: &Path) -> serde_json::Value {
+    sup.signal(libc::SIGTERM);
+    let out = sup
+        .wait_timeout(Duration::from_secs(30))
+        .expect("the stack stops");
+    assert!(
+        out.status.success(),
+        "{}",
+        String::from_utf8_lossy(&out.stderr)
+    );
+    serde_json::from_str(&std::fs::read_to_string(summary).expect("summary written")).expect("json")
+}
+
 /// The MCAP files in `dir`, sorted (none when it does not exist).
 pub fn mcap_files(dir: &Path) -> Vec<PathBuf> {
     let mut v: Vec<PathBuf> = std::fs::read_dir(dir)

@@ -9,7 +9,8 @@ use std::time::Duration;
 
 use osl_record::reader::{Completeness, Log, read_log};
 use osl_system_tests::{
-    Proc, bin, config_with, mcap_files, tempdir, timed_run, unique_prefix, wait_for,
+    Proc, bin, config_with, mcap_files, stop_and_summary, tempdir, timed_run, unique_prefix,
+    wait_for,
 };
 use parquet::basic::Type as PhysicalType;
 use parquet::file::reader::{FileReader, SerializedFileReader};
@@ -337,17 +338,7 @@ fn an_injected_fault_is_recorded_with_the_cycles_it_corrupted() {
         });
     }
     drop(obs);
-    sup.signal(libc::SIGTERM);
-    let out = sup
-        .wait_timeout(Duration::from_secs(30))
-        .expect("the stack stops");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
-    let j: serde_json::Value =
-        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    let j = stop_and_summary(sup, &summary);
     assert_eq!(j["frames_lost"], 0, "{j}");
     assert_eq!(j["traces_lost"], 0, "{j}");
 
