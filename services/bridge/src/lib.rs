@@ -9,8 +9,11 @@
 //!
 //! **It never slows the leg.** iceoryx2 publishers do not wait for subscribers; the bridge
 //! drains its subscribers on the frame event, encodes JSON off the 10 ms path (its own process),
-//! and hands each message to the server, whose queue per client is bounded (`[bridge] backlog`):
-//! a slow client loses its oldest messages.
+//! and hands each message to the server. Clients reach the server only through the [`gate`],
+//! which checks the token and keeps a bounded queue per client (`[bridge] backlog`): a slow
+//! client loses its oldest messages, counted per client.
+
+pub mod gate;
 
 use std::sync::Arc;
 
@@ -39,12 +42,22 @@ pub struct TopicCounts {
 /// What the bridge writes to `--report` on exit.
 #[derive(Debug, Serialize)]
 pub struct Report {
+    /// `osl-bridge-report/1`.
+    pub schema: &'static str,
     /// Address and port it listened on.
     pub address: String,
     /// Port (the one the system gave when `[bridge] port` is 0).
     pub port: u16,
+    /// Whether clients had to present a token.
+    pub token_required: bool,
     /// Clients connected at the end.
     pub clients_at_end: usize,
+    /// Connections refused (no or wrong token, too many clients, not an upgrade).
+    pub refused: u64,
+    /// Data messages dropped for slow clients, all connections.
+    pub dropped: u64,
+    /// Per connection (the open ones and the last closed ones).
+    pub clients: Vec<gate::ClientCounts>,
     /// Per topic.
     pub topics: Vec<TopicCounts>,
 }
@@ -106,19 +119,45 @@ pub fn run(common: &CommonArgs) -> anyhow::Result<()> {
     let topics = Topics::open(&bus, topic::LOGGER_BUFFER).context("subscribing")?;
     let mut status = StatusReporter::open(&bus, ServiceKind::Bridge)?;
 
+    let token = b
+        .token(&common.config)
+        .map_err(|why| anyhow::anyhow!("[bridge] token_file: {why}"))?;
+    // The gate's port first: a taken port fails before anything is served.
+    let listener = std::net::TcpListener::bind((b.address.as_str(), b.port))
+        .with_context(|| format!("listening on {}:{}", b.address, b.port))?;
+
     // A context of its own: nothing else in the process logs into these channels.
     let ctx = foxglove::Context::new();
     let chans = channels(&ctx)?;
+    // Behind the gate, on loopback only; its own queue never fills since the gate reads it
+    // as fast as it writes.
     let server = WebSocketServer::new()
         .name("osl-bridge")
-        .bind(b.address.clone(), b.port)
+        .bind("127.0.0.1", 0)
         .capabilities([])
         .message_backlog_size(b.backlog)
         .context(&ctx)
         .start_blocking()
-        .with_context(|| format!("listening on {}:{}", b.address, b.port))?;
-    let port = server.port();
-    tracing::info!(prefix, address = b.address, port, "osl-bridge serving");
+        .context("starting the Foxglove server on loopback")?;
+    let inner = std::net::SocketAddr::from(([127, 0, 0, 1], server.port()));
+    let gate = gate::Gate::start(
+        listener,
+        inner,
+        gate::GateCfg {
+            token: token.clone(),
+            backlog: b.backlog,
+            max_clients: b.max_clients,
+        },
+    )
+    .context("starting the gate")?;
+    let port = gate.local_addr().port();
+    tracing::info!(
+        prefix,
+        address = b.address,
+        port,
+        token = token.is_some(),
+        "osl-bridge serving"
+    );
 
     let mut thin: Vec<Thinning> = Channel::ALL
         .iter()
@@ -155,17 +194,23 @@ pub fn run(common: &CommonArgs) -> anyhow::Result<()> {
             last_status = now;
             heartbeat += 1;
             let served: u64 = counts.iter().map(|c| c.served).sum();
-            status.set_counters(heartbeat, served, 0, last_seq);
+            status.set_counters(heartbeat, served, gate.dropped(), last_seq);
             status.publish(RunState::Ready);
         }
     }
     status.publish(RunState::Stopping);
     let report = Report {
+        schema: "osl-bridge-report/1",
         address: b.address.clone(),
         port,
-        clients_at_end: server.client_count(),
+        token_required: token.is_some(),
+        clients_at_end: gate.open_clients(),
+        refused: gate.refused(),
+        dropped: gate.dropped(),
+        clients: gate.clients(),
         topics: counts,
     };
+    gate.stop();
     server.stop().wait_blocking();
     if let Some(p) = &common.report {
         osl_svc::write_report(p, &report)?;

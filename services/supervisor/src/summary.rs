@@ -66,6 +66,14 @@ fn logger_report(procs: &[ProcessSummary]) -> Option<&Value> {
         .find(|r| r.get("schema").and_then(Value::as_str) == Some("osl-logger-report/1"))
 }
 
+/// The live bridge's report (its last run's), found by its schema.
+fn bridge_report(procs: &[ProcessSummary]) -> Option<&Value> {
+    procs
+        .iter()
+        .filter_map(|p| p.report.as_ref())
+        .find(|r| r.get("schema").and_then(Value::as_str) == Some("osl-bridge-report/1"))
+}
+
 fn num(v: Option<&Value>, path: &[&str]) -> Value {
     let mut cur = v;
     for k in path {
@@ -139,6 +147,10 @@ impl RunSummary {
             "frames_lost": num(log, &["frames_lost"]),
             "traces_lost": num(log, &["traces_lost"]),
             "log_files": num(log, &["files"]),
+            // Who watched live and what they lost (null without a bridge).
+            "bridge": bridge_report(&self.processes).map(|b| json!({
+                "refused": b["refused"], "dropped": b["dropped"], "clients": b["clients"],
+            })),
             "ok": self.failure.is_none(),
             "failure": self.failure,
             "supervisor": {

@@ -613,6 +613,40 @@ pub struct BridgeCfg {
     /// Largest rate per topic, Hz (topic name → rate); a topic not listed is served at the rate
     /// it is published.
     pub rate_hz: std::collections::BTreeMap<String, f64>,
+    /// A file holding the token clients must present (`?token=…` or `Authorization: Bearer`),
+    /// relative to this config file. Required for an address that is not loopback; the token
+    /// itself stays out of the config (configs are copied into recordings and reports).
+    pub token_file: Option<PathBuf>,
+    /// Clients served at once; one more is refused.
+    pub max_clients: usize,
+}
+
+/// Shortest token `[bridge] token_file` may hold.
+pub const MIN_TOKEN_LEN: usize = 16;
+
+impl BridgeCfg {
+    /// The token of `token_file` (resolved against `config_file`), checked: `None` when no file
+    /// is named. Errors say which file and why.
+    pub fn token(&self, config_file: &Path) -> Result<Option<String>, String> {
+        let Some(f) = &self.token_file else {
+            return Ok(None);
+        };
+        let path = ModelsCfg::resolve(config_file, f);
+        let text = std::fs::read_to_string(&path)
+            .map_err(|e| format!("reading the token file {}: {e}", path.display()))?;
+        let t = text.trim();
+        if t.len() < MIN_TOKEN_LEN
+            || !t
+                .bytes()
+                .all(|b| b.is_ascii_alphanumeric() || b"-._~".contains(&b))
+        {
+            return Err(format!(
+                "{} must hold one token of at least {MIN_TOKEN_LEN} characters from A-Z a-z 0-9                  - . _ ~ (e.g. `openssl rand -hex 16`)",
+                path.display()
+            ));
+        }
+        Ok(Some(t.to_string()))
+    }
 }
 
 impl Default for BridgeCfg {
@@ -622,6 +656,8 @@ impl Default for BridgeCfg {
             port: 8765,
             backlog: 1024,
             rate_hz: std::collections::BTreeMap::new(),
+            token_file: None,
+            max_clients: 4,
         }
     }
 }
@@ -1094,16 +1130,25 @@ impl RtConfig {
                 "an IP address, e.g. 127.0.0.1",
             )
         })?;
-        if !ip.is_loopback() {
-            // Until clients can be made to present a token, the live view stays on the device.
+        if !ip.is_loopback() && b.token_file.is_none() {
+            // Serving the leg to a network is a decision: only with a token clients present.
             return Err(c.fail(
-                "bridge.address",
-                &b.address,
-                "a loopback address (127.0.0.1 or ::1); reach it from a laptop through an SSH \
-                 tunnel (docs/tools.md)",
+                "bridge.token_file",
+                "(none)",
+                format!(
+                    "a file holding the clients' token, since bridge.address = {} is not \
+                     loopback (or keep 127.0.0.1 and reach it through an SSH tunnel, \
+                     docs/tools.md)",
+                    b.address
+                ),
             ));
         }
+        if let Err(why) = b.token(c.file) {
+            let shown = b.token_file.as_deref().unwrap_or(Path::new("")).display();
+            return Err(c.fail("bridge.token_file", shown, why));
+        }
         c.range("bridge.backlog", b.backlog as f64, 16.0, 1_000_000.0)?;
+        c.range("bridge.max_clients", b.max_clients as f64, 1.0, 64.0)?;
         for (topic, hz) in &b.rate_hz {
             let key = format!("bridge.rate_hz.\"{topic}\"");
             if !osl_msgs::topics::ALL.contains(&topic.as_str()) {
@@ -1474,6 +1519,44 @@ mod tests {
     }
 
     #[test]
+    fn a_network_bind_needs_a_token_file_that_holds_a_token() {
+        let dir = tempfile::tempdir().expect("temp dir");
+        let cfg_file = dir.path().join("lab.toml");
+        let text = sim_toml().replacen(
+            "address = \"127.0.0.1\"",
+            "address = \"0.0.0.0\"\ntoken_file = \"bridge.token\"",
+            1,
+        );
+        let parse = || RtConfig::parse(&text, &cfg_file);
+        // Named but missing: refused with the file.
+        let msg = parse().expect_err("no token file yet").to_string();
+        assert!(
+            msg.contains("bridge.token_file") && msg.contains("bridge.token"),
+            "{msg}"
+        );
+        // Too short, or with a character a URL would have to escape.
+        for bad in ["short", "0123456789abcdef 0123"] {
+            std::fs::write(dir.path().join("bridge.token"), bad).expect("write");
+            let msg = parse().expect_err("a bad token").to_string();
+            assert!(msg.contains("at least 16 characters"), "{msg}");
+        }
+        // A good one, relative to the config file, with its newline.
+        std::fs::write(dir.path().join("bridge.token"), "0123456789abcdef01\n").expect("write");
+        let cfg = parse().expect("a token");
+        assert_eq!(cfg.bridge.address, "0.0.0.0");
+        assert_eq!(
+            cfg.bridge.token(&cfg_file).expect("reads"),
+            Some("0123456789abcdef01".to_string())
+        );
+        // The token is never part of the config itself.
+        assert!(
+            !toml::to_string(&cfg)
+                .expect("toml")
+                .contains("0123456789abcdef01")
+        );
+    }
+
+    #[test]
     fn the_bridge_stays_on_loopback_and_names_only_topics_it_has() {
         let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("valid");
         assert_eq!(cfg.bridge.address, "127.0.0.1");
@@ -1489,8 +1572,14 @@ mod tests {
         refused(
             "address = \"127.0.0.1\"",
             "address = \"0.0.0.0\"",
-            "bridge.address",
-            "loopback",
+            "bridge.token_file",
+            "not loopback",
+        );
+        refused(
+            "backlog = 1024",
+            "backlog = 1024\nmax_clients = 0",
+            "bridge.max_clients",
+            "1 ..= 64",
         );
         refused(
             "address = \"127.0.0.1\"",

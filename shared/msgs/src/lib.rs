@@ -559,9 +559,10 @@ pub struct ServiceStatus {
     pub t_mono_ns: u64,
     /// Progress counter: advances only when the service's loop made progress (not mere liveness).
     pub heartbeat: u64,
-    /// Cycles (hwio: clock ticks; infer: frames answered) since start.
+    /// Cycles (hwio: clock ticks; infer: frames answered; bridge: messages served) since start.
     pub cycles: u64,
-    /// Deadline misses since start (hwio: no valid command in time; infer: answered too late).
+    /// Deadline misses since start (hwio: no valid command in time; infer: answered too late;
+    /// bridge: messages dropped for clients that read too slowly).
     pub deadline_misses: u64,
     /// Last frame seq handled.
     pub last_seq: u64,

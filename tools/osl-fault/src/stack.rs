@@ -14,6 +14,9 @@ pub fn faults_config(config: &Path, dir: &Path) -> anyhow::Result<PathBuf> {
     cfg.faults.enabled = true;
     let abs = std::fs::canonicalize(config).unwrap_or_else(|_| config.to_path_buf());
     cfg.models.anchor(&abs);
+    if let Some(t) = &mut cfg.bridge.token_file {
+        *t = osl_config::ModelsCfg::resolve(&abs, t);
+    }
     // The stack's own copy of the models, so that `model_swap` can replace them on disk.
     let models = dir.join("models");
     std::fs::create_dir_all(&models).with_context(|| format!("creating {}", models.display()))?;
