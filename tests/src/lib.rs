@@ -127,9 +127,8 @@ pub fn timed_run(
     (stdout, j)
 }
 
-/// Stops a supervisor started with `--summary-json summary` (SIGTERM), requires a clean exit and
-/// returns the summary it wrote.
-pub fn stop_and_summary(sup: Proc, summary: &Path) -> serde_json::Value {
+/// Stops a supervisor (SIGTERM) and requires a clean exit; returns its output.
+pub fn stop(sup: Proc) -> Output {
     sup.signal(libc::SIGTERM);
     let out = sup
         .wait_timeout(Duration::from_secs(30))
@@ -139,6 +138,13 @@ pub fn stop_and_summary(sup: Proc, summary: &Path) -> serde_json::Value {
         "{}",
         String::from_utf8_lossy(&out.stderr)
     );
+    out
+}
+
+/// Stops a supervisor started with `--summary-json summary` (SIGTERM), requires a clean exit and
+/// returns the summary it wrote.
+pub fn stop_and_summary(sup: Proc, summary: &Path) -> serde_json::Value {
+    stop(sup);
     serde_json::from_str(&std::fs::read_to_string(summary).expect("summary written")).expect("json")
 }
 

@@ -10,7 +10,7 @@ use std::time::Duration;
 
 use osl_msgs::{ServiceKind, ServiceStatus, SystemState};
 use osl_system_tests::{
-    config_with, one_stack_at_a_time, stop_and_summary, supervisor, tempdir, unique_prefix,
+    config_with, one_stack_at_a_time, stop, stop_and_summary, supervisor, tempdir, unique_prefix,
     wait_for,
 };
 
@@ -111,20 +111,53 @@ fn bridge_pid(prefix: &str) -> Option<i32> {
         .map(|n| n.pid)
 }
 
-#[test]
-fn a_killed_or_hung_bridge_is_restarted_and_the_leg_stays_active() {
-    let _g = one_stack_at_a_time();
+/// A stack of [`bridge_config`] on its own prefix, writing its summary, once it applies policy
+/// commands.
+struct Stack {
+    dir: tempfile::TempDir,
+    port: u16,
+    prefix: String,
+    summary: PathBuf,
+    sup: osl_system_tests::Proc,
+    obs: osl_fault::Observer,
+}
+
+/// [`Stack`] `tag`, with `more` replacements in its config and `before` run on its directory
+/// first.
+fn start(tag: &str, more: &[(&str, &str)], before: impl FnOnce(&Path)) -> Stack {
     let dir = tempdir();
-    let (cfg, port) = bridge_config(dir.path(), &[]);
-    let prefix = unique_prefix("bridge");
+    before(dir.path());
+    let (cfg, port) = bridge_config(dir.path(), more);
+    let prefix = unique_prefix(tag);
     let summary = dir.path().join("run.json");
     let sup = supervisor(
         &cfg,
         &prefix,
         &["--summary-json", summary.to_str().expect("utf-8")],
     );
-    let mut obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
+    let obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
         .expect("the stack applies policy commands");
+    Stack {
+        dir,
+        port,
+        prefix,
+        summary,
+        sup,
+        obs,
+    }
+}
+
+#[test]
+fn a_killed_or_hung_bridge_is_restarted_and_the_leg_stays_active() {
+    let _g = one_stack_at_a_time();
+    let Stack {
+        dir: _dir,
+        port,
+        prefix,
+        summary,
+        sup,
+        mut obs,
+    } = start("bridge", &[], |_| {});
     let first = wait_for(Duration::from_secs(10), || bridge_pid(&prefix)).expect("bridge runs");
     obs.log.states.clear();
     let mut ws = connect_when_up(port, None);
@@ -254,9 +287,7 @@ fn the_bridge_publishes_nothing_but_its_status() {
         .publisher_nodes::<SensorFrame>(&t::SENSOR_FRAME)
         .expect("nodes");
     assert!(frames.iter().any(|n| n.name == "osl-hwio"), "{frames:?}");
-    sup.signal(libc::SIGTERM);
-    sup.wait_timeout(Duration::from_secs(30))
-        .expect("the stack stops");
+    stop(sup);
 }
 
 /// Bridge statuses on the bus since the last call (the latest last).
@@ -273,17 +304,14 @@ fn bridge_statuses(sub: &osl_ipc::Subscriber<osl_msgs::ServiceStatus>) -> Vec<Se
 #[test]
 fn a_client_that_stops_reading_loses_messages_and_nothing_else_does() {
     let _g = one_stack_at_a_time();
-    let dir = tempdir();
-    let (cfg, port) = bridge_config(dir.path(), &[]);
-    let prefix = unique_prefix("bridge-slow");
-    let summary = dir.path().join("run.json");
-    let sup = supervisor(
-        &cfg,
-        &prefix,
-        &["--summary-json", summary.to_str().expect("utf-8")],
-    );
-    let mut obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
-        .expect("the stack applies policy commands");
+    let Stack {
+        dir: _dir,
+        port,
+        prefix,
+        summary,
+        sup,
+        mut obs,
+    } = start("bridge-slow", &[], |_| {});
     let bus = osl_ipc::Bus::open(&prefix, "bridge-slow-test").expect("bus");
     let status = bus
         .subscriber::<ServiceStatus>(&osl_ipc::topic::STATUS)
@@ -362,23 +390,16 @@ fn a_client_that_stops_reading_loses_messages_and_nothing_else_does() {
 #[test]
 fn a_token_keeps_out_a_client_without_it() {
     let _g = one_stack_at_a_time();
-    let dir = tempdir();
     let token = "0f3a9c1d7e5b2a4f6c8d";
-    std::fs::write(dir.path().join("bridge.token"), format!("{token}\n")).expect("token file");
-    let (cfg, port) = bridge_config(
-        dir.path(),
+    let st = start(
+        "bridge-token",
         &[(
             "backlog = 1024",
             "backlog = 1024\ntoken_file = \"bridge.token\"",
         )],
+        |dir| std::fs::write(dir.join("bridge.token"), format!("{token}\n")).expect("token file"),
     );
-    let prefix = unique_prefix("bridge-token");
-    let summary = dir.path().join("run.json");
-    let sup = supervisor(
-        &cfg,
-        &prefix,
-        &["--summary-json", summary.to_str().expect("utf-8")],
-    );
+    let port = st.port;
     // The right token: served.
     let mut ws = connect_when_up(port, Some(token));
     let frames = subscribe_all(&mut ws);
@@ -392,7 +413,7 @@ fn a_token_keeps_out_a_client_without_it() {
         }
     }
     drop(ws);
-    let j = stop_and_summary(sup, &summary);
+    let j = stop_and_summary(st.sup, &st.summary);
     assert_eq!(j["bridge"]["refused"], 2, "{j}");
     assert_eq!(j["ok"], true, "{j}");
 }
@@ -402,14 +423,15 @@ fn a_token_keeps_out_a_client_without_it() {
 #[test]
 fn the_same_kill_of_a_critical_process_latches_safe() {
     let _g = one_stack_at_a_time();
-    let dir = tempdir();
-    let (cfg, _) = bridge_config(dir.path(), &[("critical = false\n", "")]);
-    let text = std::fs::read_to_string(&cfg).expect("config");
+    let Stack {
+        dir,
+        prefix,
+        sup,
+        mut obs,
+        ..
+    } = start("bridge-crit", &[("critical = false\n", "")], |_| {});
+    let text = std::fs::read_to_string(dir.path().join("test.toml")).expect("config");
     assert!(!text.contains("critical = false"), "the entry is critical");
-    let prefix = unique_prefix("bridge-crit");
-    let sup = supervisor(&cfg, &prefix, &[]);
-    let mut obs = osl_fault::Observer::attach_when_applied(&prefix, Duration::from_secs(50))
-        .expect("the stack applies policy commands");
     let pid = wait_for(Duration::from_secs(10), || bridge_pid(&prefix)).expect("bridge runs");
     obs.log.states.clear();
     // SAFETY: kill(2) on a pid of this test's own stack.
@@ -426,7 +448,6 @@ fn the_same_kill_of_a_critical_process_latches_safe() {
         safe.is_some(),
         "killing a critical process left the leg ACTIVE"
     );
-    sup.signal(libc::SIGTERM);
-    sup.wait_timeout(Duration::from_secs(30))
-        .expect("the stack stops");
+    drop(obs);
+    stop(sup);
 }

@@ -9,7 +9,7 @@ use std::time::Duration;
 
 use osl_record::reader::{Completeness, Log, read_log};
 use osl_system_tests::{
-    Proc, bin, config_with, mcap_files, stop_and_summary, tempdir, timed_run, unique_prefix,
+    Proc, bin, config_with, mcap_files, stop, stop_and_summary, tempdir, timed_run, unique_prefix,
     wait_for,
 };
 use parquet::basic::Type as PhysicalType;
@@ -643,15 +643,7 @@ fn the_experimenters_mode_choices_reach_infer_and_the_recording() {
         .wait_timeout(Duration::from_secs(20))
         .expect("osl-mode ends");
     assert!(!out.status.success());
-    sup.signal(libc::SIGTERM);
-    let out = sup
-        .wait_timeout(Duration::from_secs(30))
-        .expect("the stack stops");
-    assert!(
-        out.status.success(),
-        "{}",
-        String::from_utf8_lossy(&out.stderr)
-    );
+    stop(sup);
 
     let files = mcap_files(&logs);
     let log = read_log(&files[0], Completeness::Complete).expect("a complete MCAP file");
