@@ -283,13 +283,29 @@ impl Sampler {
     fn new(data: &[Prepared], cfg: &TrainConfig, warm: usize) -> anyhow::Result<Self> {
         let len = warm + cfg.loss_steps;
         let mut anchors: [Vec<(usize, usize)>; 5] = Default::default();
-        for (s, p) in data.iter().enumerate() {
-            ensure!(
-                p.len >= len,
-                "subject {}: {} samples, a training sequence needs {len}",
-                p.subject,
-                p.len
+        // A trial shorter than one sequence (a recording cut by a missed deadline) gives none;
+        // only data without any long enough trial is refused.
+        let short: Vec<String> = data
+            .iter()
+            .filter(|p| p.len < len)
+            .map(|p| format!("subject {}: {} samples", p.subject, p.len))
+            .collect();
+        ensure!(
+            short.len() < data.len(),
+            "no trial is long enough: a training sequence needs {len} samples ({})",
+            short.join(", ")
+        );
+        if !short.is_empty() {
+            eprintln!(
+                "left out {} trial(s) shorter than a training sequence of {len} samples: {}",
+                short.len(),
+                short.join(", ")
             );
+        }
+        for (s, p) in data.iter().enumerate() {
+            if p.len < len {
+                continue;
+            }
             for t in warm..p.len {
                 if p.in_phase[t]
                     && let Some(m) = Mode::WALKING.iter().position(|m| *m as u8 == p.mode[t])

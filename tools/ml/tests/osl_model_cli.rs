@@ -213,9 +213,22 @@ fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
     let mut recs: Vec<_> = (1..=3)
         .map(|id| dataset::record_subject(&gen_cfg, id, |_| {}).expect("records"))
         .collect();
-    // Subject 1 walked twice in the first session: a second trial of the same subject.
+    // Subject 1 walked twice in the first session: a second trial of the same subject, cut
+    // after 60 samples (shorter than a training sequence: left out, not refused).
     let mut again = recs[0].clone();
     again.info.trial = 1;
+    let keep = 60;
+    for v in [
+        &mut again.mode,
+        &mut again.stance,
+        &mut again.phase,
+        &mut again.near_fall,
+    ] {
+        v.truncate(keep);
+    }
+    for c in &mut again.cols {
+        c.truncate(keep);
+    }
     recs.insert(1, again);
     let dir = tempfile::tempdir().expect("temp dir");
     // Two files, as two sessions of a lab would be: subjects 1 (two trials) and 2, and subject 3.
@@ -242,6 +255,11 @@ fn osl_ml_train_on_dataset_files_writes_a_pair_that_check_accepts() {
     };
     let o = train(&[&a, &b]);
     assert!(o.status.success(), "{}", text(&o));
+    assert!(
+        text(&o).contains("left out 1 trial(s) shorter than a training sequence"),
+        "{}",
+        text(&o)
+    );
     for role in ["stance", "swing"] {
         let o = check(
             &out.join(format!("{role}.onnx")),
