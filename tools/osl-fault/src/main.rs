@@ -224,11 +224,7 @@ fn run(cli: Cli) -> anyhow::Result<std::process::ExitCode> {
                 .parent()
                 .map(|d| d.join("osl-supervisor"))
                 .context("locating osl-supervisor")?;
-            // The program by name, not by where it was run from (the report is committed).
-            let command = std::iter::once("osl-fault".to_string())
-                .chain(std::env::args().skip(1))
-                .collect::<Vec<_>>()
-                .join(" ");
+            let command = committed_command();
             let opts = osl_fault::MatrixOptions {
                 config: config.clone(),
                 supervisor,
@@ -427,10 +423,7 @@ fn misses(
             r.n.strides
         );
     })?;
-    let command = std::iter::once("osl-fault".to_string())
-        .chain(std::env::args().skip(1))
-        .collect::<Vec<_>>()
-        .join(" ");
+    let command = committed_command();
     let md = m::markdown(&rows, &p, &command, &notes);
     print!("{md}");
     if let Some(path) = markdown {
@@ -464,4 +457,20 @@ fn parse_policy(s: &str) -> Result<osl_config::Policy, String> {
 
 fn parse_phase(s: &str) -> Result<osl_fault::GaitPhase, String> {
     osl_fault::GaitPhase::parse(s).ok_or_else(|| format!("{s:?} is not stance or swing"))
+}
+
+/// The command line as the committed report names it: the program by name, not by where it was
+/// run from, and an absolute path (a results cache, a config elsewhere) by its file name, since
+/// no path of the machine that ran it belongs in the repository.
+fn committed_command() -> String {
+    std::iter::once("osl-fault".to_string())
+        .chain(std::env::args().skip(1).map(|a| {
+            let p = std::path::Path::new(&a);
+            match p.file_name() {
+                Some(f) if p.is_absolute() => f.to_string_lossy().into_owned(),
+                _ => a,
+            }
+        }))
+        .collect::<Vec<_>>()
+        .join(" ")
 }
