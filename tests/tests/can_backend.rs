@@ -26,10 +26,11 @@ use osl_sensors::strain_amp::{self, MID};
 fn hw(mode: ActuatorMode) -> HwCfg {
     let p = Path::new(env!("CARGO_MANIFEST_DIR")).join("../rt-config/osl-hw.toml");
     let mut h = RtConfig::load(&p).expect("osl-hw.toml").hw.expect("[hw]");
-    h.can.mode = mode;
-    h.can.recover_after_ms = 0.0;
-    h.can.probe_every_ms = 10.0;
-    h.can.startup_timeout_ms = 100.0;
+    let can = h.can.as_mut().expect("[hw.can]");
+    can.mode = mode;
+    can.recover_after_ms = 0.0;
+    can.probe_every_ms = 10.0;
+    can.startup_timeout_ms = 100.0;
     h.loadcell.zero_samples = 3;
     h
 }
@@ -347,7 +348,7 @@ fn start_refused_when_an_actuator_does_not_answer() {
     let hub = MemHub::new();
     // Only a knee drive on the bus: the ankle id has nobody behind it.
     let mut only_knee = h.clone();
-    only_knee.ankle.actuator.can_id = 0x70;
+    only_knee.ankle.actuator.as_mut().expect("AK ankle").can_id = 0x70;
     let node_bus = hub.endpoint();
     let stop = std::sync::Arc::new(std::sync::atomic::AtomicBool::new(false));
     let s2 = stop.clone();

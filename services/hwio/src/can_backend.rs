@@ -17,34 +17,26 @@
 //!
 //! An actuator reporting an error code, or whose feedback is stale, gets zero-torque commands.
 //!
-//! The IMUs configured in `[hw.imu]` (shank, thigh, foot) are read every cycle in ACCGYRO mode
-//! (no fusion) into their channel blocks, rotated into the segment frames; a block's validity bit
-//! is set only on a valid fresh read (a failed, saturated, stuck or status-rejected read clears
-//! it, leaves the block at 0 and counts in `imu_errors`). An IMU that is not configured keeps its
-//! bit clear. IMU faults raise no `hw_fault` bit: the frame's validity bits say it, and the
-//! supervisor's hardware-fault reaction stays for the devices the joints depend on. The thigh
-//! tilt is the thigh accelerometer's gravity direction, `atan2(acc_x, acc_z)` in the thigh
-//! frame ([`bno055::sagittal_tilt_rad`]): exact at rest, off by the thigh's own acceleration in
-//! swing (no filtering, no gyroscope fusion); 0 when the thigh IMU's reading is invalid.
+//! The load cell and the IMUs are read as [`crate::i2c_sensors`] says.
 
-use std::path::{Path, PathBuf};
+use std::path::Path;
 
 use anyhow::{Context, bail};
 use osl_can::ak::{self, AkModel, Transmission, mit, servo};
 use osl_can::{BusHealth, CanBus, CanFrame, Event, SocketCanBus};
 use osl_config::RtConfig;
 use osl_config::hw::{ActuatorMode, HwCfg};
-use osl_msgs::{JointCommand, SensorFrame, SystemState, ch, hw_fault, valid};
+use osl_msgs::{JointCommand, SensorFrame, SystemState, hw_fault};
 use osl_rt::now_ns;
-use osl_sensors::as5048b::{As5048b, EncoderCfg};
-use osl_sensors::bno055::{self, Bno055, ImuCfg};
-use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
-use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
-use osl_sensors::strain_amp::Format;
+use osl_sensors::as5048b::As5048b;
+use osl_sensors::i2c::{I2cDevice, LinuxI2c};
+use osl_sensors::loadcell::Calibration;
 use osl_sensors::{SensorDevice, SensorError};
 use serde::Serialize;
 
 use crate::Backend;
+use crate::i2c_sensors::{I2cSensors, check_encoder, encoder, joint_bit, open_linux, start_frame};
+pub use crate::i2c_sensors::{load_calibration, resolve_i2c_bus};
 
 /// Events drained from the CAN queue per cycle at most (two actuators answer a few frames each;
 /// the bound keeps a babbling node from stalling the cycle).
@@ -119,25 +111,6 @@ struct Joint<I> {
     last_encoder_error: Option<SensorError>,
 }
 
-/// One configured IMU and where its reading goes in the frame.
-struct Imu<I> {
-    segment: &'static str,
-    /// First channel of its block (`ch::IMU_*`).
-    base: usize,
-    /// Its `valid::IMU_*` bit.
-    bit: u32,
-    dev: Bno055<I>,
-    errors: u64,
-    last_error: Option<SensorError>,
-}
-
-/// Channel block and validity bit per segment, in `[hw.imu]` order (shank, thigh, foot).
-const IMU_SLOTS: [(usize, u32, &str); 3] = [
-    (ch::IMU_SHANK, valid::IMU_SHANK, "shank_imu"),
-    (ch::IMU_THIGH, valid::IMU_THIGH, "thigh_imu"),
-    (ch::IMU_FOOT, valid::IMU_FOOT, "foot_imu"),
-];
-
 /// The CAN + I²C backend, generic over the bus and the I²C devices so that unit tests run it on
 /// the in-memory implementations.
 pub struct CanBackend<B, I> {
@@ -145,11 +118,8 @@ pub struct CanBackend<B, I> {
     health: BusHealth,
     mode: ActuatorMode,
     joints: [Joint<I>; 2],
-    loadcell: Loadcell<I>,
-    loadcell_ok: bool,
-    last_loadcell_error: Option<SensorError>,
-    /// Shank, thigh, foot; `None` when not configured.
-    imus: [Option<Imu<I>>; 3],
+    /// The load cell and the IMUs.
+    sensors: I2cSensors<I>,
     link: Link,
     awaiting_rearm: bool,
     rearm_seen_inactive: bool,
@@ -159,6 +129,17 @@ pub struct CanBackend<B, I> {
     last_probe_ns: u64,
     /// Counters so far.
     pub counters: CanCounters,
+}
+
+/// `[hw.can]`, refused with the file named on a leg without AK actuators.
+fn can_cfg<'a>(hw: &'a HwCfg, config: &Path) -> anyhow::Result<&'a osl_config::hw::CanBusCfg> {
+    hw.can.as_ref().with_context(|| {
+        format!(
+            "{}: `--backend can` drives AK actuators on CAN; this leg's [hw] has ActPacks \
+             (run `--backend dephy`)",
+            config.display()
+        )
+    })
 }
 
 fn transmission(a: &osl_config::hw::ActuatorCfg) -> anyhow::Result<Transmission> {
@@ -171,34 +152,6 @@ fn transmission(a: &osl_config::hw::ActuatorCfg) -> anyhow::Result<Transmission>
     })
 }
 
-/// The `/dev/i2c-N` for a `bus` setting (`/dev/...` or `name:<adapter>`).
-pub fn resolve_i2c_bus(bus: &str) -> anyhow::Result<PathBuf> {
-    match bus.strip_prefix("name:") {
-        Some(n) => adapter_by_name(n).with_context(|| format!("no I2C adapter named {n:?}")),
-        None => Ok(PathBuf::from(bus)),
-    }
-}
-
-/// Loads the load-cell calibration named by `[hw.loadcell]`, relative to `config`'s directory.
-pub fn load_calibration(hw: &HwCfg, config: &Path) -> anyhow::Result<Calibration> {
-    let rel = Path::new(&hw.loadcell.calibration_file);
-    let path = if rel.is_absolute() {
-        rel.to_path_buf()
-    } else {
-        config.parent().unwrap_or(Path::new(".")).join(rel)
-    };
-    let cal = Calibration::load(&path)?;
-    if cal.example && !hw.loadcell.allow_example_calibration {
-        bail!(
-            "{}: marked `example = true`, not a calibration of any unit; install the SRI sheet of \
-             the load cell (serial {:?} named in the file is not yours)",
-            path.display(),
-            cal.serial
-        );
-    }
-    Ok(cal)
-}
-
 impl CanBackend<SocketCanBus, LinuxI2c> {
     /// Opens every device of `[hw]` and checks each one answers; refuses to start otherwise, with
     /// a message naming the device.
@@ -209,30 +162,11 @@ impl CanBackend<SocketCanBus, LinuxI2c> {
                 config_path.display()
             )
         })?;
-        let bus = SocketCanBus::open(&hw.can.interface)?;
-        let open_enc = |j: &osl_config::hw::JointHwCfg, name: &str| -> anyhow::Result<_> {
-            match &j.encoder {
-                None => Ok(None),
-                Some(e) => {
-                    let p = resolve_i2c_bus(&e.bus)
-                        .with_context(|| format!("{name} encoder bus {:?}", e.bus))?;
-                    Ok(Some(LinuxI2c::open(&p, e.address)?))
-                }
-            }
-        };
-        let knee_enc = open_enc(&hw.knee, "knee")?;
-        let ankle_enc = open_enc(&hw.ankle, "ankle")?;
-        let lp = resolve_i2c_bus(&hw.loadcell.bus)
-            .with_context(|| format!("load cell bus {:?}", hw.loadcell.bus))?;
-        let amp = LinuxI2c::open(&lp, hw.loadcell.address)?;
-        let mut imus = [None, None, None];
-        for (slot, (seg, imu)) in imus.iter_mut().zip(hw.imu.all()) {
-            if let Some(c) = imu {
-                let p = resolve_i2c_bus(&c.bus)
-                    .with_context(|| format!("{seg} IMU bus {:?}", c.bus))?;
-                *slot = Some(LinuxI2c::open(&p, c.address)?);
-            }
-        }
+        let can = can_cfg(hw, config_path)?;
+        let bus = SocketCanBus::open(&can.interface)?;
+        let d = open_linux(hw)?;
+        let [knee_enc, ankle_enc] = d.encoders;
+        let (amp, imus) = (d.amplifier, d.imus);
         let cal = load_calibration(hw, config_path)?;
         let mut b = CanBackend::with_devices(hw, bus, knee_enc, ankle_enc, amp, imus, cal)?;
         b.check_devices(hw)?;
@@ -257,26 +191,17 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
                      j: &osl_config::hw::JointHwCfg,
                      enc: Option<I>|
          -> anyhow::Result<Joint<I>> {
-            let tx = transmission(&j.actuator)?;
-            let encoder = match (enc, &j.encoder) {
-                (Some(dev), Some(e)) => Some(As5048b::new(
-                    dev,
-                    EncoderCfg {
-                        name,
-                        zero_rad: e.zero_rad as f32,
-                        direction: f32::from(e.direction),
-                        fail_limit,
-                    },
-                )),
-                (None, None) => None,
-                _ => bail!("{name}: encoder device and [hw.{name}.encoder] must come together"),
-            };
+            let a = j
+                .ak()
+                .with_context(|| format!("{name}: no [hw.{name}.actuator] (an AK actuator)"))?;
+            let tx = transmission(a)?;
+            let encoder = encoder(name, j.encoder.as_ref(), enc, fail_limit)?;
             Ok(Joint {
                 name,
-                id: j.actuator.can_id,
+                id: a.can_id,
                 model: tx.model,
                 tx,
-                zero_deg: j.actuator.zero_deg as f32,
+                zero_deg: a.zero_deg as f32,
                 encoder,
                 fb: ActState::default(),
                 angle_rad: 0.0,
@@ -285,67 +210,27 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
                 last_encoder_error: None,
             })
         };
-        let format = match hw.loadcell.format.as_str() {
-            "legacy16" => Format::Legacy16,
-            _ => Format::Packed12,
-        };
-        let mut loadcell = Loadcell::new(
-            amplifier,
-            LoadcellCfg {
-                calibration,
-                gain: hw.loadcell.gain as f32,
-                format,
-                axes: OSL_STANDARD_MOUNTING,
-                fail_limit,
-                broken_wire_samples: hw.loadcell.broken_wire_samples,
-            },
-        );
-        // The leg must be unloaded while hwio starts: the zero is the mean of the first samples.
-        loadcell.start_zeroing(hw.loadcell.zero_samples);
-        let mut imu_slots = [None, None, None];
-        for (i, (dev, (seg, c))) in imus.into_iter().zip(hw.imu.all()).enumerate() {
-            let (base, bit, name) = IMU_SLOTS[i];
-            imu_slots[i] = match (dev, c) {
-                (Some(dev), Some(c)) => Some(Imu {
-                    segment: seg,
-                    base,
-                    bit,
-                    dev: Bno055::new(
-                        dev,
-                        ImuCfg {
-                            name,
-                            mounting: c.mounting.map(|r| r.map(|v| v as f32)),
-                            external_crystal: c.external_crystal,
-                            fail_limit,
-                            stuck_reads: bno055::STUCK_READS,
-                        },
-                    ),
-                    errors: 0,
-                    last_error: None,
-                }),
-                (None, None) => None,
-                _ => bail!("{seg} IMU: device and [hw.imu.{seg}] must come together"),
-            };
-        }
+        let sensors = I2cSensors::new(hw, amplifier, imus, calibration)?;
         let ms = |v: f64| (v * 1e6) as u64;
+        let can = hw
+            .can
+            .as_ref()
+            .context("[hw.can] missing: the CAN backend drives AK actuators")?;
         Ok(CanBackend {
             bus,
             health: BusHealth::default(),
-            mode: hw.can.mode,
+            mode: can.mode,
             joints: [
                 joint("knee", &hw.knee, knee_encoder)?,
                 joint("ankle", &hw.ankle, ankle_encoder)?,
             ],
-            loadcell,
-            loadcell_ok: false,
-            last_loadcell_error: None,
-            imus: imu_slots,
+            sensors,
             link: Link::Up,
             awaiting_rearm: false,
             rearm_seen_inactive: false,
-            feedback_timeout_ns: ms(hw.can.feedback_timeout_ms),
-            probe_every_ns: ms(hw.can.probe_every_ms),
-            recover_after_ns: ms(hw.can.recover_after_ms),
+            feedback_timeout_ns: ms(can.feedback_timeout_ms),
+            probe_every_ns: ms(can.probe_every_ms),
+            recover_after_ns: ms(can.recover_after_ms),
             last_probe_ns: 0,
             counters: CanCounters::default(),
         })
@@ -355,13 +240,17 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
     /// encoder and the load cell deliver a valid reading, every configured IMU is identified,
     /// configured (ACCGYRO mode) and delivers a valid reading.
     pub fn check_devices(&mut self, hw: &HwCfg) -> anyhow::Result<()> {
+        let can = hw
+            .can
+            .as_ref()
+            .context("[hw.can] missing: the CAN backend drives AK actuators")?;
         self.probe();
-        let deadline = now_ns() + (hw.can.startup_timeout_ms * 1e6) as u64;
+        let deadline = now_ns() + (can.startup_timeout_ms * 1e6) as u64;
         while !self.joints.iter().all(|j| j.fb.t_ns > 0) {
             match self.bus.recv_until(deadline) {
                 Ok(Some(ev)) => self.handle(ev, now_ns()),
                 Ok(None) => break,
-                Err(e) => bail!("CAN interface {}: {e}", hw.can.interface),
+                Err(e) => bail!("CAN interface {}: {e}", can.interface),
             }
         }
         for j in &self.joints {
@@ -373,54 +262,17 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
                     j.id,
                     j.id,
                     self.mode,
-                    hw.can.interface,
-                    hw.can.startup_timeout_ms
+                    can.interface,
+                    can.startup_timeout_ms
                 );
             }
         }
-        let now = now_ns();
         for (j, cfg) in self.joints.iter_mut().zip([&hw.knee, &hw.ankle]) {
             if let (Some(enc), Some(e)) = (&mut j.encoder, &cfg.encoder) {
-                enc.read(now).map_err(|err| {
-                    anyhow::anyhow!(
-                        "{} encoder (AS5048B at {} address {:#04x}) did not answer: {err}",
-                        j.name,
-                        e.bus,
-                        e.address
-                    )
-                })?;
+                check_encoder(j.name, enc, e)?;
             }
         }
-        // One read, outside the zeroing: a probe must not become part of the zero.
-        let l = &hw.loadcell;
-        self.loadcell.probe().map_err(|err| {
-            anyhow::anyhow!(
-                "load cell amplifier at {} address {:#04x} did not answer: {err}",
-                l.bus,
-                l.address
-            )
-        })?;
-        for (imu, (_, c)) in self.imus.iter_mut().zip(hw.imu.all()) {
-            let (Some(imu), Some(c)) = (imu, c) else {
-                continue;
-            };
-            let what = || {
-                format!(
-                    "{} IMU (BNO055 at {} address {:#04x})",
-                    imu.segment, c.bus, c.address
-                )
-            };
-            // Start-up only: the mode switches take up to 19 ms each.
-            let mut sleep =
-                |ms: u32| std::thread::sleep(std::time::Duration::from_millis(ms.into()));
-            imu.dev
-                .init(&mut sleep)
-                .map_err(|err| anyhow::anyhow!("{} did not start: {err}", what()))?;
-            imu.dev
-                .read(now_ns())
-                .map_err(|err| anyhow::anyhow!("{} did not answer: {err}", what()))?;
-        }
-        Ok(())
+        self.sensors.check(hw)
     }
 
     fn send(&mut self, f: &CanFrame) {
@@ -647,55 +499,20 @@ impl<B: CanBus, I: I2cDevice> Backend for CanBackend<B, I> {
             if let (Some(p), Some(v)) = (pos, vel) {
                 j.angle_rad = p;
                 j.vel_rad_s = v;
-                bits |= if i == 0 {
-                    valid::KNEE_ENCODER
-                } else {
-                    valid::ANKLE_ENCODER
-                };
+                bits |= joint_bit(i);
             }
         }
-        frame.channels = [0.0; osl_msgs::N_CHANNELS];
-        frame.channels[ch::KNEE_POS] = self.joints[0].angle_rad;
-        frame.channels[ch::KNEE_VEL] = self.joints[0].vel_rad_s;
-        frame.channels[ch::ANKLE_POS] = self.joints[1].angle_rad;
-        frame.channels[ch::ANKLE_VEL] = self.joints[1].vel_rad_s;
-        match self.loadcell.read(now) {
-            Ok(r) => {
-                self.last_loadcell_error = None;
-                self.loadcell_ok = r.zeroed;
-                frame.channels[ch::LOADCELL..ch::LOADCELL + 6].copy_from_slice(&r.wrench);
-                frame.axial_load_n = r.wrench[2];
-                if r.zeroed {
-                    bits |= valid::LOADCELL;
-                }
-            }
-            Err(e) => {
-                self.counters.loadcell_errors += 1;
-                self.last_loadcell_error = Some(e);
-                self.loadcell_ok = false;
-                frame.axial_load_n = 0.0;
-            }
-        }
-        frame.thigh_tilt_rad = 0.0;
-        for imu in self.imus.iter_mut().flatten() {
-            match imu.dev.read(now) {
-                Ok(r) => {
-                    imu.last_error = None;
-                    let b = imu.base;
-                    frame.channels[b + ch::ACC_X..=b + ch::ACC_Z].copy_from_slice(&r.acc_m_s2);
-                    frame.channels[b + ch::GYRO_X..=b + ch::GYRO_Z].copy_from_slice(&r.gyro_rad_s);
-                    if imu.bit == valid::IMU_THIGH {
-                        frame.thigh_tilt_rad = bno055::sagittal_tilt_rad(r.acc_m_s2);
-                    }
-                    bits |= imu.bit;
-                }
-                Err(e) => {
-                    self.counters.imu_errors += 1;
-                    imu.errors += 1;
-                    imu.last_error = Some(e);
-                }
-            }
-        }
+        let js = &self.joints;
+        start_frame(
+            frame,
+            [
+                (js[0].angle_rad, js[0].vel_rad_s),
+                (js[1].angle_rad, js[1].vel_rad_s),
+            ],
+        );
+        self.sensors.read(now, frame, &mut bits);
+        self.counters.loadcell_errors = self.sensors.loadcell_errors;
+        self.counters.imu_errors = self.sensors.imu_errors;
         frame.truth = Default::default();
         frame.valid = bits;
     }
@@ -761,14 +578,8 @@ impl<B: CanBus, I: I2cDevice> Backend for CanBackend<B, I> {
                 "last_temp_c": j.fb.temp_c,
                 "last_torque_nm": j.fb.torque_nm,
             })).collect::<Vec<_>>(),
-            "loadcell_zero": self.loadcell.zero(),
-            "imus": self.imus.iter().flatten().map(|m| serde_json::json!({
-                "segment": m.segment,
-                "errors": m.errors,
-                "failed_transfers": m.dev.failed_transfers(),
-                "clipped_samples": m.dev.clipped_samples,
-                "last_error": m.last_error.map(|e| e.to_string()),
-            })).collect::<Vec<_>>(),
+            "loadcell_zero": self.sensors.loadcell_zero(),
+            "imus": self.sensors.imus_report(),
         })
     }
 
@@ -790,7 +601,7 @@ impl<B: CanBus, I: I2cDevice> Backend for CanBackend<B, I> {
                 f |= hw_fault::ENCODER;
             }
         }
-        if self.last_loadcell_error.is_some() {
+        if self.sensors.loadcell_faulted() {
             f |= hw_fault::LOADCELL;
         }
         if self.awaiting_rearm {

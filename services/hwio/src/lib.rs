@@ -23,8 +23,10 @@ use serde::Serialize;
 pub use osl_cycle::Backend;
 
 pub mod can_backend;
+pub mod dephy_backend;
 #[cfg(feature = "sim")]
 pub mod fault_hooks;
+pub mod i2c_sensors;
 
 /// Which sensors and actuators hwio talks to.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, clap::ValueEnum)]
@@ -35,6 +37,9 @@ pub enum BackendKind {
     Replay,
     /// The real leg: AK actuators on SocketCAN, encoders, load cell and IMUs on Linux I²C (`[hw]`).
     Can,
+    /// The paper's leg: Dephy ActPacks through the vendor's library (`[hw.dephy]`), encoders,
+    /// load cell and IMUs on Linux I²C.
+    Dephy,
 }
 
 /// Counters of one hwio run (reported on exit): the control cycle's counts under the report's
@@ -625,6 +630,11 @@ pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> any
         BackendKind::Can => {
             let b = can_backend::CanBackend::open(&cfg, &args.config)
                 .context("starting the CAN backend")?;
+            run_with(args, &cfg, &prefix, b, cycles)
+        }
+        BackendKind::Dephy => {
+            let b = dephy_backend::DephyBackend::open(&cfg, &args.config)
+                .context("starting the Dephy backend")?;
             run_with(args, &cfg, &prefix, b, cycles)
         }
     }

@@ -1,6 +1,7 @@
-//! `[hw]`: the devices of a real leg for `osl-hwio --backend can` (see `rt-config/osl-hw.toml`).
-//! Every device address, CAN id, transmission ratio and calibration file is named here; nothing
-//! defaults silently.
+//! `[hw]`: the devices of a real leg: `osl-hwio --backend can` for CubeMars AK actuators on CAN
+//! (`rt-config/osl-hw.toml`), `osl-hwio --backend dephy` for Dephy ActPacks through the vendor's
+//! library (`rt-config/osl-paper-leg.toml`). Every device address, CAN id, port, transmission ratio
+//! and calibration file is named here; nothing defaults silently.
 
 use serde::{Deserialize, Serialize};
 
@@ -75,14 +76,93 @@ pub struct EncoderHwCfg {
     pub direction: i8,
 }
 
-/// `[hw.<joint>]`.
+/// `[hw.<joint>]`: exactly one of `actuator` (AK on CAN) and `actpack` (Dephy).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct JointHwCfg {
     /// The CAN actuator.
-    pub actuator: ActuatorCfg,
+    pub actuator: Option<ActuatorCfg>,
+    /// The Dephy ActPack.
+    pub actpack: Option<ActPackCfg>,
     /// The joint encoder; without one the joint angle comes from the actuator's feedback.
     pub encoder: Option<EncoderHwCfg>,
+}
+
+impl JointHwCfg {
+    /// The AK actuator (`None` on a Dephy leg).
+    pub fn ak(&self) -> Option<&ActuatorCfg> {
+        self.actuator.as_ref()
+    }
+}
+
+/// `[hw.<joint>.actpack]`: one Dephy ActPack.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ActPackCfg {
+    /// Its USB serial port (`/dev/ttyACM0`; a udev rule by serial number keeps it stable).
+    pub port: String,
+    /// Motor turns per joint turn (the OSL's belt and the ActPack's gearing).
+    pub gear_ratio: f64,
+    /// Motor-side torque constant, Nm/A (the opensourceleg SDK uses 0.1133).
+    pub kt_nm_per_a: f64,
+    /// +1 or -1: joint direction per positive motor direction.
+    pub direction: i8,
+    /// The joint's angle when hwio starts, deg, used only without `[hw.<joint>.encoder]`: the
+    /// motor encoder counts from where it powered on, so the leg must be in this pose (e.g. the
+    /// knee against its extension stop) whenever hwio starts.
+    pub start_angle_deg: f64,
+    /// Largest motor current hwio commands, mA (commands beyond it are saturated and counted).
+    pub max_current_ma: f64,
+}
+
+/// `[hw.dephy]`: what all ActPacks of the leg share.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct DephyCfg {
+    /// The vendor's C library (`libfx_plan_stack.so` of the firmware below), relative to this
+    /// config file's directory or absolute. hwio only loads it; the vendor's package downloads it.
+    pub library: String,
+    /// Firmware version (`major.minor.patch`) the library is built for. The library must report
+    /// it, and so must every ActPack.
+    pub firmware: String,
+    /// Serial baud rate (the vendor's package uses 230400).
+    pub baud: u32,
+    /// Streaming rate the ActPacks are asked for, Hz.
+    pub stream_hz: u32,
+    /// Streaming with safety: the ActPack turns its motor off after five missed heartbeats of
+    /// this period, ms. Required: an ActPack never streams without it.
+    pub heartbeat_ms: u32,
+    /// Each ActPack must open, report its firmware and stream within this at start-up, ms.
+    pub startup_timeout_ms: f64,
+    /// A newest sample older than this is stale: the joint's reading is invalid, ms.
+    pub stale_ms: f64,
+    /// Case temperature at or above which the actuator counts as faulted, °C (SDK limit 80).
+    pub max_case_temp_c: f64,
+    /// Battery voltage below which the actuators count as faulted, mV.
+    pub min_battery_mv: f64,
+    /// Consecutive cycles whose newest sample has the I²t bit (`status_ex` bit 1) set that make
+    /// an I²t fault (the SDK filters one-off bit flips the same way, per reading).
+    pub i2t_samples: u32,
+    /// Which ActPack's IMU fills the frame's shank block: `"knee"`, `"ankle"` or `"none"`.
+    pub shank_imu: String,
+    /// ActPack IMU axes → shank axes (as for `[hw.imu.*] mounting`).
+    pub shank_imu_mounting: [[f64; 3]; 3],
+    /// Current-loop gains of current mode (firmware units: kp, ki, ff).
+    pub current_gains: CurrentGains,
+    /// Current-loop gains under impedance mode (firmware units: kp, ki, ff).
+    pub impedance_current_gains: CurrentGains,
+}
+
+/// A current controller's gains in the firmware's integer units.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct CurrentGains {
+    /// Proportional.
+    pub kp: u32,
+    /// Integral.
+    pub ki: u32,
+    /// Feed-forward.
+    pub ff: u32,
 }
 
 /// `[hw.loadcell]`: SRI cell through the Dephy strain amplifier.
@@ -153,8 +233,10 @@ pub const IMU_ADDRESSES: [u8; 2] = [0x28, 0x29];
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct HwCfg {
-    /// The CAN bus.
-    pub can: CanBusCfg,
+    /// The CAN bus (AK actuators).
+    pub can: Option<CanBusCfg>,
+    /// The ActPacks' library and streaming (Dephy actuators).
+    pub dephy: Option<DephyCfg>,
     /// Knee devices.
     pub knee: JointHwCfg,
     /// Ankle devices.
@@ -172,49 +254,49 @@ pub struct HwCfg {
 pub const AK_MODELS: [&str; 2] = ["AK80-9", "AK10-9"];
 
 impl HwCfg {
+    /// Which actuators the leg has: `"ak"` (both joints `actuator`) or `"dephy"` (both `actpack`).
+    pub fn actuator_kind(&self) -> &'static str {
+        if self.knee.actpack.is_some() {
+            "dephy"
+        } else {
+            "ak"
+        }
+    }
+
     pub(crate) fn validate(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
-        let b = &self.can;
-        if b.interface.is_empty() || b.interface.len() > 15 {
-            return Err(c.fail(
-                "hw.can.interface",
-                format!("{:?}", b.interface),
-                "1 to 15 characters (a Linux interface name)",
-            ));
-        }
-        if ![125_000, 250_000, 500_000, 1_000_000].contains(&b.bitrate) {
-            return Err(c.fail(
-                "hw.can.bitrate",
-                b.bitrate,
-                "125000, 250000, 500000 or 1000000",
-            ));
-        }
-        c.range(
-            "hw.can.feedback_timeout_ms",
-            b.feedback_timeout_ms,
-            5.0,
-            500.0,
-        )?;
-        c.range(
-            "hw.can.startup_timeout_ms",
-            b.startup_timeout_ms,
-            10.0,
-            10_000.0,
-        )?;
-        c.range("hw.can.probe_every_ms", b.probe_every_ms, 10.0, 5_000.0)?;
-        c.range("hw.can.recover_after_ms", b.recover_after_ms, 0.0, 10_000.0)?;
         for (j, cfg) in [("knee", &self.knee), ("ankle", &self.ankle)] {
-            let a = &cfg.actuator;
-            let k = |f: &str| format!("hw.{j}.actuator.{f}");
-            if !AK_MODELS.contains(&a.model.as_str()) {
-                return Err(c.fail(&k("model"), format!("{:?}", a.model), AK_MODELS.join(" | ")));
+            match (&cfg.actuator, &cfg.actpack) {
+                (Some(_), Some(_)) | (None, None) => {
+                    return Err(c.fail(
+                        &format!("hw.{j}"),
+                        if cfg.actuator.is_some() {
+                            "both actuator and actpack"
+                        } else {
+                            "neither actuator nor actpack"
+                        },
+                        "exactly one of [hw.<joint>.actuator] (AK on CAN) and \
+                         [hw.<joint>.actpack] (Dephy)",
+                    ));
+                }
+                _ => {}
             }
-            c.range(&k("belt_ratio"), a.belt_ratio, 0.1, 50.0)?;
-            c.range(&k("kt_nm_per_a"), a.kt_nm_per_a, 0.01, 2.0)?;
-            if a.direction != 1 && a.direction != -1 {
-                return Err(c.fail(&k("direction"), a.direction, "1 or -1"));
-            }
-            c.range(&k("zero_deg"), a.zero_deg, -3200.0, 3200.0)?;
-            c.range(&k("drive_timeout_ms"), a.drive_timeout_ms, 1.0, 1000.0)?;
+        }
+        if self.knee.actpack.is_some() != self.ankle.actpack.is_some() {
+            return Err(c.fail(
+                "hw.ankle",
+                if self.ankle.actpack.is_some() {
+                    "an actpack with an AK knee"
+                } else {
+                    "an AK actuator with an actpack knee"
+                },
+                "the same kind of actuator as hw.knee (one backend drives both joints)",
+            ));
+        }
+        match self.actuator_kind() {
+            "dephy" => self.validate_dephy(c)?,
+            _ => self.validate_can(c)?,
+        }
+        for (j, cfg) in [("knee", &self.knee), ("ankle", &self.ankle)] {
             if let Some(e) = &cfg.encoder {
                 let k = |f: &str| format!("hw.{j}.encoder.{f}");
                 check_bus(c, &k("bus"), &e.bus)?;
@@ -226,13 +308,6 @@ impl HwCfg {
                     return Err(c.fail(&k("direction"), e.direction, "1 or -1"));
                 }
             }
-        }
-        if self.knee.actuator.can_id == self.ankle.actuator.can_id {
-            return Err(c.fail(
-                "hw.ankle.actuator.can_id",
-                self.ankle.actuator.can_id,
-                "different from hw.knee.actuator.can_id",
-            ));
         }
         let l = &self.loadcell;
         check_bus(c, "hw.loadcell.bus", &l.bus)?;
@@ -298,6 +373,196 @@ impl HwCfg {
             100.0,
         )
     }
+
+    fn validate_can(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        if self.dephy.is_some() {
+            return Err(c.fail(
+                "hw.dephy",
+                "a table on a leg of AK actuators",
+                "no [hw.dephy] unless the joints have [hw.<joint>.actpack]",
+            ));
+        }
+        let Some(b) = &self.can else {
+            return Err(c.fail(
+                "hw.can",
+                "(missing)",
+                "a [hw.can] table: the joints have AK actuators ([hw.<joint>.actuator])",
+            ));
+        };
+        if b.interface.is_empty() || b.interface.len() > 15 {
+            return Err(c.fail(
+                "hw.can.interface",
+                format!("{:?}", b.interface),
+                "1 to 15 characters (a Linux interface name)",
+            ));
+        }
+        if ![125_000, 250_000, 500_000, 1_000_000].contains(&b.bitrate) {
+            return Err(c.fail(
+                "hw.can.bitrate",
+                b.bitrate,
+                "125000, 250000, 500000 or 1000000",
+            ));
+        }
+        c.range(
+            "hw.can.feedback_timeout_ms",
+            b.feedback_timeout_ms,
+            5.0,
+            500.0,
+        )?;
+        c.range(
+            "hw.can.startup_timeout_ms",
+            b.startup_timeout_ms,
+            10.0,
+            10_000.0,
+        )?;
+        c.range("hw.can.probe_every_ms", b.probe_every_ms, 10.0, 5_000.0)?;
+        c.range("hw.can.recover_after_ms", b.recover_after_ms, 0.0, 10_000.0)?;
+        let mut ids = [0u8; 2];
+        for (i, (j, cfg)) in [("knee", &self.knee), ("ankle", &self.ankle)]
+            .into_iter()
+            .enumerate()
+        {
+            let Some(a) = &cfg.actuator else {
+                unreachable!("checked: both joints have an AK actuator")
+            };
+            let k = |f: &str| format!("hw.{j}.actuator.{f}");
+            if !AK_MODELS.contains(&a.model.as_str()) {
+                return Err(c.fail(&k("model"), format!("{:?}", a.model), AK_MODELS.join(" | ")));
+            }
+            c.range(&k("belt_ratio"), a.belt_ratio, 0.1, 50.0)?;
+            c.range(&k("kt_nm_per_a"), a.kt_nm_per_a, 0.01, 2.0)?;
+            if a.direction != 1 && a.direction != -1 {
+                return Err(c.fail(&k("direction"), a.direction, "1 or -1"));
+            }
+            c.range(&k("zero_deg"), a.zero_deg, -3200.0, 3200.0)?;
+            c.range(&k("drive_timeout_ms"), a.drive_timeout_ms, 1.0, 1000.0)?;
+            ids[i] = a.can_id;
+        }
+        if ids[0] == ids[1] {
+            return Err(c.fail(
+                "hw.ankle.actuator.can_id",
+                ids[1],
+                "different from hw.knee.actuator.can_id",
+            ));
+        }
+        Ok(())
+    }
+
+    fn validate_dephy(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        if self.can.is_some() {
+            return Err(c.fail(
+                "hw.can",
+                "a table on a leg of ActPacks",
+                "no [hw.can] unless the joints have AK actuators ([hw.<joint>.actuator])",
+            ));
+        }
+        let Some(d) = &self.dephy else {
+            return Err(c.fail(
+                "hw.dephy",
+                "(missing)",
+                "a [hw.dephy] table: the joints have ActPacks ([hw.<joint>.actpack])",
+            ));
+        };
+        if d.library.is_empty() {
+            return Err(c.fail(
+                "hw.dephy.library",
+                "\"\"",
+                "the path of the vendor's libfx_plan_stack.so",
+            ));
+        }
+        if parse_version(&d.firmware).is_none() {
+            return Err(c.fail(
+                "hw.dephy.firmware",
+                format!("{:?}", d.firmware),
+                "a version major.minor.patch, e.g. \"10.5.0\"",
+            ));
+        }
+        if ![9600, 115_200, 230_400, 460_800, 921_600].contains(&d.baud) {
+            return Err(c.fail(
+                "hw.dephy.baud",
+                d.baud,
+                "9600, 115200, 230400, 460800 or 921600",
+            ));
+        }
+        c.range("hw.dephy.stream_hz", f64::from(d.stream_hz), 100.0, 1000.0)?;
+        // The vendor's package asserts 50 <= heartbeat < streaming frequency; this window also
+        // keeps five missed heartbeats (the device's cut-off) under half a second.
+        c.range(
+            "hw.dephy.heartbeat_ms",
+            f64::from(d.heartbeat_ms),
+            50.0,
+            100.0,
+        )?;
+        c.range(
+            "hw.dephy.startup_timeout_ms",
+            d.startup_timeout_ms,
+            100.0,
+            10_000.0,
+        )?;
+        c.range("hw.dephy.stale_ms", d.stale_ms, 5.0, 100.0)?;
+        c.range("hw.dephy.max_case_temp_c", d.max_case_temp_c, 20.0, 80.0)?;
+        c.range("hw.dephy.min_battery_mv", d.min_battery_mv, 0.0, 60_000.0)?;
+        c.range("hw.dephy.i2t_samples", f64::from(d.i2t_samples), 1.0, 100.0)?;
+        if !["knee", "ankle", "none"].contains(&d.shank_imu.as_str()) {
+            return Err(c.fail(
+                "hw.dephy.shank_imu",
+                format!("{:?}", d.shank_imu),
+                "knee | ankle | none",
+            ));
+        }
+        if d.shank_imu != "none" && self.imu.shank.is_some() {
+            return Err(c.fail(
+                "hw.imu.shank",
+                "a table while hw.dephy.shank_imu names an ActPack",
+                "one source for the shank block: hw.dephy.shank_imu = \"none\" or no [hw.imu.shank]",
+            ));
+        }
+        check_rotation(c, "hw.dephy.shank_imu_mounting", &d.shank_imu_mounting)?;
+        for (name, g) in [
+            ("current_gains", d.current_gains),
+            ("impedance_current_gains", d.impedance_current_gains),
+        ] {
+            for (f, v) in [("kp", g.kp), ("ki", g.ki), ("ff", g.ff)] {
+                c.range(&format!("hw.dephy.{name}.{f}"), f64::from(v), 0.0, 1000.0)?;
+            }
+        }
+        let mut ports = ["", ""];
+        for (i, (j, cfg)) in [("knee", &self.knee), ("ankle", &self.ankle)]
+            .into_iter()
+            .enumerate()
+        {
+            let Some(a) = &cfg.actpack else {
+                unreachable!("checked: both joints have an ActPack")
+            };
+            let k = |f: &str| format!("hw.{j}.actpack.{f}");
+            if a.port.is_empty() {
+                return Err(c.fail(&k("port"), "\"\"", "a serial port, e.g. /dev/ttyACM0"));
+            }
+            c.range(&k("gear_ratio"), a.gear_ratio, 1.0, 200.0)?;
+            c.range(&k("kt_nm_per_a"), a.kt_nm_per_a, 0.01, 2.0)?;
+            if a.direction != 1 && a.direction != -1 {
+                return Err(c.fail(&k("direction"), a.direction, "1 or -1"));
+            }
+            c.range(&k("start_angle_deg"), a.start_angle_deg, -180.0, 180.0)?;
+            c.range(&k("max_current_ma"), a.max_current_ma, 100.0, 40_000.0)?;
+            ports[i] = a.port.as_str();
+        }
+        if ports[0] == ports[1] {
+            return Err(c.fail(
+                "hw.ankle.actpack.port",
+                format!("{:?}", ports[1]),
+                "different from hw.knee.actpack.port",
+            ));
+        }
+        Ok(())
+    }
+}
+
+/// `major.minor.patch` as numbers (`None` unless exactly three unsigned integers).
+pub fn parse_version(v: &str) -> Option<[u32; 3]> {
+    let mut it = v.split('.').map(|p| p.parse::<u32>().ok());
+    let out = [it.next()??, it.next()??, it.next()??];
+    it.next().is_none().then_some(out)
 }
 
 /// How far from orthonormal a mounting matrix may be (entries are typed by hand: 0, ±1, or

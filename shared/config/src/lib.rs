@@ -591,7 +591,7 @@ pub struct RtConfig {
     /// `[[process]]`: the process table.
     #[serde(rename = "process")]
     pub processes: Vec<ProcessCfg>,
-    /// `[hw]`: the real leg's devices (only for `osl-hwio --backend can`).
+    /// `[hw]`: the real leg's devices (only for `osl-hwio --backend can` and `--backend dephy`).
     #[serde(default)]
     pub hw: Option<hw::HwCfg>,
     /// `[bridge]`: the live view for a laptop (`osl-bridge`; defaults when absent).
@@ -1118,7 +1118,8 @@ impl RtConfig {
         self.validate_supervisor(&c)?;
         self.validate_protocol(&c)?;
         self.validate_bridge(&c)?;
-        self.validate_faults(&c)
+        self.validate_faults(&c)?;
+        self.validate_backend_hw(&c)
     }
 
     fn validate_bridge(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
@@ -1441,6 +1442,39 @@ impl RtConfig {
             ));
         }
         Ok(())
+    }
+
+    /// `--backend can` needs a leg of AK actuators in `[hw]`, `--backend dephy` one of ActPacks.
+    fn validate_backend_hw(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let Some(b) = self.hardware_backend() else {
+            return Ok(());
+        };
+        let want = match b.as_str() {
+            "can" => "ak",
+            "dephy" => "dephy",
+            _ => return Ok(()),
+        };
+        match &self.hw {
+            None => Err(c.fail(
+                "hw",
+                "(missing)",
+                format!("a [hw] table: hwio runs --backend {b}"),
+            )),
+            Some(h) if h.actuator_kind() != want => Err(c.fail(
+                "process.args",
+                format!("--backend {b}"),
+                format!(
+                    "--backend {}: [hw] describes a leg of {}",
+                    if want == "ak" { "dephy" } else { "can" },
+                    if want == "ak" {
+                        "Dephy ActPacks"
+                    } else {
+                        "AK actuators on CAN"
+                    }
+                ),
+            )),
+            Some(_) => Ok(()),
+        }
     }
 
     /// The hwio backend named in the process table when it is not the simulator (`None` for

@@ -22,14 +22,17 @@ fn parse(text: &str) -> Result<RtConfig, String> {
 fn shipped_hardware_config_names_every_device() {
     let cfg = parse(&hw_toml()).expect("valid");
     let hw = cfg.hw.clone().expect("[hw]");
-    assert_eq!(hw.can.interface, "can0");
-    assert_eq!(hw.can.bitrate, 1_000_000);
-    assert_eq!(hw.can.mode, ActuatorMode::Servo);
-    assert_eq!(
-        (hw.knee.actuator.can_id, hw.ankle.actuator.can_id),
-        (0x68, 0x69)
+    let can = hw.can.as_ref().expect("[hw.can]");
+    assert_eq!(can.interface, "can0");
+    assert_eq!(can.bitrate, 1_000_000);
+    assert_eq!(can.mode, ActuatorMode::Servo);
+    let (knee, ankle) = (
+        hw.knee.ak().expect("AK knee"),
+        hw.ankle.ak().expect("AK ankle"),
     );
-    for a in [&hw.knee.actuator, &hw.ankle.actuator] {
+    assert_eq!((knee.can_id, ankle.can_id), (0x68, 0x69));
+    assert!(hw.dephy.is_none() && hw.knee.actpack.is_none());
+    for a in [knee, ankle] {
         assert_eq!(a.model, "AK80-9");
         // 9 (AK80-9 planetary) x 83/18 (belt) = 41.5.
         assert!((9.0 * a.belt_ratio - 41.5).abs() < 1e-4);
@@ -203,4 +206,116 @@ fn hw_errors_name_the_key_and_range() {
     let e = parse(&base.replacen("mode = \"servo\"", "mode = \"servo\"\ntypo = 1", 1))
         .expect_err("unknown key");
     assert!(e.contains("typo"), "{e}");
+}
+
+fn paper_path() -> std::path::PathBuf {
+    Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-paper-leg.toml")
+}
+
+fn paper_toml() -> String {
+    std::fs::read_to_string(paper_path()).expect("rt-config/osl-paper-leg.toml")
+}
+
+/// `text` as if it were `rt-config/osl-paper-leg.toml`.
+fn parse_paper(text: &str) -> Result<RtConfig, String> {
+    RtConfig::parse(text, &paper_path()).map_err(|e| e.to_string())
+}
+
+#[test]
+fn paper_leg_config_names_two_actpacks_and_streams_with_safety() {
+    let cfg = parse_paper(&paper_toml()).expect("valid");
+    let hw = cfg.hw.clone().expect("[hw]");
+    assert_eq!(hw.actuator_kind(), "dephy");
+    assert!(hw.can.is_none() && hw.knee.ak().is_none());
+    let d = hw.dephy.as_ref().expect("[hw.dephy]");
+    assert_eq!(osl_config::hw::parse_version(&d.firmware), Some([10, 5, 0]));
+    assert!((50..=100).contains(&d.heartbeat_ms));
+    let (k, a) = (
+        hw.knee.actpack.as_ref().expect("knee"),
+        hw.ankle.actpack.as_ref().expect("ankle"),
+    );
+    assert_ne!(k.port, a.port);
+    // 9 (ActPack) x 83/18 (belt), the opensourceleg SDK's value.
+    assert!((k.gear_ratio - 9.0 * 83.0 / 18.0).abs() < 0.01);
+    assert_eq!(
+        cfg.process("osl-hwio").expect("hwio").args,
+        ["--backend", "dephy"]
+    );
+    assert_eq!(cfg.hardware_backend().as_deref(), Some("dephy"));
+}
+
+#[test]
+fn dephy_errors_name_the_key_and_range() {
+    let base = paper_toml();
+    let cases = [
+        (
+            "heartbeat_ms = 50 ",
+            "heartbeat_ms = 20 ",
+            "hw.dephy.heartbeat_ms",
+            "50",
+        ),
+        (
+            "firmware = \"10.5.0\"",
+            "firmware = \"10.5\"",
+            "hw.dephy.firmware",
+            "major.minor.patch",
+        ),
+        (
+            "port = \"/dev/ttyACM1\"",
+            "port = \"/dev/ttyACM0\"",
+            "hw.ankle.actpack.port",
+            "different from",
+        ),
+        (
+            "shank_imu = \"ankle\"",
+            "shank_imu = \"foot\"",
+            "hw.dephy.shank_imu",
+            "knee | ankle | none",
+        ),
+        (
+            "gear_ratio = 41.5\nkt",
+            "gear_ratio = 0.5\nkt",
+            "hw.knee.actpack.gear_ratio",
+            "1",
+        ),
+        ("baud = 230400", "baud = 230000", "hw.dephy.baud", "230400"),
+        (
+            "shank_imu_mounting = [[1, 0, 0], [0, 1, 0], [0, 0, 1]]",
+            "shank_imu_mounting = [[1, 0, 0], [0, 1, 0], [0, 0, -1]]",
+            "hw.dephy.shank_imu_mounting",
+            "rotation",
+        ),
+        (
+            "[hw.ankle.actpack]",
+            "[hw.ankle.actuator]\nmodel = \"AK80-9\"\ncan_id = 105\nbelt_ratio = 4.6\n\
+             kt_nm_per_a = 0.115\ndirection = 1\nzero_deg = 0.0\ndrive_timeout_ms = 100.0\n\n\
+             [hw.ankle.actpack]",
+            "hw.ankle",
+            "exactly one of",
+        ),
+        (
+            "args = [\"--backend\", \"dephy\"]",
+            "args = [\"--backend\", \"can\"]",
+            "process.args",
+            "--backend dephy",
+        ),
+    ];
+    for (from, to, key, allowed) in cases {
+        assert!(base.contains(from), "{from}");
+        let e = parse_paper(&base.replacen(from, to, 1)).expect_err(to);
+        assert!(e.contains(key) && e.contains(allowed), "{to}: {e}");
+        assert!(e.contains("osl-paper-leg.toml"), "{e}");
+    }
+    // Without [hw.dephy] the ActPacks have no library.
+    let a = base.find("[hw.dephy]").expect("dephy table");
+    let b = base.find("[hw.knee.actpack]").expect("knee table");
+    let e = parse_paper(&format!("{}{}", &base[..a], &base[b..])).expect_err("no dephy");
+    assert!(e.contains("hw.dephy") && e.contains("missing"), "{e}");
+    // The AK leg refuses --backend dephy.
+    let e = parse(&hw_toml().replacen("\"--backend\", \"can\"", "\"--backend\", \"dephy\"", 1))
+        .expect_err("AK leg, dephy backend");
+    assert!(
+        e.contains("process.args") && e.contains("--backend can"),
+        "{e}"
+    );
 }

@@ -240,15 +240,23 @@ pub struct LegNode<B> {
 
 impl<B: CanBus> LegNode<B> {
     /// The drives of `hw` on `bus`, the demo circuit with `seed`.
+    ///
+    /// # Panics
+    ///
+    /// When `hw` is not a leg of AK actuators on CAN (`[hw.can]`, `[hw.<joint>.actuator]`;
+    /// `osl-ak-sim` checks this before).
     pub fn new(hw: &HwCfg, bus: B, seed: u64) -> Self {
+        let (Some(can), Some(knee), Some(ankle)) = (&hw.can, hw.knee.ak(), hw.ankle.ak()) else {
+            panic!("LegNode needs an AK leg on CAN ([hw.can], [hw.<joint>.actuator])");
+        };
         let mut sim = Simulator::new(SimConfig::demo(seed));
         let mut frame = SensorFrame::default();
         sim.sense(&mut frame);
         LegNode {
             bus,
             motors: [
-                MotorSim::new(&hw.knee.actuator, hw.can.mode),
-                MotorSim::new(&hw.ankle.actuator, hw.can.mode),
+                MotorSim::new(knee, can.mode),
+                MotorSim::new(ankle, can.mode),
             ],
             sim,
             frame,
@@ -318,8 +326,9 @@ mod tests {
         let p = concat!(env!("CARGO_MANIFEST_DIR"), "/../../rt-config/osl-hw.toml");
         let cfg = osl_config::RtConfig::load(std::path::Path::new(p)).expect("shipped hw config");
         let hw = cfg.hw.expect("[hw]");
-        let mut m = MotorSim::new(&hw.knee.actuator, mode);
-        assert!((m.timeout_s - hw.knee.actuator.drive_timeout_ms as f32 * 1e-3).abs() < 1e-6);
+        let knee = hw.knee.ak().expect("AK knee");
+        let mut m = MotorSim::new(knee, mode);
+        assert!((m.timeout_s - knee.drive_timeout_ms as f32 * 1e-3).abs() < 1e-6);
         m.enabled = true;
         m
     }

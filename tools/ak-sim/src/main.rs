@@ -36,7 +36,19 @@ fn main() -> anyhow::Result<()> {
     osl_rt::signals::install_stop_handlers();
     let cfg = osl_config::RtConfig::load(&cli.config)?;
     let hw = cfg.hw.as_ref().context("the config has no [hw] section")?;
-    let iface = cli.interface.as_deref().unwrap_or(&hw.can.interface);
+    let can = hw.can.as_ref().with_context(|| {
+        format!(
+            "{}: no [hw.can]: osl-ak-sim simulates AK actuators on CAN",
+            cli.config.display()
+        )
+    })?;
+    if hw.knee.ak().is_none() {
+        anyhow::bail!(
+            "{}: the joints have no [hw.<joint>.actuator] (AK)",
+            cli.config.display()
+        );
+    }
+    let iface = cli.interface.as_deref().unwrap_or(&can.interface);
     let bus = SocketCanBus::open(iface)?;
     let seed = cfg.sim.as_ref().map_or(0, |s| s.seed);
     let mut node = osl_ak_sim::LegNode::new(hw, bus, seed);

@@ -1,0 +1,593 @@
+//! `osl-actpack-sim`: two simulated Dephy ActPacks (knee and ankle) on Unix sockets at the
+//! `[hw.<joint>.actpack] port` paths of an rt-config, their joints driven by the leg simulator.
+//! A process that loads `libfx_double.so` in place of Dephy's library talks to them with
+//! `fxOpen(port, …)`.
+//!
+//! The loop runs on the absolute clock at [`STEP_NS`] (1 ms, a tenth of the control period):
+//! each step it accepts connections, takes the hosts' messages, runs the heartbeat watchdogs,
+//! steps the simulator under the motors' torques and sends each streaming device's sample when
+//! due (at most one per step, so streams up to 1000 Hz keep their rate).
+
+use std::io::{ErrorKind, Read, Write};
+use std::os::unix::net::{UnixListener, UnixStream};
+use std::path::{Path, PathBuf};
+
+use anyhow::Context;
+use clap::Parser;
+use fx_double::wire::{self, Decoder, Msg, Version};
+use osl_actpack_sim::control::{self, Control};
+use osl_actpack_sim::log::{Event, Log, Stamped};
+use osl_actpack_sim::{DEVICES, LABELS, Leg, device_index, label_index};
+use osl_rt::PeriodicClock;
+use osl_rt::clock::now_ns;
+
+/// The simulator's step, ns.
+const STEP_NS: u64 = 1_000_000;
+/// A host that stops reading gets no more samples once this much is queued for it, bytes.
+const MAX_BACKLOG: usize = 64 * 1024;
+
+/// Command line of osl-actpack-sim.
+#[derive(Debug, Parser)]
+#[command(
+    name = "osl-actpack-sim",
+    about = "Simulated Dephy ActPacks on Unix sockets, for the fx library double"
+)]
+struct Cli {
+    /// rt-config file with a Dephy [hw] ([hw.dephy], [hw.<joint>.actpack]).
+    #[arg(long)]
+    config: PathBuf,
+    /// Write every device event here as JSON lines.
+    #[arg(long)]
+    log: Option<PathBuf>,
+    /// `DEV=X.Y.Z`: that ActPack reports another firmware (default `hw.dephy.firmware`).
+    #[arg(long, value_name = "DEV=X.Y.Z")]
+    firmware: Vec<String>,
+    /// Leave this label out of both devices' labels and samples.
+    #[arg(long, value_name = "NAME")]
+    omit_label: Vec<String>,
+    /// That ActPack never answers the handshake (`fxOpen` times out).
+    #[arg(long, value_name = "DEV")]
+    silent: Vec<String>,
+    /// A Unix socket taking fault-injection lines (`i2t knee 1`, `temp ankle 85`, `batt MV`,
+    /// `stall knee 1`).
+    #[arg(long)]
+    control: Option<PathBuf>,
+    /// On SIGTERM/SIGINT write a JSON summary per device here.
+    #[arg(long)]
+    report: Option<PathBuf>,
+}
+
+/// A host connected to one device.
+struct Client {
+    stream: UnixStream,
+    dec: Decoder,
+    out: Vec<u8>,
+}
+
+/// One device's socket.
+struct Port {
+    path: PathBuf,
+    listener: UnixListener,
+    client: Option<Client>,
+    silent: bool,
+    /// Indices into [`LABELS`] this device streams.
+    present: Vec<usize>,
+    welcome: Vec<u8>,
+    connections: u64,
+    dropped_samples: u64,
+}
+
+struct Node {
+    leg: Leg,
+    ports: [Port; 2],
+    log: Log,
+    t0_ns: u64,
+    sample: Vec<i32>,
+}
+
+impl Node {
+    fn stamp(&self, now: u64, device: Option<&'static str>, event: Event) -> Stamped {
+        Stamped {
+            t_ms: now.saturating_sub(self.t0_ns) as f64 * 1e-6,
+            mono_ns: now,
+            device,
+            event,
+        }
+    }
+
+    fn event(&self, now: u64, dev: usize, event: Event) {
+        self.log.send(self.stamp(now, Some(DEVICES[dev]), event));
+    }
+
+    fn disconnect(&mut self, now: u64, dev: usize, reason: String) {
+        if self.ports[dev].client.take().is_some() {
+            self.event(now, dev, Event::Disconnect { reason });
+        }
+    }
+
+    /// Accepts, reads and handles everything pending on `dev`'s socket.
+    fn poll(&mut self, now: u64, dev: usize) {
+        loop {
+            match self.ports[dev].listener.accept() {
+                Ok((s, _)) => {
+                    if s.set_nonblocking(true).is_err() {
+                        continue;
+                    }
+                    // One host per port, as with a serial device: a new one replaces the old.
+                    self.disconnect(now, dev, "replaced".into());
+                    self.ports[dev].connections += 1;
+                    self.ports[dev].client = Some(Client {
+                        stream: s,
+                        dec: Decoder::new(),
+                        out: Vec::with_capacity(8192),
+                    });
+                    self.event(now, dev, Event::Connect);
+                }
+                Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(_) => break,
+            }
+        }
+        let mut buf = [0u8; 4096];
+        loop {
+            let Some(c) = &mut self.ports[dev].client else {
+                return;
+            };
+            match c.stream.read(&mut buf) {
+                Ok(0) => {
+                    self.handle_pending(now, dev);
+                    self.disconnect(now, dev, "closed".into());
+                    return;
+                }
+                Ok(n) => {
+                    c.dec.feed(&buf[..n]);
+                    if !self.handle_pending(now, dev) {
+                        return;
+                    }
+                }
+                Err(e) if e.kind() == ErrorKind::WouldBlock => return,
+                Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                Err(e) => {
+                    self.disconnect(now, dev, format!("error: {e}"));
+                    return;
+                }
+            }
+        }
+    }
+
+    /// Handles every complete message of `dev`'s client; false when the client was dropped.
+    fn handle_pending(&mut self, now: u64, dev: usize) -> bool {
+        loop {
+            let Some(c) = &mut self.ports[dev].client else {
+                return false;
+            };
+            // Messages are copied out of the decoder (they are small and fixed) so that the
+            // handler may borrow the node.
+            let msg = match c.dec.next_msg() {
+                Ok(Some(m)) => Owned::from(m),
+                Ok(None) => return true,
+                Err(e) => {
+                    self.disconnect(now, dev, format!("error: {e}"));
+                    return false;
+                }
+            };
+            self.handle(now, dev, msg);
+        }
+    }
+
+    fn reply(&mut self, dev: usize, m: &Msg<'_>) {
+        if let Some(c) = &mut self.ports[dev].client {
+            m.encode(&mut c.out);
+        }
+    }
+
+    fn handle(&mut self, now: u64, dev: usize, msg: Owned) {
+        let silent = self.ports[dev].silent;
+        match msg {
+            Owned::Hello { baud, log_level } => {
+                self.event(
+                    now,
+                    dev,
+                    Event::Open {
+                        baud,
+                        log_level,
+                        answered: !silent,
+                    },
+                );
+                if !silent && let Some(c) = &mut self.ports[dev].client {
+                    c.out.extend_from_slice(&self.ports[dev].welcome);
+                }
+            }
+            // A device that does not answer the handshake takes nothing else either.
+            _ if silent => {}
+            Owned::RequestFirmware => {
+                let v = self.leg.motors[dev].firmware;
+                self.event(now, dev, Event::FirmwareRequest { answered: Some(v) });
+                self.reply(dev, &Msg::Firmware([v; 4]));
+            }
+            Owned::Start {
+                hz,
+                log,
+                safety,
+                heartbeat_ms,
+            } => {
+                self.leg.motors[dev].start_stream(hz, safety, heartbeat_ms, now);
+                self.event(
+                    now,
+                    dev,
+                    Event::StreamStart {
+                        hz,
+                        safety,
+                        heartbeat_ms,
+                        log,
+                    },
+                );
+            }
+            Owned::Stop => {
+                self.leg.motors[dev].stream = None;
+                self.event(now, dev, Event::StreamStop);
+            }
+            Owned::Gains(g) => {
+                self.leg.motors[dev].gains = g;
+                self.event(now, dev, Event::Gains(g));
+            }
+            Owned::Motor { controller, value } => {
+                let a = self.leg.command(dev, controller, value);
+                self.event(
+                    now,
+                    dev,
+                    Event::MotorCommand {
+                        controller,
+                        value,
+                        torque_nm: a.torque_nm,
+                        current_ma: a.current_ma,
+                        ignored: a.ignored,
+                    },
+                );
+            }
+            Owned::Heartbeat => self.leg.motors[dev].heartbeat(now),
+            Owned::Close => {
+                self.leg.motors[dev].stream = None;
+                self.event(now, dev, Event::Close);
+            }
+            Owned::Unexpected => self.disconnect(
+                now,
+                dev,
+                "error: a device-to-host message from the host".into(),
+            ),
+        }
+    }
+
+    fn control(&mut self, now: u64, req: control::Request) {
+        let reply = match control::parse(&req.line) {
+            Ok(c) => {
+                match c {
+                    Control::I2t(d, on) => self.leg.motors[d].i2t = on,
+                    Control::Temp(d, t) => self.leg.motors[d].temp_c = t,
+                    Control::Batt(mv) => self.leg.batt_mv = mv,
+                    Control::Stall(d, on) => self.leg.motors[d].stalled = on,
+                }
+                "ok".to_string()
+            }
+            Err(e) => format!("error: {e}"),
+        };
+        self.log.send(self.stamp(
+            now,
+            None,
+            Event::Control {
+                line: req.line,
+                reply: reply.clone(),
+            },
+        ));
+        let _ = req.reply.send(reply);
+    }
+
+    /// Queues due samples and writes what each client can take.
+    fn stream(&mut self, now: u64) {
+        let t_ms = now.saturating_sub(self.t0_ns) / 1_000_000;
+        for dev in 0..2 {
+            if !self.leg.motors[dev].sample_due(now) {
+                continue;
+            }
+            let Some(c) = &mut self.ports[dev].client else {
+                continue;
+            };
+            if c.out.len() > MAX_BACKLOG {
+                self.ports[dev].dropped_samples += 1;
+                continue;
+            }
+            let all = self.leg.sample(dev, t_ms);
+            self.sample.clear();
+            self.sample
+                .extend(self.ports[dev].present.iter().map(|&i| all[i]));
+            wire::encode_sample(&self.sample, &mut c.out);
+            self.leg.motors[dev].samples_sent += 1;
+        }
+        for dev in 0..2 {
+            let Some(c) = &mut self.ports[dev].client else {
+                continue;
+            };
+            let mut failed = None;
+            while !c.out.is_empty() {
+                match c.stream.write(&c.out) {
+                    Ok(n) => {
+                        c.out.drain(..n);
+                    }
+                    Err(e) if e.kind() == ErrorKind::WouldBlock => break,
+                    Err(e) if e.kind() == ErrorKind::Interrupted => {}
+                    Err(e) => {
+                        failed = Some(e);
+                        break;
+                    }
+                }
+            }
+            if let Some(e) = failed {
+                self.disconnect(now, dev, format!("error: {e}"));
+            }
+        }
+    }
+
+    fn report(&self, overruns: u64) -> serde_json::Value {
+        let devices: Vec<_> = (0..2)
+            .map(|i| {
+                let m = &self.leg.motors[i];
+                let p = &self.ports[i];
+                serde_json::json!({
+                    "device": DEVICES[i],
+                    "port": p.path.display().to_string(),
+                    "connections": p.connections,
+                    "connected": p.client.is_some(),
+                    "commands": m.commands,
+                    "heartbeats": m.heartbeats,
+                    "heartbeat_shutdowns": m.heartbeat_shutdowns,
+                    "shut_down": m.shut_down,
+                    "streaming": m.stream.is_some(),
+                    "stream_hz": m.stream.map(|s| s.hz),
+                    "safety": m.stream.map(|s| s.safety),
+                    "samples_sent": m.samples_sent,
+                    "dropped_samples": p.dropped_samples,
+                    "last_controller": m.last_received.map(|c| c.0),
+                    "last_value": m.last_received.map(|c| c.1),
+                    "motor_on": m.command.is_some(),
+                    "torque_nm": m.torque_nm,
+                    "current_ma": m.current_ma,
+                    "firmware": format!("{}.{}.{}", m.firmware[0], m.firmware[1], m.firmware[2]),
+                })
+            })
+            .collect();
+        serde_json::json!({
+            "schema": "osl-actpack-sim/1",
+            "step_ms": STEP_NS as f64 * 1e-6,
+            "step_overruns": overruns,
+            "devices": devices,
+        })
+    }
+}
+
+/// A message copied out of the decoder's buffer.
+enum Owned {
+    Hello {
+        baud: u32,
+        log_level: u32,
+    },
+    RequestFirmware,
+    Start {
+        hz: u32,
+        log: bool,
+        safety: bool,
+        heartbeat_ms: u16,
+    },
+    Stop,
+    Gains(wire::Gains),
+    Motor {
+        controller: i32,
+        value: i32,
+    },
+    Heartbeat,
+    Close,
+    Unexpected,
+}
+
+impl From<Msg<'_>> for Owned {
+    fn from(m: Msg<'_>) -> Self {
+        match m {
+            Msg::Hello { baud, log_level } => Owned::Hello { baud, log_level },
+            Msg::RequestFirmware => Owned::RequestFirmware,
+            Msg::StartStreaming {
+                hz,
+                log,
+                safety,
+                heartbeat_ms,
+            } => Owned::Start {
+                hz,
+                log,
+                safety,
+                heartbeat_ms,
+            },
+            Msg::StopStreaming => Owned::Stop,
+            Msg::SetGains(g) => Owned::Gains(g),
+            Msg::MotorCommand { controller, value } => Owned::Motor { controller, value },
+            Msg::Heartbeat => Owned::Heartbeat,
+            Msg::Close => Owned::Close,
+            Msg::Welcome(_) | Msg::Firmware(_) | Msg::Sample(_) => Owned::Unexpected,
+        }
+    }
+}
+
+fn parse_firmware(args: &[String], default: Version) -> anyhow::Result<[Version; 2]> {
+    let mut out = [default; 2];
+    for a in args {
+        let (dev, v) = a
+            .split_once('=')
+            .with_context(|| format!("--firmware {a:?}: expected DEV=X.Y.Z"))?;
+        let i = device_index(dev)
+            .with_context(|| format!("--firmware {a:?}: device is knee or ankle"))?;
+        out[i] = osl_config::hw::parse_version(v)
+            .with_context(|| format!("--firmware {a:?}: version is major.minor.patch"))?;
+    }
+    Ok(out)
+}
+
+fn bind(path: &Path) -> anyhow::Result<UnixListener> {
+    // A socket file left by an earlier run would make bind fail with "address in use".
+    match std::fs::remove_file(path) {
+        Ok(()) => {}
+        Err(e) if e.kind() == ErrorKind::NotFound => {}
+        Err(e) => return Err(e).with_context(|| format!("removing stale {}", path.display())),
+    }
+    let l = UnixListener::bind(path).with_context(|| format!("listening on {}", path.display()))?;
+    l.set_nonblocking(true)?;
+    Ok(l)
+}
+
+fn main() -> anyhow::Result<()> {
+    let cli = Cli::parse();
+    osl_svc::init_logging(false);
+    osl_rt::signals::install_stop_handlers();
+    let cfg = osl_config::RtConfig::load(&cli.config)?;
+    let hw = cfg.hw.as_ref().context("the config has no [hw] section")?;
+    let (Some(d), Some(k), Some(a)) = (&hw.dephy, &hw.knee.actpack, &hw.ankle.actpack) else {
+        anyhow::bail!(
+            "{}: not a Dephy leg ([hw.dephy], [hw.<joint>.actpack]): osl-actpack-sim simulates \
+             ActPacks",
+            cli.config.display()
+        );
+    };
+    let default_fw = osl_config::hw::parse_version(&d.firmware)
+        .context("hw.dephy.firmware is not major.minor.patch")?;
+    let firmware = parse_firmware(&cli.firmware, default_fw)?;
+    for l in &cli.omit_label {
+        if label_index(l).is_none() {
+            anyhow::bail!("--omit-label {l:?}: not a label ({})", LABELS.join(", "));
+        }
+    }
+    let mut silent = [false; 2];
+    for s in &cli.silent {
+        let i = device_index(s).with_context(|| format!("--silent {s:?}: knee or ankle"))?;
+        silent[i] = true;
+    }
+    let present: Vec<usize> = (0..LABELS.len())
+        .filter(|&i| !cli.omit_label.iter().any(|o| o == LABELS[i]))
+        .collect();
+    let mut welcome = Vec::new();
+    wire::encode_welcome(present.iter().map(|&i| LABELS[i]), &mut welcome);
+    let (log, log_thread) = match &cli.log {
+        Some(p) => {
+            let (l, h) = Log::to_file(p).with_context(|| format!("opening {}", p.display()))?;
+            (l, Some(h))
+        }
+        None => (Log::none(), None),
+    };
+    let controls = match &cli.control {
+        Some(p) => {
+            Some(control::serve(p).with_context(|| format!("listening on {}", p.display()))?)
+        }
+        None => None,
+    };
+    let seed = cfg.sim.as_ref().map_or(0, |s| s.seed);
+    let leg = Leg::new(hw, seed, firmware)?;
+    let paths = [PathBuf::from(&k.port), PathBuf::from(&a.port)];
+    let mk = |i: usize| -> anyhow::Result<Port> {
+        Ok(Port {
+            path: paths[i].clone(),
+            listener: bind(&paths[i])?,
+            client: None,
+            silent: silent[i],
+            present: present.clone(),
+            welcome: welcome.clone(),
+            connections: 0,
+            dropped_samples: 0,
+        })
+    };
+    let ports = [mk(0)?, mk(1)?];
+    let t0 = now_ns();
+    let mut node = Node {
+        leg,
+        ports,
+        log,
+        t0_ns: t0,
+        sample: Vec::with_capacity(LABELS.len()),
+    };
+    node.log.send(node.stamp(
+        t0,
+        None,
+        Event::Ready {
+            ports: [k.port.clone(), a.port.clone()],
+        },
+    ));
+    tracing::info!(knee = %k.port, ankle = %a.port, "osl-actpack-sim running");
+    let mut clock = PeriodicClock::starting_at(t0 + STEP_NS, STEP_NS);
+    while !osl_rt::signals::stop_requested() {
+        let tick = clock.wait();
+        let now = now_ns();
+        for dev in 0..2 {
+            node.poll(now, dev);
+        }
+        if let Some(rx) = &controls {
+            while let Ok(req) = rx.try_recv() {
+                node.control(now, req);
+            }
+        }
+        // Skipped steps (the process was descheduled) are caught up in one longer step, so
+        // the simulated leg keeps real time.
+        let dt = (tick.skipped + 1) as f64 * STEP_NS as f64 * 1e-9;
+        let fired = node.leg.step(dt, now);
+        for (dev, f) in fired.into_iter().enumerate() {
+            if let Some((since, before)) = f {
+                tracing::warn!(
+                    device = DEVICES[dev],
+                    ms_since_heartbeat = since,
+                    "five heartbeats missed: motor off"
+                );
+                node.event(
+                    now,
+                    dev,
+                    Event::HeartbeatShutdown {
+                        ms_since_heartbeat: since,
+                        torque_before_nm: before,
+                    },
+                );
+            }
+        }
+        node.stream(now);
+    }
+    tracing::info!(
+        knee_commands = node.leg.motors[0].commands,
+        ankle_commands = node.leg.motors[1].commands,
+        overruns = clock.overruns(),
+        "osl-actpack-sim stopping"
+    );
+    if let Some(p) = &cli.report {
+        std::fs::write(
+            p,
+            serde_json::to_string_pretty(&node.report(clock.overruns()))?,
+        )
+        .with_context(|| format!("writing {}", p.display()))?;
+    }
+    for p in &node.ports {
+        let _ = std::fs::remove_file(&p.path);
+    }
+    if let Some(p) = &cli.control {
+        let _ = std::fs::remove_file(p);
+    }
+    // Dropping the node closes the log channel; the writer drains it and ends.
+    drop(node);
+    if let Some(h) = log_thread {
+        let _ = h.join();
+    }
+    Ok(())
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn firmware_overrides_name_a_device_and_a_version() {
+        let d = [10, 5, 0];
+        let args = vec!["knee=9.1.0".to_string()];
+        assert_eq!(parse_firmware(&args, d).ok(), Some([[9, 1, 0], d]));
+        assert!(parse_firmware(&["hip=9.1.0".into()], d).is_err());
+        assert!(parse_firmware(&["knee=9.1".into()], d).is_err());
+    }
+}
