@@ -97,7 +97,8 @@ for line in sys.stdin:
 ' "$1" "$2"
 }
 VM_TESTS=()
-for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm" "osl-system-tests no_alloc_can"; do
+for spec in "osl-can vcan" "osl-sensors i2c_stub" "osl-system-tests can_vm" "osl-system-tests no_alloc_can" \
+            "osl-system-tests dephy_vm"; do
   set -- $spec
   exe=$(test_exes "$1" "$2") || fail "building $1 --test $2"
   [ -n "$exe" ] || fail "no test executable for $1 --test $2"
@@ -128,10 +129,13 @@ for t in "${VM_TESTS[@]}"; do
 done
 # The binaries of the same build as the tests (CARGO_TARGET_DIR when a shared cache is used).
 BIN_DIR="${CARGO_TARGET_DIR:-target}/release"
-for b in osl-hwio osl-ak-sim; do
+for b in osl-hwio osl-ak-sim osl-actpack-sim; do
   [ -x "$BIN_DIR/$b" ] || fail "$BIN_DIR/$b not built"
   copy_with_libs "$BIN_DIR/$b" "/t/$b"
 done
+# The Dephy library double beside them, where the tests' bin_dir() finds it (osl-hwio loads it).
+[ -f "$BIN_DIR/libfx_double.so" ] || fail "$BIN_DIR/libfx_double.so not built"
+copy_with_libs "$BIN_DIR/libfx_double.so" "/t/libfx_double.so"
 {
   echo '#!/bin/sh'
   echo 'mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev'
