@@ -296,6 +296,78 @@ pub fn write_extending_config(dir: &Path, name: &str, text: &str) -> PathBuf {
     p
 }
 
+/// The devices of `rt-config/osl-paper-leg.toml` that the simulated ActPacks and IMUs of
+/// `osl-actpack-sim` serve: (the shipped port, the file name in the test's directory).
+pub const PAPER_LEG_PORTS: [(&str, &str); 4] = [
+    ("/dev/ttyACM0", "knee.sock"),
+    ("/dev/ttyACM1", "ankle.sock"),
+    ("/dev/ttyACM2", "thigh.pty"),
+    ("/dev/ttyACM3", "foot.pty"),
+];
+
+/// `text` (the paper leg's config) with every ActPack and MIP IMU port moved into `dir` (the
+/// names of [`PAPER_LEG_PORTS`]) and the vendor's library replaced by `library`.
+pub fn paper_leg_in(text: &str, dir: &Path, library: &Path) -> String {
+    let mut t = text.to_string();
+    let lib = "library = \"/opt/dephy/libfx_plan_stack.so\"";
+    assert!(
+        t.contains(lib),
+        "the paper leg's config names the vendor's library"
+    );
+    t = t.replace(
+        lib,
+        &format!("library = {:?}", library.display().to_string()),
+    );
+    for (port, name) in PAPER_LEG_PORTS {
+        let from = format!("port = \"{port}\"");
+        assert!(t.contains(&from), "the paper leg's config has {from}");
+        t = t.replace(
+            &from,
+            &format!("port = {:?}", dir.join(name).display().to_string()),
+        );
+    }
+    t
+}
+
+/// Writes the i2c-stub registers of the joint encoders (knee at 0x41, ankle at 0x42: valid
+/// readings of different angles) and the strain amplifier (every channel at mid-scale: an
+/// unloaded load cell), what both backends' VM tests start from.
+pub fn set_i2c_stub_joints_and_loadcell() {
+    use osl_sensors::as5048b::{self, diag};
+    use osl_sensors::i2c::{LinuxI2c, adapter_by_name};
+    use osl_sensors::strain_amp::{self, MID};
+    let path = adapter_by_name("SMBus stub driver").expect("i2c-stub loaded");
+    let d = |addr: u8| LinuxI2c::open(&path, addr).expect("open stub chip");
+    for (addr, reg, bytes) in [
+        (
+            0x41,
+            as5048b::REG_AGC,
+            as5048b::registers(1200, 100, diag::OCF, 4000).to_vec(),
+        ),
+        (
+            0x42,
+            as5048b::REG_AGC,
+            as5048b::registers(300, 100, diag::OCF, 4000).to_vec(),
+        ),
+        (
+            strain_amp::ADDR,
+            strain_amp::REG_CH1_H,
+            strain_amp::pack(&[MID; 6]).to_vec(),
+        ),
+    ] {
+        i2c_stub_write(&mut d(addr), reg, &bytes);
+    }
+}
+
+/// Writes `bytes` into an i2c-stub chip's registers from `reg` on, one byte at a time (the stub
+/// takes byte writes).
+pub fn i2c_stub_write(d: &mut osl_sensors::i2c::LinuxI2c, reg: u8, bytes: &[u8]) {
+    use osl_sensors::i2c::I2cDevice;
+    for (i, b) in bytes.iter().enumerate() {
+        d.write_byte(reg + i as u8, *b).expect("write");
+    }
+}
+
 /// The name of the kernel's i2c-stub adapter the VM tests run on.
 pub const I2C_STUB: &str = "name:SMBus stub driver";
 

@@ -16,6 +16,7 @@ use osl_config::RtConfig;
 use osl_config::hw::{ActuatorMode, HwCfg};
 use osl_hwio::Backend;
 use osl_hwio::can_backend::CanBackend;
+use osl_hwio::i2c_sensors::ImuPort;
 use osl_msgs::{JointCommand, SensorFrame, SystemState, ch, hw_fault, valid};
 use osl_sensors::as5048b::{self, diag};
 use osl_sensors::bno055::{self, reg};
@@ -100,7 +101,7 @@ impl Rig {
             Some(knee_enc.clone()),
             Some(ankle_enc),
             amp.clone(),
-            imus.clone().map(Some),
+            imus.clone().map(|m| Some(ImuPort::I2c(m))),
             calibration(),
         )
         .expect("backend");
@@ -370,7 +371,7 @@ fn start_refused_when_an_actuator_does_not_answer() {
         Some(regs()),
         Some(regs()),
         regs(),
-        [UPRIGHT_ACC, THIGH_ACC, UPRIGHT_ACC].map(|a| Some(imu_regs(a))),
+        [UPRIGHT_ACC, THIGH_ACC, UPRIGHT_ACC].map(|a| Some(ImuPort::I2c(imu_regs(a)))),
         calibration(),
     )
     .expect("backend");
@@ -486,9 +487,9 @@ fn rebuilt_with_shank(r: &Rig, shank: MemI2c) -> CanBackend<MemBus, MemI2c> {
         Some(enc(200)),
         amp,
         [
-            Some(shank),
-            Some(imu_regs(THIGH_ACC)),
-            Some(imu_regs(UPRIGHT_ACC)),
+            Some(ImuPort::I2c(shank)),
+            Some(ImuPort::I2c(imu_regs(THIGH_ACC))),
+            Some(ImuPort::I2c(imu_regs(UPRIGHT_ACC))),
         ],
         calibration(),
     )
@@ -505,7 +506,11 @@ fn imu_config_and_devices_must_match() {
         Some(MemI2c::new()),
         Some(MemI2c::new()),
         MemI2c::new(),
-        [Some(MemI2c::new()), None, Some(MemI2c::new())],
+        [
+            Some(ImuPort::I2c(MemI2c::new())),
+            None,
+            Some(ImuPort::I2c(MemI2c::new())),
+        ],
         calibration(),
     )
     .err()
@@ -555,9 +560,9 @@ fn start_refused_when_an_imu_does_not_answer() {
             Some(enc()),
             amp.clone(),
             [
-                Some(imu_regs(UPRIGHT_ACC)),
-                Some(thigh),
-                Some(imu_regs(UPRIGHT_ACC)),
+                Some(ImuPort::I2c(imu_regs(UPRIGHT_ACC))),
+                Some(ImuPort::I2c(thigh)),
+                Some(ImuPort::I2c(imu_regs(UPRIGHT_ACC))),
             ],
             calibration(),
         )

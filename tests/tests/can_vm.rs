@@ -26,10 +26,8 @@ use osl_msgs::{
     SystemState, hw_fault, valid,
 };
 use osl_rt::now_ns;
-use osl_sensors::as5048b::{self, diag};
 use osl_sensors::bno055::{self, reg};
-use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
-use osl_sensors::strain_amp::{self, MID};
+use osl_sensors::i2c::{LinuxI2c, adapter_by_name};
 use osl_system_tests::{Proc, bin, on_vm_i2c, tempdir, unique_prefix};
 
 const IFACE: &str = "vcan0";
@@ -63,28 +61,12 @@ fn config(dir: &Path, name: &str, extra: &[(&str, &str)]) -> PathBuf {
 /// Register files of the encoders (knee 0x41, ankle 0x42), the amplifier (0x66), unloaded, and
 /// the IMUs (0x28, 0x29).
 fn set_i2c_stub() {
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let path = adapter_by_name("SMBus stub driver").expect("i2c-stub loaded");
     let write = |addr: u8, reg: u8, bytes: &[u8]| {
         let mut d = LinuxI2c::open(&path, addr).expect("open stub chip");
-        for (i, b) in bytes.iter().enumerate() {
-            d.write_byte(reg + i as u8, *b).expect("write");
-        }
+        osl_system_tests::i2c_stub_write(&mut d, reg, bytes);
     };
-    write(
-        0x41,
-        as5048b::REG_AGC,
-        &as5048b::registers(1200, 100, diag::OCF, 4000),
-    );
-    write(
-        0x42,
-        as5048b::REG_AGC,
-        &as5048b::registers(300, 100, diag::OCF, 4000),
-    );
-    write(
-        strain_amp::ADDR,
-        strain_amp::REG_CH1_H,
-        &strain_amp::pack(&[MID; 6]),
-    );
     // Shank IMU at 0x28, thigh at 0x29 (no foot IMU on the one stub, see `on_vm_i2c`):
     // what a powered BNO055 reports by itself, and a resting reading. The stub's registers never
     // change, so after bno055::STUCK_READS cycles hwio rightly reports both stuck.

@@ -21,6 +21,7 @@ use osl_config::RtConfig;
 use osl_config::hw::HwCfg;
 use osl_hwio::Backend;
 use osl_hwio::dephy_backend::{self, DephyBackend, Prepared};
+use osl_hwio::i2c_sensors::{self, ImuPort};
 use osl_msgs::{JointCommand, SensorFrame, hw_fault, valid};
 use osl_sensors::i2c::MemI2c;
 use osl_sensors::loadcell::Calibration;
@@ -55,19 +56,7 @@ impl Rig {
         let d = dir.path();
         let lib = bin_dir().join("libfx_double.so");
         assert!(lib.is_file(), "{} not built", lib.display());
-        let text = PAPER_TOML
-            .replace(
-                "library = \"/opt/dephy/libfx_plan_stack.so\"",
-                &format!("library = {:?}", lib.display().to_string()),
-            )
-            .replace(
-                "port = \"/dev/ttyACM0\"",
-                &format!("port = {:?}", d.join("knee.sock").display().to_string()),
-            )
-            .replace(
-                "port = \"/dev/ttyACM1\"",
-                &format!("port = {:?}", d.join("ankle.sock").display().to_string()),
-            );
+        let text = osl_system_tests::paper_leg_in(PAPER_TOML, d, &lib);
         let config = osl_system_tests::write_extending_config(d, "leg.toml", &text);
         let cfg = RtConfig::load(&config).expect("test config");
         let (log, control) = (d.join("sim.jsonl"), d.join("control.sock"));
@@ -82,8 +71,8 @@ impl Rig {
         all.extend_from_slice(args);
         let sim = Proc::start(&bin("osl-actpack-sim"), &all);
         let ready = wait_for(Duration::from_secs(10), || {
-            (d.join("knee.sock").exists() && d.join("ankle.sock").exists() && control.exists())
-                .then_some(())
+            let ports = osl_system_tests::PAPER_LEG_PORTS;
+            (ports.iter().all(|(_, f)| d.join(f).exists()) && control.exists()).then_some(())
         });
         assert!(ready.is_some(), "osl-actpack-sim did not listen");
         Rig {
@@ -104,12 +93,19 @@ impl Rig {
         hw
     }
 
-    /// Start-up as `DephyBackend::open` does it, on in-memory I²C devices.
+    /// Start-up as `DephyBackend::open` does it, on in-memory I²C devices and the MIP IMUs
+    /// the simulator serves on pseudo-terminals.
     fn open(&self, hw: &HwCfg) -> anyhow::Result<DephyBackend<MemI2c>> {
         let d = hw.dephy.as_ref().expect("[hw.dephy]");
         let amp = MemI2c::new();
         amp.set(strain_amp::REG_CH1_H, &strain_amp::pack(&[MID; 6]));
-        let mut pre = Prepared::new(hw, None, None, amp, [None, None, None], calibration())?;
+        let mut imus = [None, None, None];
+        for (slot, (seg, c)) in imus.iter_mut().zip(hw.imu.all()) {
+            if let Some(c) = c {
+                *slot = Some(ImuPort::Mip(Box::new(i2c_sensors::open_mip(hw, seg, c)?)));
+            }
+        }
+        let mut pre = Prepared::new(hw, None, None, amp, imus, calibration())?;
         let angles = pre.check(hw)?;
         let lcfg = dephy_backend::link_cfg(d)?;
         let opened = link::open(
@@ -175,7 +171,12 @@ fn torque_and_impedance_commands_reach_the_actpacks_with_sign_and_scale() {
         30,
         (JointCommand::torque(0.0), JointCommand::torque(0.0)),
     );
-    let want = valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::IMU_SHANK | valid::LOADCELL;
+    let want = valid::KNEE_ENCODER
+        | valid::ANKLE_ENCODER
+        | valid::IMU_SHANK
+        | valid::IMU_THIGH
+        | valid::IMU_FOOT
+        | valid::LOADCELL;
     assert_eq!(frame.valid & want, want, "valid {:#x}", frame.valid);
     assert_eq!(faults.last(), Some(&0), "no fault: {faults:?}");
     // The ankle ActPack's IMU on the shank, upright: gravity on the shank's z.
@@ -395,6 +396,12 @@ fn the_dephy_cycle_does_not_allocate() {
             140 => rig.control("i2t knee 0"),
             200 => rig.control("stall ankle 1"),
             240 => rig.control("stall ankle 0"),
+            // And the MIP IMUs' paths: attitude not valid, corrupted and stalled streams.
+            50 => rig.control("mip thigh orientation_invalid 1"),
+            80 => rig.control("mip thigh orientation_invalid 0"),
+            150 => rig.control("mip thigh corrupt 3"),
+            260 => rig.control("mip foot stall 1"),
+            285 => rig.control("mip foot stall 0"),
             _ => {}
         }
         let (s0, p0) = thread_counts();
@@ -409,9 +416,115 @@ fn the_dephy_cycle_does_not_allocate() {
         c.i2t_faults >= 1 && c.stale_joint_cycles > 0,
         "fault paths exercised: {c:?}"
     );
+    let imus = be.report()["imus"].clone();
+    assert!(
+        imus[0]["tilt_from_accelerometer"].as_u64() > Some(0)
+            && imus[0]["bad_checksums"].as_u64() >= Some(3)
+            && imus[1]["stale_cycles"].as_u64() > Some(0),
+        "MIP fault paths exercised: {imus}"
+    );
     assert_eq!(
         (sys, pool),
         (0, 0),
         "allocations in sense/actuate (system, pool)"
+    );
+}
+
+/// The MIP IMUs (thigh, foot) of the paper leg through hwio's sensors: both blocks valid with
+/// gravity on z, the thigh tilt from the attitude (the accelerometer only while the attitude is
+/// not valid, counted), a stalled IMU clearing only its own bit (no hardware fault), and a silent
+/// one refused at start-up naming the segment and the port.
+#[test]
+fn mip_imus_fill_thigh_and_foot_and_the_tilt_follows_the_attitude() {
+    use osl_msgs::ch;
+    let rig = Rig::start(&[]);
+    let hw = rig.hw();
+    let mut be = rig.open(&hw).expect("start-up");
+    let still = (JointCommand::torque(0.0), JointCommand::torque(0.0));
+    let (frame, faults) = run(&mut be, 30, still);
+    let both = valid::IMU_THIGH | valid::IMU_FOOT;
+    assert_eq!(frame.valid & both, both, "valid {:#x}", frame.valid);
+    for base in [ch::IMU_THIGH, ch::IMU_FOOT] {
+        let acc = &frame.channels[base + ch::ACC_X..=base + ch::ACC_Z];
+        let g = acc.iter().map(|a| a * a).sum::<f32>().sqrt();
+        assert!(
+            (g - 9.81).abs() < 2.0 && acc[2] > 5.0,
+            "block {base}: acc {acc:?}"
+        );
+    }
+    assert!(frame.thigh_tilt_rad.is_finite() && frame.thigh_tilt_rad.abs() < 1.0);
+    assert_eq!(faults.last(), Some(&0));
+    // The report lists the configured IMUs in order: thigh, then foot (no [hw.imu.shank]).
+    let imu = |be: &DephyBackend<MemI2c>, i: usize, k: &str| be.report()["imus"][i][k].clone();
+    assert_eq!(
+        (imu(&be, 0, "segment"), imu(&be, 1, "segment")),
+        ("thigh".into(), "foot".into())
+    );
+    assert_eq!(imu(&be, 0, "kind"), "mip");
+    assert!(imu(&be, 0, "orientations").as_u64() > Some(10));
+    assert_eq!(
+        imu(&be, 0, "tilt_from_accelerometer"),
+        0,
+        "the attitude was valid"
+    );
+    // The filter's attitude not valid: the tilt falls back to the accelerometer, the block stays.
+    rig.control("mip thigh orientation_invalid 1");
+    let (frame, _) = run(&mut be, 20, still);
+    assert_ne!(frame.valid & valid::IMU_THIGH, 0);
+    let fell_back = imu(&be, 0, "tilt_from_accelerometer")
+        .as_u64()
+        .expect("count");
+    assert!(fell_back >= 10, "{fell_back} cycles from the accelerometer");
+    rig.control("mip thigh orientation_invalid 0");
+    run(&mut be, 10, still);
+    let after = imu(&be, 0, "tilt_from_accelerometer")
+        .as_u64()
+        .expect("count");
+    let (_, _) = run(&mut be, 10, still);
+    assert_eq!(
+        imu(&be, 0, "tilt_from_accelerometer").as_u64(),
+        Some(after),
+        "back on the attitude"
+    );
+    // A stalled foot IMU: its bit clears within a few cycles, the thigh's stays, no hw fault.
+    rig.control("mip foot stall 1");
+    let mut cleared = None;
+    let mut frame = SensorFrame::default();
+    for i in 0..20 {
+        std::thread::sleep(Duration::from_millis(10));
+        be.sense(&mut frame);
+        be.actuate(&still.0, &still.1, 0.01);
+        assert_eq!(be.hw_fault(), 0, "an IMU raises no hardware fault");
+        if frame.valid & valid::IMU_FOOT == 0 {
+            cleared = Some(i);
+            break;
+        }
+    }
+    assert!(
+        cleared.is_some_and(|i| i <= 6),
+        "foot bit cleared at cycle {cleared:?}"
+    );
+    assert_ne!(
+        frame.valid & valid::IMU_THIGH,
+        0,
+        "the thigh IMU is healthy"
+    );
+    rig.control("mip foot stall 0");
+    let (frame, _) = run(&mut be, 10, still);
+    assert_ne!(
+        frame.valid & valid::IMU_FOOT,
+        0,
+        "the foot IMU streams again"
+    );
+    drop(be);
+    drop(rig);
+
+    // A silent IMU is refused at start-up, naming the segment and its port.
+    let rig = Rig::start(&["--silent-imu", "thigh"]);
+    let e = rig.open(&rig.hw()).err().expect("refused").to_string();
+    let port = rig.dir.path().join("thigh.pty").display().to_string();
+    assert!(
+        e.contains("thigh IMU") && e.contains(&port) && e.contains("no answer"),
+        "{e}"
     );
 }

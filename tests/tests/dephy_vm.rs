@@ -1,13 +1,13 @@
 //! `osl-hwio --backend dephy` as a real process: the paper leg's config (`osl-paper-leg.toml`)
 //! with the vendor's library replaced by the project's double (`libfx_double.so`) and the two
-//! ActPacks by `osl-actpack-sim` on Unix sockets, the joint encoders and the load cell on the
-//! kernel's i2c-stub. Runs inside the VM that `tests/vm/run.sh` boots (`--ignored`): the build
+//! ActPacks and the two MicroStrain IMUs by `osl-actpack-sim` (Unix sockets, pseudo-terminals),
+//! the joint encoders and the load cell on the kernel's i2c-stub. Runs inside the VM that `tests/vm/run.sh` boots (`--ignored`): the build
 //! machines' kernel has no i2c-stub.
 //!
 //! This test plays the supervisor and the policy on a private iceoryx2 stack and reads the
 //! simulated ActPacks' event log (`--log`, stamped with CLOCK_MONOTONIC). It checks: hwio reports
-//! Ready, its frames have consecutive seq and the encoders', the ActPack IMU's (shank) and the
-//! load cell's validity bits; while ACTIVE, the policy's torques reach both ActPacks as
+//! Ready, its frames have consecutive seq and the encoders', the three IMUs' (the ActPack's on the
+//! shank, the MIP IMUs on thigh and foot) and the load cell's validity bits; while ACTIVE, the policy's torques reach both ActPacks as
 //! current-mode commands giving that torque within 1 %; an I²t bit injected at the knee is
 //! `hw_fault::KNEE_ACTUATOR` on the status topic with motor-off commands to the knee only, and
 //! clearing it clears the bit and brings the current commands back; hwio SIGKILLed while
@@ -34,9 +34,6 @@ use osl_msgs::{
     SupervisorState, SystemState, hw_fault, valid,
 };
 use osl_rt::now_ns;
-use osl_sensors::as5048b::{self, diag};
-use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
-use osl_sensors::strain_amp::{self, MID};
 use osl_system_tests::{
     I2C_STUB, Proc, bin, bin_dir, stack_pids, tempdir, unique_prefix, wait_for,
 };
@@ -69,28 +66,12 @@ fn config(dir: &Path) -> PathBuf {
     let lib = bin_dir().join("libfx_double.so");
     assert!(lib.is_file(), "{} not built", lib.display());
     let lib = std::fs::canonicalize(&lib).expect("library path");
-    let mut t = PAPER_TOML.to_string();
+    let mut t = osl_system_tests::paper_leg_in(PAPER_TOML, dir, &lib);
     for bus in ["/dev/i2c-1", "/dev/i2c-2", "/dev/i2c-3"] {
         t = t.replace(&format!("\"{bus}\""), &format!("\"{I2C_STUB}\""));
     }
     assert!(!t.contains("/dev/i2c-"), "every I²C bus on the stub");
-    assert!(
-        !t.contains("[hw.imu"),
-        "the paper leg has no [hw.imu] tables"
-    );
     for (from, to) in [
-        (
-            "library = \"/opt/dephy/libfx_plan_stack.so\"".to_string(),
-            format!("library = {:?}", lib.display().to_string()),
-        ),
-        (
-            "port = \"/dev/ttyACM0\"".to_string(),
-            format!("port = {:?}", port(dir, "knee")),
-        ),
-        (
-            "port = \"/dev/ttyACM1\"".to_string(),
-            format!("port = {:?}", port(dir, "ankle")),
-        ),
         (
             "calibration_file = \"loadcell/M3564F-EXAMPLE.toml\"".to_string(),
             "calibration_file = \"cal.toml\"\nallow_example_calibration = true".to_string(),
@@ -124,32 +105,6 @@ fn lower_priority(pid: u32) {
     }
 }
 
-/// Register files of the encoders (knee 0x41, ankle 0x42) and the amplifier (0x66), unloaded.
-fn set_i2c_stub() {
-    let path = adapter_by_name("SMBus stub driver").expect("i2c-stub loaded");
-    let write = |addr: u8, reg: u8, bytes: &[u8]| {
-        let mut d = LinuxI2c::open(&path, addr).expect("open stub chip");
-        for (i, b) in bytes.iter().enumerate() {
-            d.write_byte(reg + i as u8, *b).expect("write");
-        }
-    };
-    write(
-        0x41,
-        as5048b::REG_AGC,
-        &as5048b::registers(1200, 100, diag::OCF, 4000),
-    );
-    write(
-        0x42,
-        as5048b::REG_AGC,
-        &as5048b::registers(300, 100, diag::OCF, 4000),
-    );
-    write(
-        strain_amp::ADDR,
-        strain_amp::REG_CH1_H,
-        &strain_amp::pack(&[MID; 6]),
-    );
-}
-
 /// `osl-actpack-sim` on the config in a fresh directory, logging and taking control lines there.
 struct Rig {
     /// Killed when the rig is dropped (before its directory goes).
@@ -175,8 +130,9 @@ impl Rig {
         all.extend_from_slice(args);
         let sim = Proc::start(&bin("osl-actpack-sim"), &all);
         let ready = wait_for(Duration::from_secs(20), || {
-            (Path::new(&port(d, "knee")).exists()
-                && Path::new(&port(d, "ankle")).exists()
+            (osl_system_tests::PAPER_LEG_PORTS
+                .iter()
+                .all(|(_, f)| d.join(f).exists())
                 && control.exists())
             .then_some(())
         });
@@ -413,7 +369,7 @@ fn ms(ns: u64) -> f64 {
 #[test]
 #[ignore = "needs i2c-stub: runs inside the VM (tests/vm/run.sh)"]
 fn hwio_dephy_backend_end_to_end() {
-    set_i2c_stub();
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let mut rig = Rig::start(&[]);
     let heartbeat_ms = rig.heartbeat_ms();
     let prefix = unique_prefix("dvm");
@@ -466,12 +422,19 @@ fn hwio_dephy_backend_end_to_end() {
     for w in peer.seqs.windows(2) {
         assert_eq!(w[1], w[0] + 1, "consecutive frame seq");
     }
-    let want = valid::KNEE_ENCODER | valid::ANKLE_ENCODER | valid::IMU_SHANK | valid::LOADCELL;
+    let want = valid::KNEE_ENCODER
+        | valid::ANKLE_ENCODER
+        | valid::IMU_SHANK
+        | valid::IMU_THIGH
+        | valid::IMU_FOOT
+        | valid::LOADCELL;
     let all_valid = peer.valids.iter().filter(|v| *v & want == want).count();
     let missing: Vec<_> = [
         ("knee encoder", valid::KNEE_ENCODER),
         ("ankle encoder", valid::ANKLE_ENCODER),
         ("shank IMU", valid::IMU_SHANK),
+        ("thigh IMU", valid::IMU_THIGH),
+        ("foot IMU", valid::IMU_FOOT),
         ("load cell", valid::LOADCELL),
     ]
     .into_iter()
@@ -485,14 +448,14 @@ fn hwio_dephy_backend_end_to_end() {
     assert_eq!(
         peer.valids[n - 1] & want,
         want,
-        "encoders, the ankle ActPack's IMU and the zeroed load cell valid: {:#x}",
+        "encoders, the three IMUs and the zeroed load cell valid: {:#x}",
         peer.valids[n - 1]
     );
     // The I²C devices in every frame; the shank IMU's block is the ankle ActPack's newest
-    // sample, left out while that is older than stale_ms (30 ms): a simulator step late on the
-    // emulated CPU.
+    // sample, left out while that is older than stale_ms (30 ms), and a MIP IMU's after three
+    // cycles without a packet: a simulator step late on the emulated CPU.
     for (d, m) in &missing {
-        let allowed = if *d == "shank IMU" { n / 5 } else { 0 };
+        let allowed = if d.ends_with("IMU") { n / 5 } else { 0 };
         assert!(*m <= allowed, "{m} of {n} frames without the {d}");
     }
     let actuators = hw_fault::KNEE_ACTUATOR | hw_fault::ANKLE_ACTUATOR;
@@ -677,7 +640,7 @@ fn hwio_dephy_backend_end_to_end() {
 #[test]
 #[ignore = "needs i2c-stub: runs inside the VM (tests/vm/run.sh)"]
 fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
-    set_i2c_stub();
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let rig = Rig::start(&["--silent", "ankle"]);
     let prefix = unique_prefix("dvr");
     let t0 = Instant::now();

@@ -16,7 +16,7 @@ WORK=$ROOT/target/vm
 mkdir -p "$WORK"
 CI=${CI:-false}
 ACCEL=${OSL_VM_ACCEL:-tcg}
-BOOT_TIMEOUT_S=${OSL_VM_TIMEOUT_S:-170}
+BOOT_TIMEOUT_S=${OSL_VM_TIMEOUT_S:-330}
 
 say() { echo "vm: $*"; }
 fail() { echo "vm: FAILED: $*" >&2; exit 1; }
@@ -129,7 +129,7 @@ for t in "${VM_TESTS[@]}"; do
 done
 # The binaries of the same build as the tests (CARGO_TARGET_DIR when a shared cache is used).
 BIN_DIR="${CARGO_TARGET_DIR:-target}/release"
-for b in osl-hwio osl-ak-sim osl-actpack-sim; do
+for b in osl-hwio osl-ak-sim osl-actpack-sim osl-supervisor osl-infer osl-logger; do
   [ -x "$BIN_DIR/$b" ] || fail "$BIN_DIR/$b not built"
   copy_with_libs "$BIN_DIR/$b" "/t/$b"
 done
@@ -140,6 +140,7 @@ copy_with_libs "$BIN_DIR/libfx_double.so" "/t/libfx_double.so"
   echo '#!/bin/sh'
   echo 'mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev'
   echo 'mkdir -p /dev/shm; mount -t tmpfs tmp /tmp; mount -t tmpfs shm /dev/shm'
+  echo 'mkdir -p /dev/pts; mount -t devpts -o ptmxmode=0666 devpts /dev/pts'
   echo 'for m in can can-raw can-dev vcan i2c-dev; do insmod /mods/$m.ko || echo "insmod $m failed"; done'
   # Register files where the leg's I2C devices sit: IMUs 0x28/0x29, encoders 0x40-0x42, strain
   # amplifier 0x66.

@@ -35,7 +35,9 @@ use osl_sensors::{SensorDevice, SensorError};
 use serde::Serialize;
 
 use crate::Backend;
-use crate::i2c_sensors::{I2cSensors, check_encoder, encoder, joint_bit, open_linux, start_frame};
+use crate::i2c_sensors::{
+    I2cSensors, ImuPort, check_encoder, encoder, joint_bit, open_linux, start_frame,
+};
 pub use crate::i2c_sensors::{load_calibration, resolve_i2c_bus};
 
 /// Events drained from the CAN queue per cycle at most (two actuators answer a few frames each;
@@ -183,7 +185,7 @@ impl<B: CanBus, I: I2cDevice> CanBackend<B, I> {
         knee_encoder: Option<I>,
         ankle_encoder: Option<I>,
         amplifier: I,
-        imus: [Option<I>; 3],
+        imus: [Option<ImuPort<I>>; 3],
         calibration: Calibration,
     ) -> anyhow::Result<Self> {
         let fail_limit = hw.i2c_fail_limit;

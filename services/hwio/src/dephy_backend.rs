@@ -46,7 +46,8 @@ use serde::Serialize;
 
 use crate::Backend;
 use crate::i2c_sensors::{
-    I2cSensors, check_encoder, encoder, joint_bit, load_calibration, open_linux, start_frame,
+    I2cSensors, ImuPort, check_encoder, encoder, joint_bit, load_calibration, open_linux,
+    start_frame,
 };
 
 /// Counters of the Dephy backend (exit report).
@@ -208,7 +209,7 @@ impl<I: I2cDevice> Prepared<I> {
         knee_encoder: Option<I>,
         ankle_encoder: Option<I>,
         amplifier: I,
-        imus: [Option<I>; 3],
+        imus: [Option<ImuPort<I>>; 3],
         calibration: Calibration,
     ) -> anyhow::Result<Self> {
         let fl = hw.i2c_fail_limit;

@@ -1,29 +1,50 @@
-//! The leg's I²C sensors every hardware backend shares: the joint encoders (AS5048B), the SRI load
-//! cell behind the Dephy strain amplifier and the BNO055 IMUs of `[hw.imu]`. The actuators differ
-//! per backend (`can_backend`, `dephy_backend`); these do not.
+//! The leg's sensors every hardware backend shares: the joint encoders (AS5048B), the SRI load
+//! cell behind the Dephy strain amplifier (both on I²C) and the IMUs of `[hw.imu]`: BNO055s on
+//! I²C or MicroStrain 3DM-GX5s on serial ports (`kind = "mip"`). The actuators differ per backend
+//! (`can_backend`, `dephy_backend`); these do not.
 //!
-//! The IMUs configured in `[hw.imu]` (shank, thigh, foot) are read every cycle in ACCGYRO mode
-//! (no fusion) into their channel blocks, rotated into the segment frames; a block's validity bit
-//! is set only on a valid fresh read (a failed, saturated, stuck or status-rejected read clears
-//! it, leaves the block at 0 and counts in `imu_errors`). An IMU that is not configured keeps its
-//! bit clear. IMU faults raise no `hw_fault` bit: the frame's validity bits say it, and the
-//! supervisor's hardware-fault reaction stays for the devices the joints depend on. The thigh
-//! tilt is the thigh accelerometer's gravity direction, `atan2(acc_x, acc_z)` in the thigh
-//! frame ([`bno055::sagittal_tilt_rad`]): exact at rest, off by the thigh's own acceleration in
-//! swing (no filtering, no gyroscope fusion); 0 when the thigh IMU's reading is invalid.
+//! The IMUs configured in `[hw.imu]` (shank, thigh, foot) are read every cycle into their channel
+//! blocks, rotated into the segment frames: a BNO055 in ACCGYRO mode (no fusion), a MIP IMU's
+//! newest streamed sample (a read of what the port has, never a wait). A block's validity bit is
+//! set only on a valid fresh read (a failed, saturated, stuck, stale or status-rejected read
+//! clears it, leaves the block at 0 and counts in `imu_errors`). An IMU that is not configured
+//! keeps its bit clear. IMU faults raise no `hw_fault` bit: the frame's validity bits say it, and
+//! the supervisor's hardware-fault reaction stays for the devices the joints depend on.
+//!
+//! The thigh tilt is `atan2(x, z)` of the thigh's "up" in the thigh frame
+//! ([`bno055::sagittal_tilt_rad`]). With `thigh_tilt = "accelerometer"` up is the accelerometer's
+//! gravity direction: exact at rest, off by the thigh's own acceleration in swing. With
+//! `thigh_tilt = "orientation"` (a MIP AHRS) it is the estimation filter's attitude, and the
+//! accelerometer's direction in the cycles the attitude is not valid (counted per IMU as
+//! `tilt_from_accelerometer`). 0 when the thigh IMU's reading is invalid.
 
 use std::path::{Path, PathBuf};
 
 use anyhow::{Context, bail};
-use osl_config::hw::{EncoderHwCfg, HwCfg};
+use osl_config::hw::{EncoderHwCfg, HwCfg, ImuDevice, TiltSource};
 use osl_msgs::{SensorFrame, ch, valid};
 use osl_rt::now_ns;
 use osl_sensors::as5048b::{As5048b, EncoderCfg};
 use osl_sensors::bno055::{self, Bno055, ImuCfg};
 use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
 use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
+use osl_sensors::mip::{MipImu, MipImuCfg, Mounting};
 use osl_sensors::strain_amp::Format;
 use osl_sensors::{SensorDevice, SensorError};
+
+/// The device behind one `[hw.imu.<segment>]`, as opened at start-up.
+pub enum ImuPort<I> {
+    /// A BNO055's I²C device.
+    I2c(I),
+    /// A MIP IMU, set up and streaming (boxed: its parser buffer is large).
+    Mip(Box<MipImu>),
+}
+
+/// One IMU's driver.
+enum ImuDev<I> {
+    Bno(Bno055<I>),
+    Mip(Box<MipImu>),
+}
 
 /// One configured IMU and where its reading goes in the frame.
 struct Imu<I> {
@@ -32,9 +53,67 @@ struct Imu<I> {
     base: usize,
     /// Its `valid::IMU_*` bit.
     bit: u32,
-    dev: Bno055<I>,
+    dev: ImuDev<I>,
+    /// Take the thigh tilt from the device's attitude when it has a valid one.
+    tilt_from_orientation: bool,
+    /// Cycles the tilt fell back to the accelerometer (orientation configured, none valid).
+    tilt_fallbacks: u64,
     errors: u64,
     last_error: Option<SensorError>,
+}
+
+/// What every IMU read gives the frame: specific force, angular rate, and an attitude "up".
+struct ImuRead {
+    acc: [f32; 3],
+    gyro: [f32; 3],
+    up: Option<[f32; 3]>,
+}
+
+impl<I: I2cDevice> ImuDev<I> {
+    fn read(&mut self, now: u64) -> Result<ImuRead, SensorError> {
+        match self {
+            ImuDev::Bno(d) => d.read(now).map(|r| ImuRead {
+                acc: r.acc_m_s2,
+                gyro: r.gyro_rad_s,
+                up: None,
+            }),
+            ImuDev::Mip(d) => d.read(now).map(|r| ImuRead {
+                acc: r.acc_m_s2,
+                gyro: r.gyro_rad_s,
+                up: r.up,
+            }),
+        }
+    }
+}
+
+/// Opens and sets up the MIP IMU of `[hw.imu.<seg>]` (blocks for its setup commands); the error
+/// names the segment, the port and what failed.
+pub fn open_mip(hw: &HwCfg, seg: &str, c: &osl_config::hw::ImuHwCfg) -> anyhow::Result<MipImu> {
+    let ImuDevice::Mip {
+        port,
+        baud,
+        rate_hz,
+    } = c.device()
+    else {
+        bail!("{seg} IMU: not a MIP IMU");
+    };
+    let name = match seg {
+        "shank" => "shank_imu",
+        "thigh" => "thigh_imu",
+        _ => "foot_imu",
+    };
+    let mounting = Mounting::new(c.mounting.map(|r| r.map(|v| v as f32)))
+        .map_err(|e| anyhow::anyhow!("{seg} IMU mounting: {e}"))?;
+    let cfg = MipImuCfg {
+        baud,
+        rate_hz,
+        mounting,
+        fail_limit: hw.i2c_fail_limit,
+        orientation: seg == "thigh" && c.tilt_source() == TiltSource::Orientation,
+        ..MipImuCfg::new(name)
+    };
+    MipImu::open(Path::new(port), cfg)
+        .map_err(|e| anyhow::anyhow!("{seg} IMU (MIP on {port} at {baud} baud) did not start: {e}"))
 }
 
 /// Channel block and validity bit per segment, in `[hw.imu]` order (shank, thigh, foot).
@@ -80,7 +159,7 @@ pub struct LinuxDevices {
     /// The strain amplifier.
     pub amplifier: LinuxI2c,
     /// Shank, thigh, foot IMUs.
-    pub imus: [Option<LinuxI2c>; 3],
+    pub imus: [Option<ImuPort<LinuxI2c>>; 3],
 }
 
 /// Opens every I²C device `[hw]` names.
@@ -101,11 +180,14 @@ pub fn open_linux(hw: &HwCfg) -> anyhow::Result<LinuxDevices> {
     let amplifier = LinuxI2c::open(&lp, hw.loadcell.address)?;
     let mut imus = [None, None, None];
     for (slot, (seg, imu)) in imus.iter_mut().zip(hw.imu.all()) {
-        if let Some(c) = imu {
-            let p =
-                resolve_i2c_bus(&c.bus).with_context(|| format!("{seg} IMU bus {:?}", c.bus))?;
-            *slot = Some(LinuxI2c::open(&p, c.address)?);
-        }
+        let Some(c) = imu else { continue };
+        *slot = Some(match c.device() {
+            ImuDevice::Bno055 { bus, address, .. } => {
+                let p = resolve_i2c_bus(bus).with_context(|| format!("{seg} IMU bus {bus:?}"))?;
+                ImuPort::I2c(LinuxI2c::open(&p, address)?)
+            }
+            ImuDevice::Mip { .. } => ImuPort::Mip(Box::new(open_mip(hw, seg, c)?)),
+        });
     }
     Ok(LinuxDevices {
         encoders,
@@ -189,7 +271,7 @@ impl<I: I2cDevice> I2cSensors<I> {
     pub fn new(
         hw: &HwCfg,
         amplifier: I,
-        imus: [Option<I>; 3],
+        imus: [Option<ImuPort<I>>; 3],
         calibration: Calibration,
     ) -> anyhow::Result<Self> {
         let fail_limit = hw.i2c_fail_limit;
@@ -214,23 +296,37 @@ impl<I: I2cDevice> I2cSensors<I> {
         for (i, (dev, (seg, c))) in imus.into_iter().zip(hw.imu.all()).enumerate() {
             let (base, bit, name) = IMU_SLOTS[i];
             imu_slots[i] = match (dev, c) {
-                (Some(dev), Some(c)) => Some(Imu {
-                    segment: seg,
-                    base,
-                    bit,
-                    dev: Bno055::new(
+                (Some(dev), Some(c)) => {
+                    let dev = match (dev, c.device()) {
+                        (
+                            ImuPort::I2c(dev),
+                            ImuDevice::Bno055 {
+                                external_crystal, ..
+                            },
+                        ) => ImuDev::Bno(Bno055::new(
+                            dev,
+                            ImuCfg {
+                                name,
+                                mounting: c.mounting.map(|r| r.map(|v| v as f32)),
+                                external_crystal,
+                                fail_limit,
+                                stuck_reads: bno055::STUCK_READS,
+                            },
+                        )),
+                        (ImuPort::Mip(dev), ImuDevice::Mip { .. }) => ImuDev::Mip(dev),
+                        _ => bail!("{seg} IMU: the device is not the kind [hw.imu.{seg}] names"),
+                    };
+                    Some(Imu {
+                        segment: seg,
+                        base,
+                        bit,
                         dev,
-                        ImuCfg {
-                            name,
-                            mounting: c.mounting.map(|r| r.map(|v| v as f32)),
-                            external_crystal: c.external_crystal,
-                            fail_limit,
-                            stuck_reads: bno055::STUCK_READS,
-                        },
-                    ),
-                    errors: 0,
-                    last_error: None,
-                }),
+                        tilt_from_orientation: c.tilt_source() == TiltSource::Orientation,
+                        tilt_fallbacks: 0,
+                        errors: 0,
+                        last_error: None,
+                    })
+                }
                 (None, None) => None,
                 _ => bail!("{seg} IMU: device and [hw.imu.{seg}] must come together"),
             };
@@ -245,8 +341,9 @@ impl<I: I2cDevice> I2cSensors<I> {
         })
     }
 
-    /// Start-up check: the load cell answers, every configured IMU is identified, configured
-    /// (ACCGYRO mode) and delivers a valid reading. Blocks (mode switches take up to 19 ms each).
+    /// Start-up check: the load cell answers, every configured BNO055 is identified, configured
+    /// (ACCGYRO mode) and delivers a valid reading, every MIP IMU (set up when it was opened)
+    /// streams a valid sample within 100 ms. Blocks (mode switches take up to 19 ms each).
     pub fn check(&mut self, hw: &HwCfg) -> anyhow::Result<()> {
         // One read, outside the zeroing: a probe must not become part of the zero.
         let l = &hw.loadcell;
@@ -261,20 +358,40 @@ impl<I: I2cDevice> I2cSensors<I> {
             let (Some(imu), Some(c)) = (imu, c) else {
                 continue;
             };
-            let what = || {
-                format!(
-                    "{} IMU (BNO055 at {} address {:#04x})",
-                    imu.segment, c.bus, c.address
-                )
+            let what = || match c.device() {
+                ImuDevice::Bno055 { bus, address, .. } => {
+                    format!(
+                        "{} IMU (BNO055 at {bus} address {address:#04x})",
+                        imu.segment
+                    )
+                }
+                ImuDevice::Mip { port, .. } => format!("{} IMU (MIP on {port})", imu.segment),
             };
-            let mut sleep =
-                |ms: u32| std::thread::sleep(std::time::Duration::from_millis(ms.into()));
-            imu.dev
-                .init(&mut sleep)
-                .map_err(|err| anyhow::anyhow!("{} did not start: {err}", what()))?;
-            imu.dev
-                .read(now_ns())
-                .map_err(|err| anyhow::anyhow!("{} did not answer: {err}", what()))?;
+            match &mut imu.dev {
+                ImuDev::Bno(d) => {
+                    let mut sleep =
+                        |ms: u32| std::thread::sleep(std::time::Duration::from_millis(ms.into()));
+                    d.init(&mut sleep)
+                        .map_err(|err| anyhow::anyhow!("{} did not start: {err}", what()))?;
+                    d.read(now_ns())
+                        .map_err(|err| anyhow::anyhow!("{} did not answer: {err}", what()))?;
+                }
+                ImuDev::Mip(d) => {
+                    // Streaming starts with Resume; the first samples follow within a few
+                    // sample periods.
+                    let deadline =
+                        std::time::Instant::now() + std::time::Duration::from_millis(100);
+                    loop {
+                        match d.read(now_ns()) {
+                            Ok(_) => break,
+                            Err(err) if std::time::Instant::now() >= deadline => {
+                                bail!("{} streams no valid sample: {err}", what())
+                            }
+                            Err(_) => std::thread::sleep(std::time::Duration::from_millis(5)),
+                        }
+                    }
+                }
+            }
         }
         Ok(())
     }
@@ -305,10 +422,18 @@ impl<I: I2cDevice> I2cSensors<I> {
                 Ok(r) => {
                     imu.last_error = None;
                     let b = imu.base;
-                    frame.channels[b + ch::ACC_X..=b + ch::ACC_Z].copy_from_slice(&r.acc_m_s2);
-                    frame.channels[b + ch::GYRO_X..=b + ch::GYRO_Z].copy_from_slice(&r.gyro_rad_s);
+                    frame.channels[b + ch::ACC_X..=b + ch::ACC_Z].copy_from_slice(&r.acc);
+                    frame.channels[b + ch::GYRO_X..=b + ch::GYRO_Z].copy_from_slice(&r.gyro);
                     if imu.bit == valid::IMU_THIGH {
-                        frame.thigh_tilt_rad = bno055::sagittal_tilt_rad(r.acc_m_s2);
+                        let up = match (imu.tilt_from_orientation, r.up) {
+                            (true, Some(up)) => up,
+                            (true, None) => {
+                                imu.tilt_fallbacks += 1;
+                                r.acc
+                            }
+                            (false, _) => r.acc,
+                        };
+                        frame.thigh_tilt_rad = bno055::sagittal_tilt_rad(up);
                     }
                     *bits |= imu.bit;
                 }
@@ -337,13 +462,31 @@ impl<I: I2cDevice> I2cSensors<I> {
             .iter()
             .flatten()
             .map(|m| {
-                serde_json::json!({
+                let mut v = serde_json::json!({
                     "segment": m.segment,
                     "errors": m.errors,
-                    "failed_transfers": m.dev.failed_transfers(),
-                    "clipped_samples": m.dev.clipped_samples,
                     "last_error": m.last_error.map(|e| e.to_string()),
-                })
+                });
+                match &m.dev {
+                    ImuDev::Bno(d) => {
+                        v["kind"] = "bno055".into();
+                        v["failed_transfers"] = d.failed_transfers().into();
+                        v["clipped_samples"] = d.clipped_samples.into();
+                    }
+                    ImuDev::Mip(d) => {
+                        let s = d.stats();
+                        v["kind"] = "mip".into();
+                        v["failed_reads"] = d.failed_reads().into();
+                        v["samples"] = s.samples.into();
+                        v["invalid_samples"] = s.invalid.into();
+                        v["bad_checksums"] = s.parser.bad_checksums.into();
+                        v["stale_cycles"] = s.stale_cycles.into();
+                        v["orientations"] = s.orientations.into();
+                        v["orientation_invalid"] = s.orientation_invalid.into();
+                        v["tilt_from_accelerometer"] = m.tilt_fallbacks.into();
+                    }
+                }
+                v
             })
             .collect()
     }

@@ -188,20 +188,106 @@ pub struct LoadcellHwCfg {
     pub allow_example_calibration: bool,
 }
 
-/// `[hw.imu.<segment>]`: a BNO055 (ACCGYRO mode) on I²C.
+/// Which chip an `[hw.imu.<segment>]` is.
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum ImuKind {
+    /// Bosch BNO055 on I²C, read in ACCGYRO mode (no fusion).
+    Bno055,
+    /// MicroStrain 3DM-GX5 family on a serial port, speaking MIP.
+    Mip,
+}
+
+/// Where the thigh tilt comes from (`[hw.imu.thigh] thigh_tilt`).
+#[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(rename_all = "lowercase")]
+pub enum TiltSource {
+    /// The accelerometer's gravity direction: exact at rest, off by the thigh's own acceleration
+    /// in swing.
+    Accelerometer,
+    /// The IMU's own attitude estimate (MIP estimation filter), the accelerometer's direction
+    /// while the filter's attitude is not valid.
+    Orientation,
+}
+
+/// `[hw.imu.<segment>]`: one IMU, a BNO055 on I²C (`kind = "bno055"`: `bus`, `address`,
+/// `external_crystal`) or a MicroStrain on a serial port (`kind = "mip"`: `port`, `baud`,
+/// `rate_hz`). Keys of the other kind are refused.
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct ImuHwCfg {
-    /// Adapter (as for encoders).
-    pub bus: String,
-    /// 7-bit address: 0x28 (COM3 low) or 0x29 (COM3 high), the only two a BNO055 has.
-    pub address: u8,
+    /// `"bno055"` or `"mip"`.
+    pub kind: ImuKind,
+    /// BNO055: adapter (as for encoders).
+    pub bus: Option<String>,
+    /// BNO055: 7-bit address, 0x28 (COM3 low) or 0x29 (COM3 high), the only two it has.
+    pub address: Option<u8>,
+    /// BNO055: the board has the 32.768 kHz crystal (SYS_TRIGGER CLK_SEL; the SDK uses it).
+    pub external_crystal: Option<bool>,
+    /// MIP: serial port (`/dev/ttyACM0`, or a udev link by serial number).
+    pub port: Option<String>,
+    /// MIP: serial speed the device is set to (the OSL's unit: 921600).
+    pub baud: Option<u32>,
+    /// MIP: output rate, Hz; must divide the device's base rate (checked against the device).
+    pub rate_hz: Option<u16>,
+    /// Thigh only: the tilt's source. Required for a MIP thigh; a BNO055 has only
+    /// `"accelerometer"` (the default there).
+    pub thigh_tilt: Option<TiltSource>,
     /// Chip axes → segment axes (osl-msgs segment frame): `segment = mounting · chip`, rows are
     /// the segment's x, y, z in chip axes. Must be a rotation, e.g. a signed permutation.
     pub mounting: [[f64; 3]; 3],
-    /// The board has the 32.768 kHz crystal (SYS_TRIGGER CLK_SEL; the SDK uses it).
-    pub external_crystal: bool,
 }
+
+/// One IMU's device, as a validated `[hw.imu.<segment>]` names it.
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub enum ImuDevice<'a> {
+    /// A BNO055 on I²C.
+    Bno055 {
+        /// Adapter.
+        bus: &'a str,
+        /// Address.
+        address: u8,
+        /// External crystal.
+        external_crystal: bool,
+    },
+    /// A MIP IMU on a serial port.
+    Mip {
+        /// Port path.
+        port: &'a str,
+        /// Baud rate.
+        baud: u32,
+        /// Output rate, Hz.
+        rate_hz: u16,
+    },
+}
+
+impl ImuHwCfg {
+    /// The device; on a config that passed validation every key of its kind is set (a missing
+    /// one reads as empty or 0 here, which validation refuses).
+    pub fn device(&self) -> ImuDevice<'_> {
+        match self.kind {
+            ImuKind::Bno055 => ImuDevice::Bno055 {
+                bus: self.bus.as_deref().unwrap_or(""),
+                address: self.address.unwrap_or(0),
+                external_crystal: self.external_crystal.unwrap_or(false),
+            },
+            ImuKind::Mip => ImuDevice::Mip {
+                port: self.port.as_deref().unwrap_or(""),
+                baud: self.baud.unwrap_or(0),
+                rate_hz: self.rate_hz.unwrap_or(0),
+            },
+        }
+    }
+
+    /// The thigh tilt's source for this IMU (the accelerometer unless `thigh_tilt` says
+    /// otherwise).
+    pub fn tilt_source(&self) -> TiltSource {
+        self.thigh_tilt.unwrap_or(TiltSource::Accelerometer)
+    }
+}
+
+/// Baud rates a 3DM-GX5 takes.
+pub const MIP_BAUDS: [u32; 4] = [115_200, 230_400, 460_800, 921_600];
 
 /// `[hw.imu]`: the three IMUs, each optional (a missing one keeps its validity bit clear).
 #[derive(Debug, Clone, Default, PartialEq, Serialize, Deserialize)]
@@ -337,41 +423,160 @@ impl HwCfg {
             1.0,
             1000.0,
         )?;
-        let imus = self.imu.all();
-        for (i, (seg, imu)) in imus.iter().enumerate() {
-            let Some(m) = imu else { continue };
-            let k = |f: &str| format!("hw.imu.{seg}.{f}");
-            check_bus(c, &k("bus"), &m.bus)?;
-            if !IMU_ADDRESSES.contains(&m.address) {
-                return Err(c.fail(
-                    &k("address"),
-                    format!("{:#04x}", m.address),
-                    "0x28 (COM3 low) or 0x29 (COM3 high) (BNO055)",
-                ));
-            }
-            check_rotation(c, &k("mounting"), &m.mounting)?;
-            for (other, o) in &imus[..i] {
-                if let Some(o) = o
-                    && o.bus == m.bus
-                    && o.address == m.address
-                {
-                    return Err(c.fail(
-                        &k("address"),
-                        format!("{:#04x} on {}", m.address, m.bus),
-                        format!(
-                            "an address or bus different from hw.imu.{other} (two chips cannot \
-                             share one address on one bus)"
-                        ),
-                    ));
-                }
-            }
-        }
+        self.validate_imus(c)?;
         c.range(
             "hw.i2c_fail_limit",
             f64::from(self.i2c_fail_limit),
             1.0,
             100.0,
         )
+    }
+
+    fn validate_imus(&self, c: &Checker<'_>) -> Result<(), ConfigError> {
+        let imus = self.imu.all();
+        for (i, (seg, imu)) in imus.iter().enumerate() {
+            let Some(m) = imu else { continue };
+            let k = |f: &str| format!("hw.imu.{seg}.{f}");
+            // (key, is set) of each kind's own keys.
+            let bno_keys = [
+                ("bus", m.bus.is_some()),
+                ("address", m.address.is_some()),
+                ("external_crystal", m.external_crystal.is_some()),
+            ];
+            let mip_keys = [
+                ("port", m.port.is_some()),
+                ("baud", m.baud.is_some()),
+                ("rate_hz", m.rate_hz.is_some()),
+            ];
+            let (needs, refuses) = (&bno_keys, &mip_keys);
+            let (needs, refuses, kind) = match m.kind {
+                ImuKind::Bno055 => (needs, refuses, "bno055"),
+                ImuKind::Mip => (refuses, needs, "mip"),
+            };
+            for (f, set) in needs {
+                if !set {
+                    return Err(c.fail(
+                        &k(f),
+                        "(missing)",
+                        format!("a value: kind = \"{kind}\" needs it"),
+                    ));
+                }
+            }
+            for (f, set) in refuses {
+                if *set {
+                    return Err(c.fail(
+                        &k(f),
+                        "set",
+                        format!("no {f} with kind = \"{kind}\" (a key of the other kind)"),
+                    ));
+                }
+            }
+            match (*seg, m.kind, m.thigh_tilt) {
+                ("thigh", ImuKind::Mip, None) => {
+                    return Err(c.fail(
+                        &k("thigh_tilt"),
+                        "(missing)",
+                        "\"orientation\" (the IMU's attitude) | \"accelerometer\"",
+                    ));
+                }
+                ("thigh", ImuKind::Bno055, Some(TiltSource::Orientation)) => {
+                    return Err(c.fail(
+                        &k("thigh_tilt"),
+                        "\"orientation\"",
+                        "\"accelerometer\" (the BNO055 is read without fusion)",
+                    ));
+                }
+                (s, _, Some(_)) if s != "thigh" => {
+                    return Err(c.fail(
+                        &k("thigh_tilt"),
+                        "set",
+                        "no thigh_tilt outside [hw.imu.thigh]",
+                    ));
+                }
+                _ => {}
+            }
+            check_rotation(c, &k("mounting"), &m.mounting)?;
+            match m.device() {
+                ImuDevice::Bno055 { bus, address, .. } => {
+                    check_bus(c, &k("bus"), bus)?;
+                    if !IMU_ADDRESSES.contains(&address) {
+                        return Err(c.fail(
+                            &k("address"),
+                            format!("{address:#04x}"),
+                            "0x28 (COM3 low) or 0x29 (COM3 high) (BNO055)",
+                        ));
+                    }
+                }
+                ImuDevice::Mip {
+                    port,
+                    baud,
+                    rate_hz,
+                } => {
+                    if port.is_empty() {
+                        return Err(c.fail(&k("port"), "\"\"", "a serial port, e.g. /dev/ttyACM2"));
+                    }
+                    if !MIP_BAUDS.contains(&baud) {
+                        return Err(c.fail(
+                            &k("baud"),
+                            baud,
+                            "115200, 230400, 460800 or 921600 (what the device is set to)",
+                        ));
+                    }
+                    // Below the 100 Hz cycle, cycles without a sample would be normal and the
+                    // staleness rule (3 empty cycles) would trip on a healthy device.
+                    c.range(&k("rate_hz"), f64::from(rate_hz), 100.0, 1000.0)?;
+                }
+            }
+            for (other, o) in &imus[..i] {
+                let Some(o) = o else { continue };
+                let clash = match (o.device(), m.device()) {
+                    (
+                        ImuDevice::Bno055 {
+                            bus: b1,
+                            address: a1,
+                            ..
+                        },
+                        ImuDevice::Bno055 {
+                            bus: b2,
+                            address: a2,
+                            ..
+                        },
+                    ) => (b1 == b2 && a1 == a2).then(|| {
+                        (
+                            "address",
+                            format!("{a2:#04x} on {b2}"),
+                            "an address or bus different from hw.imu.{other} (two chips cannot \
+                             share one address on one bus)",
+                        )
+                    }),
+                    (ImuDevice::Mip { port: p1, .. }, ImuDevice::Mip { port: p2, .. }) => {
+                        (p1 == p2).then(|| {
+                            (
+                                "port",
+                                format!("{p2:?}"),
+                                "a port different from hw.imu.{other} (one device per port)",
+                            )
+                        })
+                    }
+                    _ => None,
+                };
+                if let Some((f, v, allowed)) = clash {
+                    return Err(c.fail(&k(f), v, allowed.replace("{other}", other)));
+                }
+            }
+            if let ImuDevice::Mip { port, .. } = m.device() {
+                for (j, cfg) in [("knee", &self.knee), ("ankle", &self.ankle)] {
+                    if cfg.actpack.as_ref().is_some_and(|a| a.port == port) {
+                        return Err(c.fail(
+                            &k("port"),
+                            format!("{port:?}"),
+                            format!("a port different from hw.{j}.actpack.port"),
+                        ));
+                    }
+                }
+            }
+        }
+        Ok(())
     }
 
     fn validate_can(&self, c: &Checker<'_>) -> Result<(), ConfigError> {

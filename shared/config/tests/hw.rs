@@ -4,6 +4,7 @@ use std::path::Path;
 
 use osl_config::RtConfig;
 use osl_config::hw::ActuatorMode;
+use osl_config::hw::{ImuDevice, ImuKind, TiltSource};
 
 fn hw_path() -> std::path::PathBuf {
     Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/osl-hw.toml")
@@ -54,7 +55,11 @@ fn shipped_hardware_config_names_every_device() {
     // Three IMUs on two buses: only 0x28 and 0x29 exist.
     let imus = hw.imu.all().map(|(seg, c)| {
         let c = c.unwrap_or_else(|| panic!("{seg} IMU"));
-        (seg, c.bus.clone(), c.address)
+        (
+            seg,
+            c.bus.clone().expect("bus"),
+            c.address.expect("address"),
+        )
     });
     assert_eq!(
         imus,
@@ -242,6 +247,111 @@ fn paper_leg_config_names_two_actpacks_and_streams_with_safety() {
         ["--backend", "dephy"]
     );
     assert_eq!(cfg.hardware_backend().as_deref(), Some("dephy"));
+    // Two MicroStrain IMUs (thigh, foot); the shank block is the ankle ActPack's IMU.
+    let (thigh, foot) = (
+        hw.imu.thigh.as_ref().expect("thigh IMU"),
+        hw.imu.foot.as_ref().expect("foot IMU"),
+    );
+    assert!(hw.imu.shank.is_none() && d.shank_imu == "ankle");
+    for m in [thigh, foot] {
+        assert_eq!(m.kind, ImuKind::Mip);
+        assert!(matches!(
+            m.device(),
+            ImuDevice::Mip {
+                baud: 921_600,
+                rate_hz: 250,
+                ..
+            }
+        ));
+    }
+    assert_eq!(thigh.tilt_source(), TiltSource::Orientation);
+}
+
+#[test]
+fn mip_imu_errors_name_the_key_and_allowed_values() {
+    let base = paper_toml();
+    let at = base.find("[hw.imu.thigh]").expect("imu tables");
+    let (head, imus) = base.split_at(at);
+    let with = |from: &str, to: &str| {
+        assert!(imus.contains(from), "{from}");
+        format!("{head}{}", imus.replacen(from, to, 1))
+    };
+    let cases = [
+        (
+            "port = \"/dev/ttyACM2\" ",
+            "",
+            "hw.imu.thigh.port",
+            "kind = \"mip\" needs it",
+        ),
+        (
+            "baud = 921600 ",
+            "baud = 9600 ",
+            "hw.imu.thigh.baud",
+            "921600",
+        ),
+        (
+            "rate_hz = 250 ",
+            "rate_hz = 50 ",
+            "hw.imu.thigh.rate_hz",
+            "100",
+        ),
+        (
+            "thigh_tilt = \"orientation\" ",
+            "",
+            "hw.imu.thigh.thigh_tilt",
+            "orientation",
+        ),
+        // A BNO055 key on a MIP IMU.
+        (
+            "rate_hz = 250 ",
+            "rate_hz = 250\naddress = 0x28 ",
+            "hw.imu.thigh.address",
+            "other kind",
+        ),
+        (
+            "port = \"/dev/ttyACM3\"",
+            "port = \"/dev/ttyACM2\"",
+            "hw.imu.foot.port",
+            "different from hw.imu.thigh",
+        ),
+        (
+            "port = \"/dev/ttyACM3\"",
+            "port = \"/dev/ttyACM1\"",
+            "hw.imu.foot.port",
+            "different from hw.ankle.actpack.port",
+        ),
+        (
+            "port = \"/dev/ttyACM3\"",
+            "port = \"/dev/ttyACM3\"\nthigh_tilt = \"orientation\"",
+            "hw.imu.foot.thigh_tilt",
+            "outside [hw.imu.thigh]",
+        ),
+        (
+            "kind = \"mip\"",
+            "kind = \"bno055\"",
+            "hw.imu.thigh.bus",
+            "kind = \"bno055\" needs it",
+        ),
+    ];
+    for (from, to, key, allowed) in cases {
+        let e = parse_paper(&with(from, to)).expect_err(to);
+        assert!(e.contains(key) && e.contains(allowed), "{to}: {e}");
+        assert!(e.contains("osl-paper-leg.toml"), "{e}");
+    }
+    // A BNO055 thigh cannot take its tilt from an orientation it does not compute.
+    let bno = hw_toml();
+    let e = parse(&bno.replacen(
+        "[hw.imu.thigh]\nkind = \"bno055\"",
+        "[hw.imu.thigh]\nkind = \"bno055\"\nthigh_tilt = \"orientation\"",
+        1,
+    ))
+    .expect_err("orientation on a BNO055");
+    assert!(
+        e.contains("hw.imu.thigh.thigh_tilt") && e.contains("without fusion"),
+        "{e}"
+    );
+    let e = parse(&bno.replacen("kind = \"bno055\"\n", "", 1)).expect_err("no kind");
+    assert!(e.contains("kind"), "{e}");
 }
 
 #[test]

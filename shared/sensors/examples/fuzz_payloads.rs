@@ -61,6 +61,7 @@ fn main() {
     let (mut imu_ok, mut imu_bad) = (0u64, 0u64);
     let mut parser = Parser::new();
     let (mut mip_samples, mut mip_refused, mut mip_injected) = (0u64, 0u64, 0u64);
+    let mut mip_attitudes = 0u64;
     let (mut enc_ok, mut enc_bad, mut amp_ok, mut lc_ok, mut lc_bad) =
         (0u64, 0u64, 0u64, 0u64, 0u64);
     let t0 = std::time::Instant::now();
@@ -121,10 +122,22 @@ fn main() {
         let mut used = len;
         if rng.random_range(0..4u8) == 0 {
             let f = |r: &mut rand_chacha::ChaCha8Rng| f32::from_bits(r.random::<u32>());
-            let pkt = mip::sensor_packet(
-                [f(&mut rng), f(&mut rng), f(&mut rng)],
-                [f(&mut rng), f(&mut rng), f(&mut rng)],
-            );
+            // Half sensor packets, half filter attitudes (random matrices, random valid flag).
+            let pkt = if rng.random::<bool>() {
+                mip::sensor_packet(
+                    [f(&mut rng), f(&mut rng), f(&mut rng)],
+                    [f(&mut rng), f(&mut rng), f(&mut rng)],
+                )
+            } else {
+                // Random bits, or a real attitude (pitch about y) so the accepted path runs too.
+                let m = if rng.random::<bool>() {
+                    [0; 3].map(|_| [f(&mut rng), f(&mut rng), f(&mut rng)])
+                } else {
+                    let (sn, cs) = rng.random_range(-3.2f32..3.2).sin_cos();
+                    [[cs, 0.0, -sn], [0.0, -1.0, 0.0], [-sn, 0.0, -cs]]
+                };
+                mip::filter_packet(m, rng.random::<bool>())
+            };
             let b = pkt.bytes();
             let at = rng.random_range(0..=len);
             chunk.copy_within(at..len, at + b.len());
@@ -144,6 +157,11 @@ fn main() {
                 Ok(Some(_)) => mip_samples += 1,
                 Ok(None) | Err(_) => mip_refused += 1,
             }
+            if let Ok(Some(up)) = mip::decode_up(&p) {
+                assert!(up.iter().all(|x| x.is_finite()));
+                assert!(bno055::sagittal_tilt_rad(up).is_finite());
+                mip_attitudes += 1;
+            }
         });
     }
     println!(
@@ -162,8 +180,9 @@ fn main() {
     let st = parser.stats;
     println!(
         "MIP stream      {n} chunks ({mip_injected} with a packet, half of them corrupted): \
-         {} packets ({mip_samples} sensor samples, {mip_refused} other or refused), {} bad \
-         checksums, {} malformed, {} bytes discarded, 0 panics",
+         {} packets ({mip_samples} sensor samples, {mip_attitudes} valid attitudes, \
+         {mip_refused} other or refused), {} bad checksums, {} malformed, {} bytes discarded, \
+         0 panics",
         st.packets, st.bad_checksums, st.malformed, st.discarded_bytes
     );
     println!("{:.1} s", t0.elapsed().as_secs_f64());

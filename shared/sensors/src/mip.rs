@@ -22,16 +22,23 @@
 //! echoed command descriptor and an error code (0 ACK; 1 unknown command, 2 invalid checksum,
 //! 3 invalid parameter, 4 command failed, 5 command timed out), possibly followed by reply fields.
 //!
-//! # Data: the IMU (sensor) set, not the estimation filter
+//! # Data: the IMU (sensor) set, and the filter's attitude on request
 //!
 //! The driver streams descriptor set `0x80` with scaled accelerometer `0x04` (3 × f32, g) and
-//! scaled gyro `0x05` (3 × f32, rad/s). The SDK reads the estimation-filter set `0x82` instead;
-//! we do not, because (a) filter outputs are only meaningful once the filter has initialised and
-//! converged, which the driver would then have to track through the filter status, (b) the
-//! filter's "linear acceleration" has gravity removed, while the controller's IMU channels want
-//! the specific force including gravity (it carries the shank's inclination), and (c) the sensor
-//! set exists on every member of the family, including the filter-less GX5-10. The cost: no
-//! on-board bias estimation; gyro bias is left to the consumer.
+//! scaled gyro `0x05` (3 × f32, rad/s): the specific force including gravity and the raw angular
+//! rate the controller's IMU channels want, on every member of the family (including the
+//! filter-less GX5-10). The estimation filter's "linear acceleration" has gravity removed, so it
+//! is not used for the channels.
+//!
+//! With [`MipImuCfg::orientation`] the driver also streams the filter set `0x82` with the
+//! attitude matrix `0x04` (9 × f32 row-major `M`, NED → sensor: `v_sensor = M · v_ned`, then a
+//! u16 valid flag), set up with Get Estimation Filter Base Rate `0x0C/0x0B` (reply `0x8A`),
+//! Estimation Filter Message Format `0x0C/0x0A` and Datastream Control with the legacy filter
+//! selector `0x03`. Its third column is gravity's direction in chip axes, so [`Reading::up`] is
+//! `-M · [0, 0, 1]` rotated by the mounting: the thigh's inclination without the thigh's own
+//! acceleration that the accelerometer's gravity direction carries in swing. An attitude flagged
+//! invalid (the filter initialising or diverged), malformed, or older than the staleness limit
+//! leaves `up` empty and is counted; the sensor data stays valid.
 //!
 //! Counts are converted with g = 9.80665 m/s² and then rotated by the mounting matrix (chip axes
 //! → segment frame). A value that is not finite, or beyond the widest range any GX5 option has
@@ -55,13 +62,13 @@
 //! one, occasionally two, cycles; a 30 ms gap is beyond that and more lag than a held sample
 //! should carry into the gait controller.
 //!
-//! # Wiring (not done here)
+//! # Wiring
 //!
-//! hwio would build one [`MipImu`] per IMU at start-up from rt-config (port path, baud, rate,
-//! mounting rows), outside the real-time loop because [`MipImu::open`] blocks for up to a few
-//! command timeouts; then call `read` once per cycle and copy [`Reading::block`] into the frame's
-//! IMU block (acc x,y,z then gyro x,y,z, the osl-msgs channel order), mapping errors to the
-//! frame's validity bits like the other sensors. On shutdown, [`MipImu::stop`] idles the device.
+//! hwio (`i2c_sensors`, `[hw.imu.<segment>] kind = "mip"`) builds one [`MipImu`] per IMU at
+//! start-up, outside the real-time loop because [`MipImu::open`] blocks for up to a few command
+//! timeouts; then calls `read` once per cycle and copies [`Reading::block`] into the frame's IMU
+//! block (acc x,y,z then gyro x,y,z, the osl-msgs channel order), mapping errors to the frame's
+//! validity bits like the other sensors. On shutdown, [`MipImu::stop`] idles the device.
 //! For the lowest latency on an FTDI bridge, set its `latency_timer` to 1 ms (a udev rule).
 
 use std::path::Path;
@@ -111,6 +118,19 @@ pub mod desc {
     pub const SCALED_ACCEL: u8 = 0x04;
     /// Scaled gyro vector, 3 × f32, rad/s.
     pub const SCALED_GYRO: u8 = 0x05;
+    /// Estimation Filter Message Format (3DM set).
+    pub const FILTER_MESSAGE_FORMAT: u8 = 0x0A;
+    /// Get Estimation Filter Base Rate (3DM set).
+    pub const GET_FILTER_BASE_RATE: u8 = 0x0B;
+    /// Reply field: estimation filter base rate (u16, Hz).
+    pub const REPLY_FILTER_BASE_RATE: u8 = 0x8A;
+    /// Datastream Control selector for the estimation-filter stream on GX5-generation devices.
+    pub const LEGACY_FILTER_STREAM: u8 = 0x03;
+    /// Estimation-filter data set.
+    pub const FILTER_SET: u8 = 0x82;
+    /// Attitude as a direction-cosine matrix `M` (NED → sensor, `v_sensor = M · v_ned`), 9 × f32
+    /// row-major, then a u16 valid flag (1 valid).
+    pub const ATT_MATRIX: u8 = 0x04;
 }
 
 /// The 2 checksum bytes of `bytes` (header and payload), in transmission order.
@@ -505,12 +525,26 @@ pub fn get_imu_base_rate() -> Encoded {
     command(desc::CMD_3DM_SET, desc::GET_IMU_BASE_RATE, &[])
 }
 
+/// Get Estimation Filter Base Rate.
+pub fn get_filter_base_rate() -> Encoded {
+    command(desc::CMD_3DM_SET, desc::GET_FILTER_BASE_RATE, &[])
+}
+
 /// Most quantities one IMU Message Format command carries here.
 pub const MAX_FORMAT_ENTRIES: usize = 8;
 
 /// IMU Message Format, "apply new settings": each (data descriptor, decimation); `None` for more
 /// than [`MAX_FORMAT_ENTRIES`].
 pub fn imu_message_format(entries: &[(u8, u16)]) -> Option<Encoded> {
+    message_format(desc::IMU_MESSAGE_FORMAT, entries)
+}
+
+/// Estimation Filter Message Format, "apply new settings", laid out as the IMU one.
+pub fn filter_message_format(entries: &[(u8, u16)]) -> Option<Encoded> {
+    message_format(desc::FILTER_MESSAGE_FORMAT, entries)
+}
+
+fn message_format(cmd: u8, entries: &[(u8, u16)]) -> Option<Encoded> {
     if entries.len() > MAX_FORMAT_ENTRIES {
         return None;
     }
@@ -523,7 +557,7 @@ pub fn imu_message_format(entries: &[(u8, u16)]) -> Option<Encoded> {
     }
     Some(command(
         desc::CMD_3DM_SET,
-        desc::IMU_MESSAGE_FORMAT,
+        cmd,
         &data[..2 + 3 * entries.len()],
     ))
 }
@@ -588,6 +622,50 @@ pub fn decode_sensor(p: &Packet<'_>) -> Result<Option<ImuSample>, &'static str> 
         accel_g: vec3(a.data).ok_or("MIP scaled accelerometer field of wrong size")?,
         gyro_rad_s: vec3(g.data).ok_or("MIP scaled gyro field of wrong size")?,
     }))
+}
+
+/// An estimation-filter packet with the attitude matrix `dcm` (NED → sensor, row-major) and its
+/// valid flag, as the device streams it (for simulated devices and tests).
+pub fn filter_packet(dcm: [[f32; 3]; 3], valid: bool) -> Encoded {
+    let mut b = [0u8; 38];
+    for (i, x) in dcm.iter().flatten().enumerate() {
+        b[4 * i..4 * i + 4].copy_from_slice(&x.to_be_bytes());
+    }
+    b[36..].copy_from_slice(&u16::from(valid).to_be_bytes());
+    encode(desc::FILTER_SET, &[(desc::ATT_MATRIX, &b)]).expect("a 40-byte field fits")
+}
+
+/// Decodes a filter-set packet's attitude into the "up" direction in chip axes (the unit vector
+/// opposite to gravity, what a still accelerometer reads): `Ok(None)` for packets of other sets
+/// or filter packets without the attitude field, `Err` when the attitude is flagged invalid (the
+/// filter has not converged), malformed, or not a rotation.
+pub fn decode_up(p: &Packet<'_>) -> Result<Option<[f32; 3]>, &'static str> {
+    if p.descriptor_set() != desc::FILTER_SET {
+        return Ok(None);
+    }
+    let Some(f) = p.field(desc::ATT_MATRIX) else {
+        return Ok(None);
+    };
+    if f.data.len() != 38 {
+        return Err("MIP attitude matrix field of wrong size");
+    }
+    if u16::from_be_bytes([f.data[36], f.data[37]]) != 1 {
+        return Err("MIP attitude flagged invalid (filter not running)");
+    }
+    let m = |i: usize| {
+        let o = 4 * i;
+        f32::from_be_bytes([f.data[o], f.data[o + 1], f.data[o + 2], f.data[o + 3]])
+    };
+    // `M · [0, 0, 1]` (NED down) is the third column; up is its opposite.
+    let up = [-m(2), -m(5), -m(8)];
+    if !up.iter().all(|x| x.is_finite()) {
+        return Err("MIP attitude: non-finite value");
+    }
+    let n = up.iter().map(|x| x * x).sum::<f32>().sqrt();
+    if (n - 1.0).abs() > 1e-2 {
+        return Err("MIP attitude: not a rotation (column not of unit length)");
+    }
+    Ok(Some(up))
 }
 
 /// A proper rotation from the chip's axes to the segment frame: `v_segment = R · v_chip`.
@@ -662,6 +740,10 @@ pub struct Reading {
     pub gyro_rad_s: [f32; 3],
     /// Cycles since this sample arrived (0: it came in this cycle).
     pub age_cycles: u32,
+    /// The estimation filter's "up" (unit vector opposite to gravity) in the segment frame, when
+    /// the orientation is streamed and its newest packet is valid and not stale; `None`
+    /// otherwise.
+    pub up: Option<[f32; 3]>,
 }
 
 impl Reading {
@@ -689,6 +771,7 @@ pub fn to_segment(s: &ImuSample, m: &Mounting, lim: &Limits) -> Result<Reading, 
         acc_m_s2: acc,
         gyro_rad_s: gyro,
         age_cycles: 0,
+        up: None,
     })
 }
 
@@ -708,6 +791,12 @@ pub struct StreamStats {
     pub other: u64,
     /// Cycles that ended in the stale error.
     pub stale_cycles: u64,
+    /// Filter packets with a valid attitude.
+    pub orientations: u64,
+    /// Filter packets whose attitude was refused (flagged invalid, malformed, not a rotation).
+    pub orientation_invalid: u64,
+    /// Cycles whose reading had no usable orientation although it is streamed.
+    pub orientation_missing: u64,
 }
 
 /// The pure data path: bytes in, the newest sample out once per cycle, with the staleness rule.
@@ -723,6 +812,15 @@ pub struct ImuStream {
     invalid: u64,
     other: u64,
     stale_total: u64,
+    /// The newest filter attitude ("up", segment frame) or its refusal.
+    up: Option<Result<[f32; 3], &'static str>>,
+    up_fresh: bool,
+    up_age: u32,
+    orientations: u64,
+    orientation_invalid: u64,
+    orientation_missing: u64,
+    /// The orientation is streamed: a reading without it counts as `orientation_missing`.
+    orientation: bool,
 }
 
 impl ImuStream {
@@ -740,15 +838,41 @@ impl ImuStream {
             invalid: 0,
             other: 0,
             stale_total: 0,
+            up: None,
+            up_fresh: false,
+            up_age: 0,
+            orientations: 0,
+            orientation_invalid: 0,
+            orientation_missing: 0,
+            orientation: false,
         }
+    }
+
+    /// The same stream expecting the filter's attitude too (counts the cycles without it).
+    pub fn with_orientation(mut self, on: bool) -> Self {
+        self.orientation = on;
+        self
     }
 
     /// Parses bytes from the port; the newest sensor packet wins.
     pub fn feed(&mut self, bytes: &[u8]) {
         let (m, lim) = (self.mounting, self.limits);
         let mut newest = None;
+        let mut up = None;
         let (mut samples, mut invalid, mut other) = (0, 0, 0);
+        let (mut ups, mut up_bad) = (0, 0);
         self.parser.feed(bytes, |p| match decode_sensor(&p) {
+            Ok(None) if p.descriptor_set() == desc::FILTER_SET => match decode_up(&p) {
+                Ok(Some(u)) => {
+                    ups += 1;
+                    up = Some(Ok(m.apply(u)));
+                }
+                Ok(None) => other += 1,
+                Err(why) => {
+                    up_bad += 1;
+                    up = Some(Err(why));
+                }
+            },
             Ok(Some(s)) => {
                 let r = to_segment(&s, &m, &lim);
                 if r.is_ok() {
@@ -767,9 +891,15 @@ impl ImuStream {
         self.samples += samples;
         self.invalid += invalid;
         self.other += other;
+        self.orientations += ups;
+        self.orientation_invalid += up_bad;
         if newest.is_some() {
             self.newest = newest;
             self.fresh = true;
+        }
+        if up.is_some() {
+            self.up = up;
+            self.up_fresh = true;
         }
     }
 
@@ -782,6 +912,12 @@ impl ImuStream {
         } else {
             self.age = self.age.saturating_add(1);
         }
+        if self.up_fresh {
+            self.up_fresh = false;
+            self.up_age = 0;
+        } else {
+            self.up_age = self.up_age.saturating_add(1);
+        }
         if self.age >= self.stale_after {
             self.stale_total += 1;
             return Err(SensorError::NotResponding(self.age));
@@ -789,10 +925,20 @@ impl ImuStream {
         match self.newest {
             None => Err(SensorError::Invalid("MIP IMU: no sample received yet")),
             Some(Err(why)) => Err(SensorError::Invalid(why)),
-            Some(Ok(r)) => Ok(Reading {
-                age_cycles: self.age,
-                ..r
-            }),
+            Some(Ok(r)) => {
+                let up = match self.up {
+                    Some(Ok(u)) if self.up_age < self.stale_after => Some(u),
+                    _ => None,
+                };
+                if up.is_none() && self.orientation {
+                    self.orientation_missing += 1;
+                }
+                Ok(Reading {
+                    age_cycles: self.age,
+                    up,
+                    ..r
+                })
+            }
         }
     }
 
@@ -802,6 +948,9 @@ impl ImuStream {
         self.newest = None;
         self.fresh = false;
         self.age = 0;
+        self.up = None;
+        self.up_fresh = false;
+        self.up_age = 0;
     }
 
     /// Counters.
@@ -812,6 +961,9 @@ impl ImuStream {
             invalid: self.invalid,
             other: self.other,
             stale_cycles: self.stale_total,
+            orientations: self.orientations,
+            orientation_invalid: self.orientation_invalid,
+            orientation_missing: self.orientation_missing,
         }
     }
 }
@@ -916,6 +1068,9 @@ pub struct MipImuCfg {
     pub fail_limit: u32,
     /// How long each setup command may wait for its answer, ms.
     pub command_timeout_ms: u32,
+    /// Also stream the estimation filter's attitude (set `0x82`) at `rate_hz`, for
+    /// [`Reading::up`]; for AHRS models (3DM-GX5-25 and up), not the filter-less GX5-10.
+    pub orientation: bool,
 }
 
 impl MipImuCfg {
@@ -930,6 +1085,7 @@ impl MipImuCfg {
             stale_cycles: DEFAULT_STALE_CYCLES,
             fail_limit: 5,
             command_timeout_ms: 200,
+            orientation: false,
         }
     }
 }
@@ -960,7 +1116,8 @@ impl MipImu {
         let mut imu = MipImu {
             port,
             cfg,
-            stream: ImuStream::new(cfg.mounting, cfg.limits, cfg.stale_cycles),
+            stream: ImuStream::new(cfg.mounting, cfg.limits, cfg.stale_cycles)
+                .with_orientation(cfg.orientation),
             fails: FailureRun::default(),
             base_rate_hz: 0,
         };
@@ -985,6 +1142,26 @@ impl MipImu {
             "enable IMU stream",
             |_| Some(()),
         )?;
+        if cfg.orientation {
+            let base = imu
+                .transact(&get_filter_base_rate(), "get filter base rate", |p| {
+                    let f = p.field(desc::REPLY_FILTER_BASE_RATE)?;
+                    (f.data.len() == 2).then(|| u16::from_be_bytes([f.data[0], f.data[1]]))
+                })?
+                .ok_or(MipError::BadReply {
+                    command: "get filter base rate",
+                    what: "ACK without a base-rate field",
+                })?;
+            let dec = decimation(base, cfg.rate_hz).map_err(MipError::Rate)?;
+            let fmt = filter_message_format(&[(desc::ATT_MATRIX, dec)])
+                .ok_or(MipError::Config("filter message format too long"))?;
+            imu.transact(&fmt, "filter message format", |_| Some(()))?;
+            imu.transact(
+                &datastream_control(desc::LEGACY_FILTER_STREAM, true),
+                "enable filter stream",
+                |_| Some(()),
+            )?;
+        }
         imu.transact(&resume(), "resume", |_| Some(()))?;
         imu.stream.reset();
         Ok(imu)
@@ -1412,6 +1589,66 @@ mod tests {
         assert_eq!(
             (st.samples, st.invalid, st.other, st.stale_cycles),
             (4, 1, 1, 2)
+        );
+    }
+
+    #[test]
+    fn attitude_gives_up_and_its_refusals() {
+        // The thigh pitched 30° forward about y: up in chip axes is (sin 30°, 0, cos 30°), so
+        // gravity's direction, M's third column, is its opposite.
+        let (sn, cs) = (0.5_f32, 0.75_f32.sqrt());
+        let dcm = [[cs, 0.0, -sn], [0.0, -1.0, 0.0], [-sn, 0.0, -cs]];
+        let pk = filter_packet(dcm, true);
+        assert_eq!(pk.bytes()[4..6], [40, desc::ATT_MATRIX]);
+        let up = decode_up(&Packet::parse(pk.bytes()).expect("valid"))
+            .expect("attitude")
+            .expect("set 0x82");
+        assert!((up[0] - sn).abs() < 1e-6 && up[1] == 0.0 && (up[2] - cs).abs() < 1e-6);
+        assert_eq!(
+            decode_up(&Packet::parse(filter_packet(dcm, false).bytes()).expect("ok")),
+            Err("MIP attitude flagged invalid (filter not running)")
+        );
+        let squashed = [[1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 0.5]];
+        assert!(
+            decode_up(&Packet::parse(filter_packet(squashed, true).bytes()).expect("ok")).is_err()
+        );
+        let sensor = sensor_packet([0.0; 3], [0.0; 3]);
+        assert_eq!(
+            decode_up(&Packet::parse(sensor.bytes()).expect("ok")),
+            Ok(None)
+        );
+
+        // In the stream: up is rotated by the mounting, held while fresh enough, dropped when
+        // stale or invalid, and the sensor data stays valid throughout.
+        let quarter =
+            Mounting::new([[0.0, 0.0, 1.0], [0.0, 1.0, 0.0], [-1.0, 0.0, 0.0]]).expect("rot");
+        let mut s = ImuStream::new(quarter, Limits::default(), 3).with_orientation(true);
+        s.feed(sensor_packet([0.0, 0.0, 1.0], [0.0; 3]).bytes());
+        s.feed(filter_packet(dcm, true).bytes());
+        let r = s.take().expect("fresh");
+        let u = r.up.expect("orientation");
+        assert!(
+            (u[0] - cs).abs() < 1e-6 && (u[2] + sn).abs() < 1e-6,
+            "{u:?}"
+        );
+        for _ in 0..2 {
+            s.feed(sensor_packet([0.0, 0.0, 1.0], [0.0; 3]).bytes());
+            assert!(s.take().expect("fresh").up.is_some(), "held 1-2 cycles");
+        }
+        s.feed(sensor_packet([0.0, 0.0, 1.0], [0.0; 3]).bytes());
+        assert_eq!(s.take().expect("fresh").up, None, "stale after 3 cycles");
+        s.feed(filter_packet(dcm, false).bytes());
+        s.feed(sensor_packet([0.0, 0.0, 1.0], [0.0; 3]).bytes());
+        assert_eq!(s.take().expect("sensor data still valid").up, None);
+        let st = s.stats();
+        assert_eq!(
+            (
+                st.orientations,
+                st.orientation_invalid,
+                st.orientation_missing,
+                st.samples
+            ),
+            (1, 1, 2, 5)
         );
     }
 }

@@ -63,6 +63,14 @@ struct SimState {
     stream_ctl: Mutex<Vec<u8>>,
     /// Sample streamed (g, rad/s).
     sample: Mutex<([f32; 3], [f32; 3])>,
+    /// Attitude streamed on the filter stream (NED → chip) and its valid flag.
+    attitude: Mutex<([[f32; 3]; 3], bool)>,
+    /// A filter-less model (GX5-10): the filter commands are unknown.
+    no_filter: bool,
+    /// Data bytes of the last filter message-format command.
+    filter_format: Mutex<Vec<u8>>,
+    filter_enabled: AtomicBool,
+    filter_sent: AtomicU64,
     stream_enabled: AtomicBool,
     streaming: AtomicBool,
     /// Send the next packet with one payload byte flipped.
@@ -106,10 +114,33 @@ fn reply(st: &SimState, set: u8, cmd: u8, data: &[u8]) -> mip::Encoded {
             *st.format.lock().expect("lock") = data.to_vec();
             mip::encode(set, &[(desc::REPLY_ACK, &ack(st.nack_format.unwrap_or(0)))])
         }
+        (desc::CMD_3DM_SET, desc::GET_FILTER_BASE_RATE | desc::FILTER_MESSAGE_FORMAT)
+            if st.no_filter =>
+        {
+            mip::encode(set, &[(desc::REPLY_ACK, &ack(1))])
+        }
+        (desc::CMD_3DM_SET, desc::GET_FILTER_BASE_RATE) => mip::encode(
+            set,
+            &[
+                (desc::REPLY_ACK, &ack(0)),
+                (desc::REPLY_FILTER_BASE_RATE, &st.base_rate.to_be_bytes()),
+            ],
+        ),
+        (desc::CMD_3DM_SET, desc::FILTER_MESSAGE_FORMAT) => {
+            *st.filter_format.lock().expect("lock") = data.to_vec();
+            mip::encode(set, &[(desc::REPLY_ACK, &ack(0))])
+        }
         (desc::CMD_3DM_SET, desc::DATASTREAM_CONTROL) => {
-            *st.stream_ctl.lock().expect("lock") = data.to_vec();
-            st.stream_enabled
-                .store(data == [0x01, desc::LEGACY_IMU_STREAM, 1], Ordering::SeqCst);
+            match data {
+                [0x01, desc::LEGACY_FILTER_STREAM, on] => {
+                    st.filter_enabled.store(*on == 1, Ordering::SeqCst);
+                }
+                _ => {
+                    *st.stream_ctl.lock().expect("lock") = data.to_vec();
+                    st.stream_enabled
+                        .store(data == [0x01, desc::LEGACY_IMU_STREAM, 1], Ordering::SeqCst);
+                }
+            }
             mip::encode(set, &[(desc::REPLY_ACK, &ack(0))])
         }
         (desc::BASE_SET, desc::SET_IDLE) => {
@@ -170,6 +201,11 @@ fn spawn_sim(master: OwnedFd, st: Arc<SimState>) -> JoinHandle<()> {
                 st.packets_sent.fetch_add(1, Ordering::SeqCst);
                 if corrupt {
                     st.corrupted_sent.fetch_add(1, Ordering::SeqCst);
+                }
+                if st.filter_enabled.load(Ordering::SeqCst) {
+                    let (m, ok) = *st.attitude.lock().expect("lock");
+                    sim_write(fd, mip::filter_packet(m, ok).bytes(), &st);
+                    st.filter_sent.fetch_add(1, Ordering::SeqCst);
                 }
             }
         }
@@ -410,4 +446,84 @@ fn rate_not_dividing_the_base_is_refused_before_configuring() {
     );
     st.stop.store(true, Ordering::SeqCst);
     sim.join().expect("simulator thread");
+}
+
+#[test]
+fn orientation_streams_the_filter_attitude_as_up() {
+    let pty = open_pty();
+    // The thigh pitched 20° forward: up in chip axes (sin, 0, cos); the attitude's third column
+    // (gravity's direction) is its opposite.
+    let th = 20f32.to_radians();
+    let (sn, cs) = th.sin_cos();
+    let st = Arc::new(SimState {
+        base_rate: 500,
+        sample: Mutex::new(([sn, 0.0, cs], [0.0; 3])),
+        attitude: Mutex::new(([[cs, 0.0, -sn], [0.0, -1.0, 0.0], [-sn, 0.0, -cs]], true)),
+        ..SimState::default()
+    });
+    let sim = spawn_sim(pty.master, st.clone());
+    let mut imu = MipImu::open(
+        &pty.slave,
+        MipImuCfg {
+            orientation: true,
+            ..cfg(250)
+        },
+    )
+    .expect("open with orientation");
+    // Filter message format: apply, one entry, attitude matrix at 500 / 250 = 2.
+    assert_eq!(
+        *st.filter_format.lock().expect("lock"),
+        [0x01, 0x01, desc::ATT_MATRIX, 0x00, 0x02]
+    );
+    let cmds = st.commands.lock().expect("lock").clone();
+    let at = |c: u8| cmds.iter().position(|x| *x == (desc::CMD_3DM_SET, c));
+    assert!(
+        at(desc::GET_FILTER_BASE_RATE) < at(desc::FILTER_MESSAGE_FORMAT)
+            && cmds.last() == Some(&(desc::BASE_SET, desc::RESUME)),
+        "{cmds:?}"
+    );
+    let (r, _) = read_until(&mut imu, 300, |r| r.as_ref().is_ok_and(|r| r.up.is_some()));
+    let up = r.expect("valid").up.expect("up");
+    let tilt = up[0].atan2(up[2]);
+    assert!((tilt - th).abs() < 1e-5, "tilt {tilt} vs {th}");
+    // The filter not converged: the sensor data stays valid, up goes away and is counted.
+    st.attitude.lock().expect("lock").1 = false;
+    let (r, _) = read_until(&mut imu, 300, |r| r.as_ref().is_ok_and(|r| r.up.is_none()));
+    assert!(r.is_ok());
+    let s = imu.stats();
+    assert!(s.orientations > 0 && s.orientation_invalid > 0, "{s:?}");
+    st.stop.store(true, Ordering::SeqCst);
+    sim.join().expect("sim");
+}
+
+#[test]
+fn orientation_on_a_model_without_the_filter_is_refused() {
+    let pty = open_pty();
+    let st = Arc::new(SimState {
+        base_rate: 500,
+        no_filter: true,
+        ..SimState::default()
+    });
+    let sim = spawn_sim(pty.master, st.clone());
+    let e = MipImu::open(
+        &pty.slave,
+        MipImuCfg {
+            orientation: true,
+            ..cfg(250)
+        },
+    )
+    .err()
+    .expect("a GX5-10 has no filter");
+    assert!(
+        matches!(
+            e,
+            MipError::Nack {
+                command: "get filter base rate",
+                code: AckCode::UnknownCommand
+            }
+        ),
+        "{e}"
+    );
+    st.stop.store(true, Ordering::SeqCst);
+    sim.join().expect("sim");
 }

@@ -6,6 +6,10 @@
 //! | `temp ankle 85` | case temperature, °C |
 //! | `batt 15000` | battery voltage, mV (both ActPacks) |
 //! | `stall knee 1` / `stall knee 0` | stop / resume sending samples |
+//! | `mip thigh silent 1` / `… 0` | that MIP IMU ignores commands, sends nothing / answers |
+//! | `mip thigh stall 1` / `… 0` | it answers commands but streams nothing / streams again |
+//! | `mip thigh orientation_invalid 1` / `… 0` | its filter packets are flagged invalid / valid |
+//! | `mip foot corrupt 5` | its next 5 stream packets go out with a bad checksum |
 //!
 //! Each line is answered with `ok` or `error: …` once the stepping loop has applied it.
 
@@ -16,6 +20,7 @@ use std::sync::mpsc;
 use std::time::Duration;
 
 use crate::device_index;
+use crate::mip::{self, Fault};
 
 /// A parsed control line.
 #[derive(Debug, Clone, Copy, PartialEq)]
@@ -28,6 +33,8 @@ pub enum Control {
     Batt(f64),
     /// Device index, stalled.
     Stall(usize, bool),
+    /// A MIP IMU's fault: segment index (into [`mip::SEGMENTS`]), fault.
+    Mip(usize, Fault),
 }
 
 /// Parses one line.
@@ -51,8 +58,29 @@ pub fn parse(line: &str) -> Result<Control, String> {
         ["temp", d, t] => Ok(Control::Temp(dev(d)?, num(t)?)),
         ["batt", mv] => Ok(Control::Batt(num(mv)?)),
         ["stall", d, f] => Ok(Control::Stall(dev(d)?, flag(f)?)),
+        ["mip", seg, what, v] => {
+            let s = mip::segment_index(seg)
+                .ok_or_else(|| format!("unknown segment {seg:?}: shank | thigh | foot"))?;
+            let fault = match *what {
+                "silent" => Fault::Silent(flag(v)?),
+                "stall" => Fault::Stall(flag(v)?),
+                "orientation_invalid" => Fault::OrientationInvalid(flag(v)?),
+                "corrupt" => Fault::Corrupt(
+                    v.parse()
+                        .map_err(|_| format!("expected a packet count, got {v:?}"))?,
+                ),
+                _ => {
+                    return Err(format!(
+                        "unknown MIP fault {what:?}: silent | stall | orientation_invalid 0|1, \
+                         corrupt N"
+                    ));
+                }
+            };
+            Ok(Control::Mip(s, fault))
+        }
         _ => Err(format!(
-            "unknown command {line:?}: i2t DEV 0|1, temp DEV C, batt MV, stall DEV 0|1"
+            "unknown command {line:?}: i2t DEV 0|1, temp DEV C, batt MV, stall DEV 0|1, \
+             mip SEG silent|stall|orientation_invalid 0|1, mip SEG corrupt N"
         )),
     }
 }
@@ -120,5 +148,26 @@ mod tests {
         assert!(parse("i2t knee yes").is_err());
         assert!(parse("temp knee nan").is_err());
         assert!(parse("reboot").is_err());
+        assert_eq!(
+            parse("mip thigh silent 1"),
+            Ok(Control::Mip(1, Fault::Silent(true)))
+        );
+        assert_eq!(
+            parse("mip foot stall 0"),
+            Ok(Control::Mip(2, Fault::Stall(false)))
+        );
+        assert_eq!(
+            parse("mip thigh orientation_invalid 1"),
+            Ok(Control::Mip(1, Fault::OrientationInvalid(true)))
+        );
+        assert_eq!(
+            parse("mip shank corrupt 5"),
+            Ok(Control::Mip(0, Fault::Corrupt(5)))
+        );
+        assert!(parse("mip hip stall 1").is_err());
+        assert!(parse("mip thigh stall 2").is_err());
+        assert!(parse("mip thigh corrupt -1").is_err());
+        assert!(parse("mip thigh reboot 1").is_err());
+        assert!(parse("mip thigh stall").is_err());
     }
 }

@@ -12,9 +12,14 @@
 //!
 //! Motor → joint: θ = direction · motor angle / gear_ratio (+ offset), τ = direction ·
 //! gear_ratio · kt · i.
+//!
+//! The leg's MicroStrain IMUs (`[hw.imu.<segment>] kind = "mip"`) are simulated by [`mip`] on
+//! pseudo-terminals ([`pty`]), fed from the same frame.
 
 pub mod control;
 pub mod log;
+pub mod mip;
+pub mod pty;
 
 use fx_double::wire::{Gains, Version};
 use osl_config::hw::{ActPackCfg, HwCfg};

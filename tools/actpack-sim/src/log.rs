@@ -1,6 +1,8 @@
 //! The event log (`--log FILE.jsonl`): one JSON object per line for every event a device
 //! receives or does, flushed line by line so a test can read it while the simulator runs. The
 //! stepping loop only sends a small value down a channel; a writer thread formats and writes.
+//! The MIP IMUs log each command they receive, their host opening and closing the port and
+//! their faults; never their stream packets (the report counts those).
 
 use std::io::Write;
 use std::path::Path;
@@ -16,6 +18,8 @@ pub enum Event {
     Ready {
         /// Knee and ankle socket paths.
         ports: [String; 2],
+        /// Each simulated MIP IMU: segment, the config's port (a symlink), the pty behind it.
+        imus: Vec<(&'static str, String, String)>,
     },
     /// A host connected to a device's socket.
     Connect,
@@ -75,6 +79,27 @@ pub enum Event {
         /// `closed`, `replaced`, `error: …`.
         reason: String,
     },
+    /// A MIP IMU received a command.
+    MipCommand {
+        /// Descriptor set.
+        set: u8,
+        /// Command descriptor.
+        descriptor: u8,
+        /// ACK/NACK code answered; `None`: not answered (silent).
+        code: Option<u8>,
+    },
+    /// A host opened (true) or closed (false) a MIP IMU's port.
+    MipHost {
+        /// Open.
+        open: bool,
+    },
+    /// A MIP IMU's fault changed (control line or `--silent-imu`).
+    MipFault {
+        /// `silent`, `stall`, `orientation_invalid`, `corrupt`.
+        fault: &'static str,
+        /// 0/1, or the packet count for `corrupt`.
+        value: u32,
+    },
     /// A line on the control socket.
     Control {
         /// The line.
@@ -91,7 +116,7 @@ pub struct Stamped {
     pub t_ms: f64,
     /// CLOCK_MONOTONIC, ns (to correlate with a test's own clock).
     pub mono_ns: u64,
-    /// `knee`, `ankle`, or `None` for the whole simulator.
+    /// `knee`, `ankle`, a MIP IMU (`thigh_imu`), or `None` for the whole simulator.
     pub device: Option<&'static str>,
     /// What happened.
     pub event: Event,
@@ -101,7 +126,13 @@ impl Stamped {
     /// The JSON line.
     pub fn to_json(&self) -> Value {
         let (name, mut v) = match &self.event {
-            Event::Ready { ports } => ("ready", json!({"ports": ports})),
+            Event::Ready { ports, imus } => {
+                let imus: Vec<Value> = imus
+                    .iter()
+                    .map(|(s, p, t)| json!({"segment": s, "port": p, "pty": t}))
+                    .collect();
+                ("ready", json!({"ports": ports, "imus": imus}))
+            }
             Event::Connect => ("connect", json!({})),
             Event::Open {
                 baud,
@@ -150,6 +181,19 @@ impl Stamped {
             Event::StreamStop => ("stream_stop", json!({})),
             Event::Close => ("close", json!({})),
             Event::Disconnect { reason } => ("disconnect", json!({"reason": reason})),
+            Event::MipCommand {
+                set,
+                descriptor,
+                code,
+            } => (
+                "mip_command",
+                json!({"set": set, "descriptor": descriptor, "code": code,
+                       "answered": code.is_some()}),
+            ),
+            Event::MipHost { open } => ("mip_host", json!({"open": open})),
+            Event::MipFault { fault, value } => {
+                ("mip_fault", json!({"fault": fault, "value": value}))
+            }
             Event::Control { line, reply } => ("control", json!({"line": line, "reply": reply})),
         };
         if let Value::Object(m) = &mut v {
@@ -191,6 +235,12 @@ impl Log {
                 }
             })?;
         Ok((Log { tx: Some(tx) }, h))
+    }
+
+    /// A log whose events arrive on the returned receiver (tests of the stepping loop).
+    pub fn channel() -> (Self, mpsc::Receiver<Stamped>) {
+        let (tx, rx) = mpsc::channel();
+        (Log { tx: Some(tx) }, rx)
     }
 
     /// Records `e`.

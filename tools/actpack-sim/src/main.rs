@@ -7,6 +7,11 @@
 //! each step it accepts connections, takes the hosts' messages, runs the heartbeat watchdogs,
 //! steps the simulator under the motors' torques and sends each streaming device's sample when
 //! due (at most one per step, so streams up to 1000 Hz keep their rate).
+//!
+//! Each `[hw.imu.<segment>] kind = "mip"` of the config is a simulated 3DM-GX5-25
+//! (`osl_actpack_sim::mip`) on a pseudo-terminal whose slave the config's `port` links to; the
+//! same loop reads its commands and queues its stream packets from the new frame, never waiting
+//! on the pty.
 
 use std::io::{ErrorKind, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -17,7 +22,10 @@ use clap::Parser;
 use fx_double::wire::{self, Decoder, Msg, Version};
 use osl_actpack_sim::control::{self, Control};
 use osl_actpack_sim::log::{Event, Log, Stamped};
+use osl_actpack_sim::mip::{self, Fault};
+use osl_actpack_sim::pty::{self, Pty, PtyRead};
 use osl_actpack_sim::{DEVICES, LABELS, Leg, device_index, label_index};
+use osl_config::hw::{ImuDevice, ImuKind};
 use osl_rt::PeriodicClock;
 use osl_rt::clock::now_ns;
 
@@ -48,8 +56,11 @@ struct Cli {
     /// That ActPack never answers the handshake (`fxOpen` times out).
     #[arg(long, value_name = "DEV")]
     silent: Vec<String>,
+    /// That MIP IMU (thigh, foot, shank) never answers anything, from the start.
+    #[arg(long, value_name = "SEG")]
+    silent_imu: Vec<String>,
     /// A Unix socket taking fault-injection lines (`i2t knee 1`, `temp ankle 85`, `batt MV`,
-    /// `stall knee 1`).
+    /// `stall knee 1`, `mip thigh stall 1`, …: see the control module).
     #[arg(long)]
     control: Option<PathBuf>,
     /// On SIGTERM/SIGINT write a JSON summary per device here.
@@ -77,9 +88,22 @@ struct Port {
     dropped_samples: u64,
 }
 
+/// One simulated MIP IMU and its pty.
+struct Imu {
+    dev: mip::Device,
+    pty: Pty,
+    /// The config's port: a symlink to the pty's slave.
+    port: PathBuf,
+    /// Times a host opened the port.
+    host_opens: u64,
+    /// Reads or writes of the pty that failed (other than "nothing"/"full"/"no host").
+    io_errors: u64,
+}
+
 struct Node {
     leg: Leg,
     ports: [Port; 2],
+    imus: Vec<Imu>,
     log: Log,
     t0_ns: u64,
     sample: Vec<i32>,
@@ -128,6 +152,12 @@ impl Node {
                 Err(_) => break,
             }
         }
+        self.read_client(now, dev);
+    }
+
+    /// Reads and handles everything `dev`'s client has sent; drops it at the end of its stream
+    /// or on a read error.
+    fn read_client(&mut self, now: u64, dev: usize) {
         let mut buf = [0u8; 4096];
         loop {
             let Some(c) = &mut self.ports[dev].client else {
@@ -258,14 +288,129 @@ impl Node {
         }
     }
 
+    /// Reads what the host sent to MIP IMU `i` (answering its commands) and notes whether a
+    /// host has the port open.
+    fn poll_imu(&mut self, now: u64, i: usize) {
+        let mut buf = [0u8; 1024];
+        // Bounded: a host flooding the port cannot hold the step.
+        for _ in 0..16 {
+            let imu = &mut self.imus[i];
+            let present = match imu.pty.read(&mut buf) {
+                Ok(PtyRead::Data(n)) => {
+                    self.set_imu_host(now, i, true);
+                    self.imus[i].dev.receive(&buf[..n]);
+                    continue;
+                }
+                Ok(PtyRead::Empty) => true,
+                Ok(PtyRead::HungUp) => false,
+                Err(e) => {
+                    imu.io_errors += 1;
+                    // Once: a broken pty would otherwise log every millisecond.
+                    if imu.io_errors == 1 {
+                        tracing::warn!(
+                            imu = imu.dev.device_name(),
+                            port = %imu.port.display(),
+                            "reading the pty: {e}"
+                        );
+                    }
+                    false
+                }
+            };
+            self.set_imu_host(now, i, present);
+            break;
+        }
+        let imu = &mut self.imus[i];
+        let name = imu.dev.device_name();
+        for c in imu.dev.take_commands() {
+            self.log.send(Stamped {
+                t_ms: now.saturating_sub(self.t0_ns) as f64 * 1e-6,
+                mono_ns: now,
+                device: Some(name),
+                event: Event::MipCommand {
+                    set: c.set,
+                    descriptor: c.descriptor,
+                    code: c.code,
+                },
+            });
+        }
+    }
+
+    fn set_imu_host(&mut self, now: u64, i: usize, open: bool) {
+        let imu = &mut self.imus[i];
+        if imu.dev.host() == open {
+            return;
+        }
+        imu.dev.set_host(open);
+        if open {
+            imu.host_opens += 1;
+        }
+        let name = imu.dev.device_name();
+        self.log
+            .send(self.stamp(now, Some(name), Event::MipHost { open }));
+    }
+
+    /// Queues the MIP IMUs' due stream packets from the new frame and writes what each pty
+    /// takes (the device drops stream packets the pty is too full for).
+    fn stream_imus(&mut self, now: u64) {
+        let frame = self.leg.frame();
+        for imu in &mut self.imus {
+            imu.dev.stream(now, frame);
+            while !imu.dev.pending().is_empty() {
+                match imu.pty.write(imu.dev.pending()) {
+                    Ok(0) => break,
+                    Ok(n) => imu.dev.consume(n),
+                    Err(e) => {
+                        imu.io_errors += 1;
+                        if imu.io_errors == 1 {
+                            tracing::warn!(
+                                imu = imu.dev.device_name(),
+                                port = %imu.port.display(),
+                                "writing the pty: {e}"
+                            );
+                        }
+                        break;
+                    }
+                }
+            }
+        }
+    }
+
+    /// Applies a MIP fault to segment `seg`'s IMU; false when there is none.
+    fn mip_fault(&mut self, now: u64, seg: usize, f: Fault) -> bool {
+        let Some(imu) = self
+            .imus
+            .iter_mut()
+            .find(|m| m.dev.segment() == mip::SEGMENTS[seg])
+        else {
+            return false;
+        };
+        imu.dev.apply(f);
+        let name = imu.dev.device_name();
+        let (fault, value) = f.describe();
+        self.log
+            .send(self.stamp(now, Some(name), Event::MipFault { fault, value }));
+        true
+    }
+
     fn control(&mut self, now: u64, req: control::Request) {
         let reply = match control::parse(&req.line) {
+            Ok(Control::Mip(seg, f)) => {
+                if self.mip_fault(now, seg, f) {
+                    "ok".to_string()
+                } else {
+                    format!(
+                        "error: no MIP IMU on the {} in the config",
+                        mip::SEGMENTS[seg]
+                    )
+                }
+            }
             Ok(c) => {
                 match c {
                     Control::I2t(d, on) => self.leg.motors[d].i2t = on,
                     Control::Temp(d, t) => self.leg.motors[d].temp_c = t,
                     Control::Batt(mv) => self.leg.batt_mv = mv,
                     Control::Stall(d, on) => self.leg.motors[d].stalled = on,
+                    Control::Mip(..) => {}
                 }
                 "ok".to_string()
             }
@@ -322,6 +467,11 @@ impl Node {
                 }
             }
             if let Some(e) = failed {
+                // A host that sent its last messages (motor off, close) and shut its socket
+                // makes this write fail (EPIPE, ECONNRESET) before the next poll would read
+                // them: read them first, or they are lost. At the end of what it sent the
+                // client is dropped as "closed"; one still there is dropped for the error.
+                self.read_client(now, dev);
                 self.disconnect(now, dev, format!("error: {e}"));
             }
         }
@@ -355,11 +505,27 @@ impl Node {
                 })
             })
             .collect();
+        let imus: Vec<_> = self
+            .imus
+            .iter()
+            .map(|m| {
+                let mut v = m.dev.summary();
+                if let serde_json::Value::Object(o) = &mut v {
+                    o.insert("device".into(), m.dev.device_name().into());
+                    o.insert("port".into(), m.port.display().to_string().into());
+                    o.insert("pty".into(), m.pty.slave().display().to_string().into());
+                    o.insert("host_opens".into(), m.host_opens.into());
+                    o.insert("io_errors".into(), m.io_errors.into());
+                }
+                v
+            })
+            .collect();
         serde_json::json!({
             "schema": "osl-actpack-sim/1",
             "step_ms": STEP_NS as f64 * 1e-6,
             "step_overruns": overruns,
             "devices": devices,
+            "imus": imus,
         })
     }
 }
@@ -440,6 +606,58 @@ fn bind(path: &Path) -> anyhow::Result<UnixListener> {
     Ok(l)
 }
 
+/// The simulated MIP IMUs of `hw` (every `[hw.imu.<segment>] kind = "mip"`), each on a new pty
+/// linked from its port; `silent` names the segments that never answer.
+fn make_imus(hw: &osl_config::hw::HwCfg, silent: &[String], now: u64) -> anyhow::Result<Vec<Imu>> {
+    let mut imus: Vec<Imu> = Vec::new();
+    let r = add_imus(hw, silent, now, &mut imus);
+    if r.is_err() {
+        // Those made before the failure are not left behind.
+        for m in &imus {
+            pty::unlink_port(&m.port, m.pty.slave());
+        }
+    }
+    r.map(|()| imus)
+}
+
+fn add_imus(
+    hw: &osl_config::hw::HwCfg,
+    silent: &[String],
+    now: u64,
+    imus: &mut Vec<Imu>,
+) -> anyhow::Result<()> {
+    for (seg, c) in hw.imu.all() {
+        let Some(c) = c.filter(|c| c.kind == ImuKind::Mip) else {
+            continue;
+        };
+        let ImuDevice::Mip { port, .. } = c.device() else {
+            continue;
+        };
+        let i = mip::segment_index(seg).context("a segment of [hw.imu]")?;
+        let mut dev = mip::Device::new(i, c.mounting, now).context("a segment of [hw.imu]")?;
+        if silent.iter().any(|s| s == seg) {
+            dev.apply(Fault::Silent(true));
+        }
+        let pty = Pty::open().with_context(|| format!("{seg} IMU: opening a pty for {port}"))?;
+        let port = PathBuf::from(port);
+        pty::link_port(&port, pty.slave())
+            .with_context(|| format!("{seg} IMU on {}", port.display()))?;
+        imus.push(Imu {
+            dev,
+            pty,
+            port,
+            host_opens: 0,
+            io_errors: 0,
+        });
+    }
+    for s in silent {
+        if !imus.iter().any(|m| m.dev.segment() == s) {
+            anyhow::bail!("--silent-imu {s:?}: the config has no MIP IMU on that segment");
+        }
+    }
+    Ok(())
+}
+
 fn main() -> anyhow::Result<()> {
     let cli = Cli::parse();
     osl_svc::init_logging(false);
@@ -501,18 +719,59 @@ fn main() -> anyhow::Result<()> {
     };
     let ports = [mk(0)?, mk(1)?];
     let t0 = now_ns();
+    let imus = match make_imus(hw, &cli.silent_imu, t0) {
+        Ok(m) => m,
+        Err(e) => {
+            // Refused at start-up (e.g. a file at an IMU's port): leave nothing behind.
+            for p in &ports {
+                let _ = std::fs::remove_file(&p.path);
+            }
+            if let Some(p) = &cli.control {
+                let _ = std::fs::remove_file(p);
+            }
+            return Err(e);
+        }
+    };
     let mut node = Node {
         leg,
         ports,
+        imus,
         log,
         t0_ns: t0,
         sample: Vec::with_capacity(LABELS.len()),
     };
+    let silent_from_start = node
+        .imus
+        .iter()
+        .filter(|m| cli.silent_imu.iter().any(|s| s == m.dev.segment()));
+    for m in silent_from_start {
+        let fault = Event::MipFault {
+            fault: "silent",
+            value: 1,
+        };
+        node.log
+            .send(node.stamp(t0, Some(m.dev.device_name()), fault));
+    }
+    let imu_ports: Vec<_> = node
+        .imus
+        .iter()
+        .map(|m| {
+            (
+                m.dev.segment(),
+                m.port.display().to_string(),
+                m.pty.slave().display().to_string(),
+            )
+        })
+        .collect();
+    for (seg, port, pty) in &imu_ports {
+        tracing::info!(segment = seg, port = %port, pty = %pty, "simulated 3DM-GX5-25");
+    }
     node.log.send(node.stamp(
         t0,
         None,
         Event::Ready {
             ports: [k.port.clone(), a.port.clone()],
+            imus: imu_ports,
         },
     ));
     tracing::info!(knee = %k.port, ankle = %a.port, "osl-actpack-sim running");
@@ -522,6 +781,9 @@ fn main() -> anyhow::Result<()> {
         let now = now_ns();
         for dev in 0..2 {
             node.poll(now, dev);
+        }
+        for i in 0..node.imus.len() {
+            node.poll_imu(now, i);
         }
         if let Some(rx) = &controls {
             while let Ok(req) = rx.try_recv() {
@@ -550,6 +812,7 @@ fn main() -> anyhow::Result<()> {
             }
         }
         node.stream(now);
+        node.stream_imus(now);
     }
     tracing::info!(
         knee_commands = node.leg.motors[0].commands,
@@ -557,15 +820,18 @@ fn main() -> anyhow::Result<()> {
         overruns = clock.overruns(),
         "osl-actpack-sim stopping"
     );
-    if let Some(p) = &cli.report {
-        std::fs::write(
-            p,
-            serde_json::to_string_pretty(&node.report(clock.overruns()))?,
-        )
-        .with_context(|| format!("writing {}", p.display()))?;
-    }
+    // The ports go even when the report cannot be written.
+    let written = match &cli.report {
+        Some(p) => serde_json::to_string_pretty(&node.report(clock.overruns()))
+            .context("encoding the report")
+            .and_then(|t| std::fs::write(p, t).with_context(|| format!("writing {}", p.display()))),
+        None => Ok(()),
+    };
     for p in &node.ports {
         let _ = std::fs::remove_file(&p.path);
+    }
+    for m in &node.imus {
+        pty::unlink_port(&m.port, m.pty.slave());
     }
     if let Some(p) = &cli.control {
         let _ = std::fs::remove_file(p);
@@ -575,7 +841,7 @@ fn main() -> anyhow::Result<()> {
     if let Some(h) = log_thread {
         let _ = h.join();
     }
-    Ok(())
+    written
 }
 
 #[cfg(test)]
@@ -589,5 +855,81 @@ mod tests {
         assert_eq!(parse_firmware(&args, d).ok(), Some([[9, 1, 0], d]));
         assert!(parse_firmware(&["hip=9.1.0".into()], d).is_err());
         assert!(parse_firmware(&["knee=9.1".into()], d).is_err());
+    }
+
+    /// A host sends motor off and close and shuts its socket before the simulator's next
+    /// sample: that write fails (EPIPE), and the two messages are still read and handled before
+    /// the disconnect (they were lost to this race before).
+    #[test]
+    fn messages_sent_just_before_a_failed_write_are_still_handled() {
+        let dir = tempfile::tempdir().expect("tempdir");
+        let p = concat!(
+            env!("CARGO_MANIFEST_DIR"),
+            "/../../rt-config/osl-paper-leg.toml"
+        );
+        let cfg = osl_config::RtConfig::load(Path::new(p)).expect("paper-leg config");
+        let hw = cfg.hw.expect("[hw]");
+        let leg = Leg::new(&hw, 7, [[10, 5, 0]; 2]).expect("a Dephy leg");
+        let mk = |name: &str| {
+            let path = dir.path().join(name);
+            Port {
+                listener: bind(&path).expect("listening"),
+                path,
+                client: None,
+                silent: false,
+                present: (0..LABELS.len()).collect(),
+                welcome: Vec::new(),
+                connections: 0,
+                dropped_samples: 0,
+            }
+        };
+        let (log, events) = Log::channel();
+        let mut node = Node {
+            leg,
+            ports: [mk("knee.sock"), mk("ankle.sock")],
+            imus: Vec::new(),
+            log,
+            t0_ns: 0,
+            sample: Vec::new(),
+        };
+        let ms = 1_000_000;
+        let mut host = UnixStream::connect(dir.path().join("knee.sock")).expect("connect");
+        let mut out = Vec::new();
+        Msg::StartStreaming {
+            hz: 1000,
+            log: false,
+            safety: false,
+            heartbeat_ms: 0,
+        }
+        .encode(&mut out);
+        host.write_all(&out).expect("start");
+        node.poll(ms, 0);
+        assert!(node.leg.motors[0].stream.is_some(), "streaming");
+        out.clear();
+        Msg::MotorCommand {
+            controller: fx_double::controller::NONE,
+            value: 0,
+        }
+        .encode(&mut out);
+        Msg::Close.encode(&mut out);
+        host.write_all(&out).expect("motor off and close");
+        drop(host);
+        // No poll in between: the sample due now is written to the shut socket.
+        node.stream(3 * ms);
+        assert!(node.ports[0].client.is_none(), "dropped");
+        let got: Vec<serde_json::Value> = events.try_iter().map(|e| e.to_json()).collect();
+        let names: Vec<&str> = got.iter().filter_map(|e| e["event"].as_str()).collect();
+        assert_eq!(
+            names,
+            [
+                "connect",
+                "stream_start",
+                "motor_command",
+                "close",
+                "disconnect"
+            ],
+            "{got:?}"
+        );
+        assert_eq!(got[2]["controller"], fx_double::controller::NONE);
     }
 }

@@ -7,9 +7,10 @@
 //! at a time (a lock): the rate and watchdog checks measure time, and eight 1 kHz simulators at
 //! once on a small machine would measure the machine.
 
+mod common;
+
 use std::ffi::{CString, c_char, c_int, c_uint};
 use std::io::{BufRead, BufReader, Write};
-use std::os::unix::net::UnixStream;
 use std::path::{Path, PathBuf};
 use std::process::{Child, Command, Stdio};
 use std::sync::{Mutex, MutexGuard, OnceLock, PoisonError};
@@ -320,7 +321,7 @@ struct Sim {
 
 impl Sim {
     /// The paper leg with the ankle's direction reversed (so both signs are exercised) and the
-    /// ports in a fresh directory; `args` are added to the command line.
+    /// ports (the MIP IMUs' too) in a fresh directory; `args` are added to the command line.
     fn start(args: &[&str]) -> Sim {
         let dir = tempfile::Builder::new()
             .prefix("fx")
@@ -335,10 +336,13 @@ impl Sim {
             &cfg,
             format!(
                 "extends = {:?}\n\n[hw.knee.actpack]\nport = {:?}\n\n[hw.ankle.actpack]\n\
-                 port = {:?}\ndirection = -1\n",
+                 port = {:?}\ndirection = -1\n\n[hw.imu.thigh]\nport = {:?}\n\n\
+                 [hw.imu.foot]\nport = {:?}\n",
                 base.display().to_string(),
                 knee.display().to_string(),
-                ankle.display().to_string()
+                ankle.display().to_string(),
+                dir.path().join("thigh-imu").display().to_string(),
+                dir.path().join("foot-imu").display().to_string()
             ),
         )
         .expect("write config");
@@ -396,34 +400,15 @@ impl Sim {
     }
 
     fn events(&self) -> Vec<Value> {
-        let text = std::fs::read_to_string(&self.log).unwrap_or_default();
-        // The last line may still be being written.
-        text.lines()
-            .filter_map(|l| serde_json::from_str(l).ok())
-            .collect()
+        common::events(&self.log)
     }
 
     fn wait_event(&self, timeout: Duration, pred: impl Fn(&Value) -> bool) -> Option<Value> {
-        let deadline = Instant::now() + timeout;
-        loop {
-            if let Some(e) = self.events().into_iter().find(|e| pred(e)) {
-                return Some(e);
-            }
-            if Instant::now() >= deadline {
-                return None;
-            }
-            std::thread::sleep(Duration::from_millis(5));
-        }
+        common::wait_event(&self.log, timeout, pred)
     }
 
     fn control(&self, line: &str) -> String {
-        let mut s = UnixStream::connect(&self.control).expect("control socket");
-        writeln!(s, "{line}").expect("write control line");
-        let mut answer = String::new();
-        BufReader::new(s)
-            .read_line(&mut answer)
-            .expect("control answer");
-        answer.trim().to_string()
+        common::control(&self.control, line)
     }
 
     /// SIGTERM, wait, and the report.
