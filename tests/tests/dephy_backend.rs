@@ -96,6 +96,15 @@ impl Rig {
     /// Start-up as `DephyBackend::open` does it, on in-memory I²C devices and the MIP IMUs
     /// the simulator serves on pseudo-terminals.
     fn open(&self, hw: &HwCfg) -> anyhow::Result<DephyBackend<MemI2c>> {
+        self.open_with(hw, Default::default())
+    }
+
+    /// As [`Rig::open`], with the I/O thread's real-time settings `io_rt`.
+    fn open_with(
+        &self,
+        hw: &HwCfg,
+        io_rt: osl_rt::sched::RtRequest,
+    ) -> anyhow::Result<DephyBackend<MemI2c>> {
         let d = hw.dephy.as_ref().expect("[hw.dephy]");
         let amp = MemI2c::new();
         amp.set(strain_amp::REG_CH1_H, &strain_amp::pack(&[MID; 6]));
@@ -107,7 +116,8 @@ impl Rig {
         }
         let mut pre = Prepared::new(hw, None, None, amp, imus, calibration())?;
         let angles = pre.check(hw)?;
-        let lcfg = dephy_backend::link_cfg(d)?;
+        let mut lcfg = dephy_backend::link_cfg(d)?;
+        lcfg.io_rt = io_rt;
         let opened = link::open(
             &dephy_backend::library_path(d, &self.config),
             &lcfg,
@@ -527,4 +537,74 @@ fn mip_imus_fill_thigh_and_foot_and_the_tilt_follows_the_attitude() {
         e.contains("thigh IMU") && e.contains(&port) && e.contains("no answer"),
         "{e}"
     );
+}
+
+/// The threads of this process named `name`: (tid, scheduling policy, priority).
+fn threads_named(name: &str) -> Vec<(i32, i32, i32)> {
+    let tasks = std::fs::read_dir("/proc/self/task").expect("own threads");
+    tasks
+        .filter_map(|t| t.ok()?.file_name().to_str()?.parse::<i32>().ok())
+        .filter(|tid| {
+            std::fs::read_to_string(format!("/proc/self/task/{tid}/comm"))
+                .is_ok_and(|c| c.trim() == name)
+        })
+        .map(|tid| {
+            let mut p = libc::sched_param { sched_priority: 0 };
+            // SAFETY: queries of a thread of this process into a valid sched_param.
+            let (pol, _) = unsafe {
+                (
+                    libc::sched_getscheduler(tid),
+                    libc::sched_getparam(tid, &mut p),
+                )
+            };
+            (tid, pol, p.sched_priority)
+        })
+        .collect()
+}
+
+/// The ActPack I/O thread runs one FIFO priority below hwio's cycle when hwio has one (else it
+/// would wait behind every ordinary thread with the cycle's commands), and normally otherwise.
+#[test]
+fn the_io_thread_follows_hwios_real_time_settings() {
+    // The mapping from hwio's [[process]] entry.
+    let rig = Rig::start(&[]);
+    let text = std::fs::read_to_string(&rig.config).expect("config");
+    let at = text.find("name = \"osl-hwio\"").expect("hwio entry");
+    let rt = at + text[at..].find("rt = {}").expect("hwio's rt table");
+    let mut with_rt = text.clone();
+    with_rt.replace_range(
+        rt..rt + "rt = {}".len(),
+        "rt = { fifo_priority = 80, cpus = [1] }",
+    );
+    let cfg = RtConfig::parse(&with_rt, &rig.config).expect("config with rt");
+    let r = dephy_backend::io_rt(&cfg, "osl-hwio");
+    assert_eq!(
+        (r.fifo_priority, r.cpus.as_slice(), r.lock_memory),
+        (Some(79), &[1][..], false)
+    );
+    let plain = dephy_backend::io_rt(&rig.cfg, "osl-hwio");
+    assert_eq!(
+        plain,
+        osl_rt::sched::RtRequest::default(),
+        "the shipped rt = {{}}"
+    );
+    // The thread itself, at FIFO 10.
+    let hw = rig.hw();
+    let rt = osl_rt::sched::RtRequest {
+        fifo_priority: Some(10),
+        ..Default::default()
+    };
+    let be = rig.open_with(&hw, rt).expect("start-up");
+    let fifo: Vec<_> = threads_named("osl-actpack-io")
+        .into_iter()
+        .filter(|t| t.1 == libc::SCHED_FIFO)
+        .collect();
+    assert_eq!(fifo.len(), 1, "one FIFO I/O thread: {fifo:?}");
+    assert_eq!(fifo[0].2, 10, "at the priority asked");
+    drop(be);
+    let left = threads_named("osl-actpack-io")
+        .into_iter()
+        .filter(|t| t.1 == libc::SCHED_FIFO)
+        .count();
+    assert_eq!(left, 0, "the I/O thread ends with the backend");
 }

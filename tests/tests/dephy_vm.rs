@@ -17,6 +17,9 @@
 //! port, with no process left behind and the knee's ActPack, already open, given nothing but
 //! motor off and let go.
 //!
+//! A third test runs the whole paper leg under the real supervisor for a minute (logger, hwio,
+//! osl-infer): no frame lost, every device valid, an I²t bit latching SAFE and the re-arm.
+//!
 //! The simulator runs at a lower priority than hwio (real ActPacks compute on their own
 //! microcontrollers), and an ActPack sample older than `stale_ms` on the one emulated CPU rightly
 //! faults that actuator for a cycle: the checks allow such moments now and then, never a bus,
@@ -714,4 +717,217 @@ fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
             && !ankle_open.is_empty(),
         "the ankle was asked and stayed silent: {ankle_open:?}"
     );
+}
+/// The paper's networks, compiled in like the config (the VM has no repository).
+const MODELS: [(&str, &[u8]); 4] = [
+    ("stance.onnx", include_bytes!("../../models/stance.onnx")),
+    (
+        "stance.card.toml",
+        include_bytes!("../../models/stance.card.toml"),
+    ),
+    ("swing.onnx", include_bytes!("../../models/swing.onnx")),
+    (
+        "swing.card.toml",
+        include_bytes!("../../models/swing.card.toml"),
+    ),
+];
+
+/// How long the supervised run lasts, s (`OSL_PAPER_LEG_S`, default 60: the run).
+fn paper_leg_run_s() -> u64 {
+    std::env::var("OSL_PAPER_LEG_S")
+        .ok()
+        .and_then(|s| s.parse().ok())
+        .unwrap_or(60)
+}
+
+/// The whole paper leg under the real supervisor: `osl-supervisor --config` on the paper leg's
+/// config (the double as its library, every device simulated) runs the logger, hwio and
+/// osl-infer for the run's length. Checks: the run ends by itself and ok, every cycle armed but
+/// the fault's; no frame lost (the logger's count and consecutive seq on the frame topic); every
+/// device's validity bit in nearly every frame; an I²t bit injected at the knee latches SAFE
+/// with reason hardware_fault, and the supervisor re-arms (ACTIVE again) once it clears.
+///
+/// The policy is the impedance baseline, not the TCN: under the VM's software emulation one TCN
+/// tick takes 12.5 ms at the median (97 µs natively), more than the 10 ms period, so the TCN
+/// would miss every deadline here. hwio, the ActPacks and the supervisor's reactions are the
+/// same for either policy.
+#[test]
+#[ignore = "needs i2c-stub and the whole stack: run in the VM (tests/vm/run.sh)"]
+fn the_paper_leg_runs_under_the_supervisor() {
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
+    let run_s = paper_leg_run_s();
+    let mut rig = Rig::start(&[]);
+    let d = rig.dir.path().to_path_buf();
+    for (name, bytes) in MODELS {
+        std::fs::write(d.join(name), bytes).expect("write model");
+    }
+    // The models beside the config, absolute (sim.toml's are relative to the repository).
+    let mut text = std::fs::read_to_string(&rig.config).expect("config");
+    // Loading and optimising the networks takes tract far longer under software emulation than
+    // the shipped 10 s.
+    assert!(text.contains("[system]\n"), "the paper leg sets [system]");
+    text = text.replacen("[system]\n", "[system]\nready_timeout_ms = 120000\n", 1);
+    text.push_str("\n[supervisor]\nprogress_timeout_ms = 2000\n");
+    eprintln!("paper leg run: {run_s} s");
+    text.push_str("\n[models]\n");
+    for (key, name) in [
+        ("stance_onnx", "stance.onnx"),
+        ("stance_card", "stance.card.toml"),
+        ("swing_onnx", "swing.onnx"),
+        ("swing_card", "swing.card.toml"),
+    ] {
+        text.push_str(&format!(
+            "{key} = {:?}\n",
+            d.join(name).display().to_string()
+        ));
+    }
+    let cfg = d.join("paper-leg.toml");
+    std::fs::write(&cfg, text).expect("write config");
+    let prefix = unique_prefix("paperleg");
+    let bus = Bus::open(&prefix, "test-observer").expect("bus");
+    let frames = bus
+        .subscriber::<SensorFrame>(&topic::SENSOR_FRAME)
+        .expect("frames");
+    let traces = bus
+        .subscriber::<osl_msgs::CycleTrace>(&topic::CYCLE_TRACE)
+        .expect("traces");
+    let summary = d.join("run.json");
+    let logs = d.join("logs");
+    let duration = format!("{run_s}s");
+    // Output to files: a minute of the stack's log lines would fill a pipe nobody reads.
+    let (out_path, err_path) = (d.join("supervisor.out"), d.join("supervisor.err"));
+    let mut sup = std::process::Command::new(bin("osl-supervisor"))
+        .args([
+            "--config",
+            cfg.to_str().expect("utf-8"),
+            "--prefix",
+            &prefix,
+        ])
+        .args(["--duration", &duration, "--policy", "impedance"])
+        .args(["--summary-json", summary.to_str().expect("utf-8")])
+        .args(["--log-dir", logs.to_str().expect("utf-8")])
+        .stdin(std::process::Stdio::null())
+        .stdout(std::fs::File::create(&out_path).expect("stdout file"))
+        .stderr(std::fs::File::create(&err_path).expect("stderr file"))
+        .spawn()
+        .expect("start osl-supervisor");
+    // Observe until the supervisor exits; inject the I²t fault half-way through the armed run.
+    let (mut seqs, mut valids) = (Vec::new(), Vec::new());
+    let mut traces_seen = 0usize;
+    let t0 = Instant::now();
+    let mut first_active = None;
+    let (mut injected, mut cleared) = (None, None);
+    let limit = Duration::from_secs(run_s + 60);
+    while sup.try_wait().expect("try_wait").is_none() && t0.elapsed() < limit {
+        let _ = frames.wait_until(now_ns() + 20_000_000);
+        while let Ok(Some(f)) = frames.try_recv() {
+            seqs.push(f.seq);
+            valids.push(f.valid);
+        }
+        while let Ok(Some(t)) = traces.try_recv() {
+            if t.armed == 1 && first_active.is_none() {
+                first_active = Some(Instant::now());
+            }
+            traces_seen += 1;
+        }
+        if let Some(a) = first_active {
+            let half = Duration::from_secs(run_s / 2);
+            if injected.is_none() && a.elapsed() >= half {
+                rig.control("i2t knee 1");
+                injected = Some(now_ns());
+            }
+            if injected.is_some()
+                && cleared.is_none()
+                && a.elapsed() >= half + Duration::from_secs(2)
+            {
+                rig.control("i2t knee 0");
+                cleared = Some(now_ns());
+            }
+        }
+    }
+    let ended = sup.try_wait().expect("try_wait");
+    let stdout = std::fs::read_to_string(&out_path).unwrap_or_default();
+    let stderr = std::fs::read_to_string(&err_path).unwrap_or_default();
+    let tail: String = stderr
+        .lines()
+        .rev()
+        .take(40)
+        .collect::<Vec<_>>()
+        .into_iter()
+        .rev()
+        .collect::<Vec<_>>()
+        .join("\n");
+    let Some(status) = ended else {
+        // SIGTERM: the supervisor stops the stack and prints the summary of what ran.
+        // SAFETY: a signal to our own child.
+        unsafe { libc::kill(sup.id() as libc::pid_t, libc::SIGTERM) };
+        std::thread::sleep(Duration::from_secs(20));
+        let _ = sup.kill();
+        let stdout = std::fs::read_to_string(&out_path).unwrap_or_default();
+        panic!("the supervisor did not end the {run_s} s run in {limit:?}:\n{stdout}\n{tail}");
+    };
+    eprintln!("{stdout}");
+    assert!(status.success(), "{stdout}\n{tail}");
+    let j: Value =
+        serde_json::from_str(&std::fs::read_to_string(&summary).expect("summary")).expect("json");
+    assert!(
+        injected.is_some() && cleared.is_some(),
+        "the run never armed: {j}"
+    );
+    assert_eq!(j["policy"], "impedance");
+    assert!(
+        j["cycles"].as_u64() >= Some(run_s * 100 - 50),
+        "armed cycles: {}",
+        j["cycles"]
+    );
+    // No frame lost: the logger recorded every frame, and the frame topic's seq is consecutive.
+    assert_eq!(j["frames_lost"], 0, "{j}");
+    assert!(
+        j["frames_logged"].as_u64() >= Some(run_s * 90),
+        "frames logged: {}",
+        j["frames_logged"]
+    );
+    let gaps = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
+    assert_eq!(gaps, 0, "frame seq gaps on the frame topic");
+    // Every device of the paper's leg in nearly every frame (an ActPack or IMU sample late on
+    // the one emulated CPU is rightly left out for that cycle).
+    let all = valid::KNEE_ENCODER
+        | valid::ANKLE_ENCODER
+        | valid::IMU_SHANK
+        | valid::IMU_THIGH
+        | valid::IMU_FOOT
+        | valid::LOADCELL;
+    let with_all = valids.iter().filter(|v| *v & all == all).count();
+    eprintln!(
+        "frames seen {}, with every validity bit {with_all}, traces {}",
+        valids.len(),
+        traces_seen
+    );
+    assert!(
+        with_all * 100 >= valids.len() * 95,
+        "every device valid in {with_all} of {} frames",
+        valids.len()
+    );
+    // The I²t bit latched SAFE with reason hardware_fault, and the supervisor re-armed.
+    let tr = j["supervisor"]["transitions"]
+        .as_array()
+        .expect("transitions");
+    let safe_hw = tr
+        .iter()
+        .position(|t| t["to"] == "SAFE" && t["reason"] == "hardware_fault");
+    let Some(i) = safe_hw else {
+        panic!("no SAFE with reason hardware_fault: {tr:?}")
+    };
+    assert!(
+        tr[i..].iter().any(|t| t["to"] == "ACTIVE"),
+        "re-armed after the fault cleared: {tr:?}"
+    );
+    let safe = j["supervisor"]["safe_entries"]
+        .as_u64()
+        .expect("safe entries");
+    assert!(
+        (1..=3).contains(&safe),
+        "SAFE entries: {safe} (the injected fault's, and at most two short ones): {tr:?}"
+    );
+    rig.stop();
 }

@@ -159,7 +159,23 @@ pub fn link_cfg(d: &DephyCfg) -> anyhow::Result<LinkCfg> {
         firmware,
         current_gains: g(d.current_gains),
         impedance_current_gains: g(d.impedance_current_gains),
+        io_rt: Default::default(),
     })
+}
+
+/// The I/O thread's real-time settings from hwio's own (`[[process]].rt` of `process`): one
+/// FIFO priority below the cycle (it must never preempt it, and must not wait behind ordinary
+/// threads either), on the cycle's CPUs. Memory locking is process-wide and the cycle's.
+pub fn io_rt(cfg: &RtConfig, process: &str) -> osl_rt::sched::RtRequest {
+    let Some(p) = cfg.process(process) else {
+        return Default::default();
+    };
+    osl_rt::sched::RtRequest {
+        fifo_priority: p.rt.fifo_priority.map(|f| f.saturating_sub(1).max(1)),
+        lock_memory: false,
+        cpus: p.rt.cpus.clone(),
+        cpu_latency_us: None,
+    }
 }
 
 /// The two ActPacks to open (knee, ankle).
@@ -179,12 +195,14 @@ pub fn device_specs(hw: &HwCfg) -> anyhow::Result<[DeviceSpec; 2]> {
 
 impl DephyBackend<LinuxI2c> {
     /// Opens and checks every device of `[hw]`; refuses to start otherwise, with a message
-    /// naming the device. Nothing is armed before this returns.
-    pub fn open(cfg: &RtConfig, config_path: &Path) -> anyhow::Result<Self> {
+    /// naming the device. Nothing is armed before this returns. `process` is hwio's
+    /// `[[process]]` entry, whose real-time settings the I/O thread follows ([`io_rt`]).
+    pub fn open(cfg: &RtConfig, config_path: &Path, process: &str) -> anyhow::Result<Self> {
         let (hw, d) = dephy_cfg(cfg, config_path)?;
         let dev = open_linux(hw)?;
         let cal = load_calibration(hw, config_path)?;
-        let lcfg = link_cfg(d)?;
+        let mut lcfg = link_cfg(d)?;
+        lcfg.io_rt = io_rt(cfg, process);
         let specs = device_specs(hw)?;
         // The I²C devices first: the motor zero needs the joint encoders' angles.
         let [knee_enc, ankle_enc] = dev.encoders;
@@ -292,6 +310,12 @@ impl<I: I2cDevice> Prepared<I> {
         }
         .map(|i| (i, d.shank_imu_mounting.map(|r| r.map(|v| v as f32))));
         let link = Link::start(opened, lcfg).context("starting the ActPack I/O thread")?;
+        match link.io_rt().warning() {
+            Some(w) => tracing::warn!("ActPack I/O thread: {w}"),
+            None => {
+                tracing::info!(fifo = ?link.io_rt().fifo_priority, pinned = link.io_rt().pinned, "ActPack I/O thread started")
+            }
+        }
         Ok(DephyBackend {
             link,
             library,

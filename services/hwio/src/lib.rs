@@ -633,7 +633,8 @@ pub fn run(args: &CommonArgs, backend: &BackendArgs, cycles: Option<u64>) -> any
             run_with(args, &cfg, &prefix, b, cycles)
         }
         BackendKind::Dephy => {
-            let b = dephy_backend::DephyBackend::open(&cfg, &args.config)
+            let name = args.name.as_deref().unwrap_or("osl-hwio");
+            let b = dephy_backend::DephyBackend::open(&cfg, &args.config, name)
                 .context("starting the Dephy backend")?;
             run_with(args, &cfg, &prefix, b, cycles)
         }

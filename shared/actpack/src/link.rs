@@ -47,6 +47,10 @@ pub struct LinkCfg {
     pub current_gains: [u32; 3],
     /// Current-loop gains under impedance mode `[kp, ki, ff]`.
     pub impedance_current_gains: [u32; 3],
+    /// Real-time settings the I/O thread applies to itself when it starts (priority, pinning):
+    /// the cycle hands it every command, so on a real-time deployment it must not wait behind
+    /// ordinary threads. Default: normal scheduling.
+    pub io_rt: osl_rt::sched::RtRequest,
 }
 
 /// Why start-up refused (each message names the device and its port, or the library).
@@ -319,6 +323,7 @@ pub struct Link {
     thread: Option<JoinHandle<()>>,
     /// Command sets the ring had no room for (the thread is behind).
     pub commands_dropped: u64,
+    io_rt: osl_rt::sched::RtOutcome,
 }
 
 /// Samples buffered between two cycles at most (500 Hz · 10 ms = 5 per device, with room).
@@ -344,9 +349,18 @@ impl Link {
             current_gains: cfg.current_gains,
             impedance_current_gains: cfg.impedance_current_gains,
         };
+        let rt = cfg.io_rt.clone();
+        let (rt_tx, rt_rx) = std::sync::mpsc::sync_channel(1);
         let thread = std::thread::Builder::new()
             .name("osl-actpack-io".into())
-            .spawn(move || io.run())?;
+            .spawn(move || {
+                let _ = rt_tx.send(osl_rt::sched::apply(&rt));
+                io.run()
+            })?;
+        // The thread's first act; a thread that cannot even report it is refused below.
+        let io_rt = rt_rx
+            .recv_timeout(Duration::from_secs(2))
+            .map_err(|_| std::io::Error::other("the ActPack I/O thread did not start"))?;
         Ok(Link {
             cmds,
             samples,
@@ -355,7 +369,13 @@ impl Link {
             stats,
             thread: Some(thread),
             commands_dropped: 0,
+            io_rt,
         })
+    }
+
+    /// What the kernel granted the I/O thread of [`LinkCfg::io_rt`].
+    pub fn io_rt(&self) -> &osl_rt::sched::RtOutcome {
+        &self.io_rt
     }
 
     /// Posts this cycle's commands and wakes the I/O thread. Never blocks or allocates.
