@@ -366,9 +366,7 @@ fn start_up_refusals_name_the_device_and_shut_what_was_opened() {
                     log.iter()
                         .any(|e| e["event"] == ev && e["device"] == "knee")
                 };
-                // A close can be lost when the socket shuts first (a race in osl-actpack-sim,
-                // noted on issue 21): the disconnect is what is always logged.
-                (knee("stream_start") && (knee("close") || knee("disconnect"))).then_some(())
+                (knee("stream_start") && knee("close")).then_some(())
             });
             assert!(shut.is_some(), "knee not shut: {:?}", rig.log());
         }

@@ -645,7 +645,50 @@ fn hwio_dephy_backend_end_to_end() {
 fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
     osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let rig = Rig::start(&["--silent", "ankle"]);
-    let prefix = unique_prefix("dvr");
+    let err = hwio_refuses(&rig, "dvr");
+    let named = format!("ankle ActPack on {}", rig.port("ankle"));
+    assert!(
+        err.contains(&named) && err.contains("did not answer"),
+        "the message names the device and its port ({named}): {err}"
+    );
+    // The knee's ActPack, opened and streaming before the ankle's handshake timed out, never got
+    // more than motor off and was let go.
+    let gone = wait_for(Duration::from_secs(3), || {
+        let knee = |ev: &str| !rig.events(ev, "knee", 0, u64::MAX).is_empty();
+        (knee("stream_start") && knee("disconnect")).then_some(())
+    });
+    assert!(
+        gone.is_some(),
+        "the knee was opened and let go: {:?}",
+        rig.log()
+    );
+    let knee_cmds = rig.events("motor_command", "knee", 0, u64::MAX);
+    assert!(
+        knee_cmds
+            .iter()
+            .all(|c| c["controller"] == controller::NONE),
+        "the knee got motor off only: {knee_cmds:?}"
+    );
+    // The shut itself: hwio's close reaches the device before the socket closes.
+    assert!(
+        !rig.events("close", "knee", 0, u64::MAX).is_empty(),
+        "the knee's close logged: {:?}",
+        rig.log()
+    );
+    let ankle_open = rig.events("open", "ankle", 0, u64::MAX);
+    assert!(
+        ankle_open
+            .iter()
+            .all(|e| e["answered"].as_bool() == Some(false))
+            && !ankle_open.is_empty(),
+        "the ankle was asked and stayed silent: {ankle_open:?}"
+    );
+}
+/// Starts `osl-hwio --backend dephy` on `rig`'s config, which must refuse to start within 15 s;
+/// checks it left nothing behind (not hwio, no process or live node on its stack) and returns
+/// its stderr.
+fn hwio_refuses(rig: &Rig, tag: &str) -> String {
+    let prefix = unique_prefix(tag);
     let t0 = Instant::now();
     let hwio = Proc::start(
         &bin("osl-hwio"),
@@ -663,16 +706,9 @@ fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
         .wait_timeout(Duration::from_secs(15))
         .expect("hwio exits by itself");
     let secs = t0.elapsed().as_secs_f64();
-    let err = String::from_utf8_lossy(&out.stderr);
+    let err = String::from_utf8_lossy(&out.stderr).to_string();
     eprintln!("hwio refused after {secs:.1} s: {}", err.trim_end());
     assert!(!out.status.success(), "hwio must refuse to start: {err}");
-    let named = format!("ankle ActPack on {}", rig.port("ankle"));
-    assert!(
-        err.contains(&named) && err.contains("did not answer"),
-        "the message names the device and its port ({named}): {err}"
-    );
-    // Nothing left: not hwio, no node on its stack; the knee's ActPack, opened and streaming
-    // before the ankle's handshake timed out, never got more than motor off and was let go.
     assert!(!osl_system_tests::pid_alive(pid), "hwio still running");
     assert!(
         processes_with_arg(&prefix).is_empty(),
@@ -683,41 +719,27 @@ fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
         stack_pids(&prefix).is_empty(),
         "live nodes on the refused stack"
     );
-    let gone = wait_for(Duration::from_secs(3), || {
-        let knee = |ev: &str| !rig.events(ev, "knee", 0, u64::MAX).is_empty();
-        (knee("stream_start") && knee("disconnect")).then_some(())
-    });
-    assert!(
-        gone.is_some(),
-        "the knee was opened and let go: {:?}",
-        rig.log()
-    );
-    let knee_cmds = rig.events("motor_command", "knee", 0, u64::MAX);
-    assert!(
-        knee_cmds
-            .iter()
-            .all(|c| c["controller"] == controller::NONE),
-        "the knee got motor off only: {knee_cmds:?}"
-    );
-    // The shut itself (motor off, stop, close, then the socket closed) is logged only when the
-    // simulator reads it before it next writes a sample to the closed socket (a write error
-    // drops the connection with what it had not read yet).
-    eprintln!(
-        "knee after the refusal: close logged {}, disconnect {}",
-        !rig.events("close", "knee", 0, u64::MAX).is_empty(),
-        rig.events("disconnect", "knee", 0, u64::MAX)
-            .first()
-            .map_or(Value::Null, |e| e["reason"].clone())
-    );
-    let ankle_open = rig.events("open", "ankle", 0, u64::MAX);
-    assert!(
-        ankle_open
-            .iter()
-            .all(|e| e["answered"].as_bool() == Some(false))
-            && !ankle_open.is_empty(),
-        "the ankle was asked and stayed silent: {ankle_open:?}"
-    );
+    err
 }
+
+/// A MIP IMU that never answers: hwio refuses before it opens an ActPack, naming the IMU's
+/// segment and port, and leaves no process behind.
+#[test]
+#[ignore = "needs i2c-stub: run in the VM (tests/vm/run.sh)"]
+fn hwio_dephy_refuses_an_imu_that_does_not_answer() {
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
+    let rig = Rig::start(&["--silent-imu", "thigh"]);
+    let err = hwio_refuses(&rig, "dvi");
+    let port = rig.dir.path().join("thigh.pty").display().to_string();
+    assert!(
+        err.contains("thigh IMU") && err.contains(&port) && err.contains("no answer"),
+        "the message names the IMU and its port ({port}): {err}"
+    );
+    let opened = rig.events("open", "knee", 0, u64::MAX).len()
+        + rig.events("open", "ankle", 0, u64::MAX).len();
+    assert_eq!(opened, 0, "no ActPack opened before the IMUs answered");
+}
+
 /// The paper's networks, compiled in like the config (the VM has no repository).
 const MODELS: [(&str, &[u8]); 4] = [
     ("stance.onnx", include_bytes!("../../models/stance.onnx")),
