@@ -769,6 +769,11 @@ fn paper_leg_run_s() -> u64 {
 /// device's validity bit in nearly every frame; an I²t bit injected at the knee latches SAFE
 /// with reason hardware_fault, and the supervisor re-arms (ACTIVE again) once it clears.
 ///
+/// Not in CI's VM run (`OSL_VM_SKIP= tests/vm/run.sh` runs it): the supervisor re-arms only at
+/// a landing or with the joints still, the i2c-stub load cell never shows a landing, and the
+/// simulated user walks, so a fault latched while it walks (one at arming, an ActPack sample
+/// late on the emulated CPU) can stay SAFE for the rest of the run.
+///
 /// The policy is the impedance baseline, not the TCN: under the VM's software emulation one TCN
 /// tick takes 12.5 ms at the median (97 µs natively), more than the 10 ms period, so the TCN
 /// would miss every deadline here. hwio, the ActPacks and the supervisor's reactions are the

@@ -9,6 +9,7 @@
 #
 #   tests/vm/run.sh            build, boot, run everything, exit with the tests' status
 #   OSL_VM_ACCEL=kvm ...       use KVM where it works (not on the development VM: nested PVM hangs)
+#   OSL_VM_SKIP= ...           also run the tests left out by default (names, space-separated)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$PWD
@@ -136,6 +137,11 @@ done
 # The Dephy library double beside them, where the tests' bin_dir() finds it (osl-hwio loads it).
 [ -f "$BIN_DIR/libfx_double.so" ] || fail "$BIN_DIR/libfx_double.so not built"
 copy_with_libs "$BIN_DIR/libfx_double.so" "/t/libfx_double.so"
+# The supervised paper-leg run is left out unless OSL_VM_SKIP is set empty: it re-arms only
+# when the simulated joints happen to stand still (the stub's load cell never shows a landing),
+# so whether it re-arms in time depends on the walk (see its doc comment).
+skip=""
+for t in ${OSL_VM_SKIP-the_paper_leg_runs_under_the_supervisor}; do skip="$skip --skip $t"; done
 {
   echo '#!/bin/sh'
   echo 'mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev'
@@ -150,7 +156,7 @@ copy_with_libs "$BIN_DIR/libfx_double.so" "/t/libfx_double.so"
   for t in "${VM_TESTS[@]}"; do
     n=${t%%:*}
     echo "echo \"=== vm test $n\""
-    echo "/t/deps/$n --ignored --test-threads=1 --nocapture || rc=1"
+    echo "/t/deps/$n --ignored --test-threads=1 --nocapture $skip || rc=1"
   done
   echo 'echo "OSL-VM-EXIT=$rc"'
   echo 'poweroff -f'
