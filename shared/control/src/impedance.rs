@@ -51,6 +51,62 @@ pub struct StateParams {
     pub ankle: JointImpedance,
 }
 
+/// Change of one joint's spring-damper per unit of the mode's condition (see
+/// [`ConditionScaling`]); a key left out does not change.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct JointSlope {
+    /// Stiffness change, Nm/rad per kg per unit.
+    pub k: f32,
+    /// Damping change, Nm·s/rad per kg per unit.
+    pub b: f32,
+    /// Equilibrium change, degrees per unit.
+    pub theta_eq_deg: f32,
+}
+
+/// Change of one state's knee and ankle per unit of the mode's condition.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields, default)]
+pub struct StateSlope {
+    /// Knee.
+    pub knee: JointSlope,
+    /// Ankle.
+    pub ankle: JointSlope,
+}
+
+/// How a mode's table changes with the walking condition, the way a clinician tunes a leg at a
+/// few conditions and interpolates between them (`[impedance.<mode>.scaling]`).
+///
+/// The condition is the mode's own variable: walking speed in m/s for level walking, grade in
+/// degrees for ramps, step height in m for stairs (what [`osl_msgs::SimTruth`] carries). The
+/// mode's table holds at `reference`; at condition `c` every parameter is its table value plus
+/// its slope × (`c` − `reference`), with `c` clamped to `range` (the conditions the tuning
+/// covered: no extrapolation beyond them). Without a known condition (a leg: the frame has no
+/// simulator truth) the table is used as it stands.
+#[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct ConditionScaling {
+    /// The condition the mode's table is tuned at.
+    pub reference: f32,
+    /// The conditions the scaling covers, `[low, high]`; `reference` lies inside.
+    pub range: [f32; 2],
+    /// State 0.
+    #[serde(default)]
+    pub early_stance: StateSlope,
+    /// State 1.
+    #[serde(default)]
+    pub late_stance: StateSlope,
+    /// State 2.
+    #[serde(default)]
+    pub swing_flexion: StateSlope,
+    /// State 3.
+    #[serde(default)]
+    pub swing_extension: StateSlope,
+    /// Change of the early-to-late stance trigger, degrees per unit.
+    #[serde(default)]
+    pub late_stance_ankle_deg: f32,
+}
+
 /// The four states of one locomotion mode, plus that mode's early-to-late stance trigger.
 #[derive(Debug, Clone, Copy, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
@@ -65,6 +121,38 @@ pub struct ModeParams {
     pub swing_extension: StateParams,
     /// Early → late stance when the ankle dorsiflexes beyond this, degrees.
     pub late_stance_ankle_deg: f32,
+    /// How the table changes with the condition (speed, grade, step height); none: the same
+    /// table at every condition.
+    #[serde(default, skip_serializing_if = "Option::is_none")]
+    pub scaling: Option<ConditionScaling>,
+}
+
+impl ModeParams {
+    /// The table at condition `c` ([`ConditionScaling`]); the table itself without a scaling or
+    /// without a condition (`None`). Stiffness and damping are kept non-negative.
+    pub fn at(&self, c: Option<f32>) -> ModeParams {
+        let (Some(sc), Some(c)) = (self.scaling, c) else {
+            return *self;
+        };
+        let d = c.clamp(sc.range[0], sc.range[1]) - sc.reference;
+        let joint = |j: JointImpedance, s: JointSlope| JointImpedance {
+            k: (j.k + s.k * d).max(0.0),
+            b: (j.b + s.b * d).max(0.0),
+            theta_eq_deg: j.theta_eq_deg + s.theta_eq_deg * d,
+        };
+        let state = |p: StateParams, s: StateSlope| StateParams {
+            knee: joint(p.knee, s.knee),
+            ankle: joint(p.ankle, s.ankle),
+        };
+        ModeParams {
+            early_stance: state(self.early_stance, sc.early_stance),
+            late_stance: state(self.late_stance, sc.late_stance),
+            swing_flexion: state(self.swing_flexion, sc.swing_flexion),
+            swing_extension: state(self.swing_extension, sc.swing_extension),
+            late_stance_ankle_deg: self.late_stance_ankle_deg + sc.late_stance_ankle_deg * d,
+            scaling: self.scaling,
+        }
+    }
 }
 
 /// Phase thresholds shared by all modes.
@@ -124,6 +212,7 @@ impl Default for ImpedanceParams {
             swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
             swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
             late_stance_ankle_deg: 9.31,
+            scaling: None,
         };
         ImpedanceParams {
             thresholds: Thresholds {
@@ -146,6 +235,24 @@ impl Default for ImpedanceParams {
                 swing_flexion: s(j(2.66, 0.106, 56.6), j(0.855, 0.0162, 0.74)),
                 swing_extension: s(j(0.585, 0.0736, 50.0), j(0.656, 0.00499, 7.6)),
                 late_stance_ankle_deg: 9.08,
+                // The knee lands flexed by the nominal user's pre-flexion need, 3.3° per degree
+                // of grade, over the dataset's grades (docs/training.md).
+                scaling: Some(ConditionScaling {
+                    reference: 10.1,
+                    range: [7.8, 12.4],
+                    early_stance: StateSlope::default(),
+                    late_stance: StateSlope::default(),
+                    swing_flexion: StateSlope::default(),
+                    swing_extension: StateSlope {
+                        knee: JointSlope {
+                            k: 0.0,
+                            b: 0.0,
+                            theta_eq_deg: 3.3,
+                        },
+                        ankle: JointSlope::default(),
+                    },
+                    late_stance_ankle_deg: 0.0,
+                }),
             },
             ramp_descent: ModeParams {
                 early_stance: s(j(2.97, 0.122, 19.0), j(2.46, 0.107, -3.0)),
@@ -153,6 +260,7 @@ impl Default for ImpedanceParams {
                 swing_flexion: s(j(2.11, 0.109, 61.6), j(1.03, 0.0224, 3.0)),
                 swing_extension: s(j(0.35, 0.07, 16.8), j(0.274, 0.00578, -1.0)),
                 late_stance_ankle_deg: 2.0,
+                scaling: None,
             },
             stair_ascent: ModeParams {
                 early_stance: s(j(3.53, 0.675, 28.0), j(7.42, 0.0588, 8.0)),
@@ -160,6 +268,24 @@ impl Default for ImpedanceParams {
                 swing_flexion: s(j(2.35, 0.312, 109.0), j(0.868, 0.0484, 2.75)),
                 swing_extension: s(j(1.68, 0.195, 59.8), j(0.225, 0.0357, 8.0)),
                 late_stance_ankle_deg: 12.0,
+                // The knee lands flexed by the simulated user's 120° per m of step height, over
+                // the dataset's step heights (docs/training.md).
+                scaling: Some(ConditionScaling {
+                    reference: 0.14,
+                    range: [0.102, 0.178],
+                    early_stance: StateSlope::default(),
+                    late_stance: StateSlope::default(),
+                    swing_flexion: StateSlope::default(),
+                    swing_extension: StateSlope {
+                        knee: JointSlope {
+                            k: 0.0,
+                            b: 0.0,
+                            theta_eq_deg: 120.0,
+                        },
+                        ankle: JointSlope::default(),
+                    },
+                    late_stance_ankle_deg: 0.0,
+                }),
             },
             stair_descent: ModeParams {
                 early_stance: s(j(2.44, 0.238, 12.0), j(2.74, 0.196, -10.0)),
@@ -167,6 +293,7 @@ impl Default for ImpedanceParams {
                 swing_flexion: s(j(0.0366, 0.0224, 109.0), j(0.373, 0.0498, -3.5)),
                 swing_extension: s(j(0.281, 0.0621, 25.0), j(0.214, 0.0444, -13.0)),
                 late_stance_ankle_deg: 5.02,
+                scaling: None,
             },
         }
     }
@@ -205,6 +332,43 @@ fn check(key: &dyn Fn() -> String, value: f32, lo: f32, hi: f32) -> Result<(), P
             allowed: format!("{lo}..={hi}"),
         })
     }
+}
+
+/// The conditions a mode's scaling may cover: m/s (level walking), degrees (ramps), m (stairs).
+fn condition_range(mode: &str) -> (f32, f32) {
+    match mode {
+        "level_walk" | "standing" => (0.0, 2.0),
+        "ramp_ascent" | "ramp_descent" => (0.0, 25.0),
+        _ => (0.0, 0.3),
+    }
+}
+
+/// Checks one mode's table; `at` is appended to the key (which scaled table failed).
+fn check_table(mode: &str, mp: &ModeParams, at: &str) -> Result<(), ParamError> {
+    check(
+        &|| format!("impedance.{mode}.late_stance_ankle_deg{at}"),
+        mp.late_stance_ankle_deg,
+        -30.0,
+        25.0,
+    )?;
+    let states = [
+        ("early_stance", &mp.early_stance),
+        ("late_stance", &mp.late_stance),
+        ("swing_flexion", &mp.swing_flexion),
+        ("swing_extension", &mp.swing_extension),
+    ];
+    for (state, sp) in states {
+        for (joint, ji, lo, hi) in [
+            ("knee", &sp.knee, -5.0, 110.0),
+            ("ankle", &sp.ankle, -30.0, 25.0),
+        ] {
+            let key = |f: &'static str| move || format!("impedance.{mode}.{state}.{joint}.{f}{at}");
+            check(&key("k"), ji.k, 0.0, 15.0)?;
+            check(&key("b"), ji.b, 0.0, 1.5)?;
+            check(&key("theta_eq_deg"), ji.theta_eq_deg, lo, hi)?;
+        }
+    }
+    Ok(())
 }
 
 impl ImpedanceParams {
@@ -249,32 +413,36 @@ impl ImpedanceParams {
         check(&tk("early_stance_max_s"), t.early_stance_max_s, 0.05, 3.0)?;
         check(&tk("swing_flexion_max_s"), t.swing_flexion_max_s, 0.05, 3.0)?;
         for (mode, mp) in self.modes() {
-            check(
-                &|| format!("impedance.{mode}.late_stance_ankle_deg"),
-                mp.late_stance_ankle_deg,
-                -30.0,
-                25.0,
-            )?;
-            let states = [
-                ("early_stance", &mp.early_stance),
-                ("late_stance", &mp.late_stance),
-                ("swing_flexion", &mp.swing_flexion),
-                ("swing_extension", &mp.swing_extension),
-            ];
-            for (state, sp) in states {
-                for (joint, ji, lo, hi) in [
-                    ("knee", &sp.knee, -5.0, 110.0),
-                    ("ankle", &sp.ankle, -30.0, 25.0),
-                ] {
-                    let key =
-                        |f: &'static str| move || format!("impedance.{mode}.{state}.{joint}.{f}");
-                    check(&key("k"), ji.k, 0.0, 15.0)?;
-                    check(&key("b"), ji.b, 0.0, 1.5)?;
-                    check(&key("theta_eq_deg"), ji.theta_eq_deg, lo, hi)?;
+            check_table(mode, mp, "")?;
+            if let Some(sc) = &mp.scaling {
+                let (lo, hi) = condition_range(mode);
+                let key = |f: &'static str| move || format!("impedance.{mode}.scaling.{f}");
+                check(&key("range[0]"), sc.range[0], lo, hi)?;
+                check(&key("range[1]"), sc.range[1], sc.range[0], hi)?;
+                check(&key("reference"), sc.reference, sc.range[0], sc.range[1])?;
+                // Every slope must keep the table inside its ranges over the whole range.
+                for c in sc.range {
+                    let at = format!(" (with impedance.{mode}.scaling at {c})");
+                    check_table(mode, &mp.at(Some(c)), &at)?;
                 }
             }
         }
         Ok(())
+    }
+
+    /// The condition of `mode` in `frame`: speed (level walking), grade (ramps) or step height
+    /// (stairs) from the simulator's truth; `None` without truth or for standing.
+    pub fn condition(mode: Mode, frame: &SensorFrame) -> Option<f32> {
+        if frame.valid & osl_msgs::valid::SIM_TRUTH == 0 {
+            return None;
+        }
+        match mode {
+            Mode::LevelWalk => Some(frame.truth.speed_mps),
+            Mode::RampAscent | Mode::RampDescent | Mode::StairAscent | Mode::StairDescent => {
+                Some(frame.truth.terrain)
+            }
+            Mode::Standing | Mode::Unknown => None,
+        }
     }
 
     /// Parameters of `mode` (unknown → level walking).
@@ -392,7 +560,10 @@ impl ImpedanceController {
             (Mode::Unknown, m) | (m, _) => m,
         };
         let th = self.params.thresholds;
-        let mp = *self.params.for_mode(mode);
+        let mp = self
+            .params
+            .for_mode(mode)
+            .at(ImpedanceParams::condition(mode, frame));
         let load = frame.axial_load_n / self.weight_n;
         let state = match self.state {
             None => {
@@ -624,6 +795,122 @@ mod tests {
         let mut f = frame(30, 0.9, 5.0, 0.0, 0.0, Mode::LevelWalk);
         f.valid = osl_msgs::valid::ALL_DEVICES;
         assert_eq!(c.step(&f).mode, Mode::LevelWalk);
+    }
+
+    /// A ramp-ascent table whose knee equilibria rise 3 °/° of grade between 8° and 12°.
+    fn ramp_scaled() -> ImpedanceParams {
+        let mut p = ImpedanceParams::default();
+        p.ramp_ascent.scaling = Some(ConditionScaling {
+            reference: 10.0,
+            range: [8.0, 12.0],
+            early_stance: StateSlope {
+                knee: JointSlope {
+                    theta_eq_deg: 3.0,
+                    k: -0.5,
+                    b: 0.0,
+                },
+                ankle: JointSlope::default(),
+            },
+            late_stance: StateSlope::default(),
+            swing_flexion: StateSlope::default(),
+            swing_extension: StateSlope::default(),
+            late_stance_ankle_deg: 0.5,
+        });
+        p
+    }
+
+    #[test]
+    fn a_scaled_table_follows_the_condition_within_its_range() {
+        let p = ramp_scaled();
+        assert_eq!(p.validate(), Ok(()));
+        let m = p.ramp_ascent;
+        let base = m.early_stance.knee;
+        let at = |c| m.at(Some(c)).early_stance.knee;
+        assert_eq!(at(10.0), base);
+        assert!((at(11.0).theta_eq_deg - (base.theta_eq_deg + 3.0)).abs() < 1e-5);
+        assert!((at(9.0).theta_eq_deg - (base.theta_eq_deg - 3.0)).abs() < 1e-5);
+        assert!((at(11.0).k - (base.k - 0.5)).abs() < 1e-5);
+        // Clamped to the tuned range: no extrapolation.
+        assert_eq!(at(20.0), at(12.0));
+        assert_eq!(at(2.0), at(8.0));
+        assert!(
+            (m.at(Some(12.0)).late_stance_ankle_deg - (m.late_stance_ankle_deg + 1.0)).abs() < 1e-5
+        );
+        // Unscaled states and joints and an unknown condition are the table itself.
+        assert_eq!(m.at(Some(12.0)).late_stance, m.late_stance);
+        assert_eq!(m.at(None), m);
+        // A stiffness slope never makes a negative stiffness.
+        let mut steep = m;
+        if let Some(sc) = steep.scaling.as_mut() {
+            sc.early_stance.knee.k = -100.0;
+        }
+        assert_eq!(steep.at(Some(12.0)).early_stance.knee.k, 0.0);
+    }
+
+    #[test]
+    fn the_controller_scales_with_the_simulators_terrain_and_not_on_a_leg() {
+        let p = ramp_scaled();
+        let base = p.ramp_ascent.early_stance.knee.theta_eq_deg;
+        let mut c = ImpedanceController::new(p.clone(), MASS);
+        let mut f = frame(10, 0.9, 5.0, 0.0, 0.0, Mode::RampAscent);
+        f.truth.terrain = 11.0;
+        let o = c.step(&f);
+        assert_eq!(o.state, State::EarlyStance as u8);
+        assert!((o.knee.pos_rad.to_degrees() - (base + 3.0)).abs() < 1e-3);
+        // The same frame from a leg (no truth, the operator's mode): the table as it stands.
+        let mut c = ImpedanceController::new(p, MASS);
+        c.set_operator_mode(Mode::RampAscent);
+        f.valid = osl_msgs::valid::ALL_DEVICES;
+        let o = c.step(&f);
+        assert_eq!(o.mode, Mode::RampAscent);
+        assert!((o.knee.pos_rad.to_degrees() - base).abs() < 1e-3);
+    }
+
+    #[test]
+    fn a_scaling_that_leaves_the_ranges_is_refused_by_key_and_condition() {
+        let mut p = ramp_scaled();
+        if let Some(sc) = p.ramp_ascent.scaling.as_mut() {
+            // 25.4° − 2 × 50 °/° at 8° is below the knee's −5°, the first end checked.
+            sc.early_stance.knee.theta_eq_deg = 50.0;
+        }
+        let e = p.validate().expect_err("the knee leaves its range");
+        assert_eq!(
+            e.key,
+            "impedance.ramp_ascent.early_stance.knee.theta_eq_deg (with impedance.ramp_ascent.scaling at 8)"
+        );
+        // A table near the top of the knee's range: only the high end leaves it.
+        p.ramp_ascent.early_stance.knee.theta_eq_deg = 100.0;
+        if let Some(sc) = p.ramp_ascent.scaling.as_mut() {
+            sc.early_stance.knee.theta_eq_deg = 12.0;
+        }
+        let e = p.validate().expect_err("past 110 at the high grade");
+        assert_eq!(
+            e.key,
+            "impedance.ramp_ascent.early_stance.knee.theta_eq_deg (with impedance.ramp_ascent.scaling at 12)"
+        );
+        let mut p = ramp_scaled();
+        if let Some(sc) = p.ramp_ascent.scaling.as_mut() {
+            sc.reference = 14.0;
+        }
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.ramp_ascent.scaling.reference".to_string())
+        );
+        let mut p = ramp_scaled();
+        if let Some(sc) = p.ramp_ascent.scaling.as_mut() {
+            sc.range = [12.0, 8.0];
+        }
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.ramp_ascent.scaling.range[1]".to_string())
+        );
+        let mut p = ImpedanceParams::default();
+        p.level_walk.scaling = ramp_scaled().ramp_ascent.scaling;
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.level_walk.scaling.range[0]".to_string()),
+            "level walking's condition is a speed, 0..=2 m/s"
+        );
     }
 
     #[test]

@@ -16,7 +16,7 @@ use std::path::Path;
 
 use osl_backends::SimBackend;
 use osl_config::{Policy, RtConfig};
-use osl_control::impedance::{ImpedanceParams, JointImpedance, ModeParams};
+use osl_control::impedance::{ConditionScaling, ImpedanceParams, JointImpedance, ModeParams};
 use osl_loop::ClosedLoop;
 use osl_msgs::Mode;
 use osl_sim::{Bands, Figure, StrideScore};
@@ -393,12 +393,64 @@ pub fn calibrate_each(
             threads: 1,
             ..o.clone()
         };
-        let c = calibrate(cfg, file, &one, &mut |_, _, _| {
+        // Tuned as it will walk: with the subject's own condition scaling.
+        let mut cfg = cfg.clone();
+        let subject = osl_sim::SubjectParams::sample(seed, id);
+        cfg.impedance.ramp_ascent.scaling = subject_scaling(&cfg.impedance, &subject);
+        let c = calibrate(&cfg, file, &one, &mut |_, _, _| {
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             progress(d + 1, total);
         })?;
         Ok((id, c))
     })
+}
+
+/// The line a subject file's condition scaling starts at; everything from it on is what
+/// [`with_subject_scaling`] rewrites.
+pub const SCALING_MARK: &str = "# Condition scaling";
+
+/// Subject `s`'s condition scaling: on ramps the knee lands as flexed as this person needs,
+/// `s.preflexion_deg_per_deg` more degrees per degree of grade at the end of swing (the
+/// clinician matches the leg to the wearer; the population's spread of that need is
+/// [`osl_sim::SubjectParams::sample`]'s, docs/training.md). Reference, range and every other
+/// slope are the base's `[impedance.ramp_ascent.scaling]`; `None` where it has none.
+pub fn subject_scaling(
+    base: &ImpedanceParams,
+    s: &osl_sim::SubjectParams,
+) -> Option<ConditionScaling> {
+    let mut sc = base.ramp_ascent.scaling?;
+    let g = round3(s.preflexion_deg_per_deg);
+    sc.swing_extension.knee.theta_eq_deg = g;
+    Some(sc)
+}
+
+/// [`subject_scaling`] as rt-config TOML, from [`SCALING_MARK`] on (empty without one).
+pub fn subject_scaling_toml(base: &ImpedanceParams, s: &osl_sim::SubjectParams) -> String {
+    let Some(sc) = subject_scaling(base, s) else {
+        return String::new();
+    };
+    format!(
+        "{SCALING_MARK}: subject {}'s knee flexion at landing on ramps, deg per deg of grade \
+         (osl_sim::SubjectParams::preflexion_deg_per_deg)\n\
+         [impedance.ramp_ascent.scaling]\nreference = {}\nrange = [{}, {}]\n\
+         swing_extension.knee = {{ theta_eq_deg = {} }}\n",
+        s.id, sc.reference, sc.range[0], sc.range[1], sc.swing_extension.knee.theta_eq_deg
+    )
+}
+
+/// `text` (a subject file) with its condition scaling replaced by `scaling` (appended where it
+/// had none).
+pub fn with_subject_scaling(text: &str, scaling: &str) -> String {
+    let head = match text.find(SCALING_MARK) {
+        Some(i) => &text[..i],
+        None => text,
+    };
+    format!(
+        "{}
+
+{scaling}",
+        head.trim_end()
+    )
 }
 
 /// The `[impedance.<mode>]` tables of `modes` in rt-config's own layout.
@@ -470,6 +522,38 @@ pub fn summary(e: &[Evaluation]) -> String {
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    #[test]
+    fn a_subjects_scaling_is_their_landing_need_and_replaces_the_old_one() {
+        let base = ImpedanceParams::default();
+        let mut s = osl_sim::SubjectParams::sample(1, 5);
+        s.preflexion_deg_per_deg = 4.12;
+        let sc = subject_scaling(&base, &s).expect("the defaults scale ramp ascent");
+        assert_eq!(sc.swing_extension.knee.theta_eq_deg, 4.12);
+        assert_eq!(
+            sc.reference,
+            base.ramp_ascent.scaling.map(|b| b.reference).unwrap_or(0.0)
+        );
+        let toml = subject_scaling_toml(&base, &s);
+        assert!(
+            toml.starts_with(SCALING_MARK) && toml.contains("theta_eq_deg = 4.12"),
+            "{toml}"
+        );
+        // Appended where there was none; replaced (not added twice) where there was one.
+        let file =
+            "extends = \"../sim.toml\"\n\n[impedance.ramp_ascent]\nlate_stance_ankle_deg = 9\n";
+        let once = with_subject_scaling(file, &toml);
+        assert!(once.starts_with(file.trim_end()) && once.ends_with(&toml));
+        s.preflexion_deg_per_deg = 2.5;
+        let twice = with_subject_scaling(&once, &subject_scaling_toml(&base, &s));
+        assert_eq!(twice.matches(SCALING_MARK).count(), 1);
+        assert!(twice.contains("theta_eq_deg = 2.5") && !twice.contains("4.12"));
+        // Without a base scaling there is nothing to scale a subject's from.
+        let mut flat = base.clone();
+        flat.ramp_ascent.scaling = None;
+        assert_eq!(subject_scaling(&flat, &s), None);
+        assert_eq!(subject_scaling_toml(&flat, &s), "");
+    }
 
     #[test]
     fn every_parameter_of_a_table_is_reached_once() {

@@ -58,6 +58,26 @@ enum Cmd {
         #[arg(long)]
         no_realtime_check: bool,
     },
+    /// The training column of `paper` alone: the training subjects under the demonstrator on the
+    /// protocol's conditions, the paper's relations fitted on them beside the paper's training
+    /// data, and the demonstrator's falls per condition. Prints Markdown; `--json` keeps the fits.
+    Relations {
+        /// rt-config file (the demonstrator's tables, limits, sim seed).
+        #[arg(long, default_value = "rt-config/sim.toml")]
+        config: PathBuf,
+        /// Population seed of the training subjects (`osl-ml dataset --seed`).
+        #[arg(long, default_value_t = 1)]
+        training_seed: u64,
+        /// The training subjects' own demonstrator tables; an empty value: the config's tables.
+        #[arg(long, default_value = "rt-config/subjects", value_parser = osl_ml::dataset::path_or_empty)]
+        subject_tables: PathBuf,
+        /// Simulation threads.
+        #[arg(long, default_value_t = 2)]
+        threads: usize,
+        /// Also write the fits (the `results.json` layout, training column only) here.
+        #[arg(long)]
+        json: Option<PathBuf>,
+    },
     /// Tunes the impedance demonstrator's tables against the gait judge on several simulated
     /// users; prints the scorecard before and after and writes the tuned tables as rt-config TOML.
     Calibrate {
@@ -102,6 +122,10 @@ enum Cmd {
         /// `--config`; what `osl-ml --subject-tables` reads).
         #[arg(long, value_name = "DIR")]
         per_subject: Option<PathBuf>,
+        /// With `--per-subject`: keep each subject file's tuned tables and rewrite only its
+        /// condition scaling (from the subject's parameters; nothing is walked).
+        #[arg(long, requires = "per_subject")]
+        scaling_only: bool,
     },
 }
 
@@ -153,6 +177,11 @@ fn per_subject_tables(
             base.display(),
             calibrate::tables_toml(&c.params, &o.modes)
         );
+        let subject = osl_sim::SubjectParams::sample(seed, *id);
+        let text = calibrate::with_subject_scaling(
+            &text,
+            &calibrate::subject_scaling_toml(&cfg.impedance, &subject),
+        );
         std::fs::write(&f, text).with_context(|| format!("writing {}", f.display()))?;
         // What was written must load as the dataset will load it.
         osl_ml::dataset::load_subject_tables(dir, &[*id])?;
@@ -173,6 +202,37 @@ fn per_subject_tables(
         );
     }
     println!("tables: {}", dir.display());
+    Ok(())
+}
+
+/// `osl-analyze calibrate --per-subject DIR --scaling-only`: each subject file's condition
+/// scaling rewritten from the subject's parameters, its tuned tables kept.
+fn rescale_subject_tables(
+    cfg: &RtConfig,
+    config: &Path,
+    dir: &Path,
+    seed: u64,
+    ids: &[u8],
+) -> anyhow::Result<()> {
+    for &id in ids {
+        let f = osl_ml::dataset::subject_tables_file(dir, id);
+        let text =
+            std::fs::read_to_string(&f).with_context(|| format!("reading {}", f.display()))?;
+        let subject = osl_sim::SubjectParams::sample(seed, id);
+        let scaling = calibrate::subject_scaling_toml(&cfg.impedance, &subject);
+        anyhow::ensure!(
+            !scaling.is_empty(),
+            "{}: no [impedance.ramp_ascent.scaling] to scale each subject's from",
+            config.display()
+        );
+        std::fs::write(&f, calibrate::with_subject_scaling(&text, &scaling))
+            .with_context(|| format!("writing {}", f.display()))?;
+        osl_ml::dataset::load_subject_tables(dir, &[id])?;
+        println!(
+            "subject {id:>2}: ramp pre-flexion {:.3} deg per deg",
+            subject.preflexion_deg_per_deg
+        );
+    }
     Ok(())
 }
 
@@ -306,6 +366,39 @@ fn main() -> anyhow::Result<()> {
             println!("{}", serde_json::to_string_pretty(&r)?);
             println!("report: {}", out.join("REPORT.md").display());
         }
+        Cmd::Relations {
+            config,
+            training_seed,
+            subject_tables,
+            threads,
+            json,
+        } => {
+            let cfg = RtConfig::load(&config)?;
+            let t0 = std::time::Instant::now();
+            let (r, trials) = paper::training_relations(
+                &cfg,
+                &config,
+                training_seed,
+                &paper::training_tables(&subject_tables)?,
+                threads,
+                &job_progress(),
+            )?;
+            if let Some(path) = json {
+                std::fs::write(&path, serde_json::to_string_pretty(&r)?)
+                    .with_context(|| format!("writing {}", path.display()))?;
+            }
+            let command = std::env::args()
+                .skip(1)
+                .fold("osl-analyze".to_string(), |a, b| a + " " + &b);
+            print!(
+                "# The demonstrator's training relations\n\n`{command}`: the 18 training \
+                 subjects under the demonstrator on the paper protocol's conditions ({} trials, \
+                 {:.0} s), fitted as in `osl-analyze paper`'s training column.\n\n{}",
+                trials.len(),
+                t0.elapsed().as_secs_f64(),
+                paper::relations::markdown(&r, &trials)
+            );
+        }
         Cmd::Calibrate {
             config,
             modes,
@@ -319,6 +412,7 @@ fn main() -> anyhow::Result<()> {
             threads,
             out,
             per_subject,
+            scaling_only,
         } => {
             let cfg = RtConfig::load(&config)?;
             let modes = modes
@@ -357,6 +451,9 @@ fn main() -> anyhow::Result<()> {
                     !subjects.is_empty(),
                     "--per-subject needs the subjects to tune for (--subjects 1,2,...)"
                 );
+                if scaling_only {
+                    return rescale_subject_tables(&cfg, &config, &dir, subject_seed, &subjects);
+                }
                 return per_subject_tables(&cfg, &config, &dir, subject_seed, &subjects, &o);
             }
             let mut bar = progress("calibrate");

@@ -4,6 +4,7 @@
 mod attribution;
 mod figures;
 mod realtime;
+pub mod relations;
 mod report;
 mod results;
 mod statistics;
@@ -48,16 +49,77 @@ pub struct PaperOptions<'a> {
     pub command: String,
 }
 
+/// The protocol's conditions the training data has (the reverse stair leads left out).
+fn training_conditions() -> Vec<Condition> {
+    osl_sim::protocol::conditions()
+        .into_iter()
+        .filter(|c| {
+            !matches!(
+                c,
+                Condition::Stairs {
+                    ascent: osl_sim::Lead::Prosthetic,
+                    ..
+                }
+            )
+        })
+        .collect()
+}
+
+/// The training subjects under the demonstrator on the protocol's conditions: the trials the
+/// training column of the paper's statistics is fitted on. `tables` are the subjects' own
+/// demonstrator tables (`osl_ml::dataset::load_subject_tables`); a subject without one walks
+/// with `cfg`'s.
+pub fn training_trials(
+    cfg: &RtConfig,
+    config_file: &Path,
+    training_seed: u64,
+    tables: &BTreeMap<u8, osl_config::ImpedanceParams>,
+    threads: usize,
+    progress: &(dyn Fn(&str, usize, usize) + Sync),
+) -> anyhow::Result<Vec<Trial>> {
+    use crate::protocol::{training_walkers, walk_all};
+    walk_all(
+        cfg,
+        config_file,
+        &training_walkers(training_seed, tables),
+        &training_conditions(),
+        osl_config::Policy::Impedance,
+        false,
+        threads,
+        true,
+        &|d, n| progress("training (demonstrator)", d, n),
+    )
+}
+
+/// The subject tables of the 18 training subjects in `dir` (empty: none).
+pub fn training_tables(dir: &Path) -> anyhow::Result<BTreeMap<u8, osl_config::ImpedanceParams>> {
+    osl_ml::dataset::load_subject_tables(dir, &(1..=18).collect::<Vec<u8>>())
+}
+
+/// The training column alone (`osl-analyze relations`): the relations the demonstrator puts
+/// into its labels, and the trials they are fitted on.
+pub fn training_relations(
+    cfg: &RtConfig,
+    config_file: &Path,
+    training_seed: u64,
+    tables: &BTreeMap<u8, osl_config::ImpedanceParams>,
+    threads: usize,
+    progress: &(dyn Fn(&str, usize, usize) + Sync),
+) -> anyhow::Result<(Results, Vec<Trial>)> {
+    let training = training_trials(cfg, config_file, training_seed, tables, threads, progress)?;
+    Ok((statistics(&training, &[]), training))
+}
+
 /// The whole evaluation: simulate, fit, attribute, draw, write `REPORT.md` and `results.json`.
 pub fn run_paper(
     o: &PaperOptions<'_>,
     progress: &(dyn Fn(&str, usize, usize) + Sync),
 ) -> anyhow::Result<Results> {
-    use crate::protocol::{Walker, training_walkers, walk_all};
+    use crate::protocol::{Walker, walk_all};
     let t0 = std::time::Instant::now();
     let cfg = RtConfig::load(o.config_file)?;
-    let subject_tables =
-        osl_ml::dataset::load_subject_tables(o.subject_tables, &(1..=18).collect::<Vec<u8>>())?;
+    // Refused before anything is walked.
+    let tables = training_tables(o.subject_tables)?;
     std::fs::create_dir_all(o.out).with_context(|| format!("creating {}", o.out.display()))?;
     let cohort = osl_sim::protocol::cohort();
     let walkers: Vec<Walker> = cohort
@@ -78,30 +140,13 @@ pub fn run_paper(
         false,
         &|d, n| progress("deployed (TCN)", d, n),
     )?;
-    // The training data never has the reverse stair leads.
-    let training_conditions: Vec<Condition> = conditions
-        .iter()
-        .copied()
-        .filter(|c| {
-            !matches!(
-                c,
-                Condition::Stairs {
-                    ascent: osl_sim::Lead::Prosthetic,
-                    ..
-                }
-            )
-        })
-        .collect();
-    let training = walk_all(
+    let training = training_trials(
         &cfg,
         o.config_file,
-        &training_walkers(o.training_seed, &subject_tables),
-        &training_conditions,
-        osl_config::Policy::Impedance,
-        false,
+        o.training_seed,
+        &tables,
         o.threads,
-        true,
-        &|d, n| progress("training (demonstrator)", d, n),
+        progress,
     )?;
     let mut results = statistics(&training, &deployed);
     let (rows, identical) = ablation(&cfg, o.config_file, &deployed)?;
