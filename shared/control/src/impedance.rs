@@ -125,6 +125,25 @@ pub struct ModeParams {
     /// table at every condition.
     #[serde(default, skip_serializing_if = "Option::is_none")]
     pub scaling: Option<ConditionScaling>,
+    /// Share of the torque that balances the ground's moment about the ankle, as the load cell
+    /// measures it ([`ImpedanceController::ankle_load_moment`]), that late stance adds to the
+    /// ankle's spring-damper (plantarflexion only): push-off that follows the forefoot loading
+    /// (0: none, the spring-damper alone).
+    #[serde(default, skip_serializing_if = "is_zero")]
+    pub late_stance_load_gain: f32,
+}
+
+fn is_zero(v: &f32) -> bool {
+    *v == 0.0
+}
+
+/// Height of the load cell's sensing point above the ankle axis that [`ImpedanceParams`]
+/// assumes when none is configured, m: the simulator's cell (70 % of the shank above the ankle,
+/// 0.30 m for a 1.75 m user; `osl_sim`).
+pub const DEFAULT_LOADCELL_ABOVE_ANKLE_M: f32 = 0.30;
+
+fn default_lever() -> f32 {
+    DEFAULT_LOADCELL_ABOVE_ANKLE_M
 }
 
 impl ModeParams {
@@ -151,6 +170,7 @@ impl ModeParams {
             swing_extension: state(self.swing_extension, sc.swing_extension),
             late_stance_ankle_deg: self.late_stance_ankle_deg + sc.late_stance_ankle_deg * d,
             scaling: self.scaling,
+            late_stance_load_gain: self.late_stance_load_gain,
         }
     }
 }
@@ -191,6 +211,10 @@ pub struct ImpedanceParams {
     pub stair_ascent: ModeParams,
     /// Stair descent.
     pub stair_descent: ModeParams,
+    /// How far the load cell's sensing point sits above the ankle axis along the shank, m: the
+    /// lever that carries its moment M_y to the ankle (used by `late_stance_load_gain`).
+    #[serde(default = "default_lever")]
+    pub loadcell_above_ankle_m: f32,
 }
 
 const fn j(k: f32, b: f32, theta_eq_deg: f32) -> JointImpedance {
@@ -207,12 +231,14 @@ impl Default for ImpedanceParams {
     /// tuned this leg for. Other simulated people walk worse on them.
     fn default() -> Self {
         let level_walk = ModeParams {
-            early_stance: s(j(2.61, 0.0389, -3.0), j(6.4, 0.000483, 0.0)),
-            late_stance: s(j(0.52, 0.000369, 7.0), j(6.13, 0.0228, 2.0)),
-            swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
-            swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
+            early_stance: s(j(2.61, 0.0513, -3.0), j(11.6, 0.000325, -1.0)),
+            late_stance: s(j(0.676, 0.000343, 7.0), j(11.2, 0.0391, 2.0)),
+            swing_flexion: s(j(1.32, 0.0172, 46.7), j(1.55, 0.00849, -0.99)),
+            swing_extension: s(j(0.58, 0.123, 4.05), j(0.437, 0.0246, 0.75)),
             late_stance_ankle_deg: 9.31,
             scaling: None,
+            // Push-off that follows the forefoot loading (docs/training.md).
+            late_stance_load_gain: 0.3,
         };
         ImpedanceParams {
             thresholds: Thresholds {
@@ -226,6 +252,9 @@ impl Default for ImpedanceParams {
             standing: ModeParams {
                 early_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
                 late_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
+                swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
+                swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
+                late_stance_load_gain: 0.0,
                 ..level_walk
             },
             level_walk,
@@ -253,6 +282,7 @@ impl Default for ImpedanceParams {
                     },
                     late_stance_ankle_deg: 0.0,
                 }),
+                late_stance_load_gain: 0.0,
             },
             ramp_descent: ModeParams {
                 early_stance: s(j(2.97, 0.122, 19.0), j(2.46, 0.107, -3.0)),
@@ -261,6 +291,7 @@ impl Default for ImpedanceParams {
                 swing_extension: s(j(0.35, 0.07, 16.8), j(0.274, 0.00578, -1.0)),
                 late_stance_ankle_deg: 2.0,
                 scaling: None,
+                late_stance_load_gain: 0.0,
             },
             stair_ascent: ModeParams {
                 early_stance: s(j(3.53, 0.675, 28.0), j(7.42, 0.0588, 8.0)),
@@ -286,7 +317,9 @@ impl Default for ImpedanceParams {
                     },
                     late_stance_ankle_deg: 0.0,
                 }),
+                late_stance_load_gain: 0.0,
             },
+            loadcell_above_ankle_m: DEFAULT_LOADCELL_ABOVE_ANKLE_M,
             stair_descent: ModeParams {
                 early_stance: s(j(2.44, 0.238, 12.0), j(2.74, 0.196, -10.0)),
                 late_stance: s(j(0.502, 0.533, 54.5), j(6.98, 0.325, 5.95)),
@@ -294,6 +327,7 @@ impl Default for ImpedanceParams {
                 swing_extension: s(j(0.281, 0.0621, 25.0), j(0.214, 0.0444, -13.0)),
                 late_stance_ankle_deg: 5.02,
                 scaling: None,
+                late_stance_load_gain: 0.0,
             },
         }
     }
@@ -350,6 +384,12 @@ fn check_table(mode: &str, mp: &ModeParams, at: &str) -> Result<(), ParamError> 
         mp.late_stance_ankle_deg,
         -30.0,
         25.0,
+    )?;
+    check(
+        &|| format!("impedance.{mode}.late_stance_load_gain{at}"),
+        mp.late_stance_load_gain,
+        0.0,
+        1.0,
     )?;
     let states = [
         ("early_stance", &mp.early_stance),
@@ -412,6 +452,12 @@ impl ImpedanceParams {
         check(&tk("min_state_s"), t.min_state_s, 0.0, 0.5)?;
         check(&tk("early_stance_max_s"), t.early_stance_max_s, 0.05, 3.0)?;
         check(&tk("swing_flexion_max_s"), t.swing_flexion_max_s, 0.05, 3.0)?;
+        check(
+            &|| "impedance.loadcell_above_ankle_m".to_string(),
+            self.loadcell_above_ankle_m,
+            0.0,
+            0.6,
+        )?;
         for (mode, mp) in self.modes() {
             check_table(mode, mp, "")?;
             if let Some(sc) = &mp.scaling {
@@ -542,6 +588,16 @@ impl ImpedanceController {
         self.operator_mode = mode;
     }
 
+    /// The ankle torque that balances the ground's moment about the ankle axis, as the load
+    /// cell measures it, Nm (dorsiflexion +): the cell's sagittal moment carried down to the
+    /// ankle by its shear force, `M_y + loadcell_above_ankle_m × F_x`, both in the cell's
+    /// shank-fixed frame. When the forefoot carries the load in late stance it is negative: the
+    /// plantarflexion torque that holds the foot against the ground.
+    pub fn ankle_load_moment(&self, frame: &SensorFrame) -> f32 {
+        frame.channels[osl_msgs::ch::LC_MY]
+            + self.params.loadcell_above_ankle_m * frame.channels[osl_msgs::ch::LOADCELL]
+    }
+
     /// Current FSM state (`None` before the first frame).
     pub fn state(&self) -> Option<State> {
         self.state
@@ -611,18 +667,29 @@ impl ImpedanceController {
             State::SwingFlexion => mp.swing_flexion,
             State::SwingExtension => mp.swing_extension,
         };
-        let cmd = |ji: &JointImpedance| {
+        let cmd = |ji: &JointImpedance, tau_ff: f32| {
             JointCommand::impedance(
                 ji.theta_eq_deg.to_radians(),
                 0.0,
                 ji.k * self.mass,
                 ji.b * self.mass,
-                0.0,
+                tau_ff,
             )
         };
+        // Push-off only: plantarflexion (negative), never a dorsiflexing push.
+        let push = if state == State::LateStance && mp.late_stance_load_gain > 0.0 {
+            let m = self.ankle_load_moment(frame);
+            if frame.valid & osl_msgs::valid::LOADCELL != 0 && m.is_finite() {
+                (mp.late_stance_load_gain * m).min(0.0)
+            } else {
+                0.0
+            }
+        } else {
+            0.0
+        };
         ImpedanceOutput {
-            knee: cmd(&sp.knee),
-            ankle: cmd(&sp.ankle),
+            knee: cmd(&sp.knee, 0.0),
+            ankle: cmd(&sp.ankle, push),
             phase: state.phase(),
             state: state as u8,
             mode,
@@ -910,6 +977,78 @@ mod tests {
             p.validate().map_err(|e| e.key),
             Err("impedance.level_walk.scaling.range[0]".to_string()),
             "level walking's condition is a speed, 0..=2 m/s"
+        );
+    }
+
+    #[test]
+    fn late_stance_adds_a_share_of_the_load_cells_ankle_moment_as_push_off() {
+        let mut p = ImpedanceParams::default();
+        p.level_walk.late_stance_load_gain = 0.5;
+        assert_eq!(p.validate(), Ok(()));
+        assert_eq!(
+            ImpedanceParams::default().standing.late_stance_load_gain,
+            0.0,
+            "quiet standing pushes nothing"
+        );
+        let trigger = p.level_walk.late_stance_ankle_deg;
+        let lever = p.loadcell_above_ankle_m;
+        let mut c = ImpedanceController::new(p, MASS);
+        let lw = Mode::LevelWalk;
+        let loaded = |t: u64, ankle: f32, my: f32, fx: f32| {
+            let mut f = frame(t, 1.0, 5.0, 0.0, ankle, lw);
+            f.channels[ch::LC_MY] = my;
+            f.channels[ch::LOADCELL] = fx;
+            f
+        };
+        // Early stance: the spring-damper alone, whatever the load.
+        let o = c.step(&loaded(10, 0.0, -10.0, -100.0));
+        assert_eq!(o.state, State::EarlyStance as u8);
+        assert_eq!(o.ankle.tau_ff_nm, 0.0);
+        for t in 2..10 {
+            c.step(&loaded(t * 10, 0.0, -10.0, -100.0));
+        }
+        let o = c.step(&loaded(100, trigger + 2.0, -10.0, -100.0));
+        assert_eq!(o.state, State::LateStance as u8);
+        let want = 0.5 * (-10.0 + lever * -100.0);
+        assert!(
+            (o.ankle.tau_ff_nm - want).abs() < 1e-4,
+            "{}",
+            o.ankle.tau_ff_nm
+        );
+        assert_eq!(o.knee.tau_ff_nm, 0.0);
+        // A moment the other way (heel loading) pushes nothing.
+        let o = c.step(&loaded(110, trigger + 2.0, 10.0, 100.0));
+        assert_eq!(o.ankle.tau_ff_nm, 0.0);
+        // A load cell flagged invalid pushes nothing.
+        let mut f = loaded(120, trigger + 2.0, -10.0, -100.0);
+        f.valid &= !osl_msgs::valid::LOADCELL;
+        assert_eq!(c.step(&f).ankle.tau_ff_nm, 0.0);
+        // Gain 0: no feed-forward at all.
+        let mut p = ImpedanceParams::default();
+        p.level_walk.late_stance_load_gain = 0.0;
+        let mut c = ImpedanceController::new(p, MASS);
+        for t in 1..10 {
+            c.step(&loaded(t * 10, 0.0, -10.0, -100.0));
+        }
+        let o = c.step(&loaded(100, trigger + 2.0, -10.0, -100.0));
+        assert_eq!((o.state, o.ankle.tau_ff_nm), (State::LateStance as u8, 0.0));
+    }
+
+    #[test]
+    fn a_load_gain_or_lever_out_of_range_is_refused_by_key() {
+        let mut p = ImpedanceParams::default();
+        p.ramp_descent.late_stance_load_gain = 1.5;
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.ramp_descent.late_stance_load_gain".to_string())
+        );
+        let p = ImpedanceParams {
+            loadcell_above_ankle_m: 0.9,
+            ..Default::default()
+        };
+        assert_eq!(
+            p.validate().map_err(|e| e.key),
+            Err("impedance.loadcell_above_ankle_m".to_string())
         );
     }
 

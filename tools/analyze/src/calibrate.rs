@@ -372,29 +372,34 @@ pub fn calibrate(
 
 /// Tunes a table of its own for each dataset subject in `ids` (of dataset seed `seed`), as a
 /// clinician tunes the leg for each person: `o`'s modes, walk and rounds, with the subject as the
-/// only user (`o.users` is not used), on up to `threads` threads. `progress(done, total)` counts
-/// parameters over every subject. One calibration per subject, in `ids` order.
+/// only user (`o.users` is not used), on up to `o.threads` threads, each from its tables in
+/// `start` (from `cfg`'s where it has none). `progress(done, total)` counts parameters over every
+/// subject. One calibration per subject, in `ids` order.
 pub fn calibrate_each(
     cfg: &RtConfig,
     file: &Path,
     seed: u64,
     ids: &[u8],
+    start: &std::collections::BTreeMap<u8, ImpedanceParams>,
     o: &CalibrateOptions,
-    threads: usize,
     progress: &(dyn Fn(usize, usize) + Sync),
 ) -> anyhow::Result<Vec<(u8, Calibration)>> {
     anyhow::ensure!(!ids.is_empty(), "calibrate: no subject to tune for");
     let per = o.rounds * o.modes.len() * PARAMS;
     let total = per * ids.len();
     let done = std::sync::atomic::AtomicUsize::new(0);
-    par_map(ids, threads, |&id| {
+    par_map(ids, o.threads, |&id| {
         let one = CalibrateOptions {
             users: vec![User::Subject { seed, id }],
             threads: 1,
             ..o.clone()
         };
-        // Tuned as it will walk: with the subject's own condition scaling.
+        // From the subject's own tables where given, tuned as it will walk: with the subject's
+        // own condition scaling.
         let mut cfg = cfg.clone();
+        if let Some(t) = start.get(&id) {
+            cfg.impedance = t.clone();
+        }
         let subject = osl_sim::SubjectParams::sample(seed, id);
         cfg.impedance.ramp_ascent.scaling = subject_scaling(&cfg.impedance, &subject);
         let c = calibrate(&cfg, file, &one, &mut |_, _, _| {

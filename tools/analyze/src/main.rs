@@ -126,6 +126,10 @@ enum Cmd {
         /// condition scaling (from the subject's parameters; nothing is walked).
         #[arg(long, requires = "per_subject")]
         scaling_only: bool,
+        /// With `--per-subject`: start each subject from its file in DIR instead of from
+        /// `--config`'s tables (to retune some `--modes` and keep the others).
+        #[arg(long, requires = "per_subject")]
+        from_existing: bool,
     },
 }
 
@@ -136,12 +140,13 @@ fn per_subject_tables(
     dir: &Path,
     seed: u64,
     ids: &[u8],
+    start: &std::collections::BTreeMap<u8, osl_config::ImpedanceParams>,
     o: &calibrate::CalibrateOptions,
 ) -> anyhow::Result<()> {
     std::fs::create_dir_all(dir).with_context(|| format!("creating {}", dir.display()))?;
     let base = relative_to(dir, config)?;
     let report = job_progress();
-    let results = calibrate::calibrate_each(cfg, config, seed, ids, o, o.threads, &|d, n| {
+    let results = calibrate::calibrate_each(cfg, config, seed, ids, start, o, &|d, n| {
         report("calibrate", d, n)
     })?;
     let modes: Vec<&str> = o.modes.iter().map(|m| m.abbrev()).collect();
@@ -162,7 +167,7 @@ fn per_subject_tables(
         let text = format!(
             "# Subject {id}'s own demonstrator tables (dataset seed {seed}): osl-analyze \
              calibrate --config {} --per-subject {} --subjects {id} --subject-seed {seed} \
-             --strides {} --modes {} --rounds {}\n# walked with [sim] {}\n# cost {:.1} -> {:.1} over {} \
+             --strides {} --modes {} --rounds {}{}\n# walked with [sim] {}\n# cost {:.1} -> {:.1} over {} \
              evaluations\n\n\
              extends = \"{}\"\n\n{}",
             config.display(),
@@ -170,12 +175,17 @@ fn per_subject_tables(
             o.walk.strides,
             modes.join(","),
             o.rounds,
+            if start.contains_key(id) {
+                " --from-existing"
+            } else {
+                ""
+            },
             sim,
             c.cost_before,
             c.cost_after,
             c.evaluations,
             base.display(),
-            calibrate::tables_toml(&c.params, &o.modes)
+            calibrate::tables_toml(&c.params, &calibrate::MODES)
         );
         let subject = osl_sim::SubjectParams::sample(seed, *id);
         let text = calibrate::with_subject_scaling(
@@ -413,6 +423,7 @@ fn main() -> anyhow::Result<()> {
             out,
             per_subject,
             scaling_only,
+            from_existing,
         } => {
             let cfg = RtConfig::load(&config)?;
             let modes = modes
@@ -454,7 +465,20 @@ fn main() -> anyhow::Result<()> {
                 if scaling_only {
                     return rescale_subject_tables(&cfg, &config, &dir, subject_seed, &subjects);
                 }
-                return per_subject_tables(&cfg, &config, &dir, subject_seed, &subjects, &o);
+                let start = if from_existing {
+                    osl_ml::dataset::load_subject_tables(&dir, &subjects)?
+                } else {
+                    Default::default()
+                };
+                return per_subject_tables(
+                    &cfg,
+                    &config,
+                    &dir,
+                    subject_seed,
+                    &subjects,
+                    &start,
+                    &o,
+                );
             }
             let mut bar = progress("calibrate");
             let c = calibrate::calibrate(&cfg, &config, &o, &mut |d, n, _| {

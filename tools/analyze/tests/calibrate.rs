@@ -71,7 +71,7 @@ fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
         threads: 2,
     };
     let calls = std::sync::atomic::AtomicUsize::new(0);
-    let r = calibrate::calibrate_each(&cfg, &path, 1, &[5, 2], &o, 2, &|d, n| {
+    let r = calibrate::calibrate_each(&cfg, &path, 1, &[5, 2], &Default::default(), &o, &|d, n| {
         calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
         assert!(d <= n && n == 50, "{d}/{n}");
     })
