@@ -231,14 +231,13 @@ impl Default for ImpedanceParams {
     /// tuned this leg for. Other simulated people walk worse on them.
     fn default() -> Self {
         let level_walk = ModeParams {
-            early_stance: s(j(2.61, 0.0513, -3.0), j(11.6, 0.000325, -1.0)),
-            late_stance: s(j(0.676, 0.000343, 7.0), j(11.2, 0.0391, 2.0)),
-            swing_flexion: s(j(1.32, 0.0172, 46.7), j(1.55, 0.00849, -0.99)),
-            swing_extension: s(j(0.58, 0.123, 4.05), j(0.437, 0.0246, 0.75)),
+            early_stance: s(j(2.61, 0.0389, -3.0), j(6.4, 0.000483, 0.0)),
+            late_stance: s(j(0.52, 0.000369, 7.0), j(6.13, 0.0228, 2.0)),
+            swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
+            swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
             late_stance_ankle_deg: 9.31,
             scaling: None,
-            // Push-off that follows the forefoot loading (docs/training.md).
-            late_stance_load_gain: 0.3,
+            late_stance_load_gain: 0.0,
         };
         ImpedanceParams {
             thresholds: Thresholds {
@@ -252,9 +251,6 @@ impl Default for ImpedanceParams {
             standing: ModeParams {
                 early_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
                 late_stance: s(j(3.0, 0.1, 3.0), j(4.0, 0.05, 1.0)),
-                swing_flexion: s(j(0.941, 0.0197, 46.7), j(2.47, 0.00966, 3.01)),
-                swing_extension: s(j(0.812, 0.123, 5.05), j(0.612, 0.0176, 0.75)),
-                late_stance_load_gain: 0.0,
                 ..level_walk
             },
             level_walk,

@@ -468,6 +468,12 @@ pub fn tables_toml(p: &ImpedanceParams, modes: &[Mode]) -> String {
             "[impedance.{name}]\nlate_stance_ankle_deg = {}\n",
             round3(m.late_stance_ankle_deg)
         );
+        if m.late_stance_load_gain != 0.0 {
+            s += &format!(
+                "late_stance_load_gain = {}\n",
+                round3(m.late_stance_load_gain)
+            );
+        }
         for (state, sp) in [
             ("early_stance", &m.early_stance),
             ("late_stance", &m.late_stance),

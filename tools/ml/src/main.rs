@@ -310,14 +310,32 @@ fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
         })
         .sum();
     let mut per_mode = [0u32; 7];
+    let mut strides_per_mode = [0u32; 7];
     for r in &recs {
         for (a, b) in per_mode.iter_mut().zip(r.info.falls_per_mode) {
+            *a += b;
+        }
+        for (a, b) in strides_per_mode.iter_mut().zip(r.info.strides) {
             *a += b;
         }
     }
     // Strides with a fall are kept in the file (marked `near_fall`) but never trained on; a
     // demonstrator that falls often would leave too little of some mode, so refuse past 10 %.
-    eprintln!("demonstrator falls: {falls} in {strides} strides, per mode {per_mode:?}");
+    let by_mode = Mode::WALKING
+        .iter()
+        .map(|&m| {
+            let (f, n) = (per_mode[m as usize], strides_per_mode[m as usize]);
+            format!(
+                "{} {f}/{n} ({:.2} %)",
+                m.abbrev(),
+                100.0 * f64::from(f) / f64::from(n.max(1))
+            )
+        })
+        .collect::<Vec<_>>()
+        .join(", ");
+    eprintln!(
+        "demonstrator falls: {falls} in {strides} strides; per mode, falls/completed strides: {by_mode}"
+    );
     ensure!(
         f64::from(falls) <= 0.1 * f64::from(strides),
         "the demonstrator fell in {falls} of {strides} strides; refusing to build a dataset from it"
