@@ -17,6 +17,22 @@ struct Cli {
     cmd: Cmd,
 }
 
+/// The training cohort `paper` and `relations` walk.
+#[derive(clap::Args)]
+struct TrainingArgs {
+    /// Population seed of the training subjects: the dataset seed of the shipped models
+    /// (their cards' `data` field; `osl-ml dataset --seed`).
+    #[arg(long, default_value_t = 1)]
+    training_seed: u64,
+    /// The training subjects' own demonstrator tables (what `osl-ml --subject-tables`
+    /// recorded the dataset with); an empty value: the config's tables for everybody.
+    #[arg(long, default_value = "rt-config/subjects", value_parser = osl_ml::dataset::path_or_empty)]
+    subject_tables: PathBuf,
+    /// Simulation threads.
+    #[arg(long, default_value_t = 2)]
+    threads: usize,
+}
+
 #[derive(Subcommand)]
 enum Cmd {
     /// The TCN policy against the impedance demonstrator on the configured user and circuit:
@@ -42,17 +58,8 @@ enum Cmd {
         /// Output directory.
         #[arg(long, default_value = "reports/paper")]
         out: PathBuf,
-        /// Population seed of the training subjects: the dataset seed of the shipped models
-        /// (their cards' `data` field).
-        #[arg(long, default_value_t = 1)]
-        training_seed: u64,
-        /// The training subjects' own demonstrator tables (what `osl-ml --subject-tables`
-        /// recorded the dataset with); an empty value: the config's tables for everybody.
-        #[arg(long, default_value = "rt-config/subjects", value_parser = osl_ml::dataset::path_or_empty)]
-        subject_tables: PathBuf,
-        /// Simulation threads.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
+        #[command(flatten)]
+        training: TrainingArgs,
         /// Skip the real-time multi-process run of one condition (needs osl-supervisor next to
         /// this executable, and about 70 s).
         #[arg(long)]
@@ -65,15 +72,8 @@ enum Cmd {
         /// rt-config file (the demonstrator's tables, limits, sim seed).
         #[arg(long, default_value = "rt-config/sim.toml")]
         config: PathBuf,
-        /// Population seed of the training subjects (`osl-ml dataset --seed`).
-        #[arg(long, default_value_t = 1)]
-        training_seed: u64,
-        /// The training subjects' own demonstrator tables; an empty value: the config's tables.
-        #[arg(long, default_value = "rt-config/subjects", value_parser = osl_ml::dataset::path_or_empty)]
-        subject_tables: PathBuf,
-        /// Simulation threads.
-        #[arg(long, default_value_t = 2)]
-        threads: usize,
+        #[command(flatten)]
+        training: TrainingArgs,
         /// Also write the fits (the `results.json` layout, training column only) here.
         #[arg(long)]
         json: Option<PathBuf>,
@@ -350,9 +350,7 @@ fn main() -> anyhow::Result<()> {
         Cmd::Paper {
             config,
             out,
-            training_seed,
-            subject_tables,
-            threads,
+            training,
             no_realtime_check,
         } => {
             if !no_realtime_check {
@@ -365,9 +363,9 @@ fn main() -> anyhow::Result<()> {
                 &paper::PaperOptions {
                     config_file: &config,
                     out: &out,
-                    training_seed,
-                    subject_tables: &subject_tables,
-                    threads,
+                    training_seed: training.training_seed,
+                    subject_tables: &training.subject_tables,
+                    threads: training.threads,
                     realtime_check: !no_realtime_check,
                     command,
                 },
@@ -378,9 +376,7 @@ fn main() -> anyhow::Result<()> {
         }
         Cmd::Relations {
             config,
-            training_seed,
-            subject_tables,
-            threads,
+            training,
             json,
         } => {
             let cfg = RtConfig::load(&config)?;
@@ -388,9 +384,9 @@ fn main() -> anyhow::Result<()> {
             let (r, trials) = paper::training_relations(
                 &cfg,
                 &config,
-                training_seed,
-                &paper::training_tables(&subject_tables)?,
-                threads,
+                training.training_seed,
+                &paper::training_tables(&training.subject_tables)?,
+                training.threads,
                 &job_progress(),
             )?;
             if let Some(path) = json {
