@@ -5,10 +5,13 @@
 //! distance from the inside of its band ([`stride_cost`]), and per fall (buckle, trip, missed
 //! step) as much as fifty figures at their band's edge. It walks the demo circuit of the
 //! configured user and of other simulated users (sim seeds, each a different person and circuit,
-//! and the demonstration dataset's subjects on their own circuits, [`User`]): the tables are tuned for the first user, as a clinician tunes a leg for its wearer,
-//! while a fall of any other user costs as much as the wearer's own, so that tables that walk one
-//! person well and make the next one fall are not chosen (the other users' figures count with a
-//! smaller weight). One parameter of one mode changes at a time (coordinate descent with shrinking
+//! and the demonstration dataset's subjects on their own circuits, [`User`]): the tables are
+//! tuned for the first user, as a clinician tunes a leg for its wearer, while a fall of any other
+//! user costs as much as the wearer's own, so that tables that walk one person well and make the
+//! next one fall are not chosen (the other users' figures count with a smaller weight). A dataset
+//! subject tuned for stairs or ramps walks only its circuit's segments of those modes: every
+//! height and grade the recording has, at a fraction of the walk. One parameter of one mode
+//! changes at a time (coordinate descent with shrinking steps, the first round also with double
 //! steps), and a change is kept only when the total cost falls. Every candidate table passes
 //! [`ImpedanceParams::validate`] before it is walked.
 
@@ -136,8 +139,16 @@ pub struct Walk {
     pub strides: u32,
 }
 
-/// Walks `user` with the impedance demonstrator of `cfg` for `len` of its circuit.
-fn walk(cfg: &RtConfig, file: &Path, user: User, len: Walk) -> anyhow::Result<Evaluation> {
+/// Walks `user` with the impedance demonstrator of `cfg` for `len` of its circuit; a dataset
+/// subject walks only the part of it with `modes`' conditions
+/// ([`osl_ml::dataset::subject_circuit_of`]: all of it when level walking is among them).
+fn walk(
+    cfg: &RtConfig,
+    file: &Path,
+    user: User,
+    len: Walk,
+    modes: &[Mode],
+) -> anyhow::Result<Evaluation> {
     let (c, backend, strides) = match user {
         User::Demo(seed) => {
             let mut c = cfg.clone();
@@ -149,10 +160,11 @@ fn walk(cfg: &RtConfig, file: &Path, user: User, len: Walk) -> anyhow::Result<Ev
         }
         User::Subject { seed, id } => {
             let subject = osl_sim::SubjectParams::sample(seed, id);
-            let circuit = osl_ml::dataset::subject_circuit(seed, id, len.strides);
+            let (circuit, planned) =
+                osl_ml::dataset::subject_circuit_of(seed, id, len.strides, modes);
             let c = osl_loop::config_for(cfg, &subject);
             let b = SimBackend::for_subject(&c, subject, circuit)?;
-            (c, b, Some(len.strides))
+            (c, b, Some(planned.min(len.strides)))
         }
     };
     let mut lp = ClosedLoop::new(
@@ -170,10 +182,17 @@ fn walk(cfg: &RtConfig, file: &Path, user: User, len: Walk) -> anyhow::Result<Ev
     };
     for _ in 0..n {
         lp.decide();
-        if let Some(s) = strides
-            && osl_ml::dataset::walking(&lp.backend().simulator().stats()) >= s
-        {
-            break;
+        // Done when the planned strides are walked, fallen ones included (a fallen stride is
+        // not a completed one).
+        if let Some(s) = strides {
+            let st = lp.backend().simulator().stats();
+            let fallen: u32 = Mode::WALKING
+                .iter()
+                .map(|m| st.falls_per_mode[*m as usize])
+                .sum();
+            if osl_ml::dataset::walking(&st) + fallen >= s {
+                break;
+            }
         }
         let sim = lp.backend().simulator();
         let Some(s) = sim.last_stride_score() else {
@@ -202,15 +221,17 @@ fn walk(cfg: &RtConfig, file: &Path, user: User, len: Walk) -> anyhow::Result<Ev
     Ok(ev)
 }
 
-/// Walks every user (on up to `threads` threads); one evaluation per user, in order.
+/// Walks every user (on up to `threads` threads) for tuning `modes`; one evaluation per user,
+/// in order.
 pub fn evaluate(
     cfg: &RtConfig,
     file: &Path,
     users: &[User],
     len: Walk,
     threads: usize,
+    modes: &[Mode],
 ) -> anyhow::Result<Vec<Evaluation>> {
-    par_map(users, threads, |&user| walk(cfg, file, user, len))
+    par_map(users, threads, |&user| walk(cfg, file, user, len, modes))
 }
 
 /// `f` of every item, on up to `threads` scoped threads (contiguous chunks), in `items` order;
@@ -291,6 +312,11 @@ pub struct CalibrateOptions {
     pub others_weight: f64,
     /// Worker threads.
     pub threads: usize,
+    /// Per subject ([`calibrate_each`]) with tables of its own to start from: also tune from
+    /// the config's tables of `modes` and keep whichever ends at the lower cost (a second start:
+    /// coordinate descent stops in the nearest minimum, and a subject's tables can sit in one
+    /// that still falls).
+    pub also_from_config: bool,
 }
 
 /// The calibration's outcome.
@@ -322,7 +348,7 @@ pub fn calibrate(
     let eval = |p: &ImpedanceParams| {
         let mut c = cfg.clone();
         c.impedance = p.clone();
-        evaluate(&c, file, &o.users, o.walk, o.threads)
+        evaluate(&c, file, &o.users, o.walk, o.threads, &o.modes)
     };
     let cost = |e: &[Evaluation]| e[0].with_others(&e[1..], o.others_weight).total();
     let mut best = cfg.impedance.clone();
@@ -333,15 +359,21 @@ pub fn calibrate(
     let mut done = 0;
     for round in 0..o.rounds {
         let shrink = 0.75f32.powi(round as i32);
+        // The first round also tries steps twice as long (a gain squared): a fall is a cliff,
+        // and the table that clears it can lie beyond the first short step's flat cost.
+        let lengths: &[f32] = if round == 0 { &[2.0, 1.0] } else { &[1.0] };
         for &mode in &o.modes {
             for i in 0..PARAMS {
-                for sign in [-1.0f32, 1.0] {
+                for (sign, &len) in [-1.0f32, 1.0]
+                    .into_iter()
+                    .flat_map(|s| lengths.iter().map(move |l| (s, l)))
+                {
                     let mut p = best.clone();
                     let (_, kind, v) = param(p.for_mode_mut(mode), i);
                     *v = match kind {
-                        Kind::Angle => *v + sign * 4.0 * shrink,
+                        Kind::Angle => *v + sign * 4.0 * shrink * len,
                         Kind::Gain => {
-                            let f = 1.0 + 0.4 * shrink;
+                            let f = (1.0 + 0.4 * shrink).powf(len);
                             if sign > 0.0 { *v * f } else { *v / f }
                         }
                     };
@@ -386,7 +418,8 @@ pub fn calibrate_each(
 ) -> anyhow::Result<Vec<(u8, Calibration)>> {
     anyhow::ensure!(!ids.is_empty(), "calibrate: no subject to tune for");
     let per = o.rounds * o.modes.len() * PARAMS;
-    let total = per * ids.len();
+    let starts = |id: &u8| 1 + usize::from(o.also_from_config && start.contains_key(id));
+    let total = per * ids.iter().map(starts).sum::<usize>();
     let done = std::sync::atomic::AtomicUsize::new(0);
     par_map(ids, o.threads, |&id| {
         let one = CalibrateOptions {
@@ -396,16 +429,39 @@ pub fn calibrate_each(
         };
         // From the subject's own tables where given, tuned as it will walk: with the subject's
         // own condition scaling.
+        let base = cfg;
         let mut cfg = cfg.clone();
         if let Some(t) = start.get(&id) {
             cfg.impedance = t.clone();
         }
         let subject = osl_sim::SubjectParams::sample(seed, id);
         cfg.impedance.ramp_ascent.scaling = subject_scaling(&cfg.impedance, &subject);
-        let c = calibrate(&cfg, file, &one, &mut |_, _, _| {
+        let mut tick = |_: usize, _: usize, _: f64| {
             let d = done.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
             progress(d + 1, total);
-        })?;
+        };
+        let mut c = calibrate(&cfg, file, &one, &mut tick)?;
+        if starts(&id) == 2 {
+            // The second start: the subject's tables with the tuned modes' reset to the config's
+            // (each mode's own condition scaling included, the subject's ramp slope again).
+            let mut alt = cfg.clone();
+            for &m in &o.modes {
+                *alt.impedance.for_mode_mut(m) = *base.impedance.for_mode(m);
+            }
+            alt.impedance.ramp_ascent.scaling = subject_scaling(&alt.impedance, &subject);
+            let c2 = calibrate(&alt, file, &one, &mut tick)?;
+            if c2.cost_after < c.cost_after {
+                // Reported against the subject's own tables as they were.
+                c = Calibration {
+                    before: c.before,
+                    cost_before: c.cost_before,
+                    evaluations: c.evaluations + c2.evaluations,
+                    ..c2
+                };
+            } else {
+                c.evaluations += c2.evaluations;
+            }
+        }
         Ok((id, c))
     })
 }

@@ -98,7 +98,9 @@ enum Cmd {
         /// The dataset's seed (`osl-ml dataset --seed`).
         #[arg(long, default_value_t = 1)]
         subject_seed: u64,
-        /// Walking strides per dataset subject and evaluation.
+        /// Walking strides of each dataset subject's circuit per evaluation (`osl-ml dataset
+        /// --strides` covers the whole recording). Without LW among `--modes`, only that stretch's
+        /// segments of the tuned modes are walked, each from a short level approach.
         #[arg(long, default_value_t = 200)]
         strides: u32,
         /// Simulated seconds per demo user and evaluation.
@@ -130,6 +132,10 @@ enum Cmd {
         /// `--config`'s tables (to retune some `--modes` and keep the others).
         #[arg(long, requires = "per_subject")]
         from_existing: bool,
+        /// With `--from-existing`: also tune each subject from `--config`'s tables of `--modes`
+        /// and keep whichever start ends at the lower cost.
+        #[arg(long, requires = "from_existing")]
+        also_from_config: bool,
     },
 }
 
@@ -175,10 +181,10 @@ fn per_subject_tables(
             o.walk.strides,
             modes.join(","),
             o.rounds,
-            if start.contains_key(id) {
-                " --from-existing"
-            } else {
-                ""
+            match (start.contains_key(id), o.also_from_config) {
+                (true, true) => " --from-existing --also-from-config",
+                (true, false) => " --from-existing",
+                _ => "",
             },
             sim,
             c.cost_before,
@@ -381,11 +387,12 @@ fn main() -> anyhow::Result<()> {
         } => {
             let cfg = RtConfig::load(&config)?;
             let t0 = std::time::Instant::now();
+            let tables = paper::training_tables(&training.subject_tables)?;
             let (r, trials) = paper::training_relations(
                 &cfg,
                 &config,
                 training.training_seed,
-                &paper::training_tables(&training.subject_tables)?,
+                &tables,
                 training.threads,
                 &job_progress(),
             )?;
@@ -399,10 +406,11 @@ fn main() -> anyhow::Result<()> {
             print!(
                 "# The demonstrator's training relations\n\n`{command}`: the 18 training \
                  subjects under the demonstrator on the paper protocol's conditions ({} trials, \
-                 {:.0} s), fitted as in `osl-analyze paper`'s training column.\n\n{}",
+                 {:.0} s), fitted as in `osl-analyze paper`'s training column.\n\n{}\n{}",
                 trials.len(),
                 t0.elapsed().as_secs_f64(),
-                paper::relations::markdown(&r, &trials)
+                paper::relations::markdown(&r, &trials),
+                paper::relations::tuning_spread(&tables)
             );
         }
         Cmd::Calibrate {
@@ -420,6 +428,7 @@ fn main() -> anyhow::Result<()> {
             per_subject,
             scaling_only,
             from_existing,
+            also_from_config,
         } => {
             let cfg = RtConfig::load(&config)?;
             let modes = modes
@@ -452,6 +461,7 @@ fn main() -> anyhow::Result<()> {
                 rounds,
                 others_weight,
                 threads,
+                also_from_config,
             };
             if let Some(dir) = per_subject {
                 anyhow::ensure!(

@@ -27,10 +27,11 @@ fn a_knee_that_barely_flexes_in_swing_costs_more_and_is_tuned_back() {
         rounds: 1,
         others_weight: 0.2,
         threads: 1,
+        also_from_config: false,
     };
     let shipped = {
         let (c, p) = config();
-        calibrate::evaluate(&c, &p, &o.users, o.walk, 1).expect("walks")[0]
+        calibrate::evaluate(&c, &p, &o.users, o.walk, 1, &o.modes).expect("walks")[0]
     };
     let mut calls = 0;
     let c = calibrate::calibrate(&cfg, &path, &o, &mut |d, n, _| {
@@ -56,10 +57,9 @@ fn a_knee_that_barely_flexes_in_swing_costs_more_and_is_tuned_back() {
     assert_eq!(c.params.stair_ascent, cfg.impedance.stair_ascent);
 }
 
-#[test]
-fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
-    let (cfg, path) = config();
-    let o = CalibrateOptions {
+/// Level walking tuned per subject over 24 strides of its circuit, one round.
+fn per_subject_options(threads: usize) -> CalibrateOptions {
+    CalibrateOptions {
         modes: vec![Mode::LevelWalk],
         users: Vec::new(),
         walk: calibrate::Walk {
@@ -68,8 +68,15 @@ fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
         },
         rounds: 1,
         others_weight: 0.2,
-        threads: 2,
-    };
+        threads,
+        also_from_config: false,
+    }
+}
+
+#[test]
+fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
+    let (cfg, path) = config();
+    let o = per_subject_options(2);
     let calls = std::sync::atomic::AtomicUsize::new(0);
     let r = calibrate::calibrate_each(&cfg, &path, 1, &[5, 2], &Default::default(), &o, &|d, n| {
         calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
@@ -96,4 +103,42 @@ fn each_dataset_subject_gets_a_table_of_its_own_tuned_on_its_own_walk() {
     }
     // Two people, two walks: their starting costs differ.
     assert_ne!(r[0].1.cost_before, r[1].1.cost_before);
+}
+
+#[test]
+fn a_second_start_from_the_config_keeps_the_better_table() {
+    let (cfg, path) = config();
+    let mut o = per_subject_options(1);
+    // Subject 5 starts from a detuned table: swing flexion pulled to 10°.
+    let mut detuned = cfg.impedance.clone();
+    detuned.level_walk.swing_flexion.knee.theta_eq_deg = 10.0;
+    let start = [(5u8, detuned)].into();
+    let one = calibrate::calibrate_each(&cfg, &path, 1, &[5], &start, &o, &|_, _| {})
+        .expect("calibrates");
+    o.also_from_config = true;
+    let calls = std::sync::atomic::AtomicUsize::new(0);
+    let two = calibrate::calibrate_each(&cfg, &path, 1, &[5], &start, &o, &|d, n| {
+        calls.fetch_add(1, std::sync::atomic::Ordering::Relaxed);
+        assert!(d <= n && n == 50, "{d}/{n}: two starts of 25 parameters");
+    })
+    .expect("calibrates");
+    assert_eq!(calls.into_inner(), 50);
+    let (a, b) = (&one[0].1, &two[0].1);
+    // Both report against the subject's own (detuned) tables; the second start walks more and
+    // ends no worse. The config's table walks this subject better than the detuned one, so the
+    // second start wins here and its swing flexion is near the config's, not 10° + a step.
+    assert_eq!(a.cost_before, b.cost_before);
+    assert!(b.evaluations > a.evaluations);
+    assert!(
+        b.cost_after <= a.cost_after,
+        "{} > {}",
+        b.cost_after,
+        a.cost_after
+    );
+    assert!(
+        b.cost_after < a.cost_after,
+        "the config's start is the better one here"
+    );
+    let k = b.params.level_walk.swing_flexion.knee.theta_eq_deg;
+    assert!(k > 30.0, "swing flexion {k}");
 }

@@ -269,6 +269,12 @@ pub fn load_subject_tables(
 /// side leading, as in the paper's training data; the other leading limbs are left for the
 /// evaluation.
 pub fn subject_circuit(seed: u64, id: u8, strides: u32) -> Circuit {
+    Circuit::new(subject_segments(seed, id, strides), false)
+        .expect("generated segments are within the simulator's ranges")
+}
+
+/// The segments of [`subject_circuit`].
+fn subject_segments(seed: u64, id: u8, strides: u32) -> Vec<Segment> {
     let mut r = ChaCha8Rng::seed_from_u64(seed ^ (u64::from(id) << 32) ^ 0xD5E3_0C1F);
     let mut segs = vec![Segment::standing(2.0)];
     let mut total = 0u32;
@@ -312,7 +318,63 @@ pub fn subject_circuit(seed: u64, id: u8, strides: u32) -> Circuit {
     }
     segs.push(Segment::level(0.6, SegmentLength::Strides(3)));
     segs.push(Segment::standing(2.0));
-    Circuit::new(segs, false).expect("generated segments are within the simulator's ranges")
+    segs
+}
+
+/// Level strides kept before each segment of [`subject_circuit_of`]: the approach the full
+/// circuit enters it from.
+pub const APPROACH_STRIDES: u32 = 3;
+
+/// The part of subject `id`'s circuit that walks `modes` (see [`subject_circuit`]): every segment
+/// of those modes among the circuit's first `strides` walking strides, in order and unchanged
+/// (heights, grades, speeds, lead), each entered from the last [`APPROACH_STRIDES`] strides of the
+/// level walk before it, as in the full circuit. Without level walking in `modes` this is a
+/// fraction of the walk with all of those modes' conditions, which is what tuning a stair or ramp
+/// table needs (`osl-analyze calibrate`); with it, the full circuit. Also returns the walking
+/// strides the circuit plans.
+pub fn subject_circuit_of(seed: u64, id: u8, strides: u32, modes: &[Mode]) -> (Circuit, u32) {
+    let all = subject_segments(seed, id, strides);
+    let planned = |s: &Segment| match (s.mode, s.length) {
+        (Mode::Standing, _) => 0,
+        (_, SegmentLength::Strides(n)) => n,
+        (_, SegmentLength::Seconds(_)) => unreachable!("the subject circuit counts strides"),
+    };
+    if modes.contains(&Mode::LevelWalk) {
+        let n = all.iter().map(planned).sum();
+        return (
+            Circuit::new(all, false).expect("generated segments are within the simulator's ranges"),
+            n,
+        );
+    }
+    let mut segs = vec![all[0]];
+    let (mut walked, mut kept) = (0u32, 0u32);
+    let mut approach = None;
+    for s in &all {
+        if walked >= strides {
+            break;
+        }
+        if s.mode == Mode::LevelWalk {
+            approach = Some(Segment::level(
+                s.speed_mps,
+                SegmentLength::Strides(planned(s).min(APPROACH_STRIDES)),
+            ));
+        } else if modes.contains(&s.mode) {
+            if let Some(a) = approach.take() {
+                kept += planned(&a);
+                segs.push(a);
+            }
+            kept += planned(s);
+            segs.push(*s);
+        }
+        walked += planned(s);
+    }
+    let end = &all[all.len() - 2..];
+    kept += end.iter().map(planned).sum::<u32>();
+    segs.extend_from_slice(end);
+    (
+        Circuit::new(segs, false).expect("generated segments are within the simulator's ranges"),
+        kept,
+    )
 }
 
 /// Simulates and records one subject walking with the impedance demonstrator through the
@@ -787,6 +849,52 @@ mod tests {
             rt: crate::shipped_config(),
             subject_tables: BTreeMap::new(),
         }
+    }
+
+    #[test]
+    fn the_stair_part_of_a_circuit_has_every_stair_segment_of_the_full_one() {
+        let (full, strides) = (subject_circuit(1, 4, 1650), 1650);
+        let stairs = [Mode::StairAscent, Mode::StairDescent];
+        let (part, planned) = subject_circuit_of(1, 4, strides, &stairs);
+        // The full circuit's stair segments that start within its first 1650 strides.
+        let mut walked = 0;
+        let mut want = Vec::new();
+        for s in full.segments() {
+            if walked >= strides {
+                break;
+            }
+            if stairs.contains(&s.mode) {
+                want.push(*s);
+            }
+            if let SegmentLength::Strides(n) = s.length
+                && s.mode != Mode::Standing
+            {
+                walked += n;
+            }
+        }
+        let got: Vec<_> = part
+            .segments()
+            .iter()
+            .copied()
+            .filter(|s| stairs.contains(&s.mode))
+            .collect();
+        assert!(want.len() > 20, "a long circuit has many stair segments");
+        assert_eq!(got, want, "same stair segments, same heights, same order");
+        for (i, s) in part.segments().iter().enumerate() {
+            assert!(
+                !matches!(s.mode, Mode::RampAscent | Mode::RampDescent),
+                "no ramps"
+            );
+            if stairs.contains(&s.mode) {
+                let a = part.segments()[i - 1];
+                assert_eq!(a.mode, Mode::LevelWalk, "entered from level walking");
+                assert!(matches!(a.length, SegmentLength::Strides(n) if n <= APPROACH_STRIDES));
+            }
+        }
+        // Much shorter than the full walk, and with level walking asked for it is the full walk.
+        assert!(planned < strides / 2, "{planned} strides");
+        let (same, _) = subject_circuit_of(1, 4, strides, &[Mode::LevelWalk, Mode::StairAscent]);
+        assert_eq!(same.segments(), full.segments());
     }
 
     #[test]

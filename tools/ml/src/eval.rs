@@ -9,7 +9,7 @@ use burn::tensor::Device;
 use nalgebra::{DMatrix, DVector};
 use osl_model::Role;
 use osl_msgs::{Mode, SWING_HORIZON};
-use serde::Serialize;
+use serde::{Deserialize, Serialize};
 
 use crate::dataset::Recording;
 use crate::train::{Prepared, RoleSpec, TrainConfig, Trained, predict, train};
@@ -160,7 +160,7 @@ fn mean_sd(v: &[f64]) -> Option<MeanSd> {
 }
 
 /// Both networks' and the baseline's scores for one held-out subject.
-#[derive(Debug, Clone)]
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 pub struct FoldResult {
     /// Held-out subject.
     pub subject: u8,
@@ -176,6 +176,67 @@ pub struct FoldResult {
     pub epochs: (usize, usize),
     /// Wall time of the fold, s.
     pub wall_s: f64,
+}
+
+/// A finished fold as the evaluation keeps it, `<out>/folds/subject-NN.json`, with what it was
+/// computed from: a fold trains two networks from scratch (tens of minutes here), so an
+/// interrupted `osl-ml eval` or `all` picks up at the first fold it has no result for.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+pub struct KeptFold {
+    /// sha256 of the dataset file the fold was trained and scored on.
+    pub dataset_sha256: String,
+    /// The training settings, as JSON.
+    pub train_config: serde_json::Value,
+    /// The result.
+    pub result: FoldResult,
+}
+
+/// Where the fold holding out `subject` is kept under `out`.
+pub fn kept_fold_path(out: &Path, subject: u8) -> std::path::PathBuf {
+    out.join("folds").join(format!("subject-{subject:02}.json"))
+}
+
+/// The kept result of the fold holding out `subject`, if there is one computed from the same
+/// dataset (`dataset_sha256`) and settings; a file from other inputs is ignored (and later
+/// overwritten), an unreadable one is an error.
+pub fn kept_fold(
+    out: &Path,
+    subject: u8,
+    dataset_sha256: &str,
+    cfg: &TrainConfig,
+) -> anyhow::Result<Option<FoldResult>> {
+    let p = kept_fold_path(out, subject);
+    let text = match std::fs::read_to_string(&p) {
+        Ok(t) => t,
+        Err(e) if e.kind() == std::io::ErrorKind::NotFound => return Ok(None),
+        Err(e) => return Err(e).with_context(|| format!("reading {}", p.display())),
+    };
+    let k: KeptFold =
+        serde_json::from_str(&text).with_context(|| format!("parsing {}", p.display()))?;
+    let same = k.dataset_sha256 == dataset_sha256
+        && k.train_config == serde_json::to_value(cfg)?
+        && k.result.subject == subject;
+    Ok(same.then_some(k.result))
+}
+
+/// Keeps `r` under `out` ([`kept_fold`] reads it back).
+pub fn keep_fold(
+    out: &Path,
+    dataset_sha256: &str,
+    cfg: &TrainConfig,
+    r: &FoldResult,
+) -> anyhow::Result<()> {
+    let p = kept_fold_path(out, r.subject);
+    if let Some(d) = p.parent() {
+        std::fs::create_dir_all(d).with_context(|| format!("creating {}", d.display()))?;
+    }
+    let k = KeptFold {
+        dataset_sha256: dataset_sha256.to_string(),
+        train_config: serde_json::to_value(cfg)?,
+        result: r.clone(),
+    };
+    std::fs::write(&p, serde_json::to_string_pretty(&k)? + "\n")
+        .with_context(|| format!("writing {}", p.display()))
 }
 
 /// Validation subjects for a fold: the two subjects after the held-out one (cyclically).
@@ -417,6 +478,45 @@ mod tests {
         assert_ne!(score(&[(pred(&a, 0.5), &a)], 1)[0][0], s[0][0]);
         // Modes without samples have no score.
         assert_eq!(s[1][0], None);
+    }
+
+    #[test]
+    fn a_kept_fold_is_reused_only_for_the_same_dataset_and_settings() {
+        let out = std::env::temp_dir().join(format!("osl-ml-kept-{}", std::process::id()));
+        let _ = std::fs::remove_dir_all(&out);
+        let cfg = TrainConfig::shipped(1);
+        let r = FoldResult {
+            subject: 3,
+            stance_tcn: vec![vec![Some(0.5), None]; 5],
+            stance_base: vec![vec![Some(0.25), Some(-1.0)]; 5],
+            swing_tcn: vec![vec![Some(0.75); 4]; 5],
+            swing_base: vec![vec![None; 4]; 5],
+            epochs: (9, 11),
+            wall_s: 1234.5,
+        };
+        assert_eq!(
+            kept_fold(&out, 3, "abc", &cfg).expect("kept fold"),
+            None,
+            "nothing kept yet"
+        );
+        keep_fold(&out, "abc", &cfg, &r).expect("kept fold");
+        assert_eq!(
+            kept_fold(&out, 3, "abc", &cfg).expect("kept fold"),
+            Some(r.clone())
+        );
+        // Another dataset, other settings or another subject's fold: computed again.
+        assert_eq!(kept_fold(&out, 3, "abd", &cfg).expect("kept fold"), None);
+        let other = TrainConfig {
+            lr: 5e-4,
+            ..cfg.clone()
+        };
+        assert_eq!(kept_fold(&out, 3, "abc", &other).expect("kept fold"), None);
+        assert_eq!(kept_fold(&out, 4, "abc", &cfg).expect("kept fold"), None);
+        // A damaged file is an error naming it, not a silent recomputation.
+        std::fs::write(kept_fold_path(&out, 3), "{ not json").expect("kept fold");
+        let e = kept_fold(&out, 3, "abc", &cfg).expect_err("damaged");
+        assert!(format!("{e:#}").contains("subject-03.json"), "{e:#}");
+        std::fs::remove_dir_all(&out).expect("kept fold");
     }
 
     #[test]

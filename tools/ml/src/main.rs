@@ -336,6 +336,23 @@ fn generate(a: &DataArgs) -> anyhow::Result<Vec<Recording>> {
     eprintln!(
         "demonstrator falls: {falls} in {strides} strides; per mode, falls/completed strides: {by_mode}"
     );
+    // Which people fall where: the subject to retune (`osl-analyze calibrate --per-subject`).
+    for r in recs.iter().filter(|r| r.info.falls > 0) {
+        let modes = Mode::WALKING
+            .iter()
+            .filter(|&&m| r.info.falls_per_mode[m as usize] > 0)
+            .map(|&m| {
+                format!(
+                    "{} {}/{}",
+                    m.abbrev(),
+                    r.info.falls_per_mode[m as usize],
+                    r.info.strides[m as usize]
+                )
+            })
+            .collect::<Vec<_>>()
+            .join(", ");
+        eprintln!("  subject {:2}: {modes}", r.info.id);
+    }
     ensure!(
         f64::from(falls) <= 0.1 * f64::from(strides),
         "the demonstrator fell in {falls} of {strides} strides; refusing to build a dataset from it"
@@ -374,17 +391,32 @@ fn step_counts(recs: &[Recording]) -> ([u64; 5], [u64; 5]) {
     (st, sw)
 }
 
+/// Leave-one-subject-out over the first `folds` subjects of `recs` (read from `data`); a fold
+/// already computed from the same file and settings is taken from `<out>/folds/`.
 fn evaluate(
     recs: &[Recording],
+    data: &Path,
     cfg: &TrainConfig,
     folds: u8,
     out: &Path,
 ) -> anyhow::Result<EvalReport> {
+    let bytes = std::fs::read(data).with_context(|| format!("reading {}", data.display()))?;
+    let sha = osl_model::sha256_hex(&bytes);
     let mut results: Vec<FoldResult> = Vec::new();
     for id in 1..=folds {
+        if let Some(r) = osl_ml::eval::kept_fold(out, id, &sha, cfg)? {
+            eprintln!(
+                "fold {id}/{folds}: subject {id} kept from an earlier run ({}, {:.0} s)",
+                osl_ml::eval::kept_fold_path(out, id).display(),
+                r.wall_s
+            );
+            results.push(r);
+            continue;
+        }
         eprintln!("fold {id}/{folds}: holding out subject {id}");
         let r = run_fold(recs, id, cfg, true)?;
         eprintln!("fold {id}/{folds} done in {:.0} s", r.wall_s);
+        osl_ml::eval::keep_fold(out, &sha, cfg, &r)?;
         results.push(r);
         // Written after every fold so an interrupted run keeps what it computed.
         let rep = EvalReport::new(&results, cfg);
@@ -792,7 +824,13 @@ fn main() -> anyhow::Result<()> {
         } => train_files(&data, &ta.config(), &val_subjects, &out)?,
         Cmd::Eval { eval } => {
             let recs = dataset::read_parquet(&eval.data.data)?;
-            evaluate(&recs, &eval.train.config(), eval.folds, &eval.out)?;
+            evaluate(
+                &recs,
+                &eval.data.data,
+                &eval.train.config(),
+                eval.folds,
+                &eval.out,
+            )?;
         }
         Cmd::All {
             eval:
@@ -814,6 +852,17 @@ fn main() -> anyhow::Result<()> {
             };
             let t_data = t0.elapsed().as_secs_f64();
             let cfg = train.config();
+            // The evaluation first: its folds are kept as they finish, so an interrupted run
+            // resumes at the fold it stopped in.
+            let t0 = Instant::now();
+            let rep = evaluate(&recs, &data.data, &cfg, folds, &out)?;
+            // What the folds took when they ran (a kept fold's time is its first run's).
+            let t_eval: f64 = rep.fold_wall_s.iter().sum();
+            eprintln!(
+                "evaluation: {:.1} min here, {:.1} min of fold training in all",
+                t0.elapsed().as_secs_f64() / 60.0,
+                t_eval / 60.0
+            );
             let t0 = Instant::now();
             let TrainedSet {
                 shipped,
@@ -827,9 +876,6 @@ fn main() -> anyhow::Result<()> {
                 eprintln!("on-policy recordings written to {}", p.display());
             }
             let t_train = t0.elapsed().as_secs_f64();
-            let t0 = Instant::now();
-            let rep = evaluate(&recs, &cfg, folds, &out)?;
-            let t_eval = t0.elapsed().as_secs_f64();
             let mut cards = Vec::new();
             for s in &shipped {
                 let name = match s.role {

@@ -173,17 +173,44 @@ fn cell(rep: &EvalReport, method: &str, mode: &str, joint: &str) -> String {
         })
 }
 
-/// The stance table in the paper's layout (modes LW SA SD RA RD as columns).
-pub fn stance_table(rep: &EvalReport, method: &str) -> String {
+/// The paper's Table I (Shim et al.): stance torque R², mean ± SD over its 18 held-out subjects,
+/// knee then ankle, modes in the table's order LW SA SD RA RD.
+pub const PAPER_TABLE_I: [[(f64, f64); 5]; 2] = [
+    [
+        (0.53, 0.21),
+        (0.56, 0.18),
+        (0.48, 0.23),
+        (0.58, 0.22),
+        (0.47, 0.19),
+    ],
+    [
+        (0.47, 0.18),
+        (0.49, 0.15),
+        (0.59, 0.16),
+        (0.37, 0.16),
+        (0.43, 0.20),
+    ],
+];
+
+/// The stance table in the paper's layout (modes LW SA SD RA RD as columns); with `paper`, the
+/// paper's Table I rows beside ours.
+pub fn stance_table(rep: &EvalReport, method: &str, paper: bool) -> String {
     let order = ["LW", "SA", "SD", "RA", "RD"];
     let mut s = String::from("| | LW | SA | SD | RA | RD |\n|---|---|---|---|---|---|\n");
-    for joint in ["knee", "ankle"] {
+    for (j, joint) in ["knee", "ankle"].into_iter().enumerate() {
         let name = if joint == "knee" { "Knee" } else { "Ankle" };
         let _ = write!(s, "| {name} |");
         for m in order {
             let _ = write!(s, " {} |", cell(rep, method, m, joint));
         }
         s.push('\n');
+        if paper {
+            let _ = write!(s, "| {name}, paper |");
+            for (m, sd) in PAPER_TABLE_I[j] {
+                let _ = write!(s, " {m:.2} ± {sd:.2} |");
+            }
+            s.push('\n');
+        }
     }
     s
 }
@@ -254,7 +281,8 @@ pub struct ReportInputs<'a> {
     pub dataset_s: f64,
     /// Wall time of training both shipped models, s.
     pub train_s: f64,
-    /// Wall time of the evaluation, s.
+    /// Wall time of the evaluation's folds, s (a fold kept from an interrupted run counts with
+    /// the time it took then).
     pub eval_s: f64,
     /// The shipped models.
     pub shipped: Vec<ShippedSummary>,
@@ -455,20 +483,20 @@ pub fn markdown(i: &ReportInputs) -> String {
         s,
         "### Stance torque R² by mode (the paper's Table I layout), TCN\n"
     );
-    s.push_str(&stance_table(rep, "tcn"));
+    s.push_str(&stance_table(rep, "tcn", true));
     let _ = writeln!(
         s,
         "\n### Same, ridge regression on the current frame only (no history)\n"
     );
-    s.push_str(&stance_table(rep, "baseline"));
+    s.push_str(&stance_table(rep, "baseline", false));
     s.push_str("\n![stance R²](stance_r2.png)\n\n");
     let _ = writeln!(s, "### Swing position R² against horizon\n");
     s.push_str("![swing R² vs horizon](swing_horizon.png)\n\n");
     s.push_str(&swing_table(rep));
     s.push_str(
         "\nR² is computed per held-out subject over its samples of the model's phase (load-cell phase \
-         machine) and mode, t ≥ 186, then averaged over subjects (± sample sd). The paper's Table I, for \
-         reference: knee 0.47–0.58, ankle 0.37–0.59.\n",
+         machine) and mode, t ≥ 186, then averaged over subjects (± sample sd), as the paper's Table I \
+         (its rows above: knee 0.47–0.58, ankle 0.37–0.59).\n",
     );
     s
 }

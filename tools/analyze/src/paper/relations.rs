@@ -150,3 +150,92 @@ pub fn markdown(r: &Results, trials: &[Trial]) -> String {
     }
     s
 }
+
+/// One state's parameters out of a mode's table.
+type StateOf = fn(&osl_control::impedance::ModeParams) -> osl_control::impedance::StateParams;
+
+/// How much the subjects' own tables differ, as Markdown: per mode and state, each joint's
+/// stiffness (mean and coefficient of variation across subjects) and equilibrium angle (mean ±
+/// SD), in the config's units (`k` Nm/rad per kg). Each subject's table is tuned on that
+/// subject's own walk (`osl-analyze calibrate --per-subject`), so this is the tuning spread the
+/// labels carry from person to person.
+pub fn tuning_spread(tables: &BTreeMap<u8, osl_config::ImpedanceParams>) -> String {
+    fn mean_sd(v: &[f64]) -> (f64, f64) {
+        let n = v.len().max(1) as f64;
+        let m = v.iter().sum::<f64>() / n;
+        let var = v.iter().map(|x| (x - m).powi(2)).sum::<f64>() / (n - 1.0).max(1.0);
+        (m, var.sqrt())
+    }
+    let mut s = format!(
+        "Tuning spread across the {} subjects' tables (k: mean, coefficient of variation; \
+         θeq: mean ± SD, at each mode's reference condition):\n\n\
+         | mode | state | knee k | knee θeq, ° | ankle k | ankle θeq, ° |\n|---|---|---|---|---|---|\n",
+        tables.len()
+    );
+    if tables.is_empty() {
+        return s;
+    }
+    for &mode in &crate::calibrate::MODES {
+        let states: [(&str, StateOf); 4] = [
+            ("early stance", |m| m.early_stance),
+            ("late stance", |m| m.late_stance),
+            ("swing flexion", |m| m.swing_flexion),
+            ("swing extension", |m| m.swing_extension),
+        ];
+        for (name, state) in states {
+            let mut cells = Vec::new();
+            for joint in [0, 1] {
+                let j = |t: &osl_config::ImpedanceParams| {
+                    let st = state(t.for_mode(mode));
+                    if joint == 0 { st.knee } else { st.ankle }
+                };
+                let (km, ksd) = mean_sd(
+                    &tables
+                        .values()
+                        .map(|t| f64::from(j(t).k))
+                        .collect::<Vec<_>>(),
+                );
+                let (tm, tsd) = mean_sd(
+                    &tables
+                        .values()
+                        .map(|t| f64::from(j(t).theta_eq_deg))
+                        .collect::<Vec<_>>(),
+                );
+                cells.push(format!(
+                    "{km:.2} ({:.0} %)",
+                    100.0 * ksd / km.abs().max(1e-9)
+                ));
+                cells.push(format!("{tm:.1} ± {tsd:.1}"));
+            }
+            s += &format!("| {} | {name} | {} |\n", mode.abbrev(), cells.join(" | "));
+        }
+    }
+    s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+
+    #[test]
+    fn the_tuning_spread_is_zero_for_one_table_and_shows_a_difference() {
+        let base = osl_config::ImpedanceParams::default();
+        let same: BTreeMap<u8, _> = [(1, base.clone()), (2, base.clone())].into();
+        let row = |s: &str| {
+            s.lines()
+                .find(|l| l.starts_with("| SA | late stance |"))
+                .map(str::to_string)
+                .expect("row")
+        };
+        let k = base.stair_ascent.late_stance.knee.k;
+        assert!(row(&tuning_spread(&same)).contains(&format!("{k:.2} (0 %)")));
+        let mut other = base.clone();
+        other.stair_ascent.late_stance.knee.k = 2.0 * k;
+        other.stair_ascent.late_stance.knee.theta_eq_deg += 2.0;
+        let two: BTreeMap<u8, _> = [(1, base), (2, other)].into();
+        let r = row(&tuning_spread(&two));
+        // Two values k and 2k: mean 1.5 k, sample SD k / sqrt 2, CV 47 %; θeq SD sqrt 2.
+        assert!(r.contains(&format!("{:.2} (47 %)", 1.5 * k)), "{r}");
+        assert!(r.contains("± 1.4"), "{r}");
+    }
+}
