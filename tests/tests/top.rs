@@ -58,6 +58,15 @@ fn frames(screen: &str) -> Option<u64> {
     rest.split_whitespace().next()?.parse().ok()
 }
 
+/// The restarts column of a process's row in the processes panel.
+fn restarts(screen: &str, process: &str) -> Option<u32> {
+    let row = screen
+        .lines()
+        .find_map(|l| l.trim_start_matches('│').strip_prefix(process))?;
+    // pid, state, rate, p50, p99, misses, restarts, ...
+    row.split_whitespace().nth(6)?.parse().ok()
+}
+
 fn stack(prefix: &str) -> Proc {
     let cfg = osl_system_tests::repo_root().join("rt-config/sim.toml");
     Proc::start(
@@ -110,8 +119,9 @@ fn osl_top_in_tmux_shows_the_stack_and_survives_a_restart() {
 
     // A new stack on the same prefix: new pids, and frames flow again on the same screen.
     let sup2 = stack(&prefix);
+    // By its row (the events panel can scroll the restart event away behind newer ones).
     let s = wait_screen(&t, "the restarted hwio is picked up", |s| {
-        s.contains("osl-hwio restarted") && !s.contains("GONE")
+        restarts(s, "osl-hwio ").is_some_and(|n| n >= 1) && !s.contains("GONE")
     });
     let n1 = frames(&s).expect("frame counter");
     wait_screen(&t, "frames flow after the restart", |s| {

@@ -51,6 +51,36 @@ pub const PAPER_TRAINING: [Published; 4] = [
     },
 ];
 
+/// The paper's deployed results for the relations of [`PAPER_TRAINING`] (estimate, p; the RD −
+/// LW p is published as < 0.001), where it reports one.
+pub const PAPER_DEPLOYED: [Option<(f64, f64)>; 4] = [
+    Some((0.85, 0.001)),
+    Some((2.92, 0.027)),
+    Some((0.162, 0.001)),
+    None,
+];
+
+/// Whether the deployed fit keeps the training fit's relation: the first hypothesis, tested
+/// against our own training data (not the paper's). A relation without a significant training
+/// effect has nothing to keep.
+pub fn kept(training: Option<&Fit>, deployed: Option<&Fit>) -> &'static str {
+    let (Some(t), Some(d)) = (training, deployed) else {
+        return "not testable: no fit (see the notes in `results.json`)";
+    };
+    if t.p >= 0.05 {
+        return "no significant training effect to keep";
+    }
+    let same_sign = t.beta.signum() == d.beta.signum();
+    match (same_sign, d.p < 0.05) {
+        (true, true) if (t.ci[0]..=t.ci[1]).contains(&d.beta) => {
+            "**kept**: same sign, significant, inside the training CI"
+        }
+        (true, true) => "kept in sign and significance, not in size (outside the training CI)",
+        (true, false) => "same sign, not significant",
+        (false, _) => "**not kept**: opposite sign",
+    }
+}
+
 /// The training fits of `r`, in the order of [`PAPER_TRAINING`].
 pub fn fits(r: &Results) -> [&SideBySide; 4] {
     [
@@ -216,6 +246,30 @@ pub fn tuning_spread(tables: &BTreeMap<u8, osl_config::ImpedanceParams>) -> Stri
 #[cfg(test)]
 mod tests {
     use super::*;
+
+    fn fit(beta: f64, ci: [f64; 2], p: f64) -> Fit {
+        Fit {
+            beta,
+            ci,
+            df: 10.0,
+            p,
+            formula: String::new(),
+            n_obs: 100,
+            n_subjects: 4,
+        }
+    }
+
+    #[test]
+    fn a_relation_is_kept_only_with_the_same_sign_significance_and_size() {
+        let t = fit(1.0, [0.8, 1.2], 0.001);
+        assert!(kept(Some(&t), Some(&fit(0.9, [0.5, 1.3], 0.01))).starts_with("**kept**"));
+        assert!(kept(Some(&t), Some(&fit(0.4, [0.1, 0.7], 0.01))).contains("not in size"));
+        assert!(kept(Some(&t), Some(&fit(0.9, [-0.5, 2.3], 0.2))).contains("not significant"));
+        assert!(kept(Some(&t), Some(&fit(-0.9, [-1.3, -0.5], 0.01))).contains("not kept"));
+        assert!(kept(Some(&t), None).starts_with("not testable"));
+        let flat = fit(0.1, [-0.3, 0.5], 0.6);
+        assert!(kept(Some(&flat), Some(&t)).starts_with("no significant training effect"));
+    }
 
     #[test]
     fn the_tuning_spread_is_zero_for_one_table_and_shows_a_difference() {

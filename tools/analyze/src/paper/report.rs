@@ -353,10 +353,72 @@ fn fit_short(f: Option<&Fit>, digits: usize) -> String {
     })
 }
 
+/// The two comparisons the evaluation is for, kept apart: the first hypothesis (does the
+/// deployed TCN keep the relations of the data it was trained on, ours) and our numbers against
+/// the paper's, training and deployed.
+pub fn hypothesis_and_paper(r: &Results) -> String {
+    use super::relations::{PAPER_DEPLOYED, PAPER_TRAINING, fits, kept};
+    let mut s = "### The hypothesis: the deployed TCN against our own training data\n\n\
+                 Whether the networks keep the relations of the labels they learned from (the \
+                 paper's first hypothesis, tested on our data, not the paper's):\n\n\
+                 | relation | training (ours) | deployed (ours) | kept? |\n|---|---|---|---|\n"
+        .to_string();
+    let pre = &r.ra_minus_lw_preflex;
+    let rows: Vec<(String, &SideBySide)> = PAPER_TRAINING
+        .iter()
+        .zip(fits(r))
+        .map(|(p, f)| (format!("{} ({})", p.name, p.unit), f))
+        .chain(std::iter::once((
+            "RA − LW knee pre-flexion (deg)".to_string(),
+            pre,
+        )))
+        .collect();
+    for (name, f) in &rows {
+        s += &format!(
+            "| {name} | {} | {} | {} |\n",
+            fit_short(f.training.as_ref(), 3),
+            fit_short(f.deployed.as_ref(), 3),
+            kept(f.training.as_ref(), f.deployed.as_ref())
+        );
+    }
+    s += "\n### Against the paper's numbers\n\n\
+          | relation | training, ours | training, paper | deployed, ours | deployed, paper |\n\
+          |---|---|---|---|---|\n";
+    for ((p, f), dep) in PAPER_TRAINING.iter().zip(fits(r)).zip(PAPER_DEPLOYED) {
+        s += &format!(
+            "| {} ({}) | {} | {}{} | {} | {} |\n",
+            p.name,
+            p.unit,
+            fit_short(f.training.as_ref(), 3),
+            p.estimate,
+            p.ci.map_or(String::new(), |c| format!(" [{}, {}]", c[0], c[1])),
+            fit_short(f.deployed.as_ref(), 3),
+            dep.map_or("—".to_string(), |(b, pv)| format!(
+                "{b}, p {}",
+                p_text(pv)
+            ))
+        );
+    }
+    s += &format!(
+        "| RA − LW knee pre-flexion (deg) | {} | — | {} | 5.03, p 0.019 |\n",
+        fit_short(pre.training.as_ref(), 3),
+        fit_short(pre.deployed.as_ref(), 3)
+    );
+    if let Some(ig) = &r.ig {
+        s += &format!(
+            "| M_y share of the predicted push-off rise (IG) | — | — | {:.0} % | ≈ 72 % |\n",
+            ig.my_share * 100.0
+        );
+    }
+    s += "\n";
+    s
+}
+
 /// The section saying where our loop reproduces the paper's relations and where not, from the
 /// numbers, followed by what the simulation can and cannot show.
 pub fn discussion(r: &Results) -> String {
     let mut s = "## Where our loop agrees with the paper, and where it does not\n\n".to_string();
+    s += &hypothesis_and_paper(r);
     let lw = &r.lw_speed_slope;
     if let (Some(t), Some(d)) = (lw.training.as_ref(), lw.deployed.as_ref()) {
         s += &format!(
@@ -416,24 +478,6 @@ pub fn discussion(r: &Results) -> String {
             s += "\n";
         }
     }
-    let pre = &r.ra_minus_lw_preflex;
-    s += &format!(
-        "* **Ramp ascent pre-flexion.** RA − LW: training {}, deployed {} (paper: deployed 5.03°, \
-         p 0.019). Grade slope: training {}, deployed {} (paper 3.30 training, 2.92 deployed).\n",
-        fit_short(pre.training.as_ref(), 2),
-        fit_short(pre.deployed.as_ref(), 2),
-        fit_short(r.ra_grade_slope.training.as_ref(), 2),
-        fit_short(r.ra_grade_slope.deployed.as_ref(), 2)
-    );
-    let rd = &r.rd_minus_lw_knee;
-    s += &format!(
-        "* **Ramp descent knee torque.** RD − LW: training {}, deployed {} (paper 0.164 and \
-         0.162 Nm/kg). Within-RD grade slope (training): {} (paper 0.014, p 0.097, not \
-         significant).\n",
-        fit_short(rd.training.as_ref(), 3),
-        fit_short(rd.deployed.as_ref(), 3),
-        fit_short(r.rd_grade_slope.training.as_ref(), 3)
-    );
     let dep_falls: u32 = r.falls.get("deployed").map_or(0, |m| m.values().sum());
     let list = |cohort: &str| {
         r.falls_by_condition.get(cohort).map_or(String::new(), |m| {
