@@ -215,6 +215,45 @@ pub fn stance_table(rep: &EvalReport, method: &str, paper: bool) -> String {
     s
 }
 
+/// How our stance R² compares with the paper's Table I, cell by cell, and why they differ.
+pub fn table_i_gap(rep: &EvalReport) -> String {
+    let order = ["LW", "SA", "SD", "RA", "RD"];
+    let (mut above, mut inside, mut below, mut n) = (0, 0, 0, 0);
+    for (j, joint) in ["knee", "ankle"].into_iter().enumerate() {
+        for (m, (pm, psd)) in order.iter().zip(PAPER_TABLE_I[j]) {
+            let Some(v) = rep.stance_cell("tcn", m, joint) else {
+                continue;
+            };
+            n += 1;
+            // Inside the paper's spread across its held-out subjects (± 1 SD).
+            if v.mean > pm + psd {
+                above += 1;
+            } else if v.mean < pm - psd {
+                below += 1;
+            } else {
+                inside += 1;
+            }
+        }
+    }
+    let mut s = format!(
+        "\nOf the {n} cells, {above} lie above the paper's mean + 1 SD, {inside} within ± 1 SD and \
+         {below} below it.\n"
+    );
+    if above > 0 {
+        s.push_str(
+            "Why ours are higher: our stance label is the torque the demonstrator computed from \
+             the same sensed joint angles, velocities and load cell the network reads (its \
+             impedance law of this subject's table), so the window determines the label up to \
+             the subject's tuning, which the held-out subject's own calibration changes \
+             (docs/training.md). The paper's labels are the actuator signals of hand-tuned \
+             controllers on real legs, which can carry what a sensor window does not determine \
+             (for instance friction, or tuning changed between sessions), from people who may \
+             differ more than our simulated ones.\n",
+        );
+    }
+    s
+}
+
 /// Swing R² at a few horizons per mode and joint, TCN and baseline.
 pub fn swing_table(rep: &EvalReport) -> String {
     let hs = [1usize, 5, 10, 20, 30];
@@ -484,6 +523,7 @@ pub fn markdown(i: &ReportInputs) -> String {
         "### Stance torque R² by mode (the paper's Table I layout), TCN\n"
     );
     s.push_str(&stance_table(rep, "tcn", true));
+    s.push_str(&table_i_gap(rep));
     let _ = writeln!(
         s,
         "\n### Same, ridge regression on the current frame only (no history)\n"
@@ -499,4 +539,40 @@ pub fn markdown(i: &ReportInputs) -> String {
          (its rows above: knee 0.47–0.58, ankle 0.37–0.59).\n",
     );
     s
+}
+
+#[cfg(test)]
+mod tests {
+    use super::*;
+    use crate::eval::FoldResult;
+    use crate::train::TrainConfig;
+
+    fn report(stance: f64) -> EvalReport {
+        let fold = |subject| FoldResult {
+            subject,
+            stance_tcn: vec![vec![Some(stance); 2]; 5],
+            stance_base: vec![vec![Some(0.0); 2]; 5],
+            swing_tcn: vec![vec![Some(0.5); 2 * 30]; 5],
+            swing_base: vec![vec![Some(0.0); 2 * 30]; 5],
+            epochs: (1, 1),
+            wall_s: 1.0,
+        };
+        EvalReport::new(&[fold(1), fold(2)], &TrainConfig::shipped(1))
+    }
+
+    #[test]
+    fn the_table_i_comparison_counts_cells_and_explains_only_a_gap() {
+        let high = table_i_gap(&report(0.95));
+        assert!(
+            high.contains("10 lie above") && high.contains("Why ours are higher"),
+            "{high}"
+        );
+        let like = table_i_gap(&report(0.5));
+        assert!(
+            like.contains("10 within") && !like.contains("Why"),
+            "{like}"
+        );
+        let table = stance_table(&report(0.5), "tcn", true);
+        assert!(table.contains("| Knee, paper | 0.53 ± 0.21 |"), "{table}");
+    }
 }
