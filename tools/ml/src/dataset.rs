@@ -339,41 +339,34 @@ pub fn subject_circuit_of(seed: u64, id: u8, strides: u32, modes: &[Mode]) -> (C
         (_, SegmentLength::Strides(n)) => n,
         (_, SegmentLength::Seconds(_)) => unreachable!("the subject circuit counts strides"),
     };
-    if modes.contains(&Mode::LevelWalk) {
-        let n = all.iter().map(planned).sum();
-        return (
-            Circuit::new(all, false).expect("generated segments are within the simulator's ranges"),
-            n,
-        );
-    }
-    let mut segs = vec![all[0]];
-    let (mut walked, mut kept) = (0u32, 0u32);
-    let mut approach = None;
-    for s in &all {
-        if walked >= strides {
-            break;
-        }
-        if s.mode == Mode::LevelWalk {
-            approach = Some(Segment::level(
-                s.speed_mps,
-                SegmentLength::Strides(planned(s).min(APPROACH_STRIDES)),
-            ));
-        } else if modes.contains(&s.mode) {
-            if let Some(a) = approach.take() {
-                kept += planned(&a);
-                segs.push(a);
+    let segs = if modes.contains(&Mode::LevelWalk) {
+        all
+    } else {
+        let mut segs = vec![all[0]];
+        let mut walked = 0u32;
+        let mut approach = None;
+        for s in &all {
+            if walked >= strides {
+                break;
             }
-            kept += planned(s);
-            segs.push(*s);
+            if s.mode == Mode::LevelWalk {
+                approach = Some(Segment::level(
+                    s.speed_mps,
+                    SegmentLength::Strides(planned(s).min(APPROACH_STRIDES)),
+                ));
+            } else if modes.contains(&s.mode) {
+                segs.extend(approach.take());
+                segs.push(*s);
+            }
+            walked += planned(s);
         }
-        walked += planned(s);
-    }
-    let end = &all[all.len() - 2..];
-    kept += end.iter().map(planned).sum::<u32>();
-    segs.extend_from_slice(end);
+        segs.extend_from_slice(&all[all.len() - 2..]);
+        segs
+    };
+    let n = segs.iter().map(planned).sum();
     (
         Circuit::new(segs, false).expect("generated segments are within the simulator's ranges"),
-        kept,
+        n,
     )
 }
 
