@@ -329,6 +329,29 @@ pub fn paper_leg_in(text: &str, dir: &Path, library: &Path) -> String {
     t
 }
 
+/// Starts `osl-actpack-sim` on `config` with its device log (`sim.jsonl`) and control socket
+/// (`control.sock`) in `dir`, plus `args`, and waits up to `timeout` until every device of
+/// [`PAPER_LEG_PORTS`] and the control socket exist in `dir`.
+pub fn start_actpack_sim(dir: &Path, config: &Path, args: &[&str], timeout: Duration) -> Proc {
+    let (log, control) = (dir.join("sim.jsonl"), dir.join("control.sock"));
+    let mut all = vec![
+        "--config",
+        config.to_str().expect("utf-8"),
+        "--log",
+        log.to_str().expect("utf-8"),
+        "--control",
+        control.to_str().expect("utf-8"),
+    ];
+    all.extend_from_slice(args);
+    let sim = Proc::start(&bin("osl-actpack-sim"), &all);
+    let ready = wait_for(timeout, || {
+        let ports = PAPER_LEG_PORTS.iter().all(|(_, f)| dir.join(f).exists());
+        (ports && control.exists()).then_some(())
+    });
+    assert!(ready.is_some(), "osl-actpack-sim did not listen");
+    sim
+}
+
 /// Writes the i2c-stub registers of the joint encoders (knee at 0x41, ankle at 0x42: valid
 /// readings of different angles) and the strain amplifier (every channel at mid-scale: an
 /// unloaded load cell), what both backends' VM tests start from.

@@ -26,7 +26,7 @@ use osl_msgs::{JointCommand, SensorFrame, hw_fault, valid};
 use osl_sensors::i2c::MemI2c;
 use osl_sensors::loadcell::Calibration;
 use osl_sensors::strain_amp::{self, MID};
-use osl_system_tests::{Proc, bin, bin_dir, tempdir, wait_for};
+use osl_system_tests::{Proc, bin_dir, tempdir, wait_for};
 
 #[global_allocator]
 static A: osl_rt::rt_alloc::RtAllocator = osl_rt::rt_alloc::RtAllocator;
@@ -59,22 +59,7 @@ impl Rig {
         let text = osl_system_tests::paper_leg_in(PAPER_TOML, d, &lib);
         let config = osl_system_tests::write_extending_config(d, "leg.toml", &text);
         let cfg = RtConfig::load(&config).expect("test config");
-        let (log, control) = (d.join("sim.jsonl"), d.join("control.sock"));
-        let mut all = vec![
-            "--config",
-            config.to_str().expect("utf-8"),
-            "--log",
-            log.to_str().expect("utf-8"),
-            "--control",
-            control.to_str().expect("utf-8"),
-        ];
-        all.extend_from_slice(args);
-        let sim = Proc::start(&bin("osl-actpack-sim"), &all);
-        let ready = wait_for(Duration::from_secs(10), || {
-            let ports = osl_system_tests::PAPER_LEG_PORTS;
-            (ports.iter().all(|(_, f)| d.join(f).exists()) && control.exists()).then_some(())
-        });
-        assert!(ready.is_some(), "osl-actpack-sim did not listen");
+        let sim = osl_system_tests::start_actpack_sim(d, &config, args, Duration::from_secs(10));
         Rig {
             dir,
             config,

@@ -121,31 +121,28 @@ impl Rig {
         let dir = tempdir();
         let d = dir.path();
         let config = config(d);
-        let (log, control) = (d.join("sim.jsonl"), d.join("control.sock"));
-        let mut all = vec![
-            "--config",
-            config.to_str().expect("utf-8"),
-            "--log",
-            log.to_str().expect("utf-8"),
-            "--control",
-            control.to_str().expect("utf-8"),
-        ];
-        all.extend_from_slice(args);
-        let sim = Proc::start(&bin("osl-actpack-sim"), &all);
-        let ready = wait_for(Duration::from_secs(20), || {
-            (osl_system_tests::PAPER_LEG_PORTS
-                .iter()
-                .all(|(_, f)| d.join(f).exists())
-                && control.exists())
-            .then_some(())
-        });
-        assert!(ready.is_some(), "osl-actpack-sim did not listen");
+        let sim = osl_system_tests::start_actpack_sim(d, &config, args, Duration::from_secs(20));
         lower_priority(sim.pid());
         Rig {
             sim: Some(sim),
             dir,
             config,
         }
+    }
+
+    /// `osl-hwio --backend dephy` on the rig's config, on the iceoryx2 stack `prefix`.
+    fn start_hwio(&self, prefix: &str) -> Proc {
+        Proc::start(
+            &bin("osl-hwio"),
+            &[
+                "--backend",
+                "dephy",
+                "--config",
+                self.config_str(),
+                "--prefix",
+                prefix,
+            ],
+        )
     }
 
     fn config_str(&self) -> &str {
@@ -377,17 +374,7 @@ fn hwio_dephy_backend_end_to_end() {
     let heartbeat_ms = rig.heartbeat_ms();
     let prefix = unique_prefix("dvm");
     let mut peer = Peer::new(&prefix);
-    let hwio = Proc::start(
-        &bin("osl-hwio"),
-        &[
-            "--backend",
-            "dephy",
-            "--config",
-            rig.config_str(),
-            "--prefix",
-            &prefix,
-        ],
-    );
+    let hwio = rig.start_hwio(&prefix);
 
     // --- 1. start-up: Ready on the status topic, frames with consecutive seq and every device.
     // Start-up (I²C checks, load-cell zero, the ActPacks' handshakes, iceoryx2 set-up) takes a
@@ -690,17 +677,7 @@ fn hwio_dephy_refuses_an_actpack_that_does_not_answer() {
 fn hwio_refuses(rig: &Rig, tag: &str) -> String {
     let prefix = unique_prefix(tag);
     let t0 = Instant::now();
-    let hwio = Proc::start(
-        &bin("osl-hwio"),
-        &[
-            "--backend",
-            "dephy",
-            "--config",
-            rig.config_str(),
-            "--prefix",
-            &prefix,
-        ],
-    );
+    let hwio = rig.start_hwio(&prefix);
     let pid = hwio.pid();
     let out = hwio
         .wait_timeout(Duration::from_secs(15))

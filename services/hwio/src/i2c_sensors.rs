@@ -97,11 +97,10 @@ pub fn open_mip(hw: &HwCfg, seg: &str, c: &osl_config::hw::ImuHwCfg) -> anyhow::
     else {
         bail!("{seg} IMU: not a MIP IMU");
     };
-    let name = match seg {
-        "shank" => "shank_imu",
-        "thigh" => "thigh_imu",
-        _ => "foot_imu",
+    let Some(slot) = hw.imu.all().iter().position(|(s, _)| *s == seg) else {
+        bail!("{seg} IMU: no such segment");
     };
+    let name = IMU_SLOTS[slot].2;
     let mounting = Mounting::new(c.mounting.map(|r| r.map(|v| v as f32)))
         .map_err(|e| anyhow::anyhow!("{seg} IMU mounting: {e}"))?;
     let cfg = MipImuCfg {

@@ -100,6 +100,21 @@ struct Imu {
     io_errors: u64,
 }
 
+impl Imu {
+    /// Counts a failed read or write of the pty (`doing`: "reading" or "writing") and warns on
+    /// the first only: a broken pty would otherwise log every millisecond.
+    fn io_error(&mut self, doing: &str, e: &std::io::Error) {
+        self.io_errors += 1;
+        if self.io_errors == 1 {
+            tracing::warn!(
+                imu = self.dev.device_name(),
+                port = %self.port.display(),
+                "{doing} the pty: {e}"
+            );
+        }
+    }
+}
+
 struct Node {
     leg: Leg,
     ports: [Port; 2],
@@ -304,15 +319,7 @@ impl Node {
                 Ok(PtyRead::Empty) => true,
                 Ok(PtyRead::HungUp) => false,
                 Err(e) => {
-                    imu.io_errors += 1;
-                    // Once: a broken pty would otherwise log every millisecond.
-                    if imu.io_errors == 1 {
-                        tracing::warn!(
-                            imu = imu.dev.device_name(),
-                            port = %imu.port.display(),
-                            "reading the pty: {e}"
-                        );
-                    }
+                    imu.io_error("reading", &e);
                     false
                 }
             };
@@ -360,14 +367,7 @@ impl Node {
                     Ok(0) => break,
                     Ok(n) => imu.dev.consume(n),
                     Err(e) => {
-                        imu.io_errors += 1;
-                        if imu.io_errors == 1 {
-                            tracing::warn!(
-                                imu = imu.dev.device_name(),
-                                port = %imu.port.display(),
-                                "writing the pty: {e}"
-                            );
-                        }
+                        imu.io_error("writing", &e);
                         break;
                     }
                 }
