@@ -597,6 +597,25 @@ pub struct RtConfig {
     /// `[bridge]`: the live view for a laptop (`osl-bridge`; defaults when absent).
     #[serde(default)]
     pub bridge: BridgeCfg,
+    /// `[envelope]`: hwio's output-envelope check (off when absent).
+    #[serde(default)]
+    pub envelope: Option<EnvelopeCfg>,
+    /// The table `[envelope] file` names, read and checked when the config loads.
+    #[serde(skip)]
+    pub envelope_table: Option<osl_control::envelope::EnvelopeTable>,
+}
+
+/// `[envelope]`: the output envelope (`osl_control::envelope`), what the policy may ask for in a
+/// sensed state, learned from the demonstrations by `osl-ml envelope`.
+#[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
+#[serde(deny_unknown_fields)]
+pub struct EnvelopeCfg {
+    /// The table (JSON), relative to the config file.
+    pub file: PathBuf,
+    /// How far outside a cell's range a joint's torque may be, Nm/kg.
+    pub tol_nm_per_kg: f64,
+    /// Cycles in a row outside before the command is refused.
+    pub cycles: u32,
 }
 
 /// `[bridge]`: what `osl-bridge` serves (Foxglove's WebSocket protocol, read-only) and to whom.
@@ -827,6 +846,25 @@ impl RtConfig {
             },
             other => other,
         })?;
+        let mut cfg = cfg;
+        if let Some(e) = &cfg.envelope {
+            let key = "envelope.file";
+            let path = ModelsCfg::resolve(file, &e.file);
+            let table = std::fs::read_to_string(&path)
+                .map_err(|err| err.to_string())
+                .and_then(|t| {
+                    serde_json::from_str::<osl_control::envelope::EnvelopeTable>(&t)
+                        .map_err(|err| err.to_string())
+                })
+                .and_then(|t| t.validate().map(|_| t))
+                .map_err(|why| ConfigError::Range {
+                    file: origin(key),
+                    key: key.into(),
+                    value: format!("{} ({why})", path.display()),
+                    allowed: "a readable envelope table (osl-ml envelope)".into(),
+                })?;
+            cfg.envelope_table = Some(table);
+        }
         Ok(cfg)
     }
 
@@ -1012,6 +1050,10 @@ impl RtConfig {
         })?;
         self.tcn_law.validate().map_err(to_range)?;
         self.validate_checks(&c)?;
+        if let Some(e) = &self.envelope {
+            c.range("envelope.tol_nm_per_kg", e.tol_nm_per_kg, 0.0, 2.0)?;
+            c.range("envelope.cycles", f64::from(e.cycles), 1.0, 100.0)?;
+        }
         if let Some(h) = &self.hw {
             h.validate(&c)?;
         }
@@ -1550,6 +1592,37 @@ mod tests {
         assert_eq!(cfg.infer_channel("osl-infer"), Some(0));
         assert_eq!(cfg.infer_channel("osl-infer-b"), Some(1));
         assert_eq!(cfg.infer_channel("osl-hwio"), None);
+    }
+
+    #[test]
+    fn the_envelope_table_is_read_at_load_and_a_bad_one_is_refused_naming_the_key() {
+        let shipped = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/envelope.toml");
+        let cfg = RtConfig::load(&shipped).expect("rt-config/envelope.toml loads");
+        let t = cfg.envelope_table.as_ref().expect("the table is read");
+        assert_eq!(t.cells.len(), t.cell_count());
+        let dir = tempfile::tempdir().expect("temp dir");
+        let with = |file: &str, tol: f64| {
+            format!(
+                "{}\n[envelope]\nfile = {file:?}\ntol_nm_per_kg = {tol}\ncycles = 10\n",
+                sim_toml()
+            )
+        };
+        let cfg_file = dir.path().join("lab.toml");
+        let err = |text: String| {
+            RtConfig::parse(&text, &cfg_file)
+                .expect_err("refused")
+                .to_string()
+        };
+        let e = err(with("missing.json", 0.4));
+        assert!(
+            e.contains("envelope.file") && e.contains("missing.json"),
+            "{e}"
+        );
+        std::fs::write(dir.path().join("bad.json"), "{\"schema\": \"x\"}").expect("write");
+        let e = err(with("bad.json", 0.4));
+        assert!(e.contains("envelope.file") && e.contains("bad.json"), "{e}");
+        let e = err(with("missing.json", 5.0));
+        assert!(e.contains("envelope.tol_nm_per_kg"), "{e}");
     }
 
     #[test]

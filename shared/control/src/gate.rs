@@ -167,6 +167,10 @@ pub enum Verdict {
     /// different torques ([`crate::plausibility::ChannelAgreement`]): one of them is wrong and
     /// which one is not known, so neither is applied.
     Disagree,
+    /// The command's torque at the frame's state lasted outside the output envelope
+    /// ([`crate::envelope::EnvelopeMonitor`]): plausible values, but not what a policy of this
+    /// training asks for there.
+    OutsideEnvelope,
 }
 
 impl Verdict {
@@ -185,6 +189,7 @@ impl Verdict {
             Verdict::Frozen => v::FROZEN,
             Verdict::BadSensors => v::BAD_SENSORS,
             Verdict::Disagree => v::DISAGREE,
+            Verdict::OutsideEnvelope => v::OUTSIDE_ENVELOPE,
         }
     }
 }
@@ -200,6 +205,8 @@ pub struct Checks {
     pub frozen: bool,
     /// The inference channels disagree ([`crate::plausibility::ChannelAgreement`]).
     pub disagree: bool,
+    /// The command is outside the output envelope ([`crate::envelope::EnvelopeMonitor`]).
+    pub outside_envelope: bool,
     /// The frame's sensors passed hwio's plausibility checks (the policy's frame is trusted).
     pub sensors_ok: bool,
     /// The frame given to the gate describes the leg (implied by `sensors_ok`; also when only
@@ -216,6 +223,7 @@ impl Checks {
         armed: true,
         frozen: false,
         disagree: false,
+        outside_envelope: false,
         sensors_ok: true,
         joints_ok: true,
     };
@@ -305,6 +313,8 @@ impl Gate {
             Verdict::Frozen
         } else if k.disagree {
             Verdict::Disagree
+        } else if k.outside_envelope {
+            Verdict::OutsideEnvelope
         } else if !k.armed {
             Verdict::NotArmed
         } else {

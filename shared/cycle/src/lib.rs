@@ -8,6 +8,7 @@
 //! nothing of IPC, processes or the simulator: those are behind [`Backend`] and [`CycleIo`].
 
 use osl_config::{JointLimitsCfg, RtConfig};
+use osl_control::envelope::EnvelopeMonitor;
 use osl_control::gate::{Checks, Gate, GateOutput, JointLimits, SafeLaw, Verdict};
 use osl_control::plausibility::{
     AgreementLimits, FrozenDetector, LoadZeroLimits, SensorCheck, SensorLimits,
@@ -212,6 +213,9 @@ pub struct CycleCounts {
     pub frozen: u64,
     /// Armed cycles whose live and standby commands disagreed.
     pub disagree: u64,
+    /// Armed cycles whose command was outside the output envelope.
+    #[serde(default)]
+    pub outside_envelope: u64,
     /// Cycles whose frame failed the sensor check (safe law on the last good state).
     pub bad_sensors: u64,
     /// Armed cycles on which the gate switched from the policy to the safe law.
@@ -244,6 +248,7 @@ impl CycleCounts {
             Verdict::OutOfRange => &mut self.out_of_range,
             Verdict::Frozen => &mut self.frozen,
             Verdict::Disagree => &mut self.disagree,
+            Verdict::OutsideEnvelope => &mut self.outside_envelope,
             // Counted above (bad sensors) or impossible while armed.
             Verdict::BadSensors | Verdict::NotArmed => return,
         };
@@ -258,7 +263,12 @@ impl CycleCounts {
     /// Armed cycles whose command was refused for its content (a disagreement of the channels
     /// included: one channel's content is wrong).
     pub fn invalid(&self) -> u64 {
-        self.not_finite + self.unknown_mode + self.out_of_range + self.frozen + self.disagree
+        self.not_finite
+            + self.unknown_mode
+            + self.out_of_range
+            + self.frozen
+            + self.disagree
+            + self.outside_envelope
     }
 }
 
@@ -268,6 +278,7 @@ impl CycleCounts {
 pub struct ControlCycle {
     sensors: SensorCheck,
     frozen: FrozenDetector,
+    envelope: Option<EnvelopeMonitor>,
     gate: Gate,
     period_s: f32,
     counts: CycleCounts,
@@ -275,11 +286,12 @@ pub struct ControlCycle {
 
 impl ControlCycle {
     /// The cycle of `cfg` (`[limits]`, `[safe_law]`, `[sensor_check]`, `[frozen]`, `[phase]`,
-    /// `[user]`, `[system] period_ms`).
+    /// `[user]`, `[envelope]`, `[system] period_ms`).
     pub fn from_config(cfg: &RtConfig) -> Self {
         ControlCycle {
             sensors: sensor_check_from_config(cfg),
             frozen: frozen_detector_from_config(cfg),
+            envelope: envelope_from_config(cfg),
             gate: gate_from_config(cfg),
             period_s: cfg.period_ns() as f32 * 1e-9,
             counts: CycleCounts::default(),
@@ -319,6 +331,12 @@ impl ControlCycle {
             armed,
             frozen: self.frozen.update(frame, cmd.as_ref()),
             disagree: answer.disagree,
+            // Judged on trusted frames only: a bad frame's state says nothing of the command.
+            outside_envelope: sensors_ok
+                && self
+                    .envelope
+                    .as_mut()
+                    .is_some_and(|e| e.update(frame, cmd.as_ref())),
             sensors_ok,
             joints_ok,
         };
@@ -348,6 +366,18 @@ impl ControlCycle {
     pub fn counts(&self) -> &CycleCounts {
         &self.counts
     }
+}
+
+/// The output-envelope check of `[envelope]` and its table, for `[user]`'s mass (`None` when
+/// the config has no `[envelope]`).
+pub fn envelope_from_config(cfg: &RtConfig) -> Option<EnvelopeMonitor> {
+    let (e, t) = (cfg.envelope.as_ref()?, cfg.envelope_table.clone()?);
+    Some(EnvelopeMonitor::new(
+        t,
+        cfg.user.body_mass_kg as f32,
+        e.tol_nm_per_kg as f32,
+        e.cycles,
+    ))
 }
 
 /// The knee's and the ankle's `[limits]` of `cfg`, as the gate applies them.

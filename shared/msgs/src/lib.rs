@@ -750,8 +750,11 @@ pub mod verdict {
     pub const BAD_SENSORS: u8 = 9;
     /// The live and standby channels, in step on the same frames, commanded different torques.
     pub const DISAGREE: u8 = 10;
+    /// The command's torque at the frame's state left the output envelope learned from the
+    /// demonstrations.
+    pub const OUTSIDE_ENVELOPE: u8 = 11;
     /// Lower-case names, indexed by the codes above.
-    pub const NAMES: [&str; 11] = [
+    pub const NAMES: [&str; 12] = [
         "applied",
         "missing",
         "wrong_seq",
@@ -763,6 +766,7 @@ pub mod verdict {
         "frozen",
         "bad_sensors",
         "disagree",
+        "outside_envelope",
     ];
 }
 

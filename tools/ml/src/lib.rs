@@ -5,6 +5,7 @@
 
 pub mod dagger;
 pub mod dataset;
+pub mod envelope;
 pub mod eval;
 pub mod export;
 pub mod from_mcap;

@@ -53,6 +53,20 @@ enum Cmd {
         #[arg(long, default_value = "trained")]
         out: PathBuf,
     },
+    /// Learn the output envelope (what the policy may ask for in a sensed state) from the
+    /// demonstrations of a dataset and write it as JSON for `[envelope] file`.
+    Envelope {
+        /// Dataset file (osl-demos Parquet).
+        #[arg(long, default_value = "data/demos.parquet")]
+        data: PathBuf,
+        /// Output file.
+        #[arg(long, default_value = "models/envelope.json")]
+        out: PathBuf,
+        /// Tolerance to report the share of demonstration samples outside at, Nm/kg (as
+        /// `[envelope] tol_nm_per_kg`).
+        #[arg(long, default_value_t = 0.2)]
+        tol: f32,
+    },
     /// Leave-one-subject-out evaluation (writes eval.json and the plots).
     Eval {
         #[command(flatten)]
@@ -822,6 +836,28 @@ fn main() -> anyhow::Result<()> {
             val_subjects,
             out,
         } => train_files(&data, &ta.config(), &val_subjects, &out)?,
+        Cmd::Envelope { data, out, tol } => {
+            let bytes =
+                std::fs::read(&data).with_context(|| format!("reading {}", data.display()))?;
+            let recs = dataset::read_parquet(&data)?;
+            let name = data.file_name().map_or(data.display().to_string(), |n| {
+                n.to_string_lossy().into_owned()
+            });
+            let source = format!("{name} (sha256 {})", osl_model::sha256_hex(&bytes));
+            let t = osl_ml::envelope::learn(&recs, &source)?;
+            let (share, n) = osl_ml::envelope::outside_share(&recs, &t, tol);
+            let own = t.samples.iter().filter(|s| **s > 0).count();
+            std::fs::write(&out, serde_json::to_string_pretty(&t)? + "\n")
+                .with_context(|| format!("writing {}", out.display()))?;
+            println!(
+                "{}: {} cells ({own} with samples of their own, the others their load band's); {}; \
+                 {:.4} % of {n} samples more than {tol} Nm/kg outside",
+                out.display(),
+                t.cell_count(),
+                t.source,
+                share * 100.0
+            );
+        }
         Cmd::Eval { eval } => {
             let recs = dataset::read_parquet(&eval.data.data)?;
             evaluate(

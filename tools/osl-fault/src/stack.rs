@@ -17,6 +17,9 @@ pub fn faults_config(config: &Path, dir: &Path) -> anyhow::Result<PathBuf> {
     if let Some(t) = &mut cfg.bridge.token_file {
         *t = osl_config::ModelsCfg::resolve(&abs, t);
     }
+    if let Some(e) = &mut cfg.envelope {
+        e.file = osl_config::ModelsCfg::resolve(&abs, &e.file);
+    }
     // The stack's own copy of the models, so that `model_swap` can replace them on disk.
     let models = dir.join("models");
     std::fs::create_dir_all(&models).with_context(|| format!("creating {}", models.display()))?;
