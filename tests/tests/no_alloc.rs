@@ -67,7 +67,12 @@ struct Counts {
 }
 
 fn run_stack(policy: Policy) -> Counts {
-    let cfg_path = repo_root().join("rt-config/sim.toml");
+    run_stack_on("rt-config/sim.toml", policy)
+}
+
+/// [`run_stack`] on the config `config` (relative to the repository).
+fn run_stack_on(config: &str, policy: Policy) -> Counts {
+    let cfg_path = repo_root().join(config);
     let cfg = RtConfig::load(&cfg_path).expect("config");
     let prefix = unique_prefix("alloc");
     let bus = Bus::open(&prefix, "test-supervisor").expect("bus");
@@ -201,4 +206,14 @@ fn hwio_and_infer_cycles_do_not_allocate_tcn() {
         c.inf.pooled,
         c.inf_sent
     );
+}
+
+/// With the output envelope on, hwio's cycle judges every command against the table and still
+/// allocates nothing.
+#[test]
+fn hwio_with_the_output_envelope_does_not_allocate() {
+    let cfg = RtConfig::load(&repo_root().join("rt-config/envelope.toml")).expect("config");
+    assert!(cfg.envelope_table.is_some(), "the envelope is on");
+    let c = run_stack_on("rt-config/envelope.toml", Policy::Impedance);
+    check_common(&c);
 }
