@@ -27,7 +27,7 @@ out=docs/results/envelope.md
     echo "| tol_nm_per_kg | cycles | clean refusals, impedance | clean refusals, tcn | detected first by the envelope, impedance | same, tcn |"
     echo "|---|---|---|---|---|---|"
 } > "$out"
-for tol in 0.2 0.3 0.4; do
+for tol in 0.2 0.3 0.4 0.5; do
     for cycles in 5 10; do
         printf 'extends = "sim.toml"\n\n[envelope]\nfile = "../models/envelope.json"\ntol_nm_per_kg = %s\ncycles = %s\n' \
             "$tol" "$cycles" > "$cfg"

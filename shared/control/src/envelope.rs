@@ -3,7 +3,7 @@
 //!
 //! The policy is trusted only inside the envelope of its training data. The table is learned
 //! offline from the demonstrations (`osl-ml envelope`): for each cell of axial load (body
-//! weights), knee angle and ankle angle, the range of the torque per kg the demonstrator
+//! weights), knee angle, ankle angle and knee velocity, the range of the torque per kg the demonstrator
 //! delivered there, over every subject and mode (the mode is not known at run time: no
 //! classifier). At run time [`EnvelopeMonitor`] evaluates the command at the frame's joint
 //! state and calls it outside when either joint leaves its cell's range by more than the
@@ -20,9 +20,10 @@ pub const SCHEMA: &str = "osl-envelope/1";
 /// Standard gravity, m/s² (body weights of the load axis).
 const G: f32 = 9.81;
 
-/// The learned envelope: bin edges of the three state axes and, per cell, the delivered torque
-/// range of each joint. Cells are indexed load-major: `(l * knee_bins + k) * ankle_bins + a`,
-/// with `n` edges giving `n + 1` bins (below the first edge, between edges, above the last).
+/// The learned envelope: bin edges of the four state axes and, per cell, the delivered torque
+/// range of each joint. Cells are indexed load-major:
+/// `((l * knee_bins + k) * ankle_bins + a) * velocity_bins + v`, with `n` edges giving `n + 1`
+/// bins (below the first edge, between edges, above the last).
 #[derive(Debug, Clone, PartialEq, Serialize, Deserialize)]
 #[serde(deny_unknown_fields)]
 pub struct EnvelopeTable {
@@ -34,6 +35,9 @@ pub struct EnvelopeTable {
     pub knee_edges_rad: Vec<f32>,
     /// Ankle-angle bin edges, rad, ascending.
     pub ankle_edges_rad: Vec<f32>,
+    /// Knee-velocity bin edges, rad/s, ascending (none: one bin).
+    #[serde(default)]
+    pub knee_vel_edges_rad_s: Vec<f32>,
     /// Per cell: knee lowest, knee highest, ankle lowest, ankle highest delivered torque, Nm/kg.
     /// A cell with too few samples of its own holds its load band's range.
     pub cells: Vec<[f32; 4]>,
@@ -49,6 +53,7 @@ impl EnvelopeTable {
         (self.load_edges_bw.len() + 1)
             * (self.knee_edges_rad.len() + 1)
             * (self.ankle_edges_rad.len() + 1)
+            * (self.knee_vel_edges_rad_s.len() + 1)
     }
 
     /// Checks the table's shape: the schema, ascending finite edges, one finite ordered range and
@@ -57,13 +62,14 @@ impl EnvelopeTable {
         if self.schema != SCHEMA {
             return Err(format!("schema {:?}, expected {SCHEMA:?}", self.schema));
         }
-        for (name, e) in [
-            ("load_edges_bw", &self.load_edges_bw),
-            ("knee_edges_rad", &self.knee_edges_rad),
-            ("ankle_edges_rad", &self.ankle_edges_rad),
+        for (name, e, least) in [
+            ("load_edges_bw", &self.load_edges_bw, 1),
+            ("knee_edges_rad", &self.knee_edges_rad, 1),
+            ("ankle_edges_rad", &self.ankle_edges_rad, 1),
+            ("knee_vel_edges_rad_s", &self.knee_vel_edges_rad_s, 0),
         ] {
-            if e.is_empty() || e.len() > 32 {
-                return Err(format!("{name}: 1 to 32 edges, found {}", e.len()));
+            if e.len() < least || e.len() > 32 {
+                return Err(format!("{name}: {least} to 32 edges, found {}", e.len()));
             }
             if e.iter().any(|x| !x.is_finite()) || e.windows(2).any(|w| w[0] >= w[1]) {
                 return Err(format!("{name}: edges must be finite and ascending"));
@@ -90,12 +96,15 @@ impl EnvelopeTable {
         Ok(())
     }
 
-    /// Index of the cell of a state (load in body weights, angles in rad).
-    pub fn cell(&self, load_bw: f32, knee_rad: f32, ankle_rad: f32) -> usize {
+    /// Index of the cell of a state (load in body weights, angles in rad, knee velocity in
+    /// rad/s).
+    pub fn cell(&self, load_bw: f32, knee_rad: f32, ankle_rad: f32, knee_vel: f32) -> usize {
         let l = bin(&self.load_edges_bw, load_bw);
         let k = bin(&self.knee_edges_rad, knee_rad);
         let a = bin(&self.ankle_edges_rad, ankle_rad);
-        (l * (self.knee_edges_rad.len() + 1) + k) * (self.ankle_edges_rad.len() + 1) + a
+        let v = bin(&self.knee_vel_edges_rad_s, knee_vel);
+        let lka = (l * (self.knee_edges_rad.len() + 1) + k) * (self.ankle_edges_rad.len() + 1) + a;
+        lka * (self.knee_vel_edges_rad_s.len() + 1) + v
     }
 }
 
@@ -142,9 +151,12 @@ impl EnvelopeMonitor {
     /// their cell's range, the larger of the two joints; 0 inside.
     pub fn excess(&self, frame: &SensorFrame, tau_nm: [f32; 2]) -> f32 {
         let load_bw = frame.axial_load_n / (self.mass_kg * G);
-        let c = self.table.cells[self
-            .table
-            .cell(load_bw, frame.knee_pos(), frame.ankle_pos())];
+        let c = self.table.cells[self.table.cell(
+            load_bw,
+            frame.knee_pos(),
+            frame.ankle_pos(),
+            frame.knee_vel(),
+        )];
         let (k, a) = (tau_nm[0] / self.mass_kg, tau_nm[1] / self.mass_kg);
         excess(k, c[0], c[1]).max(excess(a, c[2], c[3]))
     }
@@ -209,6 +221,7 @@ mod tests {
             load_edges_bw: vec![0.2],
             knee_edges_rad: vec![0.5],
             ankle_edges_rad: vec![0.0],
+            knee_vel_edges_rad_s: Vec::new(),
             cells,
             samples: vec![100; 8],
             source: "test".into(),
@@ -242,12 +255,18 @@ mod tests {
     fn cells_follow_the_edges() {
         let t = table();
         t.validate().expect("a good table");
-        assert_eq!(t.cell(0.0, 0.0, -0.1), 0);
-        assert_eq!(t.cell(0.0, 0.0, 0.1), 1);
-        assert_eq!(t.cell(0.0, 1.0, -0.1), 2);
-        assert_eq!(t.cell(1.0, 1.0, 0.1), 7);
+        assert_eq!(t.cell(0.0, 0.0, -0.1, 0.0), 0);
+        assert_eq!(t.cell(0.0, 0.0, 0.1, 0.0), 1);
+        assert_eq!(t.cell(0.0, 1.0, -0.1, 0.0), 2);
+        assert_eq!(t.cell(1.0, 1.0, 0.1, 0.0), 7);
         // Exactly on an edge: the upper bin.
-        assert_eq!(t.cell(0.2, 0.5, 0.0), 7);
+        assert_eq!(t.cell(0.2, 0.5, 0.0, 0.0), 7);
+        // A velocity axis splits every cell; the velocity is the fastest-varying index.
+        let mut v = t.clone();
+        v.knee_vel_edges_rad_s = vec![-1.0, 1.0];
+        assert_eq!(v.cell_count(), 24);
+        assert_eq!(v.cell(1.0, 1.0, 0.1, -2.0), 21);
+        assert_eq!(v.cell(1.0, 1.0, 0.1, 2.0), 23);
     }
 
     #[test]

@@ -1,5 +1,5 @@
 //! Learns the output envelope ([`osl_control::envelope`]) from the demonstrations: per cell of
-//! axial load, knee and ankle angle, the range of the torque per kg the demonstrator delivered.
+//! axial load, knee and ankle angle and knee velocity, the range of the torque per kg the demonstrator delivered.
 
 use crate::dataset::{Recording, col};
 use osl_control::envelope::{EnvelopeTable, SCHEMA};
@@ -11,6 +11,10 @@ pub const LOAD_EDGES_BW: [f32; 7] = [0.05, 0.2, 0.4, 0.6, 0.8, 1.0, 1.2];
 pub const KNEE_EDGES_DEG: [f32; 9] = [5.0, 10.0, 15.0, 20.0, 30.0, 40.0, 50.0, 60.0, 70.0];
 /// Ankle-angle bin edges, degrees (dorsiflexion +).
 pub const ANKLE_EDGES_DEG: [f32; 7] = [-15.0, -10.0, -5.0, 0.0, 5.0, 10.0, 15.0];
+/// Knee-velocity bin edges, rad/s: extending, about still, flexing (the same state asks for
+/// different torques on the way in and out: loading response against push-off, swing flexion
+/// against extension).
+pub const KNEE_VEL_EDGES_RAD_S: [f32; 2] = [-1.0, 1.0];
 /// Samples a cell needs to keep its own range; fewer and it gets its load band's.
 pub const MIN_CELL_SAMPLES: u32 = 50;
 
@@ -23,6 +27,7 @@ pub fn learn(recs: &[Recording], source: &str) -> anyhow::Result<EnvelopeTable> 
         load_edges_bw: LOAD_EDGES_BW.to_vec(),
         knee_edges_rad: deg(&KNEE_EDGES_DEG),
         ankle_edges_rad: deg(&ANKLE_EDGES_DEG),
+        knee_vel_edges_rad_s: KNEE_VEL_EDGES_RAD_S.to_vec(),
         cells: Vec::new(),
         samples: Vec::new(),
         source: String::new(),
@@ -53,10 +58,11 @@ pub fn learn(recs: &[Recording], source: &str) -> anyhow::Result<EnvelopeTable> 
                 c[col::CH0 + ch::KNEE_POS][i],
                 c[col::CH0 + ch::ANKLE_POS][i],
             );
-            if ![k, a, load, knee, ankle].iter().all(|x| x.is_finite()) {
+            let vel = c[col::CH0 + ch::KNEE_VEL][i];
+            if ![k, a, load, knee, ankle, vel].iter().all(|x| x.is_finite()) {
                 continue;
             }
-            let cell = t.cell(load, knee, ankle);
+            let cell = t.cell(load, knee, ankle, vel);
             widen(&mut cells[cell], k, a);
             widen(&mut band[cell / per_band], k, a);
             samples[cell] += 1;
@@ -105,6 +111,7 @@ pub fn outside_share(recs: &[Recording], table: &EnvelopeTable, tol_nm_per_kg: f
                 c[col::AXIAL_LOAD][i] / bw,
                 c[col::CH0 + ch::KNEE_POS][i],
                 c[col::CH0 + ch::ANKLE_POS][i],
+                c[col::CH0 + ch::KNEE_VEL][i],
             )];
             let (k, a) = (c[col::TAU_KNEE][i], c[col::TAU_ANKLE][i]);
             let e = |x: f32, lo: f32, hi: f32| (lo - x).max(x - hi);
@@ -159,11 +166,11 @@ mod tests {
             [0.5 + 0.001 * i as f32, 1.0]
         });
         let t = learn(std::slice::from_ref(&r), "test").expect("learns");
-        let c = t.cell(1.0, 0.2, 0.1);
+        let c = t.cell(1.0, 0.2, 0.1, 0.0);
         assert!(t.samples[c] >= MIN_CELL_SAMPLES);
         assert!((t.cells[c][0] - 0.5).abs() < 1e-6 && (t.cells[c][1] - 0.699).abs() < 1e-3);
         // Another knee angle in the same load band: that band's range.
-        let other = t.cell(1.0, 1.0, 0.1);
+        let other = t.cell(1.0, 1.0, 0.1, 0.0);
         assert_eq!(t.samples[other], 0);
         assert_eq!(t.cells[other], t.cells[c]);
         // Its own samples are inside; a sample 0.3 Nm/kg higher is not.
