@@ -563,6 +563,28 @@ impl RecordingBuilder {
 }
 
 impl SubjectInfo {
+    /// A demonstration subject of `mass_kg`, 1.7 m tall, with every scale 1 and nothing
+    /// counted yet (tests).
+    #[cfg(test)]
+    pub(crate) fn unscaled(id: u8, mass_kg: f32) -> Self {
+        SubjectInfo {
+            id,
+            mass_kg,
+            height_m: 1.7,
+            cadence_scale: 1.0,
+            loading_scale: 1.0,
+            step_length_scale: 1.0,
+            strides: [0; 7],
+            falls: 0,
+            falls_per_mode: [0; 7],
+            steady: [0; 7],
+            steady_walks_well: [0; 7],
+            on_policy_round: 0,
+            trial: 0,
+            first_seq: 0,
+        }
+    }
+
     /// The record of `subject` (id `id`) after a simulation that ended with `stats` and the
     /// judge's `card`; `round` 0 for a demonstration.
     pub fn of(

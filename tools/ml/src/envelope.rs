@@ -141,23 +141,7 @@ mod tests {
             f.channels[ch::ANKLE_POS] = 0.1;
             b.push(&f, 0, [0.2, 0.1], tau(i));
         }
-        let info = SubjectInfo {
-            id: 1,
-            mass_kg: 70.0,
-            height_m: 1.7,
-            cadence_scale: 1.0,
-            loading_scale: 1.0,
-            step_length_scale: 1.0,
-            strides: [0; 7],
-            falls: 0,
-            falls_per_mode: [0; 7],
-            steady: [0; 7],
-            steady_walks_well: [0; 7],
-            on_policy_round: 0,
-            trial: 0,
-            first_seq: 0,
-        };
-        b.finish(info, None, 0)
+        b.finish(SubjectInfo::unscaled(1, 70.0), None, 0)
     }
 
     #[test]

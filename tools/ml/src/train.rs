@@ -590,22 +590,7 @@ mod tests {
     #[test]
     fn norm_is_mean_and_population_std() {
         let mut rec = crate::dataset::Recording {
-            info: crate::dataset::SubjectInfo {
-                id: 1,
-                mass_kg: 70.0,
-                height_m: 1.7,
-                cadence_scale: 1.0,
-                loading_scale: 1.0,
-                step_length_scale: 1.0,
-                strides: [0; 7],
-                falls: 0,
-                falls_per_mode: [0; 7],
-                steady: [0; 7],
-                steady_walks_well: [0; 7],
-                on_policy_round: 0,
-                trial: 0,
-                first_seq: 0,
-            },
+            info: crate::dataset::SubjectInfo::unscaled(1, 70.0),
             mode: vec![2; 4],
             stance: vec![1; 4],
             phase: vec![0; 4],
