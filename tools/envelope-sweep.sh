@@ -12,7 +12,6 @@ runs="${RUNS:-5}"
 faults="torque_bias,torque_bias_neg,gain,gain_high,sign_flip,output_drift"
 n_faults=6
 work="$(mktemp -d)"
-trap 'rm -rf "$work"' EXIT
 # The trial config sits in rt-config/ so that its relative paths resolve as sim.toml's do.
 cfg="rt-config/.envelope-sweep-$$.toml"
 trap 'rm -rf "$work" "$cfg"' EXIT

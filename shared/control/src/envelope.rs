@@ -96,6 +96,13 @@ impl EnvelopeTable {
         Ok(())
     }
 
+    /// How far (Nm/kg) the torques per kg `knee` and `ankle` are outside cell `cell`'s ranges,
+    /// the larger of the two joints; 0 inside.
+    pub fn excess(&self, cell: usize, knee: f32, ankle: f32) -> f32 {
+        let c = self.cells[cell];
+        excess(knee, c[0], c[1]).max(excess(ankle, c[2], c[3]))
+    }
+
     /// Index of the cell of a state (load in body weights, angles in rad, knee velocity in
     /// rad/s).
     pub fn cell(&self, load_bw: f32, knee_rad: f32, ankle_rad: f32, knee_vel: f32) -> usize {
@@ -151,14 +158,14 @@ impl EnvelopeMonitor {
     /// their cell's range, the larger of the two joints; 0 inside.
     pub fn excess(&self, frame: &SensorFrame, tau_nm: [f32; 2]) -> f32 {
         let load_bw = frame.axial_load_n / (self.mass_kg * G);
-        let c = self.table.cells[self.table.cell(
+        let t = &self.table;
+        let cell = t.cell(
             load_bw,
             frame.knee_pos(),
             frame.ankle_pos(),
             frame.knee_vel(),
-        )];
-        let (k, a) = (tau_nm[0] / self.mass_kg, tau_nm[1] / self.mass_kg);
-        excess(k, c[0], c[1]).max(excess(a, c[2], c[3]))
+        );
+        t.excess(cell, tau_nm[0] / self.mass_kg, tau_nm[1] / self.mass_kg)
     }
 
     /// Feeds this cycle's frame and the command that answers it (`None`: nothing to judge, the

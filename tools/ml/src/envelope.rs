@@ -107,16 +107,15 @@ pub fn outside_share(recs: &[Recording], table: &EnvelopeTable, tol_nm_per_kg: f
         let bw = r.info.mass_kg * osl_cycle::G as f32;
         let c = &r.cols;
         for i in (0..r.len()).filter(|&i| r.near_fall[i] == 0) {
-            let cell = table.cells[table.cell(
+            let cell = table.cell(
                 c[col::AXIAL_LOAD][i] / bw,
                 c[col::CH0 + ch::KNEE_POS][i],
                 c[col::CH0 + ch::ANKLE_POS][i],
                 c[col::CH0 + ch::KNEE_VEL][i],
-            )];
-            let (k, a) = (c[col::TAU_KNEE][i], c[col::TAU_ANKLE][i]);
-            let e = |x: f32, lo: f32, hi: f32| (lo - x).max(x - hi);
+            );
+            let e = table.excess(cell, c[col::TAU_KNEE][i], c[col::TAU_ANKLE][i]);
             n += 1;
-            out += u64::from(e(k, cell[0], cell[1]).max(e(a, cell[2], cell[3])) > tol_nm_per_kg);
+            out += u64::from(e > tol_nm_per_kg);
         }
     }
     (out as f64 / n.max(1) as f64, n)
