@@ -192,6 +192,14 @@ pub struct SafeLawCfg {
     /// only).
     #[serde(default)]
     pub knee_swing_stiffness_per_kg: f64,
+    /// Knee flexion damping while the foot is unloaded, Nm·s/rad/kg (absent: the flexion
+    /// damping of stance). Low lets the swing knee flex as a passive knee's does.
+    #[serde(default)]
+    pub knee_swing_flexion_damping_per_kg: Option<f64>,
+    /// Ankle equilibrium while the foot is unloaded, rad (dorsiflexion +; 0: neutral, as in
+    /// stance). A toe held up clears the ground in swing.
+    #[serde(default)]
+    pub ankle_swing_angle_rad: f64,
     /// After a missed deadline, how many consecutive cycles hwio keeps following the last
     /// applied command before the safe law: the swing set-point advanced along its velocity, the
     /// feed-forward torque fading to zero (0: the safe law at once). Held cycles are not counted
@@ -1030,6 +1038,15 @@ impl RtConfig {
             0.0,
             5.0,
         )?;
+        if let Some(d) = sl.knee_swing_flexion_damping_per_kg {
+            c.range("safe_law.knee_swing_flexion_damping_per_kg", d, 0.0, 2.0)?;
+        }
+        c.range(
+            "safe_law.ankle_swing_angle_rad",
+            sl.ankle_swing_angle_rad,
+            -0.2,
+            0.3,
+        )?;
         c.range(
             "safe_law.ramp_cycles",
             f64::from(sl.ramp_cycles),
@@ -1805,6 +1822,36 @@ kp = 1.0",
             msg.contains("user.body_mass_kg") && msg.contains("500") && msg.contains("30 ..= 200"),
             "{msg}"
         );
+    }
+
+    /// The swing variant of the safe law: its keys are range-checked, and without them the
+    /// swing knee gets the stance's flexion damping (the law before they existed).
+    #[test]
+    fn the_safe_laws_swing_keys_are_checked_and_optional() {
+        for (from, to, key) in [
+            (
+                "knee_swing_flexion_damping_per_kg = 0.2",
+                "knee_swing_flexion_damping_per_kg = -0.1",
+                "safe_law.knee_swing_flexion_damping_per_kg",
+            ),
+            (
+                "ankle_swing_angle_rad = 0.0",
+                "ankle_swing_angle_rad = 0.5",
+                "safe_law.ankle_swing_angle_rad",
+            ),
+        ] {
+            assert!(sim_toml().contains(from), "sim.toml has {from:?}");
+            let msg = RtConfig::parse(&sim_toml().replace(from, to), Path::new("sim.toml"))
+                .expect_err("refused")
+                .to_string();
+            assert!(msg.contains(key) && msg.contains("allowed"), "{msg}");
+        }
+        let text = sim_toml()
+            .replace("knee_swing_flexion_damping_per_kg = 0.2", "")
+            .replace("ankle_swing_angle_rad = 0.0", "");
+        let cfg = RtConfig::parse(&text, Path::new("sim.toml")).expect("accepted");
+        assert_eq!(cfg.safe_law.knee_swing_flexion_damping_per_kg, None);
+        assert_eq!(cfg.safe_law.ankle_swing_angle_rad, 0.0);
     }
 
     #[test]

@@ -104,6 +104,13 @@ pub struct SafeLaw {
     /// out of swing flexion before the next landing (landing on a flexed knee buckles it). 0 for
     /// damping only.
     pub knee_swing_stiffness: f32,
+    /// Knee damping while flexing with the foot unloaded, Nm·s/rad: a swing whose knee the
+    /// flexion damping held straight cannot clear the ground (the user hikes the hip or trips),
+    /// so in swing the knee may flex as a passive knee's does.
+    pub knee_swing_flexion_damping: f32,
+    /// Ankle equilibrium while the foot is unloaded, rad (dorsiflexion +): a toe held up clears
+    /// the ground and the stair nosings; loaded, the ankle springs toward neutral.
+    pub ankle_swing_angle: f32,
     /// Axial load above which the foot counts as loaded, N.
     pub stance_load_n: f32,
 }
@@ -121,19 +128,22 @@ impl SafeLaw {
     /// (non-finite) velocity or load gets the flexion damping and the stance spring, the ones
     /// that support the user.
     pub fn commands_at(&self, knee_vel: f32, load_n: f32) -> (JointCommand, JointCommand) {
-        let kd = if knee_vel >= 0.0 || !knee_vel.is_finite() {
+        let loaded = load_n > self.stance_load_n || !load_n.is_finite();
+        let kd = if knee_vel < 0.0 && knee_vel.is_finite() {
+            self.knee_extension_damping
+        } else if loaded || !knee_vel.is_finite() {
             self.knee_flexion_damping
         } else {
-            self.knee_extension_damping
+            self.knee_swing_flexion_damping
         };
-        let kp = if load_n > self.stance_load_n || !load_n.is_finite() {
-            self.knee_stance_stiffness
+        let (kp, ankle_eq) = if loaded {
+            (self.knee_stance_stiffness, 0.0)
         } else {
-            self.knee_swing_stiffness
+            (self.knee_swing_stiffness, self.ankle_swing_angle)
         };
         (
             JointCommand::impedance(0.0, 0.0, kp, kd, 0.0),
-            JointCommand::impedance(0.0, 0.0, self.ankle_stiffness, self.ankle_damping, 0.0),
+            JointCommand::impedance(ankle_eq, 0.0, self.ankle_stiffness, self.ankle_damping, 0.0),
         )
     }
 }
@@ -534,6 +544,8 @@ mod tests {
             ankle_damping: 5.0,
             knee_stance_stiffness: 0.0,
             knee_swing_stiffness: 0.0,
+            knee_swing_flexion_damping: 20.0,
+            ankle_swing_angle: 0.0,
             stance_load_n: 100.0,
         }
     }
@@ -559,6 +571,37 @@ mod tests {
             ankle: JointCommand::torque(0.0),
             source: CommandSource::Impedance as u8,
             ..Default::default()
+        }
+    }
+
+    /// Unloaded, the knee flexes against the swing's own damping and the ankle springs toward
+    /// its swing angle; loaded, or with a load or velocity not known, the supporting variant.
+    #[test]
+    fn the_safe_law_lets_the_swing_knee_flex_and_holds_the_toe_up() {
+        let law = SafeLaw {
+            knee_swing_flexion_damping: 3.0,
+            ankle_swing_angle: 0.1,
+            knee_stance_stiffness: 50.0,
+            knee_swing_stiffness: 10.0,
+            ..safe_law()
+        };
+        // (knee velocity, load) -> (knee kp, knee kd, ankle set-point)
+        let cases = [
+            ((1.0, 0.0), (10.0, 3.0, 0.1)),
+            ((-1.0, 0.0), (10.0, 2.0, 0.1)),
+            ((1.0, 500.0), (50.0, 20.0, 0.0)),
+            ((-1.0, 500.0), (50.0, 2.0, 0.0)),
+            ((f32::NAN, 0.0), (10.0, 20.0, 0.1)),
+            ((1.0, f32::NAN), (50.0, 20.0, 0.0)),
+        ];
+        for ((vel, load), (kp, kd, ankle)) in cases {
+            let (k, a) = law.commands_at(vel, load);
+            assert_eq!(
+                (k.kp, k.kd, a.pos_rad),
+                (kp, kd, ankle),
+                "vel {vel}, load {load}"
+            );
+            assert_eq!((k.pos_rad, a.kp, a.kd), (0.0, 100.0, 5.0));
         }
     }
 

@@ -469,6 +469,11 @@ pub fn gate_from_config(cfg: &RtConfig) -> Gate {
         ankle_damping: s.ankle_damping_per_kg as f32 * m,
         knee_stance_stiffness: s.knee_stance_stiffness_per_kg as f32 * m,
         knee_swing_stiffness: s.knee_swing_stiffness_per_kg as f32 * m,
+        knee_swing_flexion_damping: s
+            .knee_swing_flexion_damping_per_kg
+            .unwrap_or(s.knee_flexion_damping_per_kg) as f32
+            * m,
+        ankle_swing_angle: s.ankle_swing_angle_rad as f32,
         stance_load_n: (cfg.phase.stance_entry_frac_bw * cfg.user.body_mass_kg * G) as f32,
     };
     Gate::new(
