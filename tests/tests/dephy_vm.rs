@@ -717,6 +717,68 @@ fn hwio_dephy_refuses_an_imu_that_does_not_answer() {
     assert_eq!(opened, 0, "no ActPack opened before the IMUs answered");
 }
 
+/// The rig's config with `from` replaced by `to` (it must be there).
+fn edit_config(rig: &Rig, from: &str, to: &str) {
+    let text = std::fs::read_to_string(&rig.config).expect("the rig's config");
+    assert!(text.contains(from), "the rig's config has no {from:?}");
+    std::fs::write(&rig.config, text.replace(from, to)).expect("write the rig's config");
+}
+
+/// A library that is missing or built for another firmware than the config's refuses before
+/// any ActPack is opened; an ActPack on another firmware, or one whose stream lacks a data label
+/// hwio maps, refuses naming the ActPack and its port. Each is one clear error from the real
+/// hwio process, which leaves no process behind.
+#[test]
+#[ignore = "needs i2c-stub: run in the VM (tests/vm/run.sh)"]
+fn hwio_dephy_refuses_a_bad_library_firmware_or_label() {
+    osl_system_tests::set_i2c_stub_joints_and_loadcell();
+    let lib = std::fs::canonicalize(bin_dir().join("libfx_double.so")).expect("library path");
+    let lib = format!("library = {:?}", lib.display().to_string());
+    let library_cases = [
+        (
+            lib.as_str(),
+            "library = \"no-such-dir/libfx_plan_stack.so\"",
+            ["no-such-dir/libfx_plan_stack.so", "cannot load"],
+            "dvl",
+        ),
+        (
+            "firmware = \"10.5.0\"",
+            "firmware = \"10.6.0\"",
+            ["build for firmware 10.5.0", "10.6.0"],
+            "dvf",
+        ),
+    ];
+    for (from, to, what, tag) in library_cases {
+        let rig = Rig::start(&[]);
+        edit_config(&rig, from, to);
+        let err = hwio_refuses(&rig, tag);
+        assert!(what.iter().all(|w| err.contains(w)), "{what:?}: {err}");
+        let opened = rig.events("open", "knee", 0, u64::MAX).len()
+            + rig.events("open", "ankle", 0, u64::MAX).len();
+        assert_eq!(
+            opened, 0,
+            "an ActPack opened before the library was accepted"
+        );
+    }
+    let device_cases: [(&[&str], &str, &str); 2] = [
+        (&["--firmware", "knee=9.1.0"], "runs firmware 9.1.0", "dvw"),
+        (
+            &["--omit-label", "mot_cur"],
+            "no data label \"mot_cur\"",
+            "dvo",
+        ),
+    ];
+    for (args, what, tag) in device_cases {
+        let rig = Rig::start(args);
+        let err = hwio_refuses(&rig, tag);
+        let named = format!("knee ActPack on {}", rig.port("knee"));
+        assert!(
+            err.contains(&named) && err.contains(what),
+            "{args:?}: {err}"
+        );
+    }
+}
+
 /// The paper's networks, compiled in like the config (the VM has no repository).
 const MODELS: [(&str, &[u8]); 4] = [
     ("stance.onnx", include_bytes!("../../models/stance.onnx")),
