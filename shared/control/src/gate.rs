@@ -14,9 +14,10 @@
 //! The safe law (docs/architecture.md §4.2): knee flexion damping, small extension damping (never zero torque
 //! in stance, never a locked position) plus soft springs toward extension, stiffer while the foot
 //! is loaded (damping only slows a loaded flexed knee, it cannot hold it) and softer in swing (so
-//! the next landing is on an extended knee); ankle a soft spring-damper toward neutral. Every term
-//! is passive: a spring-damper toward a fixed posture stores and dissipates energy, it never
-//! drives the leg.
+//! the next landing is on an extended knee), where the knee flexes against a damping of its own
+//! (the stance's held the swing knee straight); ankle a soft spring-damper toward neutral, or
+//! toward a swing angle while unloaded. Every term is passive: a spring-damper toward a fixed
+//! posture stores and dissipates energy, it never drives the leg.
 
 use osl_msgs::{ActuatorCommand, CommandSource, JointCommand, JointMode, SensorFrame};
 
