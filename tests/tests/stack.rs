@@ -182,10 +182,75 @@ fn timed_run_writes_the_summary() {
         ]
     );
     assert!(human.contains("result: OK"), "{human}");
+    // Every process's CPU share is in the summary; the shipped config waits on events.
+    for p in j["processes"].as_array().expect("processes") {
+        let share = p["cpu_share"].as_f64();
+        assert!(share.is_some_and(|v| v > 0.0 && v < 2.0), "{p}");
+        if p["name"] != "osl-supervisor" && p["name"] != "osl-logger" {
+            assert_eq!(p["wait"]["mode"], "event", "{p}");
+            assert_eq!(p["wait"]["waits"], 0, "{p}");
+        }
+    }
+    assert!(
+        human.contains("cpu ") && !human.contains("cpu -"),
+        "{human}"
+    );
 
     // After a normal stop, the next run on the same prefix starts cleanly.
     let (_, again) = timed_run(&cfg, &prefix, "1s", dir.path(), &[]);
     assert_eq!(again["cycles"], 100);
+}
+
+/// The schedule-aware wait (docs/architecture.md §2) on the real processes: hwio and both infers
+/// poll for their input in a bounded window, find it there, and the run is as the event run.
+#[test]
+fn a_polling_stack_finds_its_inputs_in_the_window() {
+    let dir = tempdir();
+    let root = osl_system_tests::repo_root();
+    let poll = "rt = {}\nwait = { mode = \"poll\", lead_us = 150, window_us = 500 }";
+    let text = osl_system_tests::SIM_TOML
+        .replace("\"../models/", &format!("\"{}/models/", root.display()));
+    // The wait goes beside each control process's `rt`, which follows its role.
+    let mut out = String::new();
+    let mut in_control = false;
+    for line in text.lines() {
+        if line.starts_with("role = ") {
+            in_control = line != "role = \"other\"";
+        }
+        if in_control && line == "rt = {}" {
+            out += poll;
+            in_control = false;
+        } else {
+            out += line;
+        }
+        out.push('\n');
+    }
+    assert_eq!(
+        out.matches("mode = \"poll\"").count(),
+        3,
+        "hwio and two infers"
+    );
+    let cfg = dir.path().join("poll.toml");
+    std::fs::write(&cfg, out).expect("write config");
+    let (human, j) = timed_run(&cfg, &unique_prefix("poll"), "3s", dir.path(), &[]);
+    assert_eq!(j["cycles"], 300);
+    assert_eq!(j["falls"], 0);
+    for p in j["processes"].as_array().expect("processes") {
+        let name = p["name"].as_str().expect("name");
+        if !name.starts_with("osl-hwio") && !name.starts_with("osl-infer") {
+            continue;
+        }
+        let w = &p["wait"];
+        assert_eq!(w["mode"], "poll", "{p}");
+        assert!(w["waits"].as_u64().is_some_and(|n| n >= 250), "{name}: {w}");
+        assert!(w["by_poll"].as_u64().is_some_and(|n| n > 0), "{name}: {w}");
+        // Bounded: 650 µs of a 10 ms period at most, plus whatever preempted the spin.
+        assert!(
+            w["spin_share"].as_f64().is_some_and(|v| v > 0.0 && v < 0.2),
+            "{name}: {w}"
+        );
+    }
+    assert!(human.contains("waits by poll"), "{human}");
 }
 
 /// With restart policy `never`: SIGKILL one process of a running stack, then check that the stack

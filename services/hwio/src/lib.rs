@@ -7,17 +7,17 @@
 use std::path::Path;
 
 use anyhow::{Context, bail};
-use osl_config::RtConfig;
+use osl_config::{ProcessRole, RtConfig, WaitCfg};
 use osl_control::gate::Verdict;
 use osl_control::plausibility::ChannelAgreement;
 use osl_cycle::{Answer, ControlCycle, CycleIo, Decision};
-use osl_ipc::{Bus, Publisher, Subscriber, topic};
+use osl_ipc::{Bus, PollWindow, Publisher, Subscriber, WaitStats, topic};
 use osl_msgs::{
     ActuatorCommand, CycleTrace, JudgeCard, RunState, SensorFrame, ServiceKind, SupervisorState,
     SystemState,
 };
 use osl_rt::{Histogram, PeriodicClock, now_ns};
-use osl_svc::{CommonArgs, Percentiles, StatusReporter};
+use osl_svc::{CommonArgs, CpuClock, CpuUse, Percentiles, StatusReporter, WaitReport};
 use serde::Serialize;
 
 pub use osl_cycle::Backend;
@@ -132,6 +132,10 @@ pub struct HwioReport {
     pub completed: bool,
     /// Backend report (simulator statistics).
     pub backend: serde_json::Value,
+    /// How it waited for commands and what polling cost.
+    pub wait: WaitReport,
+    /// CPU used since set-up.
+    pub cpu: CpuUse,
 }
 
 /// The frame's way out and the command's way back: hwio's side of [`CycleIo`].
@@ -164,9 +168,42 @@ pub struct BusIo {
     seen_ns: u64,
     channel: usize,
     standby_used: bool,
+    /// How hwio waits for the command (`[[process]].wait` of the hwio entry), the latest live
+    /// answers' delays after the frame (the poll window's place), and what waiting cost.
+    wait: WaitCfg,
+    answer_delays: [u64; 16],
+    answers: usize,
+    wait_stats: WaitStats,
 }
 
 impl BusIo {
+    /// When the live command is expected: the quickest of the latest live answers after the
+    /// frame (a late answer does not move the window later; a slower policy does within 16
+    /// cycles). Before any answer: at once.
+    fn expected_answer_ns(&self) -> u64 {
+        let n = self.answers.min(self.answer_delays.len());
+        self.sent_ns + self.answer_delays[..n].iter().copied().min().unwrap_or(0)
+    }
+
+    /// Waits for either channel's next command until `until`, as `[[process]].wait` says.
+    fn wait_for_command(&mut self, until: u64) -> Result<osl_ipc::Wake, osl_ipc::IpcError> {
+        let live = self.live_channel;
+        match self.wait {
+            WaitCfg::Event => self.commands[live].wait_until(until),
+            WaitCfg::Poll { lead_us, window_us } => {
+                let w = PollWindow::around(
+                    self.expected_answer_ns(),
+                    u64::from(lead_us) * 1000,
+                    u64::from(window_us) * 1000,
+                );
+                let cmds = &self.commands;
+                // A peek that fails ends the poll; the drain reports nothing either way.
+                let ready = || cmds.iter().any(|c| c.has_samples().unwrap_or(true));
+                cmds[live].wait_scheduled(w, until, ready, &mut self.wait_stats)
+            }
+        }
+    }
+
     /// Takes every command of channel `other`: each goes to the agreement check, and the one for
     /// `seq` becomes `standby` when the supervisor vouches for that channel. Drained even when
     /// it may not stand in, so a promoted channel starts fresh.
@@ -231,6 +268,9 @@ impl BusIo {
                 }
                 if c.seq == seq {
                     self.live_missed = false;
+                    let slot = self.answers % self.answer_delays.len();
+                    self.answer_delays[slot] = now_ns().saturating_sub(self.sent_ns);
+                    self.answers += 1;
                     // The standby's answers so far, for the agreement (and a fresh promotion).
                     self.drain_standby(other, seq, &mut standby, state);
                     return Some((c, live, false));
@@ -253,7 +293,7 @@ impl BusIo {
                 deadline
             };
             // Both channels notify the same event, so this wakes for either.
-            match self.commands[live].wait_until(until) {
+            match self.wait_for_command(until) {
                 Ok(_) => continue,
                 Err(_) => return newest.map(|c| (c, live, false)),
             }
@@ -327,6 +367,8 @@ pub struct Hwio<B: Backend> {
     first_misses: MissLog,
     latency: Histogram,
     lateness: Histogram,
+    started_ns: u64,
+    cpu: CpuClock,
 }
 
 /// What one cycle did (for tests and the main loop).
@@ -394,6 +436,14 @@ impl<B: Backend> Hwio<B> {
             seen_ns: 0,
             channel: 0,
             standby_used: false,
+            wait: cfg
+                .processes
+                .iter()
+                .find(|p| p.role == ProcessRole::Hwio)
+                .map_or(WaitCfg::Event, |p| p.wait),
+            answer_delays: [0; 16],
+            answers: 0,
+            wait_stats: WaitStats::default(),
         };
         let trace_pub = bus.publisher::<CycleTrace>(&topic::CYCLE_TRACE)?;
         let judge_pub = if backend.judge(&mut JudgeCard::default()) {
@@ -420,6 +470,8 @@ impl<B: Backend> Hwio<B> {
             first_misses: MissLog::default(),
             latency: Histogram::new(),
             lateness: Histogram::new(),
+            started_ns: now_ns(),
+            cpu: CpuClock::start(),
         })
     }
 
@@ -565,6 +617,12 @@ impl<B: Backend> Hwio<B> {
             tick_lateness_us: Percentiles::of_ns(&self.lateness),
             completed,
             backend: self.backend.report(),
+            wait: WaitReport::new(
+                self.io.wait,
+                self.io.wait_stats,
+                now_ns().saturating_sub(self.started_ns),
+            ),
+            cpu: self.cpu.read(),
         }
     }
 

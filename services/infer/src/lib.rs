@@ -4,15 +4,15 @@
 use std::path::Path;
 
 use anyhow::Context;
-use osl_config::{Policy, RtConfig};
-use osl_ipc::{Bus, Publisher, Subscriber, topic};
+use osl_config::{Policy, RtConfig, WaitCfg};
+use osl_ipc::{Bus, PollWindow, Publisher, Subscriber, WaitStats, topic};
 use osl_msgs::{
     ActuatorCommand, Estimate, Mode, OperatorMode, Phase, RunState, SensorFrame, ServiceKind,
     SupervisorState,
 };
 use osl_policy::{ControlPolicy, make_policy};
 use osl_rt::{Histogram, now_ns};
-use osl_svc::{CommonArgs, Percentiles, StatusReporter};
+use osl_svc::{CommonArgs, CpuClock, CpuUse, Percentiles, StatusReporter, WaitReport};
 use serde::Serialize;
 
 #[cfg(feature = "faults")]
@@ -59,6 +59,10 @@ pub struct InferReport {
     pub infer_tick_us: Percentiles,
     /// Frames answered in each phase.
     pub phases: PhaseCounts,
+    /// How it waited for frames and what polling cost.
+    pub wait: WaitReport,
+    /// CPU used since the models were loaded.
+    pub cpu: CpuUse,
 }
 
 /// Ticks per phase.
@@ -92,6 +96,13 @@ pub struct Infer {
     overruns: u64,
     withheld: u64,
     wait_ns: u64,
+    /// How it waits for frames, when the next is due and what waiting cost.
+    wait: WaitCfg,
+    period_ns: u64,
+    next_frame_ns: Option<u64>,
+    wait_stats: WaitStats,
+    started_ns: u64,
+    cpu: CpuClock,
     status_every: u64,
     last_seq: Option<u64>,
     cmd: ActuatorCommand,
@@ -190,6 +201,12 @@ impl Infer {
             overruns: 0,
             withheld: 0,
             wait_ns: (cfg.system.infer_idle_wake_ms * 1e6) as u64,
+            wait: cfg.process(name).map_or(WaitCfg::Event, |p| p.wait),
+            period_ns: cfg.period_ns(),
+            next_frame_ns: None,
+            wait_stats: WaitStats::default(),
+            started_ns: now_ns(),
+            cpu: CpuClock::start(),
             status_every: u64::from(cfg.system.status_every_cycles),
             last_seq: None,
             cmd: ActuatorCommand::default(),
@@ -209,7 +226,25 @@ impl Infer {
     /// Waits (bounded) for the next frame and answers it. Returns the seq answered, if any.
     /// Allocation-free after the first cycles.
     pub fn cycle(&mut self) -> Option<u64> {
-        let _ = self.frames.wait_until(now_ns() + self.wait_ns);
+        let now = now_ns();
+        let deadline = now + self.wait_ns;
+        match (self.wait, self.next_frame_ns) {
+            // hwio's clock does not drift: the next frame is due one period after the last.
+            // A stale expectation (hwio paused) waits on the event as in event mode.
+            (WaitCfg::Poll { lead_us, window_us }, Some(due))
+                if due + u64::from(window_us) * 1000 >= now =>
+            {
+                let w =
+                    PollWindow::around(due, u64::from(lead_us) * 1000, u64::from(window_us) * 1000);
+                let frames = &self.frames;
+                // A peek that fails ends the poll; `latest` below reports nothing either way.
+                let ready = || frames.has_samples().unwrap_or(true);
+                let _ = frames.wait_scheduled(w, deadline, ready, &mut self.wait_stats);
+            }
+            _ => {
+                let _ = self.frames.wait_until(deadline);
+            }
+        }
         let answered = match self.frames.latest() {
             Ok((Some(frame), n)) if self.last_seq.is_none_or(|s| frame.seq != s) => {
                 self.skipped += n.saturating_sub(1) as u64;
@@ -273,6 +308,14 @@ impl Infer {
         }
         self.cycles += 1;
         self.last_seq = Some(frame.seq);
+        // From hwio's stamp when it is this period's (a replay keeps recorded stamps), else
+        // from when the frame was taken.
+        let sent = if frame.t_mono_ns <= t0 && t0 - frame.t_mono_ns < self.period_ns {
+            frame.t_mono_ns
+        } else {
+            t0
+        };
+        self.next_frame_ns = Some(sent + self.period_ns);
     }
 
     fn housekeeping(&mut self, answered: bool) {
@@ -321,6 +364,12 @@ impl Infer {
             frames_skipped: self.skipped,
             infer_tick_us: Percentiles::of_ns(&self.compute),
             phases: self.phases,
+            wait: WaitReport::new(
+                self.wait,
+                self.wait_stats,
+                now_ns().saturating_sub(self.started_ns),
+            ),
+            cpu: self.cpu.read(),
         }
     }
 

@@ -122,6 +122,8 @@ pub struct LoggerReport {
     pub write_error: Option<String>,
     /// Counters per topic.
     pub topics: std::collections::BTreeMap<&'static str, TopicStats>,
+    /// CPU used while running (both threads).
+    pub cpu: osl_svc::CpuUse,
 }
 
 struct Receiving {
@@ -254,6 +256,7 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
         received_total: 0,
     };
     status.publish(RunState::Ready);
+    let cpu = osl_svc::CpuClock::start();
     tracing::info!(prefix, dir = %args.log_dir.display(), "osl-logger running");
     let mut last_status = osl_rt::now_ns();
     while !osl_rt::signals::stop_requested() {
@@ -308,6 +311,7 @@ pub fn run(common: &CommonArgs, args: &LoggerArgs) -> anyhow::Result<()> {
         queue_capacity: args.queue,
         write_error: out.error.clone(),
         topics,
+        cpu: cpu.read(),
     };
     tracing::info!(
         frames_logged = report.frames_logged,

@@ -390,6 +390,7 @@ impl SdWatchdog {
 /// already running on the prefix) are `Err`; failures of a running stack are reported in the
 /// summary's `failure`.
 pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
+    let cpu = osl_svc::CpuClock::start();
     osl_rt::signals::install_stop_handlers();
     let cfg = RtConfig::load(&opts.config)?;
     let sup = cfg.supervisor.clone();
@@ -604,6 +605,7 @@ pub fn run(opts: &Options) -> anyhow::Result<RunSummary> {
         safe_entries: stack.fsm.safe_entries,
         restarts: procs.iter().map(|r| r.restarts).sum(),
         armed_cycles,
+        cpu: Some(cpu.read()),
     };
     drop(stack.bus);
 

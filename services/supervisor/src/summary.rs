@@ -31,6 +31,8 @@ pub struct SupervisorSummary {
     pub restarts: u32,
     /// hwio cycles the supervisor saw armed (ACTIVE), across hwio restarts.
     pub armed_cycles: u64,
+    /// The supervisor's own CPU use over the run.
+    pub cpu: Option<osl_svc::CpuUse>,
 }
 
 /// The whole run.
@@ -162,11 +164,17 @@ impl RunSummary {
                     "t_s": (t.0 * 1000.0).round() / 1000.0, "from": t.1, "to": t.2, "reason": t.3,
                 })).collect::<Vec<_>>(),
             },
+            // CPU share: CPU time over wall time since set-up, from each process's own report
+            // (its last run's; null without one); `wait`: how hwio and infer waited on the
+            // 10 ms path and what polling cost (docs/architecture.md §2).
             "processes": std::iter::once(json!({
                 "name": "osl-supervisor", "pid": std::process::id(), "restarts": 0, "exit": null,
+                "cpu_share": self.supervisor.cpu.map(|c| c.share),
             }))
             .chain(self.processes.iter().map(|p| json!({
                 "name": p.name, "pid": p.pid, "restarts": p.restarts, "exit": p.exit,
+                "cpu_share": num(p.report.as_ref(), &["cpu", "share"]),
+                "wait": num(p.report.as_ref(), &["wait"]),
             })))
             .collect::<Vec<_>>(),
         })
@@ -250,16 +258,34 @@ impl RunSummary {
                 format!(": {}", unsafe_states.join(", "))
             }
         );
+        let cpu = |share: Option<f64>| {
+            share.map_or_else(
+                || "cpu -".to_string(),
+                |v| format!("cpu {:.1} %", v * 100.0),
+            )
+        };
         s += &format!(
-            "  {:<16} pid {:<8} (this process)\n",
+            "  {:<16} pid {:<8} {:<11} (this process)\n",
             "osl-supervisor",
-            std::process::id()
+            std::process::id(),
+            cpu(sv.cpu.map(|c| c.share))
         );
         for pr in &self.processes {
+            let rep = pr.report.as_ref();
+            let polled = match num(rep, &["wait", "mode"]).as_str() {
+                Some("poll") => format!(
+                    ", waits by poll {} / by event {}, spinning {:.1} %",
+                    num(rep, &["wait", "by_poll"]),
+                    num(rep, &["wait", "by_event"]),
+                    num(rep, &["wait", "spin_share"]).as_f64().unwrap_or(0.0) * 100.0
+                ),
+                _ => String::new(),
+            };
             s += &format!(
-                "  {:<16} pid {:<8} restarts {}  {}\n",
+                "  {:<16} pid {:<8} {:<11} restarts {}  {}{polled}\n",
                 pr.name,
                 pr.pid,
+                cpu(num(rep, &["cpu", "share"]).as_f64()),
                 pr.restarts,
                 pr.exit.as_deref().unwrap_or("running")
             );

@@ -360,6 +360,26 @@ pub struct ProcessRtCfg {
     pub cpu_latency_us: Option<u32>,
 }
 
+/// How a control-path process waits for its input (docs/architecture.md §2): `wait = { mode =
+/// "event" }` (the default) or `wait = { mode = "poll", lead_us = 150, window_us = 500 }`.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, Serialize, Deserialize)]
+#[serde(tag = "mode", rename_all = "snake_case", deny_unknown_fields)]
+pub enum WaitCfg {
+    /// Sleep on the input's event until it arrives: the kernel wakes the process each time.
+    #[default]
+    Event,
+    /// Sleep (on the event, so an early input still wakes it) until `lead_us` before the input
+    /// is due, then poll for it until `window_us` after; a later input is waited for on the
+    /// event. osl-infer expects the frame one period after the last one; osl-hwio expects the
+    /// command as soon after the frame as the recent answers came.
+    Poll {
+        /// Polling starts this long before the input is due, µs (covers the wake-up's latency).
+        lead_us: u32,
+        /// Polling stops this long after it was due, µs.
+        window_us: u32,
+    },
+}
+
 /// When the supervisor considers a started process ready.
 #[derive(Debug, Clone, Copy, PartialEq, Eq, Serialize, Deserialize)]
 #[serde(rename_all = "snake_case")]
@@ -477,6 +497,9 @@ pub struct ProcessCfg {
     /// Real-time settings.
     #[serde(default)]
     pub rt: ProcessRtCfg,
+    /// How it waits for its input on the 10 ms path (hwio and infer only).
+    #[serde(default)]
+    pub wait: WaitCfg,
     /// Whether the leg depends on it (the default). `false` (role `other` only): its failure to
     /// start, crash or hang never changes the system state; it is restarted on a restart budget
     /// of its own, not waited for when re-arming, and given up on (the stack goes on without
@@ -1140,6 +1163,18 @@ impl RtConfig {
             }
             if let Some(us) = pr.rt.cpu_latency_us {
                 c.range(&k("rt.cpu_latency_us"), f64::from(us), 0.0, 10_000.0)?;
+            }
+            if let WaitCfg::Poll { lead_us, window_us } = pr.wait {
+                if pr.role == ProcessRole::Other {
+                    return Err(c.fail(
+                        &k("wait.mode"),
+                        "\"poll\"",
+                        "\"event\" for role \"other\" (only hwio and infer wait on the 10 ms path)",
+                    ));
+                }
+                // Bounded: a window is CPU spent spinning every cycle.
+                c.range(&k("wait.lead_us"), f64::from(lead_us), 0.0, 2000.0)?;
+                c.range(&k("wait.window_us"), f64::from(window_us), 0.0, 2000.0)?;
             }
             for dep in &pr.depends_on {
                 if !self.processes.iter().any(|o| &o.name == dep) {
@@ -2042,6 +2077,61 @@ kp = 1.0",
             .expect_err("refused")
             .to_string();
         assert!(msg.contains("start_order below"), "{msg}");
+    }
+
+    #[test]
+    fn the_wait_policy_is_optional_and_checked() {
+        let cfg = RtConfig::parse(&sim_toml(), Path::new("sim.toml")).expect("shipped config");
+        let infer = cfg.process("osl-infer").expect("infer");
+        assert!(matches!(infer.wait, WaitCfg::Poll { .. } | WaitCfg::Event));
+        let text = sim_toml().replace("wait = ", "# wait = ");
+        let cfg = RtConfig::parse(&text, Path::new("sim.toml")).expect("absent: event");
+        assert!(cfg.processes.iter().all(|p| p.wait == WaitCfg::Event));
+        let logger = "rt = {}\n\n[[process]]\nname = \"osl-hwio\"";
+        assert!(sim_toml().contains(logger), "the logger precedes hwio");
+        let poll = "rt = {}\nwait = { mode = \"poll\", lead_us = 100, window_us = 300 }";
+        let text = text.replacen("rt = {}", poll, 1);
+        let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+            .expect_err("the logger does not poll")
+            .to_string();
+        assert!(msg.contains("process[0].wait.mode"), "{msg}");
+        let bad = [
+            (
+                "lead_us = 100, window_us = 3000",
+                "process[1].wait.window_us",
+            ),
+            ("lead_us = 5000, window_us = 300", "process[1].wait.lead_us"),
+            ("lead_us = 100", "window_us"),
+            ("lead_us = 100, window_us = 300, spin = true", "spin"),
+        ];
+        let base = sim_toml().replace("wait = ", "# wait = ");
+        for (fields, key) in bad {
+            let text = base.replacen(
+                "args = [\"--backend\", \"sim\"]",
+                &format!("args = [\"--backend\", \"sim\"]\nwait = {{ mode = \"poll\", {fields} }}"),
+                1,
+            );
+            let msg = RtConfig::parse(&text, Path::new("sim.toml"))
+                .expect_err(fields)
+                .to_string();
+            assert!(
+                msg.contains(key) && msg.contains("sim.toml"),
+                "{fields}: {msg}"
+            );
+        }
+        let text = base.replacen(
+            "args = [\"--backend\", \"sim\"]",
+            "args = [\"--backend\", \"sim\"]\nwait = { mode = \"poll\", lead_us = 0, window_us = 2000 }",
+            1,
+        );
+        let cfg = RtConfig::parse(&text, Path::new("sim.toml")).expect("in range");
+        assert_eq!(
+            cfg.process("osl-hwio").expect("hwio").wait,
+            WaitCfg::Poll {
+                lead_us: 0,
+                window_us: 2000
+            }
+        );
     }
 
     #[test]

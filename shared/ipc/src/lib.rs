@@ -592,6 +592,41 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Publisher<T> {
     }
 }
 
+/// A bounded window in which [`Subscriber::wait_scheduled`] polls instead of sleeping: from
+/// shortly before the input is due to a little after (absolute `CLOCK_MONOTONIC` ns).
+#[derive(Debug, Clone, Copy, PartialEq, Eq)]
+pub struct PollWindow {
+    /// Stop sleeping and start polling here.
+    pub from_ns: u64,
+    /// Stop polling here; a later input is waited for on its event.
+    pub until_ns: u64,
+}
+
+impl PollWindow {
+    /// The window around an input due at `due_ns`: from `lead_ns` before it to `after_ns` past it.
+    pub fn around(due_ns: u64, lead_ns: u64, after_ns: u64) -> PollWindow {
+        PollWindow {
+            from_ns: due_ns.saturating_sub(lead_ns),
+            until_ns: due_ns.saturating_add(after_ns),
+        }
+    }
+}
+
+/// What scheduled waits cost and how they ended; a process reports these at exit.
+#[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
+pub struct WaitStats {
+    /// Calls of [`Subscriber::wait_scheduled`].
+    pub waits: u64,
+    /// The input was found by polling (no kernel wake-up after it arrived).
+    pub by_poll: u64,
+    /// The input woke the process through its event: early (before the window) or late (after).
+    pub by_event: u64,
+    /// Nothing came before the deadline.
+    pub timed_out: u64,
+    /// Time spent spinning in poll windows, ns: the CPU that polling costs.
+    pub spin_ns: u64,
+}
+
 /// Outcome of [`Subscriber::wait_until`].
 #[derive(Debug, Clone, Copy, PartialEq, Eq)]
 pub enum Wake {
@@ -677,6 +712,69 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
         }
     }
 
+    /// True when a sample is waiting to be received (it is not taken).
+    pub fn has_samples(&self) -> Result<bool, IpcError> {
+        self.subscriber.has_samples().map_err(|_| IpcError::Io {
+            what: "peek",
+            topic: self.topic,
+            detail: "subscriber could not reach its publishers",
+        })
+    }
+
+    /// Waits for an input that is due at a known time (docs/architecture.md §2): sleeps on the
+    /// event until `window.from_ns` (an early input still wakes it), then polls `ready` until
+    /// `window.until_ns`, then sleeps on the event again until `deadline_ns`. Never past the
+    /// deadline. `ready` says whether the input is there (e.g. [`Subscriber::has_samples`] of
+    /// this and a sibling subscriber that notifies the same event); `stats` counts the outcome
+    /// and the time spun.
+    ///
+    /// An input found by polling leaves its notification pending; the next call drains it first,
+    /// so it does not end the next sleep early.
+    pub fn wait_scheduled(
+        &self,
+        window: PollWindow,
+        deadline_ns: u64,
+        mut ready: impl FnMut() -> bool,
+        stats: &mut WaitStats,
+    ) -> Result<Wake, IpcError> {
+        stats.waits += 1;
+        self.listener.try_wait(|_| {}).map_err(|_| IpcError::Io {
+            what: "wait",
+            topic: self.topic,
+            detail: "listener wait failed",
+        })?;
+        // Checked after the drain: an input that came before it is seen here, one after it
+        // notifies again.
+        if ready() {
+            stats.by_poll += 1;
+            return Ok(Wake::Notified);
+        }
+        let from = window.from_ns.min(deadline_ns);
+        if osl_rt::now_ns() < from && self.wait_until(from)? == Wake::Notified {
+            stats.by_event += 1;
+            return Ok(Wake::Notified);
+        }
+        let end = window.until_ns.min(deadline_ns);
+        let spin_start = osl_rt::now_ns();
+        let mut now = spin_start;
+        while now < end {
+            if ready() {
+                stats.spin_ns += now - spin_start;
+                stats.by_poll += 1;
+                return Ok(Wake::Notified);
+            }
+            std::hint::spin_loop();
+            now = osl_rt::now_ns();
+        }
+        stats.spin_ns += now.saturating_sub(spin_start);
+        let w = self.wait_until(deadline_ns)?;
+        match w {
+            Wake::Notified => stats.by_event += 1,
+            Wake::Deadline => stats.timed_out += 1,
+        }
+        Ok(w)
+    }
+
     /// Number of publishers currently connected to the topic.
     pub fn publishers(&self) -> usize {
         self.factory.dynamic_config().number_of_publishers()
@@ -750,6 +848,119 @@ mod tests {
         let others = a.other_alive_nodes();
         assert_eq!(others.len(), 1);
         assert_eq!(others[0].name, "sub");
+    }
+
+    /// A thread with its own node that sends one frame on `prefix`'s sensor topic at `at_ns`
+    /// and keeps its publisher until the sender is told to go (a subscriber that has not
+    /// connected yet would lose the sample of a publisher that is gone).
+    struct SendAt {
+        done: std::sync::mpsc::Sender<()>,
+        thread: std::thread::JoinHandle<()>,
+    }
+
+    impl SendAt {
+        fn new(prefix: &str, at_ns: u64) -> SendAt {
+            let prefix = prefix.to_string();
+            let (done, wait) = std::sync::mpsc::channel();
+            let thread = std::thread::spawn(move || {
+                let bus = Bus::open(&prefix, "late-pub").expect("bus");
+                let p = bus
+                    .publisher::<SensorFrame>(&topic::SENSOR_FRAME)
+                    .expect("publisher");
+                while p.subscribers() == 0 {
+                    std::thread::sleep(Duration::from_millis(1));
+                }
+                p.update_connections();
+                let now = osl_rt::now_ns();
+                if at_ns > now {
+                    std::thread::sleep(Duration::from_nanos(at_ns - now));
+                }
+                p.send(&SensorFrame::default()).expect("send");
+                let _ = wait.recv();
+            });
+            SendAt { done, thread }
+        }
+
+        fn finish(self) {
+            let _ = self.done.send(());
+            self.thread.join().expect("sender");
+        }
+    }
+
+    #[test]
+    fn a_scheduled_wait_polls_in_its_window_and_falls_back_to_the_event() {
+        let prefix = unique_prefix("sched");
+        let b = Bus::open(&prefix, "sub").expect("bus");
+        let s = b
+            .subscriber::<SensorFrame>(&topic::SENSOR_FRAME)
+            .expect("subscriber");
+        let ms = 1_000_000u64;
+        let mut st = WaitStats::default();
+
+        // Due inside the window: found by polling, and the spin is bounded by the window.
+        let t = osl_rt::now_ns();
+        let tx = SendAt::new(&prefix, t + 50 * ms);
+        let w = PollWindow {
+            from_ns: t + 5 * ms,
+            until_ns: t + 2_000 * ms,
+        };
+        let ready = || s.has_samples().expect("peek");
+        assert_eq!(
+            s.wait_scheduled(w, t + 3_000 * ms, ready, &mut st)
+                .expect("wait"),
+            Wake::Notified
+        );
+
+        assert_eq!((st.waits, st.by_poll, st.by_event), (1, 1, 0));
+        assert!(st.spin_ns > 0 && st.spin_ns < 1_995 * ms, "{st:?}");
+        assert!(s.try_recv().expect("recv").is_some());
+        tx.finish();
+
+        // Its notification is still pending: the next wait drains it and, with nothing sent,
+        // ends at its deadline (an undrained one would end it at once).
+        let t = osl_rt::now_ns();
+        let w = PollWindow::around(t + 500 * ms, ms, ms);
+        assert_eq!(
+            s.wait_scheduled(w, t + 30 * ms, ready, &mut st)
+                .expect("wait"),
+            Wake::Deadline
+        );
+        assert!(osl_rt::now_ns() >= t + 30 * ms);
+        assert_eq!((st.timed_out, st.by_event), (1, 0));
+
+        // Early (before the window): the event wakes it, long before the window opens.
+        let spun = st.spin_ns;
+        let t = osl_rt::now_ns();
+        let tx = SendAt::new(&prefix, t + 10 * ms);
+        let w = PollWindow::around(t + 2_000 * ms, ms, ms);
+        assert_eq!(
+            s.wait_scheduled(w, t + 3_000 * ms, ready, &mut st)
+                .expect("wait"),
+            Wake::Notified
+        );
+        assert!(osl_rt::now_ns() < t + 1_999 * ms);
+
+        assert_eq!((st.by_event, st.spin_ns), (1, spun));
+        assert!(s.try_recv().expect("recv").is_some());
+        tx.finish();
+
+        // Late (after the window): the spin stops at the window's end, the event wakes it.
+        let t = osl_rt::now_ns();
+        let tx = SendAt::new(&prefix, t + 300 * ms);
+        let w = PollWindow {
+            from_ns: t + ms,
+            until_ns: t + 3 * ms,
+        };
+        assert_eq!(
+            s.wait_scheduled(w, t + 3_000 * ms, ready, &mut st)
+                .expect("wait"),
+            Wake::Notified
+        );
+
+        assert!(s.try_recv().expect("recv").is_some());
+        tx.finish();
+        assert_eq!((st.waits, st.by_poll, st.by_event), (4, 1, 2));
+        assert!(st.spin_ns - spun < 250 * ms, "{st:?}");
     }
 
     #[test]

@@ -99,6 +99,84 @@ pub fn apply_rt(cfg: &RtConfig, name: &str) {
     }
 }
 
+/// How a 10 ms process waited for its input (`[[process]].wait`) and what it cost.
+#[derive(Debug, Default, Clone, Copy, Serialize)]
+pub struct WaitReport {
+    /// `event` or `poll`.
+    pub mode: &'static str,
+    /// Outcomes of the scheduled waits (all zero in event mode).
+    #[serde(flatten)]
+    pub stats: osl_ipc::WaitStats,
+    /// Time spent spinning as a share of the process's run time.
+    pub spin_share: f64,
+}
+
+impl WaitReport {
+    /// The report of `stats` under `wait` over `run_ns` of running.
+    pub fn new(wait: osl_config::WaitCfg, stats: osl_ipc::WaitStats, run_ns: u64) -> WaitReport {
+        WaitReport {
+            mode: match wait {
+                osl_config::WaitCfg::Event => "event",
+                osl_config::WaitCfg::Poll { .. } => "poll",
+            },
+            stats,
+            spin_share: stats.spin_ns as f64 / run_ns.max(1) as f64,
+        }
+    }
+}
+
+/// This process's CPU time (all threads) against wall time since [`CpuClock::start`]: what a
+/// process costs the machine, for the run summary (on a shared machine a spinning poll shows
+/// here).
+#[derive(Debug, Clone, Copy)]
+pub struct CpuClock {
+    cpu_ns: u64,
+    wall_ns: u64,
+}
+
+/// A [`CpuClock`] reading.
+#[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq)]
+pub struct CpuUse {
+    /// CPU time used, s.
+    pub cpu_s: f64,
+    /// Wall time, s.
+    pub wall_s: f64,
+    /// `cpu_s / wall_s` (1.0 = one core busy all the time).
+    pub share: f64,
+}
+
+fn process_cpu_ns() -> u64 {
+    let mut ts = libc::timespec {
+        tv_sec: 0,
+        tv_nsec: 0,
+    };
+    // SAFETY: a valid timespec; CLOCK_PROCESS_CPUTIME_ID exists on every Linux.
+    unsafe { libc::clock_gettime(libc::CLOCK_PROCESS_CPUTIME_ID, &mut ts) };
+    ts.tv_sec as u64 * 1_000_000_000 + ts.tv_nsec as u64
+}
+
+impl CpuClock {
+    /// Starts counting now (after set-up, so loading models is not counted).
+    pub fn start() -> CpuClock {
+        CpuClock {
+            cpu_ns: process_cpu_ns(),
+            wall_ns: osl_rt::now_ns(),
+        }
+    }
+
+    /// CPU and wall time since the start.
+    pub fn read(&self) -> CpuUse {
+        let cpu = process_cpu_ns().saturating_sub(self.cpu_ns) as f64 * 1e-9;
+        let wall = osl_rt::now_ns().saturating_sub(self.wall_ns) as f64 * 1e-9;
+        let r = |v: f64| (v * 1e4).round() / 1e4;
+        CpuUse {
+            cpu_s: r(cpu),
+            wall_s: r(wall),
+            share: if wall > 0.0 { r(cpu / wall) } else { 0.0 },
+        }
+    }
+}
+
 /// p50/p99/max of a histogram of nanoseconds, in µs.
 #[derive(Debug, Clone, Copy, Default, Serialize, serde::Deserialize, PartialEq)]
 pub struct Percentiles {
