@@ -18,7 +18,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use osl_config::{Policy, RtConfig};
+use osl_config::{Policy, ProcessRole, RtConfig, WaitCfg};
 use osl_ipc::{Bus, topic};
 use osl_msgs::{SupervisorState, SystemState};
 use osl_rt::rt_alloc::{
@@ -67,13 +67,14 @@ struct Counts {
 }
 
 fn run_stack(policy: Policy) -> Counts {
-    run_stack_on("rt-config/sim.toml", policy)
+    run_stack_on("rt-config/sim.toml", policy, |_| {})
 }
 
-/// [`run_stack`] on the config `config` (relative to the repository).
-fn run_stack_on(config: &str, policy: Policy) -> Counts {
+/// [`run_stack`] on the config `config` (relative to the repository), changed by `tweak`.
+fn run_stack_on(config: &str, policy: Policy, tweak: fn(&mut RtConfig)) -> Counts {
     let cfg_path = repo_root().join(config);
-    let cfg = RtConfig::load(&cfg_path).expect("config");
+    let mut cfg = RtConfig::load(&cfg_path).expect("config");
+    tweak(&mut cfg);
     let prefix = unique_prefix("alloc");
     let bus = Bus::open(&prefix, "test-supervisor").expect("bus");
     let state = bus
@@ -214,6 +215,27 @@ fn hwio_and_infer_cycles_do_not_allocate_tcn() {
 fn hwio_with_the_output_envelope_does_not_allocate() {
     let cfg = RtConfig::load(&repo_root().join("rt-config/envelope.toml")).expect("config");
     assert!(cfg.envelope_table.is_some(), "the envelope is on");
-    let c = run_stack_on("rt-config/envelope.toml", Policy::Impedance);
+    let c = run_stack_on("rt-config/envelope.toml", Policy::Impedance, |_| {});
     check_common(&c);
+}
+
+/// hwio and infer polling for their inputs (`[[process]].wait`, docs/architecture.md §2), infer
+/// with a warm tick when its window opens: still no system allocation.
+#[test]
+fn polling_cycles_with_a_warm_tick_do_not_allocate_tcn() {
+    let c = run_stack_on("rt-config/sim.toml", Policy::Tcn, |cfg| {
+        for p in cfg
+            .processes
+            .iter_mut()
+            .filter(|p| p.role != ProcessRole::Other)
+        {
+            p.wait = WaitCfg::Poll {
+                lead_us: 600,
+                window_us: 500,
+                warm: p.role == ProcessRole::Infer,
+            };
+        }
+    });
+    check_common(&c);
+    assert!(c.inf.pooled > c.inf_sent, "the TCN tick ran tract");
 }

@@ -190,7 +190,9 @@ impl BusIo {
         let live = self.live_channel;
         match self.wait {
             WaitCfg::Event => self.commands[live].wait_until(until),
-            WaitCfg::Poll { lead_us, window_us } => {
+            WaitCfg::Poll {
+                lead_us, window_us, ..
+            } => {
                 let w = PollWindow::around(
                     self.expected_answer_ns(),
                     u64::from(lead_us) * 1000,

@@ -4,7 +4,10 @@
 //!   per tick) against rerunning the full 187-sample window, with the ratio;
 //! - the whole infer tick (both models and the control law, `osl_policy::tcn`) as the
 //!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
-//!   between, as in the service;
+//!   between, as in the service; then paced as a polling infer runs it (`[[process]].wait =
+//!   poll`): awake and spinning from shortly before the tick, and with a warm tick
+//!   (`ControlPolicy::warm`, `[models] warm_ahead`) when the window opens. Minor page faults
+//!   per paced tick tell whether pages were lost while asleep;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!
 //! Criterion measures the mean of each (with its confidence interval); a second pass over the
@@ -100,6 +103,14 @@ fn timed(mut step: impl FnMut(usize), n: usize) -> Vec<f64> {
     out
 }
 
+/// Minor page faults of this process so far.
+fn minor_faults() -> i64 {
+    // SAFETY: getrusage fills the struct it is given.
+    let mut ru: libc::rusage = unsafe { std::mem::zeroed() };
+    unsafe { libc::getrusage(libc::RUSAGE_SELF, &mut ru) };
+    ru.ru_minflt
+}
+
 fn main() {
     let cfg = RtConfig::load(&config_path()).expect("config");
     let frames = frames(&cfg);
@@ -164,6 +175,7 @@ fn main() {
     let period = Duration::from_millis(10);
     let t_start = Instant::now();
     let mut paced_ns = Vec::with_capacity(PACED_TICKS);
+    let faults0 = minor_faults();
     for i in 0..WARMUP + PACED_TICKS {
         let next = t_start + period * i as u32;
         if let Some(d) = next.checked_duration_since(Instant::now()) {
@@ -176,6 +188,48 @@ fn main() {
         }
     }
     let paced = percentiles(paced_ns);
+    let paced_faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
+    // Paced as a polling infer: sleep until `lead` before the tick, optionally warm, spin.
+    let mut paced_polled = |lead: Duration, warm: bool| {
+        let mut policy =
+            osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+        let t_start = Instant::now() + period;
+        let mut ns = Vec::with_capacity(PACED_TICKS);
+        let faults0 = minor_faults();
+        for i in 0..WARMUP + PACED_TICKS {
+            let next = t_start + period * i as u32;
+            if let Some(d) = (next - lead).checked_duration_since(Instant::now()) {
+                std::thread::sleep(d);
+            }
+            if warm {
+                policy.warm();
+            }
+            while Instant::now() < next {
+                std::hint::spin_loop();
+            }
+            let t = Instant::now();
+            black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
+            if i >= WARMUP {
+                ns.push(t.elapsed().as_nanos() as f64);
+            }
+        }
+        let faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
+        (percentiles(ns), faults)
+    };
+    let (spun, spun_faults) = paced_polled(Duration::from_micros(150), false);
+    let (warmed, warmed_faults) = paced_polled(Duration::from_micros(600), true);
+    // The outputs with a warm tick before every step are those without, bit for bit.
+    let mut plain =
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    let mut warm =
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    let (mut c2, mut e2) = (ActuatorCommand::default(), Estimate::default());
+    let same = frames.iter().all(|f| {
+        plain.step(f, &mut cmd, &mut est);
+        warm.warm();
+        warm.step(f, &mut c2, &mut e2);
+        format!("{cmd:?}{est:?}") == format!("{c2:?}{e2:?}")
+    });
     // Allocations per tick on a thread with the services' pool, as osl-infer's control thread.
     let (sys, pooled) = std::thread::scope(|s| {
         s.spawn(|| {
@@ -218,12 +272,36 @@ fn main() {
         tick.0, tick.1, tick.2
     );
     println!(
-        "infer tick paced at 10 ms (sleep between) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   paced/hot p50 {:.1}x, p99 {:.1}x",
+        "infer tick paced at 10 ms (sleep between) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   paced/hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {paced_faults:.2}",
         paced.0,
         paced.1,
         paced.2,
         paced.0 / tick.0,
         paced.1 / tick.1
+    );
+    println!(
+        "infer tick paced, spinning from 150 µs before p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {spun_faults:.2}",
+        spun.0,
+        spun.1,
+        spun.2,
+        spun.0 / tick.0,
+        spun.1 / tick.1
+    );
+    println!(
+        "infer tick paced, warm tick at 600 µs before, then spinning p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {warmed_faults:.2}",
+        warmed.0,
+        warmed.1,
+        warmed.2,
+        warmed.0 / tick.0,
+        warmed.1 / tick.1
+    );
+    println!(
+        "commands and estimates with a warm tick before every step: {}",
+        if same {
+            "identical to those without"
+        } else {
+            "DIFFERENT"
+        }
     );
     println!("allocations per tick with the services' pool: system {sys:.2}, pool {pooled:.1}");
 }

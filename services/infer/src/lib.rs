@@ -5,7 +5,7 @@ use std::path::Path;
 
 use anyhow::Context;
 use osl_config::{Policy, RtConfig, WaitCfg};
-use osl_ipc::{Bus, PollWindow, Publisher, Subscriber, WaitStats, topic};
+use osl_ipc::{Bus, PollWindow, Publisher, Subscriber, WaitStats, Wake, topic};
 use osl_msgs::{
     ActuatorCommand, Estimate, Mode, OperatorMode, Phase, RunState, SensorFrame, ServiceKind,
     SupervisorState,
@@ -231,15 +231,39 @@ impl Infer {
         match (self.wait, self.next_frame_ns) {
             // hwio's clock does not drift: the next frame is due one period after the last.
             // A stale expectation (hwio paused) waits on the event as in event mode.
-            (WaitCfg::Poll { lead_us, window_us }, Some(due))
-                if due + u64::from(window_us) * 1000 >= now =>
-            {
+            (
+                WaitCfg::Poll {
+                    lead_us,
+                    window_us,
+                    warm,
+                },
+                Some(due),
+            ) if due + u64::from(window_us) * 1000 >= now => {
                 let w =
                     PollWindow::around(due, u64::from(lead_us) * 1000, u64::from(window_us) * 1000);
                 let frames = &self.frames;
-                // A peek that fails ends the poll; `latest` below reports nothing either way.
-                let ready = || frames.has_samples().unwrap_or(true);
-                let _ = frames.wait_scheduled(w, deadline, ready, &mut self.wait_stats);
+                let mut early = false;
+                if warm {
+                    // Sleep on the event until the window opens; an early frame needs no warm
+                    // tick, one on time finds the policy warmed.
+                    if now < w.from_ns {
+                        early = matches!(
+                            frames.wait_until(w.from_ns.min(deadline)),
+                            Ok(Wake::Notified)
+                        );
+                    }
+                    if early {
+                        self.wait_stats.waits += 1;
+                        self.wait_stats.by_event += 1;
+                    } else {
+                        self.policy.warm();
+                    }
+                }
+                if !early {
+                    // A peek that fails ends the poll; `latest` below reports nothing either way.
+                    let ready = || frames.has_samples().unwrap_or(true);
+                    let _ = frames.wait_scheduled(w, deadline, ready, &mut self.wait_stats);
+                }
             }
             _ => {
                 let _ = self.frames.wait_until(deadline);

@@ -377,6 +377,11 @@ pub enum WaitCfg {
         lead_us: u32,
         /// Polling stops this long after it was due, µs.
         window_us: u32,
+        /// osl-infer only: when the window opens, run a scratch tick of the policy
+        /// (`ControlPolicy::warm`) so the frame's tick finds weights and code in cache;
+        /// `lead_us` must then cover one tick.
+        #[serde(default)]
+        warm: bool,
     },
 }
 
@@ -1164,7 +1169,19 @@ impl RtConfig {
             if let Some(us) = pr.rt.cpu_latency_us {
                 c.range(&k("rt.cpu_latency_us"), f64::from(us), 0.0, 10_000.0)?;
             }
-            if let WaitCfg::Poll { lead_us, window_us } = pr.wait {
+            if let WaitCfg::Poll {
+                lead_us,
+                window_us,
+                warm,
+            } = pr.wait
+            {
+                if warm && pr.role != ProcessRole::Infer {
+                    return Err(c.fail(
+                        &k("wait.warm"),
+                        "true",
+                        "false except for role \"infer\" (only a policy has a tick to warm)",
+                    ));
+                }
                 if pr.role == ProcessRole::Other {
                     return Err(c.fail(
                         &k("wait.mode"),
@@ -2129,9 +2146,15 @@ kp = 1.0",
             cfg.process("osl-hwio").expect("hwio").wait,
             WaitCfg::Poll {
                 lead_us: 0,
-                window_us: 2000
+                window_us: 2000,
+                warm: false
             }
         );
+        let warm_hwio = text.replace("window_us = 2000 }", "window_us = 2000, warm = true }");
+        let msg = RtConfig::parse(&warm_hwio, Path::new("sim.toml"))
+            .expect_err("hwio has no tick to warm")
+            .to_string();
+        assert!(msg.contains("process[1].wait.warm"), "{msg}");
     }
 
     #[test]

@@ -584,6 +584,9 @@ enum Exec {
         state: Box<TypedSimpleState>,
         /// `[1, C, 1]`, rewritten in place every tick.
         input: Arc<Tensor>,
+        /// A second state of the same plan (same weights, same code): [`Model::warm`] runs it
+        /// so that the next real tick finds them in cache; its own history is never read.
+        scratch: Box<TypedSimpleState>,
     },
 }
 
@@ -755,10 +758,15 @@ impl Model {
                     .and_then(|m| m.into_runnable())
                     .map_err(tract_err("optimising the pulsed model"))?;
                 let state = Box::new(plan.spawn().map_err(tract_err("spawning the state"))?);
+                let scratch = Box::new(plan.spawn().map_err(tract_err("spawning the state"))?);
                 let input = Arc::new(
                     Tensor::zero::<f32>(&[1, c, 1]).map_err(tract_err("allocating the input"))?,
                 );
-                Exec::Streaming { state, input }
+                Exec::Streaming {
+                    state,
+                    input,
+                    scratch,
+                }
             }
         };
         let inv_std = card.input.std.iter().map(|s| 1.0 / s).collect();
@@ -869,6 +877,20 @@ impl Model {
         Ok(())
     }
 
+    /// Runs one tick of the same plan on a scratch state with the last input, so that the
+    /// weights, tract's code and the allocation pool are warm when the next sample comes
+    /// (docs/architecture.md §2: infer calls it when its poll window opens). The model's own
+    /// history and outputs are untouched. A no-op in full-window mode (one tick there is the
+    /// whole cost, and it has no state to spare).
+    pub fn warm(&mut self) -> Result<(), ModelError> {
+        if let Exec::Streaming { input, scratch, .. } = &mut self.exec {
+            scratch
+                .run(tvec!(TValue::from_const(input.clone())))
+                .map_err(tract_err("running the scratch pulse"))?;
+        }
+        Ok(())
+    }
+
     /// Feeds one raw sample (SI units, card channel order), z-scores it and returns the
     /// model's outputs for that time step, in card output order.
     ///
@@ -915,7 +937,7 @@ impl Model {
                     .run(tvec!(TValue::from_const(window.clone())))
                     .map_err(tract_err("running the window"))?
             }
-            Exec::Streaming { state, input } => {
+            Exec::Streaming { state, input, .. } => {
                 {
                     let mut view = Arc::make_mut(input)
                         .to_plain_array_view_mut::<f32>()

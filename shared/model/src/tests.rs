@@ -199,6 +199,29 @@ fn stream_equals_window(role: Role) {
     assert!(stream.is_warm() && window.is_warm());
 }
 
+/// A warm tick before each step (what infer does when its poll window opens) changes no bit of
+/// any output: it runs on a scratch state of the same plan.
+#[test]
+fn warming_before_each_step_changes_no_output() {
+    for role in [Role::Stance, Role::Swing] {
+        let f = fixture(role);
+        let mut plain = f.load(ExecMode::Streaming).expect("streaming loads");
+        let mut warmed = f.load(ExecMode::Streaming).expect("streaming loads");
+        let raw = raw_sequence(&f.card, 400, 9);
+        let mut differs = false;
+        for (t, x) in raw.iter().enumerate() {
+            let a = plain.step(x).expect("step").to_vec();
+            warmed.warm().expect("warm");
+            warmed.warm().expect("warm");
+            let b = warmed.step(x).expect("step").to_vec();
+            let bits = |v: &[f32]| v.iter().map(|y| y.to_bits()).collect::<Vec<_>>();
+            assert_eq!(bits(&a), bits(&b), "{role}: t = {t}");
+            differs |= t > 0 && a.iter().any(|y| *y != 0.0);
+        }
+        assert!(differs, "{role}: outputs were all zero (vacuous)");
+    }
+}
+
 #[test]
 fn streaming_equals_full_window_stance() {
     stream_equals_window(Role::Stance);

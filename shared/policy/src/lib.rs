@@ -46,6 +46,11 @@ pub trait ControlPolicy {
     /// The experimenter's latest mode choice (`osl-mode`; [`Mode::Unknown`] when none), given
     /// before every step. Policies that need no mode (the TCN's point) ignore it.
     fn set_operator_mode(&mut self, _mode: Mode) {}
+
+    /// Called shortly before the next frame is due (`[models] warm_ahead`): bring what the next
+    /// step needs into cache without changing what it will compute. Must not allocate from the
+    /// system. The default does nothing.
+    fn warm(&mut self) {}
 }
 
 /// The impedance baseline as a [`ControlPolicy`].

@@ -106,6 +106,12 @@ impl ControlPolicy for TcnPolicy {
             .max(self.swing.card().receptive_field) as u64
     }
 
+    fn warm(&mut self) {
+        // A failed scratch tick changes nothing the real one computes; the real tick reports.
+        let _ = self.stance.warm();
+        let _ = self.swing.warm();
+    }
+
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
         // Both models are stepped whatever the other did, so neither's history goes stale. A
         // refused sample (non-finite channel) leaves a model's history untouched; a non-finite
