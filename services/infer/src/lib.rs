@@ -99,7 +99,7 @@ pub struct Infer {
     /// How it waits for frames, when the next is due and what waiting cost.
     wait: WaitCfg,
     period_ns: u64,
-    next_frame_ns: Option<u64>,
+    schedule: osl_ipc::ArrivalSchedule,
     wait_stats: WaitStats,
     started_ns: u64,
     cpu: CpuClock,
@@ -203,7 +203,7 @@ impl Infer {
             wait_ns: (cfg.system.infer_idle_wake_ms * 1e6) as u64,
             wait: cfg.process(name).map_or(WaitCfg::Event, |p| p.wait),
             period_ns: cfg.period_ns(),
-            next_frame_ns: None,
+            schedule: osl_ipc::ArrivalSchedule::default(),
             wait_stats: WaitStats::default(),
             started_ns: now_ns(),
             cpu: CpuClock::start(),
@@ -228,8 +228,8 @@ impl Infer {
     pub fn cycle(&mut self) -> Option<u64> {
         let now = now_ns();
         let deadline = now + self.wait_ns;
-        match (self.wait, self.next_frame_ns) {
-            // hwio's clock does not drift: the next frame is due one period after the last.
+        match (self.wait, self.schedule.next_due(self.period_ns)) {
+            // hwio's clock does not drift: the next frame is due where the latest ones put it.
             // A stale expectation (hwio paused) waits on the event as in event mode.
             (
                 WaitCfg::Poll {
@@ -339,7 +339,7 @@ impl Infer {
         } else {
             t0
         };
-        self.next_frame_ns = Some(sent + self.period_ns);
+        self.schedule.record(frame.seq, sent);
     }
 
     fn housekeeping(&mut self, answered: bool) {

@@ -370,8 +370,8 @@ pub enum WaitCfg {
     Event,
     /// Sleep (on the event, so an early input still wakes it) until `lead_us` before the input
     /// is due, then poll for it until `window_us` after; a later input is waited for on the
-    /// event. osl-infer expects the frame one period after the last one; osl-hwio expects the
-    /// command as soon after the frame as the recent answers came.
+    /// event. osl-infer expects the frame where the latest frames' times put it; osl-hwio
+    /// expects the command as soon after the frame as the recent answers came.
     Poll {
         /// Polling starts this long before the input is due, µs (covers the wake-up's latency).
         lead_us: u32,

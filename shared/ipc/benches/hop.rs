@@ -11,8 +11,8 @@
 //! The paced part runs the stack's pattern instead: the main side (hwio) sends on an absolute
 //! 2 ms grid and sleeps between sends, so both sides pay a wake-up from idle each hop. Three
 //! ways, same run: iceoryx2 with event waits, the Unix socket, and iceoryx2 with the
-//! schedule-aware wait (`Subscriber::wait_scheduled`: the echo expects the ping one period
-//! after the last, the main side the pong as soon after the ping as the recent ones came; both
+//! schedule-aware wait (`Subscriber::wait_scheduled`: the echo expects the ping where the
+//! latest pings' times put it, the main side the pong as soon after the ping as the recent ones came; both
 //! poll from 150 µs before to 500 µs after, as `[[process]].wait` would configure them).
 //! Run: `cargo bench -p osl-ipc --bench hop`.
 
@@ -20,7 +20,7 @@ use std::io::{Read, Write};
 use std::os::unix::net::UnixStream;
 use std::process::{Command, Stdio};
 
-use osl_ipc::{Bus, PollWindow, Topic, WaitStats};
+use osl_ipc::{ArrivalSchedule, Bus, PollWindow, Topic, WaitStats};
 use osl_msgs::SensorFrame;
 use osl_rt::{Histogram, PeriodicClock, now_ns};
 
@@ -133,22 +133,22 @@ fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
 }
 
 /// The echo of the paced exchange: answers each ping; with `Scheduled` it expects the next one
-/// period after the last ping's send stamp.
+/// where the latest pings' send stamps put it (`ArrivalSchedule`, as osl-infer does).
 fn paced_echo(prefix: &str, pacing: Pacing) {
     let bus = Bus::open(prefix, "bench-echo").expect("bus");
     let sub = bus.subscriber::<SensorFrame>(&PING).expect("ping sub");
     let publ = bus.publisher::<SensorFrame>(&PONG).expect("pong pub");
     let mut stats = WaitStats::default();
-    let mut due: Option<u64> = None;
+    let mut schedule = ArrivalSchedule::default();
     for _ in 0..WARMUP + PACED_ROUNDS {
         loop {
             if let Some(f) = sub.try_recv().expect("recv") {
                 publ.send(&f).expect("send");
-                due = Some(f.t_mono_ns + PERIOD_NS);
+                schedule.record(f.seq, f.t_mono_ns);
                 break;
             }
             let deadline = now_ns() + 1_000_000_000;
-            match (pacing, due) {
+            match (pacing, schedule.next_due(PERIOD_NS)) {
                 (Pacing::Scheduled, Some(d)) => {
                     let w = PollWindow::around(d, LEAD_NS, WINDOW_NS);
                     let ready = || sub.has_samples().expect("peek");

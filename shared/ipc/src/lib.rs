@@ -612,6 +612,38 @@ impl PollWindow {
     }
 }
 
+/// When the next input of a periodic publisher is due (the [`PollWindow`]'s place). hwio publishes
+/// on an absolute grid plus a delay that varies (sensing, its own wake-up), so the last frame's
+/// time plus a period is late whenever that frame was; the latest inputs' times projected onto
+/// the next seq, at their earliest, are not. Fixed size: no allocation.
+#[derive(Debug, Default, Clone, Copy)]
+pub struct ArrivalSchedule {
+    /// (seq, sent) of the latest frames, a ring.
+    seen: [(u64, u64); 16],
+    n: usize,
+}
+
+impl ArrivalSchedule {
+    /// A frame `seq` was sent at `sent_ns`. A seq that goes back (a restarted hwio) starts over.
+    pub fn record(&mut self, seq: u64, sent_ns: u64) {
+        if self.n > 0 && seq <= self.seen[(self.n - 1) % self.seen.len()].0 {
+            self.n = 0;
+        }
+        self.seen[self.n % self.seen.len()] = (seq, sent_ns);
+        self.n += 1;
+    }
+
+    /// When frame `last seq + 1` is due, given the period; None before any frame.
+    pub fn next_due(&self, period_ns: u64) -> Option<u64> {
+        let k = self.n.min(self.seen.len());
+        let next = self.seen[(self.n.checked_sub(1)?) % self.seen.len()].0 + 1;
+        self.seen[..k]
+            .iter()
+            .map(|&(seq, sent)| sent + (next - seq) * period_ns)
+            .min()
+    }
+}
+
 /// What scheduled waits cost and how they ended; a process reports these at exit.
 #[derive(Debug, Clone, Copy, Default, PartialEq, Eq, serde::Serialize)]
 pub struct WaitStats {
@@ -961,6 +993,30 @@ mod tests {
         tx.finish();
         assert_eq!((st.waits, st.by_poll, st.by_event), (4, 1, 2));
         assert!(st.spin_ns - spun < 250 * ms, "{st:?}");
+    }
+
+    #[test]
+    fn the_next_frame_is_due_at_the_earliest_projection() {
+        let ms = 1_000_000u64;
+        let mut s = ArrivalSchedule::default();
+        assert_eq!(s.next_due(10 * ms), None);
+        // Frames 0..4 on a 10 ms grid starting at 1 s, sent 300, 50, 800, 120 µs late.
+        for (seq, late_us) in [(0u64, 300u64), (1, 50), (2, 800), (3, 120)] {
+            s.record(seq, 1_000 * ms + seq * 10 * ms + late_us * 1000);
+        }
+        // The last frame (120 µs late) says 1.040 120 s; frame 1 says 1.040 050 s.
+        assert_eq!(s.next_due(10 * ms), Some(1_040 * ms + 50_000));
+        // A skipped frame: seq 5 after 3 projects two periods on.
+        s.record(5, 1_050 * ms + 400_000);
+        assert_eq!(s.next_due(10 * ms), Some(1_060 * ms + 50_000));
+        // Old frames leave the ring: after 16 more frames 200 µs late, that is the due time.
+        for seq in 6..22 {
+            s.record(seq, 1_000 * ms + seq * 10 * ms + 200_000);
+        }
+        assert_eq!(s.next_due(10 * ms), Some(1_220 * ms + 200_000));
+        // hwio restarted: seq back to 0, the old grid is forgotten.
+        s.record(0, 5_000 * ms + 7_000);
+        assert_eq!(s.next_due(10 * ms), Some(5_010 * ms + 7_000));
     }
 
     #[test]

@@ -1,0 +1,86 @@
+#!/usr/bin/env bash
+# How hwio and infer wait for their input (`[[process]].wait`, docs/architecture.md §2), measured
+# on the README's run: writes docs/results/wait.md and one run summary per setting
+# (docs/results/wait-<setting>-<seconds>s.json). Settings: the shipped event waits, polling in a
+# window around the due time, and polling with infer's warm tick. Beside each run the host's
+# steal time (/proc/stat) is read, so a slow run can be told from a machine that took the CPU.
+# SECONDS_PER_RUN (default 60) per setting; needs the release binaries
+# (`cargo build --release --bins`, in target/release or $CARGO_TARGET_DIR/release).
+set -euo pipefail
+cd "$(dirname "$0")/.."
+bin="${CARGO_TARGET_DIR:-target}/release"
+secs="${SECONDS_PER_RUN:-60}"
+# The trial configs sit in rt-config/ so that their relative paths resolve as sim.toml's do.
+cfg="rt-config/.wait-compare-$$.toml"
+trap 'rm -f "$cfg"' EXIT
+out=docs/results/wait.md
+
+steal() { awk '/^cpu / { print $9 }' /proc/stat; }
+hz="$(getconf CLK_TCK)"
+
+# Writes sim.toml with `wait` set for hwio ($1) and the infers ($2) into $cfg.
+variant() {
+    python3 - "$1" "$2" > "$cfg" <<'PY'
+import sys
+hwio, infer = sys.argv[1], sys.argv[2]
+out, role = [], None
+for line in open("rt-config/sim.toml"):
+    if line.startswith("role = "):
+        role = line.split('"')[1]
+    if line.strip() == "rt = {}" and role in ("hwio", "infer"):
+        w = hwio if role == "hwio" else infer
+        if w:
+            line += f"wait = {w}\n"
+        role = None
+    out.append(line)
+print("".join(out), end="")
+PY
+}
+
+settings=(
+    "event||"
+    "poll|{ mode = \"poll\", lead_us = 150, window_us = 500 }|{ mode = \"poll\", lead_us = 150, window_us = 500 }"
+    "poll-warm|{ mode = \"poll\", lead_us = 150, window_us = 500 }|{ mode = \"poll\", lead_us = 600, window_us = 500, warm = true }"
+)
+rows=()
+for s in "${settings[@]}"; do
+    IFS='|' read -r name hw inf <<< "$s"
+    variant "$hw" "$inf"
+    json="docs/results/wait-$name-${secs}s.json"
+    echo "== $name: ${secs} s run" >&2
+    s0="$(steal)"
+    "$bin/osl-supervisor" --config "$cfg" --prefix "waitcmp$$" --duration "${secs}s" \
+        --log-dir "$(mktemp -d)" --summary-json "$json" >&2
+    s1="$(steal)"
+    rows+=("$name|$hw|$inf|$json|$(( (s1 - s0) * 1000 / hz ))")
+done
+
+python3 - "$secs" "${rows[@]}" > "$out" <<'PY'
+import json, sys
+secs = sys.argv[1]
+print("# How hwio and infer wait for their input\n")
+print(f"Made with `tools/wait-compare.sh` ({secs} s per setting, the README's run on rt-config/sim.toml "
+      "with `[[process]].wait` changed for hwio and the two infers; docs/architecture.md §2). "
+      "*frame → command*: from hwio publishing the frame to accepting its command. *CPU*: CPU "
+      "time over wall time per process (100 % = one core). *spin*: share of the process's time "
+      "spent polling. *steal*: CPU time the host took from this VM during the run (all vCPUs).\n")
+print("| setting | hwio wait | infer wait | frame → command p50 / p99 / max µs | policy tick p50 / p99 µs | misses | hwio CPU (spin) | infer CPU (spin) | infer-b CPU | logger CPU | supervisor CPU | steal ms |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+for row in sys.argv[2:]:
+    name, hw, inf, path, steal = row.split("|")
+    j = json.load(open(path))
+    procs = {p["name"]: p for p in j["processes"]}
+    def cpu(n):
+        p = procs.get(n, {})
+        share = p.get("cpu_share")
+        spin = (p.get("wait") or {}).get("spin_share")
+        s = "–" if share is None else f"{share * 100:.1f} %"
+        if spin:
+            s += f" ({spin * 100:.1f} %)"
+        return s
+    lat, tick = j["latency_us"], j["infer_tick_us"]
+    print(f"| {name} | `{hw or 'event'}` | `{inf or 'event'}` | {lat['p50']} / {lat['p99']} / {lat['max']} "
+          f"| {tick['p50']} / {tick['p99']} | {j['deadline_misses']} | {cpu('osl-hwio')} | {cpu('osl-infer')} "
+          f"| {cpu('osl-infer-b')} | {cpu('osl-logger')} | {cpu('osl-supervisor')} | {steal} |")
+PY
+echo "wrote $out" >&2
