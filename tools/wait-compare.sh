@@ -49,9 +49,18 @@ for s in "${settings[@]}"; do
     json="docs/results/wait-$name-${secs}s.json"
     echo "== $name: ${secs} s run" >&2
     s0="$(steal)"
+    logs="$(mktemp -d)"
     "$bin/osl-supervisor" --config "$cfg" --prefix "waitcmp$$" --duration "${secs}s" \
-        --log-dir "$(mktemp -d)" --summary-json "$json" >&2
+        --log-dir "$logs" --summary-json "$json" >&2
+    rm -rf "$logs"
     s1="$(steal)"
+    # The recording went to a temporary directory: keep only its file name in the summary.
+    python3 - "$json" <<'PY'
+import json, os, sys
+j = json.load(open(sys.argv[1]))
+j["log_files"] = [os.path.basename(f) for f in j.get("log_files") or []]
+open(sys.argv[1], "w").write(json.dumps(j, indent=2) + "\n")
+PY
     rows+=("$name|$hw|$inf|$json|$(( (s1 - s0) * 1000 / hz ))")
 done
 
