@@ -94,12 +94,16 @@ fn iox_echo(prefix: &str, busy: bool) {
     }
 }
 
-fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
-    let bus = Bus::open(prefix, "bench-main").expect("bus");
-    let publ = bus.publisher::<SensorFrame>(&PING).expect("ping pub");
-    let sub = bus.subscriber::<SensorFrame>(&PONG).expect("pong sub");
-    let mut child = Command::new(exe)
-        .env("OSL_BENCH_ROLE", if busy { "iox-busy" } else { "iox" })
+/// Starts this binary as the echo `role` on `prefix` and waits until both topics connect.
+fn spawn_echo(
+    exe: &str,
+    role: &str,
+    prefix: &str,
+    publ: &osl_ipc::Publisher<SensorFrame>,
+    sub: &osl_ipc::Subscriber<SensorFrame>,
+) -> std::process::Child {
+    let child = Command::new(exe)
+        .env("OSL_BENCH_ROLE", role)
         .env("OSL_BENCH_PREFIX", prefix)
         .stdout(Stdio::null())
         .spawn()
@@ -109,6 +113,20 @@ fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
     }
     publ.update_connections();
     sub.update_connections();
+    child
+}
+
+fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
+    let bus = Bus::open(prefix, "bench-main").expect("bus");
+    let publ = bus.publisher::<SensorFrame>(&PING).expect("ping pub");
+    let sub = bus.subscriber::<SensorFrame>(&PONG).expect("pong sub");
+    let mut child = spawn_echo(
+        exe,
+        if busy { "iox-busy" } else { "iox" },
+        prefix,
+        &publ,
+        &sub,
+    );
     let mut h = Histogram::new();
     let mut f = SensorFrame::default();
     for i in 0..WARMUP + ROUNDS {
@@ -172,17 +190,7 @@ fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitSta
         Pacing::Event => "iox-paced",
         Pacing::Scheduled => "iox-sched",
     };
-    let mut child = Command::new(exe)
-        .env("OSL_BENCH_ROLE", role)
-        .env("OSL_BENCH_PREFIX", prefix)
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("child");
-    while publ.subscribers() == 0 || sub.publishers() == 0 {
-        std::thread::sleep(std::time::Duration::from_millis(1));
-    }
-    publ.update_connections();
-    sub.update_connections();
+    let mut child = spawn_echo(exe, role, prefix, &publ, &sub);
     let mut h = Histogram::new();
     let mut stats = WaitStats::default();
     let mut delays = [u64::MAX; 16];
@@ -229,39 +237,6 @@ fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitSta
     (h, stats)
 }
 
-/// The Unix socket on the same grid: the echo blocks in `read`.
-fn uds_paced_measure(exe: &str) -> Histogram {
-    let dir = std::env::temp_dir().join(format!("osl-bench-p{}", std::process::id()));
-    std::fs::create_dir_all(&dir).expect("dir");
-    let path = dir.join("hop.sock");
-    let listener = std::os::unix::net::UnixListener::bind(&path).expect("bind");
-    let mut child = Command::new(exe)
-        .env("OSL_BENCH_ROLE", "uds-paced")
-        .env("OSL_BENCH_SOCK", &path)
-        .stdout(Stdio::null())
-        .spawn()
-        .expect("child");
-    let (mut s, _) = listener.accept().expect("accept");
-    let mut h = Histogram::new();
-    let mut clock = PeriodicClock::new(PERIOD_NS);
-    let mut f = SensorFrame::default();
-    let mut buf = [0u8; size_of::<SensorFrame>()];
-    for i in 0..WARMUP + PACED_ROUNDS {
-        clock.wait();
-        f.seq = i as u64;
-        let t0 = now_ns();
-        s.write_all(frame_bytes(&f)).expect("write");
-        s.read_exact(&mut buf).expect("read");
-        assert_eq!(frame_from(&buf).seq, f.seq);
-        if i >= WARMUP {
-            h.record((now_ns() - t0) / 2);
-        }
-    }
-    child.wait().expect("child exit");
-    let _ = std::fs::remove_dir_all(&dir);
-    h
-}
-
 fn uds_echo_n(path: &str, n: usize) {
     let mut s = UnixStream::connect(path).expect("connect");
     let mut buf = [0u8; size_of::<SensorFrame>()];
@@ -275,22 +250,32 @@ fn uds_echo(path: &str) {
     uds_echo_n(path, WARMUP + ROUNDS);
 }
 
-fn uds_measure(exe: &str) -> Histogram {
-    let dir = std::env::temp_dir().join(format!("osl-bench-{}", std::process::id()));
+/// The Unix socket: back to back, or `paced` on the 2 ms grid (the echo blocks in `read`).
+fn uds_measure(exe: &str, paced: bool) -> Histogram {
+    let (role, rounds) = if paced {
+        ("uds-paced", PACED_ROUNDS)
+    } else {
+        ("uds", ROUNDS)
+    };
+    let dir = std::env::temp_dir().join(format!("osl-bench-{role}-{}", std::process::id()));
     std::fs::create_dir_all(&dir).expect("dir");
     let path = dir.join("hop.sock");
     let listener = std::os::unix::net::UnixListener::bind(&path).expect("bind");
     let mut child = Command::new(exe)
-        .env("OSL_BENCH_ROLE", "uds")
+        .env("OSL_BENCH_ROLE", role)
         .env("OSL_BENCH_SOCK", &path)
         .stdout(Stdio::null())
         .spawn()
         .expect("child");
     let (mut s, _) = listener.accept().expect("accept");
     let mut h = Histogram::new();
+    let mut clock = PeriodicClock::new(PERIOD_NS);
     let mut f = SensorFrame::default();
     let mut buf = [0u8; size_of::<SensorFrame>()];
-    for i in 0..WARMUP + ROUNDS {
+    for i in 0..WARMUP + rounds {
+        if paced {
+            clock.wait();
+        }
         f.seq = i as u64;
         let t0 = now_ns();
         s.write_all(frame_bytes(&f)).expect("write");
@@ -346,7 +331,7 @@ fn main() {
         size_of::<SensorFrame>()
     );
     let iox = iox_measure(&prefix, exe, false);
-    let uds = uds_measure(exe);
+    let uds = uds_measure(exe, false);
     let busy = iox_measure(&format!("{prefix}b"), exe, true);
     line("iceoryx2 (publish + event)", &iox);
     line("unix domain socket", &uds);
@@ -361,7 +346,7 @@ fn main() {
         PERIOD_NS / 1_000_000
     );
     let (p_iox, _) = paced_measure(&format!("{prefix}p"), exe, Pacing::Event);
-    let p_uds = uds_paced_measure(exe);
+    let p_uds = uds_measure(exe, true);
     let (p_sched, st) = paced_measure(&format!("{prefix}s"), exe, Pacing::Scheduled);
     line("iceoryx2 (publish + event)", &p_iox);
     line("unix domain socket", &p_uds);
