@@ -369,7 +369,6 @@ pub struct Hwio<B: Backend> {
     first_misses: MissLog,
     latency: Histogram,
     lateness: Histogram,
-    started_ns: u64,
     cpu: CpuClock,
 }
 
@@ -472,7 +471,6 @@ impl<B: Backend> Hwio<B> {
             first_misses: MissLog::default(),
             latency: Histogram::new(),
             lateness: Histogram::new(),
-            started_ns: now_ns(),
             cpu: CpuClock::start(),
         })
     }
@@ -619,11 +617,7 @@ impl<B: Backend> Hwio<B> {
             tick_lateness_us: Percentiles::of_ns(&self.lateness),
             completed,
             backend: self.backend.report(),
-            wait: WaitReport::new(
-                self.io.wait,
-                self.io.wait_stats,
-                now_ns().saturating_sub(self.started_ns),
-            ),
+            wait: WaitReport::new(self.io.wait, self.io.wait_stats, self.cpu.wall_ns()),
             cpu: self.cpu.read(),
         }
     }

@@ -6,7 +6,7 @@
 //!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
 //!   between, as in the service; then paced as a polling infer runs it (`[[process]].wait =
 //!   poll`): awake and spinning from shortly before the tick, and with a warm tick
-//!   (`ControlPolicy::warm`, `[models] warm_ahead`) when the window opens. Minor page faults
+//!   (`ControlPolicy::warm`, `[[process]].wait` `warm = true`) when the window opens. Minor page faults
 //!   per paced tick tell whether pages were lost while asleep;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!

@@ -101,7 +101,6 @@ pub struct Infer {
     period_ns: u64,
     schedule: osl_ipc::ArrivalSchedule,
     wait_stats: WaitStats,
-    started_ns: u64,
     cpu: CpuClock,
     status_every: u64,
     last_seq: Option<u64>,
@@ -205,7 +204,6 @@ impl Infer {
             period_ns: cfg.period_ns(),
             schedule: osl_ipc::ArrivalSchedule::default(),
             wait_stats: WaitStats::default(),
-            started_ns: now_ns(),
             cpu: CpuClock::start(),
             status_every: u64::from(cfg.system.status_every_cycles),
             last_seq: None,
@@ -388,11 +386,7 @@ impl Infer {
             frames_skipped: self.skipped,
             infer_tick_us: Percentiles::of_ns(&self.compute),
             phases: self.phases,
-            wait: WaitReport::new(
-                self.wait,
-                self.wait_stats,
-                now_ns().saturating_sub(self.started_ns),
-            ),
+            wait: WaitReport::new(self.wait, self.wait_stats, self.cpu.wall_ns()),
             cpu: self.cpu.read(),
         }
     }

@@ -164,6 +164,11 @@ impl CpuClock {
         }
     }
 
+    /// Wall time since the start, ns.
+    pub fn wall_ns(&self) -> u64 {
+        osl_rt::now_ns().saturating_sub(self.wall_ns)
+    }
+
     /// CPU and wall time since the start.
     pub fn read(&self) -> CpuUse {
         let cpu = process_cpu_ns().saturating_sub(self.cpu_ns) as f64 * 1e-9;
