@@ -21,7 +21,7 @@
 //! osl-infer): no frame lost, every device valid, an I²t bit latching SAFE and the re-arm.
 //!
 //! The simulator runs at a lower priority than hwio (real ActPacks compute on their own
-//! microcontrollers), and an ActPack sample older than `stale_ms` on the one emulated CPU rightly
+//! microcontrollers), and an ActPack sample older than `stale_ms` on the emulated CPUs rightly
 //! faults that actuator for a cycle: the checks allow such moments now and then, never a bus,
 //! encoder or load-cell fault.
 
@@ -45,8 +45,11 @@ use serde_json::Value;
 /// The shipped config of the paper's leg, compiled in: the VM has the binaries, not the
 /// repository.
 const PAPER_TOML: &str = include_str!("../../rt-config/osl-paper-leg.toml");
-const CAL: &str = "model = \"vm\"\nserial = \"vm\"\nexample = true\nmatrix = [[10,0,0,0,0,0],\
-    [0,10,0,0,0,0],[0,0,-1000,0,0,0],[0,0,0,1,0,0],[0,0,0,0,1,0],[0,0,0,0,0,1]]\n";
+/// A load cell's calibration for the run: ±8000 N and ±400 Nm over the amplifier's range at gain
+/// 125 (3.9 N and 0.2 Nm a count), more than the simulated walk's loads (up to about 1400 N and
+/// 210 Nm), which `osl-actpack-sim --loadcell` writes through it.
+const CAL: &str = "model = \"vm\"\nserial = \"vm\"\nexample = true\nmatrix = [[2000,0,0,0,0,0],\
+    [0,2000,0,0,0,0],[0,0,-2000,0,0,0],[0,0,0,100,0,0],[0,0,0,0,100,0],[0,0,0,0,0,100]]\n";
 /// Missed heartbeats after which an ActPack turns its motor off.
 const HEARTBEAT_MISSES: u64 = 5;
 /// What the kill check allows on top of five heartbeat periods (scheduling in the TCG VM).
@@ -97,8 +100,8 @@ fn port(dir: &Path, dev: &str) -> String {
 }
 
 /// Lowers every thread of process `pid` to nice 10. Real ActPacks compute on their own
-/// microcontrollers; in the VM their simulator, whose 1 ms steps take most of the one emulated
-/// CPU, would otherwise starve the process under test of it.
+/// microcontrollers; in the VM their simulator, whose 1 ms steps take much of the emulated
+/// CPUs' time, would otherwise starve the process under test of it.
 fn lower_priority(pid: u32) {
     let tasks = std::fs::read_dir(format!("/proc/{pid}/task")).expect("the process's threads");
     for tid in tasks.filter_map(|t| t.ok()?.file_name().to_str()?.parse::<libc::id_t>().ok()) {
@@ -317,7 +320,7 @@ impl Peer {
     /// Checks hwio's statuses in [t0, t1) (at least 5): none with a bus, encoder or load-cell
     /// fault; `always` in every one; `rarely` in at most one in five. An actuator whose newest
     /// sample is older than `stale_ms` (30 ms) is rightly faulted for that cycle, and the
-    /// simulator, hwio and this test share one emulated CPU.
+    /// simulator, hwio and this test share the two emulated CPUs.
     fn check_faults(&self, what: &str, t0: u64, t1: u64, always: u8, rarely: u8) {
         let (n, _) = self.with_bits(t0, t1, 0);
         let bad = hw_fault::FAULTS & !(hw_fault::KNEE_ACTUATOR | hw_fault::ANKLE_ACTUATOR);
@@ -808,10 +811,11 @@ fn paper_leg_run_s() -> u64 {
 /// device's validity bit in nearly every frame; an I²t bit injected at the knee latches SAFE
 /// with reason hardware_fault, and the supervisor re-arms (ACTIVE again) once it clears.
 ///
-/// Not in CI's VM run (`OSL_VM_SKIP= tests/vm/run.sh` runs it): the supervisor re-arms only at
-/// a landing or with the joints still, the i2c-stub load cell never shows a landing, and the
-/// simulated user walks, so a fault latched while it walks (one at arming, an ActPack sample
-/// late on the emulated CPU) can stay SAFE for the rest of the run.
+/// The load cell follows the simulated user (`osl-actpack-sim --loadcell`), made live once hwio
+/// has taken its zero: the supervisor re-arms at a landing (docs/supervision.md), which a walking
+/// user gives every stride, so a fault latched while walking (the injected one, or an ActPack
+/// sample late on the emulated CPU) ends at the next step, and the policy sees stance as well as
+/// swing.
 ///
 /// The policy is the impedance baseline, not the TCN: under the VM's software emulation one TCN
 /// tick takes 12.5 ms at the median (97 µs natively), more than the 10 ms period, so the TCN
@@ -822,7 +826,7 @@ fn paper_leg_run_s() -> u64 {
 fn the_paper_leg_runs_under_the_supervisor() {
     osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let run_s = paper_leg_run_s();
-    let mut rig = Rig::start(&[]);
+    let mut rig = Rig::start(&["--loadcell"]);
     let d = rig.dir.path().to_path_buf();
     for (name, bytes) in MODELS {
         std::fs::write(d.join(name), bytes).expect("write model");
@@ -883,12 +887,18 @@ fn the_paper_leg_runs_under_the_supervisor() {
     let t0 = Instant::now();
     let mut first_active = None;
     let (mut injected, mut cleared) = (None, None);
+    let mut loaded = false;
     let limit = Duration::from_secs(run_s + 60);
     while sup.try_wait().expect("try_wait").is_none() && t0.elapsed() < limit {
         let _ = frames.wait_until(now_ns() + 20_000_000);
         while let Ok(Some(f)) = frames.try_recv() {
             seqs.push(f.seq);
             valids.push(f.valid);
+            // hwio sets the load cell's bit once its zero is taken: the foot goes down.
+            if !loaded && f.valid & valid::LOADCELL != 0 {
+                rig.control("loadcell live 1");
+                loaded = true;
+            }
         }
         while let Ok(Some(t)) = traces.try_recv() {
             if t.armed == 1 && first_active.is_none() {
@@ -941,6 +951,18 @@ fn the_paper_leg_runs_under_the_supervisor() {
         "the run never armed: {j}"
     );
     assert_eq!(j["policy"], "impedance");
+    // The policy saw the user's stance through the load cell (with the unloaded stub of before,
+    // every phase was swing).
+    let (stance, swing) = (
+        j["phases"]["stance"].as_u64().unwrap_or(0),
+        j["phases"]["swing"].as_u64().unwrap_or(0),
+    );
+    eprintln!("phases: stance {stance}, swing {swing}");
+    assert!(
+        stance * 5 >= swing && swing * 5 >= stance,
+        "stance and swing both a real share of the walk: {}",
+        j["phases"]
+    );
     assert!(
         j["cycles"].as_u64() >= Some(run_s * 100 - 50),
         "armed cycles: {}",
@@ -956,7 +978,7 @@ fn the_paper_leg_runs_under_the_supervisor() {
     let gaps = seqs.windows(2).filter(|w| w[1] != w[0] + 1).count();
     assert_eq!(gaps, 0, "frame seq gaps on the frame topic");
     // Every device of the paper's leg in nearly every frame (an ActPack or IMU sample late on
-    // the one emulated CPU is rightly left out for that cycle).
+    // the emulated CPUs is rightly left out for that cycle).
     let all = valid::KNEE_ENCODER
         | valid::ANKLE_ENCODER
         | valid::IMU_SHANK

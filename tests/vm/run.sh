@@ -9,7 +9,7 @@
 #
 #   tests/vm/run.sh            build, boot, run everything, exit with the tests' status
 #   OSL_VM_ACCEL=kvm ...       use KVM where it works (not on the development VM: nested PVM hangs)
-#   OSL_VM_SKIP= ...           also run the tests left out by default (names, space-separated)
+#   OSL_VM_SKIP="a b" ...      leave these tests out (names, space-separated)
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$PWD
@@ -137,11 +137,8 @@ done
 # The Dephy library double beside them, where the tests' bin_dir() finds it (osl-hwio loads it).
 [ -f "$BIN_DIR/libfx_double.so" ] || fail "$BIN_DIR/libfx_double.so not built"
 copy_with_libs "$BIN_DIR/libfx_double.so" "/t/libfx_double.so"
-# The supervised paper-leg run is left out unless OSL_VM_SKIP is set empty: it re-arms only
-# when the simulated joints happen to stand still (the stub's load cell never shows a landing),
-# so whether it re-arms in time depends on the walk (see its doc comment).
 skip=""
-for t in ${OSL_VM_SKIP-the_paper_leg_runs_under_the_supervisor}; do skip="$skip --skip $t"; done
+for t in ${OSL_VM_SKIP-}; do skip="$skip --skip $t"; done
 {
   echo '#!/bin/sh'
   echo 'mount -t proc proc /proc; mount -t sysfs sys /sys; mount -t devtmpfs dev /dev'
@@ -171,7 +168,9 @@ say "booting ($ACCEL)"
 start=$(date +%s)
 set +e
 if [ "$ACCEL" = kvm ]; then accel=(-enable-kvm -cpu host); else accel=(-accel tcg); fi
-timeout "$BOOT_TIMEOUT_S" qemu-system-x86_64 "${accel[@]}" -m 1024 -smp 1 \
+# Two vCPUs: the paper leg's supervised run has the simulated ActPacks' 1 ms steps beside the
+# whole stack, more than one emulated CPU gives them in time.
+timeout "$BOOT_TIMEOUT_S" qemu-system-x86_64 "${accel[@]}" -m 1024 -smp 2 \
   -kernel "$VMLINUZ" -initrd "$WORK/initrd.gz" \
   -append "console=ttyS0 rdinit=/init panic=-1 quiet" \
   -nographic -no-reboot -monitor none -serial stdio </dev/null >"$LOG" 2>&1

@@ -109,6 +109,20 @@ impl LinuxI2c {
         self.addr
     }
 
+    /// Writes `bytes` (≤ 32) to consecutive registers from `reg` in one SMBus "I2C block write":
+    /// one transfer, so a reader of the same registers (which the adapter serialises) sees all of
+    /// them old or all new. Simulated devices on the i2c-stub use it; no sensor driver writes
+    /// blocks.
+    pub fn write_block(&mut self, reg: u8, bytes: &[u8]) -> Result<(), i32> {
+        if bytes.is_empty() || bytes.len() > I2C_SMBUS_BLOCK_MAX {
+            return Err(libc::EINVAL);
+        }
+        let mut data = [0u8; 34];
+        data[0] = bytes.len() as u8;
+        data[1..=bytes.len()].copy_from_slice(bytes);
+        self.smbus(I2C_SMBUS_WRITE, reg, I2C_SMBUS_I2C_BLOCK_DATA, &mut data)
+    }
+
     fn smbus(&mut self, rw: u8, reg: u8, size: u32, data: &mut [u8; 34]) -> Result<(), i32> {
         let mut args = SmbusIoctlData {
             read_write: rw,

@@ -13,7 +13,7 @@
 use std::path::{Path, PathBuf};
 
 use crate::i2c::I2cDevice;
-use crate::strain_amp::{self, FULL_SCALE, Format};
+use crate::strain_amp::{self, FULL_SCALE, Format, MID};
 use crate::{FailureRun, SensorDevice, SensorError};
 
 /// A calibration file could not be used.
@@ -159,6 +159,51 @@ pub struct LoadcellCfg {
     pub broken_wire_samples: u32,
 }
 
+impl LoadcellCfg {
+    /// Calibrated wrench in the leg's frame for the amplifier's `counts`, before zero subtraction.
+    pub fn wrench_of(&self, counts: &[u16; 6]) -> [f32; 6] {
+        let mut mvv = [0f32; 6];
+        for (m, c) in mvv.iter_mut().zip(counts) {
+            *m = strain_amp::counts_to_mv_per_v(*c, self.gain);
+        }
+        let mut cell = [0f32; 6];
+        for (i, row) in self.calibration.matrix.iter().enumerate() {
+            cell[i] = row.iter().zip(&mvv).map(|(a, b)| a * b).sum();
+        }
+        let mut leg = [0f32; 6];
+        for (l, a) in leg.iter_mut().zip(&self.axes) {
+            *l = a.sign * cell[usize::from(a.index)];
+        }
+        leg
+    }
+
+    /// The amplifier counts that read as the leg-frame `wrench` (the inverse of
+    /// [`LoadcellCfg::wrench_of`], for a simulated amplifier): rounded to the nearest count and,
+    /// past the amplifier's range, at its rails (0, [`FULL_SCALE`]) as a real one saturates.
+    /// `None` when the calibration matrix or the axis map cannot be inverted.
+    pub fn counts_for(&self, wrench: &[f32; 6]) -> Option<[u16; 6]> {
+        let mut cell = nalgebra::Vector6::<f64>::zeros();
+        let mut mapped = [false; 6];
+        for (w, a) in wrench.iter().zip(&self.axes) {
+            let i = usize::from(a.index);
+            if i >= 6 || mapped[i] || a.sign == 0.0 {
+                return None;
+            }
+            mapped[i] = true;
+            cell[i] = f64::from(*w) / f64::from(a.sign);
+        }
+        let c = nalgebra::Matrix6::<f64>::from_fn(|i, j| f64::from(self.calibration.matrix[i][j]));
+        let mvv = c.try_inverse()? * cell;
+        let per_count = 1000.0 / f64::from(FULL_SCALE) / f64::from(self.gain);
+        let mut counts = [0u16; 6];
+        for (n, m) in counts.iter_mut().zip(mvv.iter()) {
+            let raw = (f64::from(MID) + m / per_count).round();
+            *n = raw.clamp(0.0, f64::from(FULL_SCALE)) as u16;
+        }
+        Some(counts)
+    }
+}
+
 /// One load-cell sample in the leg's frame.
 #[derive(Debug, Clone, Copy, PartialEq)]
 pub struct Reading {
@@ -243,19 +288,7 @@ impl<D: I2cDevice> Loadcell<D> {
 
     /// Calibrated wrench in the leg's frame, before zero subtraction.
     pub fn wrench_of(&self, counts: &[u16; 6]) -> [f32; 6] {
-        let mut mvv = [0f32; 6];
-        for (m, c) in mvv.iter_mut().zip(counts) {
-            *m = strain_amp::counts_to_mv_per_v(*c, self.cfg.gain);
-        }
-        let mut cell = [0f32; 6];
-        for (i, row) in self.cfg.calibration.matrix.iter().enumerate() {
-            cell[i] = row.iter().zip(&mvv).map(|(a, b)| a * b).sum();
-        }
-        let mut leg = [0f32; 6];
-        for (l, a) in leg.iter_mut().zip(&self.cfg.axes) {
-            *l = a.sign * cell[usize::from(a.index)];
-        }
-        leg
+        self.cfg.wrench_of(counts)
     }
 }
 
@@ -323,7 +356,7 @@ impl<D: I2cDevice> SensorDevice for Loadcell<D> {
 mod tests {
     use super::*;
     use crate::i2c::MemI2c;
-    use crate::strain_amp::{MID, pack};
+    use crate::strain_amp::pack;
 
     /// The M3564F rows the SDK tutorial prints (Fx, Fz), the rest a diagonal for the test.
     fn cal() -> Calibration {
@@ -357,6 +390,30 @@ mod tests {
         assert!((w[1] - 38.726 * mvv).abs() < 1e-3, "{w:?}");
         assert!((w[2] - 1047.168 * mvv).abs() < 1e-2, "{w:?}");
         assert!(w[0].abs() < 1e-6, "cell Fy row has no ch1 term");
+    }
+
+    #[test]
+    fn counts_for_inverts_wrench_of_and_rails_past_the_range() {
+        let c = cfg();
+        let counts = [MID + 100, MID - 37, MID + 410, MID - 5, MID + 2, MID];
+        let w = c.wrench_of(&counts);
+        assert_eq!(c.counts_for(&w), Some(counts));
+        // Body weight at the paper's mean subject: inside the range, and read back within a count.
+        let stand = [0.0, 0.0, 82.0 * 9.81, 0.0, 0.0, 0.0];
+        let back = c.wrench_of(&c.counts_for(&stand).expect("invertible"));
+        assert!((back[2] - stand[2]).abs() < 2.0, "{back:?}");
+        // Far past the cell's range the channels sit at a rail.
+        let huge = c
+            .counts_for(&[0.0, 0.0, 1e6, 0.0, 0.0, 0.0])
+            .expect("invertible");
+        assert!(huge.iter().any(|&n| n == 0 || n == FULL_SCALE), "{huge:?}");
+        // A singular calibration or an axis mapped twice has no inverse.
+        let mut bad = c.clone();
+        bad.calibration.matrix[5] = bad.calibration.matrix[4];
+        assert_eq!(bad.counts_for(&stand), None);
+        let mut twice = c.clone();
+        twice.axes[1] = twice.axes[0];
+        assert_eq!(twice.counts_for(&stand), None);
     }
 
     #[test]

@@ -117,8 +117,10 @@ fn loadcell_through_linux_i2c() {
     assert!(!lc.is_zeroing());
     // Standing on it: the Fz bridge 200 counts above its unloaded value. With this sheet's
     // -1000 N per mV/V the cell reads negative Fz, which is compression in the SRI convention.
+    // Written as one block (what the simulated amplifier of osl-actpack-sim does).
     let loaded = [MID, MID, MID + 193, MID, MID, MID];
-    write_regs(&mut amp, strain_amp::REG_CH1_H, &strain_amp::pack(&loaded));
+    amp.write_block(strain_amp::REG_CH1_H, &strain_amp::pack(&loaded))
+        .expect("block write");
     let r = lc.read(0).expect("valid");
     assert_eq!(
         r.counts, loaded,

@@ -10,6 +10,7 @@
 //! | `mip thigh stall 1` / `… 0` | it answers commands but streams nothing / streams again |
 //! | `mip thigh orientation_invalid 1` / `… 0` | its filter packets are flagged invalid / valid |
 //! | `mip foot corrupt 5` | its next 5 stream packets go out with a bad checksum |
+//! | `loadcell live 1` / `… 0` | the load cell (`--loadcell`) reads the simulated wrench / unloaded |
 //!
 //! Each line is answered with `ok` or `error: …` once the stepping loop has applied it.
 
@@ -35,6 +36,8 @@ pub enum Control {
     Stall(usize, bool),
     /// A MIP IMU's fault: segment index (into [`mip::SEGMENTS`]), fault.
     Mip(usize, Fault),
+    /// The load cell reads the simulated wrench (true) or unloaded.
+    LoadcellLive(bool),
 }
 
 /// Parses one line.
@@ -58,6 +61,7 @@ pub fn parse(line: &str) -> Result<Control, String> {
         ["temp", d, t] => Ok(Control::Temp(dev(d)?, num(t)?)),
         ["batt", mv] => Ok(Control::Batt(num(mv)?)),
         ["stall", d, f] => Ok(Control::Stall(dev(d)?, flag(f)?)),
+        ["loadcell", "live", f] => Ok(Control::LoadcellLive(flag(f)?)),
         ["mip", seg, what, v] => {
             let s = mip::segment_index(seg)
                 .ok_or_else(|| format!("unknown segment {seg:?}: shank | thigh | foot"))?;
@@ -80,7 +84,7 @@ pub fn parse(line: &str) -> Result<Control, String> {
         }
         _ => Err(format!(
             "unknown command {line:?}: i2t DEV 0|1, temp DEV C, batt MV, stall DEV 0|1, \
-             mip SEG silent|stall|orientation_invalid 0|1, mip SEG corrupt N"
+             mip SEG silent|stall|orientation_invalid 0|1, mip SEG corrupt N, loadcell live 0|1"
         )),
     }
 }
@@ -169,5 +173,8 @@ mod tests {
         assert!(parse("mip thigh corrupt -1").is_err());
         assert!(parse("mip thigh reboot 1").is_err());
         assert!(parse("mip thigh stall").is_err());
+        assert_eq!(parse("loadcell live 1"), Ok(Control::LoadcellLive(true)));
+        assert!(parse("loadcell live 2").is_err());
+        assert!(parse("loadcell dead 1").is_err());
     }
 }

@@ -17,6 +17,7 @@
 //! pseudo-terminals ([`pty`]), fed from the same frame.
 
 pub mod control;
+pub mod loadcell;
 pub mod log;
 pub mod mip;
 pub mod pty;

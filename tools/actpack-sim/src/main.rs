@@ -12,6 +12,10 @@
 //! (`osl_actpack_sim::mip`) on a pseudo-terminal whose slave the config's `port` links to; the
 //! same loop reads its commands and queues its stream packets from the new frame, never waiting
 //! on the pty.
+//!
+//! With `--loadcell` it also plays the leg's load cell on the i2c-stub
+//! (`osl_actpack_sim::loadcell`): the strain amplifier's registers follow the simulated wrench
+//! every [`LOADCELL_EVERY`] steps once made live.
 
 use std::io::{ErrorKind, Read, Write};
 use std::os::unix::net::{UnixListener, UnixStream};
@@ -21,6 +25,7 @@ use anyhow::Context;
 use clap::Parser;
 use fx_double::wire::{self, Decoder, Msg, Version};
 use osl_actpack_sim::control::{self, Control};
+use osl_actpack_sim::loadcell::StubAmplifier;
 use osl_actpack_sim::log::{Event, Log, Stamped};
 use osl_actpack_sim::mip::{self, Fault};
 use osl_actpack_sim::pty::{self, Pty, PtyRead};
@@ -31,6 +36,10 @@ use osl_rt::clock::now_ns;
 
 /// The simulator's step, ns.
 const STEP_NS: u64 = 1_000_000;
+/// Steps between two writes of the simulated load cell: 5 ms, two per hwio cycle, so hwio's read
+/// is at most that old; each write is a system call, which under the VM's emulation costs the
+/// simulated ActPacks time of their own.
+const LOADCELL_EVERY: u64 = 5;
 /// A host that stops reading gets no more samples once this much is queued for it, bytes.
 const MAX_BACKLOG: usize = 64 * 1024;
 
@@ -66,6 +75,11 @@ struct Cli {
     /// On SIGTERM/SIGINT write a JSON summary per device here.
     #[arg(long)]
     report: Option<PathBuf>,
+    /// Also play the load cell: the strain amplifier at `[hw.loadcell]`'s bus and address (the
+    /// kernel's i2c-stub) reads the simulated wrench once the control line `loadcell live 1`
+    /// comes, unloaded before (hwio takes its zero there).
+    #[arg(long)]
+    loadcell: bool,
 }
 
 /// A host connected to one device.
@@ -122,6 +136,7 @@ struct Node {
     log: Log,
     t0_ns: u64,
     sample: Vec<i32>,
+    amplifier: Option<StubAmplifier>,
 }
 
 impl Node {
@@ -394,6 +409,13 @@ impl Node {
 
     fn control(&mut self, now: u64, req: control::Request) {
         let reply = match control::parse(&req.line) {
+            Ok(Control::LoadcellLive(on)) => match &mut self.amplifier {
+                Some(a) => {
+                    a.set_live(on);
+                    "ok".to_string()
+                }
+                None => "error: started without --loadcell".to_string(),
+            },
             Ok(Control::Mip(seg, f)) => {
                 if self.mip_fault(now, seg, f) {
                     "ok".to_string()
@@ -410,7 +432,7 @@ impl Node {
                     Control::Temp(d, t) => self.leg.motors[d].temp_c = t,
                     Control::Batt(mv) => self.leg.batt_mv = mv,
                     Control::Stall(d, on) => self.leg.motors[d].stalled = on,
-                    Control::Mip(..) => {}
+                    Control::Mip(..) | Control::LoadcellLive(_) => {}
                 }
                 "ok".to_string()
             }
@@ -520,12 +542,20 @@ impl Node {
                 v
             })
             .collect();
+        let loadcell = self.amplifier.as_ref().map(|a| {
+            serde_json::json!({
+                "live": a.is_live(),
+                "writes": a.writes,
+                "write_errors": a.write_errors,
+            })
+        });
         serde_json::json!({
             "schema": "osl-actpack-sim/1",
             "step_ms": STEP_NS as f64 * 1e-6,
             "step_overruns": overruns,
             "devices": devices,
             "imus": imus,
+            "loadcell": loadcell,
         })
     }
 }
@@ -732,6 +762,25 @@ fn main() -> anyhow::Result<()> {
             return Err(e);
         }
     };
+    let amplifier = if cli.loadcell {
+        match StubAmplifier::open(hw, &cli.config) {
+            Ok(a) => Some(a),
+            Err(e) => {
+                for p in &ports {
+                    let _ = std::fs::remove_file(&p.path);
+                }
+                for m in &imus {
+                    pty::unlink_port(&m.port, m.pty.slave());
+                }
+                if let Some(p) = &cli.control {
+                    let _ = std::fs::remove_file(p);
+                }
+                return Err(e.context("--loadcell"));
+            }
+        }
+    } else {
+        None
+    };
     let mut node = Node {
         leg,
         ports,
@@ -739,6 +788,7 @@ fn main() -> anyhow::Result<()> {
         log,
         t0_ns: t0,
         sample: Vec::with_capacity(LABELS.len()),
+        amplifier,
     };
     let silent_from_start = node
         .imus
@@ -813,6 +863,11 @@ fn main() -> anyhow::Result<()> {
         }
         node.stream(now);
         node.stream_imus(now);
+        if (tick.slot.is_multiple_of(LOADCELL_EVERY) || tick.skipped > 0)
+            && let Some(a) = &mut node.amplifier
+        {
+            a.update(node.leg.frame());
+        }
     }
     tracing::info!(
         knee_commands = node.leg.motors[0].commands,
@@ -891,6 +946,7 @@ mod tests {
             log,
             t0_ns: 0,
             sample: Vec::new(),
+            amplifier: None,
         };
         let ms = 1_000_000;
         let mut host = UnixStream::connect(dir.path().join("knee.sock")).expect("connect");
