@@ -1,11 +1,13 @@
 #!/usr/bin/env bash
-# How hwio and infer wait for their input (`[[process]].wait`, docs/architecture.md §2), measured
-# on the README's run: writes docs/results/wait.md and one run summary per setting
-# (docs/results/wait-<setting>-<seconds>s.json). Settings: the shipped event waits, polling in a
-# window around the due time, and polling with infer's warm tick. Beside each run the host's
-# steal time (/proc/stat) is read, so a slow run can be told from a machine that took the CPU.
-# SECONDS_PER_RUN (default 60) per setting; needs the release binaries
-# (`cargo build --release --bins`, in target/release or $CARGO_TARGET_DIR/release).
+# How hwio and infer wait for their input (`[[process]].wait`, docs/architecture.md §2), and
+# where the cycle's time goes on this machine, measured on the README's run: writes
+# docs/results/wait.md and one run summary per setting (docs/results/wait-<setting>-<seconds>s.json).
+# Settings: the shipped event waits; polling in a window around the due time; polling with
+# infer's warm tick; one infer (the standby left out); the three cycle processes pinned to CPUs;
+# and SCHED_FIFO for them (root). Beside each run the host's steal time (/proc/stat) is read, so
+# a slow run can be told from a machine that took the CPU.
+# SECONDS_PER_RUN (default 60) per setting, SETTINGS (names, default all); needs the release
+# binaries (`cargo build --release --bins`, in target/release or $CARGO_TARGET_DIR/release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
 bin="${CARGO_TARGET_DIR:-target}/release"
@@ -18,34 +20,52 @@ out=docs/results/wait.md
 steal() { awk '/^cpu / { print $9 }' /proc/stat; }
 hz="$(getconf CLK_TCK)"
 
-# Writes sim.toml with `wait` set for hwio ($1) and the infers ($2) into $cfg.
+# Writes sim.toml changed for osl-hwio ($1), osl-infer ($2) and osl-infer-b ($3) into $cfg. Each
+# change is TOML lines separated by ";": an `rt = …` line replaces the process's `rt = {}`, other
+# lines are added after it, and "drop" leaves the process out.
 variant() {
-    python3 - "$1" "$2" > "$cfg" <<'PY'
+    python3 - "$1" "$2" "$3" > "$cfg" <<'PY'
 import sys
-hwio, infer = sys.argv[1], sys.argv[2]
-out, role = [], None
+changes = dict(zip(["osl-hwio", "osl-infer", "osl-infer-b"], sys.argv[1:4]))
+blocks, cur = [], []
 for line in open("rt-config/sim.toml"):
-    if line.startswith("role = "):
-        role = line.split('"')[1]
-    if line.strip() == "rt = {}" and role in ("hwio", "infer"):
-        w = hwio if role == "hwio" else infer
-        if w:
-            line += f"wait = {w}\n"
-        role = None
-    out.append(line)
+    if line.strip() == "[[process]]" or line.startswith("# [[process]]"):
+        blocks.append(cur)
+        cur = []
+    cur.append(line)
+blocks.append(cur)
+out = []
+for b in blocks:
+    name = next((l.split('"')[1] for l in b if l.startswith("name = ")), None)
+    change = changes.get(name, "")
+    if change == "drop":
+        continue
+    if change:
+        lines = [l.strip() for l in change.split(";") if l.strip()]
+        rt = [l for l in lines if l.startswith("rt =")]
+        rest = [l + "\n" for l in lines if not l.startswith("rt =")]
+        i = b.index("rt = {}\n")
+        b[i:i + 1] = [(rt[0] + "\n") if rt else b[i]] + rest
+    out.extend(b)
 print("".join(out), end="")
 PY
 }
 
+poll='wait = { mode = "poll", lead_us = 150, window_us = 500 }'
+warm='wait = { mode = "poll", lead_us = 600, window_us = 500, warm = true }'
 settings=(
-    "event||"
-    "poll|{ mode = \"poll\", lead_us = 150, window_us = 500 }|{ mode = \"poll\", lead_us = 150, window_us = 500 }"
-    "poll-warm|{ mode = \"poll\", lead_us = 150, window_us = 500 }|{ mode = \"poll\", lead_us = 600, window_us = 500, warm = true }"
+    "event|||"
+    "poll|$poll|$poll|$poll"
+    "poll-warm|$poll|$warm|$warm"
+    "one-infer|||drop"
+    "pinned|rt = { cpus = [1] }|rt = { cpus = [0] }|rt = { cpus = [0] }"
+    "fifo|rt = { fifo_priority = 80 }|rt = { fifo_priority = 70 }|rt = { fifo_priority = 70 }"
 )
 rows=()
 for s in "${settings[@]}"; do
-    IFS='|' read -r name hw inf <<< "$s"
-    variant "$hw" "$inf"
+    IFS='|' read -r name hw inf infb <<< "$s"
+    if [ -n "${SETTINGS:-}" ] && [[ " $SETTINGS " != *" $name "* ]]; then continue; fi
+    variant "$hw" "$inf" "$infb"
     json="docs/results/wait-$name-${secs}s.json"
     echo "== $name: ${secs} s run" >&2
     s0="$(steal)"
@@ -61,22 +81,23 @@ j = json.load(open(sys.argv[1]))
 j["log_files"] = [os.path.basename(f) for f in j.get("log_files") or []]
 open(sys.argv[1], "w").write(json.dumps(j, indent=2) + "\n")
 PY
-    rows+=("$name|$hw|$inf|$json|$(( (s1 - s0) * 1000 / hz ))")
+    rows+=("$name|$hw|$inf|$infb|$json|$(( (s1 - s0) * 1000 / hz ))")
 done
 
 python3 - "$secs" "${rows[@]}" > "$out" <<'PY'
 import json, sys
 secs = sys.argv[1]
-print("# How hwio and infer wait for their input\n")
+print("# How hwio and infer wait for their input, and where the cycle's time goes\n")
 print(f"Made with `tools/wait-compare.sh` ({secs} s per setting, the README's run on rt-config/sim.toml "
-      "with `[[process]].wait` changed for hwio and the two infers; docs/architecture.md §2). "
+      "with the `[[process]]` entries of hwio and the two infers changed as the setting says; "
+      "`wait`: docs/architecture.md §2, `rt`: the process's real-time settings). "
       "*frame → command*: from hwio publishing the frame to accepting its command. *CPU*: CPU "
       "time over wall time per process (100 % = one core). *spin*: share of the process's time "
       "spent polling. *steal*: CPU time the host took from this VM during the run (all vCPUs).\n")
-print("| setting | hwio wait | infer wait | frame → command p50 / p99 / max µs | policy tick p50 / p99 µs | misses | hwio CPU (spin) | infer CPU (spin) | infer-b CPU | logger CPU | supervisor CPU | steal ms |")
-print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+print("| setting | hwio | infer | infer-b | frame → command p50 / p99 / max µs | policy tick p50 / p99 µs | misses | hwio CPU (spin) | infer CPU (spin) | infer-b CPU | logger CPU | supervisor CPU | steal ms |")
+print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 for row in sys.argv[2:]:
-    name, hw, inf, path, steal = row.split("|")
+    name, hw, inf, infb, path, steal = row.split("|")
     j = json.load(open(path))
     procs = {p["name"]: p for p in j["processes"]}
     def cpu(n):
@@ -87,8 +108,10 @@ for row in sys.argv[2:]:
         if spin:
             s += f" ({spin * 100:.1f} %)"
         return s
+    def change(c):
+        return c.replace("wait = ", "").replace("|", "\\|") if c else "as shipped"
     lat, tick = j["latency_us"], j["infer_tick_us"]
-    print(f"| {name} | `{hw or 'event'}` | `{inf or 'event'}` | {lat['p50']} / {lat['p99']} / {lat['max']} "
+    print(f"| {name} | `{change(hw)}` | `{change(inf)}` | `{change(infb)}` | {lat['p50']} / {lat['p99']} / {lat['max']} "
           f"| {tick['p50']} / {tick['p99']} | {j['deadline_misses']} | {cpu('osl-hwio')} | {cpu('osl-infer')} "
           f"| {cpu('osl-infer-b')} | {cpu('osl-logger')} | {cpu('osl-supervisor')} | {steal} |")
 PY

@@ -12,8 +12,12 @@
 //! 2 ms grid and sleeps between sends, so both sides pay a wake-up from idle each hop. Three
 //! ways, same run: iceoryx2 with event waits, the Unix socket, and iceoryx2 with the
 //! schedule-aware wait (`Subscriber::wait_scheduled`: the echo expects the ping where the
-//! latest pings' times put it, the main side the pong as soon after the ping as the recent ones came; both
-//! poll from 150 µs before to 500 µs after, as `[[process]].wait` would configure them).
+//! latest pings' times put it, the main side the pong as soon after the ping as the recent ones
+//! came; both poll from 150 µs before to 500 µs after, as `[[process]].wait` would configure
+//! them), the last also with a 400 µs lead. The schedule-aware hops are split by how the echo
+//! came to each ping (polled, woken by the event while it still slept toward the window, by the
+//! event after the window) with when it did against the due time, and both sides' spinning is
+//! reported as a share of a core.
 //! Run: `cargo bench -p osl-ipc --bench hop`.
 
 use std::io::{Read, Write};
@@ -30,13 +34,18 @@ const ROUNDS: usize = 3000;
 const PERIOD_NS: u64 = 2_000_000;
 const PACED_ROUNDS: usize = 2000;
 const LEAD_NS: u64 = 150_000;
+/// The second schedule-aware way: a lead past most of this VM's late timer wake-ups (with the
+/// 150 µs lead the echo's wake-up comes after the ping in 2 to 13 % of the rounds here). A wider
+/// window does not help: tried at 1500 µs, the spinning echo made the sender later.
+const LONG_LEAD_NS: u64 = 400_000;
 const WINDOW_NS: u64 = 500_000;
 
 /// How a side of the paced exchange waits.
 #[derive(Clone, Copy, PartialEq)]
 enum Pacing {
     Event,
-    Scheduled,
+    /// Polling from this long before the due time until this long after, ns.
+    Scheduled(u64, u64),
 }
 
 const PING: Topic = Topic {
@@ -150,8 +159,35 @@ fn iox_measure(prefix: &str, exe: &str, busy: bool) -> Histogram {
     h
 }
 
+/// How the echo came to its ping in one round of the paced exchange, sent back in the pong
+/// (channel 0) so the main side can split the hops by it.
+#[derive(Clone, Copy, PartialEq, Debug)]
+enum Came {
+    /// Already there when the echo looked (it had not gone back to waiting yet).
+    Ready,
+    /// Found by polling in the window.
+    Polled,
+    /// Its event woke the echo while it slept toward the window: the ping came before the
+    /// window opened, or the echo's timed wake-up at the window's start came that late.
+    EventAsleep,
+    /// Its event woke the echo after the window closed (the ping was late).
+    EventAfter,
+    /// By the event, with the event wait (the event-paced echo).
+    Event,
+}
+
+const CAME: [Came; 5] = [
+    Came::Ready,
+    Came::Polled,
+    Came::EventAsleep,
+    Came::EventAfter,
+    Came::Event,
+];
+
 /// The echo of the paced exchange: answers each ping; with `Scheduled` it expects the next one
-/// where the latest pings' send stamps put it (`ArrivalSchedule`, as osl-infer does).
+/// where the latest pings' send stamps put it (`ArrivalSchedule`, as osl-infer does). Each pong
+/// carries how the ping was found ([`Came`], channel 0) and when against the due time (µs,
+/// channel 1).
 fn paced_echo(prefix: &str, pacing: Pacing) {
     let bus = Bus::open(prefix, "bench-echo").expect("bus");
     let sub = bus.subscriber::<SensorFrame>(&PING).expect("ping sub");
@@ -159,22 +195,38 @@ fn paced_echo(prefix: &str, pacing: Pacing) {
     let mut stats = WaitStats::default();
     let mut schedule = ArrivalSchedule::default();
     for _ in 0..WARMUP + PACED_ROUNDS {
+        let due = schedule.next_due(PERIOD_NS);
+        let mut came = Came::Ready;
         loop {
-            if let Some(f) = sub.try_recv().expect("recv") {
+            if let Some(mut f) = sub.try_recv().expect("recv") {
+                let now = now_ns();
+                f.channels[0] = CAME.iter().position(|c| *c == came).unwrap_or(0) as f32;
+                f.channels[1] = due.map_or(0.0, |d| (now as f64 - d as f64) as f32 / 1e3);
+                f.channels[2] = stats.spin_ns as f32 / 1e3;
                 publ.send(&f).expect("send");
                 schedule.record(f.seq, f.t_mono_ns);
                 break;
             }
             let deadline = now_ns() + 1_000_000_000;
-            match (pacing, schedule.next_due(PERIOD_NS)) {
-                (Pacing::Scheduled, Some(d)) => {
-                    let w = PollWindow::around(d, LEAD_NS, WINDOW_NS);
+            match (pacing, due) {
+                (Pacing::Scheduled(lead, after), Some(d)) => {
+                    let w = PollWindow::around(d, lead, after);
                     let ready = || sub.has_samples().expect("peek");
+                    let polled = stats.by_poll;
                     sub.wait_scheduled(w, deadline, ready, &mut stats)
                         .expect("wait");
+                    let now = now_ns();
+                    came = if stats.by_poll > polled {
+                        Came::Polled
+                    } else if now < w.until_ns {
+                        Came::EventAsleep
+                    } else {
+                        Came::EventAfter
+                    };
                 }
                 _ => {
                     sub.wait_until(deadline).expect("wait");
+                    came = Came::Event;
                 }
             }
         }
@@ -182,16 +234,17 @@ fn paced_echo(prefix: &str, pacing: Pacing) {
 }
 
 /// The main side of the paced exchange; returns the hops and its own wait statistics.
-fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitStats) {
+fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitStats, Split) {
     let bus = Bus::open(prefix, "bench-main").expect("bus");
     let publ = bus.publisher::<SensorFrame>(&PING).expect("ping pub");
     let sub = bus.subscriber::<SensorFrame>(&PONG).expect("pong sub");
     let role = match pacing {
-        Pacing::Event => "iox-paced",
-        Pacing::Scheduled => "iox-sched",
+        Pacing::Event => "iox-paced".to_string(),
+        Pacing::Scheduled(lead, after) => format!("iox-sched-{lead}-{after}"),
     };
-    let mut child = spawn_echo(exe, role, prefix, &publ, &sub);
+    let mut child = spawn_echo(exe, &role, prefix, &publ, &sub);
     let mut h = Histogram::new();
+    let mut split = Split::default();
     let mut stats = WaitStats::default();
     let mut delays = [u64::MAX; 16];
     let mut clock = PeriodicClock::new(PERIOD_NS);
@@ -209,15 +262,17 @@ fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitSta
                 .min()
                 .filter(|&d| d != u64::MAX)
                 .unwrap_or(0);
-        loop {
+        let mut pong = None;
+        while pong.is_none() {
             if let Some(r) = sub.try_recv().expect("recv") {
                 assert_eq!(r.seq, f.seq);
+                pong = Some(r);
                 break;
             }
             let deadline = now_ns() + 1_000_000_000;
             match pacing {
-                Pacing::Scheduled => {
-                    let w = PollWindow::around(expected, LEAD_NS, WINDOW_NS);
+                Pacing::Scheduled(lead, after) => {
+                    let w = PollWindow::around(expected, lead, after);
                     let ready = || sub.has_samples().expect("peek");
                     sub.wait_scheduled(w, deadline, ready, &mut stats)
                         .expect("wait");
@@ -231,10 +286,49 @@ fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitSta
         delays[i % delays.len()] = rtt;
         if i >= WARMUP {
             h.record(rtt / 2);
+            let r = pong.expect("the loop ends with the pong");
+            let k = (r.channels[0] as usize).min(CAME.len() - 1);
+            split.hops[k].record(rtt / 2);
+            split.echo_vs_due_us[k].push(r.channels[1]);
+            split.echo_spin_us = r.channels[2];
         }
     }
     child.wait().expect("child exit");
-    (h, stats)
+    (h, stats, split)
+}
+
+/// The paced hops split by how the echo came to its ping ([`Came`]), with when it did against
+/// the due time it had computed.
+#[derive(Default)]
+struct Split {
+    hops: [Histogram; 5],
+    echo_vs_due_us: [Vec<f32>; 5],
+    /// The echo's spinning so far, µs (from the last pong).
+    echo_spin_us: f32,
+}
+
+impl Split {
+    fn print(&self) {
+        for (k, c) in CAME.iter().enumerate() {
+            let h = &self.hops[k];
+            if h.count() == 0 {
+                continue;
+            }
+            let mut at = self.echo_vs_due_us[k].clone();
+            at.sort_by(f32::total_cmp);
+            let q = |p: f64| at[((at.len() - 1) as f64 * p).round() as usize];
+            println!(
+                "    echo {:<12} n={:<5} hop p50 {:>7.1} µs  p99 {:>7.1} µs; found at due {:+7.1} µs (p50), {:+7.1} (p1), {:+7.1} (p99)",
+                format!("{c:?}"),
+                h.count(),
+                h.quantile(0.5) as f64 / 1e3,
+                h.quantile(0.99) as f64 / 1e3,
+                q(0.5),
+                q(0.01),
+                q(0.99),
+            );
+        }
+    }
 }
 
 fn uds_echo_n(path: &str, n: usize) {
@@ -317,9 +411,13 @@ fn main() {
                 Pacing::Event,
             );
         }
-        Ok("iox-sched") => {
+        Ok(r) if r.starts_with("iox-sched-") => {
+            let mut ns = r["iox-sched-".len()..]
+                .split('-')
+                .map(|n| n.parse().expect("ns"));
+            let (lead, after) = (ns.next().expect("lead"), ns.next().expect("window"));
             let prefix = std::env::var("OSL_BENCH_PREFIX").expect("prefix");
-            return paced_echo(&prefix, Pacing::Scheduled);
+            return paced_echo(&prefix, Pacing::Scheduled(lead, after));
         }
         _ => {}
     }
@@ -345,25 +443,41 @@ fn main() {
         "\npaced: one hop per {} ms, the main side sleeping between sends, {PACED_ROUNDS} round trips:",
         PERIOD_NS / 1_000_000
     );
-    let (p_iox, _) = paced_measure(&format!("{prefix}p"), exe, Pacing::Event);
+    let (p_iox, _, _) = paced_measure(&format!("{prefix}p"), exe, Pacing::Event);
     let p_uds = uds_measure(exe, true);
-    let (p_sched, st) = paced_measure(&format!("{prefix}s"), exe, Pacing::Scheduled);
+    let mut sched = Vec::new();
+    let ways = [(LEAD_NS, WINDOW_NS), (LONG_LEAD_NS, WINDOW_NS)];
+    for (i, (lead, after)) in ways.into_iter().enumerate() {
+        let pacing = Pacing::Scheduled(lead, after);
+        let (h, st, split) = paced_measure(&format!("{prefix}s{i}"), exe, pacing);
+        sched.push((lead, after, h, st, split));
+    }
     line("iceoryx2 (publish + event)", &p_iox);
     line("unix domain socket", &p_uds);
-    line("iceoryx2 schedule-aware", &p_sched);
     let rounds = (WARMUP + PACED_ROUNDS) as f64;
-    println!(
-        "  main side's waits: {} by poll, {} by event; spinning {:.0} µs per round trip ({:.1} % of a core at this period)",
-        st.by_poll,
-        st.by_event,
-        st.spin_ns as f64 / rounds / 1e3,
-        st.spin_ns as f64 / (rounds * PERIOD_NS as f64) * 100.0
-    );
-    println!(
-        "ratio uds / schedule-aware: p50 {:.2}, p99 {:.2} (back-to-back uds / schedule-aware: p50 {:.2}, p99 {:.2})",
-        p_uds.quantile(0.5) as f64 / p_sched.quantile(0.5).max(1) as f64,
-        p_uds.quantile(0.99) as f64 / p_sched.quantile(0.99).max(1) as f64,
-        uds.quantile(0.5) as f64 / p_sched.quantile(0.5).max(1) as f64,
-        uds.quantile(0.99) as f64 / p_sched.quantile(0.99).max(1) as f64
-    );
+    let share = |ns: f64| ns / (rounds * PERIOD_NS as f64) * 100.0;
+    for (lead, after, h, st, split) in &sched {
+        println!(
+            "iceoryx2 schedule-aware, polling from {} µs before to {} µs after the due time:",
+            lead / 1000,
+            after / 1000
+        );
+        line("  schedule-aware", h);
+        println!("  split by how the echo came to the ping (time against the due time it computed):");
+        split.print();
+        println!(
+            "  waits of the main side: {} by poll, {} by event; spinning: main {:.1} %, echo {:.1} % of a core at this period",
+            st.by_poll,
+            st.by_event,
+            share(st.spin_ns as f64),
+            share(f64::from(split.echo_spin_us) * 1e3)
+        );
+        println!(
+            "  ratio uds / schedule-aware: p50 {:.2}, p99 {:.2} (back-to-back uds / schedule-aware: p50 {:.2}, p99 {:.2})",
+            p_uds.quantile(0.5) as f64 / h.quantile(0.5).max(1) as f64,
+            p_uds.quantile(0.99) as f64 / h.quantile(0.99).max(1) as f64,
+            uds.quantile(0.5) as f64 / h.quantile(0.5).max(1) as f64,
+            uds.quantile(0.99) as f64 / h.quantile(0.99).max(1) as f64
+        );
+    }
 }
