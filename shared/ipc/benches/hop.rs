@@ -463,7 +463,9 @@ fn main() {
             after / 1000
         );
         line("  schedule-aware", h);
-        println!("  split by how the echo came to the ping (time against the due time it computed):");
+        println!(
+            "  split by how the echo came to the ping (time against the due time it computed):"
+        );
         split.print();
         println!(
             "  waits of the main side: {} by poll, {} by event; spinning: main {:.1} %, echo {:.1} % of a core at this period",
