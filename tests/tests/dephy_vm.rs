@@ -796,6 +796,12 @@ const MODELS: [(&str, &[u8]); 4] = [
     ),
 ];
 
+/// The supervised run's policy (`OSL_PAPER_LEG_POLICY`, default `impedance`; `tcn` where the
+/// VM computes a TCN tick within the period, see the test's doc comment).
+fn paper_leg_policy() -> String {
+    std::env::var("OSL_PAPER_LEG_POLICY").unwrap_or_else(|_| "impedance".into())
+}
+
 /// How long the supervised run lasts, s (`OSL_PAPER_LEG_S`, default 60: the run).
 fn paper_leg_run_s() -> u64 {
     std::env::var("OSL_PAPER_LEG_S")
@@ -818,14 +824,16 @@ fn paper_leg_run_s() -> u64 {
 /// swing.
 ///
 /// The policy is the impedance baseline, not the TCN: under the VM's software emulation one TCN
-/// tick takes 12.5 ms at the median (97 µs natively), more than the 10 ms period, so the TCN
-/// would miss every deadline here. hwio, the ActPacks and the supervisor's reactions are the
-/// same for either policy.
+/// tick takes 12.5 ms at the median (8.8 ms with `OSL_VM_CPU=max`, whose AVX2 tract uses; about
+/// 0.1 ms natively), more than the command deadline, so the TCN would miss every deadline here.
+/// hwio, the ActPacks and the supervisor's reactions are the same for either policy. Where a VM
+/// runs the TCN in time (KVM), `OSL_VM_ENV="OSL_PAPER_LEG_POLICY=tcn" tests/vm/run.sh` runs it.
 #[test]
 #[ignore = "needs i2c-stub and the whole stack: run in the VM (tests/vm/run.sh)"]
 fn the_paper_leg_runs_under_the_supervisor() {
     osl_system_tests::set_i2c_stub_joints_and_loadcell();
     let run_s = paper_leg_run_s();
+    let policy = paper_leg_policy();
     let mut rig = Rig::start(&["--loadcell"]);
     let d = rig.dir.path().to_path_buf();
     for (name, bytes) in MODELS {
@@ -873,7 +881,7 @@ fn the_paper_leg_runs_under_the_supervisor() {
             "--prefix",
             &prefix,
         ])
-        .args(["--duration", &duration, "--policy", "impedance"])
+        .args(["--duration", &duration, "--policy", &policy])
         .args(["--summary-json", summary.to_str().expect("utf-8")])
         .args(["--log-dir", logs.to_str().expect("utf-8")])
         .stdin(std::process::Stdio::null())
@@ -950,7 +958,7 @@ fn the_paper_leg_runs_under_the_supervisor() {
         injected.is_some() && cleared.is_some(),
         "the run never armed: {j}"
     );
-    assert_eq!(j["policy"], "impedance");
+    assert_eq!(j["policy"], policy.as_str());
     // The policy saw the user's stance through the load cell (with the unloaded stub of before,
     // every phase was swing).
     let (stance, swing) = (

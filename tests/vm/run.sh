@@ -10,6 +10,8 @@
 #   tests/vm/run.sh            build, boot, run everything, exit with the tests' status
 #   OSL_VM_ACCEL=kvm ...       use KVM where it works (not on the development VM: nested PVM hangs)
 #   OSL_VM_SKIP="a b" ...      leave these tests out (names, space-separated)
+#   OSL_VM_CPU=max ...         the emulated CPU model under TCG (default qemu64)
+#   OSL_VM_ENV="K=V ..."       environment for the tests in the guest
 set -euo pipefail
 cd "$(dirname "$0")/../.."
 ROOT=$PWD
@@ -149,6 +151,7 @@ for t in ${OSL_VM_SKIP-}; do skip="$skip --skip $t"; done
   # amplifier 0x66.
   echo 'insmod /mods/i2c-stub.ko chip_addr=0x28,0x29,0x40,0x41,0x42,0x66 || echo "insmod i2c-stub failed"'
   echo 'export PATH=/bin HOME=/tmp RUST_BACKTRACE=1'
+  for kv in ${OSL_VM_ENV-}; do echo "export $kv"; done
   echo 'rc=0'
   for t in "${VM_TESTS[@]}"; do
     n=${t%%:*}
@@ -167,7 +170,7 @@ LOG=$WORK/console.log
 say "booting ($ACCEL)"
 start=$(date +%s)
 set +e
-if [ "$ACCEL" = kvm ]; then accel=(-enable-kvm -cpu host); else accel=(-accel tcg); fi
+if [ "$ACCEL" = kvm ]; then accel=(-enable-kvm -cpu host); else accel=(-accel tcg -cpu "${OSL_VM_CPU:-qemu64}"); fi
 # Two vCPUs: the paper leg's supervised run has the simulated ActPacks' 1 ms steps beside the
 # whole stack, more than one emulated CPU gives them in time.
 timeout "$BOOT_TIMEOUT_S" qemu-system-x86_64 "${accel[@]}" -m 1024 -smp 2 \

@@ -6,8 +6,10 @@
 //!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
 //!   between, as in the service; then paced as a polling infer runs it (`[[process]].wait =
 //!   poll`): awake and spinning from shortly before the tick, and with a warm tick
-//!   (`ControlPolicy::warm`, `[[process]].wait` `warm = true`) when the window opens. Minor page faults
-//!   per paced tick tell whether pages were lost while asleep;
+//!   (`ControlPolicy::warm`, `[[process]].wait` `warm = true`) when the window opens, and (a
+//!   measurement only) with a real tick on the previous frame there, which warms the policy's
+//!   own state as well as the weights and code. Minor page faults per paced tick tell whether
+//!   pages were lost while asleep;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!
 //! Criterion measures the mean of each (with its confidence interval); a second pass over the
@@ -88,6 +90,17 @@ fn percentiles(mut ns: Vec<f64>) -> (f64, f64, f64) {
     ns.sort_by(f64::total_cmp);
     let at = |p: f64| ns[((ns.len() - 1) as f64 * p).round() as usize] / 1e3;
     (at(0.5), at(0.99), at(1.0))
+}
+
+/// What a paced tick gets before it, while the process is awake ahead of the frame.
+#[derive(Clone, Copy)]
+enum Warm {
+    /// Nothing: it spins.
+    No,
+    /// The policy's warm tick (`ControlPolicy::warm`, a scratch state).
+    Scratch,
+    /// A real tick (the policy's own state).
+    Real,
 }
 
 /// Every tick of `step` over the inputs, ns, after the warm-up ones.
@@ -190,7 +203,7 @@ fn main() {
     let paced = percentiles(paced_ns);
     let paced_faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
     // Paced as a polling infer: sleep until `lead` before the tick, optionally warm, spin.
-    let mut paced_polled = |lead: Duration, warm: bool| {
+    let mut paced_polled = |lead: Duration, warm: Warm| {
         let mut policy =
             osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
         let t_start = Instant::now() + period;
@@ -201,8 +214,14 @@ fn main() {
             if let Some(d) = (next - lead).checked_duration_since(Instant::now()) {
                 std::thread::sleep(d);
             }
-            if warm {
-                policy.warm();
+            match warm {
+                Warm::No => {}
+                Warm::Scratch => policy.warm(),
+                // A real tick on the previous frame: the policy's own state is warm too (its
+                // history changes, so this is a measurement only, not a way to run).
+                Warm::Real => {
+                    black_box(policy.step(&frames[(i + n - 1) % n], &mut cmd, &mut est));
+                }
             }
             while Instant::now() < next {
                 std::hint::spin_loop();
@@ -216,8 +235,9 @@ fn main() {
         let faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
         (percentiles(ns), faults)
     };
-    let (spun, spun_faults) = paced_polled(Duration::from_micros(150), false);
-    let (warmed, warmed_faults) = paced_polled(Duration::from_micros(600), true);
+    let (spun, spun_faults) = paced_polled(Duration::from_micros(150), Warm::No);
+    let (warmed, warmed_faults) = paced_polled(Duration::from_micros(600), Warm::Scratch);
+    let (real, _) = paced_polled(Duration::from_micros(600), Warm::Real);
     // The outputs with a warm tick before every step are those without, bit for bit.
     let mut plain =
         osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
@@ -294,6 +314,14 @@ fn main() {
         warmed.2,
         warmed.0 / tick.0,
         warmed.1 / tick.1
+    );
+    println!(
+        "infer tick paced, a real tick at 600 µs before (state warm too; measurement only) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x",
+        real.0,
+        real.1,
+        real.2,
+        real.0 / tick.0,
+        real.1 / tick.1
     );
     println!(
         "commands and estimates with a warm tick before every step: {}",
