@@ -8,8 +8,9 @@
 //!   poll`): awake and spinning from shortly before the tick, and with a warm tick
 //!   (`ControlPolicy::warm`, `[[process]].wait` `warm = true`) when the window opens, and (a
 //!   measurement only) with a real tick on the previous frame there, which warms the policy's
-//!   own state as well as the weights and code. Minor page faults per paced tick tell whether
-//!   pages were lost while asleep;
+//!   own state as well as the weights and code; and paced without ever sleeping (spinning
+//!   between ticks, a core of its own). Minor page faults per paced tick tell whether pages were
+//!   lost while asleep;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!
 //! Criterion measures the mean of each (with its confidence interval); a second pass over the
@@ -202,6 +203,26 @@ fn main() {
     }
     let paced = percentiles(paced_ns);
     let paced_faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
+    // Paced at 10 ms without ever sleeping: the thread spins between ticks, so the vCPU never
+    // goes idle (a core of its own that busy-polls).
+    let busy = {
+        let mut policy =
+            osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+        let t_start = Instant::now() + period;
+        let mut ns = Vec::with_capacity(PACED_TICKS);
+        for i in 0..WARMUP + PACED_TICKS {
+            let next = t_start + period * i as u32;
+            while Instant::now() < next {
+                std::hint::spin_loop();
+            }
+            let t = Instant::now();
+            black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
+            if i >= WARMUP {
+                ns.push(t.elapsed().as_nanos() as f64);
+            }
+        }
+        percentiles(ns)
+    };
     // Paced as a polling infer: sleep until `lead` before the tick, optionally warm, spin.
     let mut paced_polled = |lead: Duration, warm: Warm| {
         let mut policy =
@@ -322,6 +343,14 @@ fn main() {
         real.2,
         real.0 / tick.0,
         real.1 / tick.1
+    );
+    println!(
+        "infer tick paced at 10 ms, never sleeping (spinning between ticks) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x",
+        busy.0,
+        busy.1,
+        busy.2,
+        busy.0 / tick.0,
+        busy.1 / tick.1
     );
     println!(
         "commands and estimates with a warm tick before every step: {}",
