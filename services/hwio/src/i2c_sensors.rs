@@ -26,7 +26,7 @@ use osl_msgs::{SensorFrame, ch, valid};
 use osl_rt::now_ns;
 use osl_sensors::as5048b::{As5048b, EncoderCfg};
 use osl_sensors::bno055::{self, Bno055, ImuCfg};
-use osl_sensors::i2c::{I2cDevice, LinuxI2c, adapter_by_name};
+use osl_sensors::i2c::{I2cDevice, LinuxI2c, resolve_bus};
 use osl_sensors::loadcell::{Calibration, Loadcell, LoadcellCfg, OSL_STANDARD_MOUNTING};
 use osl_sensors::mip::{MipImu, MipImuCfg, Mounting};
 use osl_sensors::strain_amp::Format;
@@ -124,10 +124,8 @@ const IMU_SLOTS: [(usize, u32, &str); 3] = [
 
 /// The `/dev/i2c-N` for a `bus` setting (`/dev/...` or `name:<adapter>`).
 pub fn resolve_i2c_bus(bus: &str) -> anyhow::Result<PathBuf> {
-    match bus.strip_prefix("name:") {
-        Some(n) => adapter_by_name(n).with_context(|| format!("no I2C adapter named {n:?}")),
-        None => Ok(PathBuf::from(bus)),
-    }
+    let name = bus.strip_prefix("name:").unwrap_or(bus);
+    resolve_bus(bus).with_context(|| format!("no I2C adapter named {name:?}"))
 }
 
 /// Loads the load-cell calibration named by `[hw.loadcell]`, relative to `config`'s directory.

@@ -181,49 +181,11 @@ fn main() {
         },
         n,
     ));
-    // The same tick as the service runs it: once per 10 ms period, sleeping in between. What the
-    // hot loop above hides (caches and branch predictors cooled by the sleep, an idle vCPU's wake
-    // through the hypervisor) shows up here; the ratio to the hot loop is the measure.
-    let mut policy =
-        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    // The same tick as the service runs it, once per 10 ms period: sleep until `lead` before the
+    // tick (0: the event-waiting infer), optionally warm, spin. What the hot loop above hides
+    // (caches and branch predictors cooled by the sleep, an idle vCPU's wake through the
+    // hypervisor) shows up here; the ratio to the hot loop is the measure.
     let period = Duration::from_millis(10);
-    let t_start = Instant::now();
-    let mut paced_ns = Vec::with_capacity(PACED_TICKS);
-    let faults0 = minor_faults();
-    for i in 0..WARMUP + PACED_TICKS {
-        let next = t_start + period * i as u32;
-        if let Some(d) = next.checked_duration_since(Instant::now()) {
-            std::thread::sleep(d);
-        }
-        let t = Instant::now();
-        black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
-        if i >= WARMUP {
-            paced_ns.push(t.elapsed().as_nanos() as f64);
-        }
-    }
-    let paced = percentiles(paced_ns);
-    let paced_faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
-    // Paced at 10 ms without ever sleeping: the thread spins between ticks, so the vCPU never
-    // goes idle (a core of its own that busy-polls).
-    let busy = {
-        let mut policy =
-            osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
-        let t_start = Instant::now() + period;
-        let mut ns = Vec::with_capacity(PACED_TICKS);
-        for i in 0..WARMUP + PACED_TICKS {
-            let next = t_start + period * i as u32;
-            while Instant::now() < next {
-                std::hint::spin_loop();
-            }
-            let t = Instant::now();
-            black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
-            if i >= WARMUP {
-                ns.push(t.elapsed().as_nanos() as f64);
-            }
-        }
-        percentiles(ns)
-    };
-    // Paced as a polling infer: sleep until `lead` before the tick, optionally warm, spin.
     let mut paced_polled = |lead: Duration, warm: Warm| {
         let mut policy =
             osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
@@ -256,6 +218,10 @@ fn main() {
         let faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
         (percentiles(ns), faults)
     };
+    let (paced, paced_faults) = paced_polled(Duration::ZERO, Warm::No);
+    // Paced at 10 ms without ever sleeping: a lead of a whole period spins between ticks, so the
+    // vCPU never goes idle (a core of its own that busy-polls).
+    let (busy, _) = paced_polled(period, Warm::No);
     let (spun, spun_faults) = paced_polled(Duration::from_micros(150), Warm::No);
     let (warmed, warmed_faults) = paced_polled(Duration::from_micros(600), Warm::Scratch);
     let (real, _) = paced_polled(Duration::from_micros(600), Warm::Real);

@@ -159,6 +159,15 @@ impl I2cDevice for LinuxI2c {
     }
 }
 
+/// The `/dev/i2c-N` of a `bus` setting: a path (`/dev/...`) as it is, or `name:<adapter>` looked
+/// up by the adapter's sysfs name (`None` when no adapter has it).
+pub fn resolve_bus(bus: &str) -> Option<PathBuf> {
+    match bus.strip_prefix("name:") {
+        Some(n) => adapter_by_name(n),
+        None => Some(PathBuf::from(bus)),
+    }
+}
+
 /// The `/dev/i2c-N` of the adapter whose sysfs name is `name` (e.g. `"SMBus stub driver"`).
 pub fn adapter_by_name(name: &str) -> Option<PathBuf> {
     let dir = std::fs::read_dir("/sys/class/i2c-adapter").ok()?;

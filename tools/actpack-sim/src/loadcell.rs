@@ -15,7 +15,7 @@ use std::path::Path;
 use anyhow::{Context, bail};
 use osl_config::hw::HwCfg;
 use osl_msgs::{SensorFrame, ch};
-use osl_sensors::i2c::{LinuxI2c, adapter_by_name};
+use osl_sensors::i2c::{LinuxI2c, resolve_bus};
 use osl_sensors::loadcell::{Calibration, LoadcellCfg, OSL_STANDARD_MOUNTING};
 use osl_sensors::strain_amp::{self, Format};
 
@@ -45,10 +45,7 @@ impl StubAmplifier {
                 l.format
             );
         }
-        let bus = match l.bus.strip_prefix("name:") {
-            Some(n) => adapter_by_name(n).with_context(|| format!("no I2C adapter named {n:?}"))?,
-            None => l.bus.clone().into(),
-        };
+        let bus = resolve_bus(&l.bus).with_context(|| format!("no I2C adapter for {:?}", l.bus))?;
         let rel = Path::new(&l.calibration_file);
         let cal_path = if rel.is_absolute() {
             rel.to_path_buf()
