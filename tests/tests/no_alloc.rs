@@ -220,7 +220,8 @@ fn hwio_with_the_output_envelope_does_not_allocate() {
 }
 
 /// hwio and infer polling for their inputs (`[[process]].wait`, docs/architecture.md §2), infer
-/// with a warm tick when its window opens: still no system allocation.
+/// with three warm ticks when its window opens (scratch ticks, then the twin state caught up and
+/// swapped in): still no system allocation.
 #[test]
 fn polling_cycles_with_a_warm_tick_do_not_allocate_tcn() {
     let c = run_stack_on("rt-config/sim.toml", Policy::Tcn, |cfg| {
@@ -230,9 +231,9 @@ fn polling_cycles_with_a_warm_tick_do_not_allocate_tcn() {
             .filter(|p| p.role != ProcessRole::Other)
         {
             p.wait = WaitCfg::Poll {
-                lead_us: 600,
+                lead_us: 900,
                 window_us: 500,
-                warm: p.role == ProcessRole::Infer,
+                warm_ticks: if p.role == ProcessRole::Infer { 3 } else { 0 },
             };
         }
     });

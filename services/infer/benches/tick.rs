@@ -5,12 +5,12 @@
 //! - the whole infer tick (both models and the control law, `osl_policy::tcn`) as the
 //!   service runs it, back to back and then paced at one tick per 10 ms period with a sleep in
 //!   between, as in the service; then paced as a polling infer runs it (`[[process]].wait =
-//!   poll`): awake and spinning from shortly before the tick, and with a warm tick
-//!   (`ControlPolicy::warm`, `[[process]].wait` `warm = true`) when the window opens, and (a
-//!   measurement only) with a real tick on the previous frame there, which warms the policy's
-//!   own state as well as the weights and code; and paced without ever sleeping (spinning
-//!   between ticks, a core of its own). Minor page faults per paced tick tell whether pages were
-//!   lost while asleep;
+//!   poll`): awake and spinning from shortly before the tick, and with warm ticks
+//!   (`ControlPolicy::warm`, `[[process]].wait` `warm_ticks`) when the window opens: one (the
+//!   twin state caught up and swapped in), three (two scratch ticks, then the twin), and three
+//!   scratch ticks alone (the twin given up, as after skipped warm ticks); and paced without
+//!   ever sleeping (spinning between ticks, a core of its own). Minor page faults per paced tick
+//!   tell whether pages were lost while asleep;
 //! - the allocations per tick on a thread with the services' real-time pool (counted, not timed).
 //!
 //! Criterion measures the mean of each (with its confidence interval); a second pass over the
@@ -37,8 +37,24 @@ static ALLOC: RtAllocator = RtAllocator;
 
 const TICKS: usize = 3000;
 const WARMUP: usize = 200;
-/// Ticks of the paced pass (one per 10 ms period, so 10 s).
-const PACED_TICKS: usize = 1000;
+/// Blocks of a paced variant, each after a burst of hot ticks.
+const BLOCKS: usize = 5;
+/// Measured ticks per block (one per 10 ms period), and the ticks left out at its start.
+const BLOCK_TICKS: usize = 200;
+const BLOCK_SKIP: usize = 5;
+/// Hot ticks before each block; the first `WARMUP` are left out.
+const HOT_BURST: usize = 1200;
+/// Lead of the three warm ticks: about what they take, so the frame's tick follows them.
+const WARM3_LEAD_US: u64 = 700;
+
+/// A paced variant's ticks and the hot ticks measured beside it, (p50, p99, max) µs.
+struct Paced {
+    tick: (f64, f64, f64),
+    hot: (f64, f64, f64),
+    faults: f64,
+    /// Mean time in warm ticks per period, µs.
+    warm_us: f64,
+}
 
 fn config_path() -> PathBuf {
     PathBuf::from(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml")
@@ -98,10 +114,11 @@ fn percentiles(mut ns: Vec<f64>) -> (f64, f64, f64) {
 enum Warm {
     /// Nothing: it spins.
     No,
-    /// The policy's warm tick (`ControlPolicy::warm`, a scratch state).
-    Scratch,
-    /// A real tick (the policy's own state).
-    Real,
+    /// This many of the policy's warm ticks (`ControlPolicy::warm`), as infer runs them.
+    Ticks(u8),
+    /// This many warm ticks after the first ticks ran without any, so that each model's twin
+    /// was given up and every warm tick is a scratch tick.
+    ScratchOnly(u8),
 }
 
 /// Every tick of `step` over the inputs, ns, after the warm-up ones.
@@ -184,48 +201,78 @@ fn main() {
     // The same tick as the service runs it, once per 10 ms period: sleep until `lead` before the
     // tick (0: the event-waiting infer), optionally warm, spin. What the hot loop above hides
     // (caches and branch predictors cooled by the sleep, an idle vCPU's wake through the
-    // hypervisor) shows up here; the ratio to the hot loop is the measure.
+    // hypervisor) shows up here; the ratio to the hot loop is the measure. This VM's hot tick
+    // itself drifts by tens of percent over seconds (its neighbours' load), so each variant runs
+    // in blocks, each after a burst of hot ticks of a second policy that is its baseline.
     let period = Duration::from_millis(10);
+    let mut hot_policy =
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    let mut hot_i = 0usize;
     let mut paced_polled = |lead: Duration, warm: Warm| {
         let mut policy =
             osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
-        let t_start = Instant::now() + period;
-        let mut ns = Vec::with_capacity(PACED_TICKS);
+        let mut ns = Vec::with_capacity(BLOCKS * BLOCK_TICKS);
+        let mut hot = Vec::with_capacity(BLOCKS * HOT_BURST);
         let faults0 = minor_faults();
-        for i in 0..WARMUP + PACED_TICKS {
-            let next = t_start + period * i as u32;
-            if let Some(d) = (next - lead).checked_duration_since(Instant::now()) {
-                std::thread::sleep(d);
-            }
-            match warm {
-                Warm::No => {}
-                Warm::Scratch => policy.warm(),
-                // A real tick on the previous frame: the policy's own state is warm too (its
-                // history changes, so this is a measurement only, not a way to run).
-                Warm::Real => {
-                    black_box(policy.step(&frames[(i + n - 1) % n], &mut cmd, &mut est));
+        let mut seq = 0usize;
+        let mut warm_ns = 0u128;
+        for _ in 0..BLOCKS {
+            for k in 0..HOT_BURST {
+                let t = Instant::now();
+                black_box(hot_policy.step(&frames[hot_i % n], &mut cmd, &mut est));
+                if k >= WARMUP {
+                    hot.push(t.elapsed().as_nanos() as f64);
                 }
+                hot_i += 1;
             }
-            while Instant::now() < next {
-                std::hint::spin_loop();
-            }
-            let t = Instant::now();
-            black_box(policy.step(&frames[i % n], &mut cmd, &mut est));
-            if i >= WARMUP {
-                ns.push(t.elapsed().as_nanos() as f64);
+            // The burst ran on other memory; the block's first ticks are left out all the same.
+            let t_start = Instant::now() + period * 2;
+            for i in 0..BLOCK_SKIP + BLOCK_TICKS {
+                let next = t_start + period * i as u32;
+                if let Some(d) = (next - lead).checked_duration_since(Instant::now()) {
+                    std::thread::sleep(d);
+                }
+                let ticks = match warm {
+                    Warm::No => 0,
+                    Warm::Ticks(k) => k,
+                    // More than 16 frames without a warm tick lose the twins.
+                    Warm::ScratchOnly(k) if seq >= 20 => k,
+                    Warm::ScratchOnly(_) => 0,
+                };
+                let t = Instant::now();
+                for k in 1..=ticks {
+                    policy.warm(k == ticks);
+                }
+                warm_ns += t.elapsed().as_nanos();
+                while Instant::now() < next {
+                    std::hint::spin_loop();
+                }
+                let t = Instant::now();
+                black_box(policy.step(&frames[seq % n], &mut cmd, &mut est));
+                if i >= BLOCK_SKIP {
+                    ns.push(t.elapsed().as_nanos() as f64);
+                }
+                seq += 1;
             }
         }
-        let faults = (minor_faults() - faults0) as f64 / (WARMUP + PACED_TICKS) as f64;
-        (percentiles(ns), faults)
+        let faults = (minor_faults() - faults0) as f64 / seq as f64;
+        Paced {
+            tick: percentiles(ns),
+            hot: percentiles(hot),
+            faults,
+            warm_us: warm_ns as f64 / seq as f64 / 1e3,
+        }
     };
-    let (paced, paced_faults) = paced_polled(Duration::ZERO, Warm::No);
+    let paced = paced_polled(Duration::ZERO, Warm::No);
     // Paced at 10 ms without ever sleeping: a lead of a whole period spins between ticks, so the
     // vCPU never goes idle (a core of its own that busy-polls).
-    let (busy, _) = paced_polled(period, Warm::No);
-    let (spun, spun_faults) = paced_polled(Duration::from_micros(150), Warm::No);
-    let (warmed, warmed_faults) = paced_polled(Duration::from_micros(600), Warm::Scratch);
-    let (real, _) = paced_polled(Duration::from_micros(600), Warm::Real);
-    // The outputs with a warm tick before every step are those without, bit for bit.
+    let busy = paced_polled(period, Warm::No);
+    let spun = paced_polled(Duration::from_micros(150), Warm::No);
+    let warmed = paced_polled(Duration::from_micros(600), Warm::Ticks(1));
+    let warmed3 = paced_polled(Duration::from_micros(WARM3_LEAD_US), Warm::Ticks(3));
+    let scratch3 = paced_polled(Duration::from_micros(WARM3_LEAD_US), Warm::ScratchOnly(3));
+    // The outputs with warm ticks before every step (two scratch ticks, then the twins swapped
+    // in) are those without, bit for bit.
     let mut plain =
         osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
     let mut warm =
@@ -233,7 +280,9 @@ fn main() {
     let (mut c2, mut e2) = (ActuatorCommand::default(), Estimate::default());
     let same = frames.iter().all(|f| {
         plain.step(f, &mut cmd, &mut est);
-        warm.warm();
+        warm.warm(false);
+        warm.warm(false);
+        warm.warm(true);
         warm.step(f, &mut c2, &mut e2);
         format!("{cmd:?}{est:?}") == format!("{c2:?}{e2:?}")
     });
@@ -279,47 +328,36 @@ fn main() {
         tick.0, tick.1, tick.2
     );
     println!(
-        "infer tick paced at 10 ms (sleep between) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   paced/hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {paced_faults:.2}",
-        paced.0,
-        paced.1,
-        paced.2,
-        paced.0 / tick.0,
-        paced.1 / tick.1
+        "paced at 10 ms, {BLOCKS} blocks of {BLOCK_TICKS} ticks, each after {HOT_BURST} hot ticks (its baseline):"
+    );
+    let row = |what: &str, r: &Paced| {
+        println!(
+            "  {what}: p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs; hot beside it p50 {:.1} µs  p99 {:.1} µs; paced/hot p50 {:.2}x, p99 {:.2}x; minor faults per tick {:.2}; warm ticks {:.0} µs per period",
+            r.tick.0,
+            r.tick.1,
+            r.tick.2,
+            r.hot.0,
+            r.hot.1,
+            r.tick.0 / r.hot.0,
+            r.tick.1 / r.hot.1,
+            r.faults,
+            r.warm_us
+        )
+    };
+    row("sleeping between ticks", &paced);
+    row("never sleeping (spinning between ticks)", &busy);
+    row("spinning from 150 µs before", &spun);
+    row("1 warm tick (the twin) from 600 µs before", &warmed);
+    row(
+        &format!("3 warm ticks (2 scratch, then the twin) from {WARM3_LEAD_US} µs before"),
+        &warmed3,
+    );
+    row(
+        &format!("3 scratch warm ticks (twin given up) from {WARM3_LEAD_US} µs before"),
+        &scratch3,
     );
     println!(
-        "infer tick paced, spinning from 150 µs before p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {spun_faults:.2}",
-        spun.0,
-        spun.1,
-        spun.2,
-        spun.0 / tick.0,
-        spun.1 / tick.1
-    );
-    println!(
-        "infer tick paced, warm tick at 600 µs before, then spinning p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x; minor faults per tick {warmed_faults:.2}",
-        warmed.0,
-        warmed.1,
-        warmed.2,
-        warmed.0 / tick.0,
-        warmed.1 / tick.1
-    );
-    println!(
-        "infer tick paced, a real tick at 600 µs before (state warm too; measurement only) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x",
-        real.0,
-        real.1,
-        real.2,
-        real.0 / tick.0,
-        real.1 / tick.1
-    );
-    println!(
-        "infer tick paced at 10 ms, never sleeping (spinning between ticks) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs   /hot p50 {:.1}x, p99 {:.1}x",
-        busy.0,
-        busy.1,
-        busy.2,
-        busy.0 / tick.0,
-        busy.1 / tick.1
-    );
-    println!(
-        "commands and estimates with a warm tick before every step: {}",
+        "commands and estimates with 3 warm ticks before every step: {}",
         if same {
             "identical to those without"
         } else {

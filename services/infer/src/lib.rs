@@ -233,7 +233,7 @@ impl Infer {
                 WaitCfg::Poll {
                     lead_us,
                     window_us,
-                    warm,
+                    warm_ticks,
                 },
                 Some(due),
             ) if due + u64::from(window_us) * 1000 >= now => {
@@ -241,20 +241,30 @@ impl Infer {
                     PollWindow::around(due, u64::from(lead_us) * 1000, u64::from(window_us) * 1000);
                 let frames = &self.frames;
                 let mut early = false;
-                if warm {
+                if warm_ticks > 0 {
                     // Sleep on the event until the window opens; an early frame needs no warm
-                    // tick, one on time finds the policy warmed.
+                    // tick, one on time finds the policy warmed. The notification of a frame
+                    // taken by polling is still pending: drained first, it does not end the
+                    // sleep; a frame that came before the drain is seen by the peek after it.
                     if now < w.from_ns {
-                        early = matches!(
-                            frames.wait_until(w.from_ns.min(deadline)),
-                            Ok(Wake::Notified)
-                        );
+                        early = frames.drain_notifications().is_err()
+                            || frames.has_samples().unwrap_or(true)
+                            || matches!(
+                                frames.wait_until(w.from_ns.min(deadline)),
+                                Ok(Wake::Notified)
+                            );
                     }
                     if early {
                         self.wait_stats.waits += 1;
                         self.wait_stats.by_event += 1;
                     } else {
-                        self.policy.warm();
+                        // A frame that comes meanwhile waits for one warm tick at most.
+                        for k in 1..=warm_ticks {
+                            if frames.has_samples().unwrap_or(true) {
+                                break;
+                            }
+                            self.policy.warm(k == warm_ticks);
+                        }
                     }
                 }
                 if !early {

@@ -377,11 +377,11 @@ pub enum WaitCfg {
         lead_us: u32,
         /// Polling stops this long after it was due, µs.
         window_us: u32,
-        /// osl-infer only: when the window opens, run a scratch tick of the policy
-        /// (`ControlPolicy::warm`) so the frame's tick finds weights and code in cache;
-        /// `lead_us` must then cover one tick.
+        /// osl-infer only: when the window opens, run this many warm ticks of the policy
+        /// (`ControlPolicy::warm`; 0: none) so the frame's tick finds weights, code and its
+        /// own state in cache; `lead_us` must then cover them (about one tick each).
         #[serde(default)]
-        warm: bool,
+        warm_ticks: u8,
     },
 }
 
@@ -1172,16 +1172,18 @@ impl RtConfig {
             if let WaitCfg::Poll {
                 lead_us,
                 window_us,
-                warm,
+                warm_ticks,
             } = pr.wait
             {
-                if warm && pr.role != ProcessRole::Infer {
+                if warm_ticks > 0 && pr.role != ProcessRole::Infer {
                     return Err(c.fail(
-                        &k("wait.warm"),
-                        "true",
-                        "false except for role \"infer\" (only a policy has a tick to warm)",
+                        &k("wait.warm_ticks"),
+                        warm_ticks.to_string(),
+                        "0 except for role \"infer\" (only a policy has a tick to warm)",
                     ));
                 }
+                // Each is about a tick of CPU, every cycle.
+                c.range(&k("wait.warm_ticks"), f64::from(warm_ticks), 0.0, 8.0)?;
                 if pr.role == ProcessRole::Other {
                     return Err(c.fail(
                         &k("wait.mode"),
@@ -2120,6 +2122,11 @@ kp = 1.0",
             ("lead_us = 5000, window_us = 300", "process[1].wait.lead_us"),
             ("lead_us = 100", "window_us"),
             ("lead_us = 100, window_us = 300, spin = true", "spin"),
+            ("lead_us = 100, window_us = 300, warm = true", "warm"),
+            (
+                "lead_us = 900, window_us = 300, warm_ticks = 9",
+                "wait.warm_ticks",
+            ),
         ];
         let base = sim_toml().replace("wait = ", "# wait = ");
         for (fields, key) in bad {
@@ -2147,14 +2154,14 @@ kp = 1.0",
             WaitCfg::Poll {
                 lead_us: 0,
                 window_us: 2000,
-                warm: false
+                warm_ticks: 0
             }
         );
-        let warm_hwio = text.replace("window_us = 2000 }", "window_us = 2000, warm = true }");
+        let warm_hwio = text.replace("window_us = 2000 }", "window_us = 2000, warm_ticks = 1 }");
         let msg = RtConfig::parse(&warm_hwio, Path::new("sim.toml"))
             .expect_err("hwio has no tick to warm")
             .to_string();
-        assert!(msg.contains("process[1].wait.warm"), "{msg}");
+        assert!(msg.contains("process[1].wait.warm_ticks"), "{msg}");
     }
 
     #[test]

@@ -744,6 +744,19 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
         }
     }
 
+    /// Consumes the notifications pending on the event (e.g. that of an input already taken by
+    /// polling), so that the next [`Subscriber::wait_until`] sleeps until a new one.
+    pub fn drain_notifications(&self) -> Result<(), IpcError> {
+        self.listener
+            .try_wait(|_| {})
+            .map(drop)
+            .map_err(|_| IpcError::Io {
+                what: "wait",
+                topic: self.topic,
+                detail: "listener wait failed",
+            })
+    }
+
     /// True when a sample is waiting to be received (it is not taken).
     pub fn has_samples(&self) -> Result<bool, IpcError> {
         self.subscriber.has_samples().map_err(|_| IpcError::Io {
@@ -770,11 +783,7 @@ impl<T: Debug + ZeroCopySend + Copy + 'static> Subscriber<T> {
         stats: &mut WaitStats,
     ) -> Result<Wake, IpcError> {
         stats.waits += 1;
-        self.listener.try_wait(|_| {}).map_err(|_| IpcError::Io {
-            what: "wait",
-            topic: self.topic,
-            detail: "listener wait failed",
-        })?;
+        self.drain_notifications()?;
         // Checked after the drain: an input that came before it is seen here, one after it
         // notifies again.
         if ready() {

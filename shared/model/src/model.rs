@@ -587,7 +587,91 @@ enum Exec {
         /// A second state of the same plan (same weights, same code): [`Model::warm`] runs it
         /// so that the next real tick finds them in cache; its own history is never read.
         scratch: Box<TypedSimpleState>,
+        /// A third state that follows the live one a few samples behind; see [`Twin`].
+        twin: Twin,
     },
+}
+
+/// Samples the twin may fall behind the live state before it is given up until the next
+/// [`Model::reset`] (it is only ever behind when warm ticks were skipped).
+const TWIN_LAG_MAX: usize = 16;
+
+/// A state with the live one's history, caught up on the samples it missed by the last warm
+/// tick before a frame and then swapped in as the live state. Scratch ticks warm the weights
+/// and tract's code, but not what belongs to the live state itself (its delay lines, value
+/// table, tract's per-session packing buffers); a real tick of the state that then runs the
+/// frame does (`cargo bench -p osl-infer --bench tick`, docs/results/bench-tick.txt). The swap
+/// changes no output: both states ran the same plan on the same samples from the same start.
+struct Twin {
+    state: Box<TypedSimpleState>,
+    /// `[1, C, 1]`: the sample the twin runs next.
+    input: Arc<Tensor>,
+    /// z-scored samples the twin has not run yet, a ring of `TWIN_LAG_MAX` rows of C.
+    pending: Vec<f32>,
+    /// Ring row of the oldest pending sample.
+    first: usize,
+    /// Pending samples (how far the twin is behind the live state).
+    lag: usize,
+    /// Fell more than `TWIN_LAG_MAX` behind, or a run of it failed: never swapped in.
+    lost: bool,
+    /// Times it was swapped in.
+    swaps: u64,
+}
+
+impl Twin {
+    fn new(plan: &Arc<TypedSimplePlan>, c: usize) -> Result<Self, ModelError> {
+        Ok(Twin {
+            state: Box::new(plan.spawn().map_err(tract_err("spawning the state"))?),
+            input: Arc::new(
+                Tensor::zero::<f32>(&[1, c, 1]).map_err(tract_err("allocating the input"))?,
+            ),
+            pending: vec![0.0; TWIN_LAG_MAX * c],
+            first: 0,
+            lag: 0,
+            lost: false,
+            swaps: 0,
+        })
+    }
+
+    /// Records the sample the live state has just been given.
+    fn follow(&mut self, z: impl Fn(usize) -> f32) {
+        if self.lost {
+            return;
+        }
+        if self.lag == TWIN_LAG_MAX {
+            self.lost = true;
+            return;
+        }
+        let c = self.pending.len() / TWIN_LAG_MAX;
+        let row = (self.first + self.lag) % TWIN_LAG_MAX;
+        for (i, v) in self.pending[row * c..(row + 1) * c].iter_mut().enumerate() {
+            *v = z(i);
+        }
+        self.lag += 1;
+    }
+
+    /// Runs the oldest pending sample.
+    fn catch_up_one(&mut self) -> Result<(), ModelError> {
+        let c = self.pending.len() / TWIN_LAG_MAX;
+        {
+            let mut view = Arc::make_mut(&mut self.input)
+                .to_plain_array_view_mut::<f32>()
+                .map_err(tract_err("twin input"))?;
+            let row = &self.pending[self.first * c..(self.first + 1) * c];
+            for (v, p) in view.iter_mut().zip(row) {
+                *v = *p;
+            }
+        }
+        self.first = (self.first + 1) % TWIN_LAG_MAX;
+        self.lag -= 1;
+        let r = self
+            .state
+            .run(tvec!(TValue::from_const(self.input.clone())));
+        if r.is_err() {
+            self.lost = true;
+        }
+        r.map(drop).map_err(tract_err("running the twin's pulse"))
+    }
 }
 
 /// A loaded, contract-checked model with its execution state.
@@ -762,10 +846,12 @@ impl Model {
                 let input = Arc::new(
                     Tensor::zero::<f32>(&[1, c, 1]).map_err(tract_err("allocating the input"))?,
                 );
+                let twin = Twin::new(&plan, c)?;
                 Exec::Streaming {
                     state,
                     input,
                     scratch,
+                    twin,
                 }
             }
         };
@@ -868,27 +954,74 @@ impl Model {
                     .map_err(tract_err("window"))?
                     .fill(0.0);
             }
-            Exec::Streaming { state, .. } => {
+            Exec::Streaming { state, twin, .. } => {
                 let plan = state.plan().clone();
                 **state = plan.spawn().map_err(tract_err("spawning the state"))?;
+                *twin = Twin::new(&plan, self.inv_std.len())?;
             }
         }
         self.seen = 0;
         Ok(())
     }
 
-    /// Runs one tick of the same plan on a scratch state with the last input, so that the
-    /// weights, tract's code and the allocation pool are warm when the next sample comes
-    /// (docs/architecture.md §2: infer calls it when its poll window opens). The model's own
-    /// history and outputs are untouched. A no-op in full-window mode (one tick there is the
-    /// whole cost, and it has no state to spare).
-    pub fn warm(&mut self) -> Result<(), ModelError> {
-        if let Exec::Streaming { input, scratch, .. } = &mut self.exec {
-            scratch
-                .run(tvec!(TValue::from_const(input.clone())))
-                .map_err(tract_err("running the scratch pulse"))?;
+    /// One warm tick, run shortly before the next sample is due so that its tick finds what it
+    /// needs in cache (docs/architecture.md §2: infer runs `[[process]].wait.warm_ticks` of them
+    /// when its poll window opens). The model's history and outputs are untouched, bit for bit.
+    ///
+    /// A tick that is not the `last` one runs the plan on a scratch state with the last input
+    /// (weights and tract's code), unless the twin is more than one sample behind, in which
+    /// case it catches the twin up by one. The `last` one catches the twin up on the sample it
+    /// missed and swaps it in as the live state, so the state that runs the next sample has
+    /// just run. A no-op in full-window mode (one tick there is the whole cost, and it has no
+    /// state to spare).
+    pub fn warm(&mut self, last: bool) -> Result<(), ModelError> {
+        let Exec::Streaming {
+            state,
+            input,
+            scratch,
+            twin,
+        } = &mut self.exec
+        else {
+            return Ok(());
+        };
+        if !twin.lost && (twin.lag > 1 || (last && twin.lag == 1)) {
+            twin.catch_up_one()?;
+            if twin.lag == 0 {
+                std::mem::swap(state, &mut twin.state);
+                twin.swaps += 1;
+            }
+            return Ok(());
         }
+        scratch
+            .run(tvec!(TValue::from_const(input.clone())))
+            .map_err(tract_err("running the scratch pulse"))?;
         Ok(())
+    }
+
+    /// Whether the twin still follows the live state ([`Model::warm`]); false once warm ticks
+    /// were skipped for more than a few samples in a row, until [`Model::reset`].
+    pub fn twin_follows(&self) -> bool {
+        matches!(&self.exec, Exec::Streaming { twin, .. } if !twin.lost)
+    }
+
+    /// Times [`Model::warm`] swapped the twin in as the live state since loading (0 in
+    /// full-window mode); a reset starts a new twin at 0.
+    pub fn twin_swaps(&self) -> u64 {
+        match &self.exec {
+            Exec::Streaming { twin, .. } => twin.swaps,
+            Exec::Window { .. } => 0,
+        }
+    }
+
+    /// Test only: the twin forgets its oldest pending sample, as a bug would.
+    #[cfg(test)]
+    pub(crate) fn drop_twin_sample_for_test(&mut self) {
+        if let Exec::Streaming { twin, .. } = &mut self.exec
+            && twin.lag > 0
+        {
+            twin.first = (twin.first + 1) % TWIN_LAG_MAX;
+            twin.lag -= 1;
+        }
     }
 
     /// Feeds one raw sample (SI units, card channel order), z-scores it and returns the
@@ -937,7 +1070,9 @@ impl Model {
                     .run(tvec!(TValue::from_const(window.clone())))
                     .map_err(tract_err("running the window"))?
             }
-            Exec::Streaming { state, input, .. } => {
+            Exec::Streaming {
+                state, input, twin, ..
+            } => {
                 {
                     let mut view = Arc::make_mut(input)
                         .to_plain_array_view_mut::<f32>()
@@ -946,6 +1081,7 @@ impl Model {
                         *v = z(i);
                     }
                 }
+                twin.follow(z);
                 state
                     .run(tvec!(TValue::from_const(input.clone())))
                     .map_err(tract_err("running one pulse"))?

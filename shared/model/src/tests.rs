@@ -199,27 +199,103 @@ fn stream_equals_window(role: Role) {
     assert!(stream.is_warm() && window.is_warm());
 }
 
-/// A warm tick before each step (what infer does when its poll window opens) changes no bit of
-/// any output: it runs on a scratch state of the same plan.
+/// Warm ticks before each step (what infer does when its poll window opens) change no bit of
+/// any output: the scratch ticks run a state of their own, and the twin the last one swaps in
+/// has run the very samples the live state ran. The patterns (warm ticks before step `t`) keep
+/// the twin one sample behind (the usual), let it fall several behind and catch up (skipped
+/// warm ticks), and lose it (too many skipped in a row), after which only scratch ticks run.
 #[test]
 fn warming_before_each_step_changes_no_output() {
+    type Pattern = fn(usize) -> usize;
+    let patterns: [(&str, Pattern); 4] = [
+        ("one", |_| 1),
+        ("three", |_| 3),
+        ("skipped now and then", |t| if t % 7 < 3 { 0 } else { 2 }),
+        ("skipped too long", |t| {
+            if (20..60).contains(&t) { 0 } else { 3 }
+        }),
+    ];
     for role in [Role::Stance, Role::Swing] {
         let f = fixture(role);
+        let raw = raw_sequence(&f.card, 400, 9);
+        let mut plain = f.load(ExecMode::Streaming).expect("streaming loads");
+        let a: Vec<Vec<f32>> = raw
+            .iter()
+            .map(|x| plain.step(x).expect("step").to_vec())
+            .collect();
+        assert!(
+            a.iter().skip(1).any(|o| o.iter().any(|y| *y != 0.0)),
+            "{role}: all zero"
+        );
+        for (name, warm_ticks) in patterns {
+            let mut warmed = f.load(ExecMode::Streaming).expect("streaming loads");
+            for (t, x) in raw.iter().enumerate() {
+                let n = warm_ticks(t);
+                for k in 0..n {
+                    warmed.warm(k + 1 == n).expect("warm");
+                }
+                let b = warmed.step(x).expect("step");
+                assert_eq!(bits(&a[t]), bits(b), "{role}, {name}: t = {t}");
+            }
+            let lost = name == "skipped too long";
+            assert_eq!(warmed.twin_follows(), !lost, "{role}, {name}");
+            // The twin was swapped in (from the first cycles on, even in the lost pattern).
+            assert!(
+                warmed.twin_swaps() > 10,
+                "{role}, {name}: {}",
+                warmed.twin_swaps()
+            );
+        }
+    }
+}
+
+fn bits(v: &[f32]) -> Vec<u32> {
+    v.iter().map(|y| y.to_bits()).collect()
+}
+
+/// Negative control of the test above: a twin that misses one sample is swapped in with a
+/// history one sample short, and its outputs differ from the plain model's.
+#[test]
+fn a_twin_that_missed_a_sample_changes_the_outputs() {
+    for role in [Role::Stance, Role::Swing] {
+        let f = fixture(role);
+        let raw = raw_sequence(&f.card, 60, 9);
         let mut plain = f.load(ExecMode::Streaming).expect("streaming loads");
         let mut warmed = f.load(ExecMode::Streaming).expect("streaming loads");
-        let raw = raw_sequence(&f.card, 400, 9);
         let mut differs = false;
         for (t, x) in raw.iter().enumerate() {
             let a = plain.step(x).expect("step").to_vec();
-            warmed.warm().expect("warm");
-            warmed.warm().expect("warm");
-            let b = warmed.step(x).expect("step").to_vec();
-            let bits = |v: &[f32]| v.iter().map(|y| y.to_bits()).collect::<Vec<_>>();
-            assert_eq!(bits(&a), bits(&b), "{role}: t = {t}");
-            differs |= t > 0 && a.iter().any(|y| *y != 0.0);
+            if t == 30 {
+                warmed.drop_twin_sample_for_test();
+            }
+            warmed.warm(true).expect("warm");
+            differs |= bits(&a) != bits(warmed.step(x).expect("step"));
         }
-        assert!(differs, "{role}: outputs were all zero (vacuous)");
+        assert!(differs, "{role}: the comparison cannot fail");
     }
+}
+
+/// A twin given up (warm ticks skipped too long) follows again after a reset.
+#[test]
+fn reset_brings_a_lost_twin_back() {
+    let f = fixture(Role::Stance);
+    let raw = raw_sequence(&f.card, 40, 3);
+    let mut m = f.load(ExecMode::Streaming).expect("streaming loads");
+    for x in &raw {
+        m.step(x).expect("step");
+    }
+    assert!(!m.twin_follows());
+    m.reset().expect("reset");
+    assert!(m.twin_follows());
+    let mut plain = f.load(ExecMode::Streaming).expect("streaming loads");
+    for x in &raw {
+        m.warm(true).expect("warm");
+        assert_eq!(
+            bits(plain.step(x).expect("step")),
+            bits(m.step(x).expect("step"))
+        );
+    }
+    assert!(m.twin_swaps() > 30);
 }
 
 #[test]

@@ -47,10 +47,11 @@ pub trait ControlPolicy {
     /// before every step. Policies that need no mode (the TCN's point) ignore it.
     fn set_operator_mode(&mut self, _mode: Mode) {}
 
-    /// Called shortly before the next frame is due (`[[process]].wait` `warm = true`): bring what the next
-    /// step needs into cache without changing what it will compute. Must not allocate from the
-    /// system. The default does nothing.
-    fn warm(&mut self) {}
+    /// One warm tick, called shortly before the next frame is due (`[[process]].wait`
+    /// `warm_ticks`, `last` for the final one before the frame): bring what the next step needs
+    /// into cache without changing what it will compute. Must not allocate from the system.
+    /// The default does nothing.
+    fn warm(&mut self, _last: bool) {}
 }
 
 /// The impedance baseline as a [`ControlPolicy`].

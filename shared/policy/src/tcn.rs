@@ -106,10 +106,11 @@ impl ControlPolicy for TcnPolicy {
             .max(self.swing.card().receptive_field) as u64
     }
 
-    fn warm(&mut self) {
-        // A failed scratch tick changes nothing the real one computes; the real tick reports.
-        let _ = self.stance.warm();
-        let _ = self.swing.warm();
+    fn warm(&mut self, last: bool) {
+        // A failed warm tick changes nothing the real one computes (a twin that fails is given
+        // up, never swapped in); the real tick reports.
+        let _ = self.stance.warm(last);
+        let _ = self.swing.warm(last);
     }
 
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
