@@ -3,7 +3,8 @@
 # where the cycle's time goes on this machine, measured on the README's run: writes
 # docs/results/wait.md and one run summary per setting (docs/results/wait-<setting>-<seconds>s.json).
 # Settings: the shipped event waits; polling in a window around the due time; polling with
-# infer's warm ticks (one; three), also under SCHED_FIFO; one infer (the standby left out); the three cycle processes pinned to CPUs;
+# infer's warm ticks (one; three, also under SCHED_FIFO with the standby below the live
+# infer); one infer (the standby left out); the three cycle processes pinned to CPUs;
 # and SCHED_FIFO for them (root). Beside each run the host's steal time (/proc/stat) is read, so
 # a slow run can be told from a machine that took the CPU.
 # SECONDS_PER_RUN (default 60) per setting, SETTINGS (names, default all); needs the release
@@ -53,15 +54,17 @@ PY
 
 poll='wait = { mode = "poll", lead_us = 150, window_us = 500 }'
 warm='wait = { mode = "poll", lead_us = 600, window_us = 500, warm_ticks = 1 }'
-warm3='wait = { mode = "poll", lead_us = 800, window_us = 500, warm_ticks = 3 }'
+warm3='wait = { mode = "poll", lead_us = 1200, window_us = 500, warm_ticks = 3 }'
 fifo_hwio='rt = { fifo_priority = 80 }'
 fifo_infer='rt = { fifo_priority = 70 }'
+# The standby below the live infer, so that its tick never takes a CPU from the live one's.
+fifo_standby='rt = { fifo_priority = 60 }'
 settings=(
     "event|||"
     "poll|$poll|$poll|$poll"
     "poll-warm|$poll|$warm|$warm"
     "poll-warm3|$poll|$warm3|$warm3"
-    "poll-warm3-fifo|$fifo_hwio;$poll|$fifo_infer;$warm3|$fifo_infer;$warm3"
+    "poll-warm3-fifo|$fifo_hwio;$poll|$fifo_infer;$warm3|$fifo_standby;$warm3"
     "one-infer|||drop"
     "pinned|rt = { cpus = [1] }|rt = { cpus = [0] }|rt = { cpus = [0] }"
     "fifo|$fifo_hwio|$fifo_infer|$fifo_infer"
