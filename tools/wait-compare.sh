@@ -7,7 +7,8 @@
 # infer); one infer (the standby left out); the three cycle processes pinned to CPUs;
 # and SCHED_FIFO for them (root). Beside each run the host's steal time (/proc/stat) is read, so
 # a slow run can be told from a machine that took the CPU.
-# SECONDS_PER_RUN (default 60) per setting, SETTINGS (names, default all); needs the release
+# SECONDS_PER_RUN (default 60) per setting, SETTINGS (names, default all; the table keeps the
+# other settings' earlier summaries of the same length); needs the release
 # binaries (`cargo build --release --bins`, in target/release or $CARGO_TARGET_DIR/release).
 set -euo pipefail
 cd "$(dirname "$0")/.."
@@ -55,6 +56,7 @@ PY
 poll='wait = { mode = "poll", lead_us = 150, window_us = 500 }'
 warm='wait = { mode = "poll", lead_us = 600, window_us = 500, warm_ticks = 1 }'
 warm3='wait = { mode = "poll", lead_us = 1200, window_us = 500, warm_ticks = 3 }'
+warm5='wait = { mode = "poll", lead_us = 1600, window_us = 500, warm_ticks = 5 }'
 fifo_hwio='rt = { fifo_priority = 80 }'
 fifo_infer='rt = { fifo_priority = 70 }'
 # The standby below the live infer, so that its tick never takes a CPU from the live one's.
@@ -65,11 +67,11 @@ settings=(
     "poll-warm|$poll|$warm|$warm"
     "poll-warm3|$poll|$warm3|$warm3"
     "poll-warm3-fifo|$fifo_hwio;$poll|$fifo_infer;$warm3|$fifo_standby;$warm3"
+    "poll-warm5-fifo|$fifo_hwio;$poll|$fifo_infer;$warm5|$fifo_standby;$warm5"
     "one-infer|||drop"
     "pinned|rt = { cpus = [1] }|rt = { cpus = [0] }|rt = { cpus = [0] }"
     "fifo|$fifo_hwio|$fifo_infer|$fifo_infer"
 )
-rows=()
 for s in "${settings[@]}"; do
     IFS='|' read -r name hw inf infb <<< "$s"
     if [ -n "${SETTINGS:-}" ] && [[ " $SETTINGS " != *" $name "* ]]; then continue; fi
@@ -83,13 +85,21 @@ for s in "${settings[@]}"; do
     rm -rf "$logs"
     s1="$(steal)"
     # The recording went to a temporary directory: keep only its file name in the summary.
-    python3 - "$json" <<'PY'
+    python3 - "$json" "$(( (s1 - s0) * 1000 / hz ))" <<'PY'
 import json, os, sys
 j = json.load(open(sys.argv[1]))
 j["log_files"] = [os.path.basename(f) for f in j.get("log_files") or []]
+j["host_steal_ms"] = int(sys.argv[2])
 open(sys.argv[1], "w").write(json.dumps(j, indent=2) + "\n")
 PY
-    rows+=("$name|$hw|$inf|$infb|$json|$(( (s1 - s0) * 1000 / hz ))")
+done
+# The table has every setting whose summary exists (from this run or, with SETTINGS, an earlier
+# one of the same length).
+rows=()
+for s in "${settings[@]}"; do
+    IFS='|' read -r name hw inf infb <<< "$s"
+    json="docs/results/wait-$name-${secs}s.json"
+    if [ -f "$json" ]; then rows+=("$name|$hw|$inf|$infb|$json"); fi
 done
 
 python3 - "$secs" "${rows[@]}" > "$out" <<'PY'
@@ -105,8 +115,9 @@ print(f"Made with `tools/wait-compare.sh` ({secs} s per setting, the README's ru
 print("| setting | hwio | infer | infer-b | frame → command p50 / p99 / max µs | policy tick p50 / p99 µs | misses | hwio CPU (spin) | infer CPU (spin) | infer-b CPU | logger CPU | supervisor CPU | steal ms |")
 print("|---|---|---|---|---|---|---|---|---|---|---|---|---|")
 for row in sys.argv[2:]:
-    name, hw, inf, infb, path, steal = row.split("|")
+    name, hw, inf, infb, path = row.split("|")
     j = json.load(open(path))
+    steal = j.get("host_steal_ms", "–")
     procs = {p["name"]: p for p in j["processes"]}
     def cpu(n):
         p = procs.get(n, {})
