@@ -17,7 +17,8 @@
 //! them), the last also with a 400 µs lead. The schedule-aware hops are split by how the echo
 //! came to each ping (polled, woken by the event while it still slept toward the window, by the
 //! event after the window) with when it did against the due time, and both sides' spinning is
-//! reported as a share of a core.
+//! reported as a share of a core. Both processes set the services' timer slack (1 ns,
+//! `osl_rt::sched::apply`) in every part.
 //! Run: `cargo bench -p osl-ipc --bench hop`.
 
 use std::io::{Read, Write};
@@ -395,6 +396,12 @@ fn line(name: &str, h: &Histogram) {
 }
 
 fn main() {
+    // As every service does (osl_svc::apply_rt): without it each timed wake-up, the schedule-
+    // aware echo's in particular, comes up to 50 µs late (the default timer slack).
+    let rt = osl_rt::sched::apply(&osl_rt::sched::RtRequest::default());
+    if let Some(w) = rt.warning() {
+        eprintln!("{w}");
+    }
     match std::env::var("OSL_BENCH_ROLE").as_deref() {
         Ok("iox") => return iox_echo(&std::env::var("OSL_BENCH_PREFIX").expect("prefix"), false),
         Ok("iox-busy") => {
