@@ -198,6 +198,22 @@ fn main() {
         },
         n,
     ));
+    // The same tick split as infer runs it: up to the command (the model the phase needs and
+    // the law), then the other model after the command is out.
+    let mut policy =
+        osl_policy::make_policy(&cfg, &config_path(), Policy::Tcn).expect("TCN policy loads");
+    let (mut first, mut after) = (Vec::with_capacity(n), Vec::with_capacity(n));
+    for (i, f) in frames.iter().enumerate() {
+        let t0 = Instant::now();
+        black_box(policy.step_command(f, &mut cmd, &mut est));
+        let t1 = Instant::now();
+        policy.finish(f, &mut est);
+        if i >= WARMUP {
+            first.push((t1 - t0).as_nanos() as f64);
+            after.push(t1.elapsed().as_nanos() as f64);
+        }
+    }
+    let (to_command, after) = (percentiles(first), percentiles(after));
     // The same tick as the service runs it, once per 10 ms period: sleep until `lead` before the
     // tick (0: the event-waiting infer), optionally warm, spin. What the hot loop above hides
     // (caches and branch predictors cooled by the sleep, an idle vCPU's wake through the
@@ -326,6 +342,10 @@ fn main() {
     println!(
         "infer tick (both models + law) p50 {:.1} µs  p99 {:.1} µs  max {:.1} µs",
         tick.0, tick.1, tick.2
+    );
+    println!(
+        "  split as infer runs it: to the command (the phase's model + law) p50 {:.1} µs  p99 {:.1} µs; after it (the other model) p50 {:.1} µs  p99 {:.1} µs",
+        to_command.0, to_command.1, after.0, after.1
     );
     println!(
         "paced at 10 ms, {BLOCKS} blocks of {BLOCK_TICKS} ticks, each after {HOT_BURST} hot ticks (its baseline):"

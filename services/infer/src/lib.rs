@@ -55,8 +55,11 @@ pub struct InferReport {
     pub withheld_commands: u64,
     /// Frames that were overwritten before infer could read them.
     pub frames_skipped: u64,
-    /// Policy compute time per frame, µs.
+    /// Policy compute time per frame up to the command, µs.
     pub infer_tick_us: Percentiles,
+    /// Time per frame from the command's computation to the end of the policy's work on the
+    /// frame (publishing the command, then `ControlPolicy::finish`), µs.
+    pub after_command_us: Percentiles,
     /// Frames answered in each phase.
     pub phases: PhaseCounts,
     /// How it waited for frames and what polling cost.
@@ -107,6 +110,7 @@ pub struct Infer {
     cmd: ActuatorCommand,
     est: Estimate,
     compute: Histogram,
+    after_command: Histogram,
     /// Frames answered.
     pub cycles: u64,
     late: u64,
@@ -210,6 +214,7 @@ impl Infer {
             cmd: ActuatorCommand::default(),
             est: Estimate::default(),
             compute: Histogram::new(),
+            after_command: Histogram::new(),
             cycles: 0,
             late: 0,
             skipped: 0,
@@ -300,7 +305,9 @@ impl Infer {
         }
         self.policy.set_operator_mode(self.operator_mode);
         let t0 = now_ns();
-        let usable = self.policy.step(frame, &mut self.cmd, &mut self.est);
+        let usable = self
+            .policy
+            .step_command(frame, &mut self.cmd, &mut self.est);
         let t1 = now_ns();
         self.cmd.seq = frame.seq;
         self.cmd.compute_ns = (t1 - t0).min(u64::from(u32::MAX)) as u32;
@@ -317,6 +324,10 @@ impl Infer {
         } else {
             self.withheld += 1;
         }
+        // What the command did not need (the TCN's other model) runs once it is out.
+        self.policy.finish(frame, &mut self.est);
+        let t2 = now_ns();
+        self.after_command.record(t2 - t1);
         if let Ok((Some(s), _)) = self.supervisor.latest() {
             self.live = s.live_channel == self.channel;
         }
@@ -395,6 +406,7 @@ impl Infer {
             withheld_commands: self.withheld,
             frames_skipped: self.skipped,
             infer_tick_us: Percentiles::of_ns(&self.compute),
+            after_command_us: Percentiles::of_ns(&self.after_command),
             phases: self.phases,
             wait: WaitReport::new(self.wait, self.wait_stats, self.cpu.wall_ns()),
             cpu: self.cpu.read(),

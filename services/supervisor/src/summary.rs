@@ -142,6 +142,7 @@ impl RunSummary {
             "latency_us": num(hw, &["latency_us"]),
             "tick_lateness_us": num(hw, &["tick_lateness_us"]),
             "infer_tick_us": num(inf, &["infer_tick_us"]),
+            "infer_after_command_us": num(inf, &["after_command_us"]),
             "infer_late_answers": num(inf, &["late_answers"]),
             "strides": num(hw, &["backend", "strides"]),
             "phases": num(inf, &["phases"]),
@@ -208,6 +209,10 @@ impl RunSummary {
         s += &format!("  frame -> command accepted: {}\n", p("latency_us"));
         s += &format!("  hwio wake-up lateness:     {}\n", p("tick_lateness_us"));
         s += &format!("  policy compute per tick:   {}\n", p("infer_tick_us"));
+        s += &format!(
+            "  after the command:         {}\n",
+            p("infer_after_command_us")
+        );
         s += &format!("  strides {}   phases {}\n", j["strides"], j["phases"]);
         if let Some(card) = j["scorecard"].as_object() {
             // The simulated user's judgement (docs/judge.md): steady strides that walk well per

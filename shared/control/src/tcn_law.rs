@@ -107,7 +107,26 @@ impl TcnLaw {
         stance_tau_nm_per_kg: [f32; 2],
         swing_horizon: &[[f32; 2]; SWING_HORIZON],
     ) -> TcnLawOutput {
-        let phase = self.phase.step(frame.axial_load_n, frame.t_mono_ns);
+        let phase = self.next_phase(frame);
+        self.command(phase, frame, stance_tau_nm_per_kg, swing_horizon)
+    }
+
+    /// The first half of [`TcnLaw::step`]: the phase machine's step on `frame`, which says whose
+    /// output the command needs (the stance model's or the swing model's), so that a caller can
+    /// run that model first and the other after the command is out.
+    pub fn next_phase(&mut self, frame: &SensorFrame) -> Phase {
+        self.phase.step(frame.axial_load_n, frame.t_mono_ns)
+    }
+
+    /// The second half of [`TcnLaw::step`]: the command for `frame` in `phase`, the phase
+    /// [`TcnLaw::next_phase`] gave for it. Only the output of `phase` is read.
+    pub fn command(
+        &mut self,
+        phase: Phase,
+        frame: &SensorFrame,
+        stance_tau_nm_per_kg: [f32; 2],
+        swing_horizon: &[[f32; 2]; SWING_HORIZON],
+    ) -> TcnLawOutput {
         match phase {
             Phase::Stance => {
                 self.prev = None;

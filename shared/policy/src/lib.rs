@@ -47,6 +47,24 @@ pub trait ControlPolicy {
     /// before every step. Policies that need no mode (the TCN's point) ignore it.
     fn set_operator_mode(&mut self, _mode: Mode) {}
 
+    /// The part of [`ControlPolicy::step`] that the command depends on: `cmd` is final when it
+    /// returns, and infer publishes it at once. [`ControlPolicy::finish`] must follow before the
+    /// next frame, with the same frame; together they do what `step` does, bit for bit. The
+    /// default is the whole step.
+    fn step_command(
+        &mut self,
+        frame: &SensorFrame,
+        cmd: &mut ActuatorCommand,
+        est: &mut Estimate,
+    ) -> bool {
+        self.step(frame, cmd, est)
+    }
+
+    /// The rest of the step after [`ControlPolicy::step_command`] (the TCN: the model whose output
+    /// this frame's command does not use steps its history), completing `est`. The default
+    /// does nothing.
+    fn finish(&mut self, _frame: &SensorFrame, _est: &mut Estimate) {}
+
     /// One warm tick, called shortly before the next frame is due (`[[process]].wait`
     /// `warm_ticks`, `last` for the final one before the frame): bring what the next step needs
     /// into cache without changing what it will compute. Must not allocate from the system.

@@ -8,7 +8,7 @@ use osl_config::{ModelExec, ModelsCfg, RtConfig};
 use osl_control::tcn_law::TcnLaw;
 use osl_model::{ExecMode, Model, ModelError, Requirements, Role};
 use osl_msgs::{
-    ActuatorCommand, CommandSource, Estimate, JointCommand, Mode, N_CHANNELS, SWING_HORIZON,
+    ActuatorCommand, CommandSource, Estimate, JointCommand, Mode, N_CHANNELS, Phase, SWING_HORIZON,
     SensorFrame,
 };
 
@@ -27,6 +27,15 @@ pub struct TcnPolicy {
     nonfinite: u64,
     /// Torque and velocity set-point bounds per joint (knee, ankle) from `[limits]`.
     bounds: [(f32, f32); 2],
+    /// The model [`ControlPolicy::finish`] still has to step for the current frame: the one
+    /// whose output its command did not use.
+    deferred: Option<Role>,
+    /// The current frame's failure has been counted already.
+    counted: bool,
+    /// The deferred model's output was not finite: the next frame's command is withheld too,
+    /// so a broken network goes to the safe law at its first non-finite output whichever phase
+    /// the leg is in.
+    deferred_nonfinite: bool,
 }
 
 fn exec(e: ModelExec) -> ExecMode {
@@ -78,6 +87,48 @@ impl TcnPolicy {
             nonfinite: 0,
             bounds: [&cfg.limits.knee, &cfg.limits.ankle]
                 .map(|l| (l.torque_nm as f32, l.velocity_rad_s as f32)),
+            deferred: None,
+            counted: false,
+            deferred_nonfinite: false,
+        }
+    }
+
+    /// Steps the stance model on `frame`; its (knee, ankle) torque, Nm/kg, NaN on failure.
+    fn step_stance(&mut self, frame: &SensorFrame, est: &mut Estimate) -> Option<bool> {
+        let r = self.stance.step(&frame.channels).map(|o| [o[0], o[1]]);
+        est.stance_tau_nm_per_kg = *r.as_ref().unwrap_or(&[f32::NAN; 2]);
+        failure(&r)
+    }
+
+    /// Steps the swing model on `frame` into the horizon (NaN on failure).
+    fn step_swing(&mut self, frame: &SensorFrame, est: &mut Estimate) -> Option<bool> {
+        self.swing_in[..N_CHANNELS].copy_from_slice(&frame.channels);
+        self.swing_in[N_CHANNELS] = frame.thigh_tilt_rad;
+        let shift = self.shift;
+        let r = self.swing.step(&self.swing_in).map(|o| {
+            for (k, h) in self.horizon.iter_mut().enumerate() {
+                let i = (k + shift).min(SWING_HORIZON - 1);
+                *h = [o[2 * i], o[2 * i + 1]];
+            }
+        });
+        let fail = failure(&r);
+        if fail.is_some() {
+            self.horizon = [[f32::NAN; 2]; SWING_HORIZON];
+        }
+        est.swing_horizon_rad = self.horizon;
+        fail
+    }
+
+    /// Counts a failure of the current frame once (`Some(true)`: a non-finite output, else a
+    /// refused sample).
+    fn count(&mut self, nonfinite: bool) {
+        if !self.counted {
+            self.counted = true;
+            if nonfinite {
+                self.nonfinite += 1;
+            } else {
+                self.refused += 1;
+            }
         }
     }
 }
@@ -114,44 +165,48 @@ impl ControlPolicy for TcnPolicy {
     }
 
     fn step(&mut self, frame: &SensorFrame, cmd: &mut ActuatorCommand, est: &mut Estimate) -> bool {
-        // Both models are stepped whatever the other did, so neither's history goes stale. A
-        // refused sample (non-finite channel) leaves a model's history untouched; a non-finite
-        // output is never passed on: no command is published for this frame, and hwio's gate
-        // applies its safe law.
-        let r = self.stance.step(&frame.channels).map(|o| [o[0], o[1]]);
-        let stance_fail = failure(&r);
-        let tau = r.unwrap_or([f32::NAN; 2]);
-        self.swing_in[..N_CHANNELS].copy_from_slice(&frame.channels);
-        self.swing_in[N_CHANNELS] = frame.thigh_tilt_rad;
-        let shift = self.shift;
-        let r = self.swing.step(&self.swing_in).map(|o| {
-            for (k, h) in self.horizon.iter_mut().enumerate() {
-                let i = (k + shift).min(SWING_HORIZON - 1);
-                *h = [o[2 * i], o[2 * i + 1]];
-            }
-        });
-        let swing_fail = failure(&r);
-        if swing_fail.is_some() {
-            self.horizon = [[f32::NAN; 2]; SWING_HORIZON];
-        }
+        let usable = self.step_command(frame, cmd, est);
+        self.finish(frame, est);
+        usable
+    }
+
+    fn step_command(
+        &mut self,
+        frame: &SensorFrame,
+        cmd: &mut ActuatorCommand,
+        est: &mut Estimate,
+    ) -> bool {
+        // Both models are stepped on every frame, whatever the other did, so neither's history
+        // goes stale: first the one the phase's command needs, the other in `finish` once the
+        // command is out. A refused sample (non-finite channel) leaves a model's history
+        // untouched; a non-finite output is never passed on: no command is published for this
+        // frame (nor for the next when it was the deferred model's), and hwio's gate applies
+        // its safe law.
+        debug_assert!(
+            self.deferred.is_none(),
+            "finish was not called after step_command"
+        );
+        self.counted = false;
+        let carried = std::mem::take(&mut self.deferred_nonfinite);
+        let phase = self.law.next_phase(frame);
+        let (fail, deferred) = match phase {
+            Phase::Stance => (self.step_stance(frame, est), Role::Swing),
+            Phase::Swing => (self.step_swing(frame, est), Role::Stance),
+        };
+        self.deferred = Some(deferred);
         est.source = CommandSource::Tcn as u8;
         est.mode = Mode::Unknown as u8;
-        est.stance_tau_nm_per_kg = tau;
-        est.swing_horizon_rad = self.horizon;
-        match (stance_fail, swing_fail) {
-            (None, None) => {}
-            (Some(true), _) | (_, Some(true)) => {
-                self.nonfinite += 1;
-                est.tau_cmd_nm = [f32::NAN; 2];
-                return false;
-            }
-            _ => {
-                self.refused += 1;
-                est.tau_cmd_nm = [f32::NAN; 2];
-                return false;
-            }
+        est.phase = phase as u8;
+        if let Some(nonfinite) = fail {
+            self.count(nonfinite);
         }
-        let out = self.law.step(frame, tau, &self.horizon);
+        if fail.is_some() || carried {
+            est.tau_cmd_nm = [f32::NAN; 2];
+            return false;
+        }
+        let out = self
+            .law
+            .command(phase, frame, est.stance_tau_nm_per_kg, &self.horizon);
         // The law saturates at the joint limits, as the actuators would: a fitted swing velocity
         // or a stance torque just past a limit is a legitimate command at the limit, not a broken
         // one (the gate refuses commands beyond the limits outright, which is for policies
@@ -171,6 +226,18 @@ impl ControlPolicy for TcnPolicy {
                 .unwrap_or(f32::NAN),
         ];
         true
+    }
+
+    fn finish(&mut self, frame: &SensorFrame, est: &mut Estimate) {
+        let fail = match self.deferred.take() {
+            Some(Role::Stance) => self.step_stance(frame, est),
+            Some(Role::Swing) => self.step_swing(frame, est),
+            None => None,
+        };
+        if let Some(nonfinite) = fail {
+            self.count(nonfinite);
+            self.deferred_nonfinite = nonfinite;
+        }
     }
 
     fn refused_samples(&self) -> u64 {
@@ -244,14 +311,81 @@ mod tests {
     }
 
     fn policy(stance_overflows: bool) -> TcnPolicy {
+        policy_with(stance_overflows, false)
+    }
+
+    fn policy_with(stance_overflows: bool, swing_overflows: bool) -> TcnPolicy {
         let cfg =
             RtConfig::load(&Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml"))
                 .expect("config");
         TcnPolicy::from_models(
             &cfg,
             model(Role::Stance, stance_overflows),
-            model(Role::Swing, false),
+            model(Role::Swing, swing_overflows),
         )
+    }
+
+    /// Frames that walk: loaded (stance) and unloaded (swing) spells of 30 frames.
+    fn walking_frame(seq: u64) -> SensorFrame {
+        let mut f = frame(seq);
+        f.axial_load_n = if (seq / 30).is_multiple_of(2) { 600.0 } else { 0.0 };
+        f
+    }
+
+    /// `step_command` then `finish` (what infer does, publishing the command in between) gives
+    /// the commands and estimates of `step`, bit for bit, in both phases.
+    #[test]
+    fn the_command_first_and_the_other_model_after_is_the_whole_step() {
+        let mut whole = policy(false);
+        let mut split = policy(false);
+        let (mut c1, mut e1) = (ActuatorCommand::default(), Estimate::default());
+        let (mut c2, mut e2) = (ActuatorCommand::default(), Estimate::default());
+        // Negative control: the other model fed a different sample in `finish`.
+        let mut wrong = policy(false);
+        let (mut c3, mut e3) = (ActuatorCommand::default(), Estimate::default());
+        let mut wrong_differs = false;
+        let mut phases = [0; 2];
+        for seq in 0..150 {
+            let f = walking_frame(seq);
+            wrong.step_command(&f, &mut c3, &mut e3);
+            let mut other = f;
+            other.channels[3] += 0.5;
+            wrong.finish(&other, &mut e3);
+            let a = whole.step(&f, &mut c1, &mut e1);
+            let b = split.step_command(&f, &mut c2, &mut e2);
+            // The command is final before the other model runs.
+            let early = format!("{c2:?}");
+            split.finish(&f, &mut e2);
+            assert_eq!(early, format!("{c2:?}"), "seq {seq}");
+            assert_eq!(a, b, "seq {seq}");
+            assert_eq!(
+                format!("{c1:?}{e1:?}"),
+                format!("{c2:?}{e2:?}"),
+                "seq {seq}"
+            );
+            phases[usize::from(c1.phase)] += 1;
+            wrong_differs |= format!("{c1:?}") != format!("{c3:?}");
+        }
+        assert!(phases[0] > 30 && phases[1] > 30, "both phases: {phases:?}");
+        assert!(wrong_differs, "the comparison cannot fail");
+    }
+
+    /// The deferred model's non-finite output is counted on its frame and withholds the next
+    /// frame's command: in stance the swing model runs after the command, and a broken swing
+    /// network still sends the leg to the safe law from the second frame on.
+    #[test]
+    fn a_non_finite_output_of_the_deferred_model_withholds_the_next_command() {
+        let mut p = policy_with(false, true);
+        let (mut cmd, mut est) = (ActuatorCommand::default(), Estimate::default());
+        let usable: Vec<bool> = (0..20)
+            .map(|seq| p.step(&frame(seq), &mut cmd, &mut est))
+            .collect();
+        assert!(
+            usable[0],
+            "the first stance command needs only the stance model"
+        );
+        assert!(usable[1..].iter().all(|u| !u), "{usable:?}");
+        assert_eq!((p.nonfinite_outputs(), p.refused_samples()), (20, 0));
     }
 
     #[test]
