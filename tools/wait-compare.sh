@@ -109,7 +109,8 @@ print("# How hwio and infer wait for their input, and where the cycle's time goe
 print(f"Made with `tools/wait-compare.sh` ({secs} s per setting, the README's run on rt-config/sim.toml "
       "with the `[[process]]` entries of hwio and the two infers changed as the setting says; "
       "`wait`: docs/architecture.md §2, `rt`: the process's real-time settings). "
-      "*frame → command*: from hwio publishing the frame to accepting its command. *CPU*: CPU "
+      "*frame → command*: from hwio publishing the frame to accepting its command. *policy tick*: "
+      "the policy's compute up to the command (`ControlPolicy::step_command`). *CPU*: CPU "
       "time over wall time per process (100 % = one core). *spin*: share of the process's time "
       "spent polling. *steal*: CPU time the host took from this VM during the run (all vCPUs).\n")
 print("| setting | hwio | infer | infer-b | frame → command p50 / p99 / max µs | policy tick p50 / p99 µs | misses | hwio CPU (spin) | infer CPU (spin) | infer-b CPU | logger CPU | supervisor CPU | steal ms |")
