@@ -328,7 +328,11 @@ mod tests {
     /// Frames that walk: loaded (stance) and unloaded (swing) spells of 30 frames.
     fn walking_frame(seq: u64) -> SensorFrame {
         let mut f = frame(seq);
-        f.axial_load_n = if (seq / 30).is_multiple_of(2) { 600.0 } else { 0.0 };
+        f.axial_load_n = if (seq / 30).is_multiple_of(2) {
+            600.0
+        } else {
+            0.0
+        };
         f
     }
 
