@@ -215,7 +215,6 @@ impl ControlPolicy for TcnPolicy {
         cmd.ankle = saturate(out.ankle, self.bounds[1]);
         cmd.source = CommandSource::Tcn as u8;
         cmd.phase = out.phase as u8;
-        est.phase = out.phase as u8;
         est.substate = u8::from(self.law.phase_machine().armed());
         est.tau_cmd_nm = [
             cmd.knee
