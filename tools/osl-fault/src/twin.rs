@@ -562,9 +562,30 @@ impl GaitRow {
 }
 
 /// Twin runs of every fault of `faults` that has one, in each of `phases`, `runs` each, on the
-/// circuit of the config at `cfg_path` under `policy` (None: the config's). Run `k` of a cell injects after a warm-up drawn from the
-/// cell's seed (5 to 60 s of the circuit), so the runs meet different modes. `progress` gets each run.
+/// circuit of the config at `cfg_path` under `policy` (None: the config's). Run `k` of a cell
+/// injects after a warm-up drawn from the cell's seed (5 to 60 s of the circuit), so the runs meet
+/// different modes. The cells run on one thread per CPU (each cell's runs in order on one
+/// thread, from its own seed, so the rows do not depend on the thread count); `progress` gets
+/// each run, on the calling thread, as it completes.
 pub fn gait_matrix(
+    cfg_path: &Path,
+    policy: Option<Policy>,
+    faults: &[Fault],
+    phases: &[GaitPhase],
+    runs: usize,
+    seed: u64,
+    progress: impl FnMut(&TwinResult),
+) -> anyhow::Result<Vec<GaitRow>> {
+    let workers = std::thread::available_parallelism().map_or(1, |n| n.get());
+    gait_matrix_on(
+        workers, cfg_path, policy, faults, phases, runs, seed, progress,
+    )
+}
+
+/// [`gait_matrix`] on at most `workers` threads.
+#[allow(clippy::too_many_arguments)]
+fn gait_matrix_on(
+    workers: usize,
     cfg_path: &Path,
     policy: Option<Policy>,
     faults: &[Fault],
@@ -573,38 +594,101 @@ pub fn gait_matrix(
     seed: u64,
     mut progress: impl FnMut(&TwinResult),
 ) -> anyhow::Result<Vec<GaitRow>> {
-    use rand::SeedableRng;
+    use std::sync::atomic::{AtomicBool, AtomicUsize, Ordering};
     let cfg = RtConfig::load(cfg_path)?;
     let policy = policy.unwrap_or(cfg.system.policy);
-    let mut rows = Vec::new();
     // Under the impedance policy there are no model files to swap.
     let swappable = |f: &Fault| *f != Fault::ModelSwap || policy == Policy::Tcn;
-    for fault in faults.iter().filter(|f| has_twin(**f) && swappable(f)) {
-        for &phase in phases {
-            let cell = Fault::all().iter().position(|f| f == fault).unwrap_or(0) as u64;
-            let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
-                seed ^ (cell << 8) ^ (phase == GaitPhase::Swing) as u64 ^ (1 << 40),
-            );
-            let mut got = Vec::with_capacity(runs);
-            for _ in 0..runs {
-                let warmup_s = rng.random_range(5.0..60.0);
-                let r = twin_run(
-                    &cfg,
-                    cfg_path,
-                    policy,
-                    *fault,
-                    phase,
-                    warmup_s,
-                    &mut rng,
-                    TwinParams::default(),
-                )?;
-                progress(&r);
-                got.push(r);
+    let cells: Vec<(Fault, GaitPhase)> = faults
+        .iter()
+        .filter(|f| has_twin(**f) && swappable(f))
+        .flat_map(|f| phases.iter().map(move |p| (*f, *p)))
+        .collect();
+    let workers = workers.min(cells.len()).max(1);
+    let (next, stop) = (AtomicUsize::new(0), AtomicBool::new(false));
+    let mut got: Vec<Vec<TwinResult>> = cells.iter().map(|_| Vec::with_capacity(runs)).collect();
+    let mut first_err = None;
+    std::thread::scope(|scope| {
+        let (tx, rx) = std::sync::mpsc::channel::<(usize, anyhow::Result<TwinResult>)>();
+        for _ in 0..workers {
+            let (tx, cells, cfg, next, stop) = (tx.clone(), &cells, &cfg, &next, &stop);
+            scope.spawn(move || {
+                while !stop.load(Ordering::Relaxed) {
+                    let i = next.fetch_add(1, Ordering::Relaxed);
+                    let Some(&(fault, phase)) = cells.get(i) else {
+                        return;
+                    };
+                    let r = twin_cell(cfg, cfg_path, policy, fault, phase, runs, seed, |r| {
+                        // The receiver outlives the workers (the scope joins them first).
+                        let _ = tx.send((i, Ok(r)));
+                        !stop.load(Ordering::Relaxed)
+                    });
+                    if let Err(e) = r {
+                        let _ = tx.send((i, Err(e)));
+                        return;
+                    }
+                }
+            });
+        }
+        drop(tx);
+        for (i, r) in rx {
+            match r {
+                Ok(r) => {
+                    progress(&r);
+                    got[i].push(r);
+                }
+                Err(e) => {
+                    stop.store(true, Ordering::Relaxed);
+                    first_err.get_or_insert(e);
+                }
             }
-            rows.push(GaitRow::of(policy, *fault, phase, &got));
+        }
+    });
+    if let Some(e) = first_err {
+        return Err(e);
+    }
+    Ok(cells
+        .iter()
+        .zip(&got)
+        .map(|(&(fault, phase), got)| GaitRow::of(policy, fault, phase, got))
+        .collect())
+}
+
+/// The `runs` twin runs of one cell in order, each handed to `each` (which returns whether to go
+/// on); the warm-ups come from the cell's own seed.
+#[allow(clippy::too_many_arguments)]
+fn twin_cell(
+    cfg: &RtConfig,
+    cfg_path: &Path,
+    policy: Policy,
+    fault: Fault,
+    phase: GaitPhase,
+    runs: usize,
+    seed: u64,
+    mut each: impl FnMut(TwinResult) -> bool,
+) -> anyhow::Result<()> {
+    use rand::SeedableRng;
+    let cell = Fault::all().iter().position(|f| *f == fault).unwrap_or(0) as u64;
+    let mut rng = rand_chacha::ChaCha8Rng::seed_from_u64(
+        seed ^ (cell << 8) ^ (phase == GaitPhase::Swing) as u64 ^ (1 << 40),
+    );
+    for _ in 0..runs {
+        let warmup_s = rng.random_range(5.0..60.0);
+        let r = twin_run(
+            cfg,
+            cfg_path,
+            policy,
+            fault,
+            phase,
+            warmup_s,
+            &mut rng,
+            TwinParams::default(),
+        )?;
+        if !each(r) {
+            break;
         }
     }
-    Ok(rows)
+    Ok(())
 }
 
 /// The twin table as markdown: a summary of the faults that harmed the gait while no rule saw
@@ -700,6 +784,29 @@ mod tests {
         .expect("twin run");
         eprintln!("{r:?}");
         r
+    }
+
+    /// The rows do not depend on how many threads ran the cells: each cell's runs come from its
+    /// own seed, in order, on one thread. Another seed (the negative control) gives other rows.
+    #[test]
+    fn the_gait_rows_are_the_same_on_one_thread_and_on_several() {
+        let path = Path::new(env!("CARGO_MANIFEST_DIR")).join("../../rt-config/sim.toml");
+        let faults = [Fault::hook(FaultKind::NaN), Fault::hook(FaultKind::Frozen)];
+        let phases = [GaitPhase::Stance, GaitPhase::Swing];
+        let rows = |workers: usize, seed: u64| {
+            let mut n = 0;
+            let rows = gait_matrix_on(workers, &path, None, &faults, &phases, 1, seed, |_| n += 1)
+                .expect("twin runs");
+            assert_eq!(
+                (n, rows.len()),
+                (4, 4),
+                "one run per cell, every cell a row"
+            );
+            serde_json::to_string(&rows).expect("json")
+        };
+        let one = rows(1, 7);
+        assert_eq!(one, rows(3, 7));
+        assert_ne!(one, rows(3, 8), "the seed places the injections");
     }
 
     /// A gain of exactly 1 is a fault that changes nothing: no cycle differs from the twin.
