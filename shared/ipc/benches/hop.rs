@@ -19,6 +19,8 @@
 //! event after the window) with when it did against the due time, and both sides' spinning is
 //! reported as a share of a core. Both processes set the services' timer slack (1 ns,
 //! `osl_rt::sched::apply`) in every part.
+//! `OSL_HOP_PERIOD_MS` (1 to 10) sets the paced grid; `OSL_HOP_FIFO=main,echo` runs the two sides
+//! under SCHED_FIFO at those priorities (sim.toml gives hwio and infer 80 and 70).
 //! Run: `cargo bench -p osl-ipc --bench hop`.
 
 use std::io::{Read, Write};
@@ -31,8 +33,8 @@ use osl_rt::{Histogram, PeriodicClock, now_ns};
 
 const WARMUP: usize = 300;
 const ROUNDS: usize = 3000;
-/// The paced part's grid and length (4 s per way).
-const PERIOD_NS: u64 = 2_000_000;
+/// The paced part's grid unless `OSL_HOP_PERIOD_MS` says otherwise (4 s per way at 2 ms).
+const DEFAULT_PERIOD_MS: u64 = 2;
 const PACED_ROUNDS: usize = 2000;
 const LEAD_NS: u64 = 150_000;
 /// The second schedule-aware way: a lead past most of this VM's late timer wake-ups (with the
@@ -40,6 +42,32 @@ const LEAD_NS: u64 = 150_000;
 /// window does not help: tried at 1500 µs, the spinning echo made the sender later.
 const LONG_LEAD_NS: u64 = 400_000;
 const WINDOW_NS: u64 = 500_000;
+
+/// The paced part's grid, ns: `OSL_HOP_PERIOD_MS` (1 to 10), else [`DEFAULT_PERIOD_MS`].
+fn period_ns() -> u64 {
+    let ms = match std::env::var("OSL_HOP_PERIOD_MS") {
+        Ok(v) => match v.parse::<u64>() {
+            Ok(ms @ 1..=10) => ms,
+            _ => panic!("OSL_HOP_PERIOD_MS={v}: want a whole number of ms from 1 to 10"),
+        },
+        Err(_) => DEFAULT_PERIOD_MS,
+    };
+    ms * 1_000_000
+}
+
+/// The SCHED_FIFO priorities of the main side and the echo: `OSL_HOP_FIFO="main,echo"` (as
+/// sim.toml gives hwio and infer: "80,70"); unset, both run at normal priority.
+fn fifo_priorities() -> Option<(u8, u8)> {
+    let v = std::env::var("OSL_HOP_FIFO").ok()?;
+    let parse = |p: &str| p.trim().parse::<u8>().ok().filter(|p| (1..=98).contains(p));
+    match v.split_once(',') {
+        Some((m, e)) => match (parse(m), parse(e)) {
+            (Some(m), Some(e)) => Some((m, e)),
+            _ => panic!("OSL_HOP_FIFO={v}: want two priorities from 1 to 98, main,echo"),
+        },
+        None => panic!("OSL_HOP_FIFO={v}: want two priorities from 1 to 98, main,echo"),
+    }
+}
 
 /// How a side of the paced exchange waits.
 #[derive(Clone, Copy, PartialEq)]
@@ -196,7 +224,7 @@ fn paced_echo(prefix: &str, pacing: Pacing) {
     let mut stats = WaitStats::default();
     let mut schedule = ArrivalSchedule::default();
     for _ in 0..WARMUP + PACED_ROUNDS {
-        let due = schedule.next_due(PERIOD_NS);
+        let due = schedule.next_due(period_ns());
         let mut came = Came::Ready;
         loop {
             if let Some(mut f) = sub.try_recv().expect("recv") {
@@ -248,7 +276,7 @@ fn paced_measure(prefix: &str, exe: &str, pacing: Pacing) -> (Histogram, WaitSta
     let mut split = Split::default();
     let mut stats = WaitStats::default();
     let mut delays = [u64::MAX; 16];
-    let mut clock = PeriodicClock::new(PERIOD_NS);
+    let mut clock = PeriodicClock::new(period_ns());
     let mut f = SensorFrame::default();
     for i in 0..WARMUP + PACED_ROUNDS {
         clock.wait();
@@ -364,7 +392,7 @@ fn uds_measure(exe: &str, paced: bool) -> Histogram {
         .expect("child");
     let (mut s, _) = listener.accept().expect("accept");
     let mut h = Histogram::new();
-    let mut clock = PeriodicClock::new(PERIOD_NS);
+    let mut clock = PeriodicClock::new(period_ns());
     let mut f = SensorFrame::default();
     let mut buf = [0u8; size_of::<SensorFrame>()];
     for i in 0..WARMUP + rounds {
@@ -398,11 +426,16 @@ fn line(name: &str, h: &Histogram) {
 fn main() {
     // As every service does (osl_svc::apply_rt): without it each timed wake-up, the schedule-
     // aware echo's in particular, comes up to 50 µs late (the default timer slack).
-    let rt = osl_rt::sched::apply(&osl_rt::sched::RtRequest::default());
+    let role = std::env::var("OSL_BENCH_ROLE");
+    let fifo = fifo_priorities().map(|(main, echo)| if role.is_ok() { echo } else { main });
+    let rt = osl_rt::sched::apply(&osl_rt::sched::RtRequest {
+        fifo_priority: fifo,
+        ..Default::default()
+    });
     if let Some(w) = rt.warning() {
         eprintln!("{w}");
     }
-    match std::env::var("OSL_BENCH_ROLE").as_deref() {
+    match role.as_deref() {
         Ok("iox") => return iox_echo(&std::env::var("OSL_BENCH_PREFIX").expect("prefix"), false),
         Ok("iox-busy") => {
             return iox_echo(&std::env::var("OSL_BENCH_PREFIX").expect("prefix"), true);
@@ -431,6 +464,14 @@ fn main() {
     let exe = std::env::current_exe().expect("exe");
     let exe = exe.to_str().expect("utf-8 path");
     let prefix = format!("bench{}", std::process::id());
+    match (fifo, rt.fifo_priority) {
+        (Some(_), Some(_)) => {
+            let (m, e) = fifo_priorities().expect("set");
+            println!("both sides under SCHED_FIFO: main {m}, echo {e}");
+        }
+        (Some(_), None) => println!("SCHED_FIFO refused: both sides at normal priority"),
+        _ => println!("both sides at normal priority"),
+    }
     println!(
         "one SensorFrame hop ({} bytes) between two processes, blocking wake-ups, {ROUNDS} round trips:",
         size_of::<SensorFrame>()
@@ -448,7 +489,7 @@ fn main() {
     );
     println!(
         "\npaced: one hop per {} ms, the main side sleeping between sends, {PACED_ROUNDS} round trips:",
-        PERIOD_NS / 1_000_000
+        period_ns() / 1_000_000
     );
     let (p_iox, _, _) = paced_measure(&format!("{prefix}p"), exe, Pacing::Event);
     let p_uds = uds_measure(exe, true);
@@ -462,7 +503,7 @@ fn main() {
     line("iceoryx2 (publish + event)", &p_iox);
     line("unix domain socket", &p_uds);
     let rounds = (WARMUP + PACED_ROUNDS) as f64;
-    let share = |ns: f64| ns / (rounds * PERIOD_NS as f64) * 100.0;
+    let share = |ns: f64| ns / (rounds * period_ns() as f64) * 100.0;
     for (lead, after, h, st, split) in &sched {
         println!(
             "iceoryx2 schedule-aware, polling from {} µs before to {} µs after the due time:",
