@@ -2,7 +2,7 @@
 # How hwio and infer wait for their input (`[[process]].wait`, docs/architecture.md §2), and
 # where the cycle's time goes on this machine, measured on the README's run: writes
 # docs/results/wait.md and one run summary per setting (docs/results/wait-<setting>-<seconds>s.json).
-# Settings: the shipped event waits; polling in a window around the due time; polling with
+# Settings: event waits (the default of `wait`); polling in a window around the due time; polling with
 # infer's warm ticks (one; three, also under SCHED_FIFO with the standby below the live
 # infer); one infer (the standby left out); the three cycle processes pinned to CPUs;
 # and SCHED_FIFO for them (root). Beside each run the host's steal time (/proc/stat) is read, so
@@ -23,8 +23,9 @@ steal() { awk '/^cpu / { print $9 }' /proc/stat; }
 hz="$(getconf CLK_TCK)"
 
 # Writes sim.toml changed for osl-hwio ($1), osl-infer ($2) and osl-infer-b ($3) into $cfg. Each
-# change is TOML lines separated by ";": an `rt = …` line replaces the process's `rt = {}`, other
-# lines are added after it, and "drop" leaves the process out.
+# change is TOML lines separated by ";": an `rt = …` or `wait = …` line replaces the process's
+# line of that key (or is added after its `rt` line), an empty change keeps the process as
+# shipped, and "drop" leaves it out.
 variant() {
     python3 - "$1" "$2" "$3" > "$cfg" <<'PY'
 import sys
@@ -43,11 +44,13 @@ for b in blocks:
     if change == "drop":
         continue
     if change:
-        lines = [l.strip() for l in change.split(";") if l.strip()]
-        rt = [l for l in lines if l.startswith("rt =")]
-        rest = [l + "\n" for l in lines if not l.startswith("rt =")]
-        i = b.index("rt = {}\n")
-        b[i:i + 1] = [(rt[0] + "\n") if rt else b[i]] + rest
+        for l in (l.strip() for l in change.split(";") if l.strip()):
+            key = l.split("=")[0].strip()
+            at = [i for i, x in enumerate(b) if x.split("=")[0].strip() == key and "=" in x]
+            if at:
+                b[at[0]] = l + "\n"
+            else:
+                b.insert(next(i for i, x in enumerate(b) if x.startswith("rt =")) + 1, l + "\n")
     out.extend(b)
 print("".join(out), end="")
 PY
@@ -61,16 +64,20 @@ fifo_hwio='rt = { fifo_priority = 80 }'
 fifo_infer='rt = { fifo_priority = 70 }'
 # The standby below the live infer, so that its tick never takes a CPU from the live one's.
 fifo_standby='rt = { fifo_priority = 60 }'
+# Each setting names both keys of each process, so that it means the same whatever sim.toml ships
+# (sim.toml ships poll-warm3-fifo).
+event='wait = { mode = "event" }'
+normal='rt = {}'
 settings=(
-    "event|||"
-    "poll|$poll|$poll|$poll"
-    "poll-warm|$poll|$warm|$warm"
-    "poll-warm3|$poll|$warm3|$warm3"
+    "event|$normal;$event|$normal;$event|$normal;$event"
+    "poll|$normal;$poll|$normal;$poll|$normal;$poll"
+    "poll-warm|$normal;$poll|$normal;$warm|$normal;$warm"
+    "poll-warm3|$normal;$poll|$normal;$warm3|$normal;$warm3"
     "poll-warm3-fifo|$fifo_hwio;$poll|$fifo_infer;$warm3|$fifo_standby;$warm3"
     "poll-warm5-fifo|$fifo_hwio;$poll|$fifo_infer;$warm5|$fifo_standby;$warm5"
-    "one-infer|||drop"
-    "pinned|rt = { cpus = [1] }|rt = { cpus = [0] }|rt = { cpus = [0] }"
-    "fifo|$fifo_hwio|$fifo_infer|$fifo_infer"
+    "one-infer|$normal;$event|$normal;$event|drop"
+    "pinned|rt = { cpus = [1] };$event|rt = { cpus = [0] };$event|rt = { cpus = [0] };$event"
+    "fifo|$fifo_hwio;$event|$fifo_infer;$event|$fifo_infer;$event"
 )
 for s in "${settings[@]}"; do
     IFS='|' read -r name hw inf infb <<< "$s"
@@ -129,7 +136,7 @@ for row in sys.argv[2:]:
             s += f" ({spin * 100:.1f} %)"
         return s
     def change(c):
-        return c.replace("wait = ", "").replace("|", "\\|") if c else "as shipped"
+        return c.replace("wait = ", "").replace(";", "; ").replace("|", "\\|") if c else "as shipped"
     lat, tick = j["latency_us"], j["infer_tick_us"]
     print(f"| {name} | `{change(hw)}` | `{change(inf)}` | `{change(infb)}` | {lat['p50']} / {lat['p99']} / {lat['max']} "
           f"| {tick['p50']} / {tick['p99']} | {j['deadline_misses']} | {cpu('osl-hwio')} | {cpu('osl-infer')} "

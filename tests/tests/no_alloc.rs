@@ -18,7 +18,7 @@
 use std::sync::Arc;
 use std::sync::atomic::{AtomicBool, Ordering};
 
-use osl_config::{Policy, ProcessRole, RtConfig, WaitCfg};
+use osl_config::{Policy, RtConfig, WaitCfg};
 use osl_ipc::{Bus, topic};
 use osl_msgs::{SupervisorState, SystemState};
 use osl_rt::rt_alloc::{
@@ -198,6 +198,15 @@ fn hwio_and_infer_cycles_do_not_allocate_impedance() {
 
 #[test]
 fn hwio_and_infer_cycles_do_not_allocate_tcn() {
+    // As shipped: hwio polls for the command, infer polls for the frame after its warm ticks
+    // (scratch ticks, then the twin state caught up and swapped in; docs/architecture.md §2).
+    let cfg = RtConfig::load(&repo_root().join("rt-config/sim.toml")).expect("config");
+    let infer = cfg.process("osl-infer").expect("infer");
+    assert!(
+        matches!(infer.wait, WaitCfg::Poll { warm_ticks, .. } if warm_ticks > 0),
+        "sim.toml's infer warms its tick: {:?}",
+        infer.wait
+    );
     let c = run_stack(Policy::Tcn);
     check_common(&c);
     // tract's per-op tensors come from the pool: more pool blocks than published samples.
@@ -219,22 +228,14 @@ fn hwio_with_the_output_envelope_does_not_allocate() {
     check_common(&c);
 }
 
-/// hwio and infer polling for their inputs (`[[process]].wait`, docs/architecture.md §2), infer
-/// with three warm ticks when its window opens (scratch ticks, then the twin state caught up and
-/// swapped in): still no system allocation.
+/// hwio and infer waiting on their input's event (`wait = { mode = "event" }`, the default of
+/// `[[process]].wait`): still no system allocation. (sim.toml ships polling with three warm
+/// ticks: the tests above.)
 #[test]
-fn polling_cycles_with_a_warm_tick_do_not_allocate_tcn() {
+fn event_waiting_cycles_do_not_allocate_tcn() {
     let c = run_stack_on("rt-config/sim.toml", Policy::Tcn, |cfg| {
-        for p in cfg
-            .processes
-            .iter_mut()
-            .filter(|p| p.role != ProcessRole::Other)
-        {
-            p.wait = WaitCfg::Poll {
-                lead_us: 900,
-                window_us: 500,
-                warm_ticks: if p.role == ProcessRole::Infer { 3 } else { 0 },
-            };
+        for p in cfg.processes.iter_mut() {
+            p.wait = WaitCfg::Event;
         }
     });
     check_common(&c);

@@ -182,15 +182,24 @@ fn timed_run_writes_the_summary() {
         ]
     );
     assert!(human.contains("result: OK"), "{human}");
-    // Every process's CPU share is in the summary; the shipped config waits on events.
+    // Every process's CPU share is in the summary. The shipped config has hwio and both infers
+    // poll for their input in a bounded window (docs/architecture.md §2), and they find it there.
     for p in j["processes"].as_array().expect("processes") {
         let share = p["cpu_share"].as_f64();
         assert!(share.is_some_and(|v| v > 0.0 && v < 2.0), "{p}");
         if p["name"] != "osl-supervisor" && p["name"] != "osl-logger" {
-            assert_eq!(p["wait"]["mode"], "event", "{p}");
-            assert_eq!(p["wait"]["waits"], 0, "{p}");
+            let w = &p["wait"];
+            assert_eq!(w["mode"], "poll", "{p}");
+            assert!(w["waits"].as_u64().is_some_and(|n| n >= 250), "{p}");
+            assert!(w["by_poll"].as_u64().is_some_and(|n| n > 0), "{p}");
+            // Bounded: the window is at most 650 µs of a 10 ms period, plus what preempted it.
+            assert!(
+                w["spin_share"].as_f64().is_some_and(|v| v > 0.0 && v < 0.2),
+                "{p}"
+            );
         }
     }
+    assert!(human.contains("waits by poll"), "{human}");
     assert!(
         human.contains("cpu ") && !human.contains("cpu -"),
         "{human}"
@@ -201,56 +210,51 @@ fn timed_run_writes_the_summary() {
     assert_eq!(again["cycles"], 100);
 }
 
-/// The schedule-aware wait (docs/architecture.md §2) on the real processes: hwio and both infers
-/// poll for their input in a bounded window, find it there, and the run is as the event run.
+/// Event waits (`wait = { mode = "event" }`, the default of `[[process]].wait`) on the real
+/// processes at normal priority: hwio and both infers sleep on their input's event, never poll,
+/// and the run is as the shipped polling one.
 #[test]
-fn a_polling_stack_finds_its_inputs_in_the_window() {
+fn an_event_waiting_stack_runs_as_the_polling_one() {
     let dir = tempdir();
     let root = osl_system_tests::repo_root();
-    let poll = "rt = {}\nwait = { mode = \"poll\", lead_us = 150, window_us = 500 }";
     let text = osl_system_tests::SIM_TOML
         .replace("\"../models/", &format!("\"{}/models/", root.display()));
-    // The wait goes beside each control process's `rt`, which follows its role.
+    // Each control process's `rt` and `wait` lines, which follow its role.
     let mut out = String::new();
     let mut in_control = false;
     for line in text.lines() {
         if line.starts_with("role = ") {
             in_control = line != "role = \"other\"";
         }
-        if in_control && line == "rt = {}" {
-            out += poll;
-            in_control = false;
+        if in_control && line.starts_with("rt = ") {
+            out += "rt = {}";
+        } else if in_control && line.starts_with("wait = ") {
+            out += "wait = { mode = \"event\" }";
         } else {
             out += line;
         }
         out.push('\n');
     }
     assert_eq!(
-        out.matches("mode = \"poll\"").count(),
+        out.matches("wait = { mode = \"event\" }").count(),
         3,
         "hwio and two infers"
     );
-    let cfg = dir.path().join("poll.toml");
+    let cfg = dir.path().join("event.toml");
     std::fs::write(&cfg, out).expect("write config");
-    let (human, j) = timed_run(&cfg, &unique_prefix("poll"), "3s", dir.path(), &[]);
+    let (human, j) = timed_run(&cfg, &unique_prefix("event"), "3s", dir.path(), &[]);
     assert_eq!(j["cycles"], 300);
     assert_eq!(j["falls"], 0);
+    assert_eq!(j["ok"], true, "{j}");
     for p in j["processes"].as_array().expect("processes") {
         let name = p["name"].as_str().expect("name");
         if !name.starts_with("osl-hwio") && !name.starts_with("osl-infer") {
             continue;
         }
-        let w = &p["wait"];
-        assert_eq!(w["mode"], "poll", "{p}");
-        assert!(w["waits"].as_u64().is_some_and(|n| n >= 250), "{name}: {w}");
-        assert!(w["by_poll"].as_u64().is_some_and(|n| n > 0), "{name}: {w}");
-        // Bounded: 650 µs of a 10 ms period at most, plus whatever preempted the spin.
-        assert!(
-            w["spin_share"].as_f64().is_some_and(|v| v > 0.0 && v < 0.2),
-            "{name}: {w}"
-        );
+        assert_eq!(p["wait"]["mode"], "event", "{p}");
+        assert_eq!(p["wait"]["waits"], 0, "{p}");
     }
-    assert!(human.contains("waits by poll"), "{human}");
+    assert!(!human.contains("waits by poll"), "{human}");
 }
 
 /// With restart policy `never`: SIGKILL one process of a running stack, then check that the stack
