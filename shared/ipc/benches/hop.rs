@@ -413,6 +413,21 @@ fn uds_measure(exe: &str, paced: bool) -> Histogram {
     h
 }
 
+/// CPU time the host took from this VM so far, all vCPUs, ms (`/proc/stat`'s steal; 0 where
+/// there is none).
+fn steal_ms() -> u64 {
+    let stat = std::fs::read_to_string("/proc/stat").unwrap_or_default();
+    let ticks: u64 = stat
+        .lines()
+        .find(|l| l.starts_with("cpu "))
+        .and_then(|l| l.split_whitespace().nth(8))
+        .and_then(|v| v.parse().ok())
+        .unwrap_or(0);
+    // SAFETY: sysconf only reads a system constant.
+    let hz = unsafe { libc::sysconf(libc::_SC_CLK_TCK) }.max(1) as u64;
+    ticks * 1000 / hz
+}
+
 fn line(name: &str, h: &Histogram) {
     println!(
         "{name:<28} p50 {:>7.1} µs  p99 {:>7.1} µs  max {:>8.1} µs  (n={})",
@@ -491,20 +506,26 @@ fn main() {
         "\npaced: one hop per {} ms, the main side sleeping between sends, {PACED_ROUNDS} round trips:",
         period_ns() / 1_000_000
     );
+    let s0 = steal_ms();
     let (p_iox, _, _) = paced_measure(&format!("{prefix}p"), exe, Pacing::Event);
+    let s1 = steal_ms();
     let p_uds = uds_measure(exe, true);
+    let s2 = steal_ms();
     let mut sched = Vec::new();
     let ways = [(LEAD_NS, WINDOW_NS), (LONG_LEAD_NS, WINDOW_NS)];
     for (i, (lead, after)) in ways.into_iter().enumerate() {
         let pacing = Pacing::Scheduled(lead, after);
+        let t0 = steal_ms();
         let (h, st, split) = paced_measure(&format!("{prefix}s{i}"), exe, pacing);
-        sched.push((lead, after, h, st, split));
+        sched.push((lead, after, h, st, split, steal_ms() - t0));
     }
     line("iceoryx2 (publish + event)", &p_iox);
+    println!("  host steal meanwhile: {} ms", s1 - s0);
     line("unix domain socket", &p_uds);
+    println!("  host steal meanwhile: {} ms", s2 - s1);
     let rounds = (WARMUP + PACED_ROUNDS) as f64;
     let share = |ns: f64| ns / (rounds * period_ns() as f64) * 100.0;
-    for (lead, after, h, st, split) in &sched {
+    for (lead, after, h, st, split, steal) in &sched {
         println!(
             "iceoryx2 schedule-aware, polling from {} µs before to {} µs after the due time:",
             lead / 1000,
@@ -522,6 +543,7 @@ fn main() {
             share(st.spin_ns as f64),
             share(f64::from(split.echo_spin_us) * 1e3)
         );
+        println!("  host steal meanwhile: {steal} ms");
         println!(
             "  ratio uds / schedule-aware: p50 {:.2}, p99 {:.2} (back-to-back uds / schedule-aware: p50 {:.2}, p99 {:.2})",
             p_uds.quantile(0.5) as f64 / h.quantile(0.5).max(1) as f64,
