@@ -106,6 +106,9 @@ rows=()
 for s in "${settings[@]}"; do
     IFS='|' read -r name hw inf infb <<< "$s"
     json="docs/results/wait-$name-${secs}s.json"
+    # The setting sim.toml ships is the one whose config is sim.toml itself.
+    variant "$hw" "$inf" "$infb"
+    if cmp -s "$cfg" rt-config/sim.toml; then name="$name (as shipped)"; fi
     if [ -f "$json" ]; then rows+=("$name|$hw|$inf|$infb|$json"); fi
 done
 
@@ -136,7 +139,7 @@ for row in sys.argv[2:]:
             s += f" ({spin * 100:.1f} %)"
         return s
     def change(c):
-        return c.replace("wait = ", "").replace(";", "; ").replace("|", "\\|") if c else "as shipped"
+        return c.replace(";", "; ").replace("|", "\\|") if c else "as in sim.toml"
     lat, tick = j["latency_us"], j["infer_tick_us"]
     print(f"| {name} | `{change(hw)}` | `{change(inf)}` | `{change(infb)}` | {lat['p50']} / {lat['p99']} / {lat['max']} "
           f"| {tick['p50']} / {tick['p99']} | {j['deadline_misses']} | {cpu('osl-hwio')} | {cpu('osl-infer')} "
