@@ -9,7 +9,7 @@
 //! which dominates on this kind of VM).
 //!
 //! The paced part runs the stack's pattern instead: the main side (hwio) sends on an absolute
-//! 2 ms grid and sleeps between sends, so both sides pay a wake-up from idle each hop. Three
+//! 10 ms grid and sleeps between sends, so both sides pay a wake-up from idle each hop. Three
 //! ways, same run: iceoryx2 with event waits, the Unix socket, and iceoryx2 with the
 //! schedule-aware wait (`Subscriber::wait_scheduled`: the echo expects the ping where the
 //! latest pings' times put it, the main side the pong as soon after the ping as the recent ones
@@ -19,8 +19,10 @@
 //! event after the window) with when it did against the due time, and both sides' spinning is
 //! reported as a share of a core. Both processes set the services' timer slack (1 ns,
 //! `osl_rt::sched::apply`) in every part.
-//! `OSL_HOP_PERIOD_MS` (1 to 10) sets the paced grid; `OSL_HOP_FIFO=main,echo` runs the two sides
-//! under SCHED_FIFO at those priorities (sim.toml gives hwio and infer 80 and 70).
+//! Both sides run under SCHED_FIFO at sim.toml's priorities of hwio and infer (80 and 70) where
+//! the privilege allows, so that the spinning side never holds off the other on a shared CPU.
+//! `OSL_HOP_PERIOD_MS` (1 to 10) sets the paced grid; `OSL_HOP_FIFO=main,echo` sets the two
+//! priorities, `OSL_HOP_FIFO=none` runs both at normal priority.
 //! Run: `cargo bench -p osl-ipc --bench hop`.
 
 use std::io::{Read, Write};
@@ -33,8 +35,11 @@ use osl_rt::{Histogram, PeriodicClock, now_ns};
 
 const WARMUP: usize = 300;
 const ROUNDS: usize = 3000;
-/// The paced part's grid unless `OSL_HOP_PERIOD_MS` says otherwise (4 s per way at 2 ms).
-const DEFAULT_PERIOD_MS: u64 = 2;
+/// The paced part's grid unless `OSL_HOP_PERIOD_MS` says otherwise: the stack's (20 s per way).
+const DEFAULT_PERIOD_MS: u64 = 10;
+/// The SCHED_FIFO priorities of the main side and the echo unless `OSL_HOP_FIFO` says otherwise:
+/// sim.toml's hwio and infer.
+const DEFAULT_FIFO: (u8, u8) = (80, 70);
 const PACED_ROUNDS: usize = 2000;
 const LEAD_NS: u64 = 150_000;
 /// The second schedule-aware way: a lead past most of this VM's late timer wake-ups (with the
@@ -55,10 +60,15 @@ fn period_ns() -> u64 {
     ms * 1_000_000
 }
 
-/// The SCHED_FIFO priorities of the main side and the echo: `OSL_HOP_FIFO="main,echo"` (as
-/// sim.toml gives hwio and infer: "80,70"); unset, both run at normal priority.
+/// The SCHED_FIFO priorities of the main side and the echo: `OSL_HOP_FIFO="main,echo"`, unset
+/// [`DEFAULT_FIFO`]; `none` runs both at normal priority.
 fn fifo_priorities() -> Option<(u8, u8)> {
-    let v = std::env::var("OSL_HOP_FIFO").ok()?;
+    let Ok(v) = std::env::var("OSL_HOP_FIFO") else {
+        return Some(DEFAULT_FIFO);
+    };
+    if v == "none" {
+        return None;
+    }
     let parse = |p: &str| p.trim().parse::<u8>().ok().filter(|p| (1..=98).contains(p));
     match v.split_once(',') {
         Some((m, e)) => match (parse(m), parse(e)) {
@@ -373,7 +383,7 @@ fn uds_echo(path: &str) {
     uds_echo_n(path, WARMUP + ROUNDS);
 }
 
-/// The Unix socket: back to back, or `paced` on the 2 ms grid (the echo blocks in `read`).
+/// The Unix socket: back to back, or `paced` on the grid (the echo blocks in `read`).
 fn uds_measure(exe: &str, paced: bool) -> Histogram {
     let (role, rounds) = if paced {
         ("uds-paced", PACED_ROUNDS)
