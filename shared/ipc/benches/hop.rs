@@ -233,8 +233,10 @@ fn paced_echo(prefix: &str, pacing: Pacing) {
     let publ = bus.publisher::<SensorFrame>(&PONG).expect("pong pub");
     let mut stats = WaitStats::default();
     let mut schedule = ArrivalSchedule::default();
+    // Read once: `env::var` allocates and takes the environment's lock.
+    let period = period_ns();
     for _ in 0..WARMUP + PACED_ROUNDS {
-        let due = schedule.next_due(period_ns());
+        let due = schedule.next_due(period);
         let mut came = Came::Ready;
         loop {
             if let Some(mut f) = sub.try_recv().expect("recv") {
@@ -452,7 +454,8 @@ fn main() {
     // As every service does (osl_svc::apply_rt): without it each timed wake-up, the schedule-
     // aware echo's in particular, comes up to 50 µs late (the default timer slack).
     let role = std::env::var("OSL_BENCH_ROLE");
-    let fifo = fifo_priorities().map(|(main, echo)| if role.is_ok() { echo } else { main });
+    let priorities = fifo_priorities();
+    let fifo = priorities.map(|(main, echo)| if role.is_ok() { echo } else { main });
     let rt = osl_rt::sched::apply(&osl_rt::sched::RtRequest {
         fifo_priority: fifo,
         ..Default::default()
@@ -489,11 +492,8 @@ fn main() {
     let exe = std::env::current_exe().expect("exe");
     let exe = exe.to_str().expect("utf-8 path");
     let prefix = format!("bench{}", std::process::id());
-    match (fifo, rt.fifo_priority) {
-        (Some(_), Some(_)) => {
-            let (m, e) = fifo_priorities().expect("set");
-            println!("both sides under SCHED_FIFO: main {m}, echo {e}");
-        }
+    match (priorities, rt.fifo_priority) {
+        (Some((m, e)), Some(_)) => println!("both sides under SCHED_FIFO: main {m}, echo {e}"),
         (Some(_), None) => println!("SCHED_FIFO refused: both sides at normal priority"),
         _ => println!("both sides at normal priority"),
     }
